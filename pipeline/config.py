@@ -185,18 +185,53 @@ class ImageSegmentationParams:
 
 @dataclass(frozen=True)
 class PoseGenerationParams:
+    generator: str = "surface"
+    """"surface": the paper's surface-normal generator; "centroid": the Centroid baseline (Lampinen et al.)."""
+    sources: tuple[str, ...] = ("pcl", "img")
+    """Segmentation sources whose rocks yield poses (those the runner has; "img" joins with the image branch)."""
+    normal_radius_m: float = 0.03
+    """Radius of the neighbourhood a surface normal is fitted to (the paper gives none): ~2.5 rock-cloud point
+    spacings at stride 2, small against the 0.15 m smallest rock, so faces stay apart."""
+    normal_max_neighbours: int = 30
+    """At most this many nearest points within the radius enter a normal's fit."""
+    cluster_eps: float = 0.03
+    """DBSCAN radius over (point, normal) pairs in the joint metric sqrt(|dp|^2 + (normal_weight_m |dn|)^2) [m]."""
+    normal_weight_m: float = 0.1
+    """Metres one unit of normal difference counts as: at 0.1 m, normals 17 deg apart (|dn| = 0.3) are as far as
+    points 3 cm apart, so a face bends into its neighbour only where it is smooth."""
+    cluster_min_points: int = 8
+    """DBSCAN core-point count (itself included) over (point, normal) pairs."""
     min_cluster_points: int = 10
-    """P_min: smallest normal cluster that yields a proto pose."""
+    """P_min: a normal cluster needs more points than this to yield a proto pose."""
     theta_soft_rad: float = 0.5618
-    """Soft deviation angle from the grate normal; proto poses beyond it are discarded."""
+    """Soft deviation angle: proto poses whose mean normal is further than this from the base z axis are dropped."""
     theta_hard_rad: float = 0.3618
-    """Hard deviation angle; the pitch of a pose is clipped/filtered against it."""
+    """Hard deviation angle: poses whose projected normal is further than this from the base z axis are dropped."""
+    centroid_region_fraction: float = 0.5
+    """Centroid baseline: the search rectangle about the centroid spans this fraction of the rock's box extents."""
+
+    def __post_init__(self) -> None:
+        if self.generator not in ("surface", "centroid"):
+            raise ConfigError(f"pose_generation.generator: expected 'surface' or 'centroid', got {self.generator!r}")
+        if not 0 < self.theta_hard_rad <= self.theta_soft_rad < math.pi / 2:
+            raise ConfigError(
+                "pose_generation: expected 0 < theta_hard_rad <= theta_soft_rad < pi/2, "
+                f"got {self.theta_hard_rad} and {self.theta_soft_rad}"
+            )
+
+
+@dataclass(frozen=True)
+class ReachabilityParams:
+    position_tolerance_m: float = 0.005
+    """A pose is reachable when the IK puts the chisel tip within this distance of it ..."""
+    axis_tolerance_rad: float = 0.02
+    """... with the chisel axis within this angle of the pose's strike axis, all joints within their limits."""
 
 
 @dataclass(frozen=True)
 class PrioritisationParams:
     lambda_distance: float = 1.0
-    """lambda_1: weight of the distance to the end-effector."""
+    """lambda_1: weight of the (inverse) distance to the end-effector."""
     lambda_temporal: float = 2.0
     """lambda_2: weight of temporal consistency."""
     lambda_volume: float = 3.0
@@ -205,6 +240,19 @@ class PrioritisationParams:
     """lambda_4: weight of the distance to the last visited pose."""
     t_max: int = 15
     """Upper bound of the temporal-consistency counter [frames]."""
+    distance_epsilon_m: float = 1e-3
+    """The paper's small constant added to the distance to the end-effector before it is inverted."""
+    redundancy_distance_m: float = 0.05
+    """Merged poses closer than this to a pose ranked before them (larger normal cluster first) are redundant."""
+    track_distance_m: float = 0.05
+    """A pose is the same as last frame's nearest tracked pose when within this distance (temporal consistency)."""
+
+    def __post_init__(self) -> None:
+        for name in ("lambda_distance", "lambda_temporal", "lambda_volume", "lambda_last_visited"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"prioritisation.{name}: expected >= 0 (0 disables it), got {getattr(self, name)}")
+        if self.t_max < 1:
+            raise ConfigError(f"prioritisation.t_max: expected >= 1, got {self.t_max}")
 
 
 @dataclass(frozen=True)
@@ -218,6 +266,7 @@ class PipelineParams:
     rock_segmentation: RockSegmentationParams = field(default_factory=RockSegmentationParams)
     image_segmentation: ImageSegmentationParams = field(default_factory=ImageSegmentationParams)
     pose_generation: PoseGenerationParams = field(default_factory=PoseGenerationParams)
+    reachability: ReachabilityParams = field(default_factory=ReachabilityParams)
     prioritisation: PrioritisationParams = field(default_factory=PrioritisationParams)
 
 

@@ -151,3 +151,6 @@ class Result:
     rocks: tuple  # tuple[RockSegment, ...] segmented from cloud_rocks_aux (pipeline.rock_segmentation)
     rock_labels: np.ndarray  # (Nr,) int rock_id of each point of cloud_rocks_aux, 0 = none
     timings_s: dict[str, float] = field(default_factory=dict)  # stage name -> wall time [s]
+    # Output name ("cloud": cloud_scene_aux, "poses": the ranked poses) -> time from the step's start until it was
+    # ready [s]: the in-process latency, the paper's critical-path sum of its nodes' processing times.
+    output_latency_s: dict[str, float] = field(default_factory=dict)

@@ -69,6 +69,8 @@ class Pipeline:
 
     def step(self, frame: Frame, params: PipelineParams) -> Result:
         timings: dict[str, float] = {}
+        latency: dict[str, float] = {}
+        t_start = time.perf_counter()
 
         @contextmanager
         def timed(stage: str) -> Iterator[None]:
@@ -147,6 +149,7 @@ class Pipeline:
         if self_filter_3d:
             with timed("sdf_self_filter_scene"):
                 cloud_scene = cloud_w[self.sdf_keep(cloud_w, T_base_links, cylinder_pins, params)]
+        latency["cloud"] = time.perf_counter() - t_start
         cloud_b = cloud_bs = cloud_rocks = np.zeros((0, 3), np.float32)
         if self.grizzly is not None:
             with timed("box_filter"):
@@ -161,6 +164,7 @@ class Pipeline:
                     cloud_rocks = cloud_bs[self._grizzly_filter.keep(cloud_bs, params.grizzly)]
         with timed("rock_segmentation"):
             rocks, rock_labels = segment_rocks(cloud_rocks, params.rock_segmentation)
+        latency["poses"] = time.perf_counter() - t_start
         return Result(
             frame_index=frame.index,
             stamp=frame.stamp,
@@ -177,6 +181,7 @@ class Pipeline:
             rocks=tuple(rocks),
             rock_labels=rock_labels,
             timings_s=timings,
+            output_latency_s=latency,
         )
 
     def sdf_keep(
