@@ -196,9 +196,11 @@ class PoseGenerationParams:
     """At most this many nearest points within the radius enter a normal's fit."""
     cluster_eps: float = 0.03
     """DBSCAN radius over (point, normal) pairs in the joint metric sqrt(|dp|^2 + (normal_weight_m |dn|)^2) [m]."""
-    normal_weight_m: float = 0.1
-    """Metres one unit of normal difference counts as: at 0.1 m, normals 17 deg apart (|dn| = 0.3) are as far as
-    points 3 cm apart, so a face bends into its neighbour only where it is smooth."""
+    normal_weight_m: float = 0.2
+    """Metres one unit of normal difference counts as: at 0.2 m, normals 8.6 deg apart (|dn| = 0.15) are as far as
+    points 3 cm apart, so DBSCAN chains points across a face but not over a crease. Chosen with cluster_eps and
+    cluster_min_points on tuning seeds 0-2 of rocks-1/3/7 for ~1.2-1.7 poses per rock (the paper's pcl rows); a
+    smaller weight merges each rock's top into one cluster, a larger one breaks faces into clusters below P_min."""
     cluster_min_points: int = 8
     """DBSCAN core-point count (itself included) over (point, normal) pairs."""
     min_cluster_points: int = 10

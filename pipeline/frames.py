@@ -150,6 +150,13 @@ class Result:
     cloud_rocks_aux: np.ndarray  # (Nr, 3) float32 after the grizzly filter g (empty without a grizzly model)
     rocks: tuple  # tuple[RockSegment, ...] segmented from cloud_rocks_aux (pipeline.rock_segmentation)
     rock_labels: np.ndarray  # (Nr,) int rock_id of each point of cloud_rocks_aux, 0 = none
+    # Stage 4. Types from pipeline.breaking_poses and pipeline.prioritisation (frames.py stays import-free).
+    rock_clouds: dict = field(default_factory=dict)  # source -> tuple[RockCloud, ...]: the rocks stage 4 used
+    generated_poses: dict = field(default_factory=dict)  # source -> GeneratedPoses: normal clusters, proto, candidates
+    poses: tuple = ()  # tuple[ScoredPose, ...]: the output, reachable, best first
+    pose_counts: dict[str, int] = field(
+        default_factory=dict
+    )  # proto, soft/hard_rejected, redundant, unreachable, output
     timings_s: dict[str, float] = field(default_factory=dict)  # stage name -> wall time [s]
     # Output name ("cloud": cloud_scene_aux, "poses": the ranked poses) -> time from the step's start until it was
     # ready [s]: the in-process latency, the paper's critical-path sum of its nodes' processing times.

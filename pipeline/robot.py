@@ -22,8 +22,8 @@ from pipeline.config import ConfigError, MachineDescription, read_mapping
 # The 1e-5 m agreement with the URDF and gradient-based calibration both need float64.
 jax.config.update("jax_enable_x64", True)
 
-_FIXED, _REVOLUTE, _PRISMATIC = 0, 1, 2
-_KINDS = {"fixed": _FIXED, "revolute": _REVOLUTE, "continuous": _REVOLUTE, "prismatic": _PRISMATIC}
+FIXED, REVOLUTE, PRISMATIC = 0, 1, 2  # Robot.kind values
+_KINDS = {"fixed": FIXED, "revolute": REVOLUTE, "continuous": REVOLUTE, "prismatic": PRISMATIC}
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,8 +77,8 @@ def _is_number(v: object) -> bool:
 
 def _joint_motion(kind: jnp.ndarray, axis: jnp.ndarray, s: jnp.ndarray) -> jnp.ndarray:
     """(L,) kinds, (L, 3) unit axes, (..., L) joint values -> (..., L, 4, 4) T_origin_child of each joint's motion."""
-    revolute = (kind == _REVOLUTE).astype(s.dtype)
-    prismatic = (kind == _PRISMATIC).astype(s.dtype)
+    revolute = (kind == REVOLUTE).astype(s.dtype)
+    prismatic = (kind == PRISMATIC).astype(s.dtype)
     theta = s * revolute
     x, y, z = axis[:, 0], axis[:, 1], axis[:, 2]
     zero = jnp.zeros_like(x)
@@ -155,7 +155,7 @@ class Robot:
                 parent.append(-1)
                 origins.append(np.eye(4))
                 axes.append(np.array([1.0, 0.0, 0.0]))
-                kinds.append(_FIXED)
+                kinds.append(FIXED)
                 q_index.append(-1)
                 continue
             if joint.type not in _KINDS:

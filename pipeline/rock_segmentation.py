@@ -54,7 +54,8 @@ class RockSegment:
 
 
 def dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
-    """Exact DBSCAN of (N, 3) points -> (N,) int64 labels: 0..C-1 per cluster, -1 for noise.
+    """Exact DBSCAN of (N, D) points (any D: positions, or positions with weighted normals) -> (N,) int64 labels:
+    0..C-1 per cluster, -1 for noise.
 
     A point is core when at least `min_points` points, itself included (as in Open3D and scikit-learn), lie within
     distance <= eps of it. Clusters are the connected components of the core points under that relation; a non-core
@@ -62,7 +63,9 @@ def dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
     leaves the choice to the visiting order; the nearest one makes it deterministic). Clusters are numbered by their
     lowest-index core point.
     """
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2:
+        raise ValueError(f"dbscan: expected (N, D) points, got shape {points.shape}")
     n = len(points)
     labels = np.full(n, -1, dtype=np.int64)
     if n == 0:

@@ -3,21 +3,26 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from typing import Protocol
 
 import numpy as np
 
 from pipeline.background import BackgroundModel
+from pipeline.baselines import centroid_poses
 from pipeline.bilateral import bilateral_depth
+from pipeline.breaking_poses import GeneratedPoses, RockCloud, SwingAxis, generate_poses
 from pipeline.clouds import depth_points_aux, flying_pixels, workspace_filter
 from pipeline.config import PipelineParams, RobotCalibration
 from pipeline.frames import CameraFrame, CameraResult, Frame, Result
 from pipeline.geometry import invert, transform_points
 from pipeline.grizzly_model import GrizzlyDescription, GrizzlyFilter, GrizzlyModel, box_filter
+from pipeline.kinematics import HammerIK
+from pipeline.prioritisation import PoseProcessor, remove_redundant
 from pipeline.robot import Robot
 from pipeline.robot_slices import RobotSlices, compute_slices
-from pipeline.rock_segmentation import segment_rocks
+from pipeline.rock_segmentation import RockSegment, segment_rocks
 from pipeline.sdf_filter import primitives_at, sdf_self_filter
 from pipeline.self_filter import CameraView, DepthSelfFilter, apply_mask
 
@@ -27,12 +32,43 @@ def grid_intrinsics(K: np.ndarray, stride: int) -> np.ndarray:
     return np.diag([1.0 / stride, 1.0 / stride, 1.0]) @ K
 
 
+class RockSegmenter(Protocol):
+    """A segmentation source besides the point-cloud branch (e.g. the image branch): its rocks feed stage 4."""
+
+    name: str  # the source's name in `PoseGenerationParams.sources` and in `Result.rock_clouds`
+
+    def segment(
+        self, frame: Frame, cameras: tuple[CameraResult, ...], T_base_aux: np.ndarray, params: PipelineParams
+    ) -> tuple[RockCloud, ...]: ...
+
+
+def rock_clouds_base(
+    rocks: Sequence[RockSegment], points_aux: np.ndarray, T_base_aux: np.ndarray, source: str = "pcl"
+) -> tuple[RockCloud, ...]:
+    """The point-cloud branch's rocks (indices into the aux-frame rocks cloud) as base-frame rock clouds."""
+    R = T_base_aux[:3, :3]
+    return tuple(
+        RockCloud(
+            source=source,
+            rock_id=r.rock_id,
+            points_base=transform_points(T_base_aux, points_aux[r.point_indices]).astype(np.float64),
+            volume_m3=r.volume_m3,
+            centre_base=transform_points(T_base_aux, r.centre[None])[0],
+            rotation_base=R @ r.rotation,
+            half_extents=r.half_extents,
+        )
+        for r in rocks
+    )
+
+
 class Pipeline:
     """Runs the perception stages on each frame. Built once per machine; parameters may change every step.
 
     State across frames: one background model per camera (by name) and the self-filter built for the current slice
     count. `slices_for(n)` gives the robot's slices for n slices per link; the workbench passes a cached loader.
     `grizzly` (the grate's pose and box) and `grizzly_model` (its point model) enable the rocks filter stack.
+    `segmenters` are segmentation sources besides the point-cloud branch; stage 4 takes the rocks of every source
+    named in `params.pose_generation.sources`. The pose processor (tracks, last visited pose) lives across frames.
     """
 
     def __init__(
@@ -42,6 +78,7 @@ class Pipeline:
         slices_for: Callable[[int], RobotSlices] | None = None,
         grizzly: GrizzlyDescription | None = None,
         grizzly_model: GrizzlyModel | None = None,
+        segmenters: Sequence[RockSegmenter] = (),
     ) -> None:
         self.robot = robot
         self.calibration = calibration
@@ -56,6 +93,20 @@ class Pipeline:
         self._slices_for = slices_for or (lambda n: compute_slices(robot, n))
         self._self_filter: DepthSelfFilter | None = None
         self.backgrounds: dict[str, BackgroundModel] = {}
+        self.segmenters = tuple(segmenters)
+        self.processor = PoseProcessor()
+        self._ik = HammerIK(robot, self._dq)
+
+    def pose_visited(self, position_base: np.ndarray) -> None:
+        """The controller reports the chisel reached a pose; the processor then favours poses away from it."""
+        self.processor.visited(position_base)
+
+    def swing_axis(self, q: np.ndarray) -> SwingAxis:
+        """The swing joint's axis (joint 0) in the base frame, pointing up."""
+        link = int(np.flatnonzero(self.robot.q_index == 0)[0])
+        T_base_joint = self.robot.joint_frame(0, q, self._dq)
+        direction = T_base_joint[:3, :3] @ self.robot.axis[link]
+        return SwingAxis(T_base_joint[:3, 3].copy(), direction if direction[2] >= 0 else -direction)
 
     def _depth_self_filter(self, n_slices: int) -> DepthSelfFilter:
         if self._self_filter is None or self._self_filter.n_slices != n_slices:
@@ -164,7 +215,47 @@ class Pipeline:
                     cloud_rocks = cloud_bs[self._grizzly_filter.keep(cloud_bs, params.grizzly)]
         with timed("rock_segmentation"):
             rocks, rock_labels = segment_rocks(cloud_rocks, params.rock_segmentation)
+        rock_clouds = {"pcl": rock_clouds_base(rocks, cloud_rocks, self.calibration.T_base_aux)}
+        for segmenter in self.segmenters:
+            with timed(f"{segmenter.name}_segmentation"):
+                rock_clouds[segmenter.name] = segmenter.segment(
+                    frame, tuple(cameras), self.calibration.T_base_aux, params
+                )
+
+        # Stage 4: poses from each source's rocks, merged, checked reachable, tracked and ranked.
+        pg, pr = params.pose_generation, params.prioritisation
+        with timed("pose_generation"):
+            axis = self.swing_axis(frame.q)
+            generated: dict[str, GeneratedPoses] = {}
+            for source in pg.sources:
+                if source not in rock_clouds:
+                    continue
+                if pg.generator == "centroid":
+                    up = self.grizzly.T_base_grizzly[:3, 2] if self.grizzly is not None else np.array([0.0, 0, 1])
+                    generated[source] = centroid_poses(rock_clouds[source], source, axis, up, pg)
+                else:
+                    generated[source] = generate_poses(rock_clouds[source], source, axis, pg)
+        with timed("pose_processing"):
+            merged = [p for g in generated.values() for p in g.poses]
+            unique = remove_redundant(merged, pr.redundancy_distance_m)
+            ik = self._ik.solve(
+                np.array([p.position_base for p in unique]).reshape(-1, 3),
+                np.array([p.strike_axis_base for p in unique]).reshape(-1, 3),
+                frame.q,
+                params.reachability,
+            )
+            reachable = [p for p, ok in zip(unique, ik.reachable, strict=True) if ok]
+            eef_base = T_base_links[self.robot.link_names[self.robot.tip_index]][:3, 3]
+            poses = self.processor.process(reachable, ik.q[ik.reachable], eef_base, pr)
         latency["poses"] = time.perf_counter() - t_start
+        pose_counts = {
+            "proto": sum(len(g.protos) for g in generated.values()),
+            "soft_rejected": sum(g.soft_rejected for g in generated.values()),
+            "hard_rejected": sum(g.hard_rejected for g in generated.values()),
+            "redundant": len(merged) - len(unique),
+            "unreachable": len(unique) - len(reachable),
+            "output": len(poses),
+        }
         return Result(
             frame_index=frame.index,
             stamp=frame.stamp,
@@ -180,6 +271,10 @@ class Pipeline:
             cloud_rocks_aux=cloud_rocks,
             rocks=tuple(rocks),
             rock_labels=rock_labels,
+            rock_clouds=rock_clouds,
+            generated_poses=generated,
+            poses=poses,
+            pose_counts=pose_counts,
             timings_s=timings,
             output_latency_s=latency,
         )

@@ -22,6 +22,9 @@ Entity layout (the robot base frame is the world frame):
     world/aux/stacks/<stage>                each filter's output: workspace, scene (robot-free, an output of the
                                             system), box, box_robot_free, rocks (coloured by rock id)
     world/aux/rocks                         Boxes3D of the segmented rocks, labelled with their volumes
+    world/poses/...                         stage 4: normal clusters, proto, candidate and ranked poses
+                                            (workbench/rerun_poses.py)
+    poses/<count>                           stage 4's per-frame pose counts
     timings/<stage>                         stage wall time [ms]
     log                                     warnings about frames that could not be logged in full
 """
@@ -47,7 +50,9 @@ import rerun_cli
 from rerun.urdf import UrdfJoint, UrdfTree
 from scipy.spatial.transform import Rotation
 
+from pipeline.config import PrioritisationParams
 from pipeline.frames import CameraFrame, CameraResult, CameraTruth, Frame, Result
+from workbench.rerun_poses import log_poses
 
 MAX_POINTS_PER_CAMERA = 30_000  # keeps a run's .rrd at a few hundred kB per frame
 MAX_POINTS_PER_STACK = 30_000
@@ -128,17 +133,37 @@ def _blueprint(camera_names: Sequence[str]) -> rrb.Blueprint:
         )
     # Depth maps under a pinhole are back-projected in 3D; only clouds belong in the 3D views. The world view shows
     # the system's outputs; the filter stacks' intermediate clouds get a view of their own.
+    # The world view shows the system's two outputs (the robot-free cloud and the ranked poses); the filter
+    # stacks' intermediate clouds and stage 4's intermediates get views of their own.
     hidden = [f"- /world/aux/{cam}/{part}/**" for cam in camera_names for part in ("image", "grid")]
-    intermediate = ["- /world/aux/points/**", *(f"- /world/aux/stacks/{s}" for s in STACK_INTERMEDIATES)]
+    intermediate = [
+        "- /world/aux/points/**",
+        *(f"- /world/aux/stacks/{s}" for s in STACK_INTERMEDIATES),
+        "- /world/poses/clusters/**",
+        "- /world/poses/proto",
+        "- /world/poses/candidates",
+    ]
     world = rrb.Spatial3DView(origin="/world", contents=["+ /world/**", *hidden, *intermediate], name="world")
     stacks = rrb.Spatial3DView(
         origin="/world",
         contents=["+ /world/robot/**", "+ /world/aux/points/**", "+ /world/aux/stacks/**", *hidden],
         name="filter stacks",
     )
+    poses = rrb.Spatial3DView(
+        origin="/world",
+        contents=["+ /world/robot/**", "+ /world/aux/rocks", "+ /world/poses/**", *hidden],
+        name="poses: clusters, proto, candidates, ranked",
+    )
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Tabs(world, stacks),
+            rrb.Vertical(
+                rrb.Tabs(world, stacks, poses),
+                rrb.Horizontal(
+                    rrb.TimeSeriesView(origin="/poses", name="pose counts"),
+                    rrb.TextLogView(origin="/log", name="log"),
+                ),
+                row_shares=[4, 1],
+            ),
             rrb.Vertical(*camera_rows, rrb.TimeSeriesView(origin="/timings", name="stage timings [ms]")),
             column_shares=[3, 2],
         ),
@@ -183,8 +208,10 @@ class RerunSink:
         joint_names: Sequence[str] = (),
         camera_names: Sequence[str] = ("left", "right"),
         T_base_aux: np.ndarray | None = None,
+        t_max: int = PrioritisationParams().t_max,
     ) -> None:
         """`grpc_port`/`web_port` 0 pick free ports. `joint_names` give the order of `Frame.q` (URDF joint names).
+        `t_max` is the temporal-consistency bound the poses' opacity is scaled by.
 
         `T_base_aux` (4, 4), when given, is the aux pose for the whole run, logged once; otherwise each Result's
         calibrated `T_base_aux` is logged on the frames where it changes.
@@ -205,6 +232,8 @@ class RerunSink:
         self._rocks_context = False
         self._last_grid_pinhole: dict[str, tuple[np.ndarray, tuple[int, int]]] = {}
         self._series: set[str] = set()
+        self._pose_series: set[str] = set()
+        self._t_max = t_max
         self._camera_colour = {name: CAMERA_COLOURS[i % len(CAMERA_COLOURS)] for i, name in enumerate(camera_names)}
 
         sinks: list[rr.FileSink | rr.GrpcServerSink] = []
@@ -279,6 +308,10 @@ class RerunSink:
             self._log_grid(cam_result)
             self._log_points(frame.index, cam_result.name, cam_result.points_aux)
         self._log_stacks(result)
+        log_poses(rec, result, self._t_max, self._pose_series)
+        if result.pose_counts.get("unreachable"):
+            message = f"frame {frame.index}: {result.pose_counts['unreachable']} candidate pose(s) unreachable, dropped"
+            rec.log("log", rr.TextLog(message, level=rr.TextLogLevel.INFO))
 
         if self._joints:
             if len(frame.q) == len(self._joints):

@@ -1,0 +1,236 @@
+"""Rock-breaking poses generator (paper, "Rock-breaking poses generator"), per segmented rock of any source.
+
+    1. normals: a surface normal per rock point, fitted to its neighbours within `normal_radius_m` (Open3D's PCA
+       fit on a KD-tree), oriented up (the cameras look down on the rocks, so every visible face has n_z >= 0);
+    2. cluster: DBSCAN over (point, normal) pairs in the metric sqrt(|dp|^2 + (w |dn|)^2), w = `normal_weight_m`:
+       DBSCAN needs one radius, so normals are scaled to metres by w and the pair is a 6-D point (p, w n);
+    3. proto pose: for each cluster of more than P_min pairs, the point closest to the cluster centroid and the mean
+       normal of the cluster (eqs. "projected surface normal" and "average surface normal");
+    4. soft filter: drop the proto pose if its (normalised) mean normal is more than theta_soft from the base z axis;
+    5. t-plane: the plane through the proto position and the swing axis; its normal n_t = (p_t x z) / |p_t x z| with
+       p_t the proto position's horizontal offset from the swing axis, and the proto normal projected onto it,
+       n_proj = n - (n . n_t) n_t: the 4-DOF arm's chisel can only lie in that plane;
+    6. roll = 0, pitch = -arccos(n_proj . p_t / (|n_proj| |p_t|)) - pi/2, yaw = atan2(p_t,y, p_t,x): the pose's
+       z axis, R_z(yaw) R_y(pitch) e_z, is then -n_proj / |n_proj|, the direction the chisel strikes;
+    7. hard filter: the projected normal's deviation from the vertical, |pi/2 - arccos(n_proj . p_t / ...)|, must
+       be <= theta_hard. The paper writes it without the absolute value, which would let every normal leaning
+       towards the machine through up to theta_soft; the bound is on the strike's deviation from the vertical in
+       either direction (the paper's reported |pitch| ~9.5 deg is an absolute deviation too).
+
+Positions, normals and angles are in the robot base frame. Reachability (the chisel at the pose within the joint
+limits) is checked afterwards on the merged poses (`pipeline.kinematics`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.config import PoseGenerationParams
+from pipeline.o3d import o3d
+from pipeline.rock_segmentation import dbscan
+
+_Z = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True, eq=False)
+class RockCloud:
+    """A segmented rock as stage 4 sees it, whichever branch segmented it."""
+
+    source: str  # the segmentation source: "pcl" | "img"
+    rock_id: int  # the rock's id within its source and frame
+    points_base: np.ndarray  # (n, 3) float64 the rock's points, base frame
+    volume_m3: float  # eight times the product of its oriented box's half-extents
+    centre_base: np.ndarray  # (3,) its oriented box's centre
+    rotation_base: np.ndarray  # (3, 3) its oriented box's axes as columns
+    half_extents: np.ndarray  # (3,) along those axes
+
+
+@dataclass(frozen=True, eq=False)
+class ProtoPose:
+    """A normal cluster's pose before the angle filters: a rock point and the cluster's mean surface normal."""
+
+    source: str
+    rock_id: int
+    cluster_size: int  # |C_rock|, the (point, normal) pairs of the cluster
+    rock_volume_m3: float
+    position_base: np.ndarray  # (3,) p_proto, the cluster point closest to the cluster's centroid
+    normal_base: np.ndarray  # (3,) unit mean normal of the cluster
+
+
+@dataclass(frozen=True, eq=False)
+class BreakingPose:
+    """A pose that passed both angle filters: where the chisel tip goes and the direction it strikes."""
+
+    proto: ProtoPose
+    normal_projected_base: np.ndarray  # (3,) unit n_proj, in the t-plane
+    roll: float
+    pitch: float
+    yaw: float
+
+    @property
+    def position_base(self) -> np.ndarray:
+        return self.proto.position_base
+
+    @property
+    def strike_axis_base(self) -> np.ndarray:
+        """(3,) unit direction the chisel moves into the rock: the pose's z axis, -n_proj."""
+        return -self.normal_projected_base
+
+    @property
+    def tilt_rad(self) -> float:
+        """The strike's deviation from the vertical: the paper's |theta_pitch| w.r.t. the base z axis."""
+        return float(np.arccos(np.clip(self.normal_projected_base[2], -1.0, 1.0)))
+
+    @property
+    def R_base_pose(self) -> np.ndarray:
+        """(3, 3) R_z(yaw) R_y(pitch) R_x(roll): the pose's orientation."""
+        cy, sy, cp, sp, cr, sr = (f(a) for a in (self.yaw, self.pitch, self.roll) for f in (np.cos, np.sin))
+        Rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+        Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+        Rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+        return Rz @ Ry @ Rx
+
+
+@dataclass(frozen=True, eq=False)
+class NormalClusters:
+    """The normals and their clusters over all rocks of one source (for inspection)."""
+
+    source: str
+    points_base: np.ndarray  # (M, 3) every rock point of the source
+    normals_base: np.ndarray  # (M, 3) unit, oriented up
+    labels: np.ndarray  # (M,) int64 cluster index over the source (unique across its rocks), -1 = noise
+
+
+@dataclass(frozen=True, eq=False)
+class SwingAxis:
+    """The swing joint's axis in the base frame: the t-plane of every pose contains it."""
+
+    origin_base: np.ndarray  # (3,) a point on the axis
+    direction_base: np.ndarray  # (3,) unit axis direction (up)
+
+    def radial(self, positions_base: np.ndarray) -> np.ndarray:
+        """(N, 3) positions -> (N, 3) their offsets from the axis, orthogonal to it: the paper's (p_t,x, p_t,y, 0)."""
+        offset = np.asarray(positions_base, np.float64) - self.origin_base
+        return offset - np.outer(offset @ self.direction_base, self.direction_base)
+
+
+def surface_normals(points_base: np.ndarray, params: PoseGenerationParams) -> np.ndarray:
+    """(n, 3) points -> (n, 3) unit normals fitted within `normal_radius_m`, oriented to n_z >= 0.
+
+    A point with fewer than three neighbours gets Open3D's default normal, (0, 0, 1).
+    """
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_base, np.float64)))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(params.normal_radius_m, params.normal_max_neighbours))
+    normals = np.asarray(cloud.normals)
+    return np.where(normals[:, 2:3] < 0, -normals, normals)
+
+
+def cluster_normals(points_base: np.ndarray, normals_base: np.ndarray, params: PoseGenerationParams) -> np.ndarray:
+    """DBSCAN over (point, normal) pairs -> (n,) int64 cluster labels, -1 = noise."""
+    features = np.hstack([points_base, params.normal_weight_m * normals_base])
+    return dbscan(features, params.cluster_eps, params.cluster_min_points)
+
+
+def proto_poses(
+    rock: RockCloud, normals_base: np.ndarray, labels: np.ndarray, params: PoseGenerationParams
+) -> list[ProtoPose]:
+    """One proto pose per cluster of more than P_min pairs, in cluster order."""
+    protos = []
+    for c in range(labels.max(initial=-1) + 1):
+        members = np.flatnonzero(labels == c)
+        if len(members) <= params.min_cluster_points:
+            continue
+        points = rock.points_base[members]
+        closest = members[np.argmin(np.linalg.norm(points - points.mean(axis=0), axis=1))]
+        mean_normal = normals_base[members].mean(axis=0)
+        protos.append(
+            ProtoPose(
+                source=rock.source,
+                rock_id=rock.rock_id,
+                cluster_size=len(members),
+                rock_volume_m3=rock.volume_m3,
+                position_base=rock.points_base[closest].copy(),
+                normal_base=mean_normal / np.linalg.norm(mean_normal),
+            )
+        )
+    return protos
+
+
+def passes_soft_filter(proto: ProtoPose, params: PoseGenerationParams) -> bool:
+    """arccos(n_proto,z) <= theta_soft."""
+    return bool(np.arccos(np.clip(proto.normal_base[2], -1.0, 1.0)) <= params.theta_soft_rad)
+
+
+def t_plane_normal(radial_base: np.ndarray, axis_direction_base: np.ndarray = _Z) -> np.ndarray:
+    """(3,) offset p_t of a position from the swing axis -> (3,) unit n_t = (p_t x z) / |p_t x z|, z the axis."""
+    n_t = np.cross(radial_base, axis_direction_base)
+    norm = np.linalg.norm(n_t)
+    if norm < 1e-9:
+        raise ValueError("t-plane: the position lies on the swing axis, where the plane is undefined")
+    return n_t / norm
+
+
+def project_normal(normal_base: np.ndarray, n_t: np.ndarray) -> np.ndarray:
+    """n_proj = n - (n . n_t) n_t, the normal's component in the t-plane (not normalised)."""
+    return normal_base - (normal_base @ n_t) * n_t
+
+
+def orient(proto: ProtoPose, axis: SwingAxis, params: PoseGenerationParams) -> BreakingPose | None:
+    """The proto pose oriented for the 4-DOF arm (steps 5-7), or None when the hard filter rejects it."""
+    radial = axis.radial(proto.position_base[None])[0]
+    n_proj = project_normal(proto.normal_base, t_plane_normal(radial, axis.direction_base))
+    norm = np.linalg.norm(n_proj)
+    if norm < 1e-9:  # a normal along n_t, horizontal: never within the soft filter, kept safe here
+        return None
+    n_proj = n_proj / norm
+    alpha = float(np.arccos(np.clip(n_proj @ radial / np.linalg.norm(radial), -1.0, 1.0)))
+    if abs(np.pi / 2 - alpha) > params.theta_hard_rad:
+        return None
+    return BreakingPose(
+        proto=proto,
+        normal_projected_base=n_proj,
+        roll=0.0,
+        pitch=-alpha - np.pi / 2,
+        yaw=float(np.arctan2(radial[1], radial[0])),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class GeneratedPoses:
+    """Stage 4's generator output for one source: every proto pose, and the poses that passed both filters."""
+
+    clusters: NormalClusters
+    protos: tuple[ProtoPose, ...]
+    poses: tuple[BreakingPose, ...]
+    soft_rejected: int
+    hard_rejected: int
+
+
+def generate_poses(
+    rocks: list[RockCloud] | tuple[RockCloud, ...], source: str, axis: SwingAxis, params: PoseGenerationParams
+) -> GeneratedPoses:
+    """The paper's generator over the rocks of one segmentation source."""
+    points, normals, labels, protos = [], [], [], []
+    offset = 0
+    for rock in rocks:
+        if len(rock.points_base) == 0:
+            continue
+        rock_normals = surface_normals(rock.points_base, params)
+        rock_labels = cluster_normals(rock.points_base, rock_normals, params)
+        protos += proto_poses(rock, rock_normals, rock_labels, params)
+        points.append(rock.points_base)
+        normals.append(rock_normals)
+        labels.append(np.where(rock_labels >= 0, rock_labels + offset, -1))
+        offset += rock_labels.max(initial=-1) + 1
+    soft = [p for p in protos if passes_soft_filter(p, params)]
+    oriented = [orient(p, axis, params) for p in soft]
+    poses = tuple(p for p in oriented if p is not None)
+    clusters = NormalClusters(
+        source=source,
+        points_base=np.concatenate(points) if points else np.zeros((0, 3)),
+        normals_base=np.concatenate(normals) if normals else np.zeros((0, 3)),
+        labels=np.concatenate(labels) if labels else np.zeros(0, np.int64),
+    )
+    return GeneratedPoses(clusters, tuple(protos), poses, len(protos) - len(soft), len(soft) - len(poses))

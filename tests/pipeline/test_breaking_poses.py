@@ -1,0 +1,171 @@
+"""The pose generator's equations on hand-computed cases, and the generator on synthetic rock faces."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.breaking_poses import (
+    ProtoPose,
+    RockCloud,
+    SwingAxis,
+    cluster_normals,
+    generate_poses,
+    orient,
+    passes_soft_filter,
+    project_normal,
+    surface_normals,
+    t_plane_normal,
+)
+from pipeline.config import PoseGenerationParams
+
+AXIS = SwingAxis(np.zeros(3), np.array([0.0, 0.0, 1.0]))
+PARAMS = PoseGenerationParams()
+
+
+def proto(position: tuple[float, float, float], normal: np.ndarray, size: int = 50) -> ProtoPose:
+    normal = np.asarray(normal, np.float64)
+    return ProtoPose("pcl", 1, size, 0.01, np.asarray(position, np.float64), normal / np.linalg.norm(normal))
+
+
+def tilted(deg: float, towards: tuple[float, float, float]) -> np.ndarray:
+    """Unit vector deg degrees from +z towards the horizontal direction `towards`."""
+    a = np.deg2rad(deg)
+    return np.cos(a) * np.array([0.0, 0.0, 1.0]) + np.sin(a) * np.asarray(towards, np.float64)
+
+
+def face(centre: np.ndarray, normal: np.ndarray, size_m: float, spacing_m: float, rng: np.random.Generator):
+    """(n, 3) points on a square planar patch with the given normal, 1 mm noise along it."""
+    normal = normal / np.linalg.norm(normal)
+    u = np.cross(normal, [0.0, 1.0, 0.0]) if abs(normal[1]) < 0.9 else np.cross(normal, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    g = np.arange(-size_m / 2, size_m / 2 + 1e-9, spacing_m)
+    a, b = np.meshgrid(g, g)
+    pts = centre + a.reshape(-1, 1) * u + b.reshape(-1, 1) * v
+    return pts + rng.normal(0, 0.001, (len(pts), 1)) * normal
+
+
+def rock_of(points: np.ndarray) -> RockCloud:
+    return RockCloud("pcl", 1, points, 0.02, points.mean(axis=0), np.eye(3), np.full(3, 0.1))
+
+
+def test_t_plane_normal_hand_computed():
+    np.testing.assert_allclose(t_plane_normal(np.array([1.0, 0.0, 0.0])), [0.0, -1.0, 0.0])
+    np.testing.assert_allclose(t_plane_normal(np.array([0.0, 2.0, 0.0])), [1.0, 0.0, 0.0])
+    s = np.sqrt(0.5)
+    np.testing.assert_allclose(t_plane_normal(np.array([3.0, 3.0, 0.0])), [s, -s, 0.0])
+    with pytest.raises(ValueError, match="swing axis"):
+        t_plane_normal(np.zeros(3))
+
+
+def test_projected_normal_drops_the_t_plane_component():
+    n = np.array([0.0, 0.6, 0.8])
+    np.testing.assert_allclose(project_normal(n, np.array([0.0, -1.0, 0.0])), [0.0, 0.0, 0.8])
+    n = np.array([0.3, 0.4, np.sqrt(0.75)])
+    np.testing.assert_allclose(project_normal(n, np.array([0.0, 1.0, 0.0])), [0.3, 0.0, np.sqrt(0.75)])
+
+
+def test_swing_axis_radial_is_the_horizontal_offset_from_an_offset_axis():
+    axis = SwingAxis(np.array([0.5, -0.2, 0.3]), np.array([0.0, 0.0, 1.0]))
+    np.testing.assert_allclose(axis.radial(np.array([[2.5, -0.2, 1.0]])), [[2.0, 0.0, 0.0]])
+
+
+@pytest.mark.parametrize(
+    ("normal_deg", "expected_pitch_deg"),
+    [(0.0, -180.0), (10.0, -170.0), (-10.0, -190.0), (20.0, -160.0)],
+)
+def test_pitch_on_the_x_axis(normal_deg: float, expected_pitch_deg: float):
+    """Position on +x: n_proj = n, alpha = angle to +x, pitch = -alpha - 90 deg; yaw 0."""
+    pose = orient(proto((2.0, 0.0, 0.5), tilted(normal_deg, (1.0, 0.0, 0.0))), AXIS, PARAMS)
+    assert pose is not None
+    assert np.rad2deg(pose.pitch) == pytest.approx(expected_pitch_deg, abs=1e-9)
+    assert pose.yaw == pytest.approx(0.0) and pose.roll == 0.0
+    assert np.rad2deg(pose.tilt_rad) == pytest.approx(abs(normal_deg), abs=1e-9)
+    # The pose's z axis is the strike direction, -n_proj.
+    np.testing.assert_allclose(pose.R_base_pose[:, 2], pose.strike_axis_base, atol=1e-12)
+    np.testing.assert_allclose(pose.strike_axis_base, -tilted(normal_deg, (1.0, 0.0, 0.0)), atol=1e-12)
+
+
+def test_yaw_and_pitch_off_axis():
+    """Position at 90 deg about the swing axis, normal tilted 15 deg outwards (+y): yaw 90, pitch -165."""
+    pose = orient(proto((0.0, 2.0, 0.5), tilted(15.0, (0.0, 1.0, 0.0))), AXIS, PARAMS)
+    assert np.rad2deg(pose.yaw) == pytest.approx(90.0)
+    assert np.rad2deg(pose.pitch) == pytest.approx(-165.0)
+    np.testing.assert_allclose(pose.R_base_pose[:, 2], -tilted(15.0, (0.0, 1.0, 0.0)), atol=1e-12)
+    # Yaw follows atan2(y, x) into the other quadrants.
+    pose = orient(proto((-1.0, -1.0, 0.5), [0.0, 0.0, 1.0]), AXIS, PARAMS)
+    assert np.rad2deg(pose.yaw) == pytest.approx(-135.0)
+
+
+def test_sideways_tilt_is_projected_away():
+    """A normal tilted across the t-plane cannot be followed by a 4-DOF arm: the pose strikes vertically."""
+    pose = orient(proto((2.0, 0.0, 0.5), tilted(25.0, (0.0, 1.0, 0.0))), AXIS, PARAMS)
+    assert pose is not None
+    np.testing.assert_allclose(pose.normal_projected_base, [0.0, 0.0, 1.0], atol=1e-12)
+    assert pose.tilt_rad == pytest.approx(0.0)
+
+
+def test_soft_and_hard_filters():
+    limit_soft, limit_hard = np.rad2deg(PARAMS.theta_soft_rad), np.rad2deg(PARAMS.theta_hard_rad)
+    assert passes_soft_filter(proto((2, 0, 0), tilted(limit_soft - 0.1, (1, 0, 0))), PARAMS)
+    assert not passes_soft_filter(proto((2, 0, 0), tilted(limit_soft + 0.1, (1, 0, 0))), PARAMS)
+    # In-plane tilts beyond theta_hard are rejected in both directions (away from and towards the machine).
+    for sign in (1.0, -1.0):
+        assert orient(proto((2, 0, 0), tilted(sign * (limit_hard - 0.1), (1, 0, 0))), AXIS, PARAMS) is not None
+        assert orient(proto((2, 0, 0), tilted(sign * (limit_hard + 0.1), (1, 0, 0))), AXIS, PARAMS) is None
+
+
+def test_normals_are_oriented_up_and_follow_the_face():
+    rng = np.random.default_rng(0)
+    n_true = tilted(20.0, (1.0, 0.0, 0.0))
+    points = face(np.array([2.0, 0.0, 0.6]), n_true, 0.2, 0.01, rng)
+    normals = surface_normals(points, PARAMS)
+    assert normals.shape == points.shape
+    assert np.all(normals[:, 2] > 0)
+    assert np.median(np.degrees(np.arccos(np.clip(normals @ n_true, -1, 1)))) < 2.0
+
+
+def roof(half_angle_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """A 0.3 x 0.3 m ridge along y at x = 2: two faces sloping down towards +x and -x, 1 cm spacing."""
+    g = np.arange(-0.15, 0.15 + 1e-9, 0.01)
+    x, y = (a.ravel() for a in np.meshgrid(g, g))
+    z = 0.6 - np.tan(np.deg2rad(half_angle_deg)) * np.abs(x) + rng.normal(0, 0.001, len(x))
+    return np.column_stack([2.0 + x, y, z])
+
+
+def big_clusters(labels: np.ndarray) -> list[int]:
+    sizes = np.bincount(labels[labels >= 0])
+    return sorted(sizes[sizes > PARAMS.min_cluster_points].tolist(), reverse=True)
+
+
+def test_a_crease_splits_the_clusters_and_a_gentle_bend_does_not():
+    rng = np.random.default_rng(1)
+    sharp = roof(15.0, rng)  # faces 30 deg apart
+    labels = cluster_normals(sharp, surface_normals(sharp, PARAMS), PARAMS)
+    assert len(big_clusters(labels)) == 2
+    near = sharp[labels == np.argmax(np.bincount(labels[labels >= 0]))]
+    assert np.all(near[:, 0] >= 2.0) or np.all(near[:, 0] <= 2.0)  # a cluster stays on its side of the ridge
+    gentle = roof(5.0, rng)  # 10 deg apart: one smooth top
+    assert len(big_clusters(cluster_normals(gentle, surface_normals(gentle, PARAMS), PARAMS))) == 1
+
+    generated = generate_poses([rock_of(sharp)], "pcl", AXIS, PARAMS)
+    assert len(generated.protos) == 2 and len(generated.poses) == 2
+    for pose in generated.poses:  # each strikes into its face: tilted 15 deg in the t-plane, outwards or inwards
+        assert abs(np.rad2deg(pose.tilt_rad) - 15.0) < 2.0
+        assert np.sign(pose.normal_projected_base[0]) == np.sign(pose.position_base[0] - 2.0)
+        assert np.min(np.linalg.norm(sharp - pose.position_base, axis=1)) == 0.0  # a rock point
+
+
+def test_a_steep_face_yields_no_pose_and_small_clusters_none():
+    rng = np.random.default_rng(2)
+    steep = face(np.array([2.0, 0.0, 0.6]), tilted(40.0, (1.0, 0.0, 0.0)), 0.2, 0.01, rng)
+    generated = generate_poses([rock_of(steep)], "pcl", AXIS, PARAMS)
+    assert len(generated.protos) == 1 and generated.soft_rejected == 1 and not generated.poses
+    tiny = face(np.array([2.0, 0.0, 0.6]), np.array([0.0, 0.0, 1.0]), 0.02, 0.01, rng)  # 9 points <= P_min
+    assert not generate_poses([rock_of(tiny)], "pcl", AXIS, PARAMS).protos
+
+
+def test_no_rocks_no_poses():
+    generated = generate_poses([], "pcl", AXIS, PARAMS)
+    assert generated.poses == () and generated.clusters.points_base.shape == (0, 3)

@@ -1,0 +1,104 @@
+"""Stage 4 in the runner: ranked, feasible poses on a simulated scene, the visited pose, and a plug-in source."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pipeline.breaking_poses import RockCloud
+from pipeline.config import PipelineParams
+from pipeline.grizzly_model import load_grizzly_description, load_grizzly_model
+from pipeline.runner import Pipeline
+from workbench.grizzly_build import DEFAULT_GRIZZLY_MODEL
+from workbench.sim.source import SimSource, nominal_calibration
+from workbench.sim.world import GRIZZLY_FILE
+
+
+def make(segmenters=()) -> Pipeline:
+    source = SimSource("rocks-3", n_frames=1, seed=7)
+    return Pipeline(
+        source.robot,
+        nominal_calibration(),
+        grizzly=load_grizzly_description(GRIZZLY_FILE),
+        grizzly_model=load_grizzly_model(DEFAULT_GRIZZLY_MODEL),
+        segmenters=segmenters,
+    )
+
+
+@pytest.fixture(scope="module")
+def run():
+    source = SimSource("rocks-3", n_frames=4, seed=7)
+    pipeline = make()
+    frames = [source.frame(i) for i in range(4)]
+    results = [pipeline.step(f, PipelineParams()) for f in frames]
+    return pipeline, frames, results
+
+
+def test_every_output_pose_is_feasible_and_ranked(run):
+    pipeline, frames, results = run
+    params = PipelineParams()
+    robot, dq = pipeline.robot, np.asarray(pipeline.calibration.joint_offsets)
+    for frame, result in zip(frames, results, strict=True):
+        assert {"pose_generation", "pose_processing"} <= set(result.timings_s)
+        assert 0 < result.output_latency_s["cloud"] < result.output_latency_s["poses"]
+        assert result.poses, "three rocks on the grate give poses"
+        assert [p.rank for p in result.poses] == list(range(len(result.poses)))
+        assert all(a.score >= b.score for a, b in zip(result.poses, result.poses[1:]))
+        assert result.pose_counts["output"] == len(result.poses)
+        for scored in result.poses:
+            pose = scored.pose
+            assert pose.tilt_rad <= params.pose_generation.theta_hard_rad + 1e-9
+            tip = robot.tip_pose(scored.q, dq)[:3, 3]
+            assert np.linalg.norm(tip - pose.position_base) <= params.reachability.position_tolerance_m
+            joints = scored.q + dq
+            assert np.all(joints >= robot.joint_limits[:, 0]) and np.all(joints <= robot.joint_limits[:, 1])
+            assert 0.0 <= scored.criteria.min() and scored.criteria.max() <= 1.0
+    # A parked hammer over a still scene: poses persist, so temporal consistency grows.
+    assert max(p.temporal for p in results[-1].poses) == len(frames) - 1
+
+
+def test_visited_pose_moves_the_best_pose_away(run):
+    pipeline, frames, results = run
+    best = results[-1].poses[0].pose.position_base
+    pipeline.pose_visited(best)
+    result = pipeline.step(frames[-1], PipelineParams())
+    assert np.linalg.norm(result.poses[0].pose.position_base - best) > 0.05
+
+
+def test_centroid_generator_gives_vertical_poses_one_per_rock(run):
+    _, frames, _ = run
+    params = PipelineParams()
+    params = dataclasses.replace(
+        params, pose_generation=dataclasses.replace(params.pose_generation, generator="centroid")
+    )
+    result = make().step(frames[0], params)
+    assert 0 < len(result.poses) <= len(result.rocks)
+    for scored in result.poses:
+        assert np.rad2deg(scored.pose.tilt_rad) < 1.0  # orthogonal to the (level) grate
+
+
+class FlatRockSegmenter:
+    """A stand-in second source: one flat 20 cm rock top on the grate, in the base frame."""
+
+    name = "img"
+
+    def segment(self, frame, cameras, T_base_aux, params):
+        g = np.arange(-0.1, 0.1 + 1e-9, 0.01)
+        x, y = (a.ravel() for a in np.meshgrid(g, g))
+        points = np.column_stack([2.3 + x, 0.45 + y, np.full(len(x), 0.6)])
+        return (RockCloud("img", 1, points, 0.008, points.mean(axis=0), np.eye(3), np.array([0.1, 0.1, 0.0])),)
+
+
+def test_a_plugged_in_segmenter_feeds_stage_four(run):
+    _, frames, _ = run
+    result = make([FlatRockSegmenter()]).step(frames[0], PipelineParams())
+    assert set(result.rock_clouds) == {"pcl", "img"} and "img_segmentation" in result.timings_s
+    img = [p for p in result.poses if p.pose.proto.source == "img"]
+    assert len(img) == 1 and np.rad2deg(img[0].pose.tilt_rad) < 1.0
+    # Sources not named in the parameters are left out.
+    params = PipelineParams()
+    only_pcl = dataclasses.replace(
+        params, pose_generation=dataclasses.replace(params.pose_generation, sources=("pcl",))
+    )
+    result = make([FlatRockSegmenter()]).step(frames[0], only_pcl)
+    assert all(p.pose.proto.source == "pcl" for p in result.poses)

@@ -1,0 +1,105 @@
+"""Log stage 4 to Rerun: normal clusters, proto, candidate and ranked poses (the `RerunSink` calls `log_poses`).
+
+Entity layout (base frame = world):
+    world/poses/clusters/<source>   Points3D of the source's rock points coloured by normal cluster (noise grey)
+    world/poses/proto               Arrows3D along each proto pose's mean normal (grey)
+    world/poses/candidates          Arrows3D of the poses that passed both angle filters, before merging (white)
+    world/poses/ranked              Arrows3D of the output poses along their strike axes, ending at the pose: colour
+                                    by score (blue low -> yellow high, over the frame's poses), opacity by temporal
+                                    consistency (faint when new, opaque at t_max, the paper's shading), label
+                                    "#rank score"
+    world/poses/best                the top-ranked pose, drawn larger
+    poses/<count>                   per-frame counts: output, proto, soft/hard rejected, redundant, unreachable
+"""
+
+from __future__ import annotations
+
+import colorsys
+
+import numpy as np
+import rerun as rr
+
+from pipeline.frames import Result
+
+ARROW_LENGTH_M = 0.25
+MAX_CLUSTER_POINTS = 20_000
+PROTO_COLOUR = (150, 150, 150)
+CANDIDATE_COLOUR = (235, 235, 235)
+BEST_COLOUR = (255, 60, 60)
+
+
+def score_colours(scores: np.ndarray, temporal: np.ndarray, t_max: int) -> np.ndarray:
+    """(P,) scores and t_c counts -> (P, 4) uint8 RGBA: hue from blue (lowest) to yellow (highest), alpha by t_c."""
+    scores = np.asarray(scores, np.float64)
+    span = np.ptp(scores) if len(scores) else 0.0
+    s = (scores - scores.min()) / span if span > 0 else np.ones(len(scores))
+    rgb = np.array([colorsys.hsv_to_rgb(0.66 - 0.5 * v, 0.85, 1.0) for v in s]).reshape(-1, 3)
+    alpha = 0.25 + 0.75 * np.clip(np.asarray(temporal, np.float64) / max(t_max, 1), 0.0, 1.0)
+    return np.round(np.column_stack([rgb, alpha]) * 255).astype(np.uint8)
+
+
+def cluster_colours(labels: np.ndarray) -> np.ndarray:
+    """(M,) cluster labels -> (M, 3) uint8: golden-ratio hues per cluster, grey for noise (-1)."""
+    labels = np.asarray(labels, np.int64)
+    hues = (np.maximum(labels, 0) * 0.618034) % 1.0
+    rgb = np.array([colorsys.hsv_to_rgb(h, 0.7, 0.95) for h in hues]).reshape(-1, 3)
+    rgb[labels < 0] = 0.45
+    return np.round(rgb * 255).astype(np.uint8)
+
+
+def log_poses(rec: rr.RecordingStream, result: Result, t_max: int, known_series: set[str]) -> None:
+    """Stage 4 of one step (`known_series`: the count series already declared, updated in place)."""
+    for source, generated in result.generated_poses.items():
+        clusters = generated.clusters
+        step = -(-len(clusters.points_base) // MAX_CLUSTER_POINTS) or 1
+        rec.log(
+            f"world/poses/clusters/{source}",
+            rr.Points3D(clusters.points_base[::step], colors=cluster_colours(clusters.labels[::step]), radii=0.006),
+        )
+    protos = [p for g in result.generated_poses.values() for p in g.protos]
+    rec.log(
+        "world/poses/proto",
+        rr.Arrows3D(
+            origins=[p.position_base for p in protos],
+            vectors=[0.6 * ARROW_LENGTH_M * p.normal_base for p in protos],
+            colors=PROTO_COLOUR,
+            radii=0.004,
+        ),
+    )
+    candidates = [p for g in result.generated_poses.values() for p in g.poses]
+    rec.log(
+        "world/poses/candidates",
+        rr.Arrows3D(
+            origins=[p.position_base - ARROW_LENGTH_M * p.strike_axis_base for p in candidates],
+            vectors=[ARROW_LENGTH_M * p.strike_axis_base for p in candidates],
+            colors=CANDIDATE_COLOUR,
+            radii=0.004,
+        ),
+    )
+    ranked = result.poses
+    colours = score_colours(np.array([p.score for p in ranked]), np.array([p.temporal for p in ranked]), t_max)
+    rec.log(
+        "world/poses/ranked",
+        rr.Arrows3D(
+            origins=[p.pose.position_base - ARROW_LENGTH_M * p.pose.strike_axis_base for p in ranked],
+            vectors=[ARROW_LENGTH_M * p.pose.strike_axis_base for p in ranked],
+            colors=colours,
+            radii=0.008,
+            labels=[f"#{p.rank} {p.score:.2f}" for p in ranked],
+        ),
+    )
+    best = ranked[:1]
+    rec.log(
+        "world/poses/best",
+        rr.Arrows3D(
+            origins=[p.pose.position_base - 1.4 * ARROW_LENGTH_M * p.pose.strike_axis_base for p in best],
+            vectors=[1.4 * ARROW_LENGTH_M * p.pose.strike_axis_base for p in best],
+            colors=BEST_COLOUR,
+            radii=0.016,
+        ),
+    )
+    for name, count in result.pose_counts.items():
+        if name not in known_series:
+            rec.log(f"poses/{name}", rr.SeriesLines(names=name), static=True)
+            known_series.add(name)
+        rec.log(f"poses/{name}", rr.Scalars(float(count)))
