@@ -22,6 +22,7 @@ from pipeline.config import (
 from pipeline.robot import Robot
 from pipeline.runner import Pipeline
 from workbench.eval.report import write_report
+from workbench.eval.commands import eval_poses
 from workbench.files import write_yaml_atomic
 from workbench.live import run_loop
 from workbench.sources import Source
@@ -403,6 +404,7 @@ GROUPS = {
         "occlusion": eval_occlusion,
         "filters": eval_filters,
         "segmentation": eval_segmentation,
+        "poses": eval_poses,
     },
     "grizzly": {"build": grizzly_build},
 }

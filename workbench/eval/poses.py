@@ -1,0 +1,159 @@
+"""`workbench eval poses`: the rock-breaking poses per rock count (paper, table "Performance metrics ...", the
+"Rock-breaking pose generation" columns), and an independent check that every output pose is feasible.
+
+Protocol: as `eval segmentation` (for each rock count N, `configs` scenes "rocks-N" with seeds seed_base + c, each
+`frames` steps of one fresh Pipeline), per segmentation source (pcl; img and pcl+img once the image branch lands):
+- avg_count (and std): output poses per frame; per_rock: avg_count / N;
+- avg_abs_pitch_deg (and std): over all output poses, the strike's deviation from the base z axis, the paper's
+  |theta_pitch| w.r.t. z (0 for a vertical strike);
+- feasible_pct: % of output poses that, checked here from the pose and its joint solution alone, satisfy the soft
+  constraint (mean normal within theta_soft of z), the hard one (projected normal within theta_hard) and are
+  reachable (FK at q + dq puts the chisel tip within the position tolerance of the pose and the chisel axis within
+  the axis tolerance of its strike axis, with q + dq inside the joint limits);
+- the stage's pipeline counts per frame: proto poses, soft and hard rejections, redundant and unreachable poses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from pipeline.config import PipelineParams
+from pipeline.frames import Result
+from pipeline.runner import Pipeline
+
+SOURCES = {"pcl": ("pcl",)}  # source label -> segmentation sources whose poses are merged
+
+# The paper's table, "Rock-breaking pose generation" columns: source -> N -> (avg pose count, avg |pitch| deg).
+PAPER = {
+    "pcl": {1: (1.70, 9.01), 2: (2.44, 8.44), 3: (4.04, 9.64), 5: (6.74, 9.09), 7: (9.34, 9.24)},
+    "img": {1: (2.62, 9.67), 2: (3.55, 9.65), 3: (5.68, 9.86), 5: (9.40, 9.38), 7: (12.39, 9.65)},
+    "pcl+img": {1: (3.16, 9.56), 2: (4.96, 9.22), 3: (8.52, 9.77), 5: (14.30, 9.58), 7: (18.20, 9.98)},
+}
+COUNTS = ("proto", "soft_rejected", "hard_rejected", "redundant", "unreachable", "output")
+
+
+def feasible(result: Result, pipeline: Pipeline, params: PipelineParams) -> np.ndarray:
+    """(P,) bool per output pose: both angle constraints hold and FK at its joint solution reaches it."""
+    pg, reach = params.pose_generation, params.reachability
+    robot, dq = pipeline.robot, np.asarray(pipeline.calibration.joint_offsets, np.float64)
+    ok = np.zeros(len(result.poses), bool)
+    hammer_link = robot.link_names[int(np.flatnonzero(robot.q_index == 3)[0])]
+    for i, scored in enumerate(result.poses):
+        pose = scored.pose
+        soft = np.arccos(np.clip(pose.proto.normal_base[2], -1, 1)) <= pg.theta_soft_rad + 1e-9
+        hard = np.arccos(np.clip(pose.normal_projected_base[2], -1, 1)) <= pg.theta_hard_rad + 1e-9
+        joints = scored.q + dq
+        in_limits = np.all(joints >= robot.joint_limits[:, 0] - 1e-9) and np.all(
+            joints <= robot.joint_limits[:, 1] + 1e-9
+        )
+        T = robot.link_poses(scored.q, dq)
+        tip = T[robot.link_names[robot.tip_index]][:3, 3]
+        chisel = tip - T[hammer_link][:3, 3]
+        chisel /= np.linalg.norm(chisel)
+        reached = np.linalg.norm(tip - pose.position_base) <= reach.position_tolerance_m
+        aligned = np.arccos(np.clip(chisel @ pose.strike_axis_base, -1, 1)) <= reach.axis_tolerance_rad
+        ok[i] = soft and hard and in_limits and reached and aligned
+    return ok
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FramePoses:
+    """One frame's output poses: their count, tilts, feasibility and the stage's counts."""
+
+    n_poses: int
+    abs_pitch_deg: np.ndarray  # (P,)
+    feasible: np.ndarray  # (P,) bool
+    counts: dict[str, int]
+
+
+def evaluate_config(
+    n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: PipelineParams
+) -> list[FramePoses]:
+    """One config: scene "rocks-N" of `seed`, `frames` pipeline steps."""
+    from workbench.sim.source import SimSource
+
+    source = SimSource(f"rocks-{n_rocks}", frames, seed)
+    out = []
+    for index in range(frames):
+        result = pipeline.step(source.frame(index), params)
+        tilts = np.array([np.rad2deg(p.pose.tilt_rad) for p in result.poses])
+        out.append(FramePoses(len(result.poses), tilts, feasible(result, pipeline, params), dict(result.pose_counts)))
+    return out
+
+
+def summarise(n_rocks: int, frames: Sequence[FramePoses]) -> dict:
+    counts = np.array([f.n_poses for f in frames], np.float64)
+    pitch = np.concatenate([f.abs_pitch_deg for f in frames]) if frames else np.zeros(0)
+    ok = np.concatenate([f.feasible for f in frames]) if frames else np.zeros(0, bool)
+    return {
+        "avg_count": float(counts.mean()),
+        "avg_count_std": float(counts.std()),
+        "per_rock": float(counts.mean() / n_rocks),
+        "avg_abs_pitch_deg": float(pitch.mean()) if len(pitch) else None,
+        "avg_abs_pitch_deg_std": float(pitch.std()) if len(pitch) else None,
+        "feasible_pct": float(100.0 * ok.mean()) if len(ok) else None,
+        "poses": len(ok),
+        "stage_counts_per_frame": {k: float(np.mean([f.counts.get(k, 0) for f in frames])) for k in COUNTS},
+        "frames": len(frames),
+    }
+
+
+def evaluate(
+    rock_counts: Sequence[int],
+    configs: int,
+    frames: int,
+    seed_base: int,
+    make_pipeline: Callable[[], Pipeline],
+    params: PipelineParams,
+    log: Callable[[str], None] | None = None,
+) -> dict:
+    """metrics[source]["rocks_<N>"] for each source label and rock count."""
+    out: dict[str, dict] = {}
+    for label, sources in SOURCES.items():
+        source_params = dataclasses.replace(
+            params, pose_generation=dataclasses.replace(params.pose_generation, sources=sources)
+        )
+        out[label] = {}
+        for n in rock_counts:
+            results: list[FramePoses] = []
+            for c in range(configs):
+                t0 = time.perf_counter()
+                results += evaluate_config(n, seed_base + c, frames, make_pipeline(), source_params)
+                if log:
+                    log(f"{label} rocks-{n} config {c} (seed {seed_base + c}): {frames} frames in "
+                        f"{time.perf_counter() - t0:.1f} s")  # fmt: skip
+            out[label][f"rocks_{n}"] = summarise(n, results)
+    return out
+
+
+def _fmt(value: float | None, width: int = 7) -> str:
+    return f"{'--':>{width}s}" if value is None else f"{value:{width}.2f}"
+
+
+def print_table(metrics: dict, generator: str) -> None:
+    """Per source and rock count: ours beside the paper's (avg pose count, avg |pitch|), then feasibility."""
+    header = (
+        f"{'source':>8s}{'# rocks':>8s}{'avg poses':>17s}{'paper':>7s}{'/rock':>7s}{'avg |pitch| deg':>19s}"
+        f"{'paper':>7s}{'feasible %':>11s}{'proto':>7s}{'soft x':>7s}{'hard x':>7s}{'redund.':>8s}{'unreach.':>9s}"
+    )
+    print(f"generator: {generator}")
+    print(header)
+    print("-" * len(header))
+    for label, rows in metrics.items():
+        for key, m in rows.items():
+            n = int(key.split("_")[1])
+            paper = PAPER.get(label, {}).get(n, (None, None)) if generator == "surface" else (None, None)
+            c = m["stage_counts_per_frame"]
+            pitch = "      --" if m["avg_abs_pitch_deg"] is None else (
+                f"{m['avg_abs_pitch_deg']:7.2f} ± {m['avg_abs_pitch_deg_std']:5.2f}")  # fmt: skip
+            print(
+                f"{label:>8s}{n:8d}{m['avg_count']:8.2f} ± {m['avg_count_std']:5.2f}{_fmt(paper[0])}"
+                f"{m['per_rock']:7.2f}{pitch:>19s}{_fmt(paper[1])}{_fmt(m['feasible_pct'], 11)}"
+                f"{c['proto']:7.2f}{c['soft_rejected']:7.2f}{c['hard_rejected']:7.2f}{c['redundant']:8.2f}"
+                f"{c['unreachable']:9.2f}"
+            )
+    print("avg |pitch|: the strike's deviation from the base z axis; stage counts are per frame")
