@@ -10,7 +10,7 @@ Method: projected Levenberg-Marquardt on the model's joint values s = q + dq, cl
 step (the limits are boxes, and clipping keeps solutions that rest on a limit exact, where a sin-reparametrisation
 would have a flat spot). A fixed number of iterations runs vectorised over poses and over three seeds per pose (the
 current reading as is, and the reading and the limits' midpoint turned to face the target), all in one jitted
-kernel; pose counts are padded to powers of two so that varying counts reuse a few compiled kernels.
+kernel; pose counts are padded to powers of two (at least 32) so that varying counts reuse one or two kernels.
 
 Speed: the general `Robot.fk_jax` (4x4 products over every link) differentiated by `jacfwd` costs ~0.6 ms per
 iteration for 100 problems on a small CPU. So the base -> tip path of the URDF is folded once into five constant
@@ -37,7 +37,7 @@ from pipeline.config import ReachabilityParams
 from pipeline.robot import PRISMATIC, REVOLUTE, Robot
 
 _ITERATIONS = 30
-_MIN_BUCKET = 8
+_MIN_BUCKET = 32  # one compiled kernel covers the usual pose counts (~1.2 ms for 32 poses on 2 cores)
 _LAMBDA_INIT = 1e-3
 # Marquardt's damping lambda diag(J^T J) vanishes for a joint that does not move the residual (swing with the tip
 # on its axis); this constant (m^2, against J^T J entries ~ 1 m^2) keeps the normal equations regular there.

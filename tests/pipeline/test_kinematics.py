@@ -110,8 +110,8 @@ def test_returned_q_within_limits(robot: Robot, ik: HammerIK) -> None:
 
 
 def test_padding_does_not_change_results(robot: Robot, ik: HammerIK) -> None:
-    """3 poses run padded to 8, 12 padded to 16: the padding rows and the bucket leave the real poses' results."""
-    q_true = _over_grate(robot, 12, DQ, seed=3)
+    """3 poses run padded to 32, 40 padded to 64: the padding rows and the bucket leave the real poses' results."""
+    q_true = _over_grate(robot, 40, DQ, seed=3)
     p, a = _tip_and_axis(robot, q_true, DQ)
     few = ik.solve(p[:3], a[:3], np.zeros(4), PARAMS)
     more = ik.solve(p, a, np.zeros(4), PARAMS)
