@@ -152,6 +152,7 @@ class Result:
     rock_labels: np.ndarray  # (Nr,) int rock_id of each point of cloud_rocks_aux, 0 = none
     # Stage 4. Types from pipeline.breaking_poses and pipeline.prioritisation (frames.py stays import-free).
     rock_clouds: dict = field(default_factory=dict)  # source -> tuple[RockCloud, ...]: the rocks stage 4 used
+    segmentation_details: dict = field(default_factory=dict)  # plug-in source -> its intermediates (SourceRocks)
     generated_poses: dict = field(default_factory=dict)  # source -> GeneratedPoses: normal clusters, proto, candidates
     poses: tuple = ()  # tuple[ScoredPose, ...]: the output, reachable, best first
     pose_counts: dict[str, int] = field(

@@ -5,7 +5,8 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from typing import Protocol
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -32,6 +33,14 @@ def grid_intrinsics(K: np.ndarray, stride: int) -> np.ndarray:
     return np.diag([1.0 / stride, 1.0 / stride, 1.0]) @ K
 
 
+@dataclass(frozen=True, eq=False)
+class SourceRocks:
+    """What a segmentation source gives stage 4: its rocks, and its own intermediates for inspection."""
+
+    rocks: tuple[RockCloud, ...]
+    details: Any = None  # e.g. the image branch's masks and their age; lands in Result.segmentation_details
+
+
 class RockSegmenter(Protocol):
     """A segmentation source besides the point-cloud branch (e.g. the image branch): its rocks feed stage 4."""
 
@@ -39,7 +48,7 @@ class RockSegmenter(Protocol):
 
     def segment(
         self, frame: Frame, cameras: tuple[CameraResult, ...], T_base_aux: np.ndarray, params: PipelineParams
-    ) -> tuple[RockCloud, ...]: ...
+    ) -> SourceRocks: ...
 
 
 def rock_clouds_base(
@@ -216,11 +225,11 @@ class Pipeline:
         with timed("rock_segmentation"):
             rocks, rock_labels = segment_rocks(cloud_rocks, params.rock_segmentation)
         rock_clouds = {"pcl": rock_clouds_base(rocks, cloud_rocks, self.calibration.T_base_aux)}
+        details = {}
         for segmenter in self.segmenters:
             with timed(f"{segmenter.name}_segmentation"):
-                rock_clouds[segmenter.name] = segmenter.segment(
-                    frame, tuple(cameras), self.calibration.T_base_aux, params
-                )
+                out = segmenter.segment(frame, tuple(cameras), self.calibration.T_base_aux, params)
+            rock_clouds[segmenter.name], details[segmenter.name] = out.rocks, out.details
 
         # Stage 4: poses from each source's rocks, merged, checked reachable, tracked and ranked.
         pg, pr = params.pose_generation, params.prioritisation
@@ -272,6 +281,7 @@ class Pipeline:
             rocks=tuple(rocks),
             rock_labels=rock_labels,
             rock_clouds=rock_clouds,
+            segmentation_details=details,
             generated_poses=generated,
             poses=poses,
             pose_counts=pose_counts,

@@ -8,7 +8,7 @@ import pytest
 from pipeline.breaking_poses import RockCloud
 from pipeline.config import PipelineParams
 from pipeline.grizzly_model import load_grizzly_description, load_grizzly_model
-from pipeline.runner import Pipeline
+from pipeline.runner import Pipeline, SourceRocks
 from workbench.grizzly_build import DEFAULT_GRIZZLY_MODEL
 from workbench.sim.source import SimSource, nominal_calibration
 from workbench.sim.world import GRIZZLY_FILE
@@ -38,12 +38,12 @@ def test_every_output_pose_is_feasible_and_ranked(run):
     pipeline, frames, results = run
     params = PipelineParams()
     robot, dq = pipeline.robot, np.asarray(pipeline.calibration.joint_offsets)
-    for frame, result in zip(frames, results, strict=True):
+    for result in results:
         assert {"pose_generation", "pose_processing"} <= set(result.timings_s)
         assert 0 < result.output_latency_s["cloud"] < result.output_latency_s["poses"]
         assert result.poses, "three rocks on the grate give poses"
         assert [p.rank for p in result.poses] == list(range(len(result.poses)))
-        assert all(a.score >= b.score for a, b in zip(result.poses, result.poses[1:]))
+        assert all(a.score >= b.score for a, b in zip(result.poses, result.poses[1:], strict=False))
         assert result.pose_counts["output"] == len(result.poses)
         for scored in result.poses:
             pose = scored.pose
@@ -86,13 +86,15 @@ class FlatRockSegmenter:
         g = np.arange(-0.1, 0.1 + 1e-9, 0.01)
         x, y = (a.ravel() for a in np.meshgrid(g, g))
         points = np.column_stack([2.3 + x, 0.45 + y, np.full(len(x), 0.6)])
-        return (RockCloud("img", 1, points, 0.008, points.mean(axis=0), np.eye(3), np.array([0.1, 0.1, 0.0])),)
+        rock = RockCloud("img", 1, points, 0.008, points.mean(axis=0), np.eye(3), np.array([0.1, 0.1, 0.0]))
+        return SourceRocks((rock,), details={"masks": "shown to the user"})
 
 
 def test_a_plugged_in_segmenter_feeds_stage_four(run):
     _, frames, _ = run
     result = make([FlatRockSegmenter()]).step(frames[0], PipelineParams())
     assert set(result.rock_clouds) == {"pcl", "img"} and "img_segmentation" in result.timings_s
+    assert result.segmentation_details == {"img": {"masks": "shown to the user"}}
     img = [p for p in result.poses if p.pose.proto.source == "img"]
     assert len(img) == 1 and np.rad2deg(img[0].pose.tilt_rad) < 1.0
     # Sources not named in the parameters are left out.
