@@ -112,7 +112,15 @@ def _rock_colours() -> list[rr.AnnotationInfo]:
     return infos
 
 
-def _blueprint(camera_names: Sequence[str]) -> rrb.Blueprint:
+def _eye(focus_base: np.ndarray | None) -> rrb.EyeControls3D | None:
+    """Look at `focus_base` (e.g. the grate's centre) from above the machine's right side."""
+    if focus_base is None:
+        return None
+    focus = np.asarray(focus_base, np.float64)
+    return rrb.EyeControls3D(position=focus + np.array([-0.6, -1.7, 1.4]), look_target=focus, eye_up=[0.0, 0.0, 1.0])
+
+
+def _blueprint(camera_names: Sequence[str], focus_base: np.ndarray | None = None) -> rrb.Blueprint:
     """3D world on the left; per camera its RGB with truth overlays beside tabs of its depth maps; timings below."""
     camera_rows = []
     for cam in camera_names:
@@ -143,16 +151,21 @@ def _blueprint(camera_names: Sequence[str]) -> rrb.Blueprint:
         "- /world/poses/proto",
         "- /world/poses/candidates",
     ]
-    world = rrb.Spatial3DView(origin="/world", contents=["+ /world/**", *hidden, *intermediate], name="world")
+    eye = _eye(focus_base)
+    world = rrb.Spatial3DView(
+        origin="/world", contents=["+ /world/**", *hidden, *intermediate], name="world", eye_controls=eye
+    )
     stacks = rrb.Spatial3DView(
         origin="/world",
         contents=["+ /world/robot/**", "+ /world/aux/points/**", "+ /world/aux/stacks/**", *hidden],
         name="filter stacks",
+        eye_controls=eye,
     )
     poses = rrb.Spatial3DView(
         origin="/world",
         contents=["+ /world/robot/**", "+ /world/aux/rocks", "+ /world/poses/**", *hidden],
         name="poses: clusters, proto, candidates, ranked",
+        eye_controls=eye,
     )
     return rrb.Blueprint(
         rrb.Horizontal(
@@ -209,9 +222,11 @@ class RerunSink:
         camera_names: Sequence[str] = ("left", "right"),
         T_base_aux: np.ndarray | None = None,
         t_max: int = PrioritisationParams().t_max,
+        focus_base: np.ndarray | None = None,
     ) -> None:
         """`grpc_port`/`web_port` 0 pick free ports. `joint_names` give the order of `Frame.q` (URDF joint names).
-        `t_max` is the temporal-consistency bound the poses' opacity is scaled by.
+        `t_max` is the temporal-consistency bound the poses' opacity is scaled by; the 3D views look at
+        `focus_base` (3,), e.g. the grate's centre, when given.
 
         `T_base_aux` (4, 4), when given, is the aux pose for the whole run, logged once; otherwise each Result's
         calibrated `T_base_aux` is logged on the frames where it changes.
@@ -246,7 +261,7 @@ class RerunSink:
         if serve:
             grpc_port = grpc_port or _free_port(bind_ip)
             sinks.append(rr.GrpcServerSink(bind_ip=bind_ip, port=grpc_port))
-        self._rec.set_sinks(*sinks, default_blueprint=_blueprint(camera_names))
+        self._rec.set_sinks(*sinks, default_blueprint=_blueprint(camera_names, focus_base))
         if serve:
             grpc_url = f"rerun+http://{bind_ip}:{grpc_port}/proxy"
             web_port = web_port or _free_port(bind_ip)
