@@ -21,8 +21,8 @@ from pipeline.config import (
 )
 from pipeline.robot import Robot
 from pipeline.runner import Pipeline
-from workbench.eval.report import write_report
 from workbench.eval.commands import eval_poses
+from workbench.eval.report import write_report
 from workbench.files import write_yaml_atomic
 from workbench.live import run_loop
 from workbench.sources import Source
@@ -120,13 +120,11 @@ def run(
     if sink.viewer_url:
         print(f"Rerun web viewer: {sink.viewer_url}", flush=True)
     pipeline = make_pipeline(desc, robot_calibration)
-    t0 = time.perf_counter()
+    # The sink logs on its own thread beside the pipeline (run_loop): the loop's rate is that of the slower one.
     summary = run_loop(source, pipeline, lambda: pipeline_params, [sink.log_frame])
-    wall = time.perf_counter() - t0
     print(f"source: {source.name}")
     for line in summary.lines():
         print(line)
-    print(f"wall time: {wall:.1f} s")
     if serve:
         print("serving; press Ctrl-C to stop", flush=True)
         try:
@@ -160,34 +158,73 @@ def record(scenario: str = "sweep", frames: int = 50, seed: int = 0, out: Path |
 
 
 def bench(
-    scenario: str = "sweep",
-    frames: int = 52,
+    scenario: str = "sweep-7",
+    frames: int = 200,
+    warmup: int = 2,
     seed: int = 0,
     replay: Path | None = None,
     params: Path | None = None,
+    machine: Path | None = None,
     json: Path | None = None,
 ) -> int:
-    """Time the source (rendering, or reading a recording) and every pipeline stage: median and p95 per stage.
+    """Profile the pipeline as the paper does: per output frequency and latency, per stage median and p95.
+
+    The frames are rendered (or read) into memory first, so neither rendering nor reading is timed; they are then
+    fed back to back. Windows of the last 20 and 200 frames are reported as in the paper when the run is that long.
 
     Args:
-        scenario: simulator scenario (see `workbench run --help`).
-        frames: frames to run; the first two are warm-up and not counted.
+        scenario: simulator scenario (see `workbench run --help`); the hammer should move (sweep, strike-cycle).
+        frames: frames to time, after the warm-up ones.
+        warmup: frames run first and not timed (JIT compilation).
         seed: simulator seed.
-        replay: a recording folder to time instead of the simulator (the pipeline then runs without rendering).
+        replay: a recording folder (from `workbench record`) to take the frames from instead of the simulator.
         params: pipeline parameters file; default: the paper's values.
+        machine: machine description (machine.yaml); default: the simulated excavator.
         json: also write the figures to this JSON file.
     """
+    import os
+    import platform
+
     from workbench import bench as benchmod
     from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
 
-    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration())
-    source = _source(scenario, frames, seed, replay, DEFAULT_MACHINE)
-    stats = benchmod.bench(source, pipeline, _params(params))
-    print(f"source: {source.name}, {frames} frames (2 warm-up)")
-    benchmod.print_table(stats)
-    if json:
-        config = {"scenario": scenario, "frames": frames, "seed": seed, "replay": str(replay)}
-        write_report(json, "bench", stats, config)
+    machine_path = machine or DEFAULT_MACHINE
+    pipeline_params = _params(params)
+    pipeline = make_pipeline(load_machine(machine_path), nominal_calibration())
+    source = _source(scenario, frames + warmup, seed, replay, machine_path)
+    load_avg = os.getloadavg()[0]  # before the run loads the machine itself
+    loaded, load_s = benchmod.preload(source, frames + warmup)
+    if len(loaded) <= warmup:
+        print(f"bench: {source.name} gave {len(loaded)} frames, no more than the {warmup} warm-up", file=sys.stderr)
+        return 1
+    verb = "read" if replay else "rendered"
+    print(f"source: {source.name}")
+    print(f"{len(loaded)} frames {verb} into memory in {load_s:.1f} s ({load_s / len(loaded) * 1e3:.0f} ms/frame)")
+    t0 = time.perf_counter()
+    metrics = benchmod.bench(loaded, pipeline, pipeline_params, warmup)
+    print(f"{metrics['frames']} frames timed after {warmup} warm-up, back to back: {time.perf_counter() - t0:.1f} s")
+    print()
+    for line in benchmod.table_lines(metrics):
+        print(line)
+    config = {
+        "scenario": None if replay else scenario,
+        "replay": str(replay) if replay else None,
+        "source": source.name,
+        "frames": frames,
+        "warmup": warmup,
+        "seed": seed,
+        "machine": str(machine_path),
+        "load_s": load_s,
+        # Timings depend on the host, its load and the math libraries' thread counts: keep them with the figures.
+        "host": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "load_avg_1min": load_avg,
+            "threads_env": {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "XLA_FLAGS")},
+        },
+        "params": to_dict(pipeline_params),
+    }
+    write_report(json, "bench", metrics, config)
     return 0
 
 

@@ -1,10 +1,17 @@
-"""The live loop: frames from a source through the pipeline to the observers, surviving bad frames."""
+"""The live loop: frames from a source through the pipeline to the observers, surviving bad frames.
+
+The source (rendering, reading a recording) and the observers (the Rerun sink) run beside the pipeline, each on its
+own thread, so reading frame t + 1 and logging frame t - 1 overlap the step of frame t instead of adding to it: the
+loop runs at the pace of the slowest of the three, not of their sum (where there are cores for them).
+"""
 
 from __future__ import annotations
 
 import logging
+import queue
+import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -15,14 +22,119 @@ from pipeline.runner import Pipeline
 
 log = logging.getLogger("workbench")
 
+Observer = Callable[[Frame, Result], None]
+
+
+@dataclass(frozen=True)
+class ObserverFailure:
+    """An exception an observer raised on one frame, reported on the pipeline's thread after the fact."""
+
+    frame_index: int
+    error: Exception
+
+
+class ThreadedObserver:
+    """Calls `observe(frame, result)` on a worker thread, in order, for every frame handed to it.
+
+    The queue between the two threads is bounded: when the observer falls behind, the pipeline's thread waits for
+    room, so a recording written to a file never loses a frame (the loop slows to the observer's pace instead).
+    An exception from `observe` does not stop the worker; it is kept for `failures()`. `close()` waits until every
+    frame handed over has been observed.
+    """
+
+    def __init__(self, observe: Observer, max_pending: int = 2, name: str = "observer") -> None:
+        self._observe = observe
+        self._queue: queue.Queue[tuple[Frame, Result] | None] = queue.Queue(max_pending)
+        self._failures: list[ObserverFailure] = []
+        self._lock = threading.Lock()
+        self._closed = False
+        self._thread = threading.Thread(target=self._work, name=name, daemon=True)
+        self._thread.start()
+
+    def __call__(self, frame: Frame, result: Result) -> None:
+        if self._closed:
+            raise RuntimeError("ThreadedObserver: called after close()")
+        self._queue.put((frame, result))
+
+    def _work(self) -> None:
+        while (item := self._queue.get()) is not None:
+            frame, result = item
+            try:
+                self._observe(frame, result)
+            except Exception as e:  # reported per frame by the loop; the worker keeps observing
+                with self._lock:
+                    self._failures.append(ObserverFailure(frame.index, e))
+
+    def failures(self) -> list[ObserverFailure]:
+        """The failures since the last call, oldest first."""
+        with self._lock:
+            out, self._failures = self._failures, []
+        return out
+
+    def close(self) -> None:
+        """Observe every frame still queued, then stop the worker. Safe to call twice."""
+        if not self._closed:
+            self._closed = True
+            self._queue.put(None)
+        self._thread.join()
+
+
+_END = object()  # what the source's thread queues after its last frame
+
+
+def read_ahead(source: Iterable[Frame], max_pending: int = 2) -> Iterator[Frame]:
+    """The frames of `source`, produced on a worker thread at most `max_pending` ahead of the consumer.
+
+    An exception from the source is raised here, in the consumer, where its frame would have come. When the
+    consumer stops early the worker stops after the frame it is producing.
+    """
+    pending: queue.Queue[object] = queue.Queue(max_pending)
+    stop = threading.Event()
+
+    def hand_over(item: object) -> bool:
+        while not stop.is_set():
+            try:
+                pending.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for frame in source:
+                if not hand_over(frame):
+                    return
+        except Exception as e:  # re-raised in the consumer
+            hand_over(e)
+            return
+        hand_over(_END)
+
+    threading.Thread(target=produce, name="source", daemon=True).start()
+    try:
+        while (item := pending.get()) is not _END:
+            if isinstance(item, Exception):
+                raise item
+            yield item  # type: ignore[misc]
+    finally:
+        stop.set()
+
 
 @dataclass
 class RunSummary:
     frames_ok: int = 0
     frames_failed: int = 0
     step_s: list[float] = field(default_factory=list)  # pipeline step wall time per frame
-    source_s: list[float] = field(default_factory=list)  # time waiting for the source (rendering, reading)
+    source_s: list[float] = field(default_factory=list)  # time waiting for the source's next frame (read ahead)
+    observer_wait_s: list[float] = field(default_factory=list)  # time waiting for room in the observers' queues
+    wall_s: float = 0.0  # from the first frame asked for until the last one observed
     errors: list[str] = field(default_factory=list)
+
+    @property
+    def rate_hz(self) -> float:
+        """Frames through the whole loop (source, pipeline, observers) per second of wall time."""
+        frames = self.frames_ok + self.frames_failed
+        return frames / self.wall_s if self.wall_s > 0 else 0.0
 
     def lines(self) -> list[str]:
         def stats(xs: list[float]) -> str:
@@ -33,8 +145,10 @@ class RunSummary:
 
         out = [
             f"frames: {self.frames_ok} ok, {self.frames_failed} failed",
+            f"loop rate: {self.rate_hz:.2f} Hz ({self.frames_ok + self.frames_failed} frames in {self.wall_s:.1f} s)",
             f"pipeline step: {stats(self.step_s)}",
-            f"source (render/read): {stats(self.source_s)}",
+            f"waiting for the source (render/read, ahead): {stats(self.source_s)}",
+            f"waiting for observers: {stats(self.observer_wait_s)}",
         ]
         out += [f"error: {e}" for e in self.errors[:5]]
         return out
@@ -44,33 +158,61 @@ def run_loop(
     source: Iterable[Frame],
     pipeline: Pipeline,
     params: Callable[[], PipelineParams],
-    observers: Iterable[Callable[[Frame, Result], None]] = (),
+    observers: Iterable[Observer] = (),
+    max_pending: int = 2,
 ) -> RunSummary:
     """Step the pipeline on every frame; `params()` is read each frame so a GUI can swap parameters live.
 
-    A frame the pipeline or an observer cannot handle is reported and skipped: the loop keeps going.
+    The source is read ahead (`read_ahead`) and each observer runs on its own `ThreadedObserver`, with at most
+    `max_pending` frames queued on either side; the loop returns once every frame has been observed. A frame the
+    pipeline or an observer cannot handle is reported, counted as failed and skipped: the loop keeps going.
     """
-    observers = list(observers)
     summary = RunSummary()
-    frames = iter(source)
-    while True:
-        t0 = time.perf_counter()
-        try:
-            frame = next(frames)
-        except StopIteration:
-            break
-        t1 = time.perf_counter()
-        summary.source_s.append(t1 - t0)
-        try:
-            result = pipeline.step(frame, params())
-            summary.step_s.append(time.perf_counter() - t1)
-            for observe in observers:
-                observe(frame, result)
-        except Exception as e:  # the live loop must survive a bad frame and say so
-            summary.frames_failed += 1
-            message = f"frame {frame.index}: {type(e).__name__}: {e}"
-            summary.errors.append(message)
-            log.warning("skipped %s", message)
-            continue
-        summary.frames_ok += 1
+    observer_failed: set[int] = set()  # so that two observers failing on one frame count it once
+
+    def report(frame_index: int, what: str, e: Exception) -> None:
+        message = f"frame {frame_index}: {what}{type(e).__name__}: {e}"
+        summary.errors.append(message)
+        log.warning("skipped %s", message)
+
+    def collect(workers: list[ThreadedObserver]) -> None:
+        """Observer failures arrive after their frame's step was counted ok: recount those frames as failed."""
+        for worker in workers:
+            for failure in worker.failures():
+                report(failure.frame_index, "observer: ", failure.error)
+                if failure.frame_index not in observer_failed:
+                    observer_failed.add(failure.frame_index)
+                    summary.frames_ok -= 1
+                    summary.frames_failed += 1
+
+    t_start = time.perf_counter()
+    workers = [ThreadedObserver(o, max_pending, f"observer-{i}") for i, o in enumerate(observers)]
+    try:
+        frames = read_ahead(source, max_pending)
+        while True:
+            t0 = time.perf_counter()
+            try:
+                frame = next(frames)
+            except StopIteration:
+                break
+            t1 = time.perf_counter()
+            summary.source_s.append(t1 - t0)
+            try:
+                result = pipeline.step(frame, params())
+            except Exception as e:  # the live loop must survive a bad frame and say so
+                summary.frames_failed += 1
+                report(frame.index, "", e)
+                continue
+            t2 = time.perf_counter()
+            summary.step_s.append(t2 - t1)
+            summary.frames_ok += 1
+            for worker in workers:
+                worker(frame, result)
+            summary.observer_wait_s.append(time.perf_counter() - t2)
+            collect(workers)
+    finally:
+        for worker in workers:
+            worker.close()
+    collect(workers)
+    summary.wall_s = time.perf_counter() - t_start
     return summary

@@ -1,8 +1,12 @@
+import threading
+import time
+
 import numpy as np
+import pytest
 
 from pipeline.config import PipelineParams
 from pipeline.frames import CameraFrame, Frame
-from workbench.live import run_loop
+from workbench.live import ThreadedObserver, read_ahead, run_loop
 
 
 def frames(n):
@@ -51,3 +55,125 @@ def test_failing_observer_does_not_stop_the_loop():
 
     summary = run_loop(frames(3), FailsOnFrame(-1), PipelineParams, [observer])
     assert (summary.frames_ok, summary.frames_failed) == (2, 1)
+
+
+def test_observers_get_every_frame_in_order_even_when_slower_than_the_pipeline():
+    observed = []
+
+    def slow_observer(frame, result):
+        time.sleep(0.01)  # slower than the stub's steps: the queue fills and the loop waits instead of dropping
+        observed.append(result)
+
+    summary = run_loop(frames(12), FailsOnFrame(-1), PipelineParams, [slow_observer], max_pending=1)
+    assert observed == list(range(12))
+    assert (summary.frames_ok, summary.frames_failed) == (12, 0)
+    assert summary.rate_hz > 0 and any("loop rate" in line and "Hz" in line for line in summary.lines())
+
+
+def test_observer_runs_beside_the_pipeline():
+    """Frame k's observer can wait for the step of frame k + 1: impossible if it ran in the pipeline's thread."""
+    stepped = [threading.Event() for _ in range(4)]
+    overlapped = []
+
+    class SignalsSteps(FailsOnFrame):
+        def step(self, frame, params):
+            stepped[frame.index].set()
+            return super().step(frame, params)
+
+    def observer(frame, result):
+        if frame.index + 1 < len(stepped):
+            overlapped.append(stepped[frame.index + 1].wait(timeout=5.0))
+
+    run_loop(frames(4), SignalsSteps(-1), PipelineParams, [observer])
+    assert overlapped == [True, True, True]
+
+
+def test_an_observer_failure_on_the_worker_is_counted_per_frame_and_the_loop_goes_on(caplog):
+    observed = []
+
+    def observer(frame, result):
+        if frame.index in (1, 3):
+            raise RuntimeError("disk full")
+        observed.append(frame.index)
+
+    summary = run_loop(frames(6), FailsOnFrame(-1), PipelineParams, [observer, lambda f, r: None])
+    assert observed == [0, 2, 4, 5]
+    assert (summary.frames_ok, summary.frames_failed) == (4, 2)
+    assert summary.errors == [f"frame {i}: observer: RuntimeError: disk full" for i in (1, 3)]
+    assert "frame 3: observer" in caplog.text
+
+
+def test_two_observers_failing_on_one_frame_count_it_once():
+    def fails(frame, result):
+        raise RuntimeError("no")
+
+    summary = run_loop(frames(2), FailsOnFrame(-1), PipelineParams, [fails, fails])
+    assert (summary.frames_ok, summary.frames_failed, len(summary.errors)) == (0, 2, 4)
+
+
+def test_close_drains_the_queue():
+    release = threading.Event()
+    observed = []
+
+    def observer(frame, result):
+        release.wait(timeout=5.0)
+        observed.append(frame.index)
+
+    worker = ThreadedObserver(observer, max_pending=3)
+    for frame in frames(3):
+        worker(frame, None)  # the first is being observed, two wait in the queue: nothing blocks
+    assert observed == []
+    release.set()
+    worker.close()
+    assert observed == [0, 1, 2]
+    assert worker.failures() == []
+    worker.close()  # twice is fine
+    with pytest.raises(RuntimeError, match="after close"):
+        worker(next(frames(1)), None)
+
+
+def test_the_source_is_read_ahead_of_the_pipeline():
+    """Frame 0's step can wait for frame 1 to be read: impossible if the source were read in the pipeline's thread."""
+    read = [threading.Event() for _ in range(3)]
+    waited = []
+
+    def source():
+        for frame in frames(3):
+            read[frame.index].set()
+            yield frame
+
+    class WaitsForTheNextRead(FailsOnFrame):
+        def step(self, frame, params):
+            if frame.index + 1 < len(read):
+                waited.append(read[frame.index + 1].wait(timeout=5.0))
+            return super().step(frame, params)
+
+    summary = run_loop(source(), WaitsForTheNextRead(-1), PipelineParams)
+    assert waited == [True, True] and summary.frames_ok == 3
+
+
+def test_a_source_error_is_raised_where_its_frame_would_have_come():
+    def source():
+        yield from frames(2)
+        raise OSError("recording truncated")
+
+    got = []
+    with pytest.raises(OSError, match="truncated"):
+        for frame in read_ahead(source()):
+            got.append(frame.index)
+    assert got == [0, 1]
+
+
+def test_stopping_early_stops_the_reader():
+    produced = []
+
+    def source():
+        for frame in frames(100):
+            produced.append(frame.index)
+            yield frame
+
+    reader = read_ahead(source(), max_pending=2)
+    assert next(reader).index == 0
+    reader.close()
+    time.sleep(0.3)  # the reader's thread notices within 0.1 s and stops
+    assert len(produced) <= 4
