@@ -2,8 +2,9 @@
 
 A recording is a folder:
     meta.json            {"format": "hammer-workbench-recording", "version": 1, "source": {...}, "camera_names": [...]}
-    frame_000000.npz     everything in one `Frame`, truth included (compressed npz, no pickles)
-    frame_000001.npz ...
+    frame_000000.npz     everything in one `Frame`, truth included (npz, no pickles): the sensor arrays stored
+    frame_000001.npz ... uncompressed, the truth deflated (a replay reads a frame in ~25 ms of CPU, where a fully
+                         compressed one took ~75 ms: the float depth maps hardly compress and inflate slowly)
 
 Every file is written to a temporary name in the same folder and moved into place with `os.replace`, so a reader
 (or a crash) never sees a half-written file under its final name.
@@ -11,6 +12,7 @@ Every file is written to a temporary name in the same folder and moved into plac
 
 from __future__ import annotations
 
+import io
 import json
 import re
 import zipfile
@@ -131,11 +133,15 @@ def frame_file_name(index: int) -> str:
 
 def write_frame(folder: Path, frame: Frame) -> Path:
     """Write `frame` atomically to `folder/frame_<index>.npz` and return that path."""
-    arrays = _frame_arrays(frame)
     path = Path(folder) / frame_file_name(frame.index)
-    with open_atomic(path) as f:
-        # No pickles: reading a recording must never run code (the reader loads with allow_pickle=False too).
-        np.savez_compressed(f, allow_pickle=False, **arrays)
+    with open_atomic(path) as f, zipfile.ZipFile(f, "w") as archive:
+        for key, array in _frame_arrays(frame).items():
+            # The layout np.savez writes (one .npy per key), so np.load reads it; no pickles: reading a recording
+            # must never run code (the reader loads with allow_pickle=False too).
+            buffer = io.BytesIO()
+            np.lib.format.write_array(buffer, np.asanyarray(array), allow_pickle=False)
+            compression = zipfile.ZIP_DEFLATED if key.startswith("truth.") else zipfile.ZIP_STORED
+            archive.writestr(f"{key}.npy", buffer.getvalue(), compress_type=compression, compresslevel=1)
     return path
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -86,6 +87,15 @@ def test_round_trip_is_exact(tmp_path: Path) -> None:
     assert back[1].truth is None
     for i, (a, b) in enumerate(zip(frames, back, strict=True)):
         assert_same(a, b, f"frame {i}")
+
+
+def test_sensor_arrays_are_stored_uncompressed_and_truth_deflated(tmp_path: Path) -> None:
+    """Replays read the sensor arrays without inflating them; the truth, read by evaluations, stays small."""
+    path = write_frame(tmp_path, make_frame(0))
+    with zipfile.ZipFile(path) as archive:
+        kinds = {info.filename: info.compress_type for info in archive.infolist()}
+    assert kinds["cam0.depth_m.npy"] == kinds["cam1.rgb.npy"] == zipfile.ZIP_STORED
+    assert kinds["truth.cam0.depth_ideal_m.npy"] == kinds["truth.q_true.npy"] == zipfile.ZIP_DEFLATED
 
 
 def test_frames_come_in_index_order_not_name_order(tmp_path: Path) -> None:
