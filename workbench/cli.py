@@ -108,6 +108,7 @@ def run(
     rrd = rrd or RECORDINGS / f"{Path(replay).name if replay else scenario}-seed{seed}.rrd"
     # Every run writes the parameters it resolved next to its outputs, so a recording can be reproduced.
     write_yaml_atomic(rrd.with_suffix(".params.yaml"), pipeline_params)
+    pipeline = make_pipeline(desc, robot_calibration)
     sink = RerunSink(
         "hammer_workbench",
         rrd,
@@ -116,10 +117,11 @@ def run(
         joint_names=desc.joint_names,
         camera_names=[c for c in getattr(source, "camera_names", ("left", "right"))],
         T_base_aux=robot_calibration.T_base_aux,
+        t_max=pipeline_params.prioritisation.t_max,
+        focus_base=pipeline.grizzly.T_base_grizzly[:3, 3] if pipeline.grizzly is not None else None,
     )
     if sink.viewer_url:
         print(f"Rerun web viewer: {sink.viewer_url}", flush=True)
-    pipeline = make_pipeline(desc, robot_calibration)
     # The sink logs on its own thread beside the pipeline (run_loop): the loop's rate is that of the slower one.
     summary = run_loop(source, pipeline, lambda: pipeline_params, [sink.log_frame])
     print(f"source: {source.name}")
