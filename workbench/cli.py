@@ -11,55 +11,21 @@ from pathlib import Path
 import tyro
 
 from pipeline.config import (
-    MachineDescription,
-    PipelineParams,
-    RobotCalibration,
     load_machine,
-    load_params,
     load_robot_calibration,
     to_dict,
 )
-from pipeline.robot import Robot
-from pipeline.runner import Pipeline
-from workbench.eval.commands import eval_poses
+from workbench.calibrate import calibrate_icp, calibrate_keypoint_dataset, calibrate_keypoints, gui
+from workbench.eval.calibration import eval_calibration
+from workbench.eval.commands import eval_filters, eval_occlusion, eval_poses, eval_segmentation, eval_self_filter
 from workbench.eval.report import write_report
 from workbench.files import write_yaml_atomic
 from workbench.live import run_loop
+from workbench.pipelines import make_pipeline, params_or_paper
 from workbench.sources import Source
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RECORDINGS = REPO_ROOT / "recordings"
-
-
-def make_pipeline(
-    desc: MachineDescription,
-    calibration: RobotCalibration,
-    grizzly: Path | None = None,
-    grizzly_model: Path | None = None,
-) -> Pipeline:
-    """The pipeline for a machine, its robot slices read from (or written to) the workbench's cache, and the grate
-    (`grizzly`, default the simulator's) with its model (`grizzly_model`, from `workbench grizzly build`)."""
-    from pipeline.grizzly_model import load_grizzly_description, load_grizzly_model
-    from workbench.grizzly_build import DEFAULT_GRIZZLY_MODEL
-    from workbench.sim.world import GRIZZLY_FILE
-    from workbench.slices_cache import load_or_build_slices
-
-    robot = Robot.from_machine(desc)
-    model_path = grizzly_model or DEFAULT_GRIZZLY_MODEL
-    model = None
-    if Path(model_path).exists():
-        model = load_grizzly_model(model_path)
-    else:
-        logging.getLogger("workbench").warning(
-            "no grizzly model at %s: the rocks cloud keeps the grate (run `workbench grizzly build`)", model_path
-        )
-    description = load_grizzly_description(grizzly or GRIZZLY_FILE)
-    return Pipeline(robot, calibration, lambda n: load_or_build_slices(robot, n), description, model)
-
-
-def _params(path: Path | None) -> PipelineParams:
-    """The parameters file at `path`, or the paper's values."""
-    return load_params(path) if path else PipelineParams()
 
 
 def _source(scenario: str, frames: int, seed: int, replay: Path | None, machine: Path) -> Source:
@@ -83,6 +49,8 @@ def run(
     params: Path | None = None,
     machine: Path | None = None,
     calibration: Path | None = None,
+    cameras: Path | None = None,
+    gui_port: int = 8080,
 ) -> int:
     """Run the pipeline on the simulator (or a saved recording) and log every intermediate to Rerun.
 
@@ -96,6 +64,8 @@ def run(
         params: pipeline parameters file (YAML or TOML); default: the paper's values.
         machine: machine description (machine.yaml); default: the simulated excavator.
         calibration: robot calibration file (T_base_aux, joint offsets); default: the simulator's nominal one.
+        cameras: camera calibration file from `workbench calibrate icp`; default: the extrinsics the source gives.
+        gui_port: with --serve, the calibration and tuning app's port on 127.0.0.1.
     """
     from workbench.rerun_sink import RerunSink
     from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
@@ -103,7 +73,7 @@ def run(
     machine_path = machine or DEFAULT_MACHINE
     desc = load_machine(machine_path)
     robot_calibration = load_robot_calibration(calibration) if calibration else nominal_calibration()
-    pipeline_params = _params(params)
+    pipeline_params = params_or_paper(params)
     source = _source(scenario, frames, seed, replay, machine_path)
     rrd = rrd or RECORDINGS / f"{Path(replay).name if replay else scenario}-seed{seed}.rrd"
     # Every run writes the parameters it resolved next to its outputs, so a recording can be reproduced.
@@ -122,8 +92,37 @@ def run(
     )
     if sink.viewer_url:
         print(f"Rerun web viewer: {sink.viewer_url}", flush=True)
+    frames_in = source
+    if cameras is not None:
+        from pipeline.calibration import load_camera_calibration
+        from workbench.calibrate import calibrated_frames
+
+        frames_in = calibrated_frames(source, load_camera_calibration(cameras))
+    observers, current_params, app = [sink.log_frame], (lambda: pipeline_params), None
+    if serve:
+        # The app's Tuning and ROI tabs change the parameters the loop reads at the next frame.
+        from calibration_gui import ParamStore
+        from workbench.calibrate import start_gui_for_run
+
+        store = ParamStore(pipeline_params)
+        sink.log_params(pipeline_params)
+        store.on_change.append(sink.log_params)
+        params_file = params or rrd.with_suffix(".params.yaml")
+        app = start_gui_for_run(
+            source,
+            pipeline.robot,
+            desc.urdf,
+            robot_calibration,
+            store,
+            params=params_file,
+            cameras=cameras,
+            port=gui_port,
+        )
+        print(f"calibration and tuning app: http://127.0.0.1:{app.server.get_port()}", flush=True)
+        observers.append(app.observe)
+        current_params = store.get
     # The sink logs on its own thread beside the pipeline (run_loop): the loop's rate is that of the slower one.
-    summary = run_loop(source, pipeline, lambda: pipeline_params, [sink.log_frame])
+    summary = run_loop(frames_in, pipeline, current_params, observers)
     print(f"source: {source.name}")
     for line in summary.lines():
         print(line)
@@ -134,6 +133,8 @@ def run(
         except KeyboardInterrupt:
             pass
     sink.close()
+    if app is not None:
+        app.server.stop()
     print(f"recording: {rrd}")
     return 0 if summary.frames_ok else 1
 
@@ -191,7 +192,7 @@ def bench(
     from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
 
     machine_path = machine or DEFAULT_MACHINE
-    pipeline_params = _params(params)
+    pipeline_params = params_or_paper(params)
     pipeline = make_pipeline(load_machine(machine_path), nominal_calibration())
     source = _source(scenario, frames + warmup, seed, replay, machine_path)
     load_avg = os.getloadavg()[0]  # before the run loads the machine itself
@@ -230,159 +231,6 @@ def bench(
     return 0
 
 
-def eval_self_filter(
-    scenario: str = "sweep",
-    frames: int = 60,
-    seed: int = 0,
-    paddings: tuple[float, ...] = (0.0, 0.02, 0.05, 0.12),
-    params: Path | None = None,
-    json: Path | None = None,
-) -> int:
-    """Depth self-filter masks (recall, precision per padding) and the 3D SDF self-filter against the true robot.
-
-    Args:
-        scenario: simulator scenario; the hammer must move in view (sweep, strike-cycle).
-        frames: frames to evaluate.
-        seed: simulator seed.
-        paddings: link and cylinder paddings [m] to sweep for the masks.
-        params: pipeline parameters file; its padding is the one the 3D filter uses. Default: the paper's values.
-        json: write the report here too.
-    """
-    from workbench.eval import self_filter
-    from workbench.eval.report import print_metrics, write_report
-    from workbench.sim.source import DEFAULT_MACHINE, SimSource, nominal_calibration
-
-    desc = load_machine(DEFAULT_MACHINE)
-    pipeline_params = _params(params)
-    source = SimSource(scenario, frames, seed)
-    metrics, _ = self_filter.evaluate(
-        list(source), lambda: make_pipeline(desc, nominal_calibration()), pipeline_params, paddings
-    )
-    config = {"scenario": scenario, "frames": frames, "seed": seed, "paddings": list(paddings)}
-    write_report(json, "self-filter", metrics, {**config, "params": to_dict(pipeline_params)})
-    print(f"source: {source.name}")
-    print_metrics(metrics)
-    return 0
-
-
-def eval_occlusion(
-    scenario: str = "sweep",
-    frames: int = 168,
-    seed: int = 0,
-    warmup: int = 84,
-    params: Path | None = None,
-    json: Path | None = None,
-) -> int:
-    """Filled depth inside the robot mask against the robot-free truth, once the arm has swept the grate.
-
-    Args:
-        scenario: simulator scenario (sweep: one pass over the grate takes 84 frames).
-        frames: frames to run.
-        seed: simulator seed.
-        warmup: frames before this index build the background model and are not scored.
-        params: pipeline parameters file; default: the paper's values.
-        json: write the report here too.
-    """
-    from workbench.eval import occlusion
-    from workbench.eval.report import print_metrics, write_report
-    from workbench.sim.source import DEFAULT_MACHINE, SimSource, nominal_calibration
-
-    pipeline_params = _params(params)
-    source = SimSource(scenario, frames, seed)
-    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration())
-    metrics = occlusion.evaluate(source, pipeline, pipeline_params, warmup)
-    config = {"scenario": scenario, "frames": frames, "seed": seed, "warmup": warmup}
-    write_report(json, "occlusion", metrics, {**config, "params": to_dict(pipeline_params)})
-    print(f"source: {source.name}")
-    print_metrics(metrics)
-    return 0
-
-
-def eval_filters(
-    scenario: str = "sweep",
-    frames: int = 200,
-    seed: int = 0,
-    params: Path | None = None,
-    json: Path | None = None,
-) -> int:
-    """Points removed (absolute and relative %) and time per point-cloud filter, both stacks (paper's appendix).
-
-    Args:
-        scenario: simulator scenario; the hammer should move in view (sweep, strike-cycle).
-        frames: frames to evaluate (the first two are left out of the times: JIT).
-        seed: simulator seed.
-        params: pipeline parameters file; default: the paper's values.
-        json: write the report here too.
-    """
-    from workbench.eval import filters
-    from workbench.eval.report import write_report
-    from workbench.sim.source import DEFAULT_MACHINE, SimSource, nominal_calibration
-
-    pipeline_params = _params(params)
-    source = SimSource(scenario, frames, seed)
-    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration())
-    t0 = time.perf_counter()
-    metrics = filters.evaluate(source, pipeline, pipeline_params)
-    wall = time.perf_counter() - t0
-    config = {"scenario": scenario, "frames": frames, "seed": seed}
-    write_report(json, "filters", metrics, {**config, "params": to_dict(pipeline_params)})
-    print(f"source: {source.name}")
-    filters.print_table(metrics)
-    print(f"wall time: {wall:.1f} s")
-    return 0
-
-
-def eval_segmentation(
-    branch: str = "pcl",
-    rocks: tuple[int, ...] = (1, 2, 3, 5, 7),
-    configs: int = 30,
-    frames: int = 200,
-    seed_base: int = 1000,
-    params: Path | None = None,
-    json: Path | None = None,
-) -> int:
-    """Rock segmentation against the simulator's rocks: counts (avg, MAE, consistent %), instance F1, merges.
-
-    Args:
-        branch: segmentation branch to evaluate; only "pcl" (the point-cloud segmentation) for now.
-        rocks: rock counts N to evaluate (scenario rocks-N, hammer parked).
-        configs: rock layouts per count; config c uses seed seed_base + c (held out from the tuning seeds).
-        frames: frames per config (same layout, different sensor noise).
-        seed_base: seed of config 0.
-        params: pipeline parameters file; default: the paper's values.
-        json: write the report here too.
-    """
-    from workbench.eval import segmentation
-    from workbench.eval.report import write_report
-    from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
-
-    if branch not in segmentation.BRANCHES:
-        print(
-            f"eval segmentation: --branch {branch!r} is not available; branches: {', '.join(segmentation.BRANCHES)}"
-            " (the image branch is not implemented yet)",
-            file=sys.stderr,
-        )
-        return 2
-    pipeline_params = _params(params)
-    desc = load_machine(DEFAULT_MACHINE)
-    t0 = time.perf_counter()
-    metrics = segmentation.evaluate(
-        rocks,
-        configs,
-        frames,
-        seed_base,
-        lambda: make_pipeline(desc, nominal_calibration()),
-        pipeline_params,
-        log=lambda line: print(line, flush=True),
-    )
-    wall = time.perf_counter() - t0
-    config = {"branch": branch, "rocks": list(rocks), "configs": configs, "frames": frames, "seed_base": seed_base}
-    write_report(json, "segmentation", metrics, {**config, "params": to_dict(pipeline_params)})
-    segmentation.print_table(metrics)
-    print(f"wall time: {wall:.1f} s")
-    return 0
-
-
 def grizzly_build(
     source_scenario: str = "empty",
     snapshots: int = 10,
@@ -415,7 +263,7 @@ def grizzly_build(
     out = out or DEFAULT_GRIZZLY_MODEL
     description = load_grizzly_description(grizzly or GRIZZLY_FILE)
     robot_calibration = load_robot_calibration(calibration) if calibration else nominal_calibration()
-    pipeline_params = _params(params)
+    pipeline_params = params_or_paper(params)
     source = _source(source_scenario, snapshots, seed, replay, DEFAULT_MACHINE)
     pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), robot_calibration)
     t0 = time.perf_counter()
@@ -436,7 +284,7 @@ def grizzly_build(
     return 0
 
 
-COMMANDS = {"run": run, "record": record, "bench": bench}
+COMMANDS = {"run": run, "record": record, "bench": bench, "gui": gui}
 GROUPS = {
     "eval": {
         "self-filter": eval_self_filter,
@@ -444,6 +292,12 @@ GROUPS = {
         "filters": eval_filters,
         "segmentation": eval_segmentation,
         "poses": eval_poses,
+        "calibration": eval_calibration,
+    },
+    "calibrate": {
+        "icp": calibrate_icp,
+        "keypoint-dataset": calibrate_keypoint_dataset,
+        "keypoints": calibrate_keypoints,
     },
     "grizzly": {"build": grizzly_build},
 }

@@ -50,7 +50,7 @@ import rerun_cli
 from rerun.urdf import UrdfJoint, UrdfTree
 from scipy.spatial.transform import Rotation
 
-from pipeline.config import PrioritisationParams
+from pipeline.config import PipelineParams, PrioritisationParams, to_dict
 from pipeline.frames import CameraFrame, CameraResult, CameraTruth, Frame, Result
 from workbench.rerun_poses import log_poses
 
@@ -68,6 +68,15 @@ STACK_COLOURS = {
     "box_robot_free": (200, 120, 40),
 }
 CAMERA_COLOURS = np.array([[230, 90, 40], [40, 140, 230], [60, 190, 90], [200, 60, 200]], np.uint8)
+
+
+def _flatten(tree: dict, prefix: str = "") -> list[tuple[str, object]]:
+    """Nested dict -> [(dotted path, leaf value)]."""
+    out: list[tuple[str, object]] = []
+    for key, value in tree.items():
+        path = f"{prefix}{key}"
+        out += _flatten(value, f"{path}.") if isinstance(value, dict) else [(path, value)]
+    return out
 
 
 def _free_port(bind_ip: str) -> int:
@@ -249,6 +258,7 @@ class RerunSink:
         self._series: set[str] = set()
         self._pose_series: set[str] = set()
         self._t_max = t_max
+        self._params: PipelineParams | None = None
         self._camera_colour = {name: CAMERA_COLOURS[i % len(CAMERA_COLOURS)] for i, name in enumerate(camera_names)}
 
         sinks: list[rr.FileSink | rr.GrpcServerSink] = []
@@ -439,6 +449,16 @@ class RerunSink:
         points = points_aux[::step]
         colour = self._camera_colour.get(name, CAMERA_COLOURS[-1])
         self._rec.log(f"world/aux/points/{name}", rr.Points3D(points, colors=colour, radii=0.004))
+
+    def log_params(self, params: PipelineParams) -> None:
+        """The parameters in use, then each change made while running (the GUI's Tuning tab): the changed values,
+        logged at the current time, so the recording shows from which frame on they apply."""
+        before = dict(_flatten(to_dict(self._params))) if self._params is not None else {}
+        changed = [f"{path} = {value}" for path, value in _flatten(to_dict(params)) if before.get(path) != value]
+        title = "parameters changed" if self._params is not None else "parameters in use"
+        self._params = params
+        message = f"{title}: " + (", ".join(changed) if changed else "none")
+        self._rec.log("log", rr.TextLog(message, level=rr.TextLogLevel.INFO))
 
     def _warn(self, message: str) -> None:
         self._rec.log("log", rr.TextLog(message, level=rr.TextLogLevel.WARN))

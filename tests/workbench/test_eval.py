@@ -5,9 +5,9 @@ import json
 import pytest
 
 from pipeline.config import PipelineParams, load_machine
-from workbench.cli import make_pipeline
 from workbench.eval import occlusion, self_filter
 from workbench.eval.report import write_report
+from workbench.pipelines import make_pipeline
 from workbench.sim.source import DEFAULT_MACHINE, SimSource, nominal_calibration
 
 pytestmark = pytest.mark.slow

@@ -8,8 +8,8 @@ import pytest
 from pipeline.config import PipelineParams, load_machine
 from pipeline.frames import RockTruth
 from pipeline.geometry import invert, make_T, transform_points
-from workbench.cli import make_pipeline
 from workbench.eval import filters, segmentation
+from workbench.pipelines import make_pipeline
 from workbench.sim.source import DEFAULT_MACHINE, SimSource, nominal_calibration
 
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from pipeline.config import PipelineParams, load_machine
-from workbench.cli import make_pipeline
 from workbench.eval import poses
+from workbench.pipelines import make_pipeline
 from workbench.sim.source import DEFAULT_MACHINE, SimSource, nominal_calibration
 
 

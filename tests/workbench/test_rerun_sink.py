@@ -218,3 +218,25 @@ def test_serve_binds_localhost_and_answers_http() -> None:
         sink.close()
     with pytest.raises(OSError):
         urllib.request.urlopen(sink.viewer_url, timeout=2)
+
+
+def test_parameter_changes_are_logged_as_the_changed_values(tmp_path, monkeypatch):
+    import dataclasses
+
+    from pipeline.config import PipelineParams
+    from workbench.rerun_sink import RerunSink
+
+    sink = RerunSink("test", tmp_path / "p.rrd")
+    messages = []
+    monkeypatch.setattr(sink._rec, "log", lambda path, item, **_: messages.append((path, item)))
+    params = PipelineParams()
+    sink.log_params(params)
+    changed = dataclasses.replace(params, pose_generation=dataclasses.replace(params.pose_generation, theta_hard_rad=0.3))
+    sink.log_params(changed)
+    sink.log_params(changed)
+    texts = [str(item.text.as_arrow_array()[0]) for path, item in messages if path == "log"]
+    assert texts[0].startswith("parameters in use: acquisition.")
+    assert texts[1] == "parameters changed: pose_generation.theta_hard_rad = 0.3"
+    assert texts[2] == "parameters changed: none"
+    monkeypatch.undo()
+    sink.close()

@@ -1,0 +1,278 @@
+"""What the app drives, without viser: the live parameter store, the tunable parameters, and the keypoint session.
+
+Every change builds new objects (`dataclasses.replace`, `from_dict`); nothing a running pipeline holds is mutated.
+Callbacks run on viser's thread pool, so each object guards its state with a lock.
+"""
+
+from __future__ import annotations
+
+import copy
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import yaml
+
+from pipeline.calibration import (
+    CameraCalibration,
+    Keypoint,
+    KeypointModel,
+    Solve,
+    calibrate_joint_offsets,
+    calibrate_p_aux,
+    keypoint_arrays,
+    keypoints_from_csv,
+    keypoints_to_csv,
+    reprojection_errors,
+    rms,
+)
+from pipeline.config import ConfigError, PipelineParams, RobotCalibration, from_dict, to_dict
+from pipeline.robot import Robot
+
+
+@dataclass(frozen=True)
+class Tunable:
+    """A parameter the Tuning tab shows: its dotted path in PipelineParams, a label and the range a user may set."""
+
+    path: str
+    label: str
+    min: float
+    max: float
+    step: float
+    integer: bool = False
+
+
+TUNABLES: tuple[Tunable, ...] = (
+    Tunable("pose_generation.theta_soft_rad", "theta_soft [rad]", 0.01, 1.5, 0.01),
+    Tunable("pose_generation.theta_hard_rad", "theta_hard [rad]", 0.01, 1.5, 0.01),
+    Tunable("pose_generation.min_cluster_points", "P_min [points]", 0, 200, 1, integer=True),
+    Tunable("rock_segmentation.eps_m", "rocks DBSCAN eps [m]", 0.005, 0.2, 0.001),
+    Tunable("rock_segmentation.min_points", "rocks DBSCAN min points", 1, 50, 1, integer=True),
+    Tunable("pose_generation.cluster_eps", "normals DBSCAN eps [m]", 0.005, 0.2, 0.001),
+    Tunable("pose_generation.cluster_min_points", "normals DBSCAN min points", 1, 50, 1, integer=True),
+    Tunable("prioritisation.lambda_distance", "lambda_1 distance", 0.0, 10.0, 0.1),
+    Tunable("prioritisation.lambda_temporal", "lambda_2 temporal", 0.0, 10.0, 0.1),
+    Tunable("prioritisation.lambda_volume", "lambda_3 volume", 0.0, 10.0, 0.1),
+    Tunable("prioritisation.lambda_last_visited", "lambda_4 last visited", 0.0, 10.0, 0.1),
+    Tunable("prioritisation.t_max", "t_max [frames]", 1, 100, 1, integer=True),
+    Tunable("prioritisation.redundancy_distance_m", "redundancy distance [m]", 0.0, 0.5, 0.005),
+    Tunable("background.d_th_m", "background d_th [m]", 0.005, 1.0, 0.005),
+    Tunable("background.v_th", "background v_th", 0.0, 1.0, 0.01),
+    Tunable("background.lambda_frames", "background lambda [frames]", 0, 100, 1, integer=True),
+    Tunable("self_filter.link_padding_m", "self-filter link padding [m]", 0.0, 0.3, 0.005),
+    Tunable("self_filter.cylinder_padding_m", "self-filter cylinder padding [m]", 0.0, 0.3, 0.005),
+)
+
+
+def get_path(params: PipelineParams, path: str):
+    value = params
+    for name in path.split("."):
+        value = getattr(value, name)
+    return value
+
+
+class ParamStore:
+    """The parameters the running pipeline reads each frame (`get`, the `params` callable of the live loop).
+
+    `set_value` validates a change as a parameters file would (`from_dict`: types, the stages' own checks) and
+    against the tunable's range; a refused change leaves the parameters as they were and returns the message.
+    `on_change(params)` callbacks run after each accepted change (e.g. to log it)."""
+
+    def __init__(self, params: PipelineParams | None = None) -> None:
+        self._lock = threading.Lock()
+        self._params = params or PipelineParams()
+        self.on_change: list[Callable[[PipelineParams], None]] = []
+
+    def get(self) -> PipelineParams:
+        with self._lock:
+            return self._params
+
+    __call__ = get
+
+    def replace(self, params: PipelineParams) -> None:
+        with self._lock:
+            self._params = params
+        for callback in self.on_change:
+            callback(params)
+
+    def with_value(self, path: str, value) -> PipelineParams:
+        """A new PipelineParams with `path` set to `value`; raises ConfigError with the reason when invalid."""
+        tunable = next((t for t in TUNABLES if t.path == path), None)
+        if tunable is not None:
+            if not isinstance(value, int | float) or isinstance(value, bool) or not np.isfinite(value):
+                raise ConfigError(f"{path}: expected a number, got {value!r}")
+            if not tunable.min <= value <= tunable.max:
+                raise ConfigError(f"{path}: expected between {tunable.min} and {tunable.max}, got {value}")
+            if tunable.integer:
+                if float(value) != int(value):
+                    raise ConfigError(f"{path}: expected an integer, got {value}")
+                value = int(value)
+            else:
+                value = float(value)
+        data = to_dict(self.get())
+        node = data
+        *parents, leaf = path.split(".")
+        for name in parents:
+            if not isinstance(node, dict) or name not in node:
+                raise ConfigError(f"{path}: no such parameter")
+            node = node[name]
+        if leaf not in node:
+            raise ConfigError(f"{path}: no such parameter")
+        node[leaf] = copy.deepcopy(value)
+        return from_dict(PipelineParams, data)
+
+    def set_value(self, path: str, value) -> str | None:
+        """Apply a change; None when accepted, else the reason it was refused."""
+        try:
+            params = self.with_value(path, value)
+        except ConfigError as e:
+            return str(e)
+        self.replace(params)
+        return None
+
+    def to_yaml(self) -> bytes:
+        return yaml.safe_dump(to_dict(self.get()), sort_keys=False).encode()
+
+
+@dataclass(frozen=True, eq=False)
+class Capture:
+    """A stored capture to click keypoints on: synchronised images and the measured joint angles."""
+
+    q: np.ndarray  # (4,)
+    images: dict[str, np.ndarray]  # camera name -> (H, W, 3) uint8
+
+
+class KeypointSession:
+    """The clicked keypoints (one per camera, capture and fixed frame), the calibration they give, and the steps."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        model: KeypointModel,
+        cameras: CameraCalibration,
+        calibration: RobotCalibration,
+        captures: Sequence[Capture],
+        keypoints: Sequence[Keypoint] = (),
+        lam: float = 0.2,
+    ) -> None:
+        self.robot, self.model, self.cameras, self.captures, self.lam = robot, model, cameras, list(captures), lam
+        self._lock = threading.RLock()
+        self.calibration = calibration
+        self.initial_calibration = calibration
+        self._keypoints: dict[tuple[str, int, str], Keypoint] = {}
+        self.last_solve: dict[str, Solve] = {}
+        self.set_keypoints(keypoints)
+
+    # -- editing
+    def keypoints(self) -> list[Keypoint]:
+        with self._lock:
+            return sorted(self._keypoints.values(), key=lambda k: (k.sample, k.camera, self.model.names.index(k.frame)))
+
+    def set_keypoints(self, keypoints: Sequence[Keypoint]) -> None:
+        for k in keypoints:
+            if k.frame not in self.model.names:
+                raise ConfigError(f"keypoint frame {k.frame!r} is not one of {self.model.names}")
+        with self._lock:
+            self._keypoints = {(k.camera, k.sample, k.frame): k for k in keypoints}
+
+    def get(self, camera: str, sample: int, frame: str) -> Keypoint | None:
+        with self._lock:
+            return self._keypoints.get((camera, sample, frame))
+
+    def place(self, camera: str, sample: int, frame: str, u: float, v: float) -> Keypoint:
+        """Place (or move) the keypoint of `frame` on capture `sample` of `camera` at pixel (u, v)."""
+        if frame not in self.model.names:
+            raise ValueError(f"unknown frame {frame!r}")
+        if camera not in self.cameras.T_aux_cams:
+            raise ValueError(f"unknown camera {camera!r}")
+        capture = self.captures[sample]
+        j = self.model.names.index(frame)
+        with self._lock:
+            T_base_cam = self.calibration.T_base_aux @ self.cameras.T_aux_cams[camera]
+            side = self.model.facing_side(
+                self.robot, j, capture.q, np.asarray(self.calibration.joint_offsets), T_base_cam[:3, 3]
+            )
+            q = tuple(float(x) for x in capture.q)
+            k = Keypoint(camera, sample, frame, side, float(u), float(v), q)  # type: ignore[arg-type]
+            self._keypoints[(camera, sample, frame)] = k
+        return k
+
+    def delete(self, camera: str, sample: int, frame: str) -> bool:
+        with self._lock:
+            return self._keypoints.pop((camera, sample, frame), None) is not None
+
+    # -- the model's view
+    def projections(self, camera: str, sample: int) -> dict[str, tuple[float, float]]:
+        """Every fixed frame's model pixel on a capture under the current calibration (side facing the camera)."""
+        capture = self.captures[sample]
+        with self._lock:
+            calibration = self.calibration
+            dq = np.asarray(calibration.joint_offsets)
+            T_base_cam = calibration.T_base_aux @ self.cameras.T_aux_cams[camera]
+            rows = [
+                Keypoint(
+                    camera,
+                    sample,
+                    name,
+                    self.model.facing_side(self.robot, j, capture.q, dq, T_base_cam[:3, 3]),
+                    0,
+                    0,
+                    tuple(capture.q),  # type: ignore[arg-type]
+                )
+                for j, name in enumerate(self.model.names)
+            ]
+        uv, _ = reprojection_errors(self.robot, keypoint_arrays(rows, self.model, self.cameras), calibration)
+        return {r.frame: (float(p[0]), float(p[1])) for r, p in zip(rows, uv, strict=True)}
+
+    def residuals(self) -> tuple[list[Keypoint], np.ndarray, np.ndarray]:
+        """(keypoints, (N, 2) model pixels, (N,) residuals [px]) under the current calibration."""
+        keypoints = self.keypoints()
+        with self._lock:
+            calibration = self.calibration
+        uv, err = reprojection_errors(self.robot, keypoint_arrays(keypoints, self.model, self.cameras), calibration)
+        return keypoints, uv, err
+
+    def rms_px(self) -> float:
+        return rms(self.residuals()[2])
+
+    # -- the two steps
+    def run_step1(self, on_iteration: Callable[[int, float], None] | None = None) -> Solve:
+        data = keypoint_arrays(self.keypoints(), self.model, self.cameras)
+        with self._lock:
+            start = self.calibration
+        calibration, solve = calibrate_p_aux(self.robot, self.model, data, start, on_iteration)
+        with self._lock:
+            self.calibration = calibration
+            self.last_solve["step1"] = solve
+        return solve
+
+    def run_step2(self, on_iteration: Callable[[int, float], None] | None = None) -> Solve:
+        data = keypoint_arrays(self.keypoints(), self.model, self.cameras)
+        with self._lock:
+            start = self.calibration
+        calibration, solve = calibrate_joint_offsets(self.robot, self.model, data, start, self.lam, on_iteration)
+        with self._lock:
+            self.calibration = calibration
+            self.last_solve["step2"] = solve
+        return solve
+
+    # -- files (text; the caller writes it)
+    def dataset_text(self) -> str:
+        return keypoints_to_csv(self.keypoints())
+
+    def load_dataset_text(self, text: str, where: str = "keypoints") -> int:
+        keypoints = keypoints_from_csv(text, where)
+        bad = [k for k in keypoints if k.sample >= len(self.captures) or k.camera not in self.cameras.T_aux_cams]
+        if bad:
+            raise ConfigError(f"{where}: {len(bad)} keypoint(s) name a capture or camera this session does not have")
+        self.set_keypoints(keypoints)
+        return len(keypoints)
+
+    def results_yaml(self) -> bytes:
+        with self._lock:
+            return yaml.safe_dump(to_dict(self.calibration), sort_keys=False).encode()
+
+    def load_results(self, calibration: RobotCalibration) -> None:
+        with self._lock:
+            self.calibration = calibration

@@ -1,0 +1,218 @@
+"""The viser app on the server side (no browser): keypoints placed, moved and deleted through image-plane rays, the
+two calibration steps, tuning validation and apply, ROI editing and the files it saves."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from calibration_gui import AppFiles, Capture, ImagePlane, KeypointSession, ParamStore, start
+from calibration_gui.app import get_roi
+from pipeline.calibration import CameraCalibration, KeypointModel, keypoints_to_csv
+from pipeline.config import PipelineParams, RobotCalibration, load_machine, load_params, load_robot_calibration
+from pipeline.geometry import invert, look_at, make_T, project
+from pipeline.robot import Robot
+
+MACHINE = Path(__file__).parents[2] / "workbench" / "sim" / "assets" / "excavator" / "machine.yaml"
+W, H = 96, 60
+K = np.array([[46.0, 0.0, 47.0], [0.0, 45.0, 29.0], [0.0, 0.0, 1.0]])  # asymmetric principal point and focal
+
+
+@pytest.fixture(scope="module")
+def robot() -> Robot:
+    return Robot.from_machine(load_machine(MACHINE))
+
+
+def _rig():
+    T_base_aux = make_T(np.eye(3), [2.0, 0.0, 0.4])
+    T_base_cams = {"left": look_at([1.7, 1.0, 2.9], [1.5, 0, 0.8]), "right": look_at([1.7, -1.0, 2.9], [1.5, 0, 0.8])}
+    cams = CameraCalibration(
+        "left", {n: invert(T_base_aux) @ T for n, T in T_base_cams.items()}, {n: K for n in T_base_cams}
+    )
+    return T_base_aux, T_base_cams, cams
+
+
+@pytest.fixture
+def app(robot, tmp_path):
+    T_base_aux, _, cams = _rig()
+    rng = np.random.default_rng(0)
+    captures = [
+        Capture(rng.uniform(-0.2, 0.2, 4), {n: rng.integers(0, 255, (H, W, 3), dtype=np.uint8) for n in cams.K})
+        for _ in range(6)
+    ]
+    session = KeypointSession(robot, KeypointModel.from_robot(robot), cams, RobotCalibration(T_base_aux), captures)
+    written: dict[Path, bytes] = {}
+
+    def write(path: Path, data: bytes) -> None:
+        written[path] = data
+        path.write_bytes(data)
+
+    files = AppFiles(tmp_path / "kp.csv", tmp_path / "robot.yaml", tmp_path / "params.yaml", write)
+    application = start(session, ParamStore(), files, port=0)
+    application.written = written
+    yield application
+    application.server.stop()
+
+
+def _ray_to_pixel(app, u: float, v: float, camera: str = "left"):
+    """A click from the camera's centre through pixel (u, v) of the image plane."""
+    origin = app.session.cameras.T_aux_cams[camera][:3, 3]
+    return origin, app.plane(camera).world(u, v) - origin
+
+
+def test_image_plane_pixels_lie_on_their_camera_rays():
+    T_aux_cam = look_at(np.array([0.5, -2.0, 3.0]), np.zeros(3))
+    plane = ImagePlane.for_camera(K, T_aux_cam, W, H, 1.0)
+    for u, v in ((0.0, 0.0), (95.0, 59.0), (12.25, 40.5), (47.0, 29.0)):
+        p = plane.world(u, v)
+        uv, z = project(K, invert(T_aux_cam), p[None])
+        np.testing.assert_allclose(uv[0], [u, v], atol=1e-9)  # the plane point of (u, v) projects to (u, v)
+        assert z[0] == pytest.approx(1.0)
+        far = T_aux_cam[:3, 3] + 3.7 * (p - T_aux_cam[:3, 3])  # any point on the ray: same pixel
+        assert plane.pixel_from_ray(far + np.array([0, 0, 5.0]), p - far - np.array([0, 0, 5.0])) is not None
+        np.testing.assert_allclose(plane.pixel_from_ray(T_aux_cam[:3, 3], p - T_aux_cam[:3, 3]), (u, v), atol=1e-9)
+    o = T_aux_cam[:3, 3]
+    assert plane.pixel_from_ray(o, -(plane.world(10, 10) - o)) is None  # pointing away
+    assert plane.pixel_from_ray(o, plane.world(-3.0, 10) - o) is None  # beside the image
+
+
+def test_click_places_moves_and_deletes_a_keypoint(app):
+    app.gui_capture.value = 2
+    app.gui_frame.value = "arm"
+    assert app.on_image_ray(*_ray_to_pixel(app, 30.0, 20.5)) == pytest.approx((30.0, 20.5))
+    k = app.session.get("left", 2, "arm")
+    assert (k.u, k.v) == pytest.approx((30.0, 20.5)) and k.side in (-1, 1)
+    np.testing.assert_allclose(k.q, app.session.captures[2].q)
+    assert "arm" in app.gui_result.content and "30.0, 20.5" in app.gui_result.content
+    app.on_image_ray(*_ray_to_pixel(app, 31.0, 22.0))  # a second click moves it
+    assert len(app.session.keypoints()) == 1
+    assert (app.session.get("left", 2, "arm").u, app.session.get("left", 2, "arm").v) == pytest.approx((31.0, 22.0))
+    app.gui_camera.value = "right"
+    app.on_image_ray(*_ray_to_pixel(app, 5.0, 6.0, "right"))
+    assert len(app.session.keypoints()) == 2
+    app.delete_selected()
+    assert app.session.get("right", 2, "arm") is None and len(app.session.keypoints()) == 1
+    o = app.session.cameras.T_aux_cams["right"][:3, 3]
+    assert app.on_image_ray(o, o - app.plane().world(5.0, 6.0)) is None  # a miss places nothing
+    assert len(app.session.keypoints()) == 1
+
+
+def _exact_dataset(app, T_base_aux, T_base_cams, dq):
+    session = app.session
+    out = []
+    for s, cap in enumerate(session.captures):
+        T = session.robot.fk(cap.q, dq)
+        for cam, T_base_cam in T_base_cams.items():
+            for j, name in enumerate(session.model.names):
+                side = session.model.facing_side(session.robot, j, cap.q, dq, T_base_cam[:3, 3])
+                L = T[session.model.link_index[j]]
+                p = L[:3, :3] @ session.model.offset(j, side) + L[:3, 3]
+                ((u, v),), _ = project(K, invert(T_base_cam), p[None])
+                q = ",".join(repr(float(x)) for x in cap.q)
+                out.append(f"{cam},{s},{name},{side},{float(u)!r},{float(v)!r},{q}")
+    return "camera,sample,frame,side,u_px,v_px,q0,q1,q2,q3\n" + "\n".join(out) + "\n"
+
+
+def test_steps_from_the_gui_and_the_files(app):
+    T_nominal, _, cams = _rig()
+    T_true = make_T(np.eye(3), T_nominal[:3, 3] + [0.03, -0.02, 0.01])
+    T_base_cams = {n: T_true @ T for n, T in cams.T_aux_cams.items()}  # the cameras are placed relative to aux
+    dq = np.array([0.0, 0.02, -0.03, 0.04])
+    app.files.dataset.write_text(_exact_dataset(app, T_true, T_base_cams, dq))
+    app.load_dataset()
+    assert "loaded 48 keypoints" in app.gui_files_status.content
+    rms_before = app.session.rms_px()
+    app.run_step(1)
+    assert "converged" in app.gui_loss.content and "| 0 |" in app.gui_loss.content
+    np.testing.assert_allclose(app.session.calibration.T_base_aux[:3, 3], T_true[:3, 3], atol=1e-6)
+    app.run_step(2)
+    np.testing.assert_allclose(app.session.calibration.joint_offsets, dq, atol=1e-7)
+    assert app.session.rms_px() < 1e-5 < rms_before
+    app.save_results()
+    saved = load_robot_calibration(app.files.results)
+    np.testing.assert_allclose(saved.joint_offsets, dq, atol=1e-7)
+    app.save_dataset()
+    assert app.written[app.files.dataset].decode() == keypoints_to_csv(app.session.keypoints())
+    app.files.dataset.write_text("not,a,dataset\n")
+    app.load_dataset()
+    assert "not loaded" in app.gui_files_status.content and len(app.session.keypoints()) == 48
+
+
+def test_step_without_keypoints_says_why(app):
+    app.run_step(1)
+    assert "not run" in app.gui_loss.content and "boom" in app.gui_loss.content
+
+
+def test_tuning_applies_valid_values_and_refuses_invalid_ones(app):
+    store = app.store
+    before = store.get()
+    assert app.set_tunable("prioritisation.lambda_volume", 4.5) is None
+    assert store.get().prioritisation.lambda_volume == 4.5 and before.prioritisation.lambda_volume == 3.0
+    assert store.get() is not before  # a new object: the pipeline's current params are never mutated
+    # Through the handle, as a browser change arrives.
+    app.gui_tunables["rock_segmentation.eps_m"].value = 0.04
+    assert store.get().rock_segmentation.eps_m == pytest.approx(0.04)
+    # theta_hard above theta_soft: the stage's own check refuses it, and the slider goes back.
+    error = app.set_tunable("pose_generation.theta_hard_rad", 0.9)
+    assert "theta_hard_rad <= theta_soft_rad" in error and "refused" in app.gui_tuning_status.content
+    assert store.get().pose_generation.theta_hard_rad == pytest.approx(0.3618)
+    assert app.gui_tunables["pose_generation.theta_hard_rad"].value == pytest.approx(0.3618)
+    assert "between" in app.set_tunable("prioritisation.t_max", 0)
+    assert "integer" in app.set_tunable("prioritisation.t_max", 2.5)
+    assert app.set_tunable("prioritisation.t_max", 20) is None and store.get().prioritisation.t_max == 20
+    seen = []
+    store.on_change.append(seen.append)
+    app.reset_params()
+    assert store.get() == PipelineParams() and seen == [PipelineParams()]
+    assert app.gui_tunables["prioritisation.t_max"].value == 15
+
+
+def test_params_file_save_load(app):
+    app.set_tunable("background.d_th_m", 0.2)
+    app.save_params(app.gui_tuning_status)
+    assert load_params(app.files.params).background.d_th_m == pytest.approx(0.2)
+    app.reset_params()
+    app.load_params()
+    assert app.store.get().background.d_th_m == pytest.approx(0.2)
+    assert app.gui_tunables["background.d_th_m"].value == pytest.approx(0.2)
+    app.files.params.write_text("background: {d_th_m: fast}\n")
+    app.load_params()
+    assert "not loaded" in app.gui_tuning_status.content and app.store.get().background.d_th_m == pytest.approx(0.2)
+
+
+def test_roi_drawn_by_two_corners_and_saved(app):
+    app.gui_camera.value = "right"
+    app.start_roi_pick()
+    app.on_image_ray(*_ray_to_pixel(app, 70.0, 40.0, "right"))
+    assert get_roi(app.store.get(), "right") != (10, 5, 71, 41)
+    app.on_image_ray(*_ray_to_pixel(app, 10.0, 5.0, "right"))
+    assert get_roi(app.store.get(), "right") == (10, 5, 71, 41)  # end exclusive
+    assert app.session.keypoints() == []  # corner clicks place no keypoint
+    assert app.gui_roi_x.value == (10, 71) and app.gui_roi_y.value == (5, 41)
+    app.gui_roi_x.value = (12, 60)  # adjusted with the sliders
+    assert get_roi(app.store.get(), "right") == (12, 5, 60, 41)
+    assert get_roi(app.store.get(), "left") == get_roi(PipelineParams(), "left")  # the other camera's kept
+    app.save_params(app.gui_roi_status)
+    assert get_roi(load_params(app.files.params), "right") == (12, 5, 60, 41)
+
+
+def test_live_scene_shows_robot_and_cloud(robot, tmp_path):
+    T_base_aux, _, cams = _rig()
+    session = KeypointSession(robot, KeypointModel.from_robot(robot), cams, RobotCalibration(T_base_aux), [])
+    application = start(session, ParamStore(), AppFiles(), urdf_path=robot.urdf_path, port=0)
+    try:
+        frame = SimpleNamespace(q=np.array([0.1, 0.2, -0.3, 0.1]), cameras=[])
+        result = SimpleNamespace(cloud_aux=np.random.default_rng(0).normal(size=(100_000, 3)).astype(np.float32))
+        application.observe(frame, result)
+        assert len(application._cloud.points) <= 60_000
+        nodes = application.server.scene._handle_from_node_name
+        assert any(n.startswith("/robot/") for n in nodes) and "/cloud" in nodes
+        application.gui_show_scene.value = False
+        assert not nodes["/cloud"].visible and not any(h.visible for n, h in nodes.items() if n.startswith("/robot/"))
+        application.on_image_click(3.0, 4.0)  # no captures: nothing to click on, said so
+        assert "No stored captures" in application.gui_kp_status.content
+    finally:
+        application.server.stop()

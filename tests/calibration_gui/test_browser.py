@@ -1,0 +1,170 @@
+"""The app in a real headless Chromium (Debian's /usr/bin/chromium driven by pip's playwright, WebGL by SwiftShader):
+a click on the image stores a keypoint at the pixel clicked; a tuning slider moved in the page changes the running
+pipeline's next result."""
+
+from __future__ import annotations
+
+import importlib.util
+import itertools
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calibration_gui import TUNABLES, Capture, KeypointSession, ParamStore, start
+from pipeline.calibration import CameraCalibration, KeypointModel
+from pipeline.config import RobotCalibration, load_machine
+from pipeline.frames import Frame
+from pipeline.geometry import invert, look_at, make_T
+from pipeline.robot import Robot
+
+CHROMIUM = "/usr/bin/chromium"
+MACHINE = Path(__file__).parents[2] / "workbench" / "sim" / "assets" / "excavator" / "machine.yaml"
+ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"]
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not Path(CHROMIUM).exists() and not shutil.which("chromium"), reason=f"no {CHROMIUM}"),
+    pytest.mark.skipif(importlib.util.find_spec("playwright") is None, reason="playwright (pip) is not installed"),
+]
+
+
+def wait_for(predicate, timeout_s: float = 20.0, what: str = "condition") -> None:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+@pytest.fixture
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def _open(browser, app):
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(f"http://127.0.0.1:{app.server.get_port()}/")
+    page.wait_for_selector("canvas", timeout=30_000)
+    wait_for(lambda: app.server.get_clients(), what="the page to connect")
+    return page, next(iter(app.server.get_clients().values()))
+
+
+def _session(robot: Robot, captures, T_base_aux, K, W, H) -> KeypointSession:
+    eyes = {"left": [1.7, 1.0, 2.9], "right": [1.7, -1.0, 2.9]}
+    T_aux_cams = {n: invert(T_base_aux) @ look_at(np.array(e), np.array([1.5, 0.0, 0.8])) for n, e in eyes.items()}
+    cams = CameraCalibration("left", T_aux_cams, {n: K for n in eyes})
+    return KeypointSession(robot, KeypointModel.from_robot(robot), cams, RobotCalibration(T_base_aux), captures)
+
+
+def test_click_on_the_image_stores_the_keypoint_at_that_pixel(browser):
+    import viser.transforms as vtf
+
+    robot = Robot.from_machine(load_machine(MACHINE))
+    W, H = 96, 60
+    K = np.array([[46.0, 0.0, 47.0], [0.0, 45.0, 29.0], [0.0, 0.0, 1.0]])
+    image = np.zeros((H, W, 3), np.uint8)
+    image[: H // 2, : W // 2] = (255, 0, 0)
+    captures = [Capture(np.zeros(4), {"left": image, "right": image})]
+    app = start(_session(robot, captures, make_T(np.eye(3), [2.0, 0.0, 0.4]), K, W, H), ParamStore(), port=0)
+    try:
+        page, client = _open(browser, app)
+        app.gui_frame.value = "hammer"
+        app.view_from_camera(client)
+        eye = app.session.cameras.T_aux_cams["left"][:3, 3]
+        wait_for(lambda: np.allclose(client.camera.position, eye, atol=1e-3), what="the view to move")
+        time.sleep(1.0)  # let the page render the new view
+        u, v = 30.0, 17.0
+        cam = client.camera
+        T_world_view = vtf.SE3.from_rotation_and_translation(vtf.SO3(np.asarray(cam.wxyz)), np.asarray(cam.position))
+        p = T_world_view.inverse().apply(app.plane().world(u, v))  # OpenCV view frame: x right, y down, z forward
+        f = 0.5 * cam.image_height / np.tan(cam.fov / 2)
+        box = page.query_selector("canvas").bounding_box()
+        scale = box["height"] / cam.image_height
+        x = box["x"] + box["width"] / 2 + f * p[0] / p[2] * scale
+        y = box["y"] + box["height"] / 2 + f * p[1] / p[2] * scale
+        page.mouse.click(x, y)
+        wait_for(lambda: app.session.get("left", 0, "hammer") is not None, what="the keypoint")
+        k = app.session.get("left", 0, "hammer")
+        # One image pixel spans ~10 screen pixels here; a click lands within a fraction of one.
+        assert abs(k.u - u) < 0.5 and abs(k.v - v) < 0.5, (k.u, k.v)
+        page.wait_for_function("() => document.body.innerText.includes('hammer')")
+    finally:
+        app.server.stop()
+
+
+def test_tuning_slider_changes_the_running_pipelines_next_result(browser):
+    from workbench.pipelines import make_pipeline
+    from workbench.live import run_loop
+    from workbench.sim.source import SimSource, nominal_calibration
+
+    source = SimSource("empty", 1, 0)
+    frame0 = source.frame(0)
+    assert frame0.truth.cameras[0].robot_mask.any(), "the parked arm must be in view for the mask to change"
+    pipeline = make_pipeline(source.machine, nominal_calibration())
+    store = ParamStore()
+    stop = threading.Event()
+    results: list[tuple[int, float, int]] = []  # frame index, padding the step used, robot pixels masked
+
+    class Spy:
+        """The real pipeline; records the parameters each step was given."""
+
+        def __init__(self) -> None:
+            self.used: dict[int, float] = {}
+            self.last_index = -1
+
+        def step(self, frame, params):
+            self.used[frame.index] = params.self_filter.link_padding_m
+            self.last_index = frame.index
+            return pipeline.step(frame, params)
+
+    spy = Spy()
+
+    def frames():
+        for i in itertools.count():
+            if stop.is_set():
+                return
+            yield Frame(i, i * 0.1, frame0.cameras, frame0.q, frame0.truth)
+
+    def observe(frame, result):
+        results.append((frame.index, spy.used[frame.index], int(sum(c.robot_mask.sum() for c in result.cameras))))
+
+    K, (H, W) = frame0.cameras[0].K, frame0.cameras[0].shape
+    captures = [Capture(frame0.q, {c.name: c.rgb for c in frame0.cameras})]
+    session = _session(pipeline.robot, captures, nominal_calibration().T_base_aux, K, W, H)
+    app = start(session, store, port=0)
+    loop = threading.Thread(target=run_loop, args=(frames(), spy, store.get, [app.observe, observe]), daemon=True)
+    loop.start()
+    try:
+        page, _ = _open(browser, app)
+        wait_for(lambda: len(results) >= 1, timeout_s=240, what="the pipeline's first result (JIT)")
+        page.get_by_role("tab", name="Tuning").click()
+        index = [t.path for t in TUNABLES if not t.integer].index("self_filter.link_padding_m")
+        slider = page.get_by_role("slider").nth(index)
+        assert float(slider.get_attribute("aria-valuenow")) == pytest.approx(0.05)
+        before = results[-1]
+        slider.focus()
+        for _ in range(10):  # 10 steps of 5 mm
+            page.keyboard.press("ArrowRight")
+        wait_for(lambda: store.get().self_filter.link_padding_m == pytest.approx(0.10), what="the new value")
+        first_after = spy.last_index + 1  # the steps begun so far may have read an older value; later ones cannot
+        wait_for(lambda: any(r[0] >= first_after for r in results), timeout_s=60, what="the next result")
+        after = next(r for r in results if r[0] >= first_after)
+        assert before[1] == pytest.approx(0.05) and after[1] == pytest.approx(0.10)
+        assert after[2] > before[2]  # a wider padding masks more of the robot's surroundings
+        assert "applied self_filter.link_padding_m" in app.gui_tuning_status.content
+    finally:
+        stop.set()
+        loop.join(timeout=60)
+        app.server.stop()

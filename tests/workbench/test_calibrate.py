@@ -1,0 +1,126 @@
+"""`workbench calibrate ...` and `workbench eval calibration`: the simulated engineer's keypoints, the command files,
+and (slow) the whole calibration on the simulator's perturbed rig."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.calibration import CameraCalibration, Keypoint, KeypointModel, load_camera_calibration
+from pipeline.config import RobotCalibration, load_machine, load_robot_calibration
+from pipeline.frames import CameraFrame, CameraTruth, Frame, FrameTruth
+from pipeline.geometry import invert, look_at, make_T, project
+from pipeline.robot import Robot
+from workbench.calibrate import (
+    calibrate_keypoints,
+    keypoints_from_frames,
+    read_keypoints,
+    static_scenario,
+    write_camera_calibration,
+    write_keypoints,
+)
+from workbench.sim.source import DEFAULT_MACHINE
+
+W, H = 960, 600
+K = np.array([[463.0, 0.0, 479.5], [0.0, 463.0, 299.5], [0.0, 0.0, 1.0]])
+
+
+@pytest.fixture(scope="module")
+def robot() -> Robot:
+    return Robot.from_machine(load_machine(DEFAULT_MACHINE))
+
+
+def _frame(robot, q_true, dq, T_base_aux, T_aux_cams, index=0, occluder_depth=None) -> Frame:
+    cams, truths = [], []
+    for name, T in T_aux_cams.items():
+        depth = np.full((H, W), np.inf if occluder_depth is None else occluder_depth, np.float32)
+        cams.append(CameraFrame(name, np.zeros((H, W, 3), np.uint8), depth, K, np.eye(4), 0.0))
+        truths.append(CameraTruth(np.zeros((H, W), bool), np.zeros((H, W), np.int32), depth, depth, T))
+    truth = FrameTruth(tuple(truths), q_true, dq, T_base_aux, np.eye(4))
+    return Frame(index, 0.0, tuple(cams), q_true - dq, truth)
+
+
+def _rig():
+    T_base_aux = make_T(np.eye(3), [2.03, -0.02, 0.41])
+    T_base_cams = {"left": look_at([1.7, 1.0, 2.9], [1.5, 0, 0.8]), "right": look_at([1.7, -1.0, 2.9], [1.5, 0, 0.8])}
+    return T_base_aux, {n: invert(T_base_aux) @ T for n, T in T_base_cams.items()}
+
+
+def test_static_scenario_is_the_calibration_rig_parked():
+    s = static_scenario("calibration")
+    assert (s.motion, s.perturbed, s.n_rocks, s.name) == ("parked", True, 3, "calibration-static")
+
+
+def test_generated_keypoints_are_the_true_pixels_plus_noise(robot):
+    model = KeypointModel.from_robot(robot)
+    T_base_aux, T_aux_cams = _rig()
+    dq = np.array([0.001, 0.02, -0.03, 0.01])
+    q_true = np.array([0.0, 0.2, -0.6, 0.3])
+    frame = _frame(robot, q_true, dq, T_base_aux, T_aux_cams)
+    exact = keypoints_from_frames([frame], robot, model, noise_px=0.0)
+    assert {k.camera for k in exact} == {"left", "right"} and {k.frame for k in exact} <= set(model.names)
+    T_links = robot.fk(q_true)
+    for k in exact:
+        j = model.names.index(k.frame)
+        T_base_cam = T_base_aux @ T_aux_cams[k.camera]
+        L = T_links[model.link_index[j]]
+        p = L[:3, :3] @ model.offset(j, k.side) + L[:3, 3]
+        np.testing.assert_allclose(project(K, invert(T_base_cam), p[None])[0][0], (k.u, k.v), atol=1e-9)
+        np.testing.assert_allclose(k.q, q_true - dq)  # the measured configuration is stored
+        assert k.side == (0 if k.frame == "chisel_tip" else (1 if k.camera == "left" else -1))
+    noisy = keypoints_from_frames([frame] * 40, robot, model, noise_px=2.0, rng=np.random.default_rng(1))
+    du = np.array([(n.u - e.u, n.v - e.v) for n, e in zip(noisy, exact * 40, strict=True)])
+    assert abs(du.std() - 2.0) < 0.2 and np.abs(du.mean(axis=0)).max() < 0.3
+    # Something 1 m in front of every pixel hides every keypoint.
+    hidden = _frame(robot, q_true, dq, T_base_aux, T_aux_cams, occluder_depth=1.0)
+    assert keypoints_from_frames([hidden], robot, model) == []
+    with pytest.raises(ValueError, match="simulated"):
+        keypoints_from_frames([Frame(0, 0.0, frame.cameras, frame.q)], robot, model)
+
+
+def test_calibrate_keypoints_writes_the_robot_calibration(robot, tmp_path: Path, capsys):
+    model = KeypointModel.from_robot(robot)
+    T_base_aux, T_aux_cams = _rig()
+    dq = np.array([0.0, 0.02, -0.03, 0.04])
+    rng = np.random.default_rng(0)
+    frames = [
+        _frame(robot, rng.uniform([-0.3, 0.0, -0.8, -0.2], [0.3, 0.4, -0.2, 0.4]), dq, T_base_aux, T_aux_cams, i)
+        for i in range(8)
+    ]
+    keypoints = keypoints_from_frames(frames, robot, model, noise_px=0.0)
+    write_keypoints(tmp_path / "kp.csv", keypoints)
+    assert read_keypoints(tmp_path / "kp.csv") == keypoints
+    write_camera_calibration(tmp_path / "cams.yaml", CameraCalibration("left", T_aux_cams, {n: K for n in T_aux_cams}))
+    assert set(load_camera_calibration(tmp_path / "cams.yaml").T_aux_cams) == {"left", "right"}
+    out = tmp_path / "robot.yaml"
+    assert calibrate_keypoints(tmp_path / "kp.csv", tmp_path / "cams.yaml", out=out) == 0
+    cal = load_robot_calibration(out)
+    np.testing.assert_allclose(cal.T_base_aux, T_base_aux, atol=1e-6)
+    np.testing.assert_allclose(cal.joint_offsets, dq, atol=1e-6)
+    printed = capsys.readouterr().out
+    assert "step 1" in printed and "step 2" in printed and "converged True" in printed
+    # A dataset naming a camera the cameras file lacks: refused with the reason, nothing written.
+    write_keypoints(tmp_path / "bad.csv", [Keypoint("top", 0, "boom", 0, 1.0, 2.0, (0.0, 0.0, 0.0, 0.0))])
+    assert calibrate_keypoints(tmp_path / "bad.csv", tmp_path / "cams.yaml", out=tmp_path / "x.yaml") == 2
+    assert "camera 'top'" in capsys.readouterr().err and not (tmp_path / "x.yaml").exists()
+    RobotCalibration(cal.T_base_aux, cal.joint_offsets)  # what `workbench run --calibration` builds
+
+
+@pytest.mark.slow
+def test_eval_calibration_on_the_simulator(tmp_path: Path):
+    """The figures of the issue (one ICP guess, one noise draw): ICP from 10 cm / 5 deg off, keypoints with 2 px
+    noise. With fewer ICP frames (4) the right camera came out 0.2 deg off and the keypoint step missed its bounds."""
+    from workbench.eval.calibration import eval_calibration
+
+    out = tmp_path / "cal.json"
+    assert eval_calibration(icp_trials=1, noise_draws=1, json=out) == 0
+    report = json.loads(out.read_text())
+    m = report["metrics"]
+    assert report["suite"] == "calibration"
+    assert m["icp"]["trans_err_m"] <= 0.01 and m["icp"]["rot_err_deg"] <= 0.3
+    assert m["keypoints"]["p_aux_err_m"] <= 0.01 and m["keypoints"]["dq_err_deg_max"] <= 0.3
+    assert 2.0 < m["reprojection_rms_px"] < 4.0  # 2 px per axis: ~2.8 px RMS, plus the model's residual error
+    assert m["keypoints"]["step1"]["converged"] and m["keypoints"]["step2"]["converged"]
