@@ -155,24 +155,55 @@ class GrizzlyFilterParams:
 class RockSegmentationParams:
     voxel_m: float = 0.012
     """Voxel size of the downsampling before DBSCAN (the paper gives none). Chosen with eps and min_points on tuning
-    seeds 0-2 of rocks-1/3/7 (evaluation uses seeds from 1000): finer voxels and a smaller eps let DBSCAN separate
-    more of the rocks that touch; ~11 ms for the stage on a real 7-rock cloud (~7k points) on 2 cores."""
+    seeds 0-2 of rocks-1/3/7 (evaluation uses seeds from 1000), kept after the crease split on seeds 0-35 (1.5 cm
+    does as well): finer voxels and a smaller eps let DBSCAN separate more of the rocks that touch; ~11 ms for the
+    stage on a real 7-rock cloud (~7.5k points) on 2 cores."""
     eps_m: float = 0.025
     """DBSCAN neighbourhood radius: rocks closer than ~eps join one cluster, so it must stay small, yet above the
     voxel diagonal (2.1 cm at 1.2 cm voxels) so that one rock's surface stays connected."""
     min_points: int = 6
     """DBSCAN: points within eps, the voxel itself included, that make a voxel a core point: thin contact bridges
     between touching rocks fall below it and stop joining them."""
-    min_cluster_points: int = 40
-    """Clusters with fewer voxels are noise, not rocks: ~0.006 m2 of surface at 1.2 cm voxels, a fifth of what the
-    cameras see of the smallest (0.15 m) rock; grate leftovers and specks are smaller."""
+    split_crease_m: float = 0.01
+    """Crease split of the DBSCAN clusters (z up): a height-map cell is on a crease between two rocks where a chord
+    of half-length split_scale_m, centred on it, passes more than this above it. Where two flanks of slopes a and b
+    meet, the chord passes split_scale_m (tan a + tan b) / 2 above the crease, 1 cm for two 12 deg flanks; on one
+    convex rock it passes below, and over the smooth dents of an irregular rock (a few % of its radius deep, spread
+    over much of it) only a few mm above. 0 disables the split (the paper's plain DBSCAN)."""
+    split_scale_m: float = 0.045
+    """Crease split: half-length of the chords, rounded to whole cells (3 of 1.5 cm; 2 on the diagonals): long enough
+    to average the noise of a few cells, short against the smallest rock (0.15 m), so that a chord across a crease
+    does not span the whole of a rock and its neighbour's far side."""
+    split_cell_m: float = 0.015
+    """Crease split: side of the height-map cells (voxel_m if that is larger). Each cell holds the height of its
+    highest voxel; at about the point spacing of stride 2 at 2.5-3 m (~1.2 cm) a rock's top has few empty cells,
+    which would cut its regions apart."""
+    split_smoothing_m: float = 0.01
+    """Crease split: standard deviation of the Gaussian that smooths the height map over its occupied cells (0:
+    none), about the stereo depth noise at 3 m, so that the chords see the surface rather than its noise."""
+    split_min_part_m2: float = 0.0034
+    """Crease split: a region of non-crease cells smaller than this from above (15 cells of 1.5 cm, a 6 cm square)
+    is no rock of its own but the end of a crease, a ridge between dents or noise: its voxels join the nearest
+    part."""
+    min_cluster_points: int = 70
+    """Clusters (after the split) with fewer voxels are noise, not rocks: ~0.01 m2 at 1.2 cm voxels, a third of what
+    the cameras see of the smallest (0.15 m) rock. On tuning seeds 0-115, leftovers of the grate that the grizzly
+    filter misses (patches on its frame and bars) mostly have 30-60 voxels, and rocks that are not mostly hidden 85
+    or more."""
+    min_top_m: float = 0.065
+    """Clusters whose highest voxel is lower than this in the cloud's frame are noise. The rocks cloud is in the aux
+    frame, which the paper sets at the grate's top centre (z up). The grate leftovers lie on its bars and frame:
+    the large ones (over min_cluster_points; 0.24 m long, 130 voxels on tuning seed 30) reach 6 cm above its top.
+    Rocks rise at least their smallest extent (9 cm in the simulator) above it unless they sink into an opening:
+    the lowest tops of rocks on tuning seeds 0-115 are 6.7-7.5 cm. For a cloud in another frame, shift it or set it
+    very low (-1e9 disables it)."""
     min_extent_m: float = 0.08
     """Clusters whose bounding box's largest side is below this are noise (rocks on the grate exceed its openings)."""
     max_extent_m: float = 1.5
     """Clusters whose bounding box's largest side exceeds this are not a rock (e.g. an unfiltered part of the arm).
-    DBSCAN merges touching rocks into one cluster, and a pile of them on the 1.5 m grate spans more than 1 m (six
-    of the seven rocks of the simulated "rocks-7" scene make one 1.17 m cluster), so the bound is the grate's side:
-    a cluster longer than the grate is not rock material lying on it."""
+    DBSCAN merges touching rocks into one cluster (six of the seven rocks of the simulated "rocks-7" scene make one
+    1.17 m cluster) and the crease split misses some contacts, so a pile of them may still span more than 1 m: the
+    bound is the grate's side, as a cluster longer than the grate is not rock material lying on it."""
 
 
 @dataclass(frozen=True)

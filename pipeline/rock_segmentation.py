@@ -1,36 +1,64 @@
 """Point cloud rocks segmentation (paper, "Point cloud rocks segmentation") and each rock's volume.
 
     1. voxelise: the rocks cloud (box- and grizzly-filtered) becomes one point per occupied voxel, the mean of its
-       points (a numpy grid, because step 4 needs the point-to-voxel map: ~2 ms for 30k points, where Open3D's
+       points (a numpy grid, because step 5 needs the point-to-voxel map: ~2 ms for 30k points, where Open3D's
        `voxel_down_sample` takes ~1.5 ms without the map and `voxel_down_sample_and_trace` ~5.5 ms with it);
     2. cluster: exact DBSCAN on the voxels (`dbscan`, on a scipy KD-tree): as fast as Open3D's `cluster_dbscan`
-       on the same voxels (~8 ms for 6k voxels on 2 cores), without the copy into an Open3D cloud, and with a
-       deterministic rule for border points where Open3D's depends on its visiting order;
-    3. filter: clusters with fewer than `min_cluster_points` voxels, or whose box's largest side is outside
-       [`min_extent_m`, `max_extent_m`], are noise;
-    4. re-project: a kept cluster gets every input point inside its bounding box. The box is the PCA-oriented box
+       on the same voxels (~5 ms for 6k voxels), without the copy into an Open3D cloud, and with a deterministic
+       rule for border points where Open3D's depends on its visiting order;
+    3. split (not in the paper): DBSCAN joins rocks that touch, as the paper says, and the simulator's rocks,
+       dropped with MuJoCo, touch and lean on each other: without it, 17-100 % of the held-out frames of 2-7 rocks
+       had a merged pair.
+       `split_clusters` cuts each cluster along the concave creases of its top surface, where two rocks meet;
+    4. filter: clusters with fewer than `min_cluster_points` voxels, whose highest voxel is below `min_top_m`, or
+       whose box's largest side is outside [`min_extent_m`, `max_extent_m`], are noise;
+    5. re-project: a kept cluster gets every input point inside its bounding box. The box is the PCA-oriented box
        of the cluster's voxels grown by half a voxel on every side, which is about where the voxels' points
        reach (voxel means lie up to half a voxel inside the surface they sample). Points of a kept cluster's
        voxels always stay in it; a point inside the boxes of several clusters goes to the cluster with the nearest
        voxel, as the boxes of touching or interlocked rocks overlap.
 
+Why a crease test on a height map. The cameras look down on the grate from 2.5-3 m, so the cloud is a 2.5D surface
+(one height per xy cell, z up in the aux frame), and a rock is roughly convex: its top is a cap. Where two rocks
+meet, the surface folds into a concave crease: a valley between two caps or, where a small rock leans on a big
+one, a kink where its gentle slope meets the other's steeper flank. Three splits were measured on tuning seeds 0-11
+(5 frames each; % of frames with the exact count for 1/2/3/5/7 rocks, the filter as before; plain DBSCAN:
+95/70/65/23/0):
+- a watershed of the height, its markers the height maxima whose saddle to a higher one is deeper than a
+  threshold (persistence): at best 93/82/80/62/43, as a rock leaning on a bigger one often has no maximum of its
+  own;
+- LCCP-like convexity of the voxels' normals (neighbours joined only where the surface between them is convex):
+  at best 95/80/85/37/23, as the normals of 2.5 cm neighbourhoods of stereo points are noisy (only ~60 % of the
+  neighbour pairs across two rocks come out concave, and ~20 % of those within one) and one convex path joins
+  two rocks;
+- the chord test of `split_clusters`: a cell is on a crease when the chord between the cells `split_scale_m`
+  before and after it (along x, y or a diagonal) passes `split_crease_m` above it: 95/88/93/77/58. The chord
+  averages the noise over its length and sees valleys and kinks alike; the regions of the other cells are the
+  parts, and the crease band is shared out to the nearest part. It is array code over the cells and one KD-tree
+  query for the voxels left over. With the filter's `min_cluster_points` raised and `min_top_m` (for leftovers
+  of the grate, the 1-rock misses) it gives 100/93/95/76/59 on tuning seeds 0-35 (5 frames of seeds 0-11, 2 of
+  12-35).
+
 Each rock's oriented box is then fitted to its re-projected points by PCA (`fit_obb`, ~0.4 ms for 6k points):
 deterministic, with its axes ordered and signed by a fixed rule, where Open3D's `get_oriented_bounding_box`
 (~0.6 ms) needs a copy into an Open3D cloud and a convex hull per rock and orders its axes as the hull falls. The
 volume is the paper's: eight times the product of that box's half-extents, i.e. the box's volume, an overestimate
-of the rock's (a sphere fills 52 % of its box). DBSCAN cannot split touching rocks (the paper says so): a pile is
-one segment, and its box's volume is the pile's.
+of the rock's (a sphere fills 52 % of its box). Where the split misses a contact, the pile is one segment and its
+box's volume is the pile's.
 
-Timings on the shared 2-core machine, min / median of 30 runs with the default parameters: a synthetic cloud of
-seven rocks (1.5 cm noise), 30k points -> 6.3k voxels, 13.9 / 14.3 ms (40k: 16.3 / 16.5 ms); the simulated
-"rocks-7" scene, 7.6k points -> 2.4k voxels, 4.7-5.7 / 5.0-5.9 ms over three frames.
+Timings on the shared 2-core machine, min / median of 30 runs with the default parameters: simulated "rocks-7"
+frames, 7.3-8.5k points -> 6.2-7.0k voxels, 10.7-12.6 / 10.8-12.7 ms over three frames, of which DBSCAN 4.5-5.1 ms
+and the split 3.0-3.4 ms; a synthetic cloud of seven rocks (1.5 cm noise), 30k points -> 20k voxels, 38 / 38 ms
+(28 ms without the split).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
+from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -38,7 +66,7 @@ from scipy.spatial import cKDTree
 from pipeline.clouds import voxelise
 from pipeline.config import RockSegmentationParams
 
-_WORKERS = 2
+_MAX_CELLS = 1 << 24  # the height map's largest size (~200 MB of temporaries)
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,8 +82,8 @@ class RockSegment:
 
 
 def dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
-    """Exact DBSCAN of (N, D) points (any D: positions, or positions with weighted normals) -> (N,) int64 labels:
-    0..C-1 per cluster, -1 for noise.
+    """Exact DBSCAN of (N, D) points, any D >= 1 (a 1-D array is N points of one coordinate) -> (N,) int64 labels:
+    0..C-1 per cluster, -1 for noise. Distances are Euclidean over the D coordinates.
 
     A point is core when at least `min_points` points, itself included (as in Open3D and scikit-learn), lie within
     distance <= eps of it. Clusters are the connected components of the core points under that relation; a non-core
@@ -65,7 +93,7 @@ def dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
     """
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2:
-        raise ValueError(f"dbscan: expected (N, D) points, got shape {points.shape}")
+        points = points.reshape(len(points), -1) if points.ndim > 2 else points.reshape(-1, 1)
     n = len(points)
     labels = np.full(n, -1, dtype=np.int64)
     if n == 0:
@@ -94,6 +122,92 @@ def dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
         first = order[np.unique(border[order], return_index=True)[1]]
         labels[border[first]] = labels[anchor[first]]
     return labels
+
+
+def split_clusters(points: np.ndarray, labels: np.ndarray, params: RockSegmentationParams) -> np.ndarray:
+    """Split each cluster of (N, 3) z-up `points` (labels: 0..C-1, -1 for noise) at the concave creases of its top
+    surface -> (N,) int64 labels of the parts, numbered 0..P-1 by their lowest-index point; noise stays -1.
+
+    a. height map: the points are binned on an xy grid of `split_cell_m`; a cell holds its highest point's z and
+       cluster (the surface the cameras above see), smoothed by a Gaussian of `split_smoothing_m` over the occupied
+       cells (normalised convolution);
+    b. creases: a cell lies on a crease when, along x, y or a diagonal, the chord between the cells `split_scale_m`
+       ahead and behind it (both of its cluster) passes more than `split_crease_m` above it: the surface is concave
+       there at that scale, as where two rocks meet and nowhere on one (roughly convex) rock;
+    c. parts: the 4-connected regions of non-crease cells of one cluster (a cell next to another cluster's is a
+       boundary); a region smaller than `split_min_part_m2` is no part (a crease's end, noise);
+    d. a point takes the part of its cell when that cell's top is of its cluster; the rest (crease bands, points
+       under another cluster's top, small regions) take the part of their nearest assigned point of the same
+       cluster, and a cluster without any part stays whole.
+
+    Clusters spread over more than _MAX_CELLS cells (~60 x 60 m at 1.5 cm) are left whole.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    labels = np.asarray(labels, dtype=np.int64).reshape(-1)
+    inside = np.flatnonzero(labels >= 0)
+    if params.split_crease_m <= 0 or len(inside) == 0:
+        return labels.copy()
+    cluster, z = labels[inside], points[inside, 2]
+
+    # a. Height map: the highest point of each cell, on a grid with an empty margin wider than the chords.
+    cell = max(params.split_cell_m, params.voxel_m)
+    k = max(1, round(params.split_scale_m / cell))
+    k_diagonal = max(1, round(k / np.sqrt(2)))
+    cells = np.floor(points[inside, :2] / cell).astype(np.int64)
+    cells -= cells.min(axis=0) - (k + 1)
+    shape = tuple(cells.max(axis=0) + k + 2)
+    if shape[0] * shape[1] > _MAX_CELLS:
+        return labels.copy()
+    flat = cells[:, 0] * shape[1] + cells[:, 1]
+    order = np.lexsort((z, flat))
+    top = order[np.r_[flat[order][1:] != flat[order][:-1], True]]  # the highest point of each occupied cell
+    surface = np.zeros(shape[0] * shape[1], dtype=np.float32)
+    occupied = np.zeros_like(surface)
+    owner = np.full(len(surface), -1, dtype=np.int64)
+    surface[flat[top]], occupied[flat[top]], owner[flat[top]] = z[top], 1.0, cluster[top]
+    surface, occupied, owner = surface.reshape(shape), occupied.reshape(shape), owner.reshape(shape)
+    if params.split_smoothing_m > 0:
+        sigma = params.split_smoothing_m / cell
+        weight = cv2.GaussianBlur(occupied, (0, 0), sigma)
+        surface = np.where(occupied > 0, cv2.GaussianBlur(surface, (0, 0), sigma) / np.maximum(weight, 1e-6), 0.0)
+
+    # b. Creases: the largest sag of the cell under the chords of its four directions.
+    sag = np.zeros(shape, dtype=np.float32)
+    for step in ((k, 0), (0, k), (k_diagonal, k_diagonal), (k_diagonal, -k_diagonal)):
+        back = (-step[0], -step[1])
+        same = (np.roll(owner, step, (0, 1)) == owner) & (np.roll(owner, back, (0, 1)) == owner) & (owner >= 0)
+        chord = (np.roll(surface, step, (0, 1)) + np.roll(surface, back, (0, 1))) / 2 - surface
+        sag = np.maximum(sag, np.where(same, chord, 0.0))
+    boundary = np.zeros(shape, dtype=bool)
+    for step in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        neighbour = np.roll(owner, step, (0, 1))
+        boundary |= (neighbour >= 0) & (neighbour != owner)
+
+    # c. Parts: regions of non-crease cells, large enough.
+    regions, _ = ndimage.label((owner >= 0) & (sag <= params.split_crease_m) & ~boundary)
+    small = np.bincount(regions.ravel()) * cell**2 < params.split_min_part_m2
+    small[0] = True
+    regions[small[regions]] = 0
+    part = regions.ravel()[flat] - 1
+    part[owner.ravel()[flat] != cluster] = -1
+
+    # d. The other points join the nearest assigned point of their cluster: a search over (x, y, z, cluster
+    # offset), the offset larger than any distance within the cloud.
+    free = part < 0
+    if free.any() and not free.all():
+        separation = 2.0 * float(np.ptp(points[inside], axis=0).max()) + 1.0
+        features = np.column_stack([points[inside], cluster * separation])
+        assigned = np.flatnonzero(~free)
+        _, nearest = cKDTree(features[assigned]).query(features[free], distance_upper_bound=separation / 2)
+        found = nearest < len(assigned)
+        part[np.flatnonzero(free)[found]] = part[assigned[nearest[found]]]
+    whole = part < 0
+    part[whole] = part.max(initial=-1) + 1 + cluster[whole]  # clusters without any part
+
+    out = np.full(len(labels), -1, dtype=np.int64)
+    _, first, inverse = np.unique(part, return_index=True, return_inverse=True)
+    out[inside] = np.argsort(np.argsort(first))[inverse]
+    return out
 
 
 def fit_obb(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -127,7 +241,7 @@ def segment_rocks(points: np.ndarray, params: RockSegmentationParams) -> tuple[l
 
     # 1-2. Voxelise, then cluster the voxels.
     voxels, voxel_of_point = voxelise(points, params.voxel_m)
-    cluster_of_voxel = dbscan(voxels, params.eps_m, params.min_points)
+    cluster_of_voxel = split_clusters(voxels, dbscan(voxels, params.eps_m, params.min_points), params)
 
     # 3. Keep the clusters that are rock-sized; their grown boxes are the re-projection boxes.
     order = np.argsort(cluster_of_voxel, kind="stable")
@@ -141,6 +255,8 @@ def segment_rocks(points: np.ndarray, params: RockSegmentationParams) -> tuple[l
         centre, axes, half = fit_obb(voxels[members])
         half = half + params.voxel_m / 2
         if not params.min_extent_m <= 2 * half.max() <= params.max_extent_m:
+            continue
+        if voxels[members, 2].max() < params.min_top_m:
             continue
         boxes.append((centre, axes, half))
         rock_of_voxel[members] = len(boxes)
@@ -162,7 +278,7 @@ def segment_rocks(points: np.ndarray, params: RockSegmentationParams) -> tuple[l
         for b in np.flatnonzero(inside[:, shared].any(axis=1)):
             in_b = inside[b, shared]
             tree = cKDTree(voxels[rock_of_voxel == b + 1])
-            nearest[b, in_b] = tree.query(points[free[shared[in_b]]], workers=_WORKERS)[0]
+            nearest[b, in_b] = tree.query(points[free[shared[in_b]]])[0]
         rock_of_point[free[shared]] = np.argmin(nearest, axis=0) + 1
 
     # The rocks' boxes and volumes, from their re-projected points.

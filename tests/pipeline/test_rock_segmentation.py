@@ -1,4 +1,5 @@
-"""Rock segmentation: DBSCAN == brute force, separation and merging, cluster filters, re-projection, volume pins."""
+"""Rock segmentation: DBSCAN == brute force (3-D and 6-D), separation and merging, the crease split, cluster filters,
+re-projection, volume pins."""
 
 from __future__ import annotations
 
@@ -11,10 +12,11 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.clouds import voxelise
 from pipeline.config import RockSegmentationParams
-from pipeline.rock_segmentation import RockSegment, dbscan, fit_obb, segment_rocks
+from pipeline.rock_segmentation import RockSegment, dbscan, fit_obb, segment_rocks, split_clusters
 
 # The fixtures below are sized for these parameters (a 2.5 cm grid, eps 5 cm), not for whatever the defaults are.
 PARAMS = RockSegmentationParams(voxel_m=0.025, eps_m=0.05, min_points=5, min_cluster_points=15)
+NO_SPLIT = dataclasses.replace(PARAMS, split_crease_m=0.0)  # the paper's voxels + DBSCAN, without the crease split
 
 
 def reference_dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
@@ -67,6 +69,21 @@ def box_surface(rng: np.random.Generator, size, n: int) -> np.ndarray:
     return points.astype(np.float32)
 
 
+def seen_from_above(
+    rng: np.random.Generator, centre, radii, n: int, noise_m: float = 0.003, bumps: float = 0.0
+) -> np.ndarray:
+    """n points of the part of an ellipsoid's surface the cameras above see (directions with z > -0.3), its radius
+    modulated by smooth bumps of relative amplitude `bumps` (a few long waves over the sphere of directions)."""
+    directions = rng.normal(size=(3 * n, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    directions = directions[directions[:, 2] > -0.3][:n]
+    waves = np.random.default_rng(99).normal(size=(6, 3)) * 2.5
+    phases = np.random.default_rng(98).uniform(0, 2 * np.pi, 6)
+    radius = 1.0 + bumps * np.cos(directions @ waves.T + phases).sum(axis=1) / np.sqrt(3)
+    points = np.asarray(centre) + directions * np.asarray(radii) * radius[:, None]
+    return (points + rng.normal(0.0, noise_m, points.shape)).astype(np.float32)
+
+
 def synthetic_rocks(rng: np.random.Generator, n_points: int = 30_000) -> tuple[np.ndarray, np.ndarray]:
     """A rocks cloud as two cameras above the grate see it -> ((N, 3) float32 points, (N,) rock index 0..6).
 
@@ -103,6 +120,27 @@ class TestDbscan:
         assert same_partition(labels, expected)
         assert (expected < 0).sum() > 0 and expected.max() >= 2  # the case has noise and several clusters
 
+    @pytest.mark.parametrize("seed", [0, 1])
+    def test_six_dimensional_features_match_brute_force(self, seed: int):
+        # The surface-pose clustering's use: (point, weighted normal) pairs. Two blobs share their positions and
+        # differ only in the normal coordinates, so only a 6-D metric separates them.
+        rng = np.random.default_rng(seed)
+        positions = rng.normal(0.0, 0.05, (2, 80, 3))
+        normals = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])[:, None] + rng.normal(0.0, 0.02, (2, 80, 3))
+        features = np.concatenate([positions, 0.1 * normals], axis=2).reshape(-1, 6)
+        features = np.concatenate([features, rng.uniform(-0.3, 0.3, (20, 6))])
+        labels = dbscan(features, 0.06, 5)
+        assert same_partition(labels, reference_dbscan(features, 0.06, 5))
+        first, second = labels[:80], labels[80:160]
+        assert (first >= 0).mean() > 0.9 and (second >= 0).mean() > 0.9
+        assert len(set(first[first >= 0])) == len(set(second[second >= 0])) == 1
+        assert set(first[first >= 0]) != set(second[second >= 0])
+        by_position = dbscan(features[:, :3], 0.06, 5)[:160]
+        assert len(set(by_position[by_position >= 0])) == 1  # the positions alone merge them
+
+    def test_one_dimensional_input(self):
+        assert dbscan(np.array([0.0, 0.01, 0.02, 5.0, 5.01, 9.0]), 0.05, 2).tolist() == [0, 0, 0, 1, 1, -1]
+
     def test_core_partition_matches_open3d(self):
         from pipeline.o3d import o3d
 
@@ -130,8 +168,9 @@ class TestDbscan:
         assert dbscan(pair, 0.05, 3).tolist() == [-1, -1]
 
     @pytest.mark.parametrize("n", [0, 1])
-    def test_degenerate_sizes(self, n: int):
-        labels = dbscan(np.zeros((n, 3)), 0.1, 1)
+    @pytest.mark.parametrize("d", [1, 3, 6])
+    def test_degenerate_sizes(self, n: int, d: int):
+        labels = dbscan(np.zeros((n, d)), 0.1, 1)
         assert labels.shape == (n,) and labels.dtype == np.int64
         assert labels.tolist() == [0] * n
 
@@ -169,20 +208,89 @@ class TestObb:
         assert np.linalg.det(axes) == pytest.approx(1.0)
 
 
+class TestSplitClusters:
+    """The crease split at the default parameters, on voxels of the default size, as segment_rocks gives it."""
+
+    @staticmethod
+    def voxels_and_dbscan(points: np.ndarray, params: RockSegmentationParams) -> tuple[np.ndarray, np.ndarray]:
+        voxels, _ = voxelise(points, params.voxel_m)
+        return voxels, dbscan(voxels, params.eps_m, params.min_points)
+
+    def test_splits_two_touching_spheres_that_dbscan_merges(self):
+        rng = np.random.default_rng(20)
+        params = RockSegmentationParams()
+        points = np.concatenate(
+            [
+                seen_from_above(rng, (0, 0, 0.15), [0.15] * 3, 8000),
+                seen_from_above(rng, (0.29, 0.02, 0.12), [0.12] * 3, 5000),
+            ]
+        )
+        voxels, clusters = self.voxels_and_dbscan(points, params)
+        assert clusters.max() == 0 and (clusters == 0).mean() > 0.99  # DBSCAN: one cluster
+        parts = split_clusters(voxels, clusters, params)
+        assert parts.max() == 1
+        # Each sphere is one part: the voxels' parts agree with the nearer centre, away from the contact.
+        owner = np.where(
+            np.linalg.norm(voxels[:, :2] - [0.29, 0.02], axis=1) < np.linalg.norm(voxels[:, :2], axis=1), 1, 0
+        )
+        far = np.abs(voxels[:, 0] - 0.15) > 0.04
+        assert same_partition(parts[far & (parts >= 0)], owner[far & (parts >= 0)])
+        segments, labels = segment_rocks(points, params)
+        assert len(segments) == 2
+        assert np.mean(labels[:8000] == labels[0]) > 0.97 and np.mean(labels[8000:] == labels[-1]) > 0.97
+
+    @pytest.mark.parametrize("seed", [21, 22, 23])
+    def test_keeps_one_bumpy_ellipsoid_whole(self, seed: int):
+        rng = np.random.default_rng(seed)
+        params = RockSegmentationParams()
+        radii = rng.uniform(0.1, 0.22, 3)
+        points = seen_from_above(rng, (0, 0, radii[2]), radii, 12_000, bumps=0.06)
+        voxels, clusters = self.voxels_and_dbscan(points, params)
+        assert clusters.max() == 0
+        assert np.array_equal(split_clusters(voxels, clusters, params), clusters)
+        segments, _ = segment_rocks(points, params)
+        assert len(segments) == 1
+
+    def test_noise_and_separate_clusters_kept(self):
+        rng = np.random.default_rng(24)
+        params = RockSegmentationParams()
+        points = np.concatenate(
+            [seen_from_above(rng, (0, 0, 0.1), [0.1] * 3, 3000), seen_from_above(rng, (0.5, 0, 0.1), [0.1] * 3, 3000)]
+        )
+        labels = np.r_[np.zeros(3000, np.int64), np.ones(3000, np.int64)]
+        labels[::50] = -1
+        assert np.array_equal(split_clusters(points, labels, params), labels)
+
+    def test_disabled_and_empty(self):
+        params = RockSegmentationParams(split_crease_m=0.0)
+        points, _ = synthetic_rocks(np.random.default_rng(25), 6000)
+        labels = np.zeros(len(points), np.int64)
+        assert np.array_equal(split_clusters(points, labels, params), labels)
+        assert split_clusters(np.zeros((0, 3)), np.zeros(0, np.int64), RockSegmentationParams()).shape == (0,)
+        assert split_clusters(np.zeros((4, 3)), np.full(4, -1), RockSegmentationParams()).tolist() == [-1] * 4
+
+
 class TestSegmentRocks:
-    def test_separates_spheres_10cm_apart_and_merges_touching_ones(self):
+    @pytest.mark.parametrize("params", [PARAMS, NO_SPLIT], ids=["split", "dbscan"])
+    def test_separates_spheres_10cm_apart(self, params: RockSegmentationParams):
         rng = np.random.default_rng(5)
         apart = np.concatenate(
             [sphere_surface(rng, (0, 0, 0), 0.15, 4000), sphere_surface(rng, (0.4, 0, 0), 0.15, 4000)]
         )
-        segments, labels = segment_rocks(apart, PARAMS)
+        segments, labels = segment_rocks(apart, params)
         assert len(segments) == 2
         assert len(set(labels[:4000])) == 1 and len(set(labels[4000:])) == 1 and labels[0] != labels[4000]
+
+    def test_dbscan_merges_touching_spheres_and_the_split_separates_them(self):
+        rng = np.random.default_rng(5)
         touching = np.concatenate(
             [sphere_surface(rng, (0, 0, 0), 0.15, 4000), sphere_surface(rng, (0.3, 0, 0), 0.15, 4000)]
         )
-        segments, labels = segment_rocks(touching, PARAMS)
+        segments, labels = segment_rocks(touching, NO_SPLIT)
         assert len(segments) == 1 and np.all(labels == 1)
+        segments, labels = segment_rocks(touching, PARAMS)
+        assert len(segments) == 2
+        assert np.mean(labels[:4000] == labels[0]) > 0.97 and np.mean(labels[4000:] == labels[-1]) > 0.97
 
     def test_segment_fields_and_labels_agree(self):
         points, _ = synthetic_rocks(np.random.default_rng(6), 12_000)
@@ -197,15 +305,22 @@ class TestSegmentRocks:
             local = np.abs((points[s.point_indices] - s.centre) @ s.rotation)
             assert np.all(local <= s.half_extents + 1e-6)
 
-    def test_synthetic_scene_gives_its_five_groups(self):
+    def test_synthetic_scene_gives_its_five_groups_without_the_split(self):
         points, owner = synthetic_rocks(np.random.default_rng(7))
-        segments, labels = segment_rocks(points, PARAMS)
+        segments, labels = segment_rocks(points, NO_SPLIT)
         # Touching rocks merge (1 with 2, 4 with 5): seven rocks, five segments, each the union of its rocks.
         groups = np.array([0, 1, 1, 2, 3, 3, 4])[owner]
         gaps = [cKDTree(points[groups == g]).query(points[groups != g])[0].min() for g in range(5)]
         assert min(gaps) > 0.08  # the fixture's separate groups are apart by more than eps plus noise
         assert len(segments) == 5
         assert same_partition(labels - 1, groups)
+
+    def test_split_only_refines_the_dbscan_groups(self):
+        points, owner = synthetic_rocks(np.random.default_rng(7))
+        segments, _ = segment_rocks(points, PARAMS)
+        groups = np.array([0, 1, 1, 2, 3, 3, 4])[owner]
+        assert len(segments) >= 5
+        assert all(len(set(groups[s.point_indices])) == 1 for s in segments)
 
     def test_clusters_below_min_cluster_points_dropped(self):
         rng = np.random.default_rng(8)
@@ -225,6 +340,19 @@ class TestSegmentRocks:
         segments, labels = segment_rocks(np.concatenate([rock, bar, patch]).astype(np.float32), params)
         assert len(segments) == 1
         assert np.all(labels[:3000] == 1) and np.all(labels[3000:] == 0)
+
+    def test_clusters_below_min_top_dropped(self):
+        # A grate leftover: a 0.24 x 0.1 m patch within 4 cm of the grate's top (z = 0 in the aux frame), as many
+        # voxels as a small rock, beside a rock resting on the grate.
+        rng = np.random.default_rng(16)
+        rock = seen_from_above(rng, (0, 0, 0.1), [0.12, 0.1, 0.1], 4000)
+        patch = np.column_stack([rng.uniform(-0.12, 0.12, (2000, 1)) + 0.6, rng.uniform(-0.05, 0.05, 2000)])
+        patch = np.column_stack([patch, rng.uniform(0.0, 0.04, 2000)]).astype(np.float32)
+        points = np.concatenate([rock, patch])
+        segments, labels = segment_rocks(points, PARAMS)
+        assert len(segments) == 1 and np.all(labels[:4000] == 1) and np.all(labels[4000:] == 0)
+        segments, _ = segment_rocks(points, dataclasses.replace(PARAMS, min_top_m=-1e9))
+        assert len(segments) == 2
 
     def test_reprojection_returns_every_point_of_the_rock(self):
         rng = np.random.default_rng(15)
