@@ -208,10 +208,51 @@ class RockSegmentationParams:
 
 @dataclass(frozen=True)
 class ImageSegmentationParams:
+    """The image branch (paper, "Image rocks segmentation", "Masked point cloud generation and fusion")."""
+
     input_size: int = 480
-    """Square model input side [px]; ROIs are resized with the aspect ratio kept and padded (paper: 480x480)."""
+    """Square model input side [px]; ROIs are resized with the aspect ratio kept and padded (paper: 480x480). A model
+    with a fixed input shape (an ONNX export) uses its own."""
     confidence_threshold: float = 0.75
     """Detections below this score are dropped (paper table "RTMDet parameters")."""
+    rois: tuple[tuple[str, int, int, int, int], ...] = (("left", 250, 96, 680, 520), ("right", 280, 96, 712, 520))
+    """Per camera, its region of interest around the grate: (camera name, x0, y0, x1, y1) [px of the full image, end
+    exclusive], fixed and calibrated offline; a camera without one uses its whole image, a ROI is clipped to the
+    image. Defaults: the simulated cameras' view of the grate and of 0.5 m above it, plus a margin."""
+    model: str = ""
+    """The segmentation model: "" = the shipped RockNet weights (pipeline/assets/rock_segmenter.pt); a path to other
+    RockNet weights (.pt, from `workbench train-segmenter`) or to an ONNX export of an RTMDet-Ins model (.onnx,
+    mmdeploy's output layout: dets, labels, masks), run with onnxruntime."""
+    mask_threshold: float = 0.5
+    """A pixel belongs to an instance when its mask probability reaches this."""
+    min_mask_area_px: int = 60
+    """Instances with fewer pixels in the full image are dropped (a 0.15 m rock at 3 m covers ~500 px; slivers of
+    rocks hidden behind others and specks are smaller)."""
+    mask_erosion_px: int = 1
+    """Each mask is eroded by this many full-image pixels before it selects depth, so that its boundary pixels, whose
+    depth may belong to the grate behind the rock (flying pixels, mask edge error), stay out of the rock's cloud."""
+    fusion_distance_m: float = 0.12
+    """Left/right fusion: a right detection takes the label of the left one assigned to it (greedy by centroid
+    distance, no repeats) when their clouds' centroids are closer than this; else it keeps its own label. Each camera
+    sees its own side of a rock, so the centroids of one rock differ by up to ~a third of its size (~0.1 m for a
+    0.3 m rock); neighbouring rocks' centroids are farther apart."""
+    min_rock_points: int = 10
+    """A detection whose masked depth leaves fewer valid points (on the stride grid) gives no rock cloud."""
+    inference: str = "async"
+    """"async": the model runs on a worker thread; each step submits the newest images when the worker is free and
+    uses the latest finished masks (their age is recorded), as the paper does; only the first step waits. "sync":
+    every step runs the model on its own images (deterministic; for tests and evaluation)."""
+
+    def __post_init__(self) -> None:
+        if self.inference not in ("async", "sync"):
+            raise ConfigError(f"image_segmentation.inference: expected 'async' or 'sync', got {self.inference!r}")
+        names = [r[0] for r in self.rois]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"image_segmentation.rois: one ROI per camera, got {names}")
+
+    def roi(self, camera: str) -> tuple[int, int, int, int] | None:
+        """(x0, y0, x1, y1) of `camera`'s ROI, None if it has none."""
+        return next((tuple(r[1:]) for r in self.rois if r[0] == camera), None)  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)

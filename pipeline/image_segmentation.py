@@ -1,0 +1,430 @@
+"""Stage 3, image branch: rock instance masks on RGB, masked depth, labelled clouds and their left/right fusion.
+
+The paper's steps ("Image rocks segmentation", "Masked point cloud generation and fusion"):
+1. per camera, its fixed region of interest around the grate is cropped, resized with the aspect ratio kept and
+   padded to the square model input (`Letterbox`);
+2. the instance segmentation model gives masks with scores; those above the confidence threshold are mapped back
+   to the full image: the camera's "labelled" image (`InstanceModel`: the shipped RockNet, pipeline/rock_model.py,
+   or an exported RTMDet-Ins, pipeline/onnx_rtmdet.py);
+3. the labels, on the depth's stride grid, select the bilateral-filtered depth (NaN elsewhere): the masked depth,
+   unprojected into a labelled cloud in the aux frame (`labelled_cloud`). The pixels of the depth self-filter's
+   robot mask are left out too: masks reused from an earlier frame may cover pixels the arm has moved into since;
+4. the 3D centroids of the left and right detections are matched greedily by distance without repeats; a right
+   detection closer than the fusion distance to its match takes the left's label, others keep their own
+   (`match_detections`, `fuse_detections`);
+5. each fused label's points become a rock for stage 4 (base frame, PCA box).
+The model is slower than the frame rate on a CPU, so `ImageSegmenter` runs it on a worker thread and reuses the latest
+masks until new ones arrive (the paper's quasi-static assumption), recording their age.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
+
+import cv2
+import numpy as np
+
+from pipeline.breaking_poses import RockCloud
+from pipeline.clouds import depth_points_aux
+from pipeline.config import ImageSegmentationParams, PipelineParams
+from pipeline.frames import CameraResult, Frame
+from pipeline.geometry import transform_points
+from pipeline.rock_segmentation import fit_obb
+
+if TYPE_CHECKING:
+    from pipeline.runner import SourceRocks
+
+PAD_VALUE = 114  # grey of the padding (RTMDet's and YOLO's letterbox value)
+DEFAULT_WEIGHTS = Path(__file__).parent / "assets" / "rock_segmenter.pt"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# 1. Regions of interest.
+
+
+@dataclass(frozen=True)
+class Letterbox:
+    """A ROI of an image as the square model input: cropped, resized (aspect ratio kept) into the top-left corner,
+    the rest padded. Pixel centres map as in cv2.resize: input x' = (x - x0 + 0.5) * scale_x - 0.5."""
+
+    roi: tuple[int, int, int, int]  # (x0, y0, x1, y1) inside the image, end exclusive
+    size: int  # the input's side
+    resized: tuple[int, int]  # (w, h) of the resized ROI, w, h <= size
+
+    @staticmethod
+    def fit(roi: Sequence[int] | None, image_shape: Sequence[int], size: int) -> Letterbox:
+        """The letterbox of `roi` (None: the whole image) clipped to an image of shape (H, W, ...)."""
+        h, w = int(image_shape[0]), int(image_shape[1])
+        x0, y0, x1, y1 = (0, 0, w, h) if roi is None else (int(v) for v in roi)
+        x0, x1 = max(0, min(x0, w)), max(0, min(x1, w))
+        y0, y1 = max(0, min(y0, h)), max(0, min(y1, h))
+        if x1 - x0 < 1 or y1 - y0 < 1:
+            raise ValueError(f"ROI {roi} leaves nothing of a {w}x{h} image")
+        scale = size / max(x1 - x0, y1 - y0)
+        rw = min(size, max(1, round((x1 - x0) * scale)))
+        rh = min(size, max(1, round((y1 - y0) * scale)))
+        return Letterbox((x0, y0, x1, y1), int(size), (rw, rh))
+
+    @property
+    def scale_x(self) -> float:
+        return self.resized[0] / (self.roi[2] - self.roi[0])
+
+    @property
+    def scale_y(self) -> float:
+        return self.resized[1] / (self.roi[3] - self.roi[1])
+
+    def crop(self, rgb: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 image -> (size, size, 3) uint8 model input."""
+        x0, y0, x1, y1 = self.roi
+        out = np.full((self.size, self.size, 3), PAD_VALUE, np.uint8)
+        out[: self.resized[1], : self.resized[0]] = cv2.resize(
+            np.ascontiguousarray(rgb[y0:y1, x0:x1]), self.resized, interpolation=cv2.INTER_AREA
+        )
+        return out
+
+    def image_to_input(self, xy: np.ndarray) -> np.ndarray:
+        """(N, 2) image pixel coordinates (x, y) -> (N, 2) input coordinates."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        s = np.array([self.scale_x, self.scale_y])
+        return (xy - np.array(self.roi[:2]) + 0.5) * s - 0.5
+
+    def input_to_image(self, xy: np.ndarray) -> np.ndarray:
+        """(N, 2) input coordinates -> (N, 2) image pixel coordinates."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        s = np.array([self.scale_x, self.scale_y])
+        return (xy + 0.5) / s - 0.5 + np.array(self.roi[:2])
+
+    def labels_to_image(self, labels: np.ndarray, image_shape: Sequence[int]) -> np.ndarray:
+        """(size, size) int label map of the input -> (H, W) int32 of the image, 0 outside the ROI. Each image pixel
+        takes the label of the input pixel its centre falls in (nearest neighbour)."""
+        x0, y0, x1, y1 = self.roi
+        cols = np.minimum(((np.arange(x0, x1) - x0 + 0.5) * self.scale_x).astype(np.int64), self.resized[0] - 1)
+        rows = np.minimum(((np.arange(y0, y1) - y0 + 0.5) * self.scale_y).astype(np.int64), self.resized[1] - 1)
+        out = np.zeros((int(image_shape[0]), int(image_shape[1])), np.int32)
+        out[y0:y1, x0:x1] = np.asarray(labels)[rows[:, None], cols[None, :]]
+        return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# 2. The model.
+
+
+@dataclass(frozen=True, eq=False)
+class Instances:
+    """Instances in one image (model input or full image): a label map and each instance's score."""
+
+    labels: np.ndarray  # (H, W) int32, 0 background, k = instance k (1-based)
+    scores: np.ndarray  # (K,) float32, the score of instance k at index k - 1
+    centres_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))  # (K, 2) x, y (if known)
+
+
+class InstanceModel(Protocol):
+    """An instance segmentation model over square uint8 RGB inputs."""
+
+    input_size: int | None  # the fixed input side it needs, None = any (the parameters' input_size)
+
+    def predict(
+        self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float
+    ) -> list[Instances]: ...  # (B, S, S, 3) uint8 -> per input its instances at (S, S)
+
+
+def load_instance_model(path: str | Path = "", num_threads: int | None = None) -> InstanceModel:
+    """ "" = the shipped RockNet weights; a .onnx file = an RTMDet-Ins export (onnxruntime); else RockNet weights."""
+    path = Path(path) if str(path) else DEFAULT_WEIGHTS
+    if not path.exists():
+        raise FileNotFoundError(f"image_segmentation.model: {path} does not exist")
+    if path.suffix == ".onnx":
+        from pipeline.onnx_rtmdet import OnnxRTMDetIns
+
+        return OnnxRTMDetIns(path, num_threads=num_threads)
+    from pipeline.rock_model import RockNetModel
+
+    return RockNetModel(path, num_threads=num_threads)
+
+
+def to_image_instances(instances: Instances, box: Letterbox, image_shape: Sequence[int], min_area_px: int) -> Instances:
+    """Model-input instances -> full-image instances: mapped back, those under `min_area_px` dropped, renumbered by
+    decreasing score (label 1 = the most confident)."""
+    full = box.labels_to_image(instances.labels, image_shape)
+    k = len(instances.scores)
+    area = np.bincount(full.ravel(), minlength=k + 1)[1 : k + 1]
+    order = [i for i in np.argsort(-instances.scores, kind="stable") if area[i] >= min_area_px]
+    relabel = np.zeros(k + 1, np.int32)
+    relabel[np.asarray(order, np.int64) + 1] = np.arange(1, len(order) + 1)
+    centres = instances.centres_px.reshape(-1, 2)
+    centres = box.input_to_image(centres[order]).astype(np.float32) if len(centres) == k else np.zeros((0, 2))
+    return Instances(relabel[full], instances.scores[order].astype(np.float32), centres)
+
+
+@dataclass(frozen=True, eq=False)
+class CameraMasks:
+    """One camera's model input and its instances in the full image."""
+
+    name: str
+    box: Letterbox
+    model_input: np.ndarray  # (S, S, 3) uint8
+    instances: Instances  # labels (H, W) of the full image
+
+
+@dataclass(frozen=True, eq=False)
+class MaskSet:
+    """The masks of one inference: which frame they were computed on, and how long it took."""
+
+    frame_index: int
+    stamp: float
+    cameras: tuple[CameraMasks, ...]
+    inference_s: float  # preprocessing, model and mapping back, all cameras
+
+
+def infer_masks(frame: Frame, model: InstanceModel, params: ImageSegmentationParams) -> MaskSet:
+    """Steps 1-2 for every camera of `frame` in one batch."""
+    t0 = time.perf_counter()
+    size = model.input_size or params.input_size
+    boxes = [Letterbox.fit(params.roi(c.name), c.rgb.shape, size) for c in frame.cameras]
+    inputs = np.stack([b.crop(c.rgb) for b, c in zip(boxes, frame.cameras, strict=True)])
+    predicted = model.predict(inputs, params.confidence_threshold, params.mask_threshold)
+    cameras = tuple(
+        CameraMasks(c.name, b, x, to_image_instances(p, b, c.rgb.shape, params.min_mask_area_px))
+        for c, b, x, p in zip(frame.cameras, boxes, inputs, predicted, strict=True)
+    )
+    return MaskSet(frame.index, frame.stamp, cameras, time.perf_counter() - t0)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# 3. Masked depth and labelled clouds.
+
+
+def erode_labels(labels: np.ndarray, radius_px: int) -> np.ndarray:
+    """(H, W) int label map with each instance eroded by `radius_px` (a square window) from the background and from
+    the other instances."""
+    if radius_px <= 0:
+        return np.asarray(labels, np.int32)
+    lab = np.asarray(labels).astype(np.uint16)
+    kernel = np.ones((2 * radius_px + 1, 2 * radius_px + 1), np.uint8)
+    low, high = cv2.erode(lab, kernel), cv2.dilate(lab, kernel)
+    return np.where((low == high), lab, 0).astype(np.int32)
+
+
+@dataclass(frozen=True, eq=False)
+class LabelledCloud:
+    """One camera's labelled image on the stride grid, its masked depth and their cloud in the aux frame."""
+
+    name: str
+    labels_grid: np.ndarray  # (h, w) int32 instance labels (eroded), 0 = no rock
+    masked_depth_m: np.ndarray  # (h, w) float32 the bilateral-filtered depth, NaN outside the rocks
+    points_aux: np.ndarray  # (N, 3) float32
+    point_labels: np.ndarray  # (N,) int32 camera-local instance label of each point
+
+
+def labelled_cloud(
+    name: str,
+    labels_image: np.ndarray,
+    depth_grid_m: np.ndarray,
+    stride: int,
+    K_grid: np.ndarray,
+    T_aux_cam: np.ndarray,
+    erosion_px: int = 0,
+    min_points: int = 1,
+) -> LabelledCloud:
+    """Full-image labels + the depth on the stride grid (pixel (r, c) = image pixel (stride r, stride c), intrinsics
+    K_grid) -> the labelled cloud p = d K_grid^-1 (c, r, 1) in the aux frame. Instances with fewer than `min_points`
+    valid depths are dropped."""
+    labels_grid = erode_labels(labels_image, erosion_px)[::stride, ::stride]
+    if labels_grid.shape != depth_grid_m.shape:
+        raise ValueError(f"camera {name}: labels on the grid are {labels_grid.shape}, depth is {depth_grid_m.shape}")
+    masked = np.where(labels_grid > 0, depth_grid_m, np.float32(np.nan)).astype(np.float32)
+    flat = masked.reshape(-1)
+    valid = np.isfinite(flat)
+    counts = np.bincount(labels_grid.reshape(-1)[valid], minlength=1)
+    small = np.flatnonzero(counts < min_points)
+    drop = np.isin(labels_grid, small[small > 0])
+    if drop.any():
+        labels_grid = np.where(drop, 0, labels_grid)
+        masked[drop] = np.nan
+    points = depth_points_aux(masked, K_grid, T_aux_cam)
+    point_labels = labels_grid.reshape(-1)[np.flatnonzero(np.isfinite(masked.reshape(-1)))].astype(np.int32)
+    return LabelledCloud(name, labels_grid.astype(np.int32), masked, points.astype(np.float32), point_labels)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# 4. Left/right fusion.
+
+
+def match_detections(a: np.ndarray, b: np.ndarray, max_distance_m: float) -> list[tuple[int, int]]:
+    """Centroids (A, 3) and (B, 3) -> pairs (i, j): greedily the closest remaining pair first, each detection used at
+    most once, pairs at or beyond `max_distance_m` left unmatched."""
+    a, b = np.asarray(a, np.float64).reshape(-1, 3), np.asarray(b, np.float64).reshape(-1, 3)
+    if not len(a) or not len(b):
+        return []
+    distance = np.linalg.norm(a[:, None] - b[None], axis=2)
+    used_a, used_b, pairs = set(), set(), []
+    for flat in np.argsort(distance, axis=None, kind="stable"):
+        i, j = divmod(int(flat), len(b))
+        if distance[i, j] >= max_distance_m:
+            break
+        if i not in used_a and j not in used_b:
+            used_a.add(i)
+            used_b.add(j)
+            pairs.append((i, j))
+    return pairs
+
+
+def fuse_detections(clouds: Sequence[LabelledCloud], max_distance_m: float) -> list[np.ndarray]:
+    """Per camera, (N,) fused label of each point. The first camera's instances keep their labels (1..n); each next
+    camera's are matched against the fused rocks so far (their points' centroids): a match takes that rock's label,
+    the others get new labels."""
+    fused: list[np.ndarray] = []
+    rock_points: dict[int, list[np.ndarray]] = {}
+    for cloud in clouds:
+        local = np.unique(cloud.point_labels)
+        centroids = np.array([cloud.points_aux[cloud.point_labels == k].mean(axis=0) for k in local]).reshape(-1, 3)
+        known = sorted(rock_points)
+        known_centroids = np.array([np.concatenate(rock_points[k]).mean(axis=0) for k in known]).reshape(-1, 3)
+        label_of = {}
+        for i, j in match_detections(known_centroids, centroids, max_distance_m):
+            label_of[int(local[j])] = known[i]
+        next_label = max(known, default=0) + 1
+        for k in local:
+            if int(k) not in label_of:
+                label_of[int(k)] = next_label
+                next_label += 1
+        table = np.zeros(int(local.max(initial=0)) + 1, np.int32)
+        for k, v in label_of.items():
+            table[k] = v
+        labels = table[np.asarray(cloud.point_labels, np.int64)]
+        for k in local:
+            rock_points.setdefault(label_of[int(k)], []).append(cloud.points_aux[cloud.point_labels == k])
+        fused.append(labels)
+    return fused
+
+
+def rocks_from_labels(
+    points_aux: np.ndarray, labels: np.ndarray, T_base_aux: np.ndarray, source: str = "img"
+) -> tuple[RockCloud, ...]:
+    """Fused (N, 3) aux points and (N,) labels -> one base-frame rock per label (> 0), in label order."""
+    rocks = []
+    for k in np.unique(labels[labels > 0]):
+        points_base = transform_points(T_base_aux, points_aux[labels == k]).astype(np.float64)
+        centre, axes, half = fit_obb(points_base)
+        rocks.append(RockCloud(source, int(k), points_base, float(8.0 * np.prod(half)), centre, axes, half))
+    return tuple(rocks)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The plug-in source.
+
+
+@dataclass(frozen=True, eq=False)
+class ImageSegmentationDetails:
+    """What the image branch did in one step (for inspection and the Rerun recording)."""
+
+    masks: MaskSet | None  # the masks used (None: no inference has finished yet)
+    mask_age_frames: int  # frames between the masks' frame and this one (0: computed on this frame)
+    mask_age_s: float
+    clouds: tuple[LabelledCloud, ...]  # per camera with masks
+    fused_labels: tuple[np.ndarray, ...]  # per camera, (N,) fused label of each point of its cloud
+    rock_ids: tuple[int, ...]  # the fused labels, one per rock
+
+
+class ImageSegmenter:
+    """The image branch as a segmentation source of the runner (`Pipeline(..., segmenters=[ImageSegmenter()])`).
+
+    `model`: an InstanceModel; default: loaded from `params.image_segmentation.model` (and reloaded when it changes).
+    With `params.image_segmentation.inference` "async" the model runs on one worker thread; each step first takes the
+    masks that finished, then submits its own images if the worker is free, and uses the latest masks; only while
+    none have ever finished does a step wait for them (`wait_first`, default True; False: no rocks then).
+    """
+
+    name = "img"
+
+    def __init__(self, model: InstanceModel | None = None, wait_first: bool = True, num_threads: int | None = None):
+        self._model = model
+        self._model_path: str | None = None
+        self._fixed_model = model is not None
+        self._num_threads = num_threads
+        self._wait_first = wait_first
+        self._executor: ThreadPoolExecutor | None = None
+        self._future: Future[MaskSet] | None = None
+        self._latest: MaskSet | None = None
+        self._lock = threading.Lock()
+
+    def model(self, params: ImageSegmentationParams) -> InstanceModel:
+        if not self._fixed_model and (self._model is None or self._model_path != params.model):
+            self._model = load_instance_model(params.model, self._num_threads)
+            self._model_path = params.model
+        assert self._model is not None
+        return self._model
+
+    def _collect(self) -> None:
+        if self._future is not None and self._future.done():
+            future, self._future = self._future, None
+            self._latest = future.result()  # an exception in the worker surfaces here
+
+    def masks(self, frame: Frame, params: ImageSegmentationParams) -> MaskSet | None:
+        """The masks this step uses (see the class docstring)."""
+        model = self.model(params)
+        if params.inference == "sync":
+            self._latest = infer_masks(frame, model, params)
+            return self._latest
+        with self._lock:
+            self._collect()
+            if self._future is None:
+                if self._executor is None:
+                    self._executor = ThreadPoolExecutor(1, thread_name_prefix="image-segmentation")
+                self._future = self._executor.submit(infer_masks, frame, model, params)
+            if self._latest is None and self._wait_first:
+                self._future.result()
+                self._collect()
+            return self._latest
+
+    def segment(
+        self, frame: Frame, cameras: tuple[CameraResult, ...], T_base_aux: np.ndarray, params: PipelineParams
+    ) -> SourceRocks:
+        from pipeline.runner import SourceRocks  # here: the runner may come to import this module
+
+        p = params.image_segmentation
+        masks = self.masks(frame, p)
+        by_name = {c.name: c for c in masks.cameras} if masks is not None else {}
+        clouds = []
+        for camera, result in zip(frame.cameras, cameras, strict=True):
+            cm = by_name.get(camera.name)
+            if cm is None or cm.instances.labels.shape != camera.rgb.shape[:2]:
+                continue
+            clouds.append(
+                labelled_cloud(
+                    camera.name,
+                    cm.instances.labels,
+                    result.depth_self_filtered_m,  # bilateral-filtered, the robot's pixels NaN (see step 3)
+                    result.stride,
+                    result.K_grid,
+                    camera.T_aux_cam,
+                    p.mask_erosion_px,
+                    p.min_rock_points,
+                )
+            )
+        fused = fuse_detections(clouds, p.fusion_distance_m)
+        points = np.concatenate([c.points_aux for c in clouds]).reshape(-1, 3) if clouds else np.zeros((0, 3))
+        labels = np.concatenate(fused) if fused else np.zeros(0, np.int32)
+        rocks = rocks_from_labels(points, labels, T_base_aux)
+        details = ImageSegmentationDetails(
+            masks=masks,
+            mask_age_frames=frame.index - masks.frame_index if masks is not None else -1,
+            mask_age_s=frame.stamp - masks.stamp if masks is not None else float("nan"),
+            clouds=tuple(clouds),
+            fused_labels=tuple(fused),
+            rock_ids=tuple(r.rock_id for r in rocks),
+        )
+        return SourceRocks(rocks, details)
+
+    def close(self) -> None:
+        """Stop the worker (waits for the inference in flight)."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
+        self._future = None

@@ -1,0 +1,218 @@
+"""The image branch's rock instance segmenter: a small CenterNet-style network and its decoding to instance masks.
+
+Why this design for rocks (cf. Rocky-CenterNet, which detects rocks by their centres): a rock is one compact blob,
+so "where are the centres" plus "which centre does each rock pixel belong to" describes an instance fully, without
+anchors, boxes or per-instance mask heads. The network predicts, at stride 4 of the square input:
+- a centre heatmap (sigmoid): a Gaussian bump at each rock's interior centre (the mask pixel farthest from its
+  boundary, which lies inside even a rock split in two by the arm); its peaks are the detections and their scores;
+- a foreground logit: rock or not;
+- a 2-vector per pixel: the offset from that pixel to its rock's centre, in units of OFFSET_SCALE_PX input pixels.
+Decoding (Panoptic-DeepLab's grouping): peaks = local maxima of the heatmap over a (2 r + 1)^2 window that reach
+the confidence threshold; the foreground and offsets are upsampled (bilinear) to the input resolution; each
+foreground pixel votes for the centre its offset points to and joins the nearest confident peak within
+`max_vote_distance_px` of that vote. Touching rocks are separated by the offsets, which change direction across the
+contact line, not by a foreground gap.
+
+The encoder is a plain VGG/ResNet-like stack (3x3 conv + BN + ReLU, stride 2 at each level, residual blocks at
+1/8-1/32 and a dilated context block) with an FPN-style decoder back to 1/4; ~0.4 M parameters, ~0.7 GMAC at
+480x480. Batch norms are folded into the convolutions at load time (`fuse_batchnorm`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pipeline.image_segmentation import Instances
+
+OFFSET_SCALE_PX = 32.0  # offsets are predicted in units of this many input pixels
+OUTPUT_STRIDE = 4
+IMAGE_MEAN = (0.485 * 255, 0.456 * 255, 0.406 * 255)  # RGB normalisation of the input
+IMAGE_STD = (0.229 * 255, 0.224 * 255, 0.225 * 255)
+
+
+@dataclass(frozen=True)
+class RockNetConfig:
+    """Architecture of a RockNet (stored with its weights)."""
+
+    widths: tuple[int, int, int, int, int] = (16, 24, 48, 64, 96)
+    """Channels at strides 2, 4, 8, 16 and 32."""
+    decoder_width: int = 32
+    """Channels of the decoder and heads at strides 4-16."""
+    peak_radius: int = 2
+    """Half-window of the heatmap's local-maximum test [output cells]: peaks closer than this merge."""
+    max_vote_distance_px: float = 24.0
+    """A foreground pixel joins the nearest peak only if its vote lands within this distance of it [input px]."""
+
+
+def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride, padding=dilation, dilation=dilation, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+class _Residual(nn.Module):
+    def __init__(self, channels: int, dilation: int = 1) -> None:
+        super().__init__()
+        self.a = _conv(channels, channels, dilation=dilation)
+        self.b = nn.Sequential(
+            nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation, bias=False), nn.BatchNorm2d(channels)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu(x + self.b(self.a(x)))
+
+
+class RockNet(nn.Module):
+    """(B, 3, S, S) normalised RGB -> (B, 4, S/4, S/4): heatmap logit, foreground logit, offset (dx, dy)."""
+
+    def __init__(self, config: RockNetConfig | None = None) -> None:
+        super().__init__()
+        config = config or RockNetConfig()
+        self.config = config
+        w2, w4, w8, w16, w32 = config.widths
+        d = config.decoder_width
+        self.s2 = _conv(3, w2, 2)
+        self.s4 = nn.Sequential(_conv(w2, w4, 2), _conv(w4, w4))
+        self.s8 = nn.Sequential(_conv(w4, w8, 2), _Residual(w8))
+        self.s16 = nn.Sequential(_conv(w8, w16, 2), _Residual(w16))
+        self.s32 = nn.Sequential(_conv(w16, w32, 2), _Residual(w32, dilation=2))
+        self.lat16 = nn.Conv2d(w16, d, 1)
+        self.lat8 = nn.Conv2d(w8, d, 1)
+        self.lat4 = nn.Conv2d(w4, d, 1)
+        self.top = nn.Conv2d(w32, d, 1)
+        self.smooth16 = _conv(d, d)
+        self.smooth8 = _conv(d, d)
+        self.smooth4 = _conv(d, d)
+        self.head = nn.Conv2d(d, 4, 1)
+        nn.init.constant_(self.head.bias, 0.0)
+        with torch.no_grad():
+            self.head.bias[0] = -2.19  # prior 0.1 on the heatmap (CenterNet)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        c4 = self.s4(self.s2(x))
+        c8 = self.s8(c4)
+        c16 = self.s16(c8)
+        c32 = self.s32(c16)
+        p = self.top(c32)
+        p = self.smooth16(self.lat16(c16) + F.interpolate(p, size=c16.shape[-2:], mode="nearest"))
+        p = self.smooth8(self.lat8(c8) + F.interpolate(p, size=c8.shape[-2:], mode="nearest"))
+        p = self.smooth4(self.lat4(c4) + F.interpolate(p, size=c4.shape[-2:], mode="nearest"))
+        return self.head(p)
+
+
+def fuse_batchnorm(model: nn.Module) -> nn.Module:
+    """Fold every Conv2d + BatchNorm2d pair of the nn.Sequentials into the convolution (inference only), in place."""
+    for module in model.modules():
+        if not isinstance(module, nn.Sequential):
+            continue
+        children = list(module.children())
+        for i in range(len(children) - 1):
+            conv, bn = children[i], children[i + 1]
+            if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+                scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+                bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
+                fused = nn.Conv2d(
+                    conv.in_channels,
+                    conv.out_channels,
+                    conv.kernel_size,
+                    conv.stride,
+                    conv.padding,
+                    conv.dilation,
+                    bias=True,
+                )
+                fused.weight.data = conv.weight.data * scale[:, None, None, None]
+                fused.bias.data = (bias - bn.running_mean) * scale + bn.bias
+                module[i] = fused
+                module[i + 1] = nn.Identity()
+    return model
+
+
+def normalise(images: np.ndarray) -> torch.Tensor:
+    """(B, S, S, 3) uint8 RGB -> (B, 3, S, S) float32 normalised tensor."""
+    x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float()
+    mean = torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGE_STD).view(1, 3, 1, 1)
+    return (x - mean) / std
+
+
+def decode(
+    output: torch.Tensor,
+    config: RockNetConfig,
+    confidence_threshold: float,
+    mask_threshold: float = 0.5,
+    size: int | None = None,
+) -> list[Instances]:
+    """(B, 4, s, s) network output -> per image the instances at the input resolution (size = 4 s by default)."""
+    size = size or output.shape[-1] * OUTPUT_STRIDE
+    heat = torch.sigmoid(output[:, 0:1])
+    k = 2 * config.peak_radius + 1
+    peaks = (F.max_pool2d(heat, k, 1, config.peak_radius) == heat) & (heat >= confidence_threshold)
+    # Foreground probability and offsets at the input resolution (align_corners=False: cell i covers pixels
+    # [4 i, 4 i + 4), its centre at 4 i + 1.5).
+    up = F.interpolate(output[:, 1:4], size=(size, size), mode="bilinear", align_corners=False)
+    out = []
+    for b in range(output.shape[0]):
+        rows, cols = torch.nonzero(peaks[b, 0], as_tuple=True)
+        scores = heat[b, 0, rows, cols].numpy().astype(np.float32)
+        centres = np.stack(
+            [
+                cols.numpy() * OUTPUT_STRIDE + (OUTPUT_STRIDE - 1) / 2,
+                rows.numpy() * OUTPUT_STRIDE + (OUTPUT_STRIDE - 1) / 2,
+            ],
+            axis=1,
+        ).astype(np.float32)
+        labels = np.zeros((size, size), np.int32)
+        fg = torch.sigmoid(up[b, 0]) >= mask_threshold
+        ys, xs = torch.nonzero(fg, as_tuple=True)
+        if len(scores) and len(ys):
+            votes = torch.stack([xs.float(), ys.float()], 1) + up[b, 1:3, ys, xs].T * OFFSET_SCALE_PX
+            dist = torch.cdist(votes, torch.from_numpy(centres))
+            best, nearest = dist.min(dim=1)
+            keep = best <= config.max_vote_distance_px
+            labels[ys[keep].numpy(), xs[keep].numpy()] = nearest[keep].numpy() + 1
+        out.append(Instances(labels, scores, centres.reshape(-1, 2)))
+    return out
+
+
+def save_model(path: Path, model: RockNet, meta: dict | None = None) -> int:
+    """Weights (float16) and architecture to `path`; returns its size in bytes."""
+    state = {k: v.half() if v.is_floating_point() else v for k, v in model.state_dict().items()}
+    torch.save({"config": asdict(model.config), "state_dict": state, "meta": meta or {}}, path)
+    return Path(path).stat().st_size
+
+
+def load_model(path: Path, fuse: bool = True) -> RockNet:
+    """A RockNet from `save_model`'s file, in eval mode (batch norms folded when `fuse`)."""
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    cfg = blob["config"]
+    model = RockNet(RockNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}))
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in blob["state_dict"].items()})
+    model.eval()
+    return fuse_batchnorm(model) if fuse else model
+
+
+class RockNetModel:
+    """A RockNet as the image branch's InstanceModel (any input size that is a multiple of 32)."""
+
+    input_size = None
+
+    def __init__(self, path: Path, num_threads: int | None = None) -> None:
+        if num_threads is not None:
+            torch.set_num_threads(num_threads)
+        self.net = load_model(path)
+
+    def predict(self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float) -> list[Instances]:
+        """(B, S, S, 3) uint8 RGB -> per input its instances at (S, S)."""
+        if inputs.shape[1] % 32 or inputs.shape[2] % 32:
+            raise ValueError(f"RockNet: input side must be a multiple of 32, got {inputs.shape[1:3]}")
+        with torch.inference_mode():
+            out = self.net(normalise(inputs))
+            return decode(out, self.net.config, confidence_threshold, mask_threshold, inputs.shape[1])

@@ -1,0 +1,323 @@
+"""The image branch: ROI letterbox, masked depth and labelled clouds, left/right fusion, the asynchronous segmenter."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+
+import numpy as np
+import pytest
+
+from pipeline.config import ConfigError, ImageSegmentationParams, PipelineParams, from_dict, to_dict
+from pipeline.frames import CameraFrame, CameraResult, Frame
+from pipeline.image_segmentation import (
+    PAD_VALUE,
+    ImageSegmenter,
+    Instances,
+    LabelledCloud,
+    Letterbox,
+    erode_labels,
+    fuse_detections,
+    labelled_cloud,
+    match_detections,
+    rocks_from_labels,
+    to_image_instances,
+)
+
+ROI = (100, 50, 400, 250)  # 300 x 200, asymmetric about the image centre
+
+
+# --- Regions of interest --------------------------------------------------------------------------------------
+
+
+def test_letterbox_fit_keeps_aspect_and_pads_bottom_right() -> None:
+    box = Letterbox.fit(ROI, (600, 960, 3), 480)
+    assert box.resized == (480, 320)  # scale 1.6 on both axes
+    assert box.scale_x == pytest.approx(1.6) and box.scale_y == pytest.approx(1.6)
+    rgb = np.zeros((600, 960, 3), np.uint8)
+    rgb[50:250, 100:400] = 200
+    x = box.crop(rgb)
+    assert x.shape == (480, 480, 3) and x.dtype == np.uint8
+    assert (x[:320] == 200).all() and (x[320:] == PAD_VALUE).all()
+
+
+def test_letterbox_tall_roi_pads_right() -> None:
+    box = Letterbox.fit((10, 0, 110, 400), (600, 960, 3), 200)
+    assert box.resized == (50, 200)
+
+
+def test_letterbox_clips_roi_to_image_and_rejects_empty() -> None:
+    assert Letterbox.fit((-20, -10, 2000, 700), (600, 960), 480).roi == (0, 0, 960, 600)
+    assert Letterbox.fit(None, (600, 960), 480).roi == (0, 0, 960, 600)
+    with pytest.raises(ValueError, match="leaves nothing"):
+        Letterbox.fit((1000, 0, 1100, 100), (600, 960), 480)
+
+
+def test_crop_content_lands_where_image_to_input_says() -> None:
+    rgb = np.zeros((600, 960, 3), np.uint8)
+    rgb[120:140, 300:330] = 255  # a patch centred at image (314.5, 129.5)
+    box = Letterbox.fit(ROI, rgb.shape, 480)
+    x = box.crop(rgb)
+    ys, xs = np.nonzero(x[..., 0] > 127)
+    centre = box.image_to_input(np.array([[314.5, 129.5]]))[0]
+    assert np.array([xs.mean(), ys.mean()]) == pytest.approx(centre, abs=0.6)
+    assert box.input_to_image(box.image_to_input(np.array([[123.0, 77.0]])))[0] == pytest.approx([123.0, 77.0])
+
+
+def test_labels_mapped_back_land_on_hand_computed_pixels() -> None:
+    # Input columns [160, 176) are image columns x with floor((x - 100 + 0.5) * 1.6) in [160, 176): x = 200..209;
+    # input rows [32, 48) are image rows y with floor((y - 50 + 0.5) * 1.6) in [32, 48): y = 70..79.
+    box = Letterbox.fit(ROI, (600, 960), 480)
+    labels = np.zeros((480, 480), np.int32)
+    labels[32:48, 160:176] = 3
+    full = box.labels_to_image(labels, (600, 960))
+    assert full.shape == (600, 960)
+    ys, xs = np.nonzero(full == 3)
+    assert (xs.min(), xs.max(), ys.min(), ys.max()) == (200, 209, 70, 79)
+    assert (full > 0).sum() == 100
+
+
+def test_round_trip_image_mask_to_input_and_back() -> None:
+    """A rectangle of the image, sampled into the input at its pixel centres, maps back onto the same pixels
+    (upsampling ROI) or within a pixel of them (downsampling ROI)."""
+    for roi, size, exact in ((ROI, 480, True), ((37, 91, 901, 571), 320, False)):
+        box = Letterbox.fit(roi, (600, 960), size)
+        truth = np.zeros((600, 960), bool)
+        truth[150:230, 260:340] = True
+        centres = box.input_to_image(np.stack(np.meshgrid(np.arange(size), np.arange(size)), -1).reshape(-1, 2))
+        cols, rows = np.floor(centres[:, 0] + 0.5).astype(int), np.floor(centres[:, 1] + 0.5).astype(int)
+        inside = (cols >= 0) & (cols < 960) & (rows >= 0) & (rows < 600)
+        inp = np.zeros(size * size, np.int32)
+        inp[inside] = truth[rows[inside], cols[inside]]
+        valid = np.zeros((size, size), bool)
+        valid[: box.resized[1], : box.resized[0]] = True
+        back = box.labels_to_image(np.where(valid, inp.reshape(size, size), 0), (600, 960)) > 0
+        if exact:
+            assert (back == truth).all()
+        else:
+            assert (back & truth).sum() / (back | truth).sum() > 0.95
+            ys, xs = np.nonzero(back)
+            assert abs(xs.mean() - 299.5) < 1.0 and abs(ys.mean() - 189.5) < 1.0
+
+
+def test_to_image_instances_drops_small_and_orders_by_score() -> None:
+    box = Letterbox.fit(ROI, (600, 960), 480)
+    labels = np.zeros((480, 480), np.int32)
+    labels[0:40, 0:40] = 1  # score 0.8, 625 image px
+    labels[100:140, 100:140] = 2  # score 0.95
+    labels[200:203, 200:203] = 3  # score 0.99 but tiny
+    out = to_image_instances(Instances(labels, np.array([0.8, 0.95, 0.99], np.float32)), box, (600, 960), 50)
+    assert out.scores.tolist() == pytest.approx([0.95, 0.8])
+    assert set(np.unique(out.labels)) == {0, 1, 2}
+    assert (out.labels == 1).sum() == 625 and out.labels[50 + 70, 100 + 70] == 1
+
+
+# --- Masked depth and labelled clouds -------------------------------------------------------------------------
+
+
+def test_erode_labels_separates_touching_instances() -> None:
+    labels = np.zeros((10, 12), np.int32)
+    labels[2:8, 1:6] = 1
+    labels[2:8, 6:11] = 2
+    eroded = erode_labels(labels, 1)
+    assert (eroded == 1).sum() == 4 * 3 and (eroded == 2).sum() == 4 * 3
+    assert not eroded[:, 5].any() and not eroded[:, 6].any()
+    assert (erode_labels(labels, 0) == labels).all()
+
+
+def test_labelled_cloud_unprojection_convention() -> None:
+    """Grid pixel (r, c) is image pixel (2r, 2c); p_cam = d K_grid^-1 (c, r, 1), then into aux by T_aux_cam."""
+    stride = 2
+    K_grid = np.array([[200.0, 0.0, 110.0], [0.0, 180.0, 70.0], [0.0, 0.0, 1.0]])  # asymmetric
+    T_aux_cam = np.eye(4)
+    T_aux_cam[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    T_aux_cam[:3, 3] = [0.5, -0.2, 3.0]
+    depth = np.full((150, 240), 2.0, np.float32)
+    depth[40, 30] = 2.5
+    labels_image = np.zeros((300, 480), np.int32)
+    labels_image[80, 60] = 4  # grid (40, 30)
+    labels_image[81, 61] = 4  # not on the grid: dropped
+    cloud = labelled_cloud("cam", labels_image, depth, stride, K_grid, T_aux_cam)
+    assert cloud.point_labels.tolist() == [4]
+    p_cam = 2.5 * np.array([(30 - 110.0) / 200.0, (40 - 70.0) / 180.0, 1.0])
+    assert cloud.points_aux[0] == pytest.approx(T_aux_cam[:3, :3] @ p_cam + T_aux_cam[:3, 3], abs=1e-5)
+    assert np.isfinite(cloud.masked_depth_m).sum() == 1 and cloud.masked_depth_m[40, 30] == 2.5
+
+
+def test_labelled_cloud_masks_invalid_depth_and_drops_small_instances() -> None:
+    K_grid = np.array([[100.0, 0.0, 20.0], [0.0, 100.0, 10.0], [0.0, 0.0, 1.0]])
+    depth = np.full((20, 40), 3.0, np.float32)
+    depth[0:5, 0:5] = np.nan
+    labels_image = np.zeros((20, 40), np.int32)
+    labels_image[0:10, 0:10] = 1  # 100 px, 25 without depth
+    labels_image[15:17, 30:32] = 2  # 4 points < min_points
+    cloud = labelled_cloud("cam", labels_image, depth, 1, K_grid, np.eye(4), min_points=10)
+    assert (cloud.point_labels == 1).sum() == 75 and 2 not in cloud.point_labels
+    assert (cloud.labels_grid == 2).sum() == 0
+    assert np.isnan(cloud.masked_depth_m[16, 31])
+
+
+def test_labelled_cloud_shape_mismatch_raises() -> None:
+    with pytest.raises(ValueError, match="labels on the grid"):
+        labelled_cloud("cam", np.zeros((10, 10), np.int32), np.zeros((4, 4), np.float32), 2, np.eye(3), np.eye(4))
+
+
+# --- Left/right fusion ---------------------------------------------------------------------------------------
+
+
+def test_match_detections_greedy_without_repeats_and_threshold() -> None:
+    left = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [5.0, 5.0, 0.0]])
+    right = np.array([[1.02, 0.0, 0.0], [0.05, 0.0, 0.0], [5.0, 5.3, 0.0]])  # fewer on the right
+    pairs = match_detections(left, right, 0.1)
+    assert sorted(pairs) == [(0, 1), (1, 0)]  # (3, 2) is 0.3 m apart: beyond the threshold
+    # Two left detections closest to the same right one: only the closer is matched (no repeats).
+    pairs = match_detections(np.array([[0.0, 0, 0], [0.03, 0, 0]]), np.array([[0.02, 0, 0]]), 0.1)
+    assert pairs == [(1, 0)]
+    # More detections on the right side.
+    pairs = match_detections(np.array([[0.0, 0, 0]]), np.array([[0.5, 0, 0], [0.04, 0, 0], [0.06, 0, 0]]), 0.1)
+    assert pairs == [(0, 1)]
+    assert match_detections(np.zeros((0, 3)), right, 0.1) == []
+    assert match_detections(left, np.zeros((0, 3)), 0.1) == []
+
+
+def _cloud(name: str, centroids: dict[int, tuple[float, float, float]]) -> LabelledCloud:
+    points, labels = [], []
+    for k, c in centroids.items():
+        offsets = np.array([[0.01, 0, 0], [-0.01, 0, 0], [0, 0.01, 0], [0, -0.01, 0]])
+        points.append(np.asarray(c) + offsets)
+        labels += [k] * 4
+    pts = np.concatenate(points).astype(np.float32) if points else np.zeros((0, 3), np.float32)
+    return LabelledCloud(
+        name, np.zeros((1, 1), np.int32), np.zeros((1, 1), np.float32), pts, np.array(labels, np.int32)
+    )
+
+
+def test_fuse_detections_propagates_left_labels_and_keeps_unmatched() -> None:
+    left = _cloud("left", {1: (0.0, 0.0, 0.0), 2: (0.5, 0.0, 0.0), 3: (1.0, 1.0, 0.0)})
+    right = _cloud("right", {1: (0.52, 0.02, 0.0), 2: (0.03, 0.0, 0.0), 3: (1.0, 1.3, 0.0), 4: (2.0, 0.0, 0.0)})
+    fused_left, fused_right = fuse_detections([left, right], 0.1)
+    assert fused_left.tolist() == left.point_labels.tolist()
+    by_local = {int(k): int(fused_right[right.point_labels == k][0]) for k in np.unique(right.point_labels)}
+    assert by_local[1] == 2 and by_local[2] == 1  # matched: the left's labels
+    assert by_local[3] not in (1, 2, 3) and by_local[4] not in (1, 2, 3)  # beyond the threshold / unmatched: new
+    assert by_local[3] != by_local[4]
+    # Only one camera with detections: its labels stand.
+    assert [f.tolist() for f in fuse_detections([_cloud("l", {}), right], 0.1)][1] == right.point_labels.tolist()
+
+
+def test_rocks_from_labels_in_base_frame() -> None:
+    T_base_aux = np.eye(4)
+    T_base_aux[:3, 3] = [2.0, 0.0, 0.4]
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.1, 0.1, (100, 3))
+    points[50:, 0] += 1.0
+    labels = np.repeat([2, 5], 50)
+    rocks = rocks_from_labels(points, labels, T_base_aux)
+    assert [r.rock_id for r in rocks] == [2, 5] and all(r.source == "img" for r in rocks)
+    assert rocks[1].centre_base == pytest.approx([3.0, 0.0, 0.4], abs=0.02)
+    assert rocks[0].volume_m3 == pytest.approx(8 * np.prod(rocks[0].half_extents))
+    assert rocks_from_labels(np.zeros((0, 3)), np.zeros(0, np.int32), T_base_aux) == ()
+
+
+# --- Parameters ---------------------------------------------------------------------------------------------------
+
+
+def test_params_round_trip_with_rois() -> None:
+    p = ImageSegmentationParams(rois=(("left", 1, 2, 3, 4),), fusion_distance_m=0.2)
+    q = from_dict(ImageSegmentationParams, to_dict(p))
+    assert q == p and q.roi("left") == (1, 2, 3, 4) and q.roi("right") is None
+    assert ImageSegmentationParams().roi("right") == (280, 96, 712, 520)
+    with pytest.raises(ConfigError, match="one ROI per camera"):
+        ImageSegmentationParams(rois=(("left", 1, 2, 3, 4), ("left", 0, 0, 9, 9)))
+    with pytest.raises(ConfigError, match="inference"):
+        ImageSegmentationParams(inference="later")
+
+
+# --- The segmenter: synchronous and asynchronous ---------------------------------------------------------------
+
+
+class _SquareModel:
+    """A fake InstanceModel: one square instance in the input's centre; optionally blocks after its first call."""
+
+    input_size = 64
+
+    def __init__(self, block_after_first: bool = False) -> None:
+        self.calls = 0
+        self.release = threading.Event()
+        self.block = block_after_first
+
+    def predict(self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float) -> list[Instances]:
+        self.calls += 1
+        if self.block and self.calls > 1:
+            self.release.wait(10.0)
+        labels = np.zeros((64, 64), np.int32)
+        labels[24:40, 24:40] = 1
+        return [Instances(labels, np.array([0.9], np.float32)) for _ in inputs]
+
+
+def _frame_and_cameras(index: int) -> tuple[Frame, tuple[CameraResult, ...]]:
+    h, w, stride = 60, 80, 2
+    K = np.array([[80.0, 0.0, 39.5], [0.0, 80.0, 29.5], [0.0, 0.0, 1.0]])
+    cams, results = [], []
+    for name, x in (("left", -0.05), ("right", 0.05)):
+        T = np.eye(4)
+        T[0, 3] = x
+        depth = np.full((h, w), 2.0, np.float32)
+        cams.append(CameraFrame(name, np.zeros((h, w, 3), np.uint8), depth, K, T, index * 0.1))
+        grid = depth[::stride, ::stride].copy()
+        K_grid = np.diag([0.5, 0.5, 1.0]) @ K
+        z = np.zeros(grid.shape, bool)
+        results.append(CameraResult(name, stride, K_grid, grid, z, grid, grid, z.astype(np.int32), 0.0, grid, grid))
+    return Frame(index, index * 0.1, tuple(cams), np.zeros(4)), tuple(results)
+
+
+def _params(asynchronous: bool) -> PipelineParams:
+    inference = "async" if asynchronous else "sync"
+    seg = ImageSegmentationParams(rois=(), min_mask_area_px=1, inference=inference, mask_erosion_px=0)
+    return PipelineParams(image_segmentation=seg)
+
+
+def test_segmenter_synchronous_fuses_both_cameras_into_one_rock() -> None:
+    segmenter = ImageSegmenter(_SquareModel())
+    frame, cameras = _frame_and_cameras(0)
+    out = segmenter.segment(frame, cameras, np.eye(4), _params(False))
+    assert len(out.rocks) == 1  # the same square seen by both cameras 0.1 m apart: one rock
+    d = out.details
+    assert d.mask_age_frames == 0 and len(d.clouds) == 2 and d.rock_ids == (1,)
+    assert all(c.point_labels.size for c in d.clouds)
+    assert out.rocks[0].points_base.shape[0] == sum(len(c.points_aux) for c in d.clouds)
+
+
+def test_segmenter_asynchronous_reuses_latest_masks_and_records_their_age() -> None:
+    model = _SquareModel(block_after_first=True)
+    segmenter = ImageSegmenter(model)
+    params = _params(True)
+    try:
+        out0 = segmenter.segment(*_frame_and_cameras(0), np.eye(4), params)
+        assert out0.details.mask_age_frames == 0 and len(out0.rocks) == 1  # the first step waits
+        out1 = segmenter.segment(*_frame_and_cameras(1), np.eye(4), params)  # submits frame 1, which blocks
+        assert out1.details.mask_age_frames == 1 and len(out1.rocks) == 1
+        out2 = segmenter.segment(*_frame_and_cameras(2), np.eye(4), params)  # worker busy: nothing new submitted
+        assert out2.details.mask_age_frames == 2 and out2.details.masks.frame_index == 0
+        model.release.set()
+        segmenter._future.result(10.0)
+        out3 = segmenter.segment(*_frame_and_cameras(3), np.eye(4), params)  # frame 1's masks, frame 3 submitted
+        assert out3.details.masks.frame_index == 1 and out3.details.mask_age_frames == 2
+        assert out3.details.mask_age_s == pytest.approx(0.2)
+    finally:
+        model.release.set()
+        segmenter.close()
+
+
+def test_segmenter_leaves_out_the_robots_pixels() -> None:
+    frame, cameras = _frame_and_cameras(0)
+    full = ImageSegmenter(_SquareModel()).segment(frame, cameras, np.eye(4), _params(False))
+    masked = []
+    for c in cameras:
+        d = c.depth_self_filtered_m.copy()
+        d[:20] = np.nan  # the robot's mask covers the top of the square (grid rows 15-24)
+        masked.append(dataclasses.replace(c, depth_self_filtered_m=d))
+    part = ImageSegmenter(_SquareModel()).segment(frame, tuple(masked), np.eye(4), _params(False))
+    n_full = sum(len(c.points_aux) for c in full.details.clouds)
+    n_part = sum(len(c.points_aux) for c in part.details.clouds)
+    assert 0 < n_part < n_full

@@ -1,0 +1,98 @@
+"""RockNet: shapes, decoding of centre heatmap + offsets into instances, batch-norm folding, save and load."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.rock_model import (
+    OFFSET_SCALE_PX,
+    OUTPUT_STRIDE,
+    RockNet,
+    RockNetConfig,
+    RockNetModel,
+    decode,
+    fuse_batchnorm,
+    load_model,
+    normalise,
+    save_model,
+)
+
+
+def test_output_shape_is_stride_4() -> None:
+    net = RockNet().eval()
+    with torch.inference_mode():
+        out = net(torch.zeros(2, 3, 96, 128))
+    assert out.shape == (2, 4, 24, 32)
+
+
+def _output_for(centres_px: list[tuple[float, float]], radius_px: float, size: int = 64) -> torch.Tensor:
+    """A network output whose heatmap peaks at the centres' cells and whose foreground and offsets describe discs."""
+    s = size // OUTPUT_STRIDE
+    out = torch.full((1, 4, s, s), -10.0)
+    cell = torch.arange(s) * OUTPUT_STRIDE + (OUTPUT_STRIDE - 1) / 2
+    yy, xx = torch.meshgrid(cell, cell, indexing="ij")
+    for cx, cy in centres_px:
+        inside = (xx - cx) ** 2 + (yy - cy) ** 2 <= radius_px**2
+        out[0, 1][inside] = 10.0
+        out[0, 2][inside] = ((cx - xx) / OFFSET_SCALE_PX)[inside]
+        out[0, 3][inside] = ((cy - yy) / OFFSET_SCALE_PX)[inside]
+        out[0, 0, int(cy // OUTPUT_STRIDE), int(cx // OUTPUT_STRIDE)] = 3.0  # sigmoid 0.95
+    return out
+
+
+def test_decode_groups_pixels_by_their_offset_votes() -> None:
+    # Two touching discs: the foreground is one blob, the offsets split it.
+    out = _output_for([(21.5, 29.5), (37.5, 29.5)], radius_px=9.0)
+    (inst,) = decode(out, RockNetConfig(), confidence_threshold=0.75)
+    assert inst.labels.shape == (64, 64)
+    assert len(inst.scores) == 2 and inst.scores == pytest.approx([0.9526, 0.9526], abs=1e-3)
+    assert inst.labels[29, 18] != inst.labels[29, 40] and inst.labels[29, 18] > 0 and inst.labels[29, 40] > 0
+    assert inst.labels[5, 5] == 0
+    left = inst.labels[29, 18]
+    assert (inst.labels[20:40, 10:28] == left)[inst.labels[20:40, 10:28] > 0].mean() > 0.95
+
+
+def test_decode_threshold_drops_weak_peaks() -> None:
+    out = _output_for([(21.5, 29.5)], radius_px=8.0)
+    out[0, 0, 2, 12] = 0.0  # a second peak, sigmoid 0.5 < 0.75
+    (inst,) = decode(out, RockNetConfig(), confidence_threshold=0.75)
+    assert len(inst.scores) == 1
+    (none,) = decode(out, RockNetConfig(), confidence_threshold=0.99)
+    assert len(none.scores) == 0 and not none.labels.any()
+
+
+def test_fuse_batchnorm_keeps_outputs(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    net = RockNet()
+    net.train()
+    with torch.no_grad():
+        for _ in range(3):
+            net(torch.randn(2, 3, 64, 64))  # move the running statistics away from their initial values
+    net.eval()
+    x = torch.randn(1, 3, 64, 64)
+    with torch.inference_mode():
+        ref = net(x)
+        fused = fuse_batchnorm(net)(x)
+    assert torch.allclose(ref, fused, atol=1e-4)
+
+
+def test_save_load_and_model_wrapper(tmp_path: Path) -> None:
+    torch.manual_seed(1)
+    net = RockNet(RockNetConfig(widths=(8, 8, 16, 16, 16), decoder_width=8)).eval()
+    path = tmp_path / "w.pt"
+    size = save_model(path, net, {"seed": 1})
+    assert size == path.stat().st_size
+    loaded = load_model(path)
+    assert loaded.config == net.config
+    x = normalise(np.zeros((1, 64, 64, 3), np.uint8))
+    with torch.inference_mode():
+        assert torch.allclose(net(x), loaded(x), atol=1e-2)  # float16 storage
+    model = RockNetModel(path)
+    out = model.predict(np.zeros((2, 64, 64, 3), np.uint8), 0.75, 0.5)
+    assert len(out) == 2 and out[0].labels.shape == (64, 64)
+    with pytest.raises(ValueError, match="multiple of 32"):
+        model.predict(np.zeros((1, 60, 60, 3), np.uint8), 0.75, 0.5)

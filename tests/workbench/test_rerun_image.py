@@ -1,0 +1,102 @@
+"""The image branch's Rerun logging: the documented entities land in a valid .rrd."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+from rerun.chunk import RrdReader
+
+from pipeline.config import ImageSegmentationParams, PipelineParams
+from pipeline.frames import CameraFrame, CameraResult, Frame, Result
+from pipeline.image_segmentation import ImageSegmenter, Instances
+from workbench.rerun_image import ImageBranchLogger, fused_label_table, image_branch_views
+
+
+class _SquareModel:
+    input_size = 64
+
+    def predict(self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float) -> list[Instances]:
+        labels = np.zeros((64, 64), np.int32)
+        labels[24:40, 24:40] = 1
+        labels[3:15, 3:15] = 2
+        return [Instances(labels, np.array([0.9, 0.8], np.float32)) for _ in inputs]
+
+
+def _step() -> tuple[Frame, Result]:
+    h, w, stride = 60, 80, 2
+    K = np.array([[80.0, 0.0, 39.5], [0.0, 80.0, 29.5], [0.0, 0.0, 1.0]])
+    cams, results = [], []
+    for name, x in (("left", -0.05), ("right", 0.05)):
+        T = np.eye(4)
+        T[0, 3] = x
+        depth = np.full((h, w), 2.0, np.float32)
+        cams.append(CameraFrame(name, np.zeros((h, w, 3), np.uint8), depth, K, T, 0.0))
+        g = depth[::stride, ::stride].copy()
+        z = np.zeros(g.shape, bool)
+        results.append(
+            CameraResult(name, stride, np.diag([0.5, 0.5, 1.0]) @ K, g, z, g, g, z.astype(np.int32), 0.0, g, g)
+        )
+    frame = Frame(0, 0.0, tuple(cams), np.zeros(4))
+    params = PipelineParams(image_segmentation=ImageSegmentationParams(rois=(), min_mask_area_px=1, inference="sync"))
+    out = ImageSegmenter(_SquareModel()).segment(frame, tuple(results), np.eye(4), params)
+    empty = np.zeros((0, 3), np.float32)
+    result = Result(
+        0,
+        0.0,
+        tuple(results),
+        {},
+        np.eye(4),
+        empty,
+        np.zeros(0, np.int16),
+        empty,
+        empty,
+        empty,
+        empty,
+        empty,
+        (),
+        np.zeros(0, np.int64),
+        rock_clouds={"img": out.rocks},
+        segmentation_details={"img": out.details},
+    )
+    return frame, result
+
+
+def test_fused_label_table() -> None:
+    assert fused_label_table(np.array([1, 1, 3]), np.array([2, 2, 5])).tolist() == [0, 2, 0, 5]
+
+
+def test_logs_the_documented_entities(tmp_path: Path) -> None:
+    _, result = _step()
+    assert len(result.rock_clouds["img"]) == 2
+    rrd = tmp_path / "img.rrd"
+    rec = rr.RecordingStream("test_img")
+    rec.save(str(rrd))
+    rec.set_time("frame", sequence=0)
+    logger = ImageBranchLogger()
+    logger.log(rec, result)
+    logger.log(rec, result)  # static contexts once, then only the data
+    rec.flush()
+    rec.disconnect()
+    paths = set(RrdReader(rrd).store().schema().entity_paths())
+    for cam in ("left", "right"):
+        for p in (
+            f"/world/aux/{cam}/image/img/roi",
+            f"/world/aux/{cam}/image/img/masks",
+            f"/world/aux/{cam}/grid/img/labels",
+            f"/world/aux/{cam}/grid/img/masked_depth",
+            f"/world/aux/img_rocks/{cam}",
+            f"/img/{cam}/input",
+        ):
+            assert p in paths, p
+    assert {"/world/img_rocks", "/img/mask_age_frames", "/img/inference_ms", "/img/rocks"} <= paths
+    assert len(image_branch_views(["left", "right"])) == 5
+
+
+def test_no_details_logs_nothing(tmp_path: Path) -> None:
+    _, result = _step()
+    rec = rr.RecordingStream("test_img_none")
+    rec.save(str(tmp_path / "none.rrd"))
+    ImageBranchLogger().log(rec, Result(**{**result.__dict__, "segmentation_details": {}}))
+    rec.disconnect()

@@ -1,0 +1,207 @@
+"""Training the image segmenter: COCO masks (RLE both forms, polygons), the loader, samples and targets, a tiny
+training run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.image_segmentation import Letterbox
+from workbench.train_segmenter import (
+    CocoImage,
+    SegmentationSamples,
+    coco_annotation,
+    ids_to_input,
+    interior_centre,
+    load_coco,
+    make_targets,
+    polygons_decode,
+    rle_decode,
+    rle_encode,
+    rle_from_string,
+    rle_to_string,
+    segmentation_decode,
+    split_images,
+    train,
+)
+
+# --- COCO masks ---------------------------------------------------------------------------------------------
+
+
+def test_rle_pinned_against_pycocotools() -> None:
+    """pycocotools.mask.encode of this 4x5 mask gives counts [5, 2, 2, 2, 2, 2, 1, 1, 3] and the string "522000OO2"
+    (column-major runs, first run of zeros); a 60x70 box gives the long string below."""
+    m = np.zeros((4, 5), bool)
+    m[1:3, 1:4] = True
+    m[0, 4] = True
+    assert rle_encode(m) == [5, 2, 2, 2, 2, 2, 1, 1, 3]
+    assert rle_to_string(rle_encode(m)) == "522000OO2"
+    box = np.zeros((60, 70), bool)
+    box[10:50, 5:65] = True
+    assert rle_to_string(rle_encode(box)) == "f9X1d0" + "0" * 117 + "R9"
+    assert (rle_decode("f9X1d0" + "0" * 117 + "R9", [60, 70]) == box).all()
+
+
+def test_rle_round_trips_both_forms() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        h, w = rng.integers(1, 30, 2)
+        m = rng.random((h, w)) < rng.random()
+        counts = rle_encode(m)
+        assert sum(counts) == h * w
+        assert (rle_decode(counts, [h, w]) == m).all()  # uncompressed list
+        s = rle_to_string(counts)
+        assert rle_from_string(s) == counts
+        assert (rle_decode(s, [h, w]) == m).all()  # compressed string
+        assert (rle_decode(s.encode(), [h, w]) == m).all()  # as bytes (pycocotools' own type)
+    assert rle_encode(np.ones((2, 2), bool)) == [0, 4]
+    with pytest.raises(ValueError, match="counts sum"):
+        rle_decode([1, 2], [2, 2])
+
+
+def test_polygons_pixel_centres_inside() -> None:
+    # pycocotools rasterises this box to the 20 x 10 pixels [10, 30) x [10, 20).
+    m = polygons_decode([[10.0, 10.0, 30.0, 10.0, 30.0, 20.0, 10.0, 20.0]], (40, 50))
+    assert m.sum() == 200 and m[10:20, 10:30].all()
+    # A concave L (175 px with pycocotools too) and two parts of one instance.
+    ell = [0, 0, 20, 0, 20, 5, 5, 5, 5, 20, 0, 20]
+    assert polygons_decode([ell], (30, 30)).sum() == 175
+    two = polygons_decode([[0, 0, 2, 0, 2, 2, 0, 2], [5, 5, 7, 5, 7, 7, 5, 7]], (10, 10))
+    assert two.sum() == 8
+    assert polygons_decode([[-10, -10, 100, -10, 100, 100, -10, 100]], (30, 40)).all()  # clipped to the image
+    assert not polygons_decode([[1, 1, 2, 2]], (5, 5)).any()  # degenerate
+
+
+def test_segmentation_decode_dispatch() -> None:
+    m = np.zeros((6, 7), bool)
+    m[2:4, 1:5] = True
+    assert (segmentation_decode({"size": [6, 7], "counts": rle_encode(m)}, 6, 7) == m).all()
+    assert (segmentation_decode({"size": [6, 7], "counts": rle_to_string(rle_encode(m))}, 6, 7) == m).all()
+    assert segmentation_decode([[1, 2, 5, 2, 5, 4, 1, 4]], 6, 7).sum() == 8
+    with pytest.raises(ValueError, match="polygons or an RLE"):
+        segmentation_decode("nope", 6, 7)
+
+
+def _write_dataset(root: Path) -> Path:
+    """Two images; polygon, compressed-RLE and uncompressed-RLE (crowd) annotations; one foreign category."""
+    (root / "images").mkdir(parents=True)
+    for name in ("a.png", "b.png"):
+        cv2.imwrite(str(root / "images" / name), np.full((40, 60, 3), 90, np.uint8))
+    m = np.zeros((40, 60), bool)
+    m[5:15, 30:50] = True
+    crowd = np.zeros((40, 60), bool)
+    crowd[30:35, 0:10] = True
+    data = {
+        "images": [
+            {"id": 1, "file_name": "a.png", "width": 60, "height": 40, "camera": "left", "roi": [0, 0, 50, 40]},
+            {"id": 2, "file_name": "b.png", "width": 60, "height": 40},
+        ],
+        "annotations": [
+            {"id": 1, "image_id": 1, "category_id": 3, "segmentation": [[2, 2, 12, 2, 12, 12, 2, 12]], "iscrowd": 0},
+            coco_annotation(m, 2, 1) | {"category_id": 3},
+            {
+                "id": 3,
+                "image_id": 2,
+                "category_id": 3,
+                "segmentation": {"size": [40, 60], "counts": rle_encode(crowd)},
+                "iscrowd": 1,
+            },
+            {"id": 4, "image_id": 2, "category_id": 9, "segmentation": [[0, 0, 5, 0, 5, 5, 0, 5]], "iscrowd": 0},
+        ],
+        "categories": [{"id": 3, "name": "rock"}, {"id": 9, "name": "bucket"}],
+    }
+    path = root / "annotations.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_load_coco_polygons_and_rle(tmp_path: Path) -> None:
+    path = _write_dataset(tmp_path)
+    images = load_coco(path, categories=["rock"])
+    assert [i.path.name for i in images] == ["a.png", "b.png"]
+    a, b = images
+    assert a.roi == (0, 0, 50, 40) and a.camera == "left" and b.roi == (0, 0, 60, 40) and b.camera == ""
+    ids = a.instance_ids()
+    assert (ids == 1).sum() == 100 and (ids == 2).sum() == 200
+    assert (b.instance_ids() > 0).sum() == 50  # the crowd RLE; the bucket is filtered out
+    assert len(load_coco(path)[1].annotations) == 2  # all categories
+    assert a.rgb().shape == (40, 60, 3)
+    train_set, val_set = split_images(images, 0.5, seed=0)
+    assert len(train_set) == 1 and len(val_set) == 1
+
+
+# --- Samples and targets -------------------------------------------------------------------------------------
+
+
+def test_ids_to_input_matches_letterbox_crop() -> None:
+    ids = np.zeros((600, 960), np.int32)
+    ids[100:140, 300:360] = 7
+    box = Letterbox.fit((100, 50, 400, 250), ids.shape, 480)
+    inst = ids_to_input(ids, box)
+    back = box.labels_to_image(inst, ids.shape)
+    assert (back == ids).all()  # upsampling ROI: exact round trip
+    assert inst[320:].max() == 0  # padding
+
+
+def test_make_targets_centre_offsets_and_foreground() -> None:
+    inst = np.zeros((64, 64), np.int32)
+    inst[10:40, 10:30] = 1
+    inst[50:53, 50:53] = 2  # too small to be a detection target
+    assert interior_centre(inst == 1) == (24, 19)
+    t = make_targets(inst)
+    assert t["heat"].shape == (16, 16) and t["offset"].shape == (2, 16, 16)
+    assert (t["heat"] == 1).sum() == 9 and t["heat"][6, 4] == 1
+    # Cell (3, 3) has its centre pixel at (13.5, 13.5): its offset points to (row 24, col 19) in units of 32 px.
+    assert t["offset"][:, 3, 3] == pytest.approx([(19 - 13.5) / 32, (24 - 13.5) / 32])
+    assert t["offset_weight"][3, 3] == 1 and t["offset_weight"][0, 0] == 0
+    assert t["fg"][3, 3] == 1.0 and t["fg"][2, 2] == pytest.approx(0.25)  # cell rows/cols 8-11: 2 x 2 of 16 px
+
+
+def _tiny_dataset(tmp_path: Path, n: int = 4) -> list[CocoImage]:
+    rng = np.random.default_rng(0)
+    images = []
+    (tmp_path / "img").mkdir()
+    for k in range(n):
+        rgb = np.full((64, 96, 3), 60, np.uint8)
+        ann = []
+        for j in range(2):
+            y, x = rng.integers(8, 40), rng.integers(8, 70)
+            m = np.zeros((64, 96), bool)
+            m[y : y + 14, x : x + 14] = True
+            rgb[m] = (200, 150, 100)
+            ann.append(coco_annotation(m, j + 1, k + 1))
+        path = tmp_path / "img" / f"{k}.png"
+        cv2.imwrite(str(path), rgb[:, :, ::-1])
+        images.append(CocoImage(path, 96, 64, (0, 0, 96, 64), "", tuple(ann)))
+    return images
+
+
+def test_samples_are_deterministic_and_augmented(tmp_path: Path) -> None:
+    images = _tiny_dataset(tmp_path)
+    a = SegmentationSamples(images, 64, augment=True, seed=3)
+    b = SegmentationSamples(images, 64, augment=True, seed=3)
+    x1, inst1 = a.sample(1)
+    x2, inst2 = b.sample(1)
+    assert (x1 == x2).all() and (inst1 == inst2).all()
+    a.epoch = 1
+    assert not (a.sample(1)[0] == x1).all()
+    plain = SegmentationSamples(images, 64, augment=False)
+    x, inst = plain.sample(0)
+    assert x.shape == (64, 64, 3) and inst.max() == 2
+
+
+def test_train_runs_and_writes_weights(tmp_path: Path) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    images = _tiny_dataset(tmp_path)
+    out = tmp_path / "w.pt"
+    history = train(
+        images[:3], images[3:], out, epochs=1, batch_size=2, input_size=64, crop=64, progress=False, log=lambda s: None
+    )
+    assert len(history) == 1 and out.exists()
+    assert {"train_total", "val_ap50", "val_exact_count_pct", "val_loss"} <= history[0].keys()

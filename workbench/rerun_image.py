@@ -1,0 +1,141 @@
+"""Log the image branch (pipeline/image_segmentation.py) of a step to Rerun, beside workbench/rerun_sink.py's layout.
+
+Entity layout (one colour per fused rock label, the same in the masks, the grid labels and the clouds):
+    world/aux/<cam>/image/img/roi           Boxes2D: the camera's region of interest, over its RGB
+    world/aux/<cam>/image/img/masks         SegmentationImage: the masks in use, as fused rock labels
+    world/aux/<cam>/grid/img/labels         SegmentationImage: the eroded labels on the depth's grid (fused labels)
+    world/aux/<cam>/grid/img/masked_depth   DepthImage: the bilateral-filtered depth inside the masks
+    world/aux/img_rocks/<cam>               Points3D: the camera's labelled cloud (aux frame), fused labels
+    world/img_rocks                         Boxes3D: the fused rocks stage 4 gets (base frame), with their volumes
+    img/<cam>/input                         Image: the model input (ROI letterboxed to the input size)
+    img/mask_age_frames, img/mask_age_s     Scalars: how old the masks in use are
+    img/inference_ms                        Scalars: the inference that produced them, per image
+    img/rocks                               Scalars: fused rocks this step
+"""
+
+from __future__ import annotations
+
+import colorsys
+from collections.abc import Sequence
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+from scipy.spatial.transform import Rotation
+
+from pipeline.frames import Result
+from pipeline.image_segmentation import ImageSegmentationDetails
+
+MAX_LABELS = 255
+MAX_POINTS_PER_CAMERA = 20_000
+
+
+def rock_annotations() -> list[rr.AnnotationInfo]:
+    """Label 0 transparent; label k a hue stepped by the golden ratio (as the point-cloud branch's rock ids)."""
+    infos = [rr.AnnotationInfo(id=0, label="no rock", color=(0, 0, 0, 0))]
+    for k in range(1, MAX_LABELS + 1):
+        r, g, b = colorsys.hsv_to_rgb((k * 0.618034) % 1.0, 0.75, 0.95)
+        infos.append(rr.AnnotationInfo(id=k, label=f"img rock {k}", color=(int(r * 255), int(g * 255), int(b * 255))))
+    return infos
+
+
+def fused_label_table(point_labels: np.ndarray, fused_labels: np.ndarray) -> np.ndarray:
+    """camera-local label -> fused label (0 for instances without points, i.e. without a rock)."""
+    table = np.zeros(int(point_labels.max(initial=0)) + 1, np.int32)
+    table[point_labels] = fused_labels
+    return table
+
+
+class ImageBranchLogger:
+    """Logs `Result.segmentation_details["img"]` and `Result.rock_clouds["img"]`; holds which static contexts it
+    has logged. Call `log(rec, result)` after the frame's time is set (RerunSink.log_frame does)."""
+
+    def __init__(self, source: str = "img") -> None:
+        self.source = source
+        self._contexts: set[str] = set()
+        self._series: set[str] = set()
+
+    def _context(self, rec: rr.RecordingStream, path: str) -> None:
+        if path not in self._contexts:
+            rec.log(path, rr.AnnotationContext(rock_annotations()), static=True)
+            self._contexts.add(path)
+
+    def _scalar(self, rec: rr.RecordingStream, path: str, value: float) -> None:
+        if path not in self._series:
+            rec.log(path, rr.SeriesLines(names=path.split("/")[-1]), static=True)
+            self._series.add(path)
+        rec.log(path, rr.Scalars(float(value)))
+
+    def log(self, rec: rr.RecordingStream, result: Result) -> None:
+        details = result.segmentation_details.get(self.source)
+        if not isinstance(details, ImageSegmentationDetails):
+            return
+        clouds = {c.name: (c, f) for c, f in zip(details.clouds, details.fused_labels, strict=True)}
+        if details.masks is not None:
+            for cm in details.masks.cameras:
+                base = f"world/aux/{cm.name}/image/img"
+                x0, y0, x1, y1 = cm.box.roi
+                rec.log(
+                    f"{base}/roi",
+                    rr.Boxes2D(
+                        array=[[x0, y0, x1, y1]],
+                        array_format=rr.Box2DFormat.XYXY,
+                        labels=[f"ROI {cm.name}"],
+                        colors=[(255, 220, 0)],
+                    ),
+                )
+                labels = cm.instances.labels
+                if cm.name in clouds:
+                    cloud, fused = clouds[cm.name]
+                    table = fused_label_table(cloud.point_labels, fused)
+                    labels = table[np.minimum(labels, len(table) - 1)] * (labels < len(table))
+                self._context(rec, f"{base}/masks")
+                rec.log(
+                    f"{base}/masks", rr.SegmentationImage(np.clip(labels, 0, MAX_LABELS).astype(np.uint8), opacity=0.5)
+                )
+                rec.log(f"img/{cm.name}/input", rr.Image(cm.model_input))
+            self._scalar(rec, "img/mask_age_frames", details.mask_age_frames)
+            self._scalar(rec, "img/mask_age_s", details.mask_age_s)
+            per_image = details.masks.inference_s / max(len(details.masks.cameras), 1)
+            self._scalar(rec, "img/inference_ms", per_image * 1e3)
+        for name, (cloud, fused) in clouds.items():
+            table = fused_label_table(cloud.point_labels, fused)
+            grid = f"world/aux/{name}/grid/img"
+            self._context(rec, f"{grid}/labels")
+            rec.log(
+                f"{grid}/labels",
+                rr.SegmentationImage(np.clip(table[cloud.labels_grid], 0, MAX_LABELS).astype(np.uint8), opacity=0.5),
+            )
+            depth_mm = np.nan_to_num(cloud.masked_depth_m * 1000.0, nan=0.0)
+            rec.log(f"{grid}/masked_depth", rr.DepthImage(np.clip(depth_mm, 0, 65535).astype(np.uint16), meter=1000.0))
+            step = -(-len(cloud.points_aux) // MAX_POINTS_PER_CAMERA) or 1
+            self._context(rec, f"world/aux/img_rocks/{name}")
+            rec.log(
+                f"world/aux/img_rocks/{name}",
+                rr.Points3D(cloud.points_aux[::step], class_ids=np.asarray(fused[::step], np.uint16), radii=0.005),
+            )
+        rocks = result.rock_clouds.get(self.source, ())
+        self._context(rec, "world/img_rocks")
+        rec.log(
+            "world/img_rocks",
+            rr.Boxes3D(
+                centers=[r.centre_base for r in rocks],
+                half_sizes=[r.half_extents for r in rocks],
+                quaternions=[rr.Quaternion(xyzw=Rotation.from_matrix(r.rotation_base).as_quat()) for r in rocks],
+                class_ids=[r.rock_id for r in rocks],
+                labels=[f"img rock {r.rock_id}: {r.volume_m3 * 1e3:.1f} L" for r in rocks],
+                fill_mode="MajorWireframe",
+            ),
+        )
+        self._scalar(rec, "img/rocks", len(rocks))
+
+
+def image_branch_views(camera_names: Sequence[str]) -> list[rrb.View]:
+    """Blueprint views of the branch: per camera its RGB with the ROI and masks, and the model input; the series."""
+    views: list = []
+    for cam in camera_names:
+        image = f"/world/aux/{cam}/image"
+        views.append(rrb.Spatial2DView(origin=image, contents=["$origin/rgb", "$origin/img/**"], name=f"{cam} img"))
+        views.append(rrb.Spatial2DView(origin=f"/img/{cam}", name=f"{cam} model input"))
+    views.append(rrb.TimeSeriesView(origin="/img", name="img branch"))
+    return views

@@ -1,0 +1,649 @@
+"""`workbench train-segmenter`: the image branch's rock segmenter (pipeline/rock_model.py) trained from simulator
+images or from a user's COCO instance dataset.
+
+Data. `generate_sim_dataset` renders simulator scenes (seeded configs of 0-10 rocks; hammer parked, sweeping over
+the grate or striking; both cameras; the lighting varies with the seed) into a COCO dataset: PNG images plus one
+`annotations.json` whose masks are compressed RLE from the simulator's per-pixel rock ids, each image carrying its
+camera name and ROI as extra keys. `load_coco` reads that and any user dataset in COCO instance format (polygons,
+compressed or uncompressed RLE); the loader is the one path into training.
+
+Training. Each sample is its image's ROI (jittered in position and scale), cropped, resized with the aspect ratio
+kept and padded to the model input (the pipeline's exact preprocessing), flipped and colour-jittered. Losses: the
+CenterNet focal loss on the centre heatmap, BCE + Dice on the foreground, L1 on the offsets to the instance centre
+(pipeline/rock_model.py). Adam, cosine learning rate; the validation split reports mask AP50 and the exact-count rate
+after every epoch; the best epoch (by validation AP50, then loss) is written.
+
+The shipped weights (pipeline/assets/rock_segmenter.pt) were made with
+
+    nice -n 19 workbench train-segmenter --seed 0
+    (= generate 120 train configs, seeds 100-219, and 16 validation configs, seeds 900-915, then train)
+
+on 2 CPU cores shared with other jobs: data generation ~TBD min, training ~TBD min. Evaluation seeds are >= 1000.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.image_segmentation import Letterbox
+
+DEFAULT_DATA_DIR = Path("/tmp/hammer_workbench/segmenter_data")
+TRAIN_SEEDS = (100, 220)  # [first, last) simulator seeds of the training configs
+VAL_SEEDS = (900, 916)  # validation configs; evaluation uses seeds >= 1000
+ROCK_CATEGORY = {"id": 1, "name": "rock", "supercategory": "rock"}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# COCO masks: run-length encoding (column-major, runs alternate 0s and 1s starting with 0s) and polygons.
+
+
+def rle_encode(mask: np.ndarray) -> list[int]:
+    """(H, W) bool -> uncompressed COCO RLE counts (column-major runs, the first run counts zeros)."""
+    flat = np.asarray(mask, bool).ravel(order="F")
+    change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    edges = np.concatenate([[0], change, [flat.size]])
+    counts = np.diff(edges).tolist()
+    if flat.size and flat[0]:
+        counts = [0, *counts]
+    return [int(c) for c in counts]
+
+
+def rle_to_string(counts: Sequence[int]) -> str:
+    """Uncompressed counts -> the compressed COCO string (pycocotools' rleToString: deltas against the count two
+    back from the third on, 5-bit groups with a continuation bit, offset by 48)."""
+    out = []
+    for i, c in enumerate(counts):
+        x = int(c) - (int(counts[i - 2]) if i > 2 else 0)
+        more = True
+        while more:
+            ch = x & 0x1F
+            x >>= 5  # arithmetic shift, as on the C long
+            more = x != -1 if ch & 0x10 else x != 0
+            if more:
+                ch |= 0x20
+            out.append(chr(ch + 48))
+    return "".join(out)
+
+
+def rle_from_string(s: str) -> list[int]:
+    """The compressed COCO string -> uncompressed counts (pycocotools' rleFrString)."""
+    counts: list[int] = []
+    p = 0
+    while p < len(s):
+        x, k, more = 0, 0, True
+        while more:
+            ch = ord(s[p]) - 48
+            x |= (ch & 0x1F) << (5 * k)
+            more = bool(ch & 0x20)
+            p += 1
+            k += 1
+            if not more and ch & 0x10:
+                x |= -1 << (5 * k)
+        if len(counts) > 2:
+            x += counts[-2]
+        counts.append(x)
+    return counts
+
+
+def rle_decode(counts: Sequence[int] | str, size: Sequence[int]) -> np.ndarray:
+    """COCO RLE (counts as a list or the compressed string; size [H, W]) -> (H, W) bool."""
+    if isinstance(counts, str | bytes):
+        counts = rle_from_string(counts.decode() if isinstance(counts, bytes) else counts)
+    h, w = int(size[0]), int(size[1])
+    counts = np.asarray(counts, np.int64)
+    if counts.sum() != h * w:
+        raise ValueError(f"RLE: counts sum to {counts.sum()}, expected {h} * {w} = {h * w}")
+    values = np.arange(len(counts)) % 2 == 1
+    return np.repeat(values, counts).reshape((h, w), order="F")
+
+
+def polygons_decode(polygons: Sequence[Sequence[float]], size: Sequence[int]) -> np.ndarray:
+    """COCO polygons ([[x0, y0, x1, y1, ...], ...]; pixel (c, r) spans [c, c + 1) x [r, r + 1)) -> (H, W) bool: the
+    pixels whose centre lies inside a polygon (even-odd rule; polygons of one instance are OR-ed). pycocotools'
+    rasteriser differs from this on ~2 % of the pixels, all on the boundary."""
+    h, w = int(size[0]), int(size[1])
+    mask = np.zeros((h, w), bool)
+    for poly in polygons:
+        xy = np.asarray(poly, np.float64).reshape(-1, 2)
+        if len(xy) < 3:
+            continue
+        x0, y0 = xy[:, 0], xy[:, 1]
+        x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+        rows = np.arange(max(0, int(np.floor(y0.min()))), min(h, int(np.ceil(y0.max())) + 1))
+        yc = rows[:, None] + 0.5
+        crosses = (y0[None] <= yc) != (y1[None] <= yc)  # half-open in y: a vertex on the line counts once
+        t = (yc - y0[None]) / np.where(y1 != y0, y1 - y0, 1.0)[None]
+        xs = np.where(crosses, x0[None] + t * (x1 - x0)[None], np.inf)
+        xs.sort(axis=1)
+        part = np.zeros((len(rows), w), bool)
+        for i, row_xs in enumerate(xs):
+            row_xs = row_xs[np.isfinite(row_xs)]
+            for a, b in zip(row_xs[0::2], row_xs[1::2], strict=False):
+                c0, c1 = max(0, int(np.ceil(a - 0.5))), min(w, int(np.ceil(b - 0.5)))
+                part[i, c0:c1] = True
+        mask[rows] |= part
+    return mask
+
+
+def segmentation_decode(segmentation: object, height: int, width: int) -> np.ndarray:
+    """A COCO annotation's `segmentation` (polygon list or RLE dict, compressed or not) -> (H, W) bool."""
+    if isinstance(segmentation, list):
+        return polygons_decode(segmentation, (height, width))
+    if isinstance(segmentation, dict) and "counts" in segmentation:
+        size = segmentation.get("size", (height, width))
+        return rle_decode(segmentation["counts"], size)
+    raise ValueError(f"COCO segmentation: expected polygons or an RLE dict, got {type(segmentation).__name__}")
+
+
+@dataclass(frozen=True, eq=False)
+class CocoImage:
+    """One image of a COCO instance dataset: where it is, its ROI (x0, y0, x1, y1), and its instances."""
+
+    path: Path
+    width: int
+    height: int
+    roi: tuple[int, int, int, int]  # the image's "roi" key if any, else the whole image
+    camera: str  # the image's "camera" key if any, else ""
+    annotations: tuple[dict, ...]  # the COCO annotations of the image (category filtered)
+
+    def instance_ids(self) -> np.ndarray:
+        """(H, W) int32 instance map: 0 background, k = k-th annotation (later annotations win overlaps)."""
+        ids = np.zeros((self.height, self.width), np.int32)
+        for k, ann in enumerate(self.annotations, start=1):
+            ids[segmentation_decode(ann["segmentation"], self.height, self.width)] = k
+        return ids
+
+    def rgb(self) -> np.ndarray:
+        """(H, W, 3) uint8 RGB."""
+        bgr = cv2.imread(str(self.path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise FileNotFoundError(f"COCO image {self.path} cannot be read")
+        return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+def load_coco(
+    annotations: Path, image_root: Path | None = None, categories: Sequence[str] | None = None
+) -> list[CocoImage]:
+    """Images and instances of a COCO instance-segmentation file. `image_root` (default: the file's folder, then its
+    `images/` subfolder) holds the `file_name`s. `categories` keeps only those category names (default: all, every
+    instance being a rock). Crowd annotations are kept (their pixels are rock)."""
+    annotations = Path(annotations)
+    data = json.loads(annotations.read_text())
+    names = {c["id"]: c["name"] for c in data.get("categories", [])}
+    keep = None if categories is None else {cid for cid, n in names.items() if n in set(categories)}
+    by_image: dict[int, list[dict]] = {}
+    for ann in data.get("annotations", []):
+        if keep is None or ann.get("category_id") in keep:
+            by_image.setdefault(ann["image_id"], []).append(ann)
+    roots = [image_root] if image_root is not None else [annotations.parent, annotations.parent / "images"]
+    out = []
+    for img in data["images"]:
+        path = next((Path(r) / img["file_name"] for r in roots if (Path(r) / img["file_name"]).exists()), None)
+        path = path or Path(roots[0]) / img["file_name"]
+        w, h = int(img["width"]), int(img["height"])
+        roi = tuple(int(v) for v in img.get("roi", (0, 0, w, h)))
+        out.append(CocoImage(path, w, h, roi, str(img.get("camera", "")), tuple(by_image.get(img["id"], ()))))  # type: ignore[arg-type]
+    return out
+
+
+def coco_annotation(mask: np.ndarray, ann_id: int, image_id: int) -> dict:
+    """A COCO annotation (compressed RLE) of one instance mask."""
+    ys, xs = np.nonzero(mask)
+    bbox = [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+    rle = {"size": list(mask.shape), "counts": rle_to_string(rle_encode(mask))}
+    return {
+        "id": ann_id,
+        "image_id": image_id,
+        "category_id": ROCK_CATEGORY["id"],
+        "segmentation": rle,
+        "area": int(mask.sum()),
+        "bbox": bbox,
+        "iscrowd": 0,
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The simulator as a dataset.
+
+
+def sim_config(seed: int) -> tuple[str, list[int]]:
+    """The scenario and frame indices of simulator config `seed`: 0-10 rocks; 40 % parked (2 frames: only the
+    sensor noise differs), 30 % sweeping, 30 % strike cycles (6 frames each, spread over the motion)."""
+    rng = np.random.default_rng([seed, 7])
+    n_rocks = int(rng.choice(np.arange(11), p=np.array([1, 3, 3, 3, 3, 3, 3, 3, 2, 2, 2]) / 28))
+    motion = rng.choice(["rocks", "sweep", "strike-cycle"], p=[0.4, 0.3, 0.3])
+    if motion == "rocks" or n_rocks == 0:
+        return f"rocks-{n_rocks}" if n_rocks else "empty", [0, 1]
+    return f"{motion}-{n_rocks}", sorted(rng.choice(84, 6, replace=False).tolist())
+
+
+SIM_FRAMES = 84  # one full sweep (7 legs of 12 frames)
+
+
+def generate_sim_dataset(
+    out: Path,
+    seeds: Sequence[int],
+    rois: dict[str, tuple[int, int, int, int]],
+    log: Callable[[str], None] = print,
+    min_area_px: int = 1,
+) -> Path:
+    """Render the configs `seeds` (see `sim_config`) into a COCO dataset at `out` (images/ and annotations.json;
+    written last, so a complete file means a complete dataset). Returns the annotations path."""
+    from workbench.sim.source import SimSource
+
+    out = Path(out)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    images, anns = [], []
+    t0 = time.perf_counter()
+    for i, seed in enumerate(seeds):
+        scenario, frame_indices = sim_config(seed)
+        source = SimSource(scenario, SIM_FRAMES, seed)
+        for index in frame_indices:
+            frame = source.frame(index)
+            for camera, truth in zip(frame.cameras, frame.truth.cameras, strict=True):
+                image_id = len(images) + 1
+                name = f"{seed:05d}_{scenario}_{index:03d}_{camera.name}.png"
+                cv2.imwrite(str(out / "images" / name), camera.rgb[:, :, ::-1])
+                h, w = camera.rgb.shape[:2]
+                roi = rois.get(camera.name, (0, 0, w, h))
+                entry = {"id": image_id, "file_name": name, "width": w, "height": h}
+                entry |= {"camera": camera.name, "roi": list(roi), "seed": seed, "scenario": scenario, "frame": index}
+                images.append(entry)
+                for rock_id in np.unique(truth.rock_ids):
+                    mask = truth.rock_ids == rock_id
+                    if rock_id and mask.sum() >= min_area_px:
+                        anns.append(coco_annotation(mask, len(anns) + 1, image_id))
+        log(
+            f"config {i + 1}/{len(seeds)} seed {seed} {scenario}: {len(images)} images, "
+            f"{time.perf_counter() - t0:.0f} s"
+        )
+    path = out / "annotations.json"
+    data = {"images": images, "annotations": anns, "categories": [ROCK_CATEGORY]}
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data))
+    tmp.replace(path)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Training samples: the pipeline's own preprocessing, augmented, and the network's targets.
+
+
+def ids_to_input(ids: np.ndarray, box: Letterbox) -> np.ndarray:
+    """(H, W) instance map of the image -> (S, S) int32 of the model input (nearest pixel; 0 in the padding)."""
+    x0, y0, _, _ = box.roi
+    rw, rh = box.resized
+    cols = np.minimum(x0 + ((np.arange(rw) + 0.5) / box.scale_x).astype(np.int64), box.roi[2] - 1)
+    rows = np.minimum(y0 + ((np.arange(rh) + 0.5) / box.scale_y).astype(np.int64), box.roi[3] - 1)
+    out = np.zeros((box.size, box.size), np.int32)
+    out[:rh, :rw] = ids[rows[:, None], cols[None, :]]
+    return out
+
+
+MIN_TARGET_AREA_PX = 40  # instances with fewer input pixels are foreground but no detection target
+
+
+def interior_centre(mask: np.ndarray) -> tuple[int, int]:
+    """(row, col) of an instance's interior centre: of its pixels at least 80 % as deep inside it (distance to its
+    boundary) as its deepest, the one closest to its centroid. Inside even a rock cut in two by the arm, and central
+    on an elongated one (where the deepest pixels form a line)."""
+    dist = cv2.distanceTransform(np.pad(mask.astype(np.uint8), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    rows, cols = np.nonzero(dist >= 0.8 * dist.max())
+    ys, xs = np.nonzero(mask)
+    i = int(np.argmin((rows - ys.mean()) ** 2 + (cols - xs.mean()) ** 2))
+    return int(rows[i]), int(cols[i])
+
+
+def make_targets(inst: np.ndarray, stride: int = 4, offset_scale_px: float = 32.0) -> dict[str, np.ndarray]:
+    """(S, S) instance map of the input -> targets at stride `stride`: heat (s, s) Gaussian bumps at the instances'
+    interior centres (1 on the centre's cell and its 8 neighbours), fg (s, s) rock share of each cell, offset
+    (2, s, s) from each cell's centre to its instance's centre [offset_scale_px], offset_weight (s, s) 1 where the
+    cell's centre pixel is rock."""
+    size = inst.shape[0]
+    s = size // stride
+    cell = (np.arange(s) * stride + (stride - 1) / 2).astype(np.float32)
+    heat = np.zeros((s, s), np.float32)
+    offset = np.zeros((2, s, s), np.float32)
+    fg = (inst > 0).reshape(s, stride, s, stride).mean(axis=(1, 3)).astype(np.float32)
+    centre_ids = inst[stride // 2 :: stride, stride // 2 :: stride]
+    for k in np.unique(inst[inst > 0]):
+        mask = (inst == k).astype(np.uint8)
+        area = int(mask.sum())
+        cy, cx = interior_centre(mask)
+        sel = centre_ids == k
+        offset[0][sel] = (cx - cell[None, :].repeat(s, 0)[sel]) / offset_scale_px
+        offset[1][sel] = (cy - cell[:, None].repeat(s, 1)[sel]) / offset_scale_px
+        if area < MIN_TARGET_AREA_PX:
+            continue
+        sigma = max(0.8, 0.15 * np.sqrt(area) / stride)
+        gx = np.exp(-((cell - cx) ** 2) / (2 * sigma**2))
+        gy = np.exp(-((cell - cy) ** 2) / (2 * sigma**2))
+        heat = np.maximum(heat, gy[:, None] * gx[None, :])
+        # The centre's cell and its 8 neighbours are all positives: which cell holds an interior centre is ambiguous
+        # by about one, and a plateau lets confident peaks reach the paper's 0.75 threshold.
+        r, c = min(cy // stride, s - 1), min(cx // stride, s - 1)
+        heat[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2] = 1.0
+    return {"heat": heat, "fg": fg, "offset": offset, "offset_weight": (centre_ids > 0).astype(np.float32)}
+
+
+def jitter_roi(roi: Sequence[int], rng: np.random.Generator) -> tuple[int, int, int, int]:
+    """The ROI moved by up to 8 % of its side and scaled by 0.85-1.2 (robust to how a user draws ROIs)."""
+    x0, y0, x1, y1 = roi
+    w, h = x1 - x0, y1 - y0
+    scale = rng.uniform(0.85, 1.2)
+    cx, cy = (x0 + x1) / 2 + rng.uniform(-0.08, 0.08) * w, (y0 + y1) / 2 + rng.uniform(-0.08, 0.08) * h
+    w, h = w * scale, h * scale
+    return round(cx - w / 2), round(cy - h / 2), round(cx + w / 2), round(cy + h / 2)
+
+
+def colour_jitter(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(S, S, 3) uint8 -> the same with random gain, contrast, per-channel balance and gamma (one lookup table per
+    channel), sometimes blurred, plus sensor noise."""
+    v = np.arange(256, dtype=np.float64) / 255.0
+    mean = float(x.mean()) / 255.0
+    gain, contrast, gamma = rng.uniform(0.7, 1.3), rng.uniform(0.8, 1.2), rng.uniform(0.8, 1.25)
+    luts = [
+        np.clip(((v * gain * g - mean * gain) * contrast + mean * gain), 0, 1) ** gamma
+        for g in rng.uniform(0.92, 1.08, 3)
+    ]
+    lut = np.stack(luts, axis=1)[:, None, :]  # (256, 1, 3)
+    out = cv2.LUT(x, np.clip(lut * 255.0 + 0.5, 0, 255).astype(np.uint8))
+    if rng.random() < 0.2:
+        out = cv2.GaussianBlur(out, (0, 0), rng.uniform(0.5, 1.2))
+    noise = rng.standard_normal(out.shape, dtype=np.float32) * np.float32(rng.uniform(0.0, 4.0))
+    return np.clip(out + noise, 0, 255).astype(np.uint8)
+
+
+class SegmentationSamples:
+    """Training or validation samples of COCO images: (S, S, 3) uint8 input and the targets; augmented samples are
+    deterministic in (seed, epoch, index)."""
+
+    def __init__(self, images: Sequence[CocoImage], size: int, augment: bool, seed: int = 0) -> None:
+        self.images, self.size, self.augment, self.seed = list(images), size, augment, seed
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def sample(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """(S, S, 3) uint8 input and (S, S) int32 instance map of image `index`."""
+        image = self.images[index]
+        rgb, ids = image.rgb(), image.instance_ids()
+        roi = image.roi
+        rng = np.random.default_rng([self.seed, self.epoch, index])
+        if self.augment:
+            roi = jitter_roi(roi, rng)
+        box = Letterbox.fit(roi, rgb.shape, self.size)
+        x, inst = box.crop(rgb), ids_to_input(ids, box)
+        if self.augment:
+            if rng.random() < 0.5:
+                # Flip the ROI's content in place, the padding staying bottom-right.
+                rw, rh = box.resized
+                x[:rh, :rw], inst[:rh, :rw] = x[:rh, :rw][:, ::-1], inst[:rh, :rw][:, ::-1]
+            x = colour_jitter(x, rng)
+        return x, inst
+
+    def __getitem__(self, index: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        x, inst = self.sample(index)
+        return x, make_targets(inst)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Training.
+
+
+def _batch(samples: SegmentationSamples, indices: Sequence[int]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    items = [samples[i] for i in indices]
+    return np.stack([x for x, _ in items]), {k: np.stack([t[k] for _, t in items]) for k in items[0][1]}
+
+
+def random_crop(
+    x: np.ndarray, targets: dict[str, np.ndarray], crop: int, rng: np.random.Generator, stride: int = 4
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The same random crop (side `crop`, on the stride grid) of a batch of inputs and their targets."""
+    size = x.shape[1]
+    if crop >= size:
+        return x, targets
+    r, c = (int(rng.integers(0, (size - crop) // stride + 1)) * stride for _ in range(2))
+    cs, rs, cc = crop // stride, r // stride, c // stride
+    x = x[:, r : r + crop, c : c + crop]
+    return x, {k: v[..., rs : rs + cs, cc : cc + cs] for k, v in targets.items()}
+
+
+def losses(output, targets: dict) -> dict:
+    """The network's losses: CenterNet focal loss on the heatmap, BCE + soft Dice on the foreground, L1 on the
+    offsets of the rock cells (torch tensors in, a dict of scalar tensors out, "total" their weighted sum)."""
+    import torch
+    import torch.nn.functional as F
+
+    heat = torch.sigmoid(output[:, 0]).clamp(1e-4, 1 - 1e-4)
+    gt = targets["heat"]
+    pos = gt >= 1.0
+    focal_pos = -(((1 - heat) ** 2) * torch.log(heat))[pos].sum()
+    focal_neg = -(((1 - gt) ** 4) * heat**2 * torch.log(1 - heat))[~pos].sum()
+    focal = (focal_pos + focal_neg) / pos.sum().clamp(min=1)
+    fg_logit, fg = output[:, 1], targets["fg"]
+    bce = F.binary_cross_entropy_with_logits(fg_logit, fg)
+    p = torch.sigmoid(fg_logit)
+    dice = 1 - (2 * (p * fg).sum() + 1) / (p.sum() + fg.sum() + 1)
+    w = targets["offset_weight"]
+    l1 = ((output[:, 2:4] - targets["offset"]).abs().sum(1) * w).sum() / w.sum().clamp(min=1)
+    total = focal + bce + dice + 2.0 * l1
+    return {"total": total, "heat": focal, "fg_bce": bce, "fg_dice": dice, "offset": l1}
+
+
+def validate(net, samples: SegmentationSamples, confidence_threshold: float, batch_size: int = 4) -> dict:
+    """Mask AP50 and exact-count rate of `net` on non-augmented `samples` (model-input resolution), and the loss."""
+    import torch
+
+    from pipeline.rock_model import decode, normalise
+    from workbench.eval.image_segmentation import MIN_TRUE_AREA_PX, MaskAP
+
+    net.eval()
+    ap, exact, loss, n = MaskAP(), 0, 0.0, 0
+    with torch.inference_mode():
+        for start in range(0, len(samples), batch_size):
+            idx = range(start, min(start + batch_size, len(samples)))
+            items = [samples.sample(i) for i in idx]
+            x = np.stack([a for a, _ in items])
+            out = net(normalise(x))
+            targets = [make_targets(inst) for _, inst in items]
+            t = {k: torch.from_numpy(np.stack([tt[k] for tt in targets])) for k in targets[0]}
+            loss += float(losses(out, t)["total"]) * len(items)
+            for (_, inst), pred in zip(items, decode(out, net.config, confidence_threshold), strict=True):
+                area = np.bincount(pred.labels.ravel(), minlength=len(pred.scores) + 1)[1:]
+                keep = np.flatnonzero(area >= MIN_TRUE_AREA_PX)
+                relabel = np.zeros(len(pred.scores) + 1, np.int64)
+                relabel[keep + 1] = np.arange(1, len(keep) + 1)
+                ap.add("all", relabel[pred.labels], pred.scores[keep], inst)
+                true_area = np.bincount(inst.ravel())[1:]
+                exact += int(len(keep) == int((true_area >= MIN_TRUE_AREA_PX).sum()))
+                n += 1
+    return {"ap50": ap.ap("all"), "exact_count_pct": 100.0 * exact / max(n, 1), "loss": loss / max(n, 1)}
+
+
+def _progress(prefix: str, done: int, total: int, t0: float, extra: str = "") -> None:
+    width = 30
+    filled = int(width * done / max(total, 1))
+    elapsed = time.perf_counter() - t0
+    eta = elapsed / max(done, 1) * (total - done)
+    bar = "#" * filled + "." * (width - filled)
+    end = "\n" if done == total else ""
+    print(f"\r{prefix} [{bar}] {done}/{total} {elapsed:4.0f} s (eta {eta:4.0f} s) {extra}", end=end, flush=True)
+
+
+def train(
+    train_images: Sequence[CocoImage],
+    val_images: Sequence[CocoImage],
+    out: Path,
+    epochs: int = 30,
+    batch_size: int = 8,
+    lr: float = 3e-3,
+    weight_decay: float = 1e-4,
+    input_size: int = 480,
+    crop: int = 320,
+    seed: int = 0,
+    confidence_threshold: float = 0.75,
+    init: Path | None = None,
+    log: Callable[[str], None] = print,
+    progress: bool = True,
+) -> list[dict]:
+    """Train a RockNet (from scratch, or from the weights at `init`) and write the best epoch's weights to `out`.
+    Returns each epoch's losses and validation metrics."""
+    import torch
+
+    from pipeline.rock_model import RockNet, load_model, normalise, save_model
+
+    torch.manual_seed(seed)
+    net = load_model(init, fuse=False) if init else RockNet()
+    net.train()
+    optimiser = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
+    samples = SegmentationSamples(train_images, input_size, augment=True, seed=seed)
+    val = SegmentationSamples(val_images, input_size, augment=False)
+    steps_per_epoch = max(1, len(samples) // batch_size)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(
+        optimiser, max_lr=lr, total_steps=epochs * steps_per_epoch, pct_start=0.1
+    )
+    history, best = [], None
+    for epoch in range(epochs):
+        samples.epoch = epoch
+        rng = np.random.default_rng([seed, epoch])
+        order = rng.permutation(len(samples))
+        net.train()
+        t0, sums = time.perf_counter(), {}
+        for step in range(steps_per_epoch):
+            x, targets = _batch(samples, order[step * batch_size : (step + 1) * batch_size])
+            x, targets = random_crop(x, targets, crop, rng)
+            out_t = net(normalise(x))
+            parts = losses(out_t, {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in targets.items()})
+            optimiser.zero_grad()
+            parts["total"].backward()
+            optimiser.step()
+            schedule.step()
+            for k, v in parts.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            if progress:
+                _progress(
+                    f"epoch {epoch + 1}/{epochs}",
+                    step + 1,
+                    steps_per_epoch,
+                    t0,
+                    f"loss {sums['total'] / (step + 1):.3f}",
+                )
+        metrics = validate(net, val, confidence_threshold) if len(val) else {}
+        entry = {"epoch": epoch + 1, "train_s": time.perf_counter() - t0}
+        entry |= {f"train_{k}": v / steps_per_epoch for k, v in sums.items()}
+        entry |= {f"val_{k}": v for k, v in metrics.items()}
+        history.append(entry)
+        log(
+            f"epoch {epoch + 1}: train loss {entry['train_total']:.3f} (heat {entry['train_heat']:.3f}, offset "
+            f"{entry['train_offset']:.3f}) | val loss {metrics.get('loss', float('nan')):.3f}, AP50 "
+            f"{metrics.get('ap50') or 0:.3f}, exact count {metrics.get('exact_count_pct', 0):.1f} % "
+            f"| {entry['train_s']:.0f} s"
+        )
+        score = (metrics.get("ap50") or 0.0, -metrics.get("loss", 0.0)) if metrics else (epoch, 0.0)
+        if best is None or score >= best:
+            best = score
+            save_model(out, net, {"epoch": epoch + 1, "seed": seed, "history": history})
+    return history
+
+
+def split_images(images: Sequence[CocoImage], val_fraction: float, seed: int) -> tuple[list, list]:
+    """A seeded random split of a user's images into (train, validation)."""
+    order = np.random.default_rng(seed).permutation(len(images))
+    n_val = round(val_fraction * len(images))
+    return [images[i] for i in order[n_val:]], [images[i] for i in order[:n_val]]
+
+
+def train_segmenter(
+    data: tuple[Path, ...] = (),
+    val_data: Path | None = None,
+    val_fraction: float = 0.15,
+    sim_configs: int = TRAIN_SEEDS[1] - TRAIN_SEEDS[0],
+    sim_val_configs: int = VAL_SEEDS[1] - VAL_SEEDS[0],
+    data_dir: Path = DEFAULT_DATA_DIR,
+    epochs: int = 12,
+    batch_size: int = 8,
+    lr: float = 3e-3,
+    weight_decay: float = 1e-4,
+    input_size: int = 480,
+    crop: int = 256,
+    seed: int = 0,
+    init: Path | None = None,
+    threads: int = 2,
+    out: Path | None = None,
+) -> int:
+    """Train the image branch's rock segmenter (RockNet) on simulator images and/or COCO instance datasets.
+
+    Simulator configs are rendered once into `data_dir` (a COCO dataset per split, reused when complete). Each
+    epoch prints its losses and the validation split's mask AP50 and exact-count rate; the best epoch is written.
+
+    Args:
+        data: COCO instance annotation files (polygons or RLE) of the user's own images, added to the training set.
+        val_data: COCO file of the validation images; default: the simulator's validation configs, or (without
+            them) a `val_fraction` split of `data`.
+        val_fraction: share of `data` held out for validation when there is no other validation set.
+        sim_configs: simulator training configs (seeds from 100; 0 = train on `data` only).
+        sim_val_configs: simulator validation configs (seeds from 900); evaluation uses seeds >= 1000.
+        data_dir: where the simulator datasets are cached.
+        epochs: passes over the training set.
+        batch_size: images per optimiser step (paper: 8).
+        lr: peak learning rate of the one-cycle schedule (AdamW).
+        weight_decay: AdamW weight decay.
+        input_size: model input side [px]: each ROI is resized to it with its aspect ratio kept and padded.
+        crop: side of the random crop of the input the network is trained on (fully convolutional: it runs on the
+            whole input afterwards); smaller is faster.
+        seed: seed of the initialisation, the augmentations and the sample order.
+        init: weights to start from (fine-tuning, e.g. the shipped ones on a user's dataset); default: from scratch.
+        threads: torch CPU threads.
+        out: weights file to write; default pipeline/assets/rock_segmenter.pt (the one the pipeline loads).
+    """
+    import torch
+
+    from pipeline.config import ImageSegmentationParams
+    from pipeline.image_segmentation import DEFAULT_WEIGHTS
+
+    torch.set_num_threads(threads)
+    t_start = time.perf_counter()
+    rois = {r[0]: tuple(r[1:]) for r in ImageSegmentationParams().rois}
+
+    def sim_split(name: str, first_seed: int, n: int) -> list[CocoImage]:
+        if n <= 0:
+            return []
+        folder = Path(data_dir) / f"{name}-{first_seed}-{n}"
+        path = folder / "annotations.json"
+        if not path.exists():
+            print(f"rendering {n} simulator configs (seeds {first_seed}-{first_seed + n - 1}) into {folder}")
+            generate_sim_dataset(folder, range(first_seed, first_seed + n), rois, log=lambda s: print(s, flush=True))
+        return load_coco(path)
+
+    train_images = sim_split("train", TRAIN_SEEDS[0], sim_configs)
+    val_images = sim_split("val", VAL_SEEDS[0], sim_val_configs)
+    t_data = time.perf_counter() - t_start
+    user = [img for path in data for img in load_coco(path)]
+    if val_data is not None:
+        val_images += load_coco(val_data)
+    elif user and not val_images:
+        user, val_images = split_images(user, val_fraction, seed)
+    train_images += user
+    if not train_images:
+        print("train-segmenter: no training images (give --data or --sim-configs > 0)")
+        return 2
+    out = out or DEFAULT_WEIGHTS
+    out.parent.mkdir(parents=True, exist_ok=True)
+    print(f"{len(train_images)} training images, {len(val_images)} validation images ({t_data:.0f} s to prepare)")
+    t0 = time.perf_counter()
+    history = train(
+        train_images, val_images, out, epochs, batch_size, lr, weight_decay, input_size, crop, seed, init=init
+    )
+    best = max(history, key=lambda e: (e.get("val_ap50") or 0.0, -e.get("val_loss", 0.0)))
+    print(f"training: {time.perf_counter() - t0:.0f} s; best epoch {best['epoch']} (val AP50 {best.get('val_ap50')})")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
+    return 0
