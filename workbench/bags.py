@@ -32,8 +32,9 @@ is logged as a warning naming the topic and message index, and the frame is skip
 Writing: `BagSink` writes each step's ranked poses (geometry_msgs/PoseArray, best first) and robot-free cloud
 (sensor_msgs/PointCloud2, float32 x y z) in the robot base frame, stamped with the input frame's stamp;
 `record_bag` writes a simulated sequence with the topics of the default topic map. Where a bag is written:
-`NAME.bag` is a ROS 1 bag, `NAME.mcap` a single-file ROS 2 bag (MCAP, zstd chunks), any other path a ROS 2 bag
-folder (metadata.yaml + MCAP). Bags are written under a temporary name and moved into place when closed.
+`NAME.bag` is a ROS 1 bag, `NAME.mcap` (MCAP, zstd chunks) or `NAME.db3` (sqlite3) a single-file ROS 2 bag, any
+other path a ROS 2 bag folder (metadata.yaml + MCAP). Bags are written under a temporary name and moved into place
+when closed.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ from rosbags.rosbag2 import Writer as Writer2
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 
 from pipeline.config import ConfigError, read_mapping
-from pipeline.frames import CameraFrame, Frame, Result, check_transform
+from pipeline.frames import CameraFrame, Frame, Result
 from pipeline.geometry import invert, transform_points
 from workbench import bag_messages as m
 from workbench.bag_sync import BagStats, Capture, Message, Synchroniser
@@ -230,25 +231,16 @@ def _chain(tree: dict[str, dict[str, np.ndarray]], root: str, target: str) -> np
 
 
 def _camera_calibration(path: Path, cameras: list[str]) -> dict[str, np.ndarray]:
-    """camera -> T_aux_cam from a camera calibration file (`T_aux_cams`, as `workbench calibrate icp` writes)."""
+    """camera -> T_aux_cam from a camera calibration file (as `workbench calibrate icp` writes), for every camera."""
+    from pipeline.calibration import load_camera_calibration
+
     try:
-        data = read_mapping(Path(path))
+        T_aux_cams = load_camera_calibration(Path(path)).T_aux_cams
     except ConfigError as e:
         raise BagError(f"camera calibration {e}") from None
-    T_aux_cams = data.get("T_aux_cams")
-    if not isinstance(T_aux_cams, dict):
-        raise BagError(f"{path}: no T_aux_cams mapping (camera name -> 4x4 T_aux_cam)")
-    out = {}
-    for camera in cameras:
-        if camera not in T_aux_cams:
-            raise BagError(f"{path}: T_aux_cams has no camera {camera!r} (it has {sorted(T_aux_cams)})")
-        try:
-            T = np.asarray(T_aux_cams[camera], np.float64)
-            check_transform(str(path), f"T_aux_cams.{camera}", T)
-        except ValueError as e:
-            raise BagError(str(e)) from None
-        out[camera] = T
-    return out
+    if missing := [c for c in cameras if c not in T_aux_cams]:
+        raise BagError(f"{path}: T_aux_cams has no camera {missing} (it has {sorted(T_aux_cams)})")
+    return {c: T_aux_cams[c] for c in cameras}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -541,9 +533,8 @@ def open_bag_source(
 
 
 def is_bag_path(path: Path) -> bool:
-    """Whether `path` names a bag to write by its suffix (.bag ROS 1, .mcap or .db3 ROS 2), or is a ROS 2 bag folder."""
-    path = Path(path)
-    return path.suffix in (".bag", ".mcap", ".db3") or (path / "metadata.yaml").exists()
+    """Whether `path` names a bag file by its suffix: .bag (ROS 1), .mcap or .db3 (one-file ROS 2)."""
+    return Path(path).suffix in (".bag", ".mcap", ".db3")
 
 
 # ---------------------------------------------------------------------------------------------------------------

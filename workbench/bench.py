@@ -225,3 +225,45 @@ def table_lines(metrics: dict) -> list[str]:
         lines.append(f"stages with no paper node here: {', '.join(unmapped)}")
     lines += textwrap.wrap(f"note: {FOOTNOTE}", 118)
     return lines
+
+
+def time_decoding(source: Iterable[Frame], frames: int, warmup: int = 1) -> dict:
+    """Per frame, the wall and CPU time the source takes to produce it (a bag: read, deserialise, decode every
+    camera, synchronise), over passes through the source until `frames` are timed after `warmup` untimed ones.
+
+    CPU time is the process's, all threads together, so it does not count time lost to other jobs on a shared host
+    the way wall time does."""
+    wall_s: list[float] = []
+    cpu_s: list[float] = []
+    shapes: set[tuple[tuple[int, int], ...]] = set()
+    skip = warmup
+    while len(wall_s) < frames:
+        got = 0
+        passing = iter(source)
+        try:
+            t, c = time.perf_counter(), time.process_time()
+            for frame in passing:
+                if skip > 0:
+                    skip -= 1
+                else:
+                    wall_s.append(time.perf_counter() - t)
+                    cpu_s.append(time.process_time() - c)
+                    shapes.add(tuple(cam.shape for cam in frame.cameras))
+                got += 1
+                if len(wall_s) == frames:
+                    break
+                t, c = time.perf_counter(), time.process_time()
+        finally:
+            getattr(passing, "close", lambda: None)()  # a generator left part way closes its reader now
+        if got == 0:
+            raise ValueError("bench: the source gave no frames")
+    wall_p50, wall_p95 = _p50_p95_ms(wall_s)
+    cpu_p50, cpu_p95 = _p50_p95_ms(cpu_s)
+    return {
+        "frames": len(wall_s),
+        "image_sizes": sorted(shapes),
+        "wall_ms_p50": wall_p50,
+        "wall_ms_p95": wall_p95,
+        "cpu_ms_p50": cpu_p50,
+        "cpu_ms_p95": cpu_p95,
+    }

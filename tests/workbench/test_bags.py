@@ -7,10 +7,10 @@ edited message by message to make each kind of damage; the slow tests record the
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import os
 import struct
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -37,6 +37,7 @@ from workbench.bags import (
     write_frame_messages,
     write_tf_static,
 )
+from workbench.bench import time_decoding
 
 H, W = 20, 32
 JOINTS = ("swing", "boom", "arm", "hammer")  # the simulated excavator's, which open_bag_source checks by default
@@ -545,30 +546,104 @@ def test_sample_recording_plays():
 
 @pytest.mark.slow
 def test_decoding_keeps_up_at_960x600(tmp_path):
-    """Both cameras of a 960x600 frame (JPEG colour, 16-bit depth) read and decoded in <= 20 ms of CPU."""
+    """Both cameras of a 960x600 frame (JPEG colour, 16-bit depth) read and decoded in <= 20 ms of CPU (median)."""
     path, _ = record_bag("sweep-7", 10, 0, tmp_path / "sweep.mcap")
-    source = open_bag_source(path)
-    list(source)  # warm the page cache
-    wall, cpu = time.perf_counter(), time.process_time()
-    n = sum(1 for _ in source)
-    wall, cpu = (time.perf_counter() - wall) / n, (time.process_time() - cpu) / n
-    print(f"decode per frame: {cpu * 1e3:.1f} ms CPU, {wall * 1e3:.1f} ms wall (load {os.getloadavg()[0]:.1f})")
-    assert n == 10
-    assert cpu <= 0.020
+    timing = time_decoding(open_bag_source(path), 20, warmup=2)
+    print(f"decode per frame: {timing} (load {os.getloadavg()[0]:.1f})")
+    assert timing["frames"] == 20 and timing["image_sizes"] == [((600, 960), (600, 960))]
+    assert timing["cpu_ms_p50"] <= 20.0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The command line
+
+
+def run_cli(argv: list[str], capsys) -> tuple[int, str]:
+    """`workbench ARGV` in this process: (exit status, stderr)."""
+    from workbench.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    return e.value.code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_cli_bad_bags_exit_1_with_the_message_and_no_traceback(tmp_path, fmt, capsys):
+    events = synthetic(fmt, 2)
+    events.drop(RIGHT.depth)
+    missing = write(events, tmp_path / "missing", fmt)
+    truncated = write(synthetic(fmt, 3), tmp_path / "truncated", fmt)
+    data = data_file(truncated).read_bytes()
+    data_file(truncated).write_bytes(data[: len(data) // 2])
+    rrd = str(tmp_path / "x.rrd")
+    for path, message in ((missing, f"topic {RIGHT.depth} (right depth) is not in the bag"), (truncated, "truncated")):
+        code, err = run_cli(["run", "--source", f"bag:{path}", "--rrd", rrd], capsys)
+        assert code == 1 and "workbench: error: " in err and message in err and "Traceback" not in err, err
+    assert not Path(rrd).exists()
+
+
+def test_cli_bad_source_and_existing_output_bag(tmp_path, capsys):
+    code, err = run_cli(["run", "--source", "rosbag:x.mcap"], capsys)
+    assert code == 1 and "expected bag:PATH" in err
+    (tmp_path / "out.mcap").write_bytes(b"")
+    code, err = run_cli(["record", "--frames", "1", "--out", str(tmp_path / "out.mcap")], capsys)
+    assert code == 1 and "exists already, not overwriting" in err and "Traceback" not in err
+
+
+@pytest.mark.skipif(not SAMPLE.exists(), reason="the sample bag is not in this checkout")
+def test_bench_decode_only_times_the_bags_frames(tmp_path):
+    from workbench.cli import bench
+
+    report = tmp_path / "decode.json"
+    assert bench(source=f"bag:{SAMPLE}", decode_only=True, frames=4, warmup=1, json=report) == 0
+    metrics = json.loads(report.read_text())["metrics"]
+    assert metrics["frames"] == 4 and metrics["image_sizes"] == [[[600, 960], [600, 960]]]
+    assert 0 < metrics["cpu_ms_p50"] <= metrics["cpu_ms_p95"]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not SAMPLE.exists(), reason="the sample bag is not in this checkout")
+def test_run_plays_the_sample_and_writes_its_outputs_with_the_input_stamps(tmp_path):
+    from workbench.cli import run
+
+    out = tmp_path / "outputs.bag"  # ROS 1 out of a ROS 2 bag: the formats are independent
+    assert run(source=f"bag:{SAMPLE}", rrd=tmp_path / "sample.rrd", out_bag=out) == 0
+    source = open_bag_source(SAMPLE)
+    stamps = [source.stamp_ns(f.index) for f in source]
+    poses, clouds = read_output_bag(out)
+    assert [p.stamp_ns for p in poses] == [c.stamp_ns for c in clouds] == stamps
+    assert {p.frame_id for p in poses + clouds} == {"base"}
+    assert all(len(c.cloud) > 1000 for c in clouds)
+    assert (tmp_path / "sample.params.yaml").exists()
+
+
+@pytest.mark.slow
+def test_record_writes_a_bag_by_suffix_or_flag_and_a_recording_folder_otherwise(tmp_path, capsys):
+    for out, flag, ros1 in (("a.bag", [], True), ("b.mcap", [], False), ("c_bag", ["--bag"], False)):
+        code, err = run_cli(
+            ["record", "--scenario", "empty", "--frames", "2", "--out", str(tmp_path / out), *flag], capsys
+        )
+        assert code == 0, err
+        source = open_bag_source(tmp_path / out)
+        assert source.is_ros1 == ros1 and len(list(source)) == 2, out
+    assert (tmp_path / "c_bag" / "metadata.yaml").exists()
+    code, err = run_cli(["record", "--scenario", "empty", "--frames", "1", "--out", str(tmp_path / "folder")], capsys)
+    assert code == 0 and (tmp_path / "folder" / "meta.json").exists(), err
 
 
 def pipeline_outputs(frames, via_bag_sink: Path | None = None):
     """(positions, rotations, cloud in base) per frame: stepping the pipeline directly, or through the live loop
     with a BagSink (the `workbench run --out-bag` wiring) and reading the sink's bag back."""
-    from pipeline.config import PipelineParams, load_machine
+    from pipeline.config import ImageSegmentationParams, PipelineParams, load_machine
     from pipeline.geometry import transform_points
-    from workbench.cli import make_pipeline
     from workbench.live import run_loop
+    from workbench.pipelines import make_pipeline
     from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
 
     desc = load_machine(DEFAULT_MACHINE)
     pipeline = make_pipeline(desc, nominal_calibration())
-    params = PipelineParams()
+    # The image branch in step with each frame: asynchronous masks would depend on the host's timing.
+    params = PipelineParams(image_segmentation=ImageSegmentationParams(inference="sync"))
     if via_bag_sink is None:
         out = []
         for frame in frames:

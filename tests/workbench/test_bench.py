@@ -6,7 +6,7 @@ import pytest
 
 from pipeline.config import PipelineParams
 from workbench import cli
-from workbench.bench import bench, preload, table_lines
+from workbench.bench import bench, preload, table_lines, time_decoding
 from workbench.sim.source import SimSource
 
 MS = 1e-3
@@ -129,3 +129,24 @@ def test_no_timed_steps_is_an_error_not_a_table_of_nans():
     steps = [(0.1, {"bilateral": 0.01}, {"cloud": 0.01})] * 2
     with pytest.raises(ValueError, match="warm-up"):
         bench(range(2), StubPipeline(clock, steps), PipelineParams(), warmup=2, clock=clock)
+
+
+class Passes:
+    """A re-iterable source of `n` stub frames per pass that counts its passes."""
+
+    def __init__(self, n: int) -> None:
+        self.n, self.passes = n, 0
+
+    def __iter__(self):
+        self.passes += 1
+        for _ in range(self.n):
+            yield SimpleNamespace(cameras=(SimpleNamespace(shape=(6, 8)), SimpleNamespace(shape=(6, 8))))
+
+
+def test_time_decoding_passes_through_the_source_again_until_enough_frames_are_timed():
+    source = Passes(2)
+    timing = time_decoding(source, 5, warmup=1)
+    assert source.passes == 3 and timing["frames"] == 5 and timing["image_sizes"] == [((6, 8), (6, 8))]
+    assert 0 <= timing["cpu_ms_p50"] <= timing["cpu_ms_p95"] and 0 <= timing["wall_ms_p50"] <= timing["wall_ms_p95"]
+    with pytest.raises(ValueError, match="no frames"):
+        time_decoding(Passes(0), 1)
