@@ -156,6 +156,7 @@ class CalibrationApp:
             with gui.add_folder("Calibrate"):
                 self.gui_step1 = gui.add_button("Run step 1 (p_aux)")
                 self.gui_step2 = gui.add_button("Run step 2 (joint offsets)")
+                self.gui_step3 = gui.add_button("Run step 3 (both, refined together)")
                 self.gui_loss = gui.add_markdown("")
                 self.gui_result = gui.add_markdown("")
             with gui.add_folder("Files"):
@@ -194,6 +195,7 @@ class CalibrationApp:
         self.gui_delete.on_click(lambda _: self.delete_selected())
         self.gui_step1.on_click(lambda _: self.run_step(1))
         self.gui_step2.on_click(lambda _: self.run_step(2))
+        self.gui_step3.on_click(lambda _: self.run_step(3))
         self.gui_save_dataset.on_click(lambda _: self.save_dataset())
         self.gui_load_dataset.on_click(lambda _: self.load_dataset())
         self.gui_save_results.on_click(lambda _: self.save_results())
@@ -355,7 +357,8 @@ class CalibrationApp:
             self.gui_loss.content = f"**Step {step}**\n\n| iteration | loss [px^2] |\n|---|---|\n" + "\n".join(losses)
 
         try:
-            solve = self.session.run_step1(on_iteration) if step == 1 else self.session.run_step2(on_iteration)
+            run = {1: self.session.run_step1, 2: self.session.run_step2, 3: self.session.run_step3}[step]
+            solve = run(on_iteration)
         except (ValueError, ConfigError) as e:
             self.gui_loss.content = f"Step {step} not run: {e}"
             return

@@ -24,6 +24,7 @@ from pipeline.calibration import (
     keypoint_arrays,
     keypoints_from_csv,
     keypoints_to_csv,
+    refine_jointly,
     reprojection_errors,
     rms,
 )
@@ -236,7 +237,7 @@ class KeypointSession:
     def rms_px(self) -> float:
         return rms(self.residuals()[2])
 
-    # -- the two steps
+    # -- the paper's two steps and the joint refinement
     def run_step1(self, on_iteration: Callable[[int, float], None] | None = None) -> Solve:
         data = keypoint_arrays(self.keypoints(), self.model, self.cameras)
         with self._lock:
@@ -255,6 +256,16 @@ class KeypointSession:
         with self._lock:
             self.calibration = calibration
             self.last_solve["step2"] = solve
+        return solve
+
+    def run_step3(self, on_iteration: Callable[[int, float], None] | None = None) -> Solve:
+        data = keypoint_arrays(self.keypoints(), self.model, self.cameras)
+        with self._lock:
+            start = self.calibration
+        calibration, solve = refine_jointly(self.robot, self.model, data, start, on_iteration)
+        with self._lock:
+            self.calibration = calibration
+            self.last_solve["step3"] = solve
         return solve
 
     # -- files (text; the caller writes it)

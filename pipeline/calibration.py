@@ -7,8 +7,13 @@ position and the joint zero offsets by reprojection-error minimisation over clic
    p_j + R_j p^{+side}_j, an offset along the joint axis onto the arm's side facing the camera (zero for the tip),
    with T_j = T_aux^-1 FK(q + dq, j), projected with C = K [R^T | -R^T t].
    Step 1 estimates p_aux from the boom frame alone at dq = 0 (L_aux); step 2 estimates dq with p_aux fixed,
-   weighting the joint frames by lambda = 0.2 against the tip (L_offsets). Both are minimised with
-   Levenberg-Marquardt on JAX Jacobians of the residuals (the paper used SGD on Brax gradients).
+   weighting the joint frames by lambda = 0.2 against the tip (L_offsets). Step 3, not in the paper, refines p_aux
+   and dq together over every keypoint with equal weights: the least-squares estimate under the same click noise on
+   every keypoint. Step 1 sees only the boom's keypoints (a quarter of them) and step 2 cannot correct what step 1
+   got wrong, so with 2 px clicks the two steps alone leave p_aux up to ~1.3 cm off and dq up to ~0.5 deg (seed 2 of
+   the simulator's calibration scenario); step 3 starts from them, so it needs no good initial guess of its own.
+   All steps are minimised with Levenberg-Marquardt on JAX Jacobians of the residuals (the paper used SGD on Brax
+   gradients).
 
 Nothing here writes files: the `*_to_*` functions return text or dicts, which the workbench writes atomically.
 """
@@ -537,6 +542,25 @@ def calibrate_joint_offsets(
     )
     offsets = tuple(float(v) for v in solve.x)
     return RobotCalibration(T_base_aux=calibration.T_base_aux, joint_offsets=offsets), solve  # type: ignore[arg-type]
+
+
+def refine_jointly(
+    robot: Robot,
+    model: KeypointModel,
+    data: KeypointArrays,
+    calibration: RobotCalibration,
+    on_iteration: Callable[[int, float], None] | None = None,
+) -> tuple[RobotCalibration, Solve]:
+    """Step 3: p_aux and dq together from `calibration` (steps 1 and 2), every keypoint weighted 1."""
+    tip = len(model.names) - 1
+    if not np.any(data.frame == 0) or not np.any(data.frame == tip):
+        raise ValueError(f"step 3 needs keypoints of {model.names[0]!r} and of the tip frame {model.names[tip]!r}")
+    res = reprojection_residuals(robot, data, calibration.T_base_aux[:3, :3])
+    x0 = np.r_[calibration.T_base_aux[:3, 3], np.asarray(calibration.joint_offsets, np.float64)]
+    solve = levenberg_marquardt(lambda x: res(x[:3], x[3:]), x0, on_iteration=on_iteration)
+    T = make_T(calibration.T_base_aux[:3, :3], solve.x[:3])
+    offsets = tuple(float(v) for v in solve.x[3:])
+    return RobotCalibration(T_base_aux=T, joint_offsets=offsets), solve  # type: ignore[arg-type]
 
 
 def reprojection_errors(

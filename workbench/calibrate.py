@@ -31,6 +31,7 @@ from pipeline.calibration import (
     keypoints_to_csv,
     load_camera_calibration,
     median_depth,
+    refine_jointly,
     reprojection_errors,
     rms,
 )
@@ -173,7 +174,7 @@ def solve_keypoints(
     lam: float = 0.2,
     log=print,
 ) -> tuple[RobotCalibration, dict]:
-    """Step 1 then step 2 from `initial`; (the calibration, a report of both steps' convergence and residuals)."""
+    """Steps 1, 2 and 3 from `initial`; (the calibration, a report of each step's convergence and the residuals)."""
     data = keypoint_arrays(keypoints, model, cameras)
     _, err0 = reprojection_errors(robot, data, initial)
     step1_cal, s1 = calibrate_p_aux(robot, model, data, initial)
@@ -182,10 +183,15 @@ def solve_keypoints(
         f"{s1.loss_history[0]:.1f} -> {s1.loss_history[-1]:.1f} px^2 in {s1.iterations} iterations, "
         f"{s1.time_s:.2f} s, converged {s1.converged}"
     )
-    final, s2 = calibrate_joint_offsets(robot, model, data, step1_cal, lam)
+    step2_cal, s2 = calibrate_joint_offsets(robot, model, data, step1_cal, lam)
     log(
         f"step 2 (dq from {len(data.q)} keypoints, lambda {lam}): loss {s2.loss_history[0]:.1f} -> "
         f"{s2.loss_history[-1]:.1f} px^2 in {s2.iterations} iterations, {s2.time_s:.2f} s, converged {s2.converged}"
+    )
+    final, s3 = refine_jointly(robot, model, data, step2_cal)
+    log(
+        f"step 3 (p_aux and dq together, every keypoint weighted 1): loss {s3.loss_history[0]:.1f} -> "
+        f"{s3.loss_history[-1]:.1f} px^2 in {s3.iterations} iterations, {s3.time_s:.2f} s, converged {s3.converged}"
     )
     _, err = reprojection_errors(robot, data, final)
     report = {
@@ -193,7 +199,7 @@ def solve_keypoints(
         "reprojection_rms_px_initial": rms(err0),
         "reprojection_rms_px": rms(err),
     }
-    for name, s in (("step1", s1), ("step2", s2)):
+    for name, s in (("step1", s1), ("step2", s2), ("step3", s3)):
         report[name] = {
             "time_s": s.time_s,
             "iterations": s.iterations,
@@ -299,7 +305,8 @@ def calibrate_keypoints(
     lam: float = 0.2,
     out: Path = CALIBRATION_DIR / "robot.yaml",
 ) -> int:
-    """Aux position and joint zero offsets by reprojection-error minimisation (paper, two steps, L_aux, L_offsets).
+    """Aux position and joint zero offsets by reprojection-error minimisation (the paper's two steps, L_aux and
+    L_offsets, then both refined together).
 
     Args:
         dataset: keypoint dataset file (CSV: camera, sample, frame, side, u_px, v_px, q0..q3).
@@ -464,8 +471,8 @@ def gui(
     print(f"calibration app: http://{host}:{app.server.get_port()}", flush=True)
     try:
         if live:
-            from workbench.pipelines import make_pipeline
             from workbench.live import run_loop
+            from workbench.pipelines import make_pipeline
 
             pipeline = make_pipeline(desc, robot_calibration)
             source = SimSource(scenario, frames, seed, machine or DEFAULT_MACHINE)

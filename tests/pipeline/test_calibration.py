@@ -26,6 +26,7 @@ from pipeline.calibration import (
     perturb,
     pose_error,
     project_keypoints,
+    refine_jointly,
     reprojection_errors,
 )
 from pipeline.config import ConfigError, RobotCalibration, from_dict, load_machine, to_dict
@@ -249,6 +250,37 @@ def test_two_steps_recover_p_aux_and_dq_from_exact_keypoints(robot):
     np.testing.assert_allclose(final.T_base_aux, step1.T_base_aux)  # p_aux fixed in step 2
 
 
+def test_step_three_recovers_both_from_a_wrong_start(robot):
+    """Exact keypoints, a start whose p_aux is off (as a step 1 at the wrong dq leaves it): step 3 finds both."""
+    model = KeypointModel.from_robot(robot)
+    T_base_aux, T_base_cams, cams = _rig()
+    dq = np.array([0.02, 0.03, -0.04, 0.05])  # the swing offset moves the boom frame: step 1 at dq = 0 is off
+    data = keypoint_arrays(_synthetic_keypoints(robot, model, T_base_aux, T_base_cams, dq), model, cams)
+    start = RobotCalibration(make_T(T_base_aux[:3, :3], T_base_aux[:3, 3] + [0.02, -0.01, 0.01]), (0.0,) * 4)
+    final, solve = refine_jointly(robot, model, data, start)
+    assert solve.converged and solve.loss_history[-1] < 1e-12 * solve.loss_history[0]
+    np.testing.assert_allclose(final.T_base_aux[:3, 3], T_base_aux[:3, 3], atol=1e-7)
+    np.testing.assert_allclose(final.joint_offsets, dq, atol=1e-8)
+
+
+@pytest.mark.slow
+def test_step_three_beats_the_two_steps_under_click_noise(robot):
+    """With 2 px clicks, the equal-weight joint estimate is closer to the truth than steps 1 and 2 over draws."""
+    model = KeypointModel.from_robot(robot)
+    T_base_aux, T_base_cams, cams = _rig()
+    dq = np.array([0.004, 0.01, -0.02, 0.03])
+    start = RobotCalibration(make_T(T_base_aux[:3, :3], T_base_aux[:3, 3] + [0.03, -0.02, 0.02]))
+    two_step, joint = [], []
+    for seed in range(4):
+        kps = _synthetic_keypoints(robot, model, T_base_aux, T_base_cams, dq, n=10, noise=2.0, seed=seed)
+        data = keypoint_arrays(kps, model, cams)
+        step2, _ = calibrate_joint_offsets(robot, model, data, calibrate_p_aux(robot, model, data, start)[0])
+        step3, _ = refine_jointly(robot, model, data, step2)
+        for out, cal in ((two_step, step2), (joint, step3)):
+            out.append(np.linalg.norm(cal.T_base_aux[:3, 3] - T_base_aux[:3, 3]))
+    assert np.mean(joint) < np.mean(two_step)
+
+
 def test_steps_need_their_frames(robot):
     model = KeypointModel.from_robot(robot)
     T_base_aux, T_base_cams, cams = _rig()
@@ -259,3 +291,5 @@ def test_steps_need_their_frames(robot):
         calibrate_p_aux(robot, model, no_boom, RobotCalibration(T_base_aux))
     with pytest.raises(ValueError, match="chisel_tip"):
         calibrate_joint_offsets(robot, model, no_tip, RobotCalibration(T_base_aux))
+    with pytest.raises(ValueError, match="step 3"):
+        refine_jointly(robot, model, no_tip, RobotCalibration(T_base_aux))

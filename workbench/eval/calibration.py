@@ -3,8 +3,9 @@
 On the simulator's `calibration` scenario (perturbed rig):
 - ICP: every non-fixed camera registered from initial guesses off the truth by exactly `icp_offset_m` and
   `icp_offset_deg` in random directions (`icp_trials` of them), and from what the source reports.
-- Keypoints: a dataset with Gaussian click noise on stored frames spread over the arm's motion, solved in two steps
-  from the nominal calibration, with the cameras as ICP (from the reported guess) left them.
+- Keypoints: a dataset with Gaussian click noise on stored frames spread over the arm's motion, solved in the
+  paper's two steps and the joint refinement (pipeline/calibration.py) from the nominal calibration, with the
+  cameras as ICP (from the reported guess) left them.
 """
 
 from __future__ import annotations
@@ -116,7 +117,7 @@ def evaluate(
         "lambda": lam,
         **report,
     }
-    for step in ("step1", "step2"):
+    for step in ("step1", "step2", "step3"):
         keypoint_metrics[step].pop("loss_history")
     # The click noise decides how close a single dataset comes: the same frames clicked again with fresh noise.
     within = [d["p_aux_err_m"] <= 0.01 and d["dq_err_deg_max"] <= 0.3 for d, _ in draws]
