@@ -1,0 +1,204 @@
+"""`workbench eval pressing`: the outcome classifier on scripted chisel/rock traces (one per outcome), the reaching
+errors, the visit order, and the MuJoCo pressing scene on a cube (a press on its top holds; one beside it misses)."""
+
+import numpy as np
+import pytest
+
+from pipeline.breaking_poses import BreakingPose, ProtoPose
+from pipeline.config import PrioritisationParams
+from pipeline.prioritisation import ScoredPose
+from workbench.eval import pressing
+from workbench.sim.layout import GRATE_CENTRE_TOP
+from workbench.sim.physics import SettledRock
+from workbench.sim.pressing import PressingParams, PressingScene
+
+DT = 0.01
+POSE = np.array([2.0, 0.0, 0.6])
+DOWN = np.array([0.0, 0.0, -1.0])
+
+
+def scripted(segments: list[tuple[float, float, bool, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A trace from segments (duration [s], tip speed [m/s], touching the target, direction): (t, tip, contact).
+    The tip starts 10 cm above POSE; the first sample is the start."""
+    t, tip, contact = [0.0], [POSE - 0.10 * DOWN], [False]
+    for duration, speed, touching, direction in segments:
+        for _ in range(round(duration / DT)):
+            t.append(t[-1] + DT)
+            tip.append(tip[-1] + speed * DT * direction)
+            contact.append(touching)
+    return np.array(t), np.array(tip), np.array(contact)
+
+
+APPROACH = (0.5, 0.2, False, DOWN)  # 10 cm at the unloaded chisel's speed: the tip reaches the pose
+
+
+def test_success_stall_on_the_target_held_to_the_end():
+    out = pressing.classify(*scripted([APPROACH, (4.5, 0.0, True, DOWN)]), POSE)
+    assert out.outcome == "success" and out.touched_target
+    assert out.detected_at_s == pytest.approx(0.5 + pressing.OutcomeParams().detect_window_s, abs=2 * DT)
+    assert out.max_distance_after_detection_m == pytest.approx(0.0, abs=1e-9)
+
+
+def test_post_contact_slip_detected_then_the_tip_leaves_the_sphere():
+    side = np.array([1.0, 0.0, 0.0])
+    trace = scripted([APPROACH, (1.0, 0.0, True, DOWN), (3.5, 0.1, True, side)])  # slides 35 cm along the rock
+    out = pressing.classify(*trace, POSE)
+    assert out.outcome == "post_contact_slip" and out.detected_at_s is not None
+    assert out.max_distance_after_detection_m > 0.2
+
+
+def test_post_contact_slip_when_the_target_is_lost_inside_the_sphere():
+    trace = scripted([APPROACH, (1.0, 0.0, True, DOWN), (0.5, 0.1, False, DOWN), (3.0, 0.0, False, DOWN)])
+    out = pressing.classify(*trace, POSE)  # the rock rolled away; the tip stops 5 cm lower on something else
+    assert out.outcome == "post_contact_slip" and out.max_distance_after_detection_m < 0.2
+
+
+def test_pre_contact_slip_touched_but_moving_with_the_rock():
+    trace = scripted([APPROACH, (1.0, 0.08, True, DOWN), (3.5, 0.2, False, DOWN)])  # pushes the rock, then free
+    out = pressing.classify(*trace, POSE)
+    assert out.outcome == "pre_contact_slip" and out.detected_at_s is None and out.touched_target
+
+
+def test_pre_contact_slip_a_stall_shorter_than_the_window_is_no_detection():
+    window = pressing.OutcomeParams().detect_window_s
+    trace = scripted([APPROACH, (window - 0.1, 0.0, True, DOWN), (4.5 - window, 0.2, False, DOWN)])
+    assert pressing.classify(*trace, POSE).outcome == "pre_contact_slip"
+    longer = pressing.OutcomeParams(detect_window_s=window - 0.2)
+    assert pressing.classify(*trace, POSE, longer).outcome == "post_contact_slip"
+
+
+def test_true_no_contact_never_touches_the_target():
+    trace = scripted([APPROACH, (0.5, 0.2, False, DOWN), (4.0, 0.0, False, DOWN)])  # stops on the grate instead
+    out = pressing.classify(*trace, POSE)
+    assert out.outcome == "true_no_contact" and not out.touched_target and out.detected_at_s is None
+
+
+def test_classify_rejects_mismatched_traces():
+    t, tip, contact = scripted([APPROACH])
+    with pytest.raises(ValueError, match="matching"):
+        pressing.classify(t, tip[:-1], contact, POSE)
+
+
+def test_reaching_errors_same_prefix_clipped_deterministic():
+    params = pressing.ReachingParams(position_sigma_m=0.05, pitch_sigma_rad=0.05)  # wide: clipping happens
+    dp, dpitch = pressing.reaching_errors(1000, 200, params)
+    dp5, dpitch5 = pressing.reaching_errors(1000, 5, params)
+    np.testing.assert_array_equal(dp[:5], dp5)
+    np.testing.assert_array_equal(dpitch[:5], dpitch5)
+    assert np.linalg.norm(dp, axis=1).max() <= params.position_max_m + 1e-12
+    assert np.abs(dpitch).max() <= params.pitch_max_rad and np.isclose(np.abs(dpitch).max(), params.pitch_max_rad)
+    assert not np.array_equal(pressing.reaching_errors(1001, 5, params)[0], dp5)
+
+
+def _pose(position, yaw=0.0, pitch=-np.pi, volume=0.01, cluster=20) -> BreakingPose:
+    proto = ProtoPose("pcl", 1, cluster, volume, np.asarray(position, float), np.array([0.0, 0.0, 1.0]))
+    return BreakingPose(proto, np.array([0.0, 0.0, 1.0]), 0.0, pitch, yaw)
+
+
+def test_reached_pose_turns_the_axis_in_the_arm_plane():
+    pose = _pose(POSE, yaw=0.3, pitch=-np.pi - 0.1)
+    R = pose.R_base_pose
+    tip, axis = pressing.reached_pose(pose.position_base, R, np.array([0.01, 0.0, 0.0]), 0.05)
+    np.testing.assert_allclose(tip, POSE + np.array([0.01, 0.0, 0.0]))
+    assert abs(axis @ R[:, 1]) < 1e-12  # stays in the plane the 4-DOF arm moves in
+    assert np.arccos(np.clip(axis @ R[:, 2], -1, 1)) == pytest.approx(0.05)
+
+
+def test_visit_order_best_first_then_away_from_the_last_visit():
+    def scored(position, volume, rank):
+        return ScoredPose(_pose(position, volume=volume), np.zeros(4), rank, 5, np.zeros(4), 0.0, rank)
+
+    big = scored([2.0, 0.0, 0.6], 0.05, 0)
+    near_big = scored([2.05, 0.0, 0.6], 0.01, 1)
+    far = scored([2.6, 0.5, 0.6], 0.01, 2)
+    params = PrioritisationParams()
+    eef = np.array([2.0, 0.0, 1.5])
+    order = pressing.visit_order([far, near_big, big], eef, params)
+    assert order[0] is big and order[1] is far and order[2] is near_big  # the last-visited criterion steers away
+    no_last = PrioritisationParams(lambda_last_visited=0.0, lambda_volume=0.0)
+    assert pressing.visit_order([far, near_big, big], eef, no_last)[0] is big  # nearest the end-effector
+
+
+def _cube_rock(side: float) -> SettledRock:
+    h = side / 2
+    v = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)], float)
+    faces = np.array(
+        [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1], [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4],
+         [1, 5, 7], [1, 7, 3]], np.int32,
+    )  # fmt: skip
+    T = np.eye(4)
+    T[:3, 3] = GRATE_CENTRE_TOP + np.array([0.0, 0.0, h])
+    return SettledRock(1, v, faces, T, (0.5, 0.5, 0.5), 0.02, 0.3)
+
+
+@pytest.fixture(scope="module")
+def cube_scene():
+    return PressingScene([_cube_rock(0.3)], PressingParams(duration_s=2.0))
+
+
+def test_press_on_a_flat_top_holds(cube_scene):
+    top = GRATE_CENTRE_TOP + np.array([0.02, 0.01, 0.3])
+    trace = cube_scene.press(top - 0.1 * DOWN, DOWN, 0)
+    assert trace.start_penetration_m == 0.0 and not trace.target_contact[0]
+    assert trace.target_contact[-1] and trace.target_displacement_m.max() < 0.01
+    assert abs(trace.tip_base[-1, 2] - top[2]) < 0.01  # stopped on the face, not through it
+    out = pressing.classify_trace(trace, top)
+    assert out.outcome == "success" and out.detected_at_s == pytest.approx(1.0, abs=0.1)
+
+
+def test_press_beside_the_rock_misses_it(cube_scene):
+    beside = GRATE_CENTRE_TOP + np.array([0.45, 0.0, 0.05])  # 30 cm clear of the cube's side, 15 cm above the grate
+    trace = cube_scene.press(beside - 0.1 * DOWN, DOWN, 0)
+    assert not trace.target_contact.any() and trace.tip_base[-1, 2] < GRATE_CENTRE_TOP[2] + 0.01
+    assert pressing.classify_trace(trace, beside).outcome == "true_no_contact"
+
+
+def test_an_untouched_layout_stays_at_rest():
+    """The settled rocks, pressed by nothing (chisel far away), move less than 2 mm in a trial: what a trial measures
+    is the chisel's doing, not creep of the contact model."""
+    from workbench.sim.physics import settle_rocks
+
+    scene = PressingScene(settle_rocks(6, 1003), PressingParams(duration_s=3.0))
+    far = np.array([50.0, 0.0, 5.0])
+    moved = [scene.press(far, DOWN, i).target_displacement_m.max() for i in range(len(scene.rocks))]
+    assert max(moved) < 0.002
+
+
+def test_pressing_params_are_checked():
+    with pytest.raises(ValueError, match="cone"):
+        PressingParams(cone="round")
+    with pytest.raises(ValueError, match="force_n"):
+        PressingParams(force_n=0.0)
+
+
+@pytest.mark.slow
+def test_evaluate_both_generators_on_the_same_scene():
+    from pipeline.config import PipelineParams, load_machine
+    from workbench.pipelines import make_pipeline
+    from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
+
+    desc = load_machine(DEFAULT_MACHINE)
+    metrics = pressing.evaluate(
+        ("ours:pcl", "centroid:pcl"),
+        6,
+        1,
+        2,
+        1000,
+        lambda: make_pipeline(desc, nominal_calibration(), image_branch=False),
+        PipelineParams(),
+        PressingParams(duration_s=2.0),
+        pressing.ReachingParams(),
+        pressing.OutcomeParams(),
+        progress=False,
+    )
+    ours, centroid = metrics["methods"]["ours:pcl"], metrics["methods"]["centroid:pcl"]
+    for m in (ours, centroid):
+        assert m["trials"] == len(m["trials_detail"]) == sum(m["poses_per_config"]) > 0
+        assert m["counts"]["no_contact"] == m["counts"]["true_no_contact"] + m["counts"]["pre_contact_slip"]
+        assert sum(m["counts"][o] for o in ("success", "post_contact_slip", "no_contact")) == m["trials"]
+        assert sum(m["pct"][o] for o in ("success", "post_contact_slip", "no_contact")) == pytest.approx(100.0)
+    assert centroid["mean_tilt_deg"] == pytest.approx(0.0, abs=1e-6)  # orthogonal to the grate
+    k = min(ours["trials"], centroid["trials"])  # the k-th visit of either method gets the same reaching error
+    for a, b in zip(ours["trials_detail"][:k], centroid["trials_detail"][:k], strict=True):
+        assert a["reaching_error_m"] == b["reaching_error_m"] and a["pitch_error_rad"] == b["pitch_error_rad"]
+    assert metrics["unavailable"] == {}

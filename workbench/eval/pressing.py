@@ -1,0 +1,472 @@
+"""`workbench eval pressing`: the paper's pressing trials ("Quality assessment of rock-breaking poses") in MuJoCo,
+for this method and the Centroid baseline on the same scenes with the same reaching errors.
+
+Protocol, per configuration c (scene "rocks-N", hammer parked at home, seed seed_base + c) and per method:
+1. the method's pipeline runs `frames` frames from the home position; the poses of the last frame are the fixed set;
+2. the set is visited in priority order, re-ranked after each visit as the paper's state machine does (the
+   prioritisation score of the remaining poses, the distance-to-last-visited criterion now measured from the pose
+   just visited; temporal counts and volumes as fixed);
+3. the k-th visited pose gets the configuration's k-th reaching error (the same for every method): a position error
+   of `position_sigma_m` per axis, its norm clipped to `position_max_m`, and a pitch error (a turn of the strike axis
+   in the arm's plane, about the pose's y axis) of `pitch_sigma_rad`, clipped to `pitch_max_rad` (the paper's
+   acceptance: a pose reached outside 0.08 m / 0.08 rad is not pressed);
+4. the rocks are reset to their settled poses, the chisel is placed `standoff_m` back along its (erroneous) axis
+   from the (erroneous) reached position and pushed along that axis with a constant force for `duration_s`
+   (`workbench.sim.pressing`);
+5. the trace is classified (`classify`). The target rock is the true rock whose mesh lies nearest the pose's
+   position; the sphere of the slip criterion is centred at the pose's position.
+
+Outcomes, from a trace sampled every few ms (`classify`):
+- contact is *detected* at the first time t at which, over the window [t - detect_window_s, t], the chisel has
+  touched the target rock at every sample and the tip has moved slower than `still_speed_m_s`: the machine stalls
+  against the rock while its actuator pushes. It stands in for the paper's detector (a learned model's prediction
+  diverging from the still machine over a 1.5 s window), which a mere touch does not trigger;
+- success: contact detected, the tip inside the sphere of `sphere_radius_m` about the pose from then to the end,
+  and still on the target rock at the end (stable contact held);
+- post-contact slip: contact detected, but then the tip left the sphere or the chisel lost the target rock;
+- no contact: never detected, split into pre-contact slip (the chisel touched the target rock at some point, but it
+  moved or the chisel slid off before contact was stable) and true no contact (it never touched the target rock).
+
+Methods are parameter sets (`METHODS`): the surface generator or the Centroid baseline, over the segmentation sources
+named; a method whose sources the pipeline lacks (the image branch not wired) is reported as unavailable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from pipeline.config import PipelineParams, PrioritisationParams
+from pipeline.prioritisation import ScoredPose, normalise, score
+from pipeline.runner import Pipeline
+from workbench.sim.pressing import PressingParams, PressingScene, PressTrace
+from workbench.sim.source import SimSource
+
+OUTCOMES = ("success", "post_contact_slip", "no_contact", "true_no_contact", "pre_contact_slip")
+
+
+@dataclass(frozen=True)
+class Method:
+    """A pose generator over segmentation sources: one column of the comparison."""
+
+    generator: str  # "surface" | "centroid"
+    sources: tuple[str, ...]
+
+
+# The paper's three (ours over both sources; Centroid img and img+pcl), then the same-segmentation controls.
+METHODS = {
+    "ours:pcl+img": Method("surface", ("pcl", "img")),
+    "centroid:img": Method("centroid", ("img",)),
+    "centroid:img+pcl": Method("centroid", ("img", "pcl")),
+    "ours:pcl": Method("surface", ("pcl",)),
+    "centroid:pcl": Method("centroid", ("pcl",)),
+}
+
+# The paper's table "Quality assessment of rock-breaking poses" (real world, 111 poses of 11 configurations) [%]:
+# outcome -> (quantitative, qualitative); the split of "no contact" is qualitative only.
+PAPER = {
+    "success": (72.07, 72.07),
+    "post_contact_slip": (0.00, 3.60),
+    "no_contact": (27.93, 24.32),
+    "true_no_contact": (None, 10.81),
+    "pre_contact_slip": (None, 13.51),
+}
+
+
+@dataclass(frozen=True)
+class ReachingParams:
+    """The reaching controller's error: where the chisel actually is when the pose counts as reached."""
+
+    position_sigma_m: float = 0.02
+    """Standard deviation of the tip position error, per axis [m]."""
+    position_max_m: float = 0.08
+    """The error's norm is clipped to this (the paper's acceptance distance) [m]."""
+    pitch_sigma_rad: float = 0.02
+    """Standard deviation of the pitch error (a turn of the strike axis in the arm's plane) [rad]."""
+    pitch_max_rad: float = 0.08
+    """The pitch error is clipped to +- this (the paper's acceptance angle) [rad]."""
+
+
+@dataclass(frozen=True)
+class OutcomeParams:
+    """How a trace is classified (see the module docstring)."""
+
+    sphere_radius_m: float = 0.20
+    """The paper's slip sphere about the target pose [m]."""
+    detect_window_s: float = 0.5
+    """Contact is detected after the chisel has stalled on the target rock this long [s]."""
+    still_speed_m_s: float = 0.02
+    """Tip speed below which the chisel counts as stalled [m/s] (a tenth of the unloaded chisel's speed)."""
+
+
+@dataclass(frozen=True)
+class Outcome:
+    outcome: str  # "success" | "post_contact_slip" | "true_no_contact" | "pre_contact_slip"
+    detected_at_s: float | None  # when contact was detected
+    touched_target: bool
+    max_distance_after_detection_m: float | None  # farthest the tip got from the pose once contact was detected
+
+
+def classify(
+    t: np.ndarray,
+    tip_base: np.ndarray,
+    target_contact: np.ndarray,
+    pose_position_base: np.ndarray,
+    params: OutcomeParams | None = None,
+) -> Outcome:
+    """The outcome of a trial from its trace: times (T,), tip positions (T, 3), contact with the target (T,) bool."""
+    params = params or OutcomeParams()
+    t = np.asarray(t, np.float64)
+    tip = np.asarray(tip_base, np.float64).reshape(-1, 3)
+    touching = np.asarray(target_contact, bool)
+    if not (len(t) == len(tip) == len(touching)) or len(t) < 2:
+        raise ValueError(
+            f"classify: expected matching traces of >= 2 samples, got {len(t)}, {len(tip)}, {len(touching)}"
+        )
+    # Tip speed over each sample interval, assigned to the interval's end; sample 0 counts as still.
+    speed = np.r_[0.0, np.linalg.norm(np.diff(tip, axis=0), axis=1) / np.maximum(np.diff(t), 1e-12)]
+    stalled = touching & (speed < params.still_speed_m_s)
+    touched = bool(touching.any())
+    # Index of the first sample ending a run of stalled samples that spans detect_window_s.
+    detected = None
+    run_start = None
+    for k in range(len(t)):
+        if not stalled[k]:
+            run_start = None
+            continue
+        run_start = k if run_start is None else run_start
+        if t[k] - t[run_start] >= params.detect_window_s - 1e-9:
+            detected = k
+            break
+    if detected is None:
+        return Outcome("pre_contact_slip" if touched else "true_no_contact", None, touched, None)
+    distance = np.linalg.norm(tip[detected:] - np.asarray(pose_position_base, np.float64), axis=1)
+    held = bool(distance.max() <= params.sphere_radius_m and touching[-1])
+    return Outcome("success" if held else "post_contact_slip", float(t[detected]), touched, float(distance.max()))
+
+
+def classify_trace(trace: PressTrace, pose_position_base: np.ndarray, params: OutcomeParams | None = None) -> Outcome:
+    return classify(trace.t, trace.tip_base, trace.target_contact, pose_position_base, params)
+
+
+def reaching_errors(seed: int, n: int, params: ReachingParams) -> tuple[np.ndarray, np.ndarray]:
+    """((n, 3) position errors [m], (n,) pitch errors [rad]) for the visits of one configuration (deterministic)."""
+    # One stream each, so the first k errors are the same whatever n: every method gets the same k-th error.
+    dp = np.random.default_rng([seed, 0x5E55, 0]).normal(0.0, params.position_sigma_m, (n, 3))
+    norm = np.linalg.norm(dp, axis=1, keepdims=True)
+    dp = np.where(norm > params.position_max_m, dp * params.position_max_m / np.maximum(norm, 1e-12), dp)
+    dpitch = np.random.default_rng([seed, 0x5E55, 1]).normal(0.0, params.pitch_sigma_rad, n)
+    dpitch = np.clip(dpitch, -params.pitch_max_rad, params.pitch_max_rad)
+    return dp, dpitch
+
+
+def reached_pose(
+    position_base: np.ndarray, R_base_pose: np.ndarray, dp: np.ndarray, dpitch: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(reached tip position (3,), reached strike axis (3,)): the pose with a reaching error.
+
+    The pitch error turns the strike axis (the pose's z) about the pose's y axis, the normal of the arm's plane.
+    """
+    turn = Rotation.from_rotvec(dpitch * R_base_pose[:, 1]).as_matrix()
+    return np.asarray(position_base, np.float64) + dp, turn @ R_base_pose[:, 2]
+
+
+def visit_order(poses: Sequence[ScoredPose], eef_base: np.ndarray, params: PrioritisationParams) -> list[ScoredPose]:
+    """The fixed set in the order the paper's state machine visits it: the best-scored pose first, then the set
+    re-scored without it, its distance-to-last-visited criterion now measured from the pose just visited."""
+    remaining = list(poses)
+    order: list[ScoredPose] = []
+    last = None
+    while remaining:
+        positions = np.array([p.pose.position_base for p in remaining]).reshape(-1, 3)
+        d_eef = np.linalg.norm(positions - eef_base, axis=1)
+        d_last = np.zeros(len(remaining)) if last is None else np.linalg.norm(positions - last, axis=1)
+        criteria = np.stack(
+            [
+                normalise(1.0 / (d_eef + params.distance_epsilon_m)),
+                normalise(np.array([p.temporal for p in remaining], np.float64)),
+                normalise(np.array([p.pose.proto.rock_volume_m3 for p in remaining])),
+                normalise(d_last),
+            ],
+            axis=1,
+        )
+        best = int(np.argmax(score(criteria, params)))  # first of equals: the pipeline's rank breaks ties
+        order.append(remaining.pop(best))
+        last = order[-1].pose.position_base
+    return order
+
+
+class TruthRocks:
+    """The settled rocks' meshes: which rock a pose lies on, and the true surface normal there."""
+
+    def __init__(self, rocks: Sequence, spacing_m: float = 0.01) -> None:
+        centroids, normals, areas, ids = [], [], [], []
+        for i, rock in enumerate(rocks):
+            v = rock.vertices_base()
+            a, b, c = (v[rock.triangles[:, k]] for k in range(3))
+            cross = np.cross(b - a, c - a)
+            area = 0.5 * np.linalg.norm(cross, axis=1)
+            # Triangle centroids plus the vertices, so the nearest-surface query is fine on large triangles too.
+            centroids += [(a + b + c) / 3.0]
+            normals += [cross / np.maximum(2 * area[:, None], 1e-12)]
+            areas += [area]
+            ids += [np.full(len(area), i)]
+        self.points = np.concatenate(centroids) if centroids else np.zeros((0, 3))
+        self.normals = np.concatenate(normals) if normals else np.zeros((0, 3))
+        self.areas = np.concatenate(areas) if areas else np.zeros(0)
+        self.ids = np.concatenate(ids) if ids else np.zeros(0, np.int64)
+        self.tree = cKDTree(self.points) if len(self.points) else None
+
+    def nearest(self, position_base: np.ndarray) -> tuple[int, float]:
+        """(index of the rock whose surface is nearest, distance to it [m]); (-1, inf) without rocks."""
+        if self.tree is None:
+            return -1, float("inf")
+        d, k = self.tree.query(np.asarray(position_base, np.float64))
+        return int(self.ids[k]), float(d)
+
+    def surface_normal(self, position_base: np.ndarray, rock: int, radius_m: float = 0.03) -> np.ndarray | None:
+        """(3,) area-weighted mean outward normal of `rock`'s surface within `radius_m` of its point nearest the
+        position: the face the chisel point meets, at about the point's size."""
+        if self.tree is None or rock < 0:
+            return None
+        mine = np.flatnonzero(self.ids == rock)
+        nearest = mine[np.argmin(np.linalg.norm(self.points[mine] - position_base, axis=1))]
+        near = mine[np.linalg.norm(self.points[mine] - self.points[nearest], axis=1) <= radius_m]
+        n = (self.normals[near] * self.areas[near, None]).sum(axis=0)
+        return n / np.linalg.norm(n) if np.linalg.norm(n) > 0 else None
+
+
+class SharedSegmenter:
+    """A segmentation source whose rocks, per frame, are computed once and handed to every method's pipeline: the
+    methods differ only in stage 4, so stages 1-3 (and the image branch's masks) are the same for all of them."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self._by_frame: dict[int, object] = {}
+
+    def segment(self, frame, cameras, T_base_aux, params):
+        if frame.index not in self._by_frame:
+            self._by_frame[frame.index] = self.inner.segment(frame, cameras, T_base_aux, params)
+        return self._by_frame[frame.index]
+
+
+def fixed_poses(
+    frames: Sequence, pipelines: dict[str, Pipeline], params: dict[str, PipelineParams]
+) -> dict[str, tuple[tuple[ScoredPose, ...], np.ndarray]]:
+    """Per method: the ranked poses of the last of `frames`, and the chisel tip at home then (base frame)."""
+    out = {}
+    for name, pipeline in pipelines.items():
+        result = None
+        for frame in frames:
+            result = pipeline.step(frame, params[name])
+        assert result is not None
+        tip_link = pipeline.robot.link_names[pipeline.robot.tip_index]
+        out[name] = (result.poses, result.T_base_links[tip_link][:3, 3].copy())
+    return out
+
+
+def run_trials(
+    scene: PressingScene,
+    truth: TruthRocks,
+    ordered: Sequence[ScoredPose],
+    errors: tuple[np.ndarray, np.ndarray],
+    outcome_params: OutcomeParams,
+) -> list[dict]:
+    """Press each pose of the visit order with its reaching error; one record per trial."""
+    dps, dpitches = errors
+    records = []
+    for k, scored in enumerate(ordered):
+        pose = scored.pose
+        rock, distance = truth.nearest(pose.position_base)
+        tip, axis = reached_pose(pose.position_base, pose.R_base_pose, dps[k], float(dpitches[k]))
+        start = tip - scene.params.standoff_m * axis
+        trace = scene.press(start, axis, rock)
+        outcome = classify_trace(trace, pose.position_base, outcome_params)
+        normal = truth.surface_normal(pose.position_base, rock)
+        incidence = None if normal is None else float(np.degrees(np.arccos(np.clip(-axis @ normal, -1.0, 1.0))))
+        records.append(
+            {
+                "visit": k,
+                "rank": scored.rank,
+                "source": pose.proto.source,
+                "target_rock_id": scene.rocks[rock].rock_id if rock >= 0 else None,
+                "pose_to_rock_m": distance,
+                "tilt_deg": float(np.degrees(pose.tilt_rad)),
+                "incidence_deg": incidence,
+                "reaching_error_m": float(np.linalg.norm(dps[k])),
+                "pitch_error_rad": float(dpitches[k]),
+                "outcome": outcome.outcome,
+                "detected_at_s": outcome.detected_at_s,
+                "touched_target": outcome.touched_target,
+                "max_distance_after_detection_m": outcome.max_distance_after_detection_m,
+                "max_target_displacement_m": float(trace.target_displacement_m.max()),
+                "touched_other": bool(trace.other_contact.any()),
+                "start_penetration_m": trace.start_penetration_m,
+            }
+        )
+    return records
+
+
+def summarise(trials: Sequence[dict], friction: float) -> dict:
+    """Outcome rates [%] over the trials, and what explains them (pose tilt, incidence on the true surface)."""
+    n = len(trials)
+    counts = {o: sum(t["outcome"] == o for t in trials) for o in OUTCOMES}
+    counts["no_contact"] = counts["true_no_contact"] + counts["pre_contact_slip"]
+    pct = {o: (100.0 * counts[o] / n if n else None) for o in OUTCOMES}
+    incidence = np.array([t["incidence_deg"] for t in trials if t["incidence_deg"] is not None])
+    friction_deg = float(np.degrees(np.arctan(friction)))
+    by_outcome = {}
+    for o in ("success", "post_contact_slip", "true_no_contact", "pre_contact_slip"):
+        inc = [t["incidence_deg"] for t in trials if t["outcome"] == o and t["incidence_deg"] is not None]
+        by_outcome[o] = float(np.mean(inc)) if inc else None
+    return {
+        "trials": n,
+        "counts": counts,
+        "pct": pct,
+        "poses_per_config": None,
+        "mean_tilt_deg": float(np.mean([t["tilt_deg"] for t in trials])) if n else None,
+        "mean_incidence_deg": float(incidence.mean()) if len(incidence) else None,
+        "incidence_above_friction_angle_pct": float(100.0 * np.mean(incidence > friction_deg))
+        if len(incidence)
+        else None,
+        "friction_angle_deg": friction_deg,
+        "mean_incidence_deg_by_outcome": by_outcome,
+        "mean_pose_to_rock_m": float(np.mean([t["pose_to_rock_m"] for t in trials])) if n else None,
+        "started_penetrating": sum(t["start_penetration_m"] > 1e-3 for t in trials),
+    }
+
+
+def evaluate(
+    methods: Sequence[str],
+    n_rocks: int,
+    configs: int,
+    frames: int,
+    seed_base: int,
+    make_pipeline: Callable[[], Pipeline],
+    params: PipelineParams,
+    pressing: PressingParams,
+    reaching: ReachingParams,
+    outcome: OutcomeParams,
+    progress: bool = True,
+) -> dict:
+    """metrics[method] = summary (with per-trial records under "trials_detail"); unavailable methods listed apart."""
+    from tqdm import tqdm
+
+    probe = make_pipeline()
+    have = {"pcl", *(s.name for s in probe.segmenters)}
+    available = [m for m in methods if set(METHODS[m].sources) <= have]
+    unavailable = {m: sorted(set(METHODS[m].sources) - have) for m in methods if m not in available}
+    needed = {s for m in available for s in METHODS[m].sources}
+    # The image branch on each frame's own images (not the live loop's latest finished masks): deterministic.
+    params = dataclasses.replace(
+        params, image_segmentation=dataclasses.replace(params.image_segmentation, inference="sync")
+    )
+    method_params = {
+        m: dataclasses.replace(
+            params,
+            pose_generation=dataclasses.replace(
+                params.pose_generation, generator=METHODS[m].generator, sources=METHODS[m].sources
+            ),
+        )
+        for m in available
+    }
+    trials: dict[str, list[dict]] = {m: [] for m in available}
+    poses_per_config: dict[str, list[int]] = {m: [] for m in available}
+    bar = tqdm(total=configs, desc="pressing", unit="config", disable=not progress)
+    t0 = time.perf_counter()
+    for c in range(configs):
+        seed = seed_base + c
+        source = SimSource(f"rocks-{n_rocks}", frames, seed)
+        rendered = [source.frame(i) for i in range(frames)]
+        pipelines = {m: make_pipeline() for m in available}
+        if pipelines:
+            shared = tuple(SharedSegmenter(s) for s in next(iter(pipelines.values())).segmenters if s.name in needed)
+            for pipeline in pipelines.values():
+                pipeline.segmenters = shared
+        fixed = fixed_poses(rendered, pipelines, method_params)
+        scene = PressingScene(source.rocks, pressing)
+        truth = TruthRocks(source.rocks)
+        n_max = max((len(p) for p, _ in fixed.values()), default=0)
+        errors = reaching_errors(seed, n_max, reaching)
+        for m in available:
+            poses, eef = fixed[m]
+            order = visit_order(poses, eef, params.prioritisation)
+            records = run_trials(scene, truth, order, errors, outcome)
+            for r in records:
+                r.update(config=c, seed=seed)
+            trials[m] += records
+            poses_per_config[m].append(len(poses))
+        done = {m: sum(t["outcome"] == "success" for t in trials[m]) for m in available}
+        bar.set_postfix({m: f"{done[m]}/{len(trials[m])}" for m in available}, refresh=False)
+        bar.update(1)
+    bar.close()
+    out: dict[str, dict] = {}
+    for m in available:
+        summary = summarise(trials[m], pressing.friction)
+        summary["poses_per_config"] = poses_per_config[m]
+        summary["method"] = dataclasses.asdict(METHODS[m])
+        summary["trials_detail"] = trials[m]
+        out[m] = summary
+    return {"methods": out, "unavailable": unavailable, "wall_s": time.perf_counter() - t0}
+
+
+def _fmt(value: float | None, width: int = 9) -> str:
+    return f"{'--':>{width}s}" if value is None else f"{value:{width}.2f}"
+
+
+LABELS = {
+    "success": "Success rate",
+    "post_contact_slip": "Post-contact slip",
+    "no_contact": "No contact detected",
+    "true_no_contact": "  -> True no contact",
+    "pre_contact_slip": "  -> Pre-contact slip",
+}
+
+
+def print_table(metrics: dict) -> None:
+    """The paper's table laid out per method, its real-world figures beside ours, then the explanatory columns."""
+    methods = metrics["methods"]
+    names = list(methods)
+    header = f"{'Performance metrics [%]':24s}{'paper qn.':>10s}{'paper ql.':>10s}" + "".join(
+        f"{n:>18s}" for n in names
+    )
+    print(header)
+    print("-" * len(header))
+    for o in ("success", "post_contact_slip", "no_contact", "true_no_contact", "pre_contact_slip"):
+        quant, qual = PAPER[o]
+        row = f"{LABELS[o]:24s}{_fmt(quant, 10)}{_fmt(qual, 10)}"
+        row += "".join(f"{_fmt(methods[n]['pct'][o], 18)}" for n in names)
+        print(row)
+    print("-" * len(header))
+    extra = [
+        ("trials (poses)", lambda m: f"{m['trials']:18d}"),
+        (
+            "poses per config",
+            lambda m: _fmt(float(np.mean(m["poses_per_config"])) if m["poses_per_config"] else None, 18),
+        ),
+        ("mean |pitch| deg", lambda m: _fmt(m["mean_tilt_deg"], 18)),
+        ("mean incidence deg", lambda m: _fmt(m["mean_incidence_deg"], 18)),
+        ("incidence > friction %", lambda m: _fmt(m["incidence_above_friction_angle_pct"], 18)),
+        (
+            "pose to rock mm",
+            lambda m: _fmt(None if m["mean_pose_to_rock_m"] is None else 1e3 * m["mean_pose_to_rock_m"], 18),
+        ),
+    ]
+    for label, cell in extra:
+        print(f"{label:24s}{'':10s}{'':10s}" + "".join(cell(methods[n]) for n in names))
+    print(
+        "paper: real world, 111 poses, quantitative (qn.) and observer's qualitative (ql.) assessment; incidence: "
+        "angle between the chisel axis and the true rock surface normal where the pose lies (friction angle "
+        f"{next(iter(methods.values()))['friction_angle_deg']:.1f} deg)"
+        if methods
+        else "no method ran"
+    )
+    for m, missing in metrics["unavailable"].items():
+        print(f"{m}: not run, the pipeline has no {'/'.join(missing)} segmentation source")

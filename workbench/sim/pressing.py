@@ -1,0 +1,256 @@
+"""Pressing trials in MuJoCo: the chisel driven along its axis into a settled rock layout with a constant force.
+
+The scene is the one `workbench.sim.physics` settled: the rocks as free bodies colliding as the convex hulls of
+their meshes (same density and friction), the grate as its boxes, the floor. The hammer is reduced to what touches
+the rocks: the chisel's point (a cone, 6 mm to 35 mm radius over 5 cm), its shank (35 mm radius, up to 22 cm above
+the tip) and the bottom of the hammer body (16 cm radius, from 23 cm above the tip), the sizes of the simulated
+excavator's hammer (`workbench.sim.excavator.hammer_mesh`).
+
+The chisel keeps the orientation the reaching controller gave it (the 4-DOF arm holds its pitch) and translates on
+three slide joints in its own frame: one along its axis, two across it. Along the axis the boom's actuator pushes
+with a constant force; against motion in any direction the arm resists viscously, with the damping that makes the
+unloaded chisel advance at `free_speed_m_s` (a hydraulic actuator on a constant current moves at about constant
+speed until it stalls, then pushes with its full force). Across the axis a stiff spring holds the chisel on its
+start line (`lateral_stiffness_n_m`, default 1e6 N/m: 2 mm under the full force): only the boom is driven, the
+arm's other joints hold their positions, so the tip cannot wander across its axis; what moves is the rock. At 0 the
+chisel is free across its axis and slides off any face inclined to it by more than the friction angle (the upper
+bound on slip; `workbench eval pressing --lateral-stiffness-n-m 0`). Gravity on the chisel is compensated: the
+force is the net push.
+
+Contact friction between the chisel and anything is `friction` (the chisel's geoms have priority, so MuJoCo uses
+theirs); rock-rock and rock-grate contacts keep the settling friction. Friction uses MuJoCo's elliptic (Coulomb)
+cone with a frictional impedance ten times the normal one: with MuJoCo's defaults (pyramidal cone, ratio 1) the
+soft friction constraint lets rocks creep on the bars, up to 2 cm in 5 s with no chisel at all, and under the
+chisel's load much more; with these settings an untouched layout stays within about 1 mm over a trial.
+Deterministic: no randomness here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from workbench.sim.physics import ROCK_DENSITY_KG_M3, ROCK_FRICTION, STEEL_FRICTION, SettledRock
+from workbench.sim.rocks import collision_hull
+from workbench.sim.world import grate_boxes
+
+# The chisel's collision shape, from the excavator's hammer mesh (tip at z = 0, z up the chisel).
+POINT_LENGTH_M = 0.05
+POINT_TIP_RADIUS_M = 0.006
+SHANK_RADIUS_M = 0.035
+SHANK_TOP_M = 0.22
+BODY_BOTTOM_M = 0.23
+BODY_TOP_M = 0.75
+BODY_RADIUS_M = 0.16
+CHISEL_MASS_KG = 40.0  # the moving mass the rock feels (chisel and a share of the hammer)
+CHISEL = {  # recorded with the results
+    "point_length_m": POINT_LENGTH_M,
+    "point_tip_radius_m": POINT_TIP_RADIUS_M,
+    "shank_radius_m": SHANK_RADIUS_M,
+    "shank_top_m": SHANK_TOP_M,
+    "body_bottom_m": BODY_BOTTOM_M,
+    "body_top_m": BODY_TOP_M,
+    "body_radius_m": BODY_RADIUS_M,
+    "mass_kg": CHISEL_MASS_KG,
+}
+
+
+@dataclass(frozen=True)
+class PressingParams:
+    """The pressing trial's physics; every field is recorded with the evaluation's results."""
+
+    force_n: float = 2000.0
+    """Constant force along the chisel axis, into the rock [N] (the paper presses through the boom actuator)."""
+    friction: float = 0.5
+    """Sliding friction coefficient of the chisel against rock and steel."""
+    duration_s: float = 5.0
+    """How long the force is applied [s]."""
+    standoff_m: float = 0.10
+    """The chisel tip starts this far back from the (reached) pose along the chisel axis."""
+    free_speed_m_s: float = 0.2
+    """Speed of the unloaded chisel under the force: sets the arm's viscous resistance, force / free speed."""
+    lateral_stiffness_n_m: float = 1.0e6
+    """Spring holding the chisel on its start line across its axis [N/m]: the arm's joints other than the boom hold
+    their positions, so the tip yields only by the structure's compliance (2 mm under the full force); 0: free."""
+    timestep_s: float = 0.002
+    """MuJoCo time step [s] (the settling simulation's)."""
+    record_every_s: float = 0.01
+    """Trace sampling period [s]."""
+    cone: str = "elliptic"
+    """MuJoCo's friction cone: "elliptic" (the Coulomb cone) or "pyramidal" (its approximation, MuJoCo's default,
+    whose edges share one budget between sliding, torsional and rolling friction)."""
+    impratio: float = 10.0
+    """MuJoCo's ratio of frictional to normal constraint impedance. At 1 (MuJoCo's default) the soft friction
+    constraint lets rocks loaded with several times their weight creep on the bars; MuJoCo advises > 1 with elliptic
+    cones for friction that holds."""
+    noslip_iterations: int = 0
+    """MuJoCo's no-slip solver passes (0: off), another cure for creep (slower)."""
+    contact_timeconst_s: float = 0.02
+    """MuJoCo's contact time constant (solref[0]) for every contact: smaller is stiffer (>= 2 time steps)."""
+
+    def __post_init__(self) -> None:
+        if self.cone not in ("elliptic", "pyramidal"):
+            raise ValueError(f"PressingParams.cone: expected 'elliptic' or 'pyramidal', got {self.cone!r}")
+        for name in ("force_n", "free_speed_m_s", "duration_s", "timestep_s", "record_every_s", "impratio"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PressingParams.{name}: expected > 0, got {getattr(self, name)}")
+        if self.friction < 0 or self.lateral_stiffness_n_m < 0 or self.standoff_m < 0 or self.noslip_iterations < 0:
+            raise ValueError("PressingParams: friction, lateral_stiffness_n_m, standoff_m, noslip_iterations >= 0")
+        if self.contact_timeconst_s < 2 * self.timestep_s:
+            raise ValueError(
+                f"PressingParams.contact_timeconst_s: expected >= 2 time steps ({2 * self.timestep_s}), "
+                f"got {self.contact_timeconst_s}"
+            )
+
+
+@dataclass(frozen=True, eq=False)
+class PressTrace:
+    """What one trial recorded, sampled every `record_every_s` (sample 0 is the start, before any step)."""
+
+    t: np.ndarray  # (T,) [s]
+    tip_base: np.ndarray  # (T, 3) chisel tip position, base frame
+    target_contact: np.ndarray  # (T,) bool: a chisel geom touches the target rock
+    other_contact: np.ndarray  # (T,) bool: a chisel geom touches another rock, the grate or the floor
+    target_displacement_m: np.ndarray  # (T,) distance of the target rock's centre from where it started
+    start_penetration_m: float  # deepest chisel overlap with anything at the start (0: clear)
+
+
+def _floats(a: np.ndarray) -> str:
+    return " ".join(f"{x:.9g}" for x in np.asarray(a).ravel())
+
+
+def _point_mesh(segments: int = 16) -> np.ndarray:
+    """(2 * segments, 3) the chisel point: two rings, the tip's and the shank's, 5 cm apart."""
+    a = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
+    ring = np.stack([np.cos(a), np.sin(a)], axis=1)
+    low = np.c_[POINT_TIP_RADIUS_M * ring, np.zeros(segments)]
+    high = np.c_[SHANK_RADIUS_M * ring, np.full(segments, POINT_LENGTH_M)]
+    return np.concatenate([low, high])
+
+
+def pressing_mjcf(rocks: list[SettledRock], params: PressingParams) -> str:
+    """The MJCF of the scene: floor, grate boxes, the rocks as free bodies and the chisel on its slide joints."""
+    hulls = [collision_hull(r.vertices_rock) for r in rocks]
+    centres, halves = grate_boxes()
+    assets = "\n".join(
+        f'    <mesh name="rock{i}" vertex="{_floats(v)}" face="{_floats(f)}" inertia="exact"/>'
+        for i, (v, f) in enumerate(hulls)
+    )
+    boxes = "\n".join(
+        f'    <geom type="box" pos="{_floats(c)}" size="{_floats(h)}" friction="{_floats(STEEL_FRICTION)}"/>'
+        for c, h in zip(centres, halves, strict=True)
+    )
+    bodies = "\n".join(
+        f'    <body name="rock{i}"><freejoint name="rock{i}"/>'
+        f'<geom name="rock{i}" type="mesh" mesh="rock{i}" density="{ROCK_DENSITY_KG_M3}" '
+        f'friction="{_floats(ROCK_FRICTION)}"/></body>'
+        for i in range(len(hulls))
+    )
+    damping = params.force_n / params.free_speed_m_s
+    chisel_friction = f"{params.friction} 0.005 0.0001"
+    slide = f'type="slide" damping="{damping:.9g}"'
+    lateral = f'{slide} stiffness="{params.lateral_stiffness_n_m:.9g}"'
+    return f"""<mujoco model="pressing">
+  <option timestep="{params.timestep_s}" integrator="implicitfast" cone="{params.cone}" impratio="{params.impratio}"
+          noslip_iterations="{params.noslip_iterations}"/>
+  <default><geom condim="6" solref="{params.contact_timeconst_s} 1"/></default>
+  <asset>
+{assets}
+    <mesh name="point" vertex="{_floats(_point_mesh())}"/>
+  </asset>
+  <worldbody>
+    <geom type="plane" size="10 10 0.1"/>
+{boxes}
+{bodies}
+    <body name="chisel" gravcomp="1">
+      <inertial pos="0 0 0" mass="{CHISEL_MASS_KG}" diaginertia="1 1 1"/>
+      <joint name="chisel_x" axis="1 0 0" {lateral}/>
+      <joint name="chisel_y" axis="0 1 0" {lateral}/>
+      <joint name="chisel_axial" axis="0 0 1" {slide}/>
+      <geom name="chisel_point" type="mesh" mesh="point" condim="3" priority="1" friction="{chisel_friction}"/>
+      <geom name="chisel_shank" type="cylinder" fromto="0 0 {POINT_LENGTH_M} 0 0 {SHANK_TOP_M}"
+            size="{SHANK_RADIUS_M}" condim="3" priority="1" friction="{chisel_friction}"/>
+      <geom name="chisel_body" type="cylinder" fromto="0 0 {BODY_BOTTOM_M} 0 0 {BODY_TOP_M}"
+            size="{BODY_RADIUS_M}" condim="3" priority="1" friction="{chisel_friction}"/>
+    </body>
+  </worldbody>
+</mujoco>"""
+
+
+def chisel_frame(strike_axis_base: np.ndarray) -> np.ndarray:
+    """(3, 3) the chisel's orientation for a strike axis: z = -axis (from the tip up into the hammer)."""
+    z = -np.asarray(strike_axis_base, np.float64) / np.linalg.norm(strike_axis_base)
+    helper = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+class PressingScene:
+    """One rock layout, built once; `press` runs a trial from the settled layout (the rocks reset every time)."""
+
+    def __init__(self, rocks: list[SettledRock], params: PressingParams | None = None) -> None:
+        self.params = params or PressingParams()
+        self.rocks = list(rocks)
+        self.model = mujoco.MjModel.from_xml_string(pressing_mjcf(self.rocks, self.params))
+        self.data = mujoco.MjData(self.model)
+        self._chisel = self.model.body("chisel").id
+        self._axial_dof = int(self.model.jnt_dofadr[self.model.joint("chisel_axial").id])
+        self._chisel_geoms = {self.model.geom(n).id for n in ("chisel_point", "chisel_shank", "chisel_body")}
+        self._rock_geoms = [self.model.geom(f"rock{i}").id for i in range(len(self.rocks))]
+        self._rock_bodies = [self.model.body(f"rock{i}").id for i in range(len(self.rocks))]
+        self._rock_qpos = [int(self.model.jnt_qposadr[self.model.joint(f"rock{i}").id]) for i in range(len(self.rocks))]
+
+    def _reset(self, tip_base: np.ndarray, R_base_chisel: np.ndarray) -> None:
+        self.model.body_pos[self._chisel] = tip_base
+        self.model.body_quat[self._chisel] = Rotation.from_matrix(R_base_chisel).as_quat(scalar_first=True)
+        mujoco.mj_resetData(self.model, self.data)
+        for adr, rock in zip(self._rock_qpos, self.rocks, strict=True):
+            T = rock.T_base_rock
+            self.data.qpos[adr : adr + 3] = T[:3, 3]
+            self.data.qpos[adr + 3 : adr + 7] = Rotation.from_matrix(T[:3, :3]).as_quat(scalar_first=True)
+        mujoco.mj_forward(self.model, self.data)
+
+    def _contacts(self, target_geom: int) -> tuple[bool, bool, float]:
+        """(chisel touches the target, chisel touches anything else, deepest chisel penetration [m])."""
+        target = other = False
+        depth = 0.0
+        for c in self.data.contact[: self.data.ncon]:
+            g1, g2 = int(c.geom1), int(c.geom2)
+            if g1 in self._chisel_geoms or g2 in self._chisel_geoms:
+                if c.dist > 0:  # within the margin only, not touching
+                    continue
+                if target_geom in (g1, g2):
+                    target = True
+                else:
+                    other = True
+                depth = max(depth, -float(c.dist))
+        return target, other, depth
+
+    def press(self, tip_start_base: np.ndarray, strike_axis_base: np.ndarray, target: int) -> PressTrace:
+        """Push the chisel, tip starting at `tip_start_base`, along `strike_axis_base` for `duration_s`.
+
+        `target` is the index (into the scene's rocks) of the rock the pose was meant for.
+        """
+        p = self.params
+        self._reset(np.asarray(tip_start_base, np.float64), chisel_frame(strike_axis_base))
+        target_geom, target_body = self._rock_geoms[target], self._rock_bodies[target]
+        start_centre = self.data.xpos[target_body].copy()
+        every = max(1, round(p.record_every_s / p.timestep_s))
+        n = round(p.duration_s / p.timestep_s) // every
+        t, tip = np.zeros(n + 1), np.zeros((n + 1, 3))
+        on_target, on_other, moved = np.zeros(n + 1, bool), np.zeros(n + 1, bool), np.zeros(n + 1)
+        on_target[0], on_other[0], start_depth = self._contacts(target_geom)
+        tip[0] = self.data.xpos[self._chisel]
+        for k in range(1, n + 1):
+            for _ in range(every):
+                self.data.qfrc_applied[self._axial_dof] = -p.force_n  # along -z of the chisel: into the rock
+                mujoco.mj_step(self.model, self.data)
+            t[k] = self.data.time
+            tip[k] = self.data.xpos[self._chisel]
+            on_target[k], on_other[k], _ = self._contacts(target_geom)
+            moved[k] = np.linalg.norm(self.data.xpos[target_body] - start_centre)
+        return PressTrace(t, tip, on_target, on_other, moved, start_depth)
