@@ -22,7 +22,7 @@ def _check_filters_consistent(metrics, results):
     for name in filters.NAMES:
         assert set(metrics["filters"][name]) == {"abs_pct", "rel_pct", "ms"}
         for stats in metrics["filters"][name].values():
-            assert set(stats) == {"mean", "std"}
+            assert set(stats) == {"mean", "std", "median"}
     for stack, last in (("gsb", "cloud_rocks_aux"), ("sw", "cloud_scene_aux")):
         expected = np.mean([100.0 * (1 - len(getattr(r, last)) / len(r.cloud_aux)) for r in results])
         assert metrics["filters"][stack]["abs_pct"]["mean"] == pytest.approx(expected)

@@ -9,7 +9,7 @@ the 3D self-filter `s` and the grizzly filter `g` (`g∘s∘b`); the scene stack
 - rel_pct: points the filter removes, in % of its own input (the preceding filter's output); none for a stack;
 - ms: the filter's time from `Result.timings_s` (a stack's is the sum of its filters'), the first two frames left
   out (JIT compilation).
-Each is reported as mean and std over frames (a frame whose filter input is empty has no rel_pct).
+Each is reported as mean, std and median over frames (a frame whose filter input is empty has no rel_pct).
 """
 
 from __future__ import annotations
@@ -83,12 +83,12 @@ def frame_stats(result: Result) -> dict[str, dict[str, float | None]]:
 def _mean_std(values: Iterable[float | None]) -> dict[str, float | None]:
     v = np.array([x for x in values if x is not None], dtype=np.float64)
     if not len(v):
-        return {"mean": None, "std": None}
-    return {"mean": float(v.mean()), "std": float(v.std())}
+        return {"mean": None, "std": None, "median": None}
+    return {"mean": float(v.mean()), "std": float(v.std()), "median": float(np.median(v))}
 
 
 def summarise(results: Sequence[Result]) -> dict:
-    """Mean and std over the steps of every filter's abs_pct, rel_pct and ms, and of the input cloud's size."""
+    """Mean, std and median over the steps of every filter's abs_pct, rel_pct and ms, and of the input cloud's size."""
     per_frame = [frame_stats(r) for r in results]
     timed = per_frame[WARMUP_FRAMES:] or per_frame
     filters = {
@@ -140,7 +140,7 @@ def print_table(metrics: dict) -> None:
         f"{metrics['frames']} frames, times over {metrics['timed_frames']}"
     )
     header = f"{'':7s}{'Filter':20s}{'Absolute [%]':>17s}{'paper':>8s}{'Relative [%]':>17s}{'paper':>8s}"
-    header += f"{'Time [ms]':>17s}{'paper':>8s}"
+    header += f"{'Time [ms]':>17s}{'paper':>8s}{'median':>8s}"
     print(header)
     for stack, names in (("rocks", ("b", "s_rocks", "g", "gsb")), ("scene", ("w", "s_scene", "sw"))):
         print("-" * len(header))
@@ -149,4 +149,5 @@ def print_table(metrics: dict) -> None:
             print(
                 f"{stack:7s}{labels[name]:20s}{_cell(m['abs_pct']):>17s}{_paper(p_abs):>8s}"
                 f"{_cell(m['rel_pct']):>17s}{_paper(p_rel):>8s}{_cell(m['ms']):>17s}{_paper(p_ms):>8s}"
+                f"{_paper(m['ms']['median']):>8s}"
             )
