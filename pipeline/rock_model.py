@@ -143,6 +143,24 @@ def normalise(images: np.ndarray) -> torch.Tensor:
     return (x - mean) / std
 
 
+def _suppress_ties(
+    rows: torch.Tensor, cols: torch.Tensor, heat: torch.Tensor, radius: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(P,) cells that equal their window's maximum -> those left after greedy suppression (by decreasing score)
+    of the ones within `radius` cells (Chebyshev) of a kept one. A max-pool test alone keeps every cell of a flat
+    top (a saturated heatmap, whose plateau of 1s is the training target), i.e. several peaks per rock."""
+    if len(rows) < 2:
+        return rows, cols
+    order = torch.argsort(heat[rows, cols], descending=True, stable=True)
+    rows, cols = rows[order], cols[order]
+    near = torch.maximum((rows[:, None] - rows[None]).abs(), (cols[:, None] - cols[None]).abs()) <= radius
+    keep = torch.ones(len(rows), dtype=torch.bool)
+    for i in range(len(rows)):  # over the few peaks above the threshold, not over pixels
+        if keep[i]:
+            keep[i + 1 :] &= ~near[i, i + 1 :]
+    return rows[keep], cols[keep]
+
+
 def decode(
     output: torch.Tensor,
     config: RockNetConfig,
@@ -160,7 +178,7 @@ def decode(
     up = F.interpolate(output[:, 1:4], size=(size, size), mode="bilinear", align_corners=False)
     out = []
     for b in range(output.shape[0]):
-        rows, cols = torch.nonzero(peaks[b, 0], as_tuple=True)
+        rows, cols = _suppress_ties(*torch.nonzero(peaks[b, 0], as_tuple=True), heat[b, 0], config.peak_radius)
         scores = heat[b, 0, rows, cols].numpy().astype(np.float32)
         centres = np.stack(
             [

@@ -15,10 +15,14 @@ def make_pipeline(
     calibration: RobotCalibration,
     grizzly: Path | None = None,
     grizzly_model: Path | None = None,
+    image_branch: bool = True,
 ) -> Pipeline:
     """The pipeline for a machine, its robot slices read from (or written to) the workbench's cache, and the grate
-    (`grizzly`, default the simulator's) with its model (`grizzly_model`, from `workbench grizzly build`)."""
+    (`grizzly`, default the simulator's) with its model (`grizzly_model`, from `workbench grizzly build`). With
+    `image_branch`, the image branch is a second segmentation source ("img"; its model is loaded at its first step
+    from `image_segmentation.model` of the parameters)."""
     from pipeline.grizzly_model import load_grizzly_description, load_grizzly_model
+    from pipeline.image_segmentation import ImageSegmenter
     from workbench.grizzly_build import DEFAULT_GRIZZLY_MODEL
     from workbench.sim.world import GRIZZLY_FILE
     from workbench.slices_cache import load_or_build_slices
@@ -33,7 +37,8 @@ def make_pipeline(
             "no grizzly model at %s: the rocks cloud keeps the grate (run `workbench grizzly build`)", model_path
         )
     description = load_grizzly_description(grizzly or GRIZZLY_FILE)
-    return Pipeline(robot, calibration, lambda n: load_or_build_slices(robot, n), description, model)
+    segmenters = (ImageSegmenter(),) if image_branch else ()
+    return Pipeline(robot, calibration, lambda n: load_or_build_slices(robot, n), description, model, segmenters)
 
 
 def params_or_paper(path: Path | None) -> PipelineParams:

@@ -16,7 +16,6 @@ Entity layout (one colour per fused rock label, the same in the masks, the grid 
 from __future__ import annotations
 
 import colorsys
-from collections.abc import Sequence
 
 import numpy as np
 import rerun as rr
@@ -130,12 +129,25 @@ class ImageBranchLogger:
         self._scalar(rec, "img/rocks", len(rocks))
 
 
-def image_branch_views(camera_names: Sequence[str]) -> list[rrb.View]:
-    """Blueprint views of the branch: per camera its RGB with the ROI and masks, and the model input; the series."""
-    views: list = []
-    for cam in camera_names:
-        image = f"/world/aux/{cam}/image"
-        views.append(rrb.Spatial2DView(origin=image, contents=["$origin/rgb", "$origin/img/**"], name=f"{cam} img"))
-        views.append(rrb.Spatial2DView(origin=f"/img/{cam}", name=f"{cam} model input"))
-    views.append(rrb.TimeSeriesView(origin="/img", name="img branch"))
-    return views
+def camera_views(camera: str) -> list[rrb.View]:
+    """Blueprint views of one camera's image branch: its RGB with the ROI and the masks, and the model input."""
+    image = f"/world/aux/{camera}/image"
+    return [
+        rrb.Spatial2DView(origin=image, contents=["$origin/rgb", "$origin/img/**"], name=f"{camera} img masks"),
+        rrb.Spatial2DView(origin=f"/img/{camera}", name=f"{camera} model input"),
+    ]
+
+
+def clouds_view(eye_controls: rrb.EyeControls3D | None = None) -> rrb.View:
+    """The labelled clouds of every camera (fused labels) and the fused rocks, with the robot."""
+    return rrb.Spatial3DView(
+        origin="/world",
+        contents=["+ /world/robot/**", "+ /world/aux/img_rocks/**", "+ /world/img_rocks"],
+        name="img branch: labelled clouds, fused rocks",
+        eye_controls=eye_controls,
+    )
+
+
+def series_view() -> rrb.View:
+    """The age of the masks in use, the inference time and the rock count over time."""
+    return rrb.TimeSeriesView(origin="/img", name="img branch")

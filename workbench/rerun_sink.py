@@ -24,6 +24,9 @@ Entity layout (the robot base frame is the world frame):
     world/aux/rocks                         Boxes3D of the segmented rocks, labelled with their volumes
     world/poses/...                         stage 4: normal clusters, proto, candidate and ranked poses
                                             (workbench/rerun_poses.py)
+    world/aux/<cam>/image/img/..., world/aux/<cam>/grid/img/..., world/aux/img_rocks/<cam>, world/img_rocks, img/...
+                                            the image branch: ROI, masks, labelled clouds, fused rocks, model
+                                            input, age of the masks in use (workbench/rerun_image.py)
     poses/<count>                           stage 4's per-frame pose counts
     timings/<stage>                         stage wall time [ms]
     log                                     warnings about frames that could not be logged in full
@@ -52,6 +55,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.config import PipelineParams, PrioritisationParams, to_dict
 from pipeline.frames import CameraFrame, CameraResult, CameraTruth, Frame, Result
+from workbench import rerun_image
 from workbench.rerun_poses import log_poses
 
 MAX_POINTS_PER_CAMERA = 30_000  # keeps a run's .rrd at a few hundred kB per frame
@@ -136,7 +140,10 @@ def _blueprint(camera_names: Sequence[str], focus_base: np.ndarray | None = None
         image, grid = f"/world/aux/{cam}/image", f"/world/aux/{cam}/grid"
         camera_rows.append(
             rrb.Horizontal(
-                rrb.Spatial2DView(origin=image, contents=["$origin/rgb", "$origin/truth/**"], name=f"{cam} rgb"),
+                rrb.Tabs(
+                    rrb.Spatial2DView(origin=image, contents=["$origin/rgb", "$origin/truth/**"], name=f"{cam} rgb"),
+                    *rerun_image.camera_views(cam),
+                ),
                 rrb.Tabs(
                     rrb.Spatial2DView(origin=image, contents=["$origin/depth"], name=f"{cam} depth"),
                     rrb.Spatial2DView(
@@ -159,6 +166,8 @@ def _blueprint(camera_names: Sequence[str], focus_base: np.ndarray | None = None
         "- /world/poses/clusters/**",
         "- /world/poses/proto",
         "- /world/poses/candidates",
+        "- /world/aux/img_rocks/**",
+        "- /world/img_rocks",
     ]
     eye = _eye(focus_base)
     world = rrb.Spatial3DView(
@@ -179,9 +188,10 @@ def _blueprint(camera_names: Sequence[str], focus_base: np.ndarray | None = None
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Tabs(world, stacks, poses),
+                rrb.Tabs(world, stacks, poses, rerun_image.clouds_view(eye)),
                 rrb.Horizontal(
                     rrb.TimeSeriesView(origin="/poses", name="pose counts"),
+                    rerun_image.series_view(),
                     rrb.TextLogView(origin="/log", name="log"),
                 ),
                 row_shares=[4, 1],
@@ -257,6 +267,7 @@ class RerunSink:
         self._last_grid_pinhole: dict[str, tuple[np.ndarray, tuple[int, int]]] = {}
         self._series: set[str] = set()
         self._pose_series: set[str] = set()
+        self._image_branch = rerun_image.ImageBranchLogger()
         self._t_max = t_max
         self._params: PipelineParams | None = None
         self._camera_colour = {name: CAMERA_COLOURS[i % len(CAMERA_COLOURS)] for i, name in enumerate(camera_names)}
@@ -334,6 +345,7 @@ class RerunSink:
             self._log_points(frame.index, cam_result.name, cam_result.points_aux)
         self._log_stacks(result)
         log_poses(rec, result, self._t_max, self._pose_series)
+        self._image_branch.log(rec, result)
         if result.pose_counts.get("unreachable"):
             message = f"frame {frame.index}: {result.pose_counts['unreachable']} candidate pose(s) unreachable, dropped"
             rec.log("log", rr.TextLog(message, level=rr.TextLogLevel.INFO))

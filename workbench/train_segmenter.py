@@ -13,12 +13,23 @@ CenterNet focal loss on the centre heatmap, BCE + Dice on the foreground, L1 on 
 (pipeline/rock_model.py). Adam, cosine learning rate; the validation split reports mask AP50 and the exact-count rate
 after every epoch; the best epoch (by validation AP50, then loss) is written.
 
-The shipped weights (pipeline/assets/rock_segmenter.pt) were made with
+The shipped weights (pipeline/assets/rock_segmenter.pt) were made in three runs, all on the simulator datasets of
+the default seeds (120 training configs, seeds 100-219: 1056 images; 16 validation configs, seeds 900-915: 160
+images; rendered once into the data folder in 19.3 min):
 
-    nice -n 19 workbench train-segmenter --seed 0
-    (= generate 120 train configs, seeds 100-219, and 16 validation configs, seeds 900-915, then train)
+    workbench train-segmenter --seed 0 --epochs 12 --crop 256
+        stopped after its epoch 3 (the best so far, written as it ended): 10.1 min
+    workbench train-segmenter --seed 0 --init <those weights> --epochs 5 --crop 256 --lr 0.002
+        best epoch 5 (validation mask AP50 0.20 at the 0.75 confidence threshold): 18.7 min
+    workbench train-segmenter --seed 1 --init <those weights> --epochs 8 --crop 256 --lr 0.002
+        best epoch 8 (validation mask AP50 0.53 at 0.75): 9.4 min
 
-on 2 CPU cores shared with other jobs: data generation ~TBD min, training ~TBD min. Evaluation seeds are >= 1000.
+on 2 CPU cores shared with two other jobs (1-min load average 4-7 during the first two runs, ~1.5-2 during the
+third: an epoch took 50 s unloaded, 400 s loaded). Training time in all: 38 min, 57 min with the data. The heatmap's
+peaks are still under-confident: many true rocks peak between 0.5 and the paper's 0.75 (validation AP50 0.84 at
+0.5 after the second run); the validation AP50 still rose every epoch, so more epochs are what it needs. (10
+epochs from scratch on 192x192 crops learned far slower: heatmap loss ~1.8 after 5 epochs against 0.86 after 3 on
+256x256 crops.) Evaluation seeds are >= 1000.
 """
 
 from __future__ import annotations
@@ -363,19 +374,34 @@ def colour_jitter(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 class SegmentationSamples:
     """Training or validation samples of COCO images: (S, S, 3) uint8 input and the targets; augmented samples are
-    deterministic in (seed, epoch, index)."""
+    deterministic in (seed, epoch, index). With `cache`, each image and its decoded instance map are kept in memory
+    after their first use (~2.3 MB per 960x600 image): decoding the PNG and the RLEs of every sample of every epoch
+    would cost about as much as the training step itself on a 2-core CPU."""
 
-    def __init__(self, images: Sequence[CocoImage], size: int, augment: bool, seed: int = 0) -> None:
+    def __init__(
+        self, images: Sequence[CocoImage], size: int, augment: bool, seed: int = 0, cache: bool = False
+    ) -> None:
         self.images, self.size, self.augment, self.seed = list(images), size, augment, seed
         self.epoch = 0
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] | None = {} if cache else None
 
     def __len__(self) -> int:
         return len(self.images)
 
+    def _load(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W, 3) uint8 RGB and (H, W) instance map of image `index` (uint8 in the cache when it fits)."""
+        if self._cache is not None and index in self._cache:
+            return self._cache[index]
+        image = self.images[index]
+        rgb, ids = image.rgb(), image.instance_ids()
+        if self._cache is not None:
+            self._cache[index] = rgb, ids.astype(np.uint8) if ids.max(initial=0) < 256 else ids
+        return rgb, ids
+
     def sample(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """(S, S, 3) uint8 input and (S, S) int32 instance map of image `index`."""
         image = self.images[index]
-        rgb, ids = image.rgb(), image.instance_ids()
+        rgb, ids = self._load(index)
         roi = image.roi
         rng = np.random.default_rng([self.seed, self.epoch, index])
         if self.augment:
@@ -505,8 +531,8 @@ def train(
     net = load_model(init, fuse=False) if init else RockNet()
     net.train()
     optimiser = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
-    samples = SegmentationSamples(train_images, input_size, augment=True, seed=seed)
-    val = SegmentationSamples(val_images, input_size, augment=False)
+    samples = SegmentationSamples(train_images, input_size, augment=True, seed=seed, cache=True)
+    val = SegmentationSamples(val_images, input_size, augment=False, cache=True)
     steps_per_epoch = max(1, len(samples) // batch_size)
     schedule = torch.optim.lr_scheduler.OneCycleLR(
         optimiser, max_lr=lr, total_steps=epochs * steps_per_epoch, pct_start=0.1

@@ -65,6 +65,18 @@ def test_decode_threshold_drops_weak_peaks() -> None:
     assert len(none.scores) == 0 and not none.labels.any()
 
 
+def test_decode_saturated_plateau_is_one_peak() -> None:
+    # The training target puts 1s on a rock's centre cell and its 8 neighbours: a well-trained network saturates
+    # there, and every cell of the flat top equals its window's maximum. It must still be one rock.
+    out = _output_for([(21.5, 29.5), (45.5, 29.5)], radius_px=9.0)
+    out[0, 0, 6:9, 4:7] = 30.0  # sigmoid 1.0 in float32 on a 3x3 plateau
+    out[0, 0, 6:9, 10:13] = 30.0
+    (inst,) = decode(out, RockNetConfig(), confidence_threshold=0.75)
+    assert len(inst.scores) == 2
+    assert sorted(inst.centres_px[:, 0].tolist()) == pytest.approx([17.5, 41.5])  # the plateaus' first cells
+    assert inst.labels[29, 18] != inst.labels[29, 48] and (inst.labels[29, [18, 48]] > 0).all()
+
+
 def test_fuse_batchnorm_keeps_outputs(tmp_path: Path) -> None:
     torch.manual_seed(0)
     net = RockNet()

@@ -11,7 +11,7 @@ from rerun.chunk import RrdReader
 from pipeline.config import ImageSegmentationParams, PipelineParams
 from pipeline.frames import CameraFrame, CameraResult, Frame, Result
 from pipeline.image_segmentation import ImageSegmenter, Instances
-from workbench.rerun_image import ImageBranchLogger, fused_label_table, image_branch_views
+from workbench.rerun_image import ImageBranchLogger, camera_views, fused_label_table
 
 
 class _SquareModel:
@@ -91,7 +91,7 @@ def test_logs_the_documented_entities(tmp_path: Path) -> None:
         ):
             assert p in paths, p
     assert {"/world/img_rocks", "/img/mask_age_frames", "/img/inference_ms", "/img/rocks"} <= paths
-    assert len(image_branch_views(["left", "right"])) == 5
+    assert len(camera_views("left")) == 2
 
 
 def test_no_details_logs_nothing(tmp_path: Path) -> None:

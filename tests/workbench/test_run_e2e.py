@@ -52,6 +52,17 @@ def test_expected_entities_with_one_row_per_frame(rocks7_rrd):
     assert any(p.startswith("/timings/") for p in paths)
 
 
+def test_image_branch_is_logged_on_every_frame(rocks7_rrd):
+    # The image branch runs asynchronously by default; each step logs the masks it uses, however old they are.
+    rows = frame_rows(rocks7_rrd)
+    for cam in ("left", "right"):
+        assert rows[f"/world/aux/{cam}/image/img/roi"] == 20
+        assert rows[f"/world/aux/{cam}/image/img/masks"] == 20
+        assert rows[f"/img/{cam}/input"] == 20
+    for stream in ("/img/mask_age_frames", "/img/mask_age_s", "/img/inference_ms", "/world/img_rocks"):
+        assert rows[stream] == 20, stream
+
+
 def test_resolved_parameters_are_written_next_to_the_recording(rocks7_rrd):
     params = yaml.safe_load(rocks7_rrd.with_suffix(".params.yaml").read_text())
     assert params["acquisition"]["stride"] == 2

@@ -187,6 +187,10 @@ def test_samples_are_deterministic_and_augmented(tmp_path: Path) -> None:
     x1, inst1 = a.sample(1)
     x2, inst2 = b.sample(1)
     assert (x1 == x2).all() and (inst1 == inst2).all()
+    cached = SegmentationSamples(images, 64, augment=True, seed=3, cache=True)
+    for _ in range(2):  # the first call fills the cache, the second reads it: the augmentation must not alter it
+        xc, instc = cached.sample(1)
+        assert (xc == x1).all() and (instc == inst1).all()
     a.epoch = 1
     assert not (a.sample(1)[0] == x1).all()
     plain = SegmentationSamples(images, 64, augment=False)

@@ -6,7 +6,9 @@ scenes "rocks-N" (config c uses seed seed_base + c, never a training seed), `fra
 per config with the image branch synchronous (each frame segmented on its own images). Per rock count:
 - avg_count, mae, consistent_pct: the fused rocks (left and right detections of one rock count once) against N;
 - precision, recall, f1 at IoU 0.5 over rock points, as for pcl: the fused rocks' points are labelled with the true
-  rock within the truth band, a fused rock matches a true rock when the IoU of their point sets is >= 0.5;
+  rock within the truth band, a fused rock matches a true rock when the IoU of their point sets (within the image
+  branch's cloud) is >= 0.5; the recall counts the true rocks the pcl recall counts (>= MIN_TRUE_POINTS points in
+  the rocks cloud), since the image branch's cloud holds no point of a rock it missed;
 - mask_ap50 per camera (over all rock counts): COCO-style mask AP at IoU 0.5 of the full-image masks against the
   simulator's rock ids, in the ROI. True rocks with fewer than MIN_TRUE_AREA_PX visible pixels (slivers behind other
   rocks) are "ignore" regions, as COCO does with crowds: they count neither as misses nor, when matched, as false
@@ -120,20 +122,19 @@ class MaskAP:
 
 def evaluate_config(
     n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: PipelineParams, ap: MaskAP
-) -> tuple[list, list[float], list[int]]:
-    """One config -> (per frame the point-instance match, per image the inference times [s], per frame the count)."""
-    from workbench.eval.segmentation import TruthLabeller, match_instances
+) -> tuple[list, list, list[float]]:
+    """One config -> (per frame the image branch's point-instance match, the point-cloud branch's, per image the
+    inference times [s])."""
+    from workbench.eval.segmentation import MIN_TRUE_POINTS, TruthLabeller, match_instances
     from workbench.sim.source import SimSource
 
     source = SimSource(f"rocks-{n_rocks}", frames, seed)
     labeller = None
-    matches, times, counts = [], [], []
+    matches, pcl_matches, times = [], [], []
     for index in range(frames):
         frame = source.frame(index)
         result = pipeline.step(frame, params)
         details: ImageSegmentationDetails = result.segmentation_details["img"]
-        rocks = result.rock_clouds["img"]
-        counts.append(len(rocks))
         if details.masks is not None:
             times += [details.masks.inference_s / max(len(details.masks.cameras), 1)] * len(details.masks.cameras)
             truths = {c.name: t for c, t in zip(frame.cameras, frame.truth.cameras, strict=True)}
@@ -146,8 +147,12 @@ def evaluate_config(
         points = np.concatenate([c.points_aux for c in details.clouds]).reshape(-1, 3)
         labels = np.concatenate(details.fused_labels) if details.fused_labels else np.zeros(0, np.int32)
         segments = [np.flatnonzero(labels == k) for k in details.rock_ids]
-        matches.append(match_instances(segments, labeller(points)))
-    return matches, times, counts
+        # Recall over the rocks the point-cloud branch's recall counts (>= MIN_TRUE_POINTS in the rocks cloud).
+        pcl_truth = labeller(result.cloud_rocks_aux)
+        visible = np.flatnonzero(np.bincount(pcl_truth) >= MIN_TRUE_POINTS)
+        matches.append(match_instances(segments, labeller(points), counted_ids=visible[visible > 0]))
+        pcl_matches.append(match_instances([r.point_indices for r in result.rocks], pcl_truth))
+    return matches, pcl_matches, times
 
 
 def evaluate(
@@ -155,37 +160,45 @@ def evaluate(
     configs: int,
     frames: int,
     seed_base: int,
-    make_pipeline: Callable[[ImageSegmenter], Pipeline],
+    make_pipeline: Callable[[], Pipeline],
     params: PipelineParams,
     log: Callable[[str], None] | None = None,
+    with_pcl: bool = False,
 ) -> dict:
-    """metrics["img"]: rocks_<N> (the pcl table's entries), mask_ap50 per camera and pooled, inference_ms."""
+    """metrics["img"]: rocks_<N> (the pcl table's entries), mask_ap50 per camera and pooled ("all"), inference_ms;
+    with `with_pcl` also metrics["pcl"] from the same steps. `make_pipeline()` builds a fresh Pipeline (one per
+    config) with an ImageSegmenter among its segmenters."""
     from workbench.eval.segmentation import summarise
 
     params = replace(params, image_segmentation=replace(params.image_segmentation, inference="sync"))
     ap = MaskAP()
-    out: dict[str, dict] = {}
+    img: dict[str, dict] = {}
+    pcl: dict[str, dict] = {}
     times: list[float] = []
     for n in rock_counts:
-        matches = []
+        matches, pcl_matches = [], []
         for c in range(configs):
             t0 = time.perf_counter()
-            segmenter = ImageSegmenter()
-            m, t, _ = evaluate_config(n, seed_base + c, frames, make_pipeline(segmenter), params, ap)
-            segmenter.close()
+            pipeline = make_pipeline()
+            m, m_pcl, t = evaluate_config(n, seed_base + c, frames, pipeline, params, ap)
+            for segmenter in pipeline.segmenters:
+                if isinstance(segmenter, ImageSegmenter):
+                    segmenter.close()
             matches += m
+            pcl_matches += m_pcl
             times += t[len(t) // frames :] if c == 0 and n == rock_counts[0] else t  # the first step warms up
             if log:
                 log(f"rocks-{n} config {c} (seed {seed_base + c}): {frames} frames in {time.perf_counter() - t0:.1f} s")
-        out[f"rocks_{n}"] = summarise(n, matches)
-    out["mask_ap50"] = {key: ap.ap(key) for key in ap.scores} | {"all": ap.ap()}
+        img[f"rocks_{n}"] = summarise(n, matches)
+        pcl[f"rocks_{n}"] = summarise(n, pcl_matches)
+    img["mask_ap50"] = {key: ap.ap(key) for key in ap.scores} | {"all": ap.ap()}
     t_ms = np.array(times) * 1e3
-    out["inference_ms"] = {
+    img["inference_ms"] = {
         "median": float(np.median(t_ms)) if len(t_ms) else None,
         "p95": float(np.percentile(t_ms, 95)) if len(t_ms) else None,
         "images": len(t_ms),
     }
-    return {"img": out}
+    return {"img": img, "pcl": pcl} if with_pcl else {"img": img}
 
 
 def _fmt(value: float | None, width: int = 7) -> str:

@@ -34,7 +34,7 @@ SAMPLE_SPACING_M = 0.004  # mean spacing of the samples of each rock's surface (
 IOU_THRESHOLD = 0.5
 MIN_TRUE_POINTS = 20  # a true rock with fewer points in the rocks cloud is not counted in the recall
 MERGE_SHARE = 0.2  # a segment holding this share of each of two rocks' points merges them
-BRANCHES = ("pcl",)
+BRANCHES = ("pcl", "img", "all")  # "img" and "all": workbench/eval/image_segmentation.py
 
 # The paper's pcl row: N -> (avg count, MAE, consistent %).
 PAPER_PCL = {
@@ -118,13 +118,21 @@ def match_instances(
     iou_threshold: float = IOU_THRESHOLD,
     min_true_points: int = MIN_TRUE_POINTS,
     merge_share: float = MERGE_SHARE,
+    counted_ids: np.ndarray | None = None,
 ) -> FrameMatch:
     """Greedy one-to-one matching by IoU of `segments` (each an array of point indices) with the true rocks of
-    `truth` ((N,) rock id per point, 0 = no rock)."""
+    `truth` ((N,) rock id per point, 0 = no rock). The true rocks counted (recall, merges) are those with at least
+    `min_true_points` points in `truth`, or the ids `counted_ids` when given: a cloud made of the segments' own
+    points (the image branch's masked depth) holds no point of the rocks it missed."""
     truth = np.asarray(truth, np.int64)
-    k = int(truth.max(initial=0)) + 1
+    ids = np.asarray([] if counted_ids is None else counted_ids, np.int64)
+    k = max(int(truth.max(initial=0)), int(ids.max(initial=0))) + 1
     sizes = np.bincount(truth, minlength=k)
-    counted = sizes >= min_true_points
+    if counted_ids is None:
+        counted = sizes >= min_true_points
+    else:
+        counted = np.zeros(k, bool)
+        counted[ids] = True
     counted[0] = False
     inter = np.array([np.bincount(truth[np.asarray(s, np.int64)], minlength=k) for s in segments]).reshape(-1, k)
     seg_sizes = np.array([len(s) for s in segments], np.int64)
