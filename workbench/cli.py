@@ -7,6 +7,7 @@ import signal
 import sys
 import time
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
@@ -15,21 +16,53 @@ from pipeline.config import (
     load_robot_calibration,
     to_dict,
 )
+from workbench.bags import BagError, BagSink, BagSource, output_stamps
 from workbench.calibrate import calibrate_icp, calibrate_keypoint_dataset, calibrate_keypoints, gui
 from workbench.eval.calibration import eval_calibration
-from workbench.eval.commands import eval_filters, eval_occlusion, eval_poses, eval_segmentation, eval_self_filter
+from workbench.eval.commands import (
+    eval_filters,
+    eval_occlusion,
+    eval_poses,
+    eval_pressing,
+    eval_segmentation,
+    eval_self_filter,
+)
 from workbench.eval.report import write_report
 from workbench.files import write_yaml_atomic
 from workbench.live import run_loop
 from workbench.pipelines import make_pipeline, params_or_paper
 from workbench.sources import Source
+from workbench.train_segmenter import train_segmenter
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RECORDINGS = REPO_ROOT / "recordings"
 
 
-def _source(scenario: str, frames: int, seed: int, replay: Path | None, machine: Path) -> Source:
-    """The recording at `replay` if given, else the simulator."""
+def _bag(source: str | None) -> Path | None:
+    """The bag of `--source bag:PATH`; None for the simulator (`--source sim` or none)."""
+    if source in (None, "sim"):
+        return None
+    if not source.startswith("bag:") or source == "bag:":
+        raise BagError(f"--source {source!r}: expected bag:PATH (a ROS 1 or ROS 2 bag) or sim")
+    return Path(source.removeprefix("bag:"))
+
+
+def _source(
+    scenario: str,
+    frames: int,
+    seed: int,
+    replay: Path | None,
+    machine: Path,
+    bag: Path | None = None,
+    topics: Path | None = None,
+    cameras: Path | None = None,
+) -> Source:
+    """The bag at `bag` (its topics mapped by `topics`, extrinsics from `cameras` or its /tf_static) if given,
+    else the recording at `replay`, else the simulator."""
+    if bag is not None:
+        from workbench.bags import open_bag_source
+
+        return open_bag_source(bag, topics, machine, cameras)
     if replay is not None:
         from workbench.recording import RecordingSource
 
@@ -51,8 +84,12 @@ def run(
     calibration: Path | None = None,
     cameras: Path | None = None,
     gui_port: int = 8080,
+    source: str | None = None,
+    topics: Path | None = None,
+    out_bag: Path | None = None,
+    image_branch: bool = True,
 ) -> int:
-    """Run the pipeline on the simulator (or a saved recording) and log every intermediate to Rerun.
+    """Run the pipeline on the simulator (or a saved recording, or a ROS bag) and log every intermediate to Rerun.
 
     Args:
         scenario: simulator scenario: empty | rocks-N (hammer parked) | sweep[-N] | strike-cycle[-N] | calibration.
@@ -64,8 +101,17 @@ def run(
         params: pipeline parameters file (YAML or TOML); default: the paper's values.
         machine: machine description (machine.yaml); default: the simulated excavator.
         calibration: robot calibration file (T_base_aux, joint offsets); default: the simulator's nominal one.
-        cameras: camera calibration file from `workbench calibrate icp`; default: the extrinsics the source gives.
+        cameras: camera calibration file from `workbench calibrate icp`; default: the extrinsics the source gives
+            (a bag's /tf_static).
         gui_port: with --serve, the calibration and tuning app's port on 127.0.0.1.
+        source: bag:PATH plays a ROS 1 (.bag) or ROS 2 (folder, .mcap, .db3) bag in full instead of the simulator.
+        topics: with a bag, the topic map file (YAML or TOML; see workbench/bags.py); default: the ZED ROS 2
+            wrapper's topics for cameras left and right.
+        out_bag: also write the outputs to this bag (NAME.bag ROS 1, NAME.mcap or NAME.db3 one-file ROS 2, else a
+            ROS 2 folder): per frame the ranked poses (geometry_msgs/PoseArray, best first) and the robot-free cloud
+            (sensor_msgs/PointCloud2), in the base frame, with the input stamps.
+        image_branch: run the image branch (RGB instance segmentation, asynchronous) beside the point-cloud one;
+            --no-image-branch: point-cloud rocks only.
     """
     from workbench.rerun_sink import RerunSink
     from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
@@ -74,31 +120,37 @@ def run(
     desc = load_machine(machine_path)
     robot_calibration = load_robot_calibration(calibration) if calibration else nominal_calibration()
     pipeline_params = params_or_paper(params)
-    source = _source(scenario, frames, seed, replay, machine_path)
-    rrd = rrd or RECORDINGS / f"{Path(replay).name if replay else scenario}-seed{seed}.rrd"
+    bag = _bag(source)
+    frame_source = _source(scenario, frames, seed, replay, machine_path, bag, topics, cameras)
+    name = Path(bag).stem if bag else f"{Path(replay).name if replay else scenario}-seed{seed}"
+    rrd = rrd or RECORDINGS / f"{name}.rrd"
+    # Made first, so that an output bag that exists already stops the run before anything is written.
+    out_sink = BagSink(out_bag, desc.base_frame, output_stamps(frame_source)) if out_bag else None
     # Every run writes the parameters it resolved next to its outputs, so a recording can be reproduced.
     write_yaml_atomic(rrd.with_suffix(".params.yaml"), pipeline_params)
-    pipeline = make_pipeline(desc, robot_calibration)
+    pipeline = make_pipeline(desc, robot_calibration, image_branch=image_branch)
     sink = RerunSink(
         "hammer_workbench",
         rrd,
         serve=serve,
         urdf_path=desc.urdf,
         joint_names=desc.joint_names,
-        camera_names=[c for c in getattr(source, "camera_names", ("left", "right"))],
+        camera_names=[c for c in getattr(frame_source, "camera_names", ("left", "right"))],
         T_base_aux=robot_calibration.T_base_aux,
         t_max=pipeline_params.prioritisation.t_max,
         focus_base=pipeline.grizzly.T_base_grizzly[:3, 3] if pipeline.grizzly is not None else None,
     )
     if sink.viewer_url:
         print(f"Rerun web viewer: {sink.viewer_url}", flush=True)
-    frames_in = source
-    if cameras is not None:
+    frames_in = frame_source
+    if cameras is not None and bag is None:  # a bag source applies the cameras file itself, in place of /tf_static
         from pipeline.calibration import load_camera_calibration
         from workbench.calibrate import calibrated_frames
 
-        frames_in = calibrated_frames(source, load_camera_calibration(cameras))
+        frames_in = calibrated_frames(frame_source, load_camera_calibration(cameras))
     observers, current_params, app = [sink.log_frame], (lambda: pipeline_params), None
+    if out_sink is not None:
+        observers.append(out_sink.log_frame)
     if serve:
         # The app's Tuning and ROI tabs change the parameters the loop reads at the next frame.
         from calibration_gui import ParamStore
@@ -109,7 +161,7 @@ def run(
         store.on_change.append(sink.log_params)
         params_file = params or rrd.with_suffix(".params.yaml")
         app = start_gui_for_run(
-            source,
+            frame_source,
             pipeline.robot,
             desc.urdf,
             robot_calibration,
@@ -122,10 +174,16 @@ def run(
         observers.append(app.observe)
         current_params = store.get
     # The sink logs on its own thread beside the pipeline (run_loop): the loop's rate is that of the slower one.
-    summary = run_loop(frames_in, pipeline, current_params, observers)
-    print(f"source: {source.name}")
-    for line in summary.lines():
+    try:
+        summary = run_loop(frames_in, pipeline, current_params, observers)
+    finally:
+        if out_sink is not None:  # also when a bag became unreadable part way: the outputs so far are kept
+            out_sink.close()
+    print(f"source: {frame_source.name}")
+    for line in summary.lines() + (frame_source.summary_lines() if isinstance(frame_source, BagSource) else []):
         print(line)
+    if out_sink is not None:
+        print(f"output bag: {out_sink.path} ({out_sink.frames} frames)")
     if serve:
         print("serving; press Ctrl-C to stop", flush=True)
         try:
@@ -139,20 +197,42 @@ def run(
     return 0 if summary.frames_ok else 1
 
 
-def record(scenario: str = "sweep", frames: int = 50, seed: int = 0, out: Path | None = None) -> int:
+def record(
+    scenario: str = "sweep",
+    frames: int = 50,
+    seed: int = 0,
+    out: Path | None = None,
+    bag: bool = False,
+    colour: Literal["jpeg", "raw"] = "jpeg",
+    depth: Literal["16UC1", "32FC1"] = "16UC1",
+) -> int:
     """Render a simulator scenario once and save it, so that later runs and benchmarks replay it without rendering.
+
+    The workbench's own recording folder (every field of each frame, ground truth included) by default; a ROS bag
+    when --out ends in .bag (ROS 1), .mcap or .db3 (a one-file ROS 2 bag, MCAP or sqlite3), or with --bag (a ROS 2
+    bag folder): per camera colour, registered depth and CameraInfo, the JointState and /tf_static under the ZED
+    ROS 2 wrapper's topics, which `workbench run --source bag:PATH` plays (no ground truth).
 
     Args:
         scenario: simulator scenario (see `workbench run --help`).
         frames: number of frames.
         seed: simulator seed.
-        out: recording folder; default recordings/<scenario>-seed<seed>/.
+        out: recording folder or bag; default recordings/<scenario>-seed<seed>/ (with --bag, a bag folder there).
+        bag: write a ROS 2 bag folder (metadata.yaml + MCAP) at --out whatever its name.
+        colour: bag colour images: jpeg (CompressedImage on <topic>/compressed, quality 90) or raw (rgb8, lossless).
+        depth: bag depth images: 16UC1 (millimetres) or 32FC1 (metres, lossless).
     """
+    from workbench.bags import is_bag_path, record_bag
+
+    out = out or RECORDINGS / f"{scenario}-seed{seed}"
+    if bag or is_bag_path(out):
+        path, name = record_bag(scenario, frames, seed, out, colour=colour, depth=depth)
+        print(f"wrote {frames} frames of {name} to the bag {path}")
+        return 0
     from workbench.recording import RecordingWriter
     from workbench.sim.source import SimSource
 
     source = SimSource(scenario, frames, seed)
-    out = out or RECORDINGS / f"{scenario}-seed{seed}"
     writer = RecordingWriter(out, {"source": source.name, "camera_names": [c.name for c in source.cameras]})
     for frame in source:
         writer.write(frame)
@@ -169,11 +249,17 @@ def bench(
     params: Path | None = None,
     machine: Path | None = None,
     json: Path | None = None,
+    source: str | None = None,
+    topics: Path | None = None,
+    decode_only: bool = False,
+    image_branch: bool = True,
 ) -> int:
     """Profile the pipeline as the paper does: per output frequency and latency, per stage median and p95.
 
     The frames are rendered (or read) into memory first, so neither rendering nor reading is timed; they are then
     fed back to back. Windows of the last 20 and 200 frames are reported as in the paper when the run is that long.
+    With --decode-only, only reading the source is timed instead: per frame wall and CPU time (a bag: read,
+    deserialise and decode every camera), passing through the source again until --frames are timed.
 
     Args:
         scenario: simulator scenario (see `workbench run --help`); the hammer should move (sweep, strike-cycle).
@@ -184,6 +270,10 @@ def bench(
         params: pipeline parameters file; default: the paper's values.
         machine: machine description (machine.yaml); default: the simulated excavator.
         json: also write the figures to this JSON file.
+        source: bag:PATH takes the frames from a ROS bag (see `workbench run --help`).
+        topics: with a bag, the topic map file; default: the ZED ROS 2 wrapper's topics.
+        decode_only: time reading and decoding the source's frames, not the pipeline.
+        image_branch: run the image branch beside the point-cloud one (asynchronous, as in `workbench run`).
     """
     import os
     import platform
@@ -193,15 +283,32 @@ def bench(
 
     machine_path = machine or DEFAULT_MACHINE
     pipeline_params = params_or_paper(params)
-    pipeline = make_pipeline(load_machine(machine_path), nominal_calibration())
-    source = _source(scenario, frames + warmup, seed, replay, machine_path)
+    bag = _bag(source)
+    frame_source = _source(scenario, frames + warmup, seed, replay, machine_path, bag, topics)
     load_avg = os.getloadavg()[0]  # before the run loads the machine itself
-    loaded, load_s = benchmod.preload(source, frames + warmup)
+    # Timings depend on the host, its load and the math libraries' thread counts: keep them with the figures.
+    host = {
+        "platform": platform.platform(),
+        "cpus": os.cpu_count(),
+        "load_avg_1min": load_avg,
+        "threads_env": {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "XLA_FLAGS")},
+    }
+    if decode_only:
+        decoding = benchmod.time_decoding(frame_source, frames, warmup)
+        print(f"source: {frame_source.name}; {decoding['frames']} frames timed after {warmup} warm-up")
+        print(f"image sizes (per camera, h x w): {decoding['image_sizes']}")
+        for clock in ("wall", "cpu"):
+            print(f"{clock:4s} ms/frame: p50 {decoding[f'{clock}_ms_p50']:.1f}, p95 {decoding[f'{clock}_ms_p95']:.1f}")
+        print(f"host: {host['cpus']} CPUs, 1-min load average {load_avg:.2f} before the run")
+        write_report(json, "bench-decode", decoding, {"source": frame_source.name, "warmup": warmup, "host": host})
+        return 0
+    pipeline = make_pipeline(load_machine(machine_path), nominal_calibration(), image_branch=image_branch)
+    loaded, load_s = benchmod.preload(frame_source, frames + warmup)
     if len(loaded) <= warmup:
-        print(f"bench: {source.name} gave {len(loaded)} frames, no more than the {warmup} warm-up", file=sys.stderr)
+        print(f"bench: {frame_source.name} gave {len(loaded)} frames, not more than {warmup} warm-up", file=sys.stderr)
         return 1
-    verb = "read" if replay else "rendered"
-    print(f"source: {source.name}")
+    verb = "read" if replay or bag else "rendered"
+    print(f"source: {frame_source.name}")
     print(f"{len(loaded)} frames {verb} into memory in {load_s:.1f} s ({load_s / len(loaded) * 1e3:.0f} ms/frame)")
     t0 = time.perf_counter()
     metrics = benchmod.bench(loaded, pipeline, pipeline_params, warmup)
@@ -210,21 +317,15 @@ def bench(
     for line in benchmod.table_lines(metrics):
         print(line)
     config = {
-        "scenario": None if replay else scenario,
+        "scenario": None if replay or bag else scenario,
         "replay": str(replay) if replay else None,
-        "source": source.name,
+        "source": frame_source.name,
         "frames": frames,
         "warmup": warmup,
         "seed": seed,
         "machine": str(machine_path),
         "load_s": load_s,
-        # Timings depend on the host, its load and the math libraries' thread counts: keep them with the figures.
-        "host": {
-            "platform": platform.platform(),
-            "cpus": os.cpu_count(),
-            "load_avg_1min": load_avg,
-            "threads_env": {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "XLA_FLAGS")},
-        },
+        "host": host,
         "params": to_dict(pipeline_params),
     }
     write_report(json, "bench", metrics, config)
@@ -265,7 +366,7 @@ def grizzly_build(
     robot_calibration = load_robot_calibration(calibration) if calibration else nominal_calibration()
     pipeline_params = params_or_paper(params)
     source = _source(source_scenario, snapshots, seed, replay, DEFAULT_MACHINE)
-    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), robot_calibration)
+    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), robot_calibration, image_branch=False)  # clouds only
     t0 = time.perf_counter()
     frames = islice(iter(source), snapshots)
     clouds = snapshot_clouds_grizzly(frames, pipeline, robot_calibration, description, pipeline_params)
@@ -284,7 +385,7 @@ def grizzly_build(
     return 0
 
 
-COMMANDS = {"run": run, "record": record, "bench": bench, "gui": gui}
+COMMANDS = {"run": run, "record": record, "bench": bench, "gui": gui, "train-segmenter": train_segmenter}
 GROUPS = {
     "eval": {
         "self-filter": eval_self_filter,
@@ -292,6 +393,7 @@ GROUPS = {
         "filters": eval_filters,
         "segmentation": eval_segmentation,
         "poses": eval_poses,
+        "pressing": eval_pressing,
         "calibration": eval_calibration,
     },
     "calibrate": {
@@ -308,8 +410,12 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("workbench").setLevel(logging.INFO)
     argv = sys.argv[1:] if argv is None else argv
-    if argv and argv[0] in GROUPS:
-        group = argv[0]
-        sys.exit(tyro.extras.subcommand_cli_from_dict(GROUPS[group], prog=f"workbench {group}", args=argv[1:]))
-    commands = {**COMMANDS, **{f"{g} {c}": f for g, cmds in GROUPS.items() for c, f in cmds.items()}}
-    sys.exit(tyro.extras.subcommand_cli_from_dict(commands, prog="workbench", args=argv))
+    try:
+        if argv and argv[0] in GROUPS:
+            group = argv[0]
+            sys.exit(tyro.extras.subcommand_cli_from_dict(GROUPS[group], prog=f"workbench {group}", args=argv[1:]))
+        commands = {**COMMANDS, **{f"{g} {c}": f for g, cmds in GROUPS.items() for c, f in cmds.items()}}
+        sys.exit(tyro.extras.subcommand_cli_from_dict(commands, prog="workbench", args=argv))
+    except BagError as e:  # a bag the user gave that cannot be used (or stopped being readable): no traceback
+        print(f"workbench: error: {e}", file=sys.stderr)
+        sys.exit(1)

@@ -37,7 +37,7 @@ def eval_self_filter(
     pipeline_params = params_or_paper(params)
     source = SimSource(scenario, frames, seed)
     metrics, _ = self_filter.evaluate(
-        list(source), lambda: make_pipeline(desc, nominal_calibration()), pipeline_params, paddings
+        list(source), lambda: make_pipeline(desc, nominal_calibration(), image_branch=False), pipeline_params, paddings
     )
     config = {"scenario": scenario, "frames": frames, "seed": seed, "paddings": list(paddings)}
     write_report(json, "self-filter", metrics, {**config, "params": to_dict(pipeline_params)})
@@ -70,7 +70,7 @@ def eval_occlusion(
 
     pipeline_params = params_or_paper(params)
     source = SimSource(scenario, frames, seed)
-    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration())
+    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration(), image_branch=False)
     metrics = occlusion.evaluate(source, pipeline, pipeline_params, warmup)
     config = {"scenario": scenario, "frames": frames, "seed": seed, "warmup": warmup}
     write_report(json, "occlusion", metrics, {**config, "params": to_dict(pipeline_params)})
@@ -101,7 +101,7 @@ def eval_filters(
 
     pipeline_params = params_or_paper(params)
     source = SimSource(scenario, frames, seed)
-    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration())
+    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration(), image_branch=False)
     t0 = time.perf_counter()
     metrics = filters.evaluate(source, pipeline, pipeline_params)
     wall = time.perf_counter() - t0
@@ -122,44 +122,53 @@ def eval_segmentation(
     params: Path | None = None,
     json: Path | None = None,
 ) -> int:
-    """Rock segmentation against the simulator's rocks: counts (avg, MAE, consistent %), instance F1, merges.
+    """Rock segmentation against the simulator's rocks: counts (avg, MAE, consistent %), instance F1, merges; for
+    the image branch also mask AP50 per camera and the inference time per image.
 
     Args:
-        branch: segmentation branch to evaluate; only "pcl" (the point-cloud segmentation) for now.
+        branch: "pcl" (the point-cloud segmentation), "img" (the image branch, run synchronously: each frame on its
+            own images) or "all" (both, from the same pipeline steps).
         rocks: rock counts N to evaluate (scenario rocks-N, hammer parked).
-        configs: rock layouts per count; config c uses seed seed_base + c (held out from the tuning seeds).
+        configs: rock layouts per count; config c uses seed seed_base + c (held out from the tuning seeds and
+            from the image segmenter's training seeds, which are all below 1000).
         frames: frames per config (same layout, different sensor noise).
         seed_base: seed of config 0.
         params: pipeline parameters file; default: the paper's values.
         json: write the report here too.
     """
-    from workbench.eval import segmentation
+    from workbench.eval import image_segmentation, segmentation
     from workbench.eval.report import write_report
     from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
 
     if branch not in segmentation.BRANCHES:
         print(
-            f"eval segmentation: --branch {branch!r} is not available; branches: {', '.join(segmentation.BRANCHES)}"
-            " (the image branch is not implemented yet)",
+            f"eval segmentation: --branch {branch!r} is not available; branches: {', '.join(segmentation.BRANCHES)}",
             file=sys.stderr,
         )
         return 2
     pipeline_params = params_or_paper(params)
     desc = load_machine(DEFAULT_MACHINE)
+    image = branch != "pcl"
     t0 = time.perf_counter()
-    metrics = segmentation.evaluate(
+    evaluate = image_segmentation.evaluate if image else segmentation.evaluate
+    kwargs = {"with_pcl": branch == "all"} if image else {}
+    metrics = evaluate(
         rocks,
         configs,
         frames,
         seed_base,
-        lambda: make_pipeline(desc, nominal_calibration()),
+        lambda: make_pipeline(desc, nominal_calibration(), image_branch=image),
         pipeline_params,
         log=lambda line: print(line, flush=True),
+        **kwargs,
     )
     wall = time.perf_counter() - t0
     config = {"branch": branch, "rocks": list(rocks), "configs": configs, "frames": frames, "seed_base": seed_base}
     write_report(json, "segmentation", metrics, {**config, "params": to_dict(pipeline_params)})
-    segmentation.print_table(metrics)
+    if "pcl" in metrics:
+        segmentation.print_table(metrics)
+    if "img" in metrics:
+        image_segmentation.print_table(metrics)
     print(f"wall time: {wall:.1f} s")
     return 0
 
@@ -211,4 +220,118 @@ def eval_poses(
     write_report(json, "poses", metrics, {**config, "generator": generator, "params": to_dict(pipeline_params)})
     poses.print_table(metrics, generator)
     print(f"wall time: {wall:.1f} s")
+    return 0
+
+
+def eval_pressing(
+    methods: tuple[str, ...] = ("ours:pcl+img", "centroid:img", "centroid:img+pcl", "ours:pcl", "centroid:pcl"),
+    rocks: int = 6,
+    configs: int = 11,
+    frames: int = 20,
+    seed_base: int = 1000,
+    force_n: float = 2000.0,
+    friction: float = 0.5,
+    duration_s: float = 5.0,
+    standoff_m: float = 0.10,
+    free_speed_m_s: float = 0.2,
+    lateral_stiffness_n_m: float = 1.0e6,
+    cone: str = "elliptic",
+    impratio: float = 10.0,
+    noslip_iterations: int = 0,
+    position_sigma_m: float = 0.02,
+    pitch_sigma_rad: float = 0.02,
+    sphere_radius_m: float = 0.20,
+    detect_window_s: float = 0.5,
+    still_speed_m_s: float = 0.02,
+    params: Path | None = None,
+    json: Path | None = None,
+    progress: bool = True,
+) -> int:
+    """Pressing trials in MuJoCo (the paper's "Quality assessment of rock-breaking poses"), this method against the
+    Centroid baseline on the same scenes with the same reaching errors.
+
+    Per config, each method's pipeline runs `frames` frames with the hammer at home; its last poses are visited in
+    priority order, each pressed from the settled layout (rocks reset every trial) and classified as success,
+    post-contact slip, or no contact (true no contact / pre-contact slip). See workbench/eval/pressing.py.
+
+    Args:
+        methods: which to run: ours:pcl+img, centroid:img, centroid:img+pcl (the paper's), ours:pcl, centroid:pcl
+            (both generators on the same point-cloud segmentation). Those needing a missing source are skipped.
+        rocks: rocks per scene (the paper: 6).
+        configs: scenes; config c uses seed seed_base + c (held out from the tuning seeds).
+        frames: pipeline frames from home before the pose set is fixed.
+        seed_base: seed of config 0.
+        force_n: constant force along the chisel axis [N].
+        friction: chisel-rock sliding friction.
+        duration_s: how long the force is applied [s].
+        standoff_m: the chisel starts this far back along its axis from the reached pose [m].
+        free_speed_m_s: speed of the unloaded chisel under the force (the arm's viscous resistance) [m/s].
+        lateral_stiffness_n_m: stiffness holding the chisel across its axis [N/m] (the arm's other joints hold
+            their positions: 1e6 yields 2 mm under the full force); 0 lets it slide freely across.
+        cone: MuJoCo friction cone, "elliptic" (Coulomb's) or "pyramidal" (MuJoCo's default approximation).
+        impratio: MuJoCo's frictional-to-normal impedance ratio (1: MuJoCo's default, whose soft friction lets
+            loaded rocks creep).
+        noslip_iterations: MuJoCo's no-slip solver passes (0: off).
+        position_sigma_m: reaching error per axis [m], its norm clipped to 0.08 m.
+        pitch_sigma_rad: pitch reaching error [rad], clipped to 0.08 rad.
+        sphere_radius_m: slip sphere about the pose [m].
+        detect_window_s: contact is detected once the chisel has stalled on the target this long [s].
+        still_speed_m_s: tip speed below which the chisel counts as stalled [m/s].
+        params: pipeline parameters file; default: the paper's values.
+        json: write the report (with every trial) here too.
+        progress: show a progress bar.
+    """
+    from workbench.eval import pressing
+    from workbench.eval.report import write_report
+    from workbench.sim.pressing import CHISEL, PressingParams
+    from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
+
+    unknown = [m for m in methods if m not in pressing.METHODS]
+    if unknown:
+        print(f"eval pressing: unknown methods {unknown}; valid: {', '.join(pressing.METHODS)}", file=sys.stderr)
+        return 2
+    pipeline_params = params_or_paper(params)
+    press = PressingParams(
+        force_n=force_n,
+        friction=friction,
+        duration_s=duration_s,
+        standoff_m=standoff_m,
+        free_speed_m_s=free_speed_m_s,
+        lateral_stiffness_n_m=lateral_stiffness_n_m,
+        cone=cone,
+        impratio=impratio,
+        noslip_iterations=noslip_iterations,
+    )
+    reach = pressing.ReachingParams(position_sigma_m=position_sigma_m, pitch_sigma_rad=pitch_sigma_rad)
+    outcome = pressing.OutcomeParams(sphere_radius_m, detect_window_s, still_speed_m_s)
+    desc = load_machine(DEFAULT_MACHINE)
+    metrics = pressing.evaluate(
+        methods,
+        rocks,
+        configs,
+        frames,
+        seed_base,
+        lambda: make_pipeline(desc, nominal_calibration()),
+        pipeline_params,
+        press,
+        reach,
+        outcome,
+        progress,
+    )
+    config = {
+        "methods": list(methods),
+        "rocks": rocks,
+        "configs": configs,
+        "frames": frames,
+        "seed_base": seed_base,
+        "pressing": to_dict(press),
+        "chisel": CHISEL,
+        "reaching": to_dict(reach),
+        "outcome": to_dict(outcome),
+        "params": to_dict(pipeline_params),
+    }
+    write_report(json, "pressing", metrics, config)
+    print(f"scenes: {configs} x rocks-{rocks} (seeds {seed_base}..{seed_base + configs - 1}), {frames} frames each")
+    pressing.print_table(metrics)
+    print(f"wall time: {metrics['wall_s']:.1f} s")
     return 0
