@@ -87,7 +87,7 @@ def run(
     source: str | None = None,
     topics: Path | None = None,
     out_bag: Path | None = None,
-    image_branch: bool = True,
+    image_branch: bool = False,
 ) -> int:
     """Run the pipeline on the simulator (or a saved recording, or a ROS bag) and log every intermediate to Rerun.
 
@@ -110,8 +110,8 @@ def run(
         out_bag: also write the outputs to this bag (NAME.bag ROS 1, NAME.mcap or NAME.db3 one-file ROS 2, else a
             ROS 2 folder): per frame the ranked poses (geometry_msgs/PoseArray, best first) and the robot-free cloud
             (sensor_msgs/PointCloud2), in the base frame, with the input stamps.
-        image_branch: run the image branch (RGB instance segmentation, asynchronous) beside the point-cloud one;
-            --no-image-branch: point-cloud rocks only.
+        image_branch: also run the image branch (RGB instance segmentation, asynchronous) beside the point-cloud
+            one; off by default, as its shipped weights are below target (see workbench/pipelines.py).
     """
     from workbench.rerun_sink import RerunSink
     from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
@@ -252,7 +252,7 @@ def bench(
     source: str | None = None,
     topics: Path | None = None,
     decode_only: bool = False,
-    image_branch: bool = True,
+    image_branch: bool = False,
 ) -> int:
     """Profile the pipeline as the paper does: per output frequency and latency, per stage median and p95.
 
@@ -273,7 +273,7 @@ def bench(
         source: bag:PATH takes the frames from a ROS bag (see `workbench run --help`).
         topics: with a bag, the topic map file; default: the ZED ROS 2 wrapper's topics.
         decode_only: time reading and decoding the source's frames, not the pipeline.
-        image_branch: run the image branch beside the point-cloud one (asynchronous, as in `workbench run`).
+        image_branch: also run the image branch (asynchronous, as in `workbench run --image-branch`).
     """
     import os
     import platform

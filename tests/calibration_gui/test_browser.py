@@ -105,8 +105,8 @@ def test_click_on_the_image_stores_the_keypoint_at_that_pixel(browser):
 
 
 def test_tuning_slider_changes_the_running_pipelines_next_result(browser):
-    from workbench.pipelines import make_pipeline
     from workbench.live import run_loop
+    from workbench.pipelines import make_pipeline
     from workbench.sim.source import SimSource, nominal_calibration
 
     source = SimSource("empty", 1, 0)

@@ -641,7 +641,7 @@ def pipeline_outputs(frames, via_bag_sink: Path | None = None):
     from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
 
     desc = load_machine(DEFAULT_MACHINE)
-    pipeline = make_pipeline(desc, nominal_calibration())
+    pipeline = make_pipeline(desc, nominal_calibration(), image_branch=True)
     # The image branch in step with each frame: asynchronous masks would depend on the host's timing.
     params = PipelineParams(image_segmentation=ImageSegmentationParams(inference="sync"))
     if via_bag_sink is None:

@@ -74,7 +74,9 @@ def test_shipped_segmenter_on_simulator_frames() -> None:
     from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
 
     desc = load_machine(DEFAULT_MACHINE)
-    metrics = evaluate((3,), 1, 2, 1000, lambda: make_pipeline(desc, nominal_calibration()), PipelineParams())["img"]
+    metrics = evaluate(
+        (3,), 1, 2, 1000, lambda: make_pipeline(desc, nominal_calibration(), image_branch=True), PipelineParams()
+    )["img"]
     assert metrics["rocks_3"]["consistent_pct"] == 100.0
     assert metrics["rocks_3"]["f1"] > 0.8
     assert metrics["mask_ap50"]["all"] > 0.8

@@ -49,8 +49,16 @@ def test_summary_per_rock_count():
 @pytest.mark.slow
 def test_evaluate_report_keys():
     desc = load_machine(DEFAULT_MACHINE)
-    metrics = poses.evaluate((1,), 1, 2, 0, lambda: make_pipeline(desc, nominal_calibration()), PipelineParams())
-    row = metrics["pcl"]["rocks_1"]
-    assert {"avg_count", "avg_abs_pitch_deg", "feasible_pct", "per_rock", "stage_counts_per_frame"} <= set(row)
-    assert row["frames"] == 2
-    assert row["feasible_pct"] in (None, 100.0)
+    built: list[bool] = []
+
+    def pipeline(image_branch: bool):
+        built.append(image_branch)
+        return make_pipeline(desc, nominal_calibration(), image_branch=image_branch)
+
+    metrics = poses.evaluate((1,), 1, 2, 0, pipeline, PipelineParams(), labels=("pcl", "pcl+img"))
+    assert built == [False, True]  # the image branch only where a source needs it
+    for label in ("pcl", "pcl+img"):
+        row = metrics[label]["rocks_1"]
+        assert {"avg_count", "avg_abs_pitch_deg", "feasible_pct", "per_rock", "stage_counts_per_frame"} <= set(row)
+        assert row["frames"] == 2
+        assert row["feasible_pct"] in (None, 100.0)

@@ -184,7 +184,7 @@ def test_evaluate_both_generators_on_the_same_scene():
         1,
         2,
         1000,
-        lambda: make_pipeline(desc, nominal_calibration(), image_branch=False),
+        lambda image_branch: make_pipeline(desc, nominal_calibration(), image_branch=image_branch),
         PipelineParams(),
         PressingParams(duration_s=2.0),
         pressing.ReachingParams(),

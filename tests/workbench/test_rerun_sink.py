@@ -231,7 +231,9 @@ def test_parameter_changes_are_logged_as_the_changed_values(tmp_path, monkeypatc
     monkeypatch.setattr(sink._rec, "log", lambda path, item, **_: messages.append((path, item)))
     params = PipelineParams()
     sink.log_params(params)
-    changed = dataclasses.replace(params, pose_generation=dataclasses.replace(params.pose_generation, theta_hard_rad=0.3))
+    changed = dataclasses.replace(
+        params, pose_generation=dataclasses.replace(params.pose_generation, theta_hard_rad=0.3)
+    )
     sink.log_params(changed)
     sink.log_params(changed)
     texts = [str(item.text.as_arrow_array()[0]) for path, item in messages if path == "log"]

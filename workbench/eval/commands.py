@@ -179,6 +179,7 @@ def eval_poses(
     frames: int = 200,
     seed_base: int = 1000,
     generator: str = "surface",
+    sources: tuple[str, ...] = ("pcl", "img", "pcl+img"),
     params: Path | None = None,
     json: Path | None = None,
 ) -> int:
@@ -190,6 +191,7 @@ def eval_poses(
         frames: frames per config (same layout, different sensor noise).
         seed_base: seed of config 0.
         generator: "surface" (the paper's generator) or "centroid" (the Centroid baseline).
+        sources: segmentation sources to evaluate, each a column of the paper's table: pcl, img, pcl+img.
         params: pipeline parameters file; default: the paper's values.
         json: write the report here too.
     """
@@ -201,6 +203,10 @@ def eval_poses(
     if generator not in ("surface", "centroid"):
         print(f"eval poses: --generator must be 'surface' or 'centroid', got {generator!r}", file=sys.stderr)
         return 2
+    unknown = [s for s in sources if s not in poses.SOURCES]
+    if unknown:
+        print(f"eval poses: --sources: unknown {unknown}, expected some of {list(poses.SOURCES)}", file=sys.stderr)
+        return 2
     pipeline_params = dataclasses.replace(
         pipeline_params, pose_generation=dataclasses.replace(pipeline_params.pose_generation, generator=generator)
     )
@@ -211,9 +217,10 @@ def eval_poses(
         configs,
         frames,
         seed_base,
-        lambda: make_pipeline(desc, nominal_calibration()),
+        lambda image_branch: make_pipeline(desc, nominal_calibration(), image_branch=image_branch),
         pipeline_params,
         log=lambda line: print(line, flush=True),
+        labels=sources,
     )
     wall = time.perf_counter() - t0
     config = {"rocks": list(rocks), "configs": configs, "frames": frames, "seed_base": seed_base}
@@ -311,7 +318,7 @@ def eval_pressing(
         configs,
         frames,
         seed_base,
-        lambda: make_pipeline(desc, nominal_calibration()),
+        lambda image_branch: make_pipeline(desc, nominal_calibration(), image_branch=image_branch),
         pipeline_params,
         press,
         reach,

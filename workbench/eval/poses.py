@@ -2,7 +2,8 @@
 "Rock-breaking pose generation" columns), and an independent check that every output pose is feasible.
 
 Protocol: as `eval segmentation` (for each rock count N, `configs` scenes "rocks-N" with seeds seed_base + c, each
-`frames` steps of one fresh Pipeline), per segmentation source (pcl; img and pcl+img once the image branch lands):
+`frames` steps of one fresh Pipeline), per segmentation source (pcl, img and pcl+img; the image branch runs
+synchronously, each frame on its own images, and only where a source needs it):
 - avg_count (and std): output poses per frame; per_rock: avg_count / N;
 - avg_abs_pitch_deg (and std): over all output poses, the strike's deviation from the base z axis, the paper's
   |theta_pitch| w.r.t. z (0 for a vertical strike);
@@ -25,7 +26,7 @@ from pipeline.config import PipelineParams
 from pipeline.frames import Result
 from pipeline.runner import Pipeline
 
-SOURCES = {"pcl": ("pcl",)}  # source label -> segmentation sources whose poses are merged
+SOURCES = {"pcl": ("pcl",), "img": ("img",), "pcl+img": ("pcl", "img")}  # label -> the sources whose poses merge
 
 # The paper's table, "Rock-breaking pose generation" columns: source -> N -> (avg pose count, avg |pitch| deg).
 PAPER = {
@@ -107,13 +108,18 @@ def evaluate(
     configs: int,
     frames: int,
     seed_base: int,
-    make_pipeline: Callable[[], Pipeline],
+    make_pipeline: Callable[[bool], Pipeline],
     params: PipelineParams,
     log: Callable[[str], None] | None = None,
+    labels: Sequence[str] = tuple(SOURCES),
 ) -> dict:
-    """metrics[source]["rocks_<N>"] for each source label and rock count."""
+    """metrics[source]["rocks_<N>"] for each source label and rock count; make_pipeline(image_branch)."""
     out: dict[str, dict] = {}
-    for label, sources in SOURCES.items():
+    params = dataclasses.replace(
+        params, image_segmentation=dataclasses.replace(params.image_segmentation, inference="sync")
+    )
+    for label in labels:
+        sources = SOURCES[label]
         source_params = dataclasses.replace(
             params, pose_generation=dataclasses.replace(params.pose_generation, sources=sources)
         )
@@ -122,7 +128,8 @@ def evaluate(
             results: list[FramePoses] = []
             for c in range(configs):
                 t0 = time.perf_counter()
-                results += evaluate_config(n, seed_base + c, frames, make_pipeline(), source_params)
+                pipeline = make_pipeline("img" in sources)
+                results += evaluate_config(n, seed_base + c, frames, pipeline, source_params)
                 if log:
                     log(f"{label} rocks-{n} config {c} (seed {seed_base + c}): {frames} frames in "
                         f"{time.perf_counter() - t0:.1f} s")  # fmt: skip

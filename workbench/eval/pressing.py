@@ -349,7 +349,7 @@ def evaluate(
     configs: int,
     frames: int,
     seed_base: int,
-    make_pipeline: Callable[[], Pipeline],
+    make_pipeline: Callable[[bool], Pipeline],
     params: PipelineParams,
     pressing: PressingParams,
     reaching: ReachingParams,
@@ -359,7 +359,7 @@ def evaluate(
     """metrics[method] = summary (with per-trial records under "trials_detail"); unavailable methods listed apart."""
     from tqdm import tqdm
 
-    probe = make_pipeline()
+    probe = make_pipeline("img" in {s for m in methods for s in METHODS[m].sources})
     have = {"pcl", *(s.name for s in probe.segmenters)}
     available = [m for m in methods if set(METHODS[m].sources) <= have]
     unavailable = {m: sorted(set(METHODS[m].sources) - have) for m in methods if m not in available}
@@ -385,7 +385,7 @@ def evaluate(
         seed = seed_base + c
         source = SimSource(f"rocks-{n_rocks}", frames, seed)
         rendered = [source.frame(i) for i in range(frames)]
-        pipelines = {m: make_pipeline() for m in available}
+        pipelines = {m: make_pipeline("img" in needed) for m in available}
         if pipelines:
             shared = tuple(SharedSegmenter(s) for s in next(iter(pipelines.values())).segmenters if s.name in needed)
             for pipeline in pipelines.values():
