@@ -64,14 +64,17 @@ def workspace_filter(
     keep: inside the cylindrical sector, above the floor plane by more than z_min and below the roof plane (paper's
     three conditions; the planes may be tilted independently).
 
-    The swing-frame x, y and the two plane heights are affine in the points, so one (N, 3) x (3, 4) product gives all
+    The swing-frame x, y and the two plane heights are affine in the points, so one (4, 3) x (3, N) product gives all
     four; the angular limits are half-plane tests on (x, y) when the sector spans at most pi (arctan2 otherwise)."""
     T = np.eye(4) if T_swing_points is None else np.asarray(T_swing_points, np.float64)
     R, t = T[:3, :3], T[:3, 3]
     n_floor, n_roof = np.asarray(params.floor_normal, np.float64), np.asarray(params.roof_normal, np.float64)
     rows = np.stack([R[0], R[1], n_floor @ R, n_roof @ R])  # (4, 3)
     offsets = np.array([t[0], t[1], n_floor @ t - params.floor_offset_m, n_roof @ t - params.roof_offset_m])
-    x, y, z_floor, z_roof = (np.asarray(points, np.float32) @ rows.T.astype(np.float32) + offsets.astype(np.float32)).T
+    # (4, 3) @ (3, N) gives the four quantities as contiguous rows: the (N, 4) product's columns are strided, which
+    # made every test below about twice as slow (8 vs 4.5 ms for 236k points).
+    xyzz = rows.astype(np.float32) @ np.asarray(points, np.float32).T + offsets.astype(np.float32)[:, None]
+    x, y, z_floor, z_roof = xyzz
     r2 = x * x + y * y
     keep = (r2 >= params.r_min_m**2) & (r2 <= params.r_max_m**2) & (z_floor > params.z_min_m) & (z_roof < 0.0)
     width = params.theta_max_rad - params.theta_min_rad
