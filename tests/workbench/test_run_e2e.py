@@ -52,15 +52,17 @@ def test_expected_entities_with_one_row_per_frame(rocks7_rrd):
     assert any(p.startswith("/timings/") for p in paths)
 
 
-def test_image_branch_is_logged_on_every_frame(rocks7_rrd):
-    # The image branch runs asynchronously by default; each step logs the masks it uses, however old they are.
-    rows = frame_rows(rocks7_rrd)
+def test_image_branch_is_logged_on_every_frame(tmp_path):
+    # The image branch runs asynchronously; each step logs the masks it uses, however old they are.
+    rrd = tmp_path / "rocks7_img.rrd"
+    assert run(scenario="rocks-7", frames=6, seed=0, rrd=rrd, image_branch=True) == 0
+    rows = frame_rows(rrd)
     for cam in ("left", "right"):
-        assert rows[f"/world/aux/{cam}/image/img/roi"] == 20
-        assert rows[f"/world/aux/{cam}/image/img/masks"] == 20
-        assert rows[f"/img/{cam}/input"] == 20
+        assert rows[f"/world/aux/{cam}/image/img/roi"] == 6
+        assert rows[f"/world/aux/{cam}/image/img/masks"] == 6
+        assert rows[f"/img/{cam}/input"] == 6
     for stream in ("/img/mask_age_frames", "/img/mask_age_s", "/img/inference_ms", "/world/img_rocks"):
-        assert rows[stream] == 20, stream
+        assert rows[stream] == 6, stream
 
 
 def test_resolved_parameters_are_written_next_to_the_recording(rocks7_rrd):
