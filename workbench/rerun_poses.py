@@ -41,10 +41,11 @@ def score_colours(scores: np.ndarray, temporal: np.ndarray, t_max: int) -> np.nd
 def cluster_colours(labels: np.ndarray) -> np.ndarray:
     """(M,) cluster labels -> (M, 3) uint8: golden-ratio hues per cluster, grey for noise (-1)."""
     labels = np.asarray(labels, np.int64)
-    hues = (np.maximum(labels, 0) * 0.618034) % 1.0
-    rgb = np.array([colorsys.hsv_to_rgb(h, 0.7, 0.95) for h in hues]).reshape(-1, 3)
-    rgb[labels < 0] = 0.45
-    return np.round(rgb * 255).astype(np.uint8)
+    # One colour per distinct label, then a lookup: a per-point colorsys call cost ~10 ms a frame for ~7k points.
+    distinct, index = np.unique(labels, return_inverse=True)
+    rgb = np.array([colorsys.hsv_to_rgb((max(k, 0) * 0.618034) % 1.0, 0.7, 0.95) for k in distinct]).reshape(-1, 3)
+    rgb[distinct < 0] = 0.45
+    return np.round(rgb * 255).astype(np.uint8)[index.reshape(-1)]
 
 
 def log_poses(rec: rr.RecordingStream, result: Result, t_max: int, known_series: set[str]) -> None:
