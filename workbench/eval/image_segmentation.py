@@ -28,6 +28,7 @@ import numpy as np
 from pipeline.config import PipelineParams
 from pipeline.image_segmentation import ImageSegmentationDetails, ImageSegmenter
 from pipeline.runner import Pipeline
+from workbench.eval.report import fmt
 
 IOU_THRESHOLD = 0.5
 MIN_TRUE_AREA_PX = 60  # true rocks with fewer visible pixels are ignored (the default min_mask_area_px)
@@ -201,10 +202,6 @@ def evaluate(
     return {"img": img, "pcl": pcl} if with_pcl else {"img": img}
 
 
-def _fmt(value: float | None, width: int = 7) -> str:
-    return f"{'--':>{width}s}" if value is None else f"{value:{width}.2f}"
-
-
 def print_table(metrics: dict) -> None:
     """Per rock count: ours beside the paper's img row, then F1; then mask AP50 per camera and inference time."""
     header = (
@@ -220,11 +217,11 @@ def print_table(metrics: dict) -> None:
         n = int(key.split("_")[1])
         paper = PAPER_IMG.get(n, (None, None, None))
         print(
-            f"{n:7d}{m['avg_count']:8.2f} ± {m['avg_count_std']:5.2f}{_fmt(paper[0])}"
-            f"{m['mae']:8.2f} ± {m['mae_std']:5.2f}{_fmt(paper[1])}{m['consistent_pct']:9.2f}{_fmt(paper[2])}"
-            f"{_fmt(m['precision'])}{_fmt(m['recall'])}{_fmt(m['f1'])}"
+            f"{n:7d}{m['avg_count']:8.2f} ± {m['avg_count_std']:5.2f}{fmt(paper[0])}"
+            f"{m['mae']:8.2f} ± {m['mae_std']:5.2f}{fmt(paper[1])}{m['consistent_pct']:9.2f}{fmt(paper[2])}"
+            f"{fmt(m['precision'])}{fmt(m['recall'])}{fmt(m['f1'])}"
         )
-    aps = ", ".join(f"{k} {_fmt(v, 0)}" for k, v in img["mask_ap50"].items())
+    aps = ", ".join(f"{k} {fmt(v, 0)}" for k, v in img["mask_ap50"].items())
     print(f"mask AP50 (IoU >= {IOU_THRESHOLD}, true rocks under {MIN_TRUE_AREA_PX} px ignored): {aps}")
     t = img["inference_ms"]
-    print(f"inference per image: median {_fmt(t['median'], 0)} ms, p95 {_fmt(t['p95'], 0)} ms ({t['images']} images)")
+    print(f"inference per image: median {fmt(t['median'], 0)} ms, p95 {fmt(t['p95'], 0)} ms ({t['images']} images)")

@@ -25,6 +25,7 @@ import numpy as np
 from pipeline.config import PipelineParams
 from pipeline.frames import Result
 from pipeline.runner import Pipeline
+from workbench.eval.report import fmt
 
 SOURCES = {"pcl": ("pcl",), "img": ("img",), "pcl+img": ("pcl", "img")}  # label -> the sources whose poses merge
 
@@ -137,10 +138,6 @@ def evaluate(
     return out
 
 
-def _fmt(value: float | None, width: int = 7) -> str:
-    return f"{'--':>{width}s}" if value is None else f"{value:{width}.2f}"
-
-
 def print_table(metrics: dict, generator: str) -> None:
     """Per source and rock count: ours beside the paper's (avg pose count, avg |pitch|), then feasibility."""
     header = (
@@ -158,8 +155,8 @@ def print_table(metrics: dict, generator: str) -> None:
             pitch = "      --" if m["avg_abs_pitch_deg"] is None else (
                 f"{m['avg_abs_pitch_deg']:7.2f} ± {m['avg_abs_pitch_deg_std']:5.2f}")  # fmt: skip
             print(
-                f"{label:>8s}{n:8d}{m['avg_count']:8.2f} ± {m['avg_count_std']:5.2f}{_fmt(paper[0])}"
-                f"{m['per_rock']:7.2f}{pitch:>19s}{_fmt(paper[1])}{_fmt(m['feasible_pct'], 11)}"
+                f"{label:>8s}{n:8d}{m['avg_count']:8.2f} ± {m['avg_count_std']:5.2f}{fmt(paper[0])}"
+                f"{m['per_rock']:7.2f}{pitch:>19s}{fmt(paper[1])}{fmt(m['feasible_pct'], 11)}"
                 f"{c['proto']:7.2f}{c['soft_rejected']:7.2f}{c['hard_rejected']:7.2f}{c['redundant']:8.2f}"
                 f"{c['unreachable']:9.2f}"
             )

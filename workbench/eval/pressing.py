@@ -45,6 +45,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.config import PipelineParams, PrioritisationParams
 from pipeline.prioritisation import ScoredPose, normalise, score
 from pipeline.runner import Pipeline
+from workbench.eval.report import fmt
 from workbench.sim.pressing import PressingParams, PressingScene, PressTrace
 from workbench.sim.source import SimSource
 
@@ -417,10 +418,6 @@ def evaluate(
     return {"methods": out, "unavailable": unavailable, "wall_s": time.perf_counter() - t0}
 
 
-def _fmt(value: float | None, width: int = 9) -> str:
-    return f"{'--':>{width}s}" if value is None else f"{value:{width}.2f}"
-
-
 LABELS = {
     "success": "Success rate",
     "post_contact_slip": "Post-contact slip",
@@ -441,22 +438,22 @@ def print_table(metrics: dict) -> None:
     print("-" * len(header))
     for o in ("success", "post_contact_slip", "no_contact", "true_no_contact", "pre_contact_slip"):
         quant, qual = PAPER[o]
-        row = f"{LABELS[o]:24s}{_fmt(quant, 10)}{_fmt(qual, 10)}"
-        row += "".join(f"{_fmt(methods[n]['pct'][o], 18)}" for n in names)
+        row = f"{LABELS[o]:24s}{fmt(quant, 10)}{fmt(qual, 10)}"
+        row += "".join(f"{fmt(methods[n]['pct'][o], 18)}" for n in names)
         print(row)
     print("-" * len(header))
     extra = [
         ("trials (poses)", lambda m: f"{m['trials']:18d}"),
         (
             "poses per config",
-            lambda m: _fmt(float(np.mean(m["poses_per_config"])) if m["poses_per_config"] else None, 18),
+            lambda m: fmt(float(np.mean(m["poses_per_config"])) if m["poses_per_config"] else None, 18),
         ),
-        ("mean |pitch| deg", lambda m: _fmt(m["mean_tilt_deg"], 18)),
-        ("mean incidence deg", lambda m: _fmt(m["mean_incidence_deg"], 18)),
-        ("incidence > friction %", lambda m: _fmt(m["incidence_above_friction_angle_pct"], 18)),
+        ("mean |pitch| deg", lambda m: fmt(m["mean_tilt_deg"], 18)),
+        ("mean incidence deg", lambda m: fmt(m["mean_incidence_deg"], 18)),
+        ("incidence > friction %", lambda m: fmt(m["incidence_above_friction_angle_pct"], 18)),
         (
             "pose to rock mm",
-            lambda m: _fmt(None if m["mean_pose_to_rock_m"] is None else 1e3 * m["mean_pose_to_rock_m"], 18),
+            lambda m: fmt(None if m["mean_pose_to_rock_m"] is None else 1e3 * m["mean_pose_to_rock_m"], 18),
         ),
     ]
     for label, cell in extra:

@@ -14,6 +14,11 @@ from pipeline.runner import Pipeline
 from workbench.files import write_bytes_atomic
 
 
+def fmt(value: float | None, width: int = 7) -> str:
+    """A table cell: `value` with two decimals right-aligned in `width`, "--" where there is none."""
+    return f"{'--':>{width}s}" if value is None else f"{value:{width}.2f}"
+
+
 def stage_times_ms(timings: Iterable[dict[str, float]]) -> dict[str, dict[str, float]]:
     """Median and p95 [ms] of each stage over the steps' `Result.timings_s` (first two left out: JIT compilation)."""
     samples: dict[str, list[float]] = {}

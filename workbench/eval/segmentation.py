@@ -28,6 +28,7 @@ from pipeline.config import PipelineParams
 from pipeline.frames import RockTruth
 from pipeline.geometry import transform_points
 from pipeline.runner import Pipeline
+from workbench.eval.report import fmt
 
 TRUTH_BAND_M = 0.03  # a cloud point within this distance of a rock's mesh surface belongs to that rock
 SAMPLE_SPACING_M = 0.004  # mean spacing of the samples of each rock's surface (well under the band)
@@ -231,10 +232,6 @@ def evaluate(
     return {"pcl": out}
 
 
-def _fmt(value: float | None, width: int = 7) -> str:
-    return f"{'--':>{width}s}" if value is None else f"{value:{width}.2f}"
-
-
 def print_table(metrics: dict) -> None:
     """Per rock count: ours beside the paper's pcl row (avg count, MAE, consistent %), then F1 and merges."""
     header = (
@@ -247,9 +244,9 @@ def print_table(metrics: dict) -> None:
         n = int(key.split("_")[1])
         paper = PAPER_PCL.get(n, (None, None, None))
         print(
-            f"{n:7d}{m['avg_count']:8.2f} ± {m['avg_count_std']:5.2f}{_fmt(paper[0])}"
-            f"{m['mae']:8.2f} ± {m['mae_std']:5.2f}{_fmt(paper[1])}{m['consistent_pct']:9.2f}{_fmt(paper[2])}"
-            f"{_fmt(m['precision'])}{_fmt(m['recall'])}{_fmt(m['f1'])}{m['merge_pct']:9.2f}"
+            f"{n:7d}{m['avg_count']:8.2f} ± {m['avg_count_std']:5.2f}{fmt(paper[0])}"
+            f"{m['mae']:8.2f} ± {m['mae_std']:5.2f}{fmt(paper[1])}{m['consistent_pct']:9.2f}{fmt(paper[2])}"
+            f"{fmt(m['precision'])}{fmt(m['recall'])}{fmt(m['f1'])}{m['merge_pct']:9.2f}"
             f"{m['merged_rocks_per_frame']:10.2f}"
         )
     print(
