@@ -78,26 +78,35 @@ class SettledRock:
         return RockTruth(self.rock_id, self.vertices_rock, self.triangles, self.T_base_rock)
 
 
-def _floats(a: np.ndarray) -> str:
+def mjcf_floats(a: np.ndarray) -> str:
+    """An array as MJCF's space-separated numbers."""
     return " ".join(f"{x:.9g}" for x in np.asarray(a).ravel())
 
 
-def _mjcf(hulls: list[tuple[np.ndarray, np.ndarray]]) -> str:
+def rocks_and_grate_mjcf(hulls: list[tuple[np.ndarray, np.ndarray]]) -> tuple[str, str, str]:
+    """MJCF fragments (mesh assets, grate box geoms, rock bodies) of the rocks as free bodies colliding as their hulls
+    (body, joint and geom "rock<i>") and the grate as its boxes: shared by the settling and the pressing scenes."""
     centres, halves = grate_boxes()
+    steel = mjcf_floats(STEEL_FRICTION)
     assets = "\n".join(
-        f'    <mesh name="rock{i}" vertex="{_floats(v)}" face="{_floats(f)}" inertia="exact"/>'
+        f'    <mesh name="rock{i}" vertex="{mjcf_floats(v)}" face="{mjcf_floats(f)}" inertia="exact"/>'
         for i, (v, f) in enumerate(hulls)
     )
     boxes = "\n".join(
-        f'    <geom type="box" pos="{_floats(c)}" size="{_floats(h)}" friction="{_floats(STEEL_FRICTION)}"/>'
+        f'    <geom type="box" pos="{mjcf_floats(c)}" size="{mjcf_floats(h)}" friction="{steel}"/>'
         for c, h in zip(centres, halves, strict=True)
     )
     bodies = "\n".join(
-        f'    <body name="rock{i}"><freejoint/>'
-        f'<geom type="mesh" mesh="rock{i}" density="{ROCK_DENSITY_KG_M3}" friction="{_floats(ROCK_FRICTION)}"/>'
-        "</body>"
+        f'    <body name="rock{i}"><freejoint name="rock{i}"/>'
+        f'<geom name="rock{i}" type="mesh" mesh="rock{i}" density="{ROCK_DENSITY_KG_M3}" '
+        f'friction="{mjcf_floats(ROCK_FRICTION)}"/></body>'
         for i in range(len(hulls))
     )
+    return assets, boxes, bodies
+
+
+def _mjcf(hulls: list[tuple[np.ndarray, np.ndarray]]) -> str:
+    assets, boxes, bodies = rocks_and_grate_mjcf(hulls)
     return f"""<mujoco model="grizzly_rocks">
   <option timestep="{TIMESTEP_S}" integrator="implicitfast"/>
   <default><geom condim="6"/></default>

@@ -33,9 +33,8 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from workbench.sim.physics import ROCK_DENSITY_KG_M3, ROCK_FRICTION, STEEL_FRICTION, SettledRock
+from workbench.sim.physics import SettledRock, mjcf_floats, rocks_and_grate_mjcf
 from workbench.sim.rocks import collision_hull
-from workbench.sim.world import grate_boxes
 
 # The chisel's collision shape, from the excavator's hammer mesh (tip at z = 0, z up the chisel).
 POINT_LENGTH_M = 0.05
@@ -118,10 +117,6 @@ class PressTrace:
     start_penetration_m: float  # deepest chisel overlap with anything at the start (0: clear)
 
 
-def _floats(a: np.ndarray) -> str:
-    return " ".join(f"{x:.9g}" for x in np.asarray(a).ravel())
-
-
 def _point_mesh(segments: int = 16) -> np.ndarray:
     """(2 * segments, 3) the chisel point: two rings, the tip's and the shank's, 5 cm apart."""
     a = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
@@ -133,22 +128,7 @@ def _point_mesh(segments: int = 16) -> np.ndarray:
 
 def pressing_mjcf(rocks: list[SettledRock], params: PressingParams) -> str:
     """The MJCF of the scene: floor, grate boxes, the rocks as free bodies and the chisel on its slide joints."""
-    hulls = [collision_hull(r.vertices_rock) for r in rocks]
-    centres, halves = grate_boxes()
-    assets = "\n".join(
-        f'    <mesh name="rock{i}" vertex="{_floats(v)}" face="{_floats(f)}" inertia="exact"/>'
-        for i, (v, f) in enumerate(hulls)
-    )
-    boxes = "\n".join(
-        f'    <geom type="box" pos="{_floats(c)}" size="{_floats(h)}" friction="{_floats(STEEL_FRICTION)}"/>'
-        for c, h in zip(centres, halves, strict=True)
-    )
-    bodies = "\n".join(
-        f'    <body name="rock{i}"><freejoint name="rock{i}"/>'
-        f'<geom name="rock{i}" type="mesh" mesh="rock{i}" density="{ROCK_DENSITY_KG_M3}" '
-        f'friction="{_floats(ROCK_FRICTION)}"/></body>'
-        for i in range(len(hulls))
-    )
+    assets, boxes, bodies = rocks_and_grate_mjcf([collision_hull(r.vertices_rock) for r in rocks])
     damping = params.force_n / params.free_speed_m_s
     chisel_friction = f"{params.friction} 0.005 0.0001"
     slide = f'type="slide" damping="{damping:.9g}"'
@@ -159,7 +139,7 @@ def pressing_mjcf(rocks: list[SettledRock], params: PressingParams) -> str:
   <default><geom condim="6" solref="{params.contact_timeconst_s} 1"/></default>
   <asset>
 {assets}
-    <mesh name="point" vertex="{_floats(_point_mesh())}"/>
+    <mesh name="point" vertex="{mjcf_floats(_point_mesh())}"/>
   </asset>
   <worldbody>
     <geom type="plane" size="10 10 0.1"/>
