@@ -13,7 +13,7 @@ CenterNet focal loss on the centre heatmap, BCE + Dice on the foreground, L1 on 
 (pipeline/rock_model.py). Adam, cosine learning rate; the validation split reports mask AP50 and the exact-count rate
 after every epoch; the best epoch (by validation AP50, then loss) is written.
 
-The shipped weights (pipeline/assets/rock_segmenter.pt) were made in three runs, all on the simulator datasets of
+The shipped weights (pipeline/assets/rock_segmenter.pt) were made in four runs, all on the simulator datasets of
 the default seeds (120 training configs, seeds 100-219: 1056 images; 16 validation configs, seeds 900-915: 160
 images; rendered once into the data folder in 19.3 min):
 
@@ -23,11 +23,14 @@ images; rendered once into the data folder in 19.3 min):
         best epoch 5 (validation mask AP50 0.20 at the 0.75 confidence threshold): 18.7 min
     workbench train-segmenter --seed 1 --init <those weights> --epochs 8 --crop 256 --lr 0.002
         best epoch 8 (validation mask AP50 0.53 at 0.75): 9.4 min
+    workbench train-segmenter --seed 2 --init <those weights> --epochs 22 --crop 256 --lr 0.002
+        best epoch 16 (validation mask AP50 0.83 at 0.75): 18.5 min
 
-on 2 CPU cores shared with two other jobs (1-min load average 4-7 during the first two runs, ~1.5-2 during the
-third: an epoch took 50 s unloaded, 400 s loaded). Training time in all: 38 min, 57 min with the data. The heatmap's
-peaks are still under-confident: many true rocks peak between 0.5 and the paper's 0.75 (validation AP50 0.84 at
-0.5 after the second run); the validation AP50 still rose every epoch, so more epochs are what it needs. (10
+on 2 CPU cores shared with other jobs (1-min load average 4-7 during the first two runs, ~1.5-2 during the last
+two: an epoch took ~50 s unloaded, 400 s loaded). Training time in all: 57 min, 76 min with the data. On held-out
+seeds 1000-1007 (`workbench eval segmentation --branch img --configs 8 --frames 8`) they give mask AP50 0.84.
+After the second run the heatmap's peaks were under-confident (many true rocks peaked between 0.5 and the paper's
+0.75: validation AP50 0.84 at 0.5, 0.20 at 0.75); the validation AP50 rose with more epochs. (10
 epochs from scratch on 192x192 crops learned far slower: heatmap loss ~1.8 after 5 epochs against 0.86 after 3 on
 256x256 crops.) Evaluation seeds are >= 1000.
 """

@@ -64,11 +64,6 @@ def test_point_matching_counts_the_given_rocks_for_recall() -> None:
 
 @pytest.mark.slow
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped segmenter weights")
-@pytest.mark.xfail(
-    strict=True,
-    reason="the shipped weights are below the issue's targets (mask AP50 0.60 on held-out seeds, not >= 0.90): "
-    "trained for 16 epochs on 2 shared CPU cores; this turns into a failure once better weights meet them",
-)
 def test_shipped_segmenter_on_simulator_frames() -> None:
     from workbench.pipelines import make_pipeline
     from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
