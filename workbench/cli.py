@@ -366,7 +366,7 @@ def grizzly_build(
     robot_calibration = load_robot_calibration(calibration) if calibration else nominal_calibration()
     pipeline_params = params_or_paper(params)
     source = _source(source_scenario, snapshots, seed, replay, DEFAULT_MACHINE)
-    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), robot_calibration, image_branch=False)  # clouds only
+    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), robot_calibration)
     t0 = time.perf_counter()
     frames = islice(iter(source), snapshots)
     clouds = snapshot_clouds_grizzly(frames, pipeline, robot_calibration, description, pipeline_params)

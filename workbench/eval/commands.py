@@ -37,7 +37,7 @@ def eval_self_filter(
     pipeline_params = params_or_paper(params)
     source = SimSource(scenario, frames, seed)
     metrics, _ = self_filter.evaluate(
-        list(source), lambda: make_pipeline(desc, nominal_calibration(), image_branch=False), pipeline_params, paddings
+        list(source), lambda: make_pipeline(desc, nominal_calibration()), pipeline_params, paddings
     )
     config = {"scenario": scenario, "frames": frames, "seed": seed, "paddings": list(paddings)}
     write_report(json, "self-filter", metrics, {**config, "params": to_dict(pipeline_params)})
@@ -70,7 +70,7 @@ def eval_occlusion(
 
     pipeline_params = params_or_paper(params)
     source = SimSource(scenario, frames, seed)
-    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration(), image_branch=False)
+    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration())
     metrics = occlusion.evaluate(source, pipeline, pipeline_params, warmup)
     config = {"scenario": scenario, "frames": frames, "seed": seed, "warmup": warmup}
     write_report(json, "occlusion", metrics, {**config, "params": to_dict(pipeline_params)})
@@ -101,7 +101,7 @@ def eval_filters(
 
     pipeline_params = params_or_paper(params)
     source = SimSource(scenario, frames, seed)
-    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration(), image_branch=False)
+    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration())
     t0 = time.perf_counter()
     metrics = filters.evaluate(source, pipeline, pipeline_params)
     wall = time.perf_counter() - t0
