@@ -16,6 +16,7 @@ from pipeline.config import (
     load_robot_calibration,
     to_dict,
 )
+from pipeline.frames import Frame, Result
 from workbench.bags import BagError, BagSink, BagSource, output_stamps
 from workbench.calibrate import calibrate_icp, calibrate_keypoint_dataset, calibrate_keypoints, gui
 from workbench.eval.calibration import eval_calibration
@@ -35,6 +36,7 @@ from workbench.sources import Source
 from workbench.train_segmenter import train_segmenter
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+JAX_CACHE_DIR = REPO_ROOT / ".cache" / "jax"
 RECORDINGS = REPO_ROOT / "recordings"
 
 
@@ -113,7 +115,8 @@ def run(
         image_branch: also run the image branch (RGB instance segmentation, asynchronous) beside the point-cloud
             one; off by default, as its shipped weights are below target (see workbench/pipelines.py).
     """
-    from workbench.rerun_sink import RerunSink
+    from workbench.observer_process import ObserverProcess
+    from workbench.rerun_sink import RerunSink, logged_parts
     from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
 
     machine_path = machine or DEFAULT_MACHINE
@@ -129,7 +132,10 @@ def run(
     # Every run writes the parameters it resolved next to its outputs, so a recording can be reproduced.
     write_yaml_atomic(rrd.with_suffix(".params.yaml"), pipeline_params)
     pipeline = make_pipeline(desc, robot_calibration, image_branch=image_branch)
-    sink = RerunSink(
+    # The sink runs in a process of its own (workbench/observer_process.py): on a thread here, its Python side
+    # held the GIL the pipeline's step needed and the loop fell to ~5 Hz on 2 cores.
+    sink = ObserverProcess(
+        RerunSink,
         "hammer_workbench",
         rrd,
         serve=serve,
@@ -139,16 +145,23 @@ def run(
         T_base_aux=robot_calibration.T_base_aux,
         t_max=pipeline_params.prioritisation.t_max,
         focus_base=pipeline.grizzly.T_base_grizzly[:3, 3] if pipeline.grizzly is not None else None,
+        name="rerun-sink",
+        share=("viewer_url",),
     )
-    if sink.viewer_url:
-        print(f"Rerun web viewer: {sink.viewer_url}", flush=True)
+    viewer_url = sink.attributes["viewer_url"]
+    if viewer_url:
+        print(f"Rerun web viewer: {viewer_url}", flush=True)
     frames_in = frame_source
     if cameras is not None and bag is None:  # a bag source applies the cameras file itself, in place of /tf_static
         from pipeline.calibration import load_camera_calibration
         from workbench.calibrate import calibrated_frames
 
         frames_in = calibrated_frames(frame_source, load_camera_calibration(cameras))
-    observers, current_params, app = [sink.log_frame], (lambda: pipeline_params), None
+
+    def log_frame(frame: Frame, result: Result) -> None:
+        sink.call("log_frame", *logged_parts(frame, result))
+
+    observers, current_params, app = [log_frame], (lambda: pipeline_params), None
     if out_sink is not None:
         observers.append(out_sink.log_frame)
     if serve:
@@ -157,8 +170,8 @@ def run(
         from workbench.calibrate import start_gui_for_run
 
         store = ParamStore(pipeline_params)
-        sink.log_params(pipeline_params)
-        store.on_change.append(sink.log_params)
+        sink.call("log_params", pipeline_params)
+        store.on_change.append(sink.method("log_params"))
         params_file = params or rrd.with_suffix(".params.yaml")
         app = start_gui_for_run(
             frame_source,
@@ -173,26 +186,29 @@ def run(
         print(f"calibration and tuning app: http://127.0.0.1:{app.server.get_port()}", flush=True)
         observers.append(app.observe)
         current_params = store.get
-    # The sink logs on its own thread beside the pipeline (run_loop): the loop's rate is that of the slower one.
+    # Each observer runs on a thread beside the pipeline (run_loop), the sink's work in its process: the loop's rate
+    # is that of the slowest. The recording is finished however the loop ends.
     try:
-        summary = run_loop(frames_in, pipeline, current_params, observers)
-    finally:
-        if out_sink is not None:  # also when a bag became unreadable part way: the outputs so far are kept
-            out_sink.close()
-    print(f"source: {frame_source.name}")
-    for line in summary.lines() + (frame_source.summary_lines() if isinstance(frame_source, BagSource) else []):
-        print(line)
-    if out_sink is not None:
-        print(f"output bag: {out_sink.path} ({out_sink.frames} frames)")
-    if serve:
-        print("serving; press Ctrl-C to stop", flush=True)
         try:
-            signal.pause()
-        except KeyboardInterrupt:
-            pass
-    sink.close()
-    if app is not None:
-        app.server.stop()
+            summary = run_loop(frames_in, pipeline, current_params, observers)
+        finally:
+            if out_sink is not None:  # also when a bag became unreadable part way: the outputs so far are kept
+                out_sink.close()
+        print(f"source: {frame_source.name}")
+        for line in summary.lines() + (frame_source.summary_lines() if isinstance(frame_source, BagSource) else []):
+            print(line)
+        if out_sink is not None:
+            print(f"output bag: {out_sink.path} ({out_sink.frames} frames)")
+        if serve:
+            print("serving; press Ctrl-C to stop", flush=True)
+            try:
+                signal.pause()
+            except KeyboardInterrupt:
+                pass
+    finally:
+        sink.close()
+        if app is not None:
+            app.server.stop()
     print(f"recording: {rrd}")
     return 0 if summary.frames_ok else 1
 
@@ -405,8 +421,18 @@ GROUPS = {
 }
 
 
+def use_compilation_cache(path: Path = JAX_CACHE_DIR) -> None:
+    """Keep JAX's compiled kernels on disk: a run's first frame compiles the pipeline's kernels (the IK, the FK,
+    the self-filters, the background model: ~12 s on 2 cores), and a later run loads them instead."""
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+
+
 def main(argv: list[str] | None = None) -> None:
     """`workbench COMMAND ...` or `workbench GROUP COMMAND ...` (e.g. `workbench eval occlusion`)."""
+    use_compilation_cache()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("workbench").setLevel(logging.INFO)
     argv = sys.argv[1:] if argv is None else argv

@@ -23,6 +23,7 @@ from pipeline.runner import Pipeline
 log = logging.getLogger("workbench")
 
 Observer = Callable[[Frame, Result], None]
+STEADY_WARMUP = 2  # frames left out of the steady rate, as `workbench bench` leaves them out
 
 
 @dataclass(frozen=True)
@@ -128,6 +129,7 @@ class RunSummary:
     source_s: list[float] = field(default_factory=list)  # time waiting for the source's next frame (read ahead)
     observer_wait_s: list[float] = field(default_factory=list)  # time waiting for room in the observers' queues
     wall_s: float = 0.0  # from the first frame asked for until the last one observed
+    done_at_s: list[float] = field(default_factory=list)  # per frame, when its step ended (from the loop's start)
     errors: list[str] = field(default_factory=list)
 
     @property
@@ -136,6 +138,15 @@ class RunSummary:
         frames = self.frames_ok + self.frames_failed
         return frames / self.wall_s if self.wall_s > 0 else 0.0
 
+    def steady_rate_hz(self, warmup: int = STEADY_WARMUP) -> float | None:
+        """`rate_hz` after the first `warmup` frames, whose steps compile the JAX kernels (seconds, the first time
+        on a machine): frames from then on over the wall time from the end of the last warm-up step until the last
+        frame was observed. None when the run has no frame after the warm-up."""
+        if len(self.done_at_s) <= warmup:
+            return None
+        span = self.wall_s - (self.done_at_s[warmup - 1] if warmup else 0.0)
+        return (len(self.done_at_s) - warmup) / span if span > 0 else None
+
     def lines(self) -> list[str]:
         def stats(xs: list[float]) -> str:
             if not xs:
@@ -143,9 +154,14 @@ class RunSummary:
             a = np.asarray(xs) * 1e3
             return f"median {np.median(a):.1f} ms, p95 {np.percentile(a, 95):.1f} ms"
 
+        steady = self.steady_rate_hz()
+        first = f"{self.done_at_s[0]:.1f} s" if self.done_at_s else "n/a"
         out = [
             f"frames: {self.frames_ok} ok, {self.frames_failed} failed",
             f"loop rate: {self.rate_hz:.2f} Hz ({self.frames_ok + self.frames_failed} frames in {self.wall_s:.1f} s)",
+            f"loop rate after the first {STEADY_WARMUP} frames: "
+            + (f"{steady:.2f} Hz" if steady is not None else "n/a")
+            + f" (the first frame, which compiles the kernels, ended at {first})",
             f"pipeline step: {stats(self.step_s)}",
             f"waiting for the source (render/read, ahead): {stats(self.source_s)}",
             f"waiting for observers: {stats(self.observer_wait_s)}",
@@ -201,9 +217,11 @@ def run_loop(
                 result = pipeline.step(frame, params())
             except Exception as e:  # the live loop must survive a bad frame and say so
                 summary.frames_failed += 1
+                summary.done_at_s.append(time.perf_counter() - t_start)
                 report(frame.index, "", e)
                 continue
             t2 = time.perf_counter()
+            summary.done_at_s.append(t2 - t_start)
             summary.step_s.append(t2 - t1)
             summary.frames_ok += 1
             for worker in workers:

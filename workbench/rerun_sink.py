@@ -43,6 +43,7 @@ import time
 import urllib.parse
 import urllib.request
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -55,6 +56,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.config import PipelineParams, PrioritisationParams, to_dict
 from pipeline.frames import CameraFrame, CameraResult, CameraTruth, Frame, Result
+from pipeline.image_segmentation import ImageSegmenter
 from workbench import rerun_image
 from workbench.rerun_poses import log_poses
 
@@ -87,6 +89,46 @@ def _free_port(bind_ip: str) -> int:
     with socket.socket() as s:
         s.bind((bind_ip, 0))
         return s.getsockname()[1]
+
+
+def _decimated(points: np.ndarray, max_points: int) -> np.ndarray:
+    """(N, 3) -> every k-th point, k the smallest step that leaves at most `max_points`; contiguous."""
+    step = -(-len(points) // max_points) or 1
+    return np.ascontiguousarray(points[::step])
+
+
+_NO_POINTS = np.zeros((0, 3), np.float32)
+_NO_MAP = np.zeros((0, 0), np.float32)
+
+
+def logged_parts(frame: Frame, result: Result) -> tuple[Frame, Result]:
+    """The frame and result with only what `RerunSink.log_frame` logs, clouds already decimated: ~20 of the
+    ~38 MB a 2-camera frame and its result hold, so that handing them to a sink in another process is cheap
+    (workbench/observer_process.py). Logging the parts writes the same recording as logging the whole."""
+    truth = frame.truth
+    if truth is not None:
+        cameras = tuple(replace(c, depth_ideal_m=_NO_MAP, depth_robot_free_m=_NO_MAP) for c in truth.cameras)
+        truth = replace(truth, cameras=cameras, rocks=())
+    kept_sources = {ImageSegmenter.name}
+    result = replace(
+        result,
+        cameras=tuple(
+            replace(c, depth_m=_NO_MAP, points_aux=_decimated(c.points_aux, MAX_POINTS_PER_CAMERA))
+            if c.points_aux.ndim == 2
+            else replace(c, depth_m=_NO_MAP)
+            for c in result.cameras
+        ),
+        T_base_links={},
+        cloud_aux=_NO_POINTS,
+        cloud_camera=np.zeros(0, np.int16),
+        cloud_workspace_aux=_decimated(result.cloud_workspace_aux, MAX_POINTS_PER_STACK),
+        cloud_scene_aux=_decimated(result.cloud_scene_aux, MAX_POINTS_PER_STACK),
+        cloud_box_aux=_decimated(result.cloud_box_aux, MAX_POINTS_PER_STACK),
+        cloud_box_robot_free_aux=_decimated(result.cloud_box_robot_free_aux, MAX_POINTS_PER_STACK),
+        rock_clouds={k: v for k, v in result.rock_clouds.items() if k in kept_sources},
+        segmentation_details={k: v for k, v in result.segmentation_details.items() if k in kept_sources},
+    )
+    return replace(frame, truth=truth), result
 
 
 def _transform(T_parent_child: np.ndarray) -> rr.Transform3D:
@@ -428,8 +470,8 @@ class RerunSink:
             "box_robot_free": result.cloud_box_robot_free_aux,
         }
         for name, points in clouds.items():
-            step = -(-len(points) // MAX_POINTS_PER_STACK) or 1
-            rec.log(f"world/aux/stacks/{name}", rr.Points3D(points[::step], colors=STACK_COLOURS[name], radii=0.004))
+            points = _decimated(points, MAX_POINTS_PER_STACK)
+            rec.log(f"world/aux/stacks/{name}", rr.Points3D(points, colors=STACK_COLOURS[name], radii=0.004))
         if not self._rocks_context:
             rec.log("world/aux/stacks/rocks", rr.AnnotationContext(_rock_colours()), static=True)
             rec.log("world/aux/rocks", rr.AnnotationContext(_rock_colours()), static=True)
@@ -457,8 +499,7 @@ class RerunSink:
         if points_aux.ndim != 2 or points_aux.shape[1] != 3:
             self._warn(f"frame {frame_index}: camera {name} points_aux has shape {points_aux.shape}, expected (N, 3)")
             return
-        step = -(-len(points_aux) // MAX_POINTS_PER_CAMERA) or 1
-        points = points_aux[::step]
+        points = _decimated(points_aux, MAX_POINTS_PER_CAMERA)
         colour = self._camera_colour.get(name, CAMERA_COLOURS[-1])
         self._rec.log(f"world/aux/points/{name}", rr.Points3D(points, colors=colour, radii=0.004))
 

@@ -177,3 +177,20 @@ def test_stopping_early_stops_the_reader():
     reader.close()
     time.sleep(0.3)  # the reader's thread notices within 0.1 s and stops
     assert len(produced) <= 4
+
+
+class SlowFirstStep(FailsOnFrame):
+    """The first step takes long, as the one that compiles the JAX kernels does."""
+
+    def step(self, frame, params):
+        time.sleep(0.5 if frame.index == 0 else 0.01)
+        return super().step(frame, params)
+
+
+def test_the_steady_rate_leaves_the_warm_up_frames_out():
+    summary = run_loop(frames(12), SlowFirstStep(-1), PipelineParams)
+    assert len(summary.done_at_s) == 12 and summary.done_at_s[0] >= 0.5
+    assert summary.rate_hz < 12 / 0.6  # the whole run pays for the slow first step
+    assert summary.steady_rate_hz() > 30.0  # 10 frames of ~10 ms after it
+    assert summary.steady_rate_hz(warmup=12) is None
+    assert any("after the first 2 frames" in line for line in summary.lines())

@@ -17,7 +17,7 @@ from rerun.chunk import RrdReader
 from pipeline.frames import CameraFrame, CameraResult, CameraTruth, Frame, FrameTruth, Result
 from pipeline.geometry import intrinsics_from_fov, make_T, rot_x
 from pipeline.rock_segmentation import RockSegment
-from workbench.rerun_sink import MAX_POINTS_PER_CAMERA, RerunSink
+from workbench.rerun_sink import MAX_POINTS_PER_CAMERA, RerunSink, logged_parts
 
 CAMERAS = ("left", "right")
 RERUN_CLI = Path(rerun_cli.__file__).parent / "rerun"
@@ -242,3 +242,31 @@ def test_parameter_changes_are_logged_as_the_changed_values(tmp_path, monkeypatc
     assert texts[2] == "parameters changed: none"
     monkeypatch.undo()
     sink.close()
+
+
+def logged_values(path: Path) -> dict[str, list]:
+    """Entity path -> the component values of its rows on the `frame` timeline, in order (row ids left out)."""
+    values: dict[str, list] = {}
+    for chunk in RrdReader(path).store().stream().to_chunks():
+        if chunk.is_static or "frame" not in chunk.timeline_names:
+            continue
+        batch = chunk.to_record_batch()
+        columns = sorted(name for name in batch.schema.names if ":" in name)
+        values.setdefault(chunk.entity_path, []).append({name: batch.column(name).to_pylist() for name in columns})
+    return values
+
+
+def test_the_logged_parts_write_the_same_recording(tmp_path: Path, urdf_path: Path) -> None:
+    steps = [make_step(i, h=200, w=320, n_points=40_000) for i in range(2)]
+    for name, prepare in (("whole", lambda f, r: (f, r)), ("parts", logged_parts)):
+        sink = RerunSink("test_parts", tmp_path / f"{name}.rrd", urdf_path=urdf_path, joint_names=["shoulder"])
+        for frame, result in steps:
+            sink.log_frame(*prepare(frame, result))
+        sink.close()
+    whole, parts = logged_values(tmp_path / "whole.rrd"), logged_values(tmp_path / "parts.rrd")
+    assert "/world/aux/points/left" in whole and "/world/aux/left/image/truth/rock_ids" in whole
+    assert parts == whole
+    frame, result = steps[0]
+    small_frame, small_result = logged_parts(frame, result)
+    assert small_result.cloud_aux.size == 0 and small_frame.truth.cameras[0].depth_ideal_m.size == 0
+    assert len(small_result.cameras[0].points_aux) <= MAX_POINTS_PER_CAMERA

@@ -1,0 +1,99 @@
+"""ObserverProcess: calls run in a child process with their arrays intact; errors, exits and closing are reported."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from workbench.observer_process import ObserverProcess, ObserverProcessError
+
+
+class Keeper:
+    """Stands in for the Rerun sink: holds what it was given and writes a file when closed."""
+
+    def __init__(self, closed_file: Path, fail_to_start: bool = False) -> None:
+        if fail_to_start:
+            raise ValueError("no viewer on that port")
+        self.closed_file = closed_file
+        self.greeting = f"pid {os.getpid()}"
+        self.total = 0.0
+
+    def add(self, values: np.ndarray, scale: float) -> float:
+        values *= scale  # in place: the arrays arrive writable
+        self.total += float(values.sum())
+        return self.total
+
+    def echo(self, obj: object) -> object:
+        return obj
+
+    def fail(self) -> None:
+        raise KeyError("frame 3 has no camera 'left'")
+
+    def die(self) -> None:
+        os._exit(3)
+
+    def close(self) -> None:
+        self.closed_file.write_text(f"{self.total}")
+
+
+@pytest.fixture
+def keeper(tmp_path: Path):
+    proc = ObserverProcess(Keeper, tmp_path / "closed.txt", name="keeper", share=("greeting", "missing"))
+    yield proc
+    proc.close()
+
+
+def test_calls_run_in_the_child_with_arrays_intact(keeper) -> None:
+    assert keeper.attributes["greeting"] != f"pid {os.getpid()}"
+    assert keeper.attributes["missing"] is None
+    big = np.arange(3_000_000, dtype=np.float32)  # 12 MB: out-of-band buffers, not pickled in band
+    assert keeper.call("add", big, 2.0) == pytest.approx(2.0 * float(big.sum()))
+    assert big[1] == 1.0, "the caller's array is not changed"
+    nested = {"a": (np.eye(3), [np.zeros((0, 3), np.float32), "text"]), "b": np.arange(5)[::2]}
+    echoed = keeper.call("echo", nested)
+    assert np.array_equal(echoed["a"][0], np.eye(3)) and echoed["a"][1][0].shape == (0, 3)
+    assert echoed["a"][1][1] == "text" and np.array_equal(echoed["b"], [0, 2, 4])
+
+
+def test_an_error_is_raised_for_its_call_and_the_child_goes_on(keeper) -> None:
+    with pytest.raises(ObserverProcessError, match=r"keeper.fail: KeyError: .*no camera 'left'"):
+        keeper.call("fail")
+    assert keeper.call("add", np.ones(4), 1.0) == 4.0
+    send = keeper.method("add")
+    assert send(np.ones(2), 1.0) == 6.0
+
+
+def test_close_closes_the_object_and_waits_for_the_child(tmp_path: Path) -> None:
+    proc = ObserverProcess(Keeper, tmp_path / "closed.txt")
+    proc.call("add", np.ones(3), 1.0)
+    proc.close()
+    assert (tmp_path / "closed.txt").read_text() == "3.0"
+    assert not proc._process.is_alive()
+    proc.close()
+    with pytest.raises(ObserverProcessError, match="closed"):
+        proc.call("add", np.ones(1), 1.0)
+
+
+def test_the_object_is_closed_when_the_parent_goes_away(tmp_path: Path) -> None:
+    proc = ObserverProcess(Keeper, tmp_path / "closed.txt")
+    proc.call("add", np.ones(2), 1.0)
+    proc._conn.close()  # what the child sees when the parent dies
+    proc._process.join(30)
+    assert (tmp_path / "closed.txt").read_text() == "2.0"
+
+
+def test_a_child_that_exits_fails_this_call_and_every_later_one(tmp_path: Path) -> None:
+    proc = ObserverProcess(Keeper, tmp_path / "closed.txt", name="keeper")
+    with pytest.raises(ObserverProcessError, match=r"keeper: the child process exited \(code 3\)"):
+        proc.call("die")
+    with pytest.raises(ObserverProcessError, match="exited"):
+        proc.call("add", np.ones(1), 1.0)
+    proc.close()
+
+
+def test_an_object_that_cannot_be_built_is_an_error_here(tmp_path: Path) -> None:
+    with pytest.raises(ObserverProcessError, match="keeper: could not start: ValueError: no viewer on that port"):
+        ObserverProcess(Keeper, tmp_path / "closed.txt", fail_to_start=True, name="keeper")
