@@ -25,6 +25,7 @@ from workbench.eval.commands import (
     eval_occlusion,
     eval_poses,
     eval_pressing,
+    eval_report,
     eval_segmentation,
     eval_self_filter,
 )
@@ -411,6 +412,7 @@ GROUPS = {
         "poses": eval_poses,
         "pressing": eval_pressing,
         "calibration": eval_calibration,
+        "report": eval_report,
     },
     "calibrate": {
         "icp": calibrate_icp,

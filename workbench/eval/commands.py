@@ -342,3 +342,46 @@ def eval_pressing(
     pressing.print_table(metrics)
     print(f"wall time: {metrics['wall_s']:.1f} s")
     return 0
+
+
+def eval_report(
+    out: Path | None = None,
+    quick: bool = False,
+    render_only: bool = False,
+    suites: tuple[str, ...] = (),
+) -> int:
+    """Run every suite (self-filter, occlusion, filters, segmentation, poses and the Centroid's, pressing,
+    calibration, bench) and write a Markdown review of their JSON reports: the paper's tables with its figures beside
+    ours, the other suites' headline metrics, and PNG plots (report.md in --out; see workbench/eval/review.py).
+
+    The default sizes are the paper's protocol (segmentation and poses 30 configs x 200 frames per rock count,
+    pressing 11 scenes, the other suites their commands' defaults): many hours on a small machine. Each suite
+    writes OUT/SUITE.json as it finishes, and its wall time and exit status go to OUT/runs.json; a suite that fails
+    is reported and the next one runs.
+
+    Args:
+        out: folder for the suites' JSON files, runs.json, report.md and the plots; default recordings/eval-report/.
+        quick: tiny sizes for every suite (a smoke test of the whole report in a few minutes; the figures mean nothing).
+        render_only: run nothing: rebuild report.md and the plots from the JSON files already in --out.
+        suites: run only these (self-filter, occlusion, filters, segmentation, poses, poses-centroid, pressing,
+            calibration, bench); the report still shows every JSON in --out.
+    """
+    from workbench.eval import review
+
+    out = out or Path(__file__).resolve().parents[2] / "recordings" / "eval-report"
+    unknown = [s for s in suites if s not in review.SUITE_NAMES]
+    if unknown:
+        print(f"eval report: unknown suites {unknown}; known: {', '.join(review.SUITE_NAMES)}", file=sys.stderr)
+        return 2
+    failed = []
+    if not render_only:
+        sizes, preset = (review.QUICK_SIZES, "quick") if quick else (review.FULL_SIZES, "full")
+        t0 = time.perf_counter()
+        runs = review.run_suites(out, sizes, suites or review.SUITE_NAMES, preset, log=lambda s: print(s, flush=True))
+        failed = [name for name, run in runs.items() if run["rc"] != 0 or run["error"]]
+        print(f"suites: {len(runs) - len(failed)} of {len(runs)} ok in {time.perf_counter() - t0:.1f} s")
+    path = review.render(out)
+    print(f"report: {path}")
+    if failed:
+        print(f"eval report: failed suites: {', '.join(failed)} (see {path})", file=sys.stderr)
+    return 1 if failed else 0

@@ -1,0 +1,350 @@
+"""`workbench eval report`: every suite run once, then a Markdown review of their JSON reports with the paper's
+figures beside ours and PNG plots: what an engineer puts in a review.
+
+- `run_suites(out_dir, sizes)` runs the suites (the `workbench eval ...` commands and `workbench bench`), each writing
+  `<out_dir>/<suite>.json`, and records each one's sizes, exit status, error and wall time in `<out_dir>/runs.json`.
+- `render(out_dir)` builds `<out_dir>/report.md` and its plots from whatever JSON files are there: the paper's
+  tables (segmentation, poses, pressing, filters, profiling) laid out as in the paper with its values beside ours,
+  and the headline metrics of the suites the paper has no table for (self-filter, occlusion, calibration). A suite
+  that is missing, failed or unreadable gets a line saying so. Rendering runs nothing, so `--render-only` can fix the
+  layout without repeating a long run.
+
+Every section names the command (the one that reproduces its JSON, rebuilt from the JSON's config) and its size.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import re
+import shlex
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+
+from workbench.eval.review_sections import SECTIONS, num, table
+from workbench.files import write_bytes_atomic
+
+REPORT = "report.md"
+RUNS = "runs.json"
+
+
+@dataclass(frozen=True)
+class Suite:
+    """One JSON file of the report: the command that writes it and the arguments the report always passes."""
+
+    name: str  # the file's stem, <out_dir>/<name>.json
+    command: str  # the CLI words after `workbench`
+    kind: str  # the "suite" field its JSON holds
+    fixed: dict = field(default_factory=dict)
+    # The config keys that make its size (and that are command arguments of the same name), shown in its section.
+    size_keys: tuple[str, ...] = ()
+
+
+_PRESSING_PHYSICS = (
+    "force_n",
+    "friction",
+    "duration_s",
+    "standoff_m",
+    "free_speed_m_s",
+    "lateral_stiffness_n_m",
+    "cone",
+    "impratio",
+    "noslip_iterations",
+    "position_sigma_m",
+    "pitch_sigma_rad",
+    "sphere_radius_m",
+    "detect_window_s",
+    "still_speed_m_s",
+)
+
+# In the order they run: the cheap ones first, so that a broken one shows early.
+SUITES = (
+    Suite("self-filter", "eval self-filter", "self-filter", {}, ("scenario", "frames", "seed", "paddings")),
+    Suite("occlusion", "eval occlusion", "occlusion", {}, ("scenario", "frames", "seed", "warmup")),
+    Suite("filters", "eval filters", "filters", {}, ("scenario", "frames", "seed")),
+    Suite(
+        "segmentation",
+        "eval segmentation",
+        "segmentation",
+        {"branch": "all"},
+        ("branch", "rocks", "configs", "frames", "seed_base"),
+    ),
+    Suite(
+        "poses",
+        "eval poses",
+        "poses",
+        {"generator": "surface"},
+        ("generator", "rocks", "configs", "frames", "seed_base", "sources"),
+    ),
+    Suite(
+        "poses-centroid",
+        "eval poses",
+        "poses",
+        {"generator": "centroid"},
+        ("generator", "rocks", "configs", "frames", "seed_base", "sources"),
+    ),
+    Suite(
+        "pressing",
+        "eval pressing",
+        "pressing",
+        {},
+        ("methods", "rocks", "configs", "frames", "seed_base", *_PRESSING_PHYSICS),
+    ),
+    Suite(
+        "calibration",
+        "eval calibration",
+        "calibration",
+        {},
+        ("seed", "icp_frames", "icp_trials", "keypoint_frames", "noise_px", "noise_draws"),
+    ),
+    Suite("bench", "bench", "bench", {}, ("scenario", "replay", "frames", "warmup", "seed")),
+)
+SUITE_NAMES = tuple(s.name for s in SUITES)
+_BY_NAME = {s.name: s for s in SUITES}
+
+# The issue's full sizes (the paper's protocol); a suite not named runs at its command's defaults.
+FULL_SIZES: dict[str, dict] = {"segmentation": {"configs": 30, "frames": 200}, "pressing": {"configs": 11}}
+# Tiny sizes for a smoke test of the whole report (a few minutes on 2 cores): the figures mean nothing.
+QUICK_SIZES: dict[str, dict] = {
+    "self-filter": {"frames": 3},
+    "occlusion": {"frames": 6, "warmup": 3},
+    "filters": {"frames": 4},
+    "segmentation": {"rocks": (1, 3), "configs": 1, "frames": 2},
+    "poses": {"rocks": (1, 3), "configs": 1, "frames": 2},
+    "poses-centroid": {"rocks": (1, 3), "configs": 1, "frames": 2},
+    "pressing": {"rocks": 3, "configs": 1, "frames": 2, "progress": False},
+    "calibration": {"icp_frames": 2, "icp_trials": 1, "keypoint_frames": 6, "noise_draws": 1},
+    "bench": {"frames": 20},
+}
+
+
+def command_function(suite: Suite) -> Callable[..., int]:
+    """The CLI function that runs `suite` (imported here: the CLI imports this module's command)."""
+    from workbench.eval import commands
+    from workbench.eval.calibration import eval_calibration
+
+    if suite.command == "bench":
+        from workbench.cli import bench
+
+        return bench
+    if suite.command == "eval calibration":
+        return eval_calibration
+    return getattr(commands, "eval_" + suite.command.removeprefix("eval ").replace("-", "_"))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Running
+
+
+def _flag(name: str, value: object) -> str:
+    flag = "--" + name.replace("_", "-")
+    if isinstance(value, bool):
+        return flag if value else f"--no-{name.replace('_', '-')}"
+    if isinstance(value, list | tuple):
+        return " ".join([flag, *(shlex.quote(str(v)) for v in value)])
+    return f"{flag} {shlex.quote(str(value))}"
+
+
+def command_line(suite: Suite, arguments: dict, json_path: Path | None = None) -> str:
+    """`./wb ...` with `arguments` as flags (and `--json json_path`)."""
+    parts = ["./wb", suite.command] + [_flag(k, v) for k, v in arguments.items()]
+    if json_path is not None:
+        parts.append(_flag("json", json_path))
+    return " ".join(parts)
+
+
+def _read_runs(out_dir: Path) -> dict:
+    try:
+        runs = json.loads((out_dir / RUNS).read_text())
+        return runs if isinstance(runs, dict) and isinstance(runs.get("suites"), dict) else {"suites": {}}
+    except (OSError, ValueError):
+        return {"suites": {}}
+
+
+def run_suites(
+    out_dir: Path,
+    sizes: dict[str, dict],
+    suites: Sequence[str] = SUITE_NAMES,
+    preset: str = "custom",
+    log: Callable[[str], None] = print,
+) -> dict[str, dict]:
+    """Run each of `suites` (in SUITES order) with its `sizes[name]` arguments, writing `<out_dir>/<name>.json`.
+
+    A suite that raises or returns non-zero is recorded as failed and the next one runs; its JSON from an earlier
+    run is removed first, so the report never shows stale figures for it. `<out_dir>/runs.json` gets, per suite
+    run, its command line, sizes, exit status, error and wall time (merged with the entries of suites not run now).
+    Returns those entries."""
+    unknown = [s for s in suites if s not in _BY_NAME]
+    if unknown:
+        raise ValueError(f"unknown suites {unknown}; known: {', '.join(SUITE_NAMES)}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = _read_runs(out_dir)
+    done: dict[str, dict] = {}
+    for suite in (s for s in SUITES if s.name in suites):
+        path = out_dir / f"{suite.name}.json"
+        path.unlink(missing_ok=True)
+        arguments = {**suite.fixed, **sizes.get(suite.name, {})}
+        entry = {
+            "command": command_line(suite, arguments, path),
+            "sizes": {k: list(v) if isinstance(v, tuple) else v for k, v in arguments.items()},
+            "preset": preset,
+            "rc": None,
+            "error": None,
+        }
+        log(f"== {suite.name}: {entry['command']}")
+        t0 = time.perf_counter()
+        try:
+            entry["rc"] = int(command_function(suite)(**arguments, json=path))
+        except Exception as e:  # one broken suite must not cost the others' figures
+            entry["error"] = f"{type(e).__name__}: {e}"
+            entry["traceback"] = traceback.format_exc(limit=8)
+            log(entry["traceback"])
+        entry["wall_s"] = time.perf_counter() - t0
+        entry["finished"] = datetime.now().isoformat(timespec="seconds")
+        if entry["rc"] == 0 and not path.exists():
+            entry["error"] = f"the command returned 0 but wrote no {path.name}"
+        status = "ok" if entry["rc"] == 0 and entry["error"] is None else f"FAILED ({entry['error'] or entry['rc']})"
+        log(f"== {suite.name}: {status} in {entry['wall_s']:.1f} s")
+        done[suite.name] = entry
+        runs["suites"][suite.name] = entry
+        write_bytes_atomic(out_dir / RUNS, json.dumps(runs, indent=2).encode())
+    return done
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The command and size of each JSON, for its section
+
+
+def _config_value(config: dict, key: str) -> object:
+    """`config[key]`, else the first nested dict's (pressing's physics settings sit in sub-dicts)."""
+    if key in config:
+        return config[key]
+    for value in config.values():
+        if isinstance(value, dict) and key in value:
+            return value[key]
+    return None
+
+
+def _size_values(suite: Suite, report: dict) -> dict:
+    config = report.get("config", {})
+    values = {k: _config_value(config, k) for k in suite.size_keys}
+    if "sources" in suite.size_keys:  # eval poses keeps its sources as the metrics' keys
+        values["sources"] = list(report["metrics"])
+    return {k: v for k, v in values.items() if v is not None}
+
+
+def reproducing_command(suite: Suite, report: dict, json_path: Path) -> str:
+    """The command that writes this JSON again: its size arguments where they differ from the command's defaults."""
+    parameters = inspect.signature(command_function(suite)).parameters
+    arguments = {}
+    for key, value in _size_values(suite, report).items():
+        if key not in parameters or key == "json":
+            continue
+        default = parameters[key].default
+        if value != (list(default) if isinstance(default, tuple) else default):
+            arguments[key] = value
+    return command_line(suite, arguments, json_path)
+
+
+def _size_line(suite: Suite, report: dict) -> str:
+    parts = []
+    for key, value in _size_values(suite, report).items():
+        if key in _PRESSING_PHYSICS:
+            continue
+        shown = ", ".join(str(v) for v in value) if isinstance(value, list) else value
+        parts.append(f"{key} {shown}")
+    return "; ".join(parts)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Rendering
+
+
+def load_report(path: Path, kind: str) -> tuple[dict | None, str | None]:
+    """(report, None), or (None, why it cannot be used); (None, None) when the file does not exist."""
+    if not path.exists():
+        return None, None
+    try:
+        report = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        return None, f"`{path.name}` could not be read: {type(e).__name__}: {e}"
+    if not isinstance(report, dict) or not isinstance(report.get("metrics"), dict):
+        return None, f'`{path.name}` is not a suite report (no "metrics" object)'
+    if report.get("suite") != kind:
+        return None, f"`{path.name}` holds suite {report.get('suite')!r}, expected {kind!r}"
+    return report, None
+
+
+def _status(name: str, report: dict | None, problem: str | None, run: dict | None) -> str:
+    """What the suites table says of a suite: "ok", or what is wrong with its JSON or its last run."""
+    if run is not None and (run.get("error") or run.get("rc") != 0):
+        why = run.get("error") or f"exit status {run.get('rc')}"
+        return f"failed: {why}" if report is None else f"failed after writing its JSON (shown below): {why}"
+    if problem:
+        return f"unusable: {problem}"
+    if report is None:
+        return f"missing: no `{name}.json` (not run)"
+    return "ok"
+
+
+def render(out_dir: Path) -> Path:
+    """Write `<out_dir>/report.md` (and its PNG plots) from the suites' JSON files there; return its path."""
+    out_dir = Path(out_dir)
+    runs_file = out_dir / RUNS
+    runs = _read_runs(out_dir)
+    loaded: dict[str, tuple[dict | None, str | None]] = {
+        s.name: load_report(out_dir / f"{s.name}.json", s.kind) for s in SUITES
+    }
+    status = {s.name: _status(s.name, *loaded[s.name], runs["suites"].get(s.name)) for s in SUITES}
+    lines = [
+        "# Perception workbench: evaluation report",
+        "",
+        f"Generated {datetime.now().isoformat(timespec='seconds')} from the JSON files in `{out_dir}`. Each section "
+        "names the command that reproduces its JSON and its size; regenerate everything with `./wb eval report "
+        f"--out {out_dir}` (add `--quick` for the smoke-test sizes), or only this page with `--render-only`.",
+        "",
+    ]
+    if runs_file.exists() and not runs["suites"]:
+        lines += [f"> `{RUNS}` could not be read: no wall times or failures shown.", ""]
+    total = sum(r.get("wall_s", 0.0) for n, r in runs["suites"].items() if n in status)
+    rows = []
+    for s in SUITES:
+        run = runs["suites"].get(s.name, {})
+        wall = run.get("wall_s")
+        rows.append([f"`{s.name}`", status[s.name], run.get("preset", "–"), num(wall, 1) if wall is not None else "–"])
+    lines += ["## Suites", "", *table(["suite", "status", "preset", "wall time [s]"], rows, left=3)]
+    if total:
+        lines += [f"Total wall time of the runs recorded in `{RUNS}`: {total:.0f} s ({total / 60:.1f} min).", ""]
+    for title, names, section in SECTIONS:
+        lines += [f"## {title}", ""]
+        reports = {}
+        for name in names:
+            report, _ = loaded[name]
+            if status[name] != "ok":
+                lines += [f"> `{name}`: {status[name]}.", ""]
+            if report is None:
+                continue
+            reports[name] = report
+            suite = _BY_NAME[name]
+            wall = runs["suites"].get(name, {}).get("wall_s")
+            command = reproducing_command(suite, report, out_dir / f"{name}.json")
+            size = _size_line(suite, report) + (f"; wall time {wall:.1f} s" if wall is not None else "")
+            lines += [f"- `{name}.json`: `{command}`", f"  (size: {size})"]
+        if not reports:
+            continue
+        lines.append("")
+        try:
+            lines += section(reports, out_dir)
+        except Exception as e:  # a report of an older or hand-edited schema: say what is wrong, render the rest
+            files = ", ".join(f"`{n}.json`" for n in reports)
+            lines += [f"> {title}: could not be rendered from {files}: {type(e).__name__}: {e}"]
+        lines.append("")
+    path = out_dir / REPORT
+    text = re.sub(r"\n{3,}", "\n\n", "\n".join(lines)).rstrip() + "\n"  # one blank line between blocks
+    write_bytes_atomic(path, text.encode())
+    return path
