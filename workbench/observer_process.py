@@ -6,9 +6,15 @@ pipeline's Python glue waits for it. In its own process it has its own interpret
 
 `ObserverProcess(make, *args, **kwargs)` builds `make(*args, **kwargs)` in a child started with "spawn" (no fork of
 a process that has torch and Open3D threads) and forwards method calls to it: `call(name, *args)` pickles the
-arguments with protocol 5, sends the numpy arrays' buffers out of band over a pipe (no copy into the pickle), and
-waits until the child has run the method, so an error is raised for the call that caused it. Calls are serialised
-by a lock, so the GUI's thread may call the child between two frames of the loop's thread.
+arguments with protocol 5, the numpy arrays' buffers out of band, and waits until the child has run the method, so
+an error is raised for the call that caused it. Calls are serialised by a lock, so the GUI's thread may call the
+child between two frames of the loop's thread.
+
+The buffers travel through a file in RAM (/dev/shm) that both processes map, copied in by the parent and out by
+the child: one copy on each side. Through the pipe itself, ~20 MB a frame cost ~50 ms of CPU (the pipe's reader
+copies each message three times), a quarter of what 2 cores have per frame at 10 Hz. A call waits for the child's
+answer before the next is sent, so one region serves every call; it grows (a new file) when a call needs more. A
+file's name is removed once the child has mapped it, so none is left behind however either process ends.
 
 The child ignores Ctrl-C (the parent decides when it closes) and closes its object when the parent goes away
 without calling `close()`, so a recording is finished whenever the parent stops, normally or not.
@@ -16,13 +22,19 @@ without calling `close()`, so a recording is finished whenever the parent stops,
 
 from __future__ import annotations
 
+import mmap
 import multiprocessing as mp
+import os
 import pickle
 import signal
+import tempfile
 import threading
 from collections.abc import Callable, Sequence
 from multiprocessing.connection import Connection
+from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 
 class ObserverProcessError(RuntimeError):
@@ -33,62 +45,140 @@ def _remote_error(e: BaseException) -> str:
     return f"{type(e).__name__}: {e}"
 
 
-def _send(conn: Connection, message: tuple) -> None:
-    """`message` as one pickle with its contiguous buffers (numpy arrays) sent after it, each as they are."""
+def _ram_dir() -> str | None:
+    """/dev/shm where there is one (RAM), else the temporary folder's default."""
+    return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+
+
+class _Region:
+    """The parent's side of the shared file: written with a call's buffers, replaced by a larger one when needed."""
+
+    def __init__(self, size: int = 32 << 20) -> None:
+        self.path: str | None = None
+        self.size = 0
+        self.generation = 0  # which file: a new name could repeat an old, unlinked one
+        self._map: mmap.mmap | None = None
+        self._grow(size)
+
+    def _grow(self, size: int) -> None:
+        self.close()
+        fd, self.path = tempfile.mkstemp(prefix="observer-", dir=_ram_dir())
+        try:
+            os.ftruncate(fd, size)
+            self._map = mmap.mmap(fd, size)
+        finally:
+            os.close(fd)
+        self.size = size
+        self.generation += 1
+
+    def write(self, views: Sequence[memoryview]) -> list[tuple[int, int]]:
+        """Copy `views` in, one after the other; (offset, size) of each."""
+        total = sum(v.nbytes for v in views)
+        if total > self.size:
+            self._grow(max(total, 2 * self.size))
+        assert self._map is not None
+        spans, offset = [], 0
+        for view in views:
+            self._map[offset : offset + view.nbytes] = view
+            spans.append((offset, view.nbytes))
+            offset += view.nbytes
+        return spans
+
+    def unlink(self) -> None:
+        """Remove the file's name once the child has mapped it: the mappings stay, and no file outlives both."""
+        if self.path is not None:
+            Path(self.path).unlink(missing_ok=True)
+
+    def close(self) -> None:
+        if self._map is not None:
+            self._map.close()
+            self._map = None
+        self.unlink()
+
+
+class _RegionReader:
+    """The child's side: maps whichever file the parent names (on the call that introduces it, before the parent
+    removes its name), and copies the buffers out of it."""
+
+    def __init__(self) -> None:
+        self.generation = 0
+        self._map: mmap.mmap | None = None
+
+    def read(self, path: str, generation: int, size: int, spans: Sequence[tuple[int, int]]) -> list[np.ndarray]:
+        if generation != self.generation:
+            self.close()
+            with open(path, "r+b") as f:
+                self._map = mmap.mmap(f.fileno(), size)
+            self.generation = generation
+        view = memoryview(self._map)
+        try:
+            # Copies: the object may keep what it was given (Rerun's batcher holds arrow buffers until it flushes),
+            # and the next call overwrites the file.
+            return [np.frombuffer(view, np.uint8, n, o).copy() for o, n in spans]
+        finally:
+            view.release()
+
+    def close(self) -> None:
+        if self._map is not None:
+            self._map.close()
+            self._map = None
+
+
+def _send(conn: Connection, region: _Region, message: tuple) -> None:
+    """`message` pickled, its contiguous buffers (numpy arrays) through `region`."""
     buffers: list[pickle.PickleBuffer] = []
     header = pickle.dumps(message, protocol=5, buffer_callback=buffers.append)
-    views = [b.raw() for b in buffers]
-    conn.send((len(header), [v.nbytes for v in views]))
+    spans = region.write([b.raw() for b in buffers])
     conn.send_bytes(header)
-    for view in views:
-        conn.send_bytes(view)
+    conn.send((region.path, region.generation, region.size, spans))
 
 
-def _receive(conn: Connection) -> tuple:
-    header_size, sizes = conn.recv()
-    header = bytearray(header_size)
-    conn.recv_bytes_into(header)
-    buffers = []
-    for size in sizes:
-        buffer = bytearray(size)  # writable: the arrays unpickled on top of it are writable, as they were
-        conn.recv_bytes_into(buffer)
-        buffers.append(buffer)
-    return pickle.loads(header, buffers=buffers)
+def _receive(conn: Connection, reader: _RegionReader) -> tuple:
+    header = conn.recv_bytes()
+    path, generation, size, spans = conn.recv()
+    return pickle.loads(header, buffers=reader.read(path, generation, size, spans))
 
 
-def _serve(conn: Connection, make: Callable[..., Any], args: tuple, kwargs: dict, share: Sequence[str]) -> None:
+def _serve(
+    conn: Connection, make: Callable[..., Any], args: tuple, kwargs: dict, share: Sequence[str], nice: int
+) -> None:
     """The child: build the object, then run the calls the parent sends until told to stop or the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.nice(nice)
     try:
         obj = make(*args, **kwargs)
     except Exception as e:
         conn.send(("failed", _remote_error(e)))
         return
     conn.send(("ready", {name: getattr(obj, name, None) for name in share}))
-    closed = False
-    while True:
-        try:
-            method, call_args = _receive(conn)
-        except (EOFError, OSError):  # the parent went away without close(): finish what the object holds
-            if not closed and hasattr(obj, "close"):
-                obj.close()
-            return
-        if method is None:
-            conn.send(("ok", None))
-            return
-        try:
-            value = getattr(obj, method)(*call_args)
-            closed = closed or method == "close"
-            conn.send(("ok", value))
-        except Exception as e:
-            conn.send(("error", _remote_error(e)))
+    reader, closed = _RegionReader(), False
+    try:
+        while True:
+            try:
+                method, call_args = _receive(conn, reader)
+            except (EOFError, OSError):  # the parent went away without close(): finish what the object holds
+                if not closed and hasattr(obj, "close"):
+                    obj.close()
+                return
+            if method is None:
+                conn.send(("ok", None))
+                return
+            try:
+                value = getattr(obj, method)(*call_args)
+                closed = closed or method == "close"
+                conn.send(("ok", value))
+            except Exception as e:
+                conn.send(("error", _remote_error(e)))
+    finally:
+        reader.close()
 
 
 class ObserverProcess:
     """Proxy of an object built and run in a child process; see the module's docstring.
 
     `share` names attributes of the object that are read once it is built (e.g. the sink's `viewer_url`) and are
-    then available in `attributes`.
+    then available in `attributes`. `nice` lowers the child's scheduling priority: an observer that must not take
+    the cores from the pipeline (the sink) runs on the time the pipeline leaves.
     """
 
     def __init__(
@@ -98,6 +188,7 @@ class ObserverProcess:
         *args: Any,
         name: str = "observer",
         share: Sequence[str] = (),
+        nice: int = 0,
         start_timeout_s: float = 120.0,
         **kwargs: Any,
     ) -> None:
@@ -105,7 +196,7 @@ class ObserverProcess:
         self.name = name
         self._conn, child_conn = context.Pipe()
         self._process = context.Process(
-            target=_serve, args=(child_conn, make, args, kwargs, tuple(share)), name=name, daemon=True
+            target=_serve, args=(child_conn, make, args, kwargs, tuple(share), nice), name=name, daemon=True
         )
         self._process.start()
         child_conn.close()
@@ -125,6 +216,7 @@ class ObserverProcess:
             self._process.join(5)
             raise ObserverProcessError(f"{name}: could not start: {value}")
         self.attributes: dict[str, Any] = value
+        self._region = _Region()
 
     def _exit_code(self) -> int | None:
         self._process.join(0.5)
@@ -137,8 +229,9 @@ class ObserverProcess:
             if self._gone is not None:
                 raise ObserverProcessError(self._gone)
             try:
-                _send(self._conn, (method, args))
+                _send(self._conn, self._region, (method, args))
                 status, value = self._conn.recv()
+                self._region.unlink()  # the child has it mapped now
             except (EOFError, OSError) as e:
                 self._gone = f"{self.name}: the child process exited (code {self._exit_code()})"
                 raise ObserverProcessError(self._gone) from e
@@ -162,12 +255,13 @@ class ObserverProcess:
         with self._lock:
             if self._gone is None:
                 try:
-                    _send(self._conn, (None, ()))
+                    _send(self._conn, self._region, (None, ()))
                     self._conn.recv()
                 except (EOFError, OSError):
                     pass
                 self._gone = f"{self.name}: closed"
             self._conn.close()
+            self._region.close()
         self._process.join(timeout_s)
         if self._process.is_alive():
             self._process.kill()

@@ -437,7 +437,9 @@ class RerunSink:
             self._truth_contexts.add(cam.name)
         robot = truth.robot_mask.astype(np.uint8) * ROBOT_CLASS
         rec.log(f"{base}/image/truth/robot_mask", rr.SegmentationImage(robot, opacity=0.5))
-        rock_ids = np.clip(truth.rock_ids, 0, np.iinfo(np.uint16).max).astype(np.uint16)
+        # uint8 while the ids fit (the usual case): half the bytes to convert, compress and write.
+        dtype = np.uint8 if truth.rock_ids.max(initial=0) <= np.iinfo(np.uint8).max else np.uint16
+        rock_ids = np.clip(truth.rock_ids, 0, np.iinfo(dtype).max).astype(dtype)
         rec.log(f"{base}/image/truth/rock_ids", rr.SegmentationImage(rock_ids, opacity=0.5))
 
     def _log_grid(self, cam: CameraResult) -> None:

@@ -97,3 +97,25 @@ def test_a_child_that_exits_fails_this_call_and_every_later_one(tmp_path: Path) 
 def test_an_object_that_cannot_be_built_is_an_error_here(tmp_path: Path) -> None:
     with pytest.raises(ObserverProcessError, match="keeper: could not start: ValueError: no viewer on that port"):
         ObserverProcess(Keeper, tmp_path / "closed.txt", fail_to_start=True, name="keeper")
+
+
+def shared_files() -> set[str]:
+    return {p.name for p in Path("/dev/shm").glob("observer-*")} if Path("/dev/shm").is_dir() else set()
+
+
+def test_a_call_larger_than_the_shared_region_grows_it_and_no_file_is_left(tmp_path: Path) -> None:
+    before = shared_files()
+    proc = ObserverProcess(Keeper, tmp_path / "closed.txt")
+    assert proc.call("add", np.ones(3), 1.0) == 3.0
+    large = np.ones(12_000_000, np.float32)  # 48 MB: more than the first region
+    assert proc.call("add", large, 1.0) == 3.0 + 12_000_000
+    assert proc.call("add", np.full(2, 0.5), 1.0) == pytest.approx(3.0 + 12_000_001)
+    assert shared_files() == before, "each file's name is removed once the child has mapped it"
+    proc.close()
+    killed = ObserverProcess(Keeper, tmp_path / "closed2.txt")
+    killed.call("add", np.ones(1), 1.0)
+    killed._process.kill()
+    killed._process.join(10)
+    assert shared_files() == before
+    with pytest.raises(ObserverProcessError, match="exited"):  # its recording could not be finished: say so
+        killed.close()
