@@ -40,6 +40,7 @@ from pipeline.rock_segmentation import fit_obb
 if TYPE_CHECKING:
     from pipeline.runner import SourceRocks
 
+PAPER_CONFIDENCE_THRESHOLD = 0.75  # the paper's RTMDet score threshold (table "RTMDet parameters")
 PAD_VALUE = 114  # grey of the padding (RTMDet's and YOLO's letterbox value)
 DEFAULT_WEIGHTS = Path(__file__).parent / "assets" / "rock_segmenter.pt"
 
@@ -128,6 +129,7 @@ class InstanceModel(Protocol):
     """An instance segmentation model over square uint8 RGB inputs."""
 
     input_size: int | None  # the fixed input side it needs, None = any (the parameters' input_size)
+    confidence_threshold: float  # its own, used where the parameters give none
 
     def predict(
         self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float
@@ -188,7 +190,8 @@ def infer_masks(frame: Frame, model: InstanceModel, params: ImageSegmentationPar
     size = model.input_size or params.input_size
     boxes = [Letterbox.fit(params.roi(c.name), c.rgb.shape, size) for c in frame.cameras]
     inputs = np.stack([b.crop(c.rgb) for b, c in zip(boxes, frame.cameras, strict=True)])
-    predicted = model.predict(inputs, params.confidence_threshold, params.mask_threshold)
+    threshold = model.confidence_threshold if params.confidence_threshold is None else params.confidence_threshold
+    predicted = model.predict(inputs, threshold, params.mask_threshold)
     cameras = tuple(
         CameraMasks(c.name, b, x, to_image_instances(p, b, c.rgb.shape, params.min_mask_area_px))
         for c, b, x, p in zip(frame.cameras, boxes, inputs, predicted, strict=True)

@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.image_segmentation import Instances
+from pipeline.image_segmentation import PAPER_CONFIDENCE_THRESHOLD, Instances
 
 RTMDET_MEAN_BGR = (103.53, 116.28, 123.675)
 RTMDET_STD_BGR = (57.375, 57.12, 58.395)
@@ -56,6 +56,7 @@ class OnnxRTMDetIns:
         if isinstance(h, int) and isinstance(w, int) and h != w:
             raise ValueError(f"{path}: expected a square input, got {h}x{w}")
         self.input_size = h if isinstance(h, int) else None
+        self.confidence_threshold = PAPER_CONFIDENCE_THRESHOLD
         self._fixed_batch = shape[0] if isinstance(shape[0], int) else None
         names = [o.name for o in self.session.get_outputs()]
         if len(names) < 3:

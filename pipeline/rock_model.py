@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pipeline.image_segmentation import Instances
+from pipeline.image_segmentation import PAPER_CONFIDENCE_THRESHOLD, Instances
 
 OFFSET_SCALE_PX = 32.0  # offsets are predicted in units of this many input pixels
 OUTPUT_STRIDE = 4
@@ -207,6 +207,11 @@ def save_model(path: Path, model: RockNet, meta: dict | None = None) -> int:
     return Path(path).stat().st_size
 
 
+def model_meta(path: Path) -> dict:
+    """The `meta` that `save_model` wrote with the weights (epoch, seed, history, confidence_threshold)."""
+    return dict(torch.load(path, map_location="cpu", weights_only=True).get("meta") or {})
+
+
 def load_model(path: Path, fuse: bool = True) -> RockNet:
     """A RockNet from `save_model`'s file, in eval mode (batch norms folded when `fuse`)."""
     blob = torch.load(path, map_location="cpu", weights_only=True)
@@ -226,6 +231,8 @@ class RockNetModel:
         if num_threads is not None:
             torch.set_num_threads(num_threads)
         self.net = load_model(path)
+        meta = model_meta(path)
+        self.confidence_threshold = float(meta.get("confidence_threshold", PAPER_CONFIDENCE_THRESHOLD))
 
     def predict(self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float) -> list[Instances]:
         """(B, S, S, 3) uint8 RGB -> per input its instances at (S, S)."""

@@ -117,7 +117,7 @@ def run(
             ROS 2 folder): per frame the ranked poses (geometry_msgs/PoseArray, best first) and the robot-free cloud
             (sensor_msgs/PointCloud2), in the base frame, with the input stamps.
         image_branch: also run the image branch (RGB instance segmentation, asynchronous) beside the point-cloud
-            one; off by default, as its shipped weights are below target (see workbench/pipelines.py).
+            one; off by default (on 2 cores it takes the poses output past 120 ms; see workbench/pipelines.py).
     """
     from workbench.observer_process import ObserverProcess
     from workbench.rerun_sink import RerunSink, logged_parts

@@ -13,7 +13,7 @@ CenterNet focal loss on the centre heatmap, BCE + Dice on the foreground, L1 on 
 (pipeline/rock_model.py). Adam, cosine learning rate; the validation split reports mask AP50 and the exact-count rate
 after every epoch; the best epoch (by validation AP50, then loss) is written.
 
-The shipped weights (pipeline/assets/rock_segmenter.pt) were made in four runs, all on the simulator datasets of
+The shipped weights (pipeline/assets/rock_segmenter.pt) were made in five runs, all on the simulator datasets of
 the default seeds (120 training configs, seeds 100-219: 1056 images; 16 validation configs, seeds 900-915: 160
 images; rendered once into the data folder in 19.3 min):
 
@@ -25,10 +25,15 @@ images; rendered once into the data folder in 19.3 min):
         best epoch 8 (validation mask AP50 0.53 at 0.75): 9.4 min
     workbench train-segmenter --seed 2 --init <those weights> --epochs 22 --crop 256 --lr 0.002
         best epoch 16 (validation mask AP50 0.83 at 0.75): 18.5 min
+    workbench train-segmenter --seed 3 --init <those weights> --epochs 30 --crop 256 --lr 0.0015
+        best epoch 29 (validation mask AP50 0.88 at 0.75): 36.2 min; then the confidence threshold was chosen on
+        the validation split (`choose_threshold`, which the command now runs at its end): 0.5 (AP50 0.93, exact
+        count 71.9 %; at 0.75: 0.88 and 58.8 %)
 
 on 2 CPU cores shared with other jobs (1-min load average 4-7 during the first two runs, ~1.5-2 during the last
-two: an epoch took ~50 s unloaded, 400 s loaded). Training time in all: 57 min, 76 min with the data. On held-out
-seeds 1000-1007 (`workbench eval segmentation --branch img --configs 8 --frames 8`) they give mask AP50 0.84.
+three: an epoch took ~50 s unloaded, 400 s loaded). Training time in all: 93 min, 112 min with the data. On held-out
+seeds 1000-1007 (`workbench eval segmentation --branch img --configs 8 --frames 8`) they give mask AP50 0.92 (left
+0.95, right 0.90; the fourth run's weights at 0.75: 0.84).
 After the second run the heatmap's peaks were under-confident (many true rocks peaked between 0.5 and the paper's
 0.75: validation AP50 0.84 at 0.5, 0.20 at 0.75); the validation AP50 rose with more epochs. (10
 epochs from scratch on 192x192 crops learned far slower: heatmap loss ~1.8 after 5 epochs against 0.86 after 3 on
@@ -498,6 +503,25 @@ def validate(net, samples: SegmentationSamples, confidence_threshold: float, bat
     return {"ap50": ap.ap("all"), "exact_count_pct": 100.0 * exact / max(n, 1), "loss": loss / max(n, 1)}
 
 
+THRESHOLD_CANDIDATES = (0.3, 0.4, 0.5, 0.6, 0.7, 0.75)  # 0.75: the paper's (RTMDet's score)
+
+
+def choose_threshold(
+    weights: Path, samples: SegmentationSamples, candidates: Sequence[float] = THRESHOLD_CANDIDATES
+) -> dict:
+    """Pick the weights' confidence threshold on the validation `samples`: the candidate with the highest
+    exact-count rate, then AP50, then the highest threshold; it is written into the weights' meta, where the
+    pipeline reads it (`ImageSegmentationParams.confidence_threshold` None). Returns the scan."""
+    from pipeline.rock_model import load_model, model_meta, save_model
+
+    net = load_model(weights, fuse=False)
+    scan = {float(t): validate(net, samples, float(t)) for t in candidates}
+    best = max(scan, key=lambda t: (scan[t]["exact_count_pct"], scan[t]["ap50"] or 0.0, t))
+    meta = model_meta(weights) | {"confidence_threshold": best, "threshold_scan": {str(t): m for t, m in scan.items()}}
+    save_model(weights, net, meta)
+    return {"confidence_threshold": best, "scan": scan}
+
+
 def _progress(prefix: str, done: int, total: int, t0: float, extra: str = "") -> None:
     width = 30
     filled = int(width * done / max(total, 1))
@@ -674,5 +698,12 @@ def train_segmenter(
     )
     best = max(history, key=lambda e: (e.get("val_ap50") or 0.0, -e.get("val_loss", 0.0)))
     print(f"training: {time.perf_counter() - t0:.0f} s; best epoch {best['epoch']} (val AP50 {best.get('val_ap50')})")
+    if val_images:
+        chosen = choose_threshold(out, SegmentationSamples(val_images, input_size, augment=False))
+        for t, m in chosen["scan"].items():
+            print(
+                f"confidence threshold {t:.2f}: val AP50 {m['ap50'] or 0:.3f}, exact count {m['exact_count_pct']:.1f} %"
+            )
+        print(f"confidence threshold written with the weights: {chosen['confidence_threshold']:.2f}")
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
     return 0

@@ -29,7 +29,7 @@ def test_defaults_are_the_papers_values():
         5,
         15,
     )
-    assert (p.image_segmentation.input_size, p.image_segmentation.confidence_threshold) == (480, 0.75)
+    assert (p.image_segmentation.input_size, p.image_segmentation.confidence_threshold) == (480, None)
 
 
 def test_params_are_frozen_and_replaced_not_mutated():
@@ -48,8 +48,9 @@ def test_round_trip_through_files(tmp_path, suffix):
     if suffix == ".yaml":
         write_yaml_atomic(path, p)
     else:
+        # TOML has no null: a field at None is left out, and reads back as its default (None).
         lines = [
-            f"[{section}]\n" + "".join(f"{k} = {v!r}\n" for k, v in values.items())
+            f"[{section}]\n" + "".join(f"{k} = {v!r}\n" for k, v in values.items() if v is not None)
             for section, values in to_dict(p).items()
         ]
         path.write_text("\n".join(lines))

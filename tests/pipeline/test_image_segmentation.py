@@ -240,6 +240,7 @@ class _SquareModel:
     """A fake InstanceModel: one square instance in the input's centre; optionally blocks after its first call."""
 
     input_size = 64
+    confidence_threshold = 0.75
 
     def __init__(self, block_after_first: bool = False) -> None:
         self.calls = 0

@@ -16,6 +16,7 @@ from workbench.rerun_image import ImageBranchLogger, camera_views, fused_label_t
 
 class _SquareModel:
     input_size = 64
+    confidence_threshold = 0.75
 
     def predict(self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float) -> list[Instances]:
         labels = np.zeros((64, 64), np.int32)

@@ -14,6 +14,7 @@ from pipeline.image_segmentation import Letterbox
 from workbench.train_segmenter import (
     CocoImage,
     SegmentationSamples,
+    choose_threshold,
     coco_annotation,
     ids_to_input,
     interior_centre,
@@ -209,3 +210,25 @@ def test_train_runs_and_writes_weights(tmp_path: Path) -> None:
     )
     assert len(history) == 1 and out.exists()
     assert {"train_total", "val_ap50", "val_exact_count_pct", "val_loss"} <= history[0].keys()
+
+
+def test_the_chosen_threshold_is_the_best_on_validation_and_reaches_the_pipeline(tmp_path: Path) -> None:
+    import torch
+
+    from pipeline.rock_model import RockNetModel, model_meta
+
+    torch.set_num_threads(1)
+    images = _tiny_dataset(tmp_path)
+    out = tmp_path / "w.pt"
+    train(
+        images[:3], images[3:], out, epochs=1, batch_size=2, input_size=64, crop=64, progress=False, log=lambda s: None
+    )
+    assert RockNetModel(out).confidence_threshold == 0.75, "without a choice, the paper's"
+    val = SegmentationSamples(images[3:], 64, augment=False)
+    chosen = choose_threshold(out, val, candidates=(0.01, 0.5, 0.99))
+    scan = chosen["scan"]
+    key = lambda t: (scan[t]["exact_count_pct"], scan[t]["ap50"] or 0.0, t)  # noqa: E731
+    assert chosen["confidence_threshold"] == max(scan, key=key)
+    assert model_meta(out)["confidence_threshold"] == chosen["confidence_threshold"]
+    assert model_meta(out)["epoch"] == 1, "the training's meta is kept"
+    assert RockNetModel(out).confidence_threshold == chosen["confidence_threshold"]
