@@ -11,8 +11,8 @@ an error is raised for the call that caused it. Calls are serialised by a lock, 
 child between two frames of the loop's thread.
 
 The buffers travel through a file in RAM (/dev/shm) that both processes map, copied in by the parent and out by
-the child: one copy on each side. Through the pipe itself, ~20 MB a frame cost ~50 ms of CPU (the pipe's reader
-copies each message three times), a quarter of what 2 cores have per frame at 10 Hz. A call waits for the child's
+the child: one copy on each side. For the ~22 MB of a frame that costs ~15 ms of CPU (both sides) where the pipe
+itself cost ~50 ms, a quarter of what 2 cores have per frame at 10 Hz. A call waits for the child's
 answer before the next is sent, so one region serves every call; it grows (a new file) when a call needs more. A
 file's name is removed once the child has mapped it, so none is left behind however either process ends.
 

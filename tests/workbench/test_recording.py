@@ -167,3 +167,21 @@ def test_missing_key_names_the_file_and_key(tmp_path: Path) -> None:
     np.savez_compressed(path, **arrays)
     with pytest.raises(RecordingError, match=r"frame_000000\.npz: missing key .*cam1\.K"):
         list(RecordingSource(tmp_path / "rec"))
+
+
+def test_members_unchanged_from_the_previous_frame_are_reused_as_copies(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    first = make_frame(0)
+    same_rock = replace(make_frame(1), truth=replace(make_frame(1).truth, rocks=first.truth.rocks))
+    moved = replace(first.truth.rocks[0], vertices_rock=first.truth.rocks[0].vertices_rock + 1.0)
+    other_rock = replace(make_frame(2), truth=replace(make_frame(2).truth, rocks=(moved,)))
+    writer = RecordingWriter(tmp_path / "rec", {"name": "test"})
+    for frame in (first, same_rock, other_rock):
+        writer.write(frame)
+    frames = iter(RecordingSource(tmp_path / "rec"))
+    back = next(frames)
+    assert_same(first, back)
+    back.truth.rocks[0].vertices_rock[:] = 0.0  # a consumer writing into its frame must not change the next one
+    for original in (same_rock, other_rock):
+        assert_same(original, next(frames))
