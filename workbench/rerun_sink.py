@@ -48,9 +48,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 import rerun_cli
+from rerun.components import ImageBufferBatch, ImageFormat
+from rerun.encodings import ChannelDatatype
 from rerun.urdf import UrdfJoint, UrdfTree
 from scipy.spatial.transform import Rotation
 
@@ -142,11 +145,31 @@ _ROBOT_CLASSES = [
 ]
 
 
+_CHANNEL_TYPES = {np.dtype(np.uint8): ChannelDatatype.U8, np.dtype(np.uint16): ChannelDatatype.U16}
+
+
+def _image_fields(image: np.ndarray) -> dict:
+    """(H, W) uint8 or uint16 -> an image archetype's buffer and format over the array's own memory. The archetypes'
+    constructors copy an image twice on the way to arrow (~2 ms for a 960x600 uint16 one, here 0.4 ms), and a frame
+    logs 14 images; pyarrow keeps the array alive for as long as Rerun holds the buffer."""
+    h, w = image.shape
+    flat = np.ascontiguousarray(image).reshape(-1).view(np.uint8)
+    values = pa.Array.from_buffers(pa.uint8(), flat.size, [None, pa.py_buffer(flat)])
+    offsets = pa.array([0, flat.size], pa.int32())
+    buffer = ImageBufferBatch(pa.ListArray.from_arrays(offsets, values, type=ImageBufferBatch._ARROW_DATATYPE))
+    return {"buffer": buffer, "format": ImageFormat(width=w, height=h, channel_datatype=_CHANNEL_TYPES[image.dtype])}
+
+
+def _segmentation_image(class_ids: np.ndarray, opacity: float | None = None) -> rr.SegmentationImage:
+    """(H, W) uint8 or uint16 class ids, as `rr.SegmentationImage(class_ids, opacity=opacity)` logs them."""
+    return rr.SegmentationImage.from_fields(**_image_fields(class_ids), opacity=opacity)
+
+
 def _depth_image(depth_m: np.ndarray) -> rr.DepthImage:
     """float32 metres (NaN invalid) -> uint16 millimetres, 0 = invalid: a quarter of the size of float32 in the .rrd."""
     depth_mm = depth_m * np.float32(1000.0)
     depth_mm[~((depth_mm > 0.0) & (depth_mm <= np.iinfo(np.uint16).max))] = 0.0  # NaN and out of range -> invalid
-    return rr.DepthImage(depth_mm.astype(np.uint16), meter=1000.0, colormap="turbo")
+    return rr.DepthImage.from_fields(**_image_fields(depth_mm.astype(np.uint16)), meter=1000.0, colormap="turbo")
 
 
 def _dynamic_colours() -> list[rr.AnnotationInfo]:
@@ -436,11 +459,11 @@ class RerunSink:
             rec.log(f"{base}/image/truth/rock_ids", rr.AnnotationContext(_rock_colours()), static=True)
             self._truth_contexts.add(cam.name)
         robot = truth.robot_mask.astype(np.uint8) * ROBOT_CLASS
-        rec.log(f"{base}/image/truth/robot_mask", rr.SegmentationImage(robot, opacity=0.5))
+        rec.log(f"{base}/image/truth/robot_mask", _segmentation_image(robot, opacity=0.5))
         # uint8 while the ids fit (the usual case): half the bytes to convert, compress and write.
         dtype = np.uint8 if truth.rock_ids.max(initial=0) <= np.iinfo(np.uint8).max else np.uint16
         rock_ids = np.clip(truth.rock_ids, 0, np.iinfo(dtype).max).astype(dtype)
-        rec.log(f"{base}/image/truth/rock_ids", rr.SegmentationImage(rock_ids, opacity=0.5))
+        rec.log(f"{base}/image/truth/rock_ids", _segmentation_image(rock_ids, opacity=0.5))
 
     def _log_grid(self, cam: CameraResult) -> None:
         """Stage-2 maps on the cloud's pixel grid, under a pinhole of that grid so they overlay in 2D views."""
@@ -457,9 +480,9 @@ class RerunSink:
             )
             self._last_grid_pinhole[cam.name] = (cam.K_grid.copy(), (h, w))
         rec.log(f"{base}/depth_filtered", _depth_image(cam.depth_self_filtered_m))
-        rec.log(f"{base}/robot_mask", rr.SegmentationImage(cam.robot_mask.astype(np.uint8) * ROBOT_CLASS, opacity=0.5))
+        rec.log(f"{base}/robot_mask", _segmentation_image(cam.robot_mask.astype(np.uint8) * ROBOT_CLASS, opacity=0.5))
         rec.log(f"{base}/background", _depth_image(cam.background_m))
-        rec.log(f"{base}/dynamic", rr.SegmentationImage(np.clip(cam.dynamic, 0, 255).astype(np.uint8)))
+        rec.log(f"{base}/dynamic", _segmentation_image(np.clip(cam.dynamic, 0, 255).astype(np.uint8)))
         rec.log(f"{base}/filled", _depth_image(cam.filled_m))
 
     def _log_stacks(self, result: Result) -> None:
