@@ -15,8 +15,6 @@ Entity layout (one colour per fused rock label, the same in the masks, the grid 
 
 from __future__ import annotations
 
-import colorsys
-
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -24,18 +22,9 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.frames import Result
 from pipeline.image_segmentation import ImageSegmentationDetails
+from workbench.rerun_images import MAX_ROCK_LABELS, depth_image, rock_annotations, segmentation_image
 
-MAX_LABELS = 255
 MAX_POINTS_PER_CAMERA = 20_000
-
-
-def rock_annotations() -> list[rr.AnnotationInfo]:
-    """Label 0 transparent; label k a hue stepped by the golden ratio (as the point-cloud branch's rock ids)."""
-    infos = [rr.AnnotationInfo(id=0, label="no rock", color=(0, 0, 0, 0))]
-    for k in range(1, MAX_LABELS + 1):
-        r, g, b = colorsys.hsv_to_rgb((k * 0.618034) % 1.0, 0.75, 0.95)
-        infos.append(rr.AnnotationInfo(id=k, label=f"img rock {k}", color=(int(r * 255), int(g * 255), int(b * 255))))
-    return infos
 
 
 def fused_label_table(point_labels: np.ndarray, fused_labels: np.ndarray) -> np.ndarray:
@@ -56,7 +45,7 @@ class ImageBranchLogger:
 
     def _context(self, rec: rr.RecordingStream, path: str) -> None:
         if path not in self._contexts:
-            rec.log(path, rr.AnnotationContext(rock_annotations()), static=True)
+            rec.log(path, rr.AnnotationContext(rock_annotations("img rock")), static=True)
             self._contexts.add(path)
 
     def _scalar(self, rec: rr.RecordingStream, path: str, value: float) -> None:
@@ -90,7 +79,8 @@ class ImageBranchLogger:
                     labels = table[np.minimum(labels, len(table) - 1)] * (labels < len(table))
                 self._context(rec, f"{base}/masks")
                 rec.log(
-                    f"{base}/masks", rr.SegmentationImage(np.clip(labels, 0, MAX_LABELS).astype(np.uint8), opacity=0.5)
+                    f"{base}/masks",
+                    segmentation_image(np.clip(labels, 0, MAX_ROCK_LABELS).astype(np.uint8), opacity=0.5),
                 )
                 rec.log(f"img/{cm.name}/input", rr.Image(cm.model_input))
             self._scalar(rec, "img/mask_age_frames", details.mask_age_frames)
@@ -103,10 +93,9 @@ class ImageBranchLogger:
             self._context(rec, f"{grid}/labels")
             rec.log(
                 f"{grid}/labels",
-                rr.SegmentationImage(np.clip(table[cloud.labels_grid], 0, MAX_LABELS).astype(np.uint8), opacity=0.5),
+                segmentation_image(np.clip(table[cloud.labels_grid], 0, MAX_ROCK_LABELS).astype(np.uint8), opacity=0.5),
             )
-            depth_mm = np.nan_to_num(cloud.masked_depth_m * 1000.0, nan=0.0)
-            rec.log(f"{grid}/masked_depth", rr.DepthImage(np.clip(depth_mm, 0, 65535).astype(np.uint16), meter=1000.0))
+            rec.log(f"{grid}/masked_depth", depth_image(cloud.masked_depth_m))
             step = -(-len(cloud.points_aux) // MAX_POINTS_PER_CAMERA) or 1
             self._context(rec, f"world/aux/img_rocks/{name}")
             rec.log(

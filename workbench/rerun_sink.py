@@ -35,7 +35,6 @@ Entity layout (the robot base frame is the world frame):
 from __future__ import annotations
 
 import atexit
-import colorsys
 import os
 import socket
 import subprocess
@@ -48,12 +47,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 import rerun_cli
-from rerun.components import ImageBufferBatch, ImageFormat
-from rerun.encodings import ChannelDatatype
 from rerun.urdf import UrdfJoint, UrdfTree
 from scipy.spatial.transform import Rotation
 
@@ -61,13 +57,13 @@ from pipeline.config import PipelineParams, PrioritisationParams, to_dict
 from pipeline.frames import CameraFrame, CameraResult, CameraTruth, Frame, Result
 from pipeline.image_segmentation import ImageSegmenter
 from workbench import rerun_image
+from workbench.rerun_images import depth_image, rock_annotations, segmentation_image
 from workbench.rerun_poses import log_poses
 
 MAX_POINTS_PER_CAMERA = 30_000  # keeps a run's .rrd at a few hundred kB per frame
 MAX_POINTS_PER_STACK = 30_000
 STACK_INTERMEDIATES = ("workspace", "box", "box_robot_free")
 JPEG_QUALITY = 80
-MAX_ROCK_COLOURS = 255  # rock ids above this get Rerun's default class colours
 ROBOT_CLASS = 1
 # Per-camera point colours (RGB), cycled when there are more cameras.
 STACK_COLOURS = {
@@ -145,48 +141,12 @@ _ROBOT_CLASSES = [
 ]
 
 
-_CHANNEL_TYPES = {np.dtype(np.uint8): ChannelDatatype.U8, np.dtype(np.uint16): ChannelDatatype.U16}
-
-
-def _image_fields(image: np.ndarray) -> dict:
-    """(H, W) uint8 or uint16 -> an image archetype's buffer and format over the array's own memory. The archetypes'
-    constructors copy an image twice on the way to arrow (~2 ms for a 960x600 uint16 one, here 0.4 ms), and a frame
-    logs 14 images; pyarrow keeps the array alive for as long as Rerun holds the buffer."""
-    h, w = image.shape
-    flat = np.ascontiguousarray(image).reshape(-1).view(np.uint8)
-    values = pa.Array.from_buffers(pa.uint8(), flat.size, [None, pa.py_buffer(flat)])
-    offsets = pa.array([0, flat.size], pa.int32())
-    buffer = ImageBufferBatch(pa.ListArray.from_arrays(offsets, values, type=ImageBufferBatch._ARROW_DATATYPE))
-    return {"buffer": buffer, "format": ImageFormat(width=w, height=h, channel_datatype=_CHANNEL_TYPES[image.dtype])}
-
-
-def _segmentation_image(class_ids: np.ndarray, opacity: float | None = None) -> rr.SegmentationImage:
-    """(H, W) uint8 or uint16 class ids, as `rr.SegmentationImage(class_ids, opacity=opacity)` logs them."""
-    return rr.SegmentationImage.from_fields(**_image_fields(class_ids), opacity=opacity)
-
-
-def _depth_image(depth_m: np.ndarray) -> rr.DepthImage:
-    """float32 metres (NaN invalid) -> uint16 millimetres, 0 = invalid: a quarter of the size of float32 in the .rrd."""
-    depth_mm = depth_m * np.float32(1000.0)
-    depth_mm[~((depth_mm > 0.0) & (depth_mm <= np.iinfo(np.uint16).max))] = 0.0  # NaN and out of range -> invalid
-    return rr.DepthImage.from_fields(**_image_fields(depth_mm.astype(np.uint16)), meter=1000.0, colormap="turbo")
-
-
 def _dynamic_colours() -> list[rr.AnnotationInfo]:
     """D(t) = 0 (static) transparent; frames still to wait shade from yellow (few) to red (many)."""
     infos = [rr.AnnotationInfo(id=0, label="static", color=(0, 0, 0, 0))]
     for d in range(1, 256):
         t = min(d / 15.0, 1.0)
         infos.append(rr.AnnotationInfo(id=d, label=f"D={d}", color=(255, int(230 * (1 - t)), 0)))
-    return infos
-
-
-def _rock_colours() -> list[rr.AnnotationInfo]:
-    """Background transparent; rock k gets a hue stepped by the golden ratio so neighbouring ids differ."""
-    infos = [rr.AnnotationInfo(id=0, label="no rock", color=(0, 0, 0, 0))]
-    for k in range(1, MAX_ROCK_COLOURS + 1):
-        r, g, b = colorsys.hsv_to_rgb((k * 0.618034) % 1.0, 0.75, 0.95)
-        infos.append(rr.AnnotationInfo(id=k, label=f"rock {k}", color=(int(r * 255), int(g * 255), int(b * 255))))
     return infos
 
 
@@ -447,7 +407,7 @@ class RerunSink:
             rec.log(f"{base}/image/rgb", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
         else:
             self._warn(f"camera {cam.name}: JPEG encoding failed")
-        rec.log(f"{base}/image/depth", _depth_image(cam.depth_m))
+        rec.log(f"{base}/image/depth", depth_image(cam.depth_m))
 
         if truth is None:
             return
@@ -456,14 +416,14 @@ class RerunSink:
             return
         if cam.name not in self._truth_contexts:
             rec.log(f"{base}/image/truth/robot_mask", rr.AnnotationContext(_ROBOT_CLASSES), static=True)
-            rec.log(f"{base}/image/truth/rock_ids", rr.AnnotationContext(_rock_colours()), static=True)
+            rec.log(f"{base}/image/truth/rock_ids", rr.AnnotationContext(rock_annotations()), static=True)
             self._truth_contexts.add(cam.name)
         robot = truth.robot_mask.astype(np.uint8) * ROBOT_CLASS
-        rec.log(f"{base}/image/truth/robot_mask", _segmentation_image(robot, opacity=0.5))
+        rec.log(f"{base}/image/truth/robot_mask", segmentation_image(robot, opacity=0.5))
         # uint8 while the ids fit (the usual case): half the bytes to convert, compress and write.
         dtype = np.uint8 if truth.rock_ids.max(initial=0) <= np.iinfo(np.uint8).max else np.uint16
         rock_ids = np.clip(truth.rock_ids, 0, np.iinfo(dtype).max).astype(dtype)
-        rec.log(f"{base}/image/truth/rock_ids", _segmentation_image(rock_ids, opacity=0.5))
+        rec.log(f"{base}/image/truth/rock_ids", segmentation_image(rock_ids, opacity=0.5))
 
     def _log_grid(self, cam: CameraResult) -> None:
         """Stage-2 maps on the cloud's pixel grid, under a pinhole of that grid so they overlay in 2D views."""
@@ -479,11 +439,11 @@ class RerunSink:
                 base, rr.Pinhole(image_from_camera=cam.K_grid, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF)
             )
             self._last_grid_pinhole[cam.name] = (cam.K_grid.copy(), (h, w))
-        rec.log(f"{base}/depth_filtered", _depth_image(cam.depth_self_filtered_m))
-        rec.log(f"{base}/robot_mask", _segmentation_image(cam.robot_mask.astype(np.uint8) * ROBOT_CLASS, opacity=0.5))
-        rec.log(f"{base}/background", _depth_image(cam.background_m))
-        rec.log(f"{base}/dynamic", _segmentation_image(np.clip(cam.dynamic, 0, 255).astype(np.uint8)))
-        rec.log(f"{base}/filled", _depth_image(cam.filled_m))
+        rec.log(f"{base}/depth_filtered", depth_image(cam.depth_self_filtered_m))
+        rec.log(f"{base}/robot_mask", segmentation_image(cam.robot_mask.astype(np.uint8) * ROBOT_CLASS, opacity=0.5))
+        rec.log(f"{base}/background", depth_image(cam.background_m))
+        rec.log(f"{base}/dynamic", segmentation_image(np.clip(cam.dynamic, 0, 255).astype(np.uint8)))
+        rec.log(f"{base}/filled", depth_image(cam.filled_m))
 
     def _log_stacks(self, result: Result) -> None:
         """Each filter's output cloud, the rocks coloured by id, and the rocks' oriented boxes with their volumes."""
@@ -498,8 +458,8 @@ class RerunSink:
             points = _decimated(points, MAX_POINTS_PER_STACK)
             rec.log(f"world/aux/stacks/{name}", rr.Points3D(points, colors=STACK_COLOURS[name], radii=0.004))
         if not self._rocks_context:
-            rec.log("world/aux/stacks/rocks", rr.AnnotationContext(_rock_colours()), static=True)
-            rec.log("world/aux/rocks", rr.AnnotationContext(_rock_colours()), static=True)
+            rec.log("world/aux/stacks/rocks", rr.AnnotationContext(rock_annotations()), static=True)
+            rec.log("world/aux/rocks", rr.AnnotationContext(rock_annotations()), static=True)
             self._rocks_context = True
         rec.log(
             "world/aux/stacks/rocks",

@@ -17,7 +17,7 @@ from rerun.chunk import RrdReader
 from pipeline.frames import CameraFrame, CameraResult, CameraTruth, Frame, FrameTruth, Result
 from pipeline.geometry import intrinsics_from_fov, make_T, rot_x
 from pipeline.rock_segmentation import RockSegment
-from workbench.rerun_sink import MAX_POINTS_PER_CAMERA, RerunSink, _depth_image, _segmentation_image, logged_parts
+from workbench.rerun_sink import MAX_POINTS_PER_CAMERA, RerunSink, logged_parts
 
 CAMERAS = ("left", "right")
 RERUN_CLI = Path(rerun_cli.__file__).parent / "rerun"
@@ -270,28 +270,3 @@ def test_the_logged_parts_write_the_same_recording(tmp_path: Path, urdf_path: Pa
     small_frame, small_result = logged_parts(frame, result)
     assert small_result.cloud_aux.size == 0 and small_frame.truth.cameras[0].depth_ideal_m.size == 0
     assert len(small_result.cameras[0].points_aux) <= MAX_POINTS_PER_CAMERA
-
-
-def test_images_over_their_own_memory_log_as_the_archetype_constructors_do(tmp_path: Path) -> None:
-    rng = np.random.default_rng(0)
-    ids8 = rng.integers(0, 6, (30, 40), dtype=np.uint8)
-    ids16 = rng.integers(0, 900, (30, 40), dtype=np.uint16)
-    depth_m = rng.uniform(0.5, 3.0, (30, 40)).astype(np.float32)
-    depth_m[::7] = np.nan
-    depth_mm = np.where(np.isfinite(depth_m), depth_m * np.float32(1000.0), 0.0).astype(np.uint16)
-    rrd = tmp_path / "images.rrd"
-    rec = rr.RecordingStream("test_images")
-    rec.set_sinks(rr.FileSink(str(rrd)))
-    rec.set_time("frame", sequence=0)
-    for name, ours, theirs in (
-        ("ids8", _segmentation_image(ids8, opacity=0.5), rr.SegmentationImage(ids8, opacity=0.5)),
-        ("ids16", _segmentation_image(ids16), rr.SegmentationImage(ids16)),
-        ("depth", _depth_image(depth_m), rr.DepthImage(depth_mm, meter=1000.0, colormap="turbo")),
-    ):
-        rec.log(f"ours/{name}", ours)
-        rec.log(f"theirs/{name}", theirs)
-    rec.flush()
-    rec.disconnect()
-    values = logged_values(rrd)
-    for name in ("ids8", "ids16", "depth"):
-        assert values[f"/ours/{name}"] == values[f"/theirs/{name}"], name

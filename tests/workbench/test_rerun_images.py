@@ -1,0 +1,48 @@
+"""Images handed to Rerun over their own memory log exactly what the archetypes' constructors log."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+from rerun.chunk import RrdReader
+
+from workbench.rerun_images import depth_image, segmentation_image
+
+
+def logged_values(path: Path) -> dict[str, list]:
+    """Entity path -> the component values of its rows (row ids left out)."""
+    values: dict[str, list] = {}
+    for chunk in RrdReader(path).store().stream().to_chunks():
+        if chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        columns = sorted(name for name in batch.schema.names if ":" in name)
+        values.setdefault(chunk.entity_path, []).append({name: batch.column(name).to_pylist() for name in columns})
+    return values
+
+
+def test_images_over_their_own_memory_log_as_the_archetype_constructors_do(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    ids8 = rng.integers(0, 6, (30, 40), dtype=np.uint8)
+    ids16 = rng.integers(0, 900, (30, 40), dtype=np.uint16)
+    depth_m = rng.uniform(0.5, 3.0, (30, 40)).astype(np.float32)
+    depth_m[::7] = np.nan
+    depth_mm = np.where(np.isfinite(depth_m), depth_m * np.float32(1000.0), 0.0).astype(np.uint16)
+    rrd = tmp_path / "images.rrd"
+    rec = rr.RecordingStream("test_images")
+    rec.set_sinks(rr.FileSink(str(rrd)))
+    rec.set_time("frame", sequence=0)
+    for name, ours, theirs in (
+        ("ids8", segmentation_image(ids8, opacity=0.5), rr.SegmentationImage(ids8, opacity=0.5)),
+        ("ids16", segmentation_image(ids16), rr.SegmentationImage(ids16)),
+        ("depth", depth_image(depth_m), rr.DepthImage(depth_mm, meter=1000.0, colormap="turbo")),
+    ):
+        rec.log(f"ours/{name}", ours)
+        rec.log(f"theirs/{name}", theirs)
+    rec.flush()
+    rec.disconnect()
+    values = logged_values(rrd)
+    for name in ("ids8", "ids16", "depth"):
+        assert values[f"/ours/{name}"] == values[f"/theirs/{name}"], name

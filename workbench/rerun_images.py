@@ -1,0 +1,48 @@
+"""What the Rerun sink (workbench/rerun_sink.py) and the image branch's logger (workbench/rerun_image.py) share:
+rock colours, and images handed to Rerun over their own memory."""
+
+from __future__ import annotations
+
+import colorsys
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+from rerun.components import ImageBufferBatch, ImageFormat
+from rerun.encodings import ChannelDatatype
+
+MAX_ROCK_LABELS = 255  # rock ids / labels above this get Rerun's default class colours
+_CHANNEL_TYPES = {np.dtype(np.uint8): ChannelDatatype.U8, np.dtype(np.uint16): ChannelDatatype.U16}
+
+
+def rock_annotations(label: str = "rock") -> list[rr.AnnotationInfo]:
+    """Background transparent; rock k gets a hue stepped by the golden ratio so neighbouring ids differ."""
+    infos = [rr.AnnotationInfo(id=0, label="no rock", color=(0, 0, 0, 0))]
+    for k in range(1, MAX_ROCK_LABELS + 1):
+        r, g, b = colorsys.hsv_to_rgb((k * 0.618034) % 1.0, 0.75, 0.95)
+        infos.append(rr.AnnotationInfo(id=k, label=f"{label} {k}", color=(int(r * 255), int(g * 255), int(b * 255))))
+    return infos
+
+
+def image_fields(image: np.ndarray) -> dict:
+    """(H, W) uint8 or uint16 -> an image archetype's buffer and format over the array's own memory. The archetypes'
+    constructors copy an image twice on the way to arrow (~2 ms for a 960x600 uint16 one, here 0.4 ms), and a frame
+    logs 14 images; pyarrow keeps the array alive for as long as Rerun holds the buffer."""
+    h, w = image.shape
+    flat = np.ascontiguousarray(image).reshape(-1).view(np.uint8)
+    values = pa.Array.from_buffers(pa.uint8(), flat.size, [None, pa.py_buffer(flat)])
+    offsets = pa.array([0, flat.size], pa.int32())
+    buffer = ImageBufferBatch(pa.ListArray.from_arrays(offsets, values, type=ImageBufferBatch._ARROW_DATATYPE))
+    return {"buffer": buffer, "format": ImageFormat(width=w, height=h, channel_datatype=_CHANNEL_TYPES[image.dtype])}
+
+
+def segmentation_image(class_ids: np.ndarray, opacity: float | None = None) -> rr.SegmentationImage:
+    """(H, W) uint8 or uint16 class ids, as `rr.SegmentationImage(class_ids, opacity=opacity)` logs them."""
+    return rr.SegmentationImage.from_fields(**image_fields(class_ids), opacity=opacity)
+
+
+def depth_image(depth_m: np.ndarray) -> rr.DepthImage:
+    """float32 metres (NaN invalid) -> uint16 millimetres, 0 = invalid: a quarter of the size of float32 in the .rrd."""
+    depth_mm = depth_m * np.float32(1000.0)
+    depth_mm[~((depth_mm > 0.0) & (depth_mm <= np.iinfo(np.uint16).max))] = 0.0  # NaN and out of range -> invalid
+    return rr.DepthImage.from_fields(**image_fields(depth_mm.astype(np.uint16)), meter=1000.0, colormap="turbo")
