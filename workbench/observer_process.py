@@ -13,8 +13,9 @@ child between two frames of the loop's thread.
 The buffers travel through a file in RAM (/dev/shm) that both processes map, copied in by the parent and out by
 the child: one copy on each side. For the ~22 MB of a frame that costs ~15 ms of CPU (both sides) where the pipe
 itself cost ~50 ms, a quarter of what 2 cores have per frame at 10 Hz. A call waits for the child's
-answer before the next is sent, so one region serves every call; it grows (a new file) when a call needs more. A
-file's name is removed once the child has mapped it, so none is left behind however either process ends.
+answer before the next is sent, so one region serves every call; it grows (a new file) when a call needs more. The
+child removes a file's name as soon as it has mapped it (the first one as it starts), so none is left behind
+however either process ends.
 
 The child ignores Ctrl-C (the parent decides when it closes) and closes its object when the parent goes away
 without calling `close()`, so a recording is finished whenever the parent stops, normally or not.
@@ -84,32 +85,32 @@ class _Region:
             offset += view.nbytes
         return spans
 
-    def unlink(self) -> None:
-        """Remove the file's name once the child has mapped it: the mappings stay, and no file outlives both."""
-        if self.path is not None:
-            Path(self.path).unlink(missing_ok=True)
-
     def close(self) -> None:
         if self._map is not None:
             self._map.close()
             self._map = None
-        self.unlink()
+        if self.path is not None:  # the child never mapped it
+            Path(self.path).unlink(missing_ok=True)
 
 
 class _RegionReader:
-    """The child's side: maps whichever file the parent names (on the call that introduces it, before the parent
-    removes its name), and copies the buffers out of it."""
+    """The child's side: maps whichever file the parent names and removes its name (both have it mapped then, and
+    the mappings outlive the name), and copies the buffers out of it."""
 
     def __init__(self) -> None:
         self.generation = 0
         self._map: mmap.mmap | None = None
 
-    def read(self, path: str, generation: int, size: int, spans: Sequence[tuple[int, int]]) -> list[np.ndarray]:
+    def map(self, path: str, generation: int, size: int) -> None:
         if generation != self.generation:
             self.close()
             with open(path, "r+b") as f:
                 self._map = mmap.mmap(f.fileno(), size)
+            Path(path).unlink(missing_ok=True)
             self.generation = generation
+
+    def read(self, path: str, generation: int, size: int, spans: Sequence[tuple[int, int]]) -> list[np.ndarray]:
+        self.map(path, generation, size)
         view = memoryview(self._map)
         try:
             # Copies: the object may keep what it was given (Rerun's batcher holds arrow buffers until it flushes),
@@ -140,37 +141,57 @@ def _receive(conn: Connection, reader: _RegionReader) -> tuple:
 
 
 def _serve(
-    conn: Connection, make: Callable[..., Any], args: tuple, kwargs: dict, share: Sequence[str], nice: int
+    conn: Connection,
+    region: tuple[str, int, int],
+    make: Callable[..., Any],
+    args: tuple,
+    kwargs: dict,
+    share: Sequence[str],
+    nice: int,
 ) -> None:
-    """The child: build the object, then run the calls the parent sends until told to stop or the parent is gone."""
+    """The child: map the region (`(path, generation, size)`), build the object, then run the calls the parent sends
+    until told to stop or the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.nice(nice)
+    reader = _RegionReader()
+    reader.map(*region)
     try:
-        obj = make(*args, **kwargs)
-    except Exception as e:
-        conn.send(("failed", _remote_error(e)))
-        return
-    conn.send(("ready", {name: getattr(obj, name, None) for name in share}))
-    reader, closed = _RegionReader(), False
-    try:
-        while True:
-            try:
-                method, call_args = _receive(conn, reader)
-            except (EOFError, OSError):  # the parent went away without close(): finish what the object holds
-                if not closed and hasattr(obj, "close"):
-                    obj.close()
-                return
-            if method is None:
-                conn.send(("ok", None))
-                return
-            try:
-                value = getattr(obj, method)(*call_args)
-                closed = closed or method == "close"
-                conn.send(("ok", value))
-            except Exception as e:
-                conn.send(("error", _remote_error(e)))
+        try:
+            obj = make(*args, **kwargs)
+        except Exception as e:
+            _reply(conn, ("failed", _remote_error(e)))
+            return
+        closed = False
+        if _reply(conn, ("ready", {name: getattr(obj, name, None) for name in share})):
+            while True:
+                try:
+                    method, call_args = _receive(conn, reader)
+                except (EOFError, OSError):
+                    break
+                if method is None:
+                    _reply(conn, ("ok", None))
+                    return
+                try:
+                    answer = ("ok", getattr(obj, method)(*call_args))
+                except Exception as e:
+                    answer = ("error", _remote_error(e))
+                closed = closed or (method == "close" and answer[0] == "ok")
+                if not _reply(conn, answer):
+                    break
+        # The parent went away without close(), at any point after the object was built: finish what it holds.
+        if not closed and hasattr(obj, "close"):
+            obj.close()
     finally:
         reader.close()
+
+
+def _reply(conn: Connection, message: tuple) -> bool:
+    """Send `message` to the parent; False when the parent is gone."""
+    try:
+        conn.send(message)
+    except (EOFError, OSError):
+        return False
+    return True
 
 
 class ObserverProcess:
@@ -195,28 +216,37 @@ class ObserverProcess:
         context = mp.get_context("spawn")
         self.name = name
         self._conn, child_conn = context.Pipe()
+        self._region = _Region()
+        region = (self._region.path, self._region.generation, self._region.size)
         self._process = context.Process(
-            target=_serve, args=(child_conn, make, args, kwargs, tuple(share), nice), name=name, daemon=True
+            target=_serve, args=(child_conn, region, make, args, kwargs, tuple(share), nice), name=name, daemon=True
         )
         self._process.start()
         child_conn.close()
         self._lock = threading.Lock()
         self._gone: str | None = None
-        if not self._conn.poll(start_timeout_s):
+        try:
+            self.attributes: dict[str, Any] = self._started(start_timeout_s)
+        except ObserverProcessError:
+            self._region.close()
+            self._conn.close()
+            raise
+
+    def _started(self, timeout_s: float) -> dict[str, Any]:
+        """The attributes the child reports once its object is built; ObserverProcessError when it is not."""
+        if not self._conn.poll(timeout_s):
             self._process.kill()
-            raise ObserverProcessError(f"{name}: the child process did not start within {start_timeout_s:.0f} s")
+            raise ObserverProcessError(f"{self.name}: the child process did not start within {timeout_s:.0f} s")
         try:
             status, value = self._conn.recv()
         except (EOFError, OSError) as e:
             self._process.join(5)
-            raise ObserverProcessError(
-                f"{name}: the child process exited while starting (code {self._exit_code()})"
-            ) from e
+            code = self._exit_code()
+            raise ObserverProcessError(f"{self.name}: the child process exited while starting (code {code})") from e
         if status == "failed":
             self._process.join(5)
-            raise ObserverProcessError(f"{name}: could not start: {value}")
-        self.attributes: dict[str, Any] = value
-        self._region = _Region()
+            raise ObserverProcessError(f"{self.name}: could not start: {value}")
+        return value
 
     def _exit_code(self) -> int | None:
         self._process.join(0.5)
@@ -231,7 +261,6 @@ class ObserverProcess:
             try:
                 _send(self._conn, self._region, (method, args))
                 status, value = self._conn.recv()
-                self._region.unlink()  # the child has it mapped now
             except (EOFError, OSError) as e:
                 self._gone = f"{self.name}: the child process exited (code {self._exit_code()})"
                 raise ObserverProcessError(self._gone) from e

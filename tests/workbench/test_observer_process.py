@@ -2,21 +2,24 @@
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from workbench.observer_process import ObserverProcess, ObserverProcessError
+from workbench.observer_process import ObserverProcess, ObserverProcessError, _Region, _serve
 
 
 class Keeper:
     """Stands in for the Rerun sink: holds what it was given and writes a file when closed."""
 
-    def __init__(self, closed_file: Path, fail_to_start: bool = False) -> None:
+    def __init__(self, closed_file: Path, fail_to_start: bool = False, start_delay_s: float = 0.0) -> None:
         if fail_to_start:
             raise ValueError("no viewer on that port")
+        time.sleep(start_delay_s)
         self.closed_file = closed_file
         self.greeting = f"pid {os.getpid()}"
         self.total = 0.0
@@ -95,8 +98,10 @@ def test_a_child_that_exits_fails_this_call_and_every_later_one(tmp_path: Path) 
 
 
 def test_an_object_that_cannot_be_built_is_an_error_here(tmp_path: Path) -> None:
+    before = shared_files()
     with pytest.raises(ObserverProcessError, match="keeper: could not start: ValueError: no viewer on that port"):
         ObserverProcess(Keeper, tmp_path / "closed.txt", fail_to_start=True, name="keeper")
+    assert shared_files() == before
 
 
 def shared_files() -> set[str]:
@@ -113,9 +118,25 @@ def test_a_call_larger_than_the_shared_region_grows_it_and_no_file_is_left(tmp_p
     assert shared_files() == before, "each file's name is removed once the child has mapped it"
     proc.close()
     killed = ObserverProcess(Keeper, tmp_path / "closed2.txt")
-    killed.call("add", np.ones(1), 1.0)
+    assert shared_files() == before, "the first file's name too, before any call"
     killed._process.kill()
     killed._process.join(10)
     assert shared_files() == before
     with pytest.raises(ObserverProcessError, match="exited"):  # its recording could not be finished: say so
         killed.close()
+
+
+def test_the_object_is_closed_when_the_parent_goes_away_while_it_is_built(tmp_path: Path) -> None:
+    context = mp.get_context("spawn")
+    parent, child = context.Pipe()
+    region = _Region()
+    shared = (region.path, region.generation, region.size)
+    args = (child, shared, Keeper, (tmp_path / "closed.txt",), {"start_delay_s": 1.0}, (), 0)
+    process = context.Process(target=_serve, args=args)
+    process.start()
+    child.close()
+    parent.close()  # gone before the child's "ready"
+    process.join(60)
+    region.close()
+    assert process.exitcode == 0
+    assert (tmp_path / "closed.txt").read_text() == "0.0"
