@@ -153,47 +153,49 @@ def run(
         share=("viewer_url",),
         nice=SINK_NICE,
     )
-    viewer_url = sink.attributes["viewer_url"]
-    if viewer_url:
-        print(f"Rerun web viewer: {viewer_url}", flush=True)
-    frames_in = frame_source
-    if cameras is not None and bag is None:  # a bag source applies the cameras file itself, in place of /tf_static
-        from pipeline.calibration import load_camera_calibration
-        from workbench.calibrate import calibrated_frames
-
-        frames_in = calibrated_frames(frame_source, load_camera_calibration(cameras))
-
-    def log_frame(frame: Frame, result: Result) -> None:
-        sink.call("log_frame", *logged_parts(frame, result))
-
-    observers, current_params, app = [log_frame], (lambda: pipeline_params), None
-    if out_sink is not None:
-        observers.append(out_sink.log_frame)
-    if serve:
-        # The app's Tuning and ROI tabs change the parameters the loop reads at the next frame.
-        from calibration_gui import ParamStore
-        from workbench.calibrate import start_gui_for_run
-
-        store = ParamStore(pipeline_params)
-        sink.call("log_params", pipeline_params)
-        store.on_change.append(sink.method("log_params"))
-        params_file = params or rrd.with_suffix(".params.yaml")
-        app = start_gui_for_run(
-            frame_source,
-            pipeline.robot,
-            desc.urdf,
-            robot_calibration,
-            store,
-            params=params_file,
-            cameras=cameras,
-            port=gui_port,
-        )
-        print(f"calibration and tuning app: http://127.0.0.1:{app.server.get_port()}", flush=True)
-        observers.append(app.observe)
-        current_params = store.get
-    # Each observer runs on a thread beside the pipeline (run_loop), the sink's work in its process: the loop's rate
-    # is that of the slowest. The recording is finished however the loop ends.
+    app = None
+    # From here on the recording is finished however the run ends (the sink's close() in the finally).
     try:
+        viewer_url = sink.attributes["viewer_url"]
+        if viewer_url:
+            print(f"Rerun web viewer: {viewer_url}", flush=True)
+        frames_in = frame_source
+        if cameras is not None and bag is None:  # a bag source applies the cameras file itself, in place of /tf_static
+            from pipeline.calibration import load_camera_calibration
+            from workbench.calibrate import calibrated_frames
+
+            frames_in = calibrated_frames(frame_source, load_camera_calibration(cameras))
+
+        def log_frame(frame: Frame, result: Result) -> None:
+            sink.call("log_frame", *logged_parts(frame, result))
+
+        observers, current_params = [log_frame], (lambda: pipeline_params)
+        if out_sink is not None:
+            observers.append(out_sink.log_frame)
+        if serve:
+            # The app's Tuning and ROI tabs change the parameters the loop reads at the next frame.
+            from calibration_gui import ParamStore
+            from workbench.calibrate import start_gui_for_run
+
+            store = ParamStore(pipeline_params)
+            sink.call("log_params", pipeline_params)
+            store.on_change.append(sink.method("log_params"))
+            params_file = params or rrd.with_suffix(".params.yaml")
+            app = start_gui_for_run(
+                frame_source,
+                pipeline.robot,
+                desc.urdf,
+                robot_calibration,
+                store,
+                params=params_file,
+                cameras=cameras,
+                port=gui_port,
+            )
+            print(f"calibration and tuning app: http://127.0.0.1:{app.server.get_port()}", flush=True)
+            observers.append(app.observe)
+            current_params = store.get
+        # Each observer runs on a thread beside the pipeline (run_loop), the sink's work in its process: the loop's
+        # rate is that of the slowest.
         try:
             summary = run_loop(frames_in, pipeline, current_params, observers)
         finally:
