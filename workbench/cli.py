@@ -12,6 +12,7 @@ from typing import Literal
 import tyro
 
 from pipeline.config import (
+    ConfigError,
     load_machine,
     load_robot_calibration,
     to_dict,
@@ -33,6 +34,7 @@ from workbench.eval.report import write_report
 from workbench.files import write_yaml_atomic
 from workbench.live import run_loop
 from workbench.pipelines import make_pipeline, params_or_paper
+from workbench.recording import RecordingError
 from workbench.sources import Source
 from workbench.train_segmenter import train_segmenter
 
@@ -450,6 +452,8 @@ def main(argv: list[str] | None = None) -> None:
             sys.exit(tyro.extras.subcommand_cli_from_dict(GROUPS[group], prog=f"workbench {group}", args=argv[1:]))
         commands = {**COMMANDS, **{f"{g} {c}": f for g, cmds in GROUPS.items() for c, f in cmds.items()}}
         sys.exit(tyro.extras.subcommand_cli_from_dict(commands, prog="workbench", args=argv))
-    except BagError as e:  # a bag the user gave that cannot be used (or stopped being readable): no traceback
+    except (BagError, ConfigError, RecordingError) as e:
+        # A file the user gave that cannot be used (a bag, a parameters or calibration file, a recording): its error
+        # names the file and what is wrong, so no traceback.
         print(f"workbench: error: {e}", file=sys.stderr)
         sys.exit(1)
