@@ -207,19 +207,20 @@ def save_model(path: Path, model: RockNet, meta: dict | None = None) -> int:
     return Path(path).stat().st_size
 
 
-def model_meta(path: Path) -> dict:
-    """The `meta` that `save_model` wrote with the weights (epoch, seed, history, confidence_threshold)."""
-    return dict(torch.load(path, map_location="cpu", weights_only=True).get("meta") or {})
-
-
-def load_model(path: Path, fuse: bool = True) -> RockNet:
-    """A RockNet from `save_model`'s file, in eval mode (batch norms folded when `fuse`)."""
+def load_model_with_meta(path: Path, fuse: bool = True) -> tuple[RockNet, dict]:
+    """A RockNet from `save_model`'s file, in eval mode (batch norms folded when `fuse`), and the `meta` written
+    with it (epoch, seed, history, confidence_threshold)."""
     blob = torch.load(path, map_location="cpu", weights_only=True)
     cfg = blob["config"]
     model = RockNet(RockNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}))
     model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in blob["state_dict"].items()})
     model.eval()
-    return fuse_batchnorm(model) if fuse else model
+    return (fuse_batchnorm(model) if fuse else model), dict(blob.get("meta") or {})
+
+
+def load_model(path: Path, fuse: bool = True) -> RockNet:
+    """A RockNet from `save_model`'s file, in eval mode (batch norms folded when `fuse`)."""
+    return load_model_with_meta(path, fuse)[0]
 
 
 class RockNetModel:
@@ -230,8 +231,7 @@ class RockNetModel:
     def __init__(self, path: Path, num_threads: int | None = None) -> None:
         if num_threads is not None:
             torch.set_num_threads(num_threads)
-        self.net = load_model(path)
-        meta = model_meta(path)
+        self.net, meta = load_model_with_meta(path)
         self.confidence_threshold = float(meta.get("confidence_threshold", PAPER_CONFIDENCE_THRESHOLD))
 
     def predict(self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float) -> list[Instances]:

@@ -170,30 +170,22 @@ class RecordingWriter:
         return write_frame(self.path, frame)
 
 
-class _UnchangedMembers:
-    """Decodes a small member of a frame's npz only when it differs from the previous frame's member of that name
-    (by the zip's CRC-32 and size). A sequence's rock meshes, intrinsics and extrinsics are the same in every frame,
-    and decoding their ~50 small members cost ~9 ms of a ~35 ms read. A reused array is a copy of the cached one, so
-    no two frames share memory."""
-
-    MAX_BYTES = 1 << 20  # larger members (images, depth maps) change from frame to frame
-
-    def __init__(self) -> None:
-        self._last: dict[str, tuple[tuple[int, int], np.ndarray]] = {}
-
-    def of(self, npz: Any) -> _FrameMembers:
-        return _FrameMembers(npz, self._last)
+_REUSE_MAX_BYTES = 1 << 20  # larger members (images, depth maps) change from frame to frame
+Decoded = dict[str, tuple[tuple[int, int], np.ndarray]]  # member -> ((CRC-32, size), its array)
 
 
 class _FrameMembers:
-    """One frame's members, as `_frame_from_arrays` reads them (`members[key]`)."""
+    """One frame's members, as `_frame_from_arrays` reads them (`members[key]`). A small member is decoded only when
+    it differs from the previous frame's member of that name (by the zip's CRC-32 and size): a sequence's rock
+    meshes, intrinsics and extrinsics are the same in every frame, and decoding their ~50 small members cost ~9 ms of
+    a ~35 ms read. A reused array is a copy of the one kept in `last`, so no two frames share memory."""
 
-    def __init__(self, npz: Any, last: dict[str, tuple[tuple[int, int], np.ndarray]]) -> None:
+    def __init__(self, npz: Any, last: Decoded) -> None:
         self._npz, self._last = npz, last
 
     def __getitem__(self, key: str) -> np.ndarray:
         info = self._npz.zip.getinfo(f"{key}.npy")
-        if info.file_size > _UnchangedMembers.MAX_BYTES:
+        if info.file_size > _REUSE_MAX_BYTES:
             return self._npz[key]
         signature = (info.CRC, info.file_size)
         cached = self._last.get(key)
@@ -231,14 +223,14 @@ class RecordingSource:
         return len(self._files)
 
     def __iter__(self) -> Iterator[Frame]:
-        members = _UnchangedMembers()
+        decoded: Decoded = {}
         for path in self._files:
-            yield self._load(path, members)
+            yield self._load(path, decoded)
 
-    def _load(self, path: Path, members: _UnchangedMembers | None = None) -> Frame:
+    def _load(self, path: Path, decoded: Decoded) -> Frame:
         try:
             with np.load(path, allow_pickle=False) as npz:
-                frame = _frame_from_arrays((members or _UnchangedMembers()).of(npz))
+                frame = _frame_from_arrays(_FrameMembers(npz, decoded))
         except KeyError as e:
             raise RecordingError(f"{path}: missing key {e}") from e
         except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:

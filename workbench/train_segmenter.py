@@ -512,12 +512,12 @@ def choose_threshold(
     """Pick the weights' confidence threshold on the validation `samples`: the candidate with the highest
     exact-count rate, then AP50, then the highest threshold; it is written into the weights' meta, where the
     pipeline reads it (`ImageSegmentationParams.confidence_threshold` None). Returns the scan."""
-    from pipeline.rock_model import load_model, model_meta, save_model
+    from pipeline.rock_model import load_model_with_meta, save_model
 
-    net = load_model(weights, fuse=False)
+    net, meta = load_model_with_meta(weights, fuse=False)
     scan = {float(t): validate(net, samples, float(t)) for t in candidates}
     best = max(scan, key=lambda t: (scan[t]["exact_count_pct"], scan[t]["ap50"] or 0.0, t))
-    meta = model_meta(weights) | {"confidence_threshold": best, "threshold_scan": {str(t): m for t, m in scan.items()}}
+    meta |= {"confidence_threshold": best, "threshold_scan": {str(t): m for t, m in scan.items()}}
     save_model(weights, net, meta)
     return {"confidence_threshold": best, "scan": scan}
 

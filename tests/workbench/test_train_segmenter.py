@@ -215,7 +215,7 @@ def test_train_runs_and_writes_weights(tmp_path: Path) -> None:
 def test_the_chosen_threshold_is_the_best_on_validation_and_reaches_the_pipeline(tmp_path: Path) -> None:
     import torch
 
-    from pipeline.rock_model import RockNetModel, model_meta
+    from pipeline.rock_model import RockNetModel, load_model_with_meta
 
     torch.set_num_threads(1)
     images = _tiny_dataset(tmp_path)
@@ -229,6 +229,7 @@ def test_the_chosen_threshold_is_the_best_on_validation_and_reaches_the_pipeline
     scan = chosen["scan"]
     key = lambda t: (scan[t]["exact_count_pct"], scan[t]["ap50"] or 0.0, t)  # noqa: E731
     assert chosen["confidence_threshold"] == max(scan, key=key)
-    assert model_meta(out)["confidence_threshold"] == chosen["confidence_threshold"]
-    assert model_meta(out)["epoch"] == 1, "the training's meta is kept"
+    meta = load_model_with_meta(out)[1]
+    assert meta["confidence_threshold"] == chosen["confidence_threshold"]
+    assert meta["epoch"] == 1, "the training's meta is kept"
     assert RockNetModel(out).confidence_threshold == chosen["confidence_threshold"]

@@ -8,7 +8,15 @@ import time
 from pathlib import Path
 
 from pipeline.config import load_machine, to_dict
+from pipeline.runner import Pipeline
 from workbench.pipelines import make_pipeline, params_or_paper
+
+
+def sim_pipeline(image_branch: bool = False) -> Pipeline:
+    """A fresh pipeline of the simulated machine with its nominal calibration: what every suite evaluates."""
+    from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
+
+    return make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration(), image_branch=image_branch)
 
 
 def eval_self_filter(
@@ -31,14 +39,11 @@ def eval_self_filter(
     """
     from workbench.eval import self_filter
     from workbench.eval.report import print_metrics, write_report
-    from workbench.sim.source import DEFAULT_MACHINE, SimSource, nominal_calibration
+    from workbench.sim.source import SimSource
 
-    desc = load_machine(DEFAULT_MACHINE)
     pipeline_params = params_or_paper(params)
     source = SimSource(scenario, frames, seed)
-    metrics, _ = self_filter.evaluate(
-        list(source), lambda: make_pipeline(desc, nominal_calibration()), pipeline_params, paddings
-    )
+    metrics, _ = self_filter.evaluate(list(source), sim_pipeline, pipeline_params, paddings)
     config = {"scenario": scenario, "frames": frames, "seed": seed, "paddings": list(paddings)}
     write_report(json, "self-filter", metrics, {**config, "params": to_dict(pipeline_params)})
     print(f"source: {source.name}")
@@ -66,11 +71,11 @@ def eval_occlusion(
     """
     from workbench.eval import occlusion
     from workbench.eval.report import print_metrics, write_report
-    from workbench.sim.source import DEFAULT_MACHINE, SimSource, nominal_calibration
+    from workbench.sim.source import SimSource
 
     pipeline_params = params_or_paper(params)
     source = SimSource(scenario, frames, seed)
-    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration())
+    pipeline = sim_pipeline()
     metrics = occlusion.evaluate(source, pipeline, pipeline_params, warmup)
     config = {"scenario": scenario, "frames": frames, "seed": seed, "warmup": warmup}
     write_report(json, "occlusion", metrics, {**config, "params": to_dict(pipeline_params)})
@@ -97,11 +102,11 @@ def eval_filters(
     """
     from workbench.eval import filters
     from workbench.eval.report import write_report
-    from workbench.sim.source import DEFAULT_MACHINE, SimSource, nominal_calibration
+    from workbench.sim.source import SimSource
 
     pipeline_params = params_or_paper(params)
     source = SimSource(scenario, frames, seed)
-    pipeline = make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration())
+    pipeline = sim_pipeline()
     t0 = time.perf_counter()
     metrics = filters.evaluate(source, pipeline, pipeline_params)
     wall = time.perf_counter() - t0
@@ -138,7 +143,6 @@ def eval_segmentation(
     """
     from workbench.eval import image_segmentation, segmentation
     from workbench.eval.report import write_report
-    from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
 
     if branch not in segmentation.BRANCHES:
         print(
@@ -147,7 +151,6 @@ def eval_segmentation(
         )
         return 2
     pipeline_params = params_or_paper(params)
-    desc = load_machine(DEFAULT_MACHINE)
     image = branch != "pcl"
     t0 = time.perf_counter()
     evaluate = image_segmentation.evaluate if image else segmentation.evaluate
@@ -157,7 +160,7 @@ def eval_segmentation(
         configs,
         frames,
         seed_base,
-        lambda: make_pipeline(desc, nominal_calibration(), image_branch=image),
+        lambda: sim_pipeline(image),
         pipeline_params,
         log=lambda line: print(line, flush=True),
         **kwargs,
@@ -197,7 +200,6 @@ def eval_poses(
     """
     from workbench.eval import poses
     from workbench.eval.report import write_report
-    from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
 
     pipeline_params = params_or_paper(params)
     if generator not in ("surface", "centroid"):
@@ -210,14 +212,13 @@ def eval_poses(
     pipeline_params = dataclasses.replace(
         pipeline_params, pose_generation=dataclasses.replace(pipeline_params.pose_generation, generator=generator)
     )
-    desc = load_machine(DEFAULT_MACHINE)
     t0 = time.perf_counter()
     metrics = poses.evaluate(
         rocks,
         configs,
         frames,
         seed_base,
-        lambda image_branch: make_pipeline(desc, nominal_calibration(), image_branch=image_branch),
+        sim_pipeline,
         pipeline_params,
         log=lambda line: print(line, flush=True),
         labels=sources,
@@ -291,7 +292,6 @@ def eval_pressing(
     from workbench.eval import pressing
     from workbench.eval.report import write_report
     from workbench.sim.pressing import CHISEL, PressingParams
-    from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
 
     unknown = [m for m in methods if m not in pressing.METHODS]
     if unknown:
@@ -311,14 +311,13 @@ def eval_pressing(
     )
     reach = pressing.ReachingParams(position_sigma_m=position_sigma_m, pitch_sigma_rad=pitch_sigma_rad)
     outcome = pressing.OutcomeParams(sphere_radius_m, detect_window_s, still_speed_m_s)
-    desc = load_machine(DEFAULT_MACHINE)
     metrics = pressing.evaluate(
         methods,
         rocks,
         configs,
         frames,
         seed_base,
-        lambda image_branch: make_pipeline(desc, nominal_calibration(), image_branch=image_branch),
+        sim_pipeline,
         pipeline_params,
         press,
         reach,
