@@ -66,7 +66,7 @@ def _source(
     cameras: Path | None = None,
 ) -> Source:
     """The bag at `bag` (its topics mapped by `topics`, extrinsics from `cameras` or its /tf_static) if given,
-    else the recording at `replay`, else the simulator."""
+    else the recording at `replay` (without the truth's depth maps, which no caller reads), else the simulator."""
     if bag is not None:
         from workbench.bags import open_bag_source
 
@@ -74,7 +74,7 @@ def _source(
     if replay is not None:
         from workbench.recording import RecordingSource
 
-        return RecordingSource(replay)
+        return RecordingSource(replay, truth_depth_maps=False)
     from workbench.sim.source import SimSource
 
     return SimSource(scenario, frames, seed, machine)

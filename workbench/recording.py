@@ -174,17 +174,24 @@ _REUSE_MAX_BYTES = 1 << 20  # larger members (images, depth maps) change from fr
 Decoded = dict[str, tuple[tuple[int, int], np.ndarray]]  # member -> ((CRC-32, size), its array)
 
 
+_TRUTH_DEPTH_MAPS = ("depth_ideal_m", "depth_robot_free_m")
+_NO_MAP = np.zeros((0, 0), np.float32)
+
+
 class _FrameMembers:
     """One frame's members, as `_frame_from_arrays` reads them (`members[key]`). A small member is decoded only when
     it differs from the previous frame's member of that name (by the zip's CRC-32 and size): a sequence's rock
     meshes, intrinsics and extrinsics are the same in every frame, and decoding their ~50 small members cost ~9 ms of
-    a ~35 ms read. A reused array is a copy of the one kept in `last`, so no two frames share memory."""
+    a ~35 ms read. A reused array is a copy of the one kept in `last`, so no two frames share memory. Without
+    `truth_depth_maps` the truth's depth maps are not inflated (~14 ms of a frame's read) and read as (0, 0)."""
 
-    def __init__(self, npz: Any, last: Decoded) -> None:
-        self._npz, self._last = npz, last
+    def __init__(self, npz: Any, last: Decoded, truth_depth_maps: bool = True) -> None:
+        self._npz, self._last, self._truth_depth_maps = npz, last, truth_depth_maps
 
     def __getitem__(self, key: str) -> np.ndarray:
         info = self._npz.zip.getinfo(f"{key}.npy")
+        if not self._truth_depth_maps and key.startswith("truth.cam") and key.endswith(_TRUTH_DEPTH_MAPS):
+            return _NO_MAP.copy()
         if info.file_size > _REUSE_MAX_BYTES:
             return self._npz[key]
         signature = (info.CRC, info.file_size)
@@ -196,10 +203,14 @@ class _FrameMembers:
 
 
 class RecordingSource:
-    """Replays a recording folder as a `Source`: frames in index order, loaded one at a time."""
+    """Replays a recording folder as a `Source`: frames in index order, loaded one at a time.
 
-    def __init__(self, path: Path) -> None:
+    `truth_depth_maps=False` leaves the truth's noise-free depth maps unread (CameraTruth.depth_ideal_m and
+    depth_robot_free_m are (0, 0) arrays), for consumers that never read them: the live loop, the bench."""
+
+    def __init__(self, path: Path, truth_depth_maps: bool = True) -> None:
         self.path = Path(path)
+        self.truth_depth_maps = truth_depth_maps
         meta_path = self.path / META_FILE
         try:
             meta = json.loads(meta_path.read_text())
@@ -230,7 +241,7 @@ class RecordingSource:
     def _load(self, path: Path, decoded: Decoded) -> Frame:
         try:
             with np.load(path, allow_pickle=False) as npz:
-                frame = _frame_from_arrays(_FrameMembers(npz, decoded))
+                frame = _frame_from_arrays(_FrameMembers(npz, decoded, self.truth_depth_maps))
         except KeyError as e:
             raise RecordingError(f"{path}: missing key {e}") from e
         except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:

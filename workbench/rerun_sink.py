@@ -9,10 +9,10 @@ Entity layout (the robot base frame is the world frame):
     world/aux/<cam>                         T_aux_cam
     world/aux/<cam>/image                   Pinhole (K, resolution, RDF)
     world/aux/<cam>/image/rgb               JPEG
-    world/aux/<cam>/image/depth             uint16 mm, 0 = invalid
-    world/aux/<cam>/image/truth/robot_mask  SegmentationImage (simulated frames only)
-    world/aux/<cam>/image/truth/rock_ids    SegmentationImage (simulated frames only)
     world/aux/<cam>/grid                    Pinhole of the cloud's pixel grid (every stride-th pixel)
+    world/aux/<cam>/grid/depth              the camera's depth on that grid, uint16 mm, 0 = invalid
+    world/aux/<cam>/grid/truth/robot_mask   SegmentationImage (simulated frames only)
+    world/aux/<cam>/grid/truth/rock_ids     SegmentationImage (simulated frames only)
     world/aux/<cam>/grid/depth_filtered     the depth after the bilateral and the self-filter (robot NaN)
     world/aux/<cam>/grid/robot_mask         the self-filter's robot mask M(t)
     world/aux/<cam>/grid/background         the background model B(t)
@@ -159,18 +159,20 @@ def _eye(focus_base: np.ndarray | None) -> rrb.EyeControls3D | None:
 
 
 def _blueprint(camera_names: Sequence[str], focus_base: np.ndarray | None = None) -> rrb.Blueprint:
-    """3D world on the left; per camera its RGB with truth overlays beside tabs of its depth maps; timings below."""
+    """3D world on the left; per camera its RGB beside tabs of its depth maps (the simulator's truth over the depth
+    in one); timings below."""
     camera_rows = []
     for cam in camera_names:
         image, grid = f"/world/aux/{cam}/image", f"/world/aux/{cam}/grid"
         camera_rows.append(
             rrb.Horizontal(
                 rrb.Tabs(
-                    rrb.Spatial2DView(origin=image, contents=["$origin/rgb", "$origin/truth/**"], name=f"{cam} rgb"),
+                    rrb.Spatial2DView(origin=image, contents=["$origin/rgb"], name=f"{cam} rgb"),
                     *rerun_image.camera_views(cam),
                 ),
                 rrb.Tabs(
-                    rrb.Spatial2DView(origin=image, contents=["$origin/depth"], name=f"{cam} depth"),
+                    rrb.Spatial2DView(origin=grid, contents=["$origin/depth"], name=f"{cam} depth"),
+                    rrb.Spatial2DView(origin=grid, contents=["$origin/depth", "$origin/truth/**"], name="truth"),
                     rrb.Spatial2DView(
                         origin=grid, contents=["$origin/depth_filtered", "$origin/robot_mask"], name="self-filter"
                     ),
@@ -362,11 +364,12 @@ class RerunSink:
                 truths = frame.truth.cameras
             else:
                 self._warn(f"frame {frame.index}: {len(frame.truth.cameras)} camera truths for {len(frame.cameras)}")
-        for cam, truth in zip(frame.cameras, truths, strict=True):
-            self._log_camera(cam, truth)
+        captures = {cam.name: (cam, truth) for cam, truth in zip(frame.cameras, truths, strict=True)}
+        for cam in frame.cameras:
+            self._log_camera(cam)
 
         for cam_result in result.cameras:
-            self._log_grid(cam_result)
+            self._log_grid(cam_result, *captures.get(cam_result.name, (None, None)))
             self._log_points(frame.index, cam_result.name, cam_result.points_aux)
         self._log_stacks(result)
         log_poses(rec, result, self._t_max, self._pose_series)
@@ -388,7 +391,7 @@ class RerunSink:
                 self._series.add(stage)
             rec.log(f"timings/{stage}", rr.Scalars(seconds * 1e3))
 
-    def _log_camera(self, cam: CameraFrame, truth: CameraTruth | None) -> None:
+    def _log_camera(self, cam: CameraFrame) -> None:
         rec, base = self._rec, f"world/aux/{cam.name}"
         last_T = self._last_T_aux_cam.get(cam.name)
         if last_T is None or not np.array_equal(last_T, cam.T_aux_cam):
@@ -407,26 +410,12 @@ class RerunSink:
             rec.log(f"{base}/image/rgb", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
         else:
             self._warn(f"camera {cam.name}: JPEG encoding failed")
-        rec.log(f"{base}/image/depth", depth_image(cam.depth_m))
 
-        if truth is None:
-            return
-        if truth.robot_mask.shape != (h, w) or truth.rock_ids.shape != (h, w):
-            self._warn(f"camera {cam.name}: truth masks are not {h}x{w}")
-            return
-        if cam.name not in self._truth_contexts:
-            rec.log(f"{base}/image/truth/robot_mask", rr.AnnotationContext(_ROBOT_CLASSES), static=True)
-            rec.log(f"{base}/image/truth/rock_ids", rr.AnnotationContext(rock_annotations()), static=True)
-            self._truth_contexts.add(cam.name)
-        robot = truth.robot_mask.astype(np.uint8) * ROBOT_CLASS
-        rec.log(f"{base}/image/truth/robot_mask", segmentation_image(robot, opacity=0.5))
-        # uint8 while the ids fit (the usual case): half the bytes to convert, compress and write.
-        dtype = np.uint8 if truth.rock_ids.max(initial=0) <= np.iinfo(np.uint8).max else np.uint16
-        rock_ids = np.clip(truth.rock_ids, 0, np.iinfo(dtype).max).astype(dtype)
-        rec.log(f"{base}/image/truth/rock_ids", segmentation_image(rock_ids, opacity=0.5))
-
-    def _log_grid(self, cam: CameraResult) -> None:
-        """Stage-2 maps on the cloud's pixel grid, under a pinhole of that grid so they overlay in 2D views."""
+    def _log_grid(self, cam: CameraResult, capture: CameraFrame | None, truth: CameraTruth | None) -> None:
+        """Stage-2 maps on the cloud's pixel grid, under a pinhole of that grid so they overlay in 2D views, with the
+        camera's depth and the simulator's truth masks taken on the same grid. Rerun's cost grows with the bytes
+        logged (~5 ms of CPU per MB), so full-resolution maps would be most of the sink's work: on the grid a frame
+        logs ~5.5 MB instead of ~9.5 MB, and the grid's pixels are the ones the pipeline reads."""
         rec, base = self._rec, f"world/aux/{cam.name}/grid"
         h, w = cam.filled_m.shape
         if cam.name not in self._grid_contexts:
@@ -444,6 +433,29 @@ class RerunSink:
         rec.log(f"{base}/background", depth_image(cam.background_m))
         rec.log(f"{base}/dynamic", segmentation_image(np.clip(cam.dynamic, 0, 255).astype(np.uint8)))
         rec.log(f"{base}/filled", depth_image(cam.filled_m))
+        if capture is None:
+            return
+        s = cam.stride
+        if capture.depth_m[::s, ::s].shape != (h, w):
+            self._warn(f"camera {cam.name}: its {capture.shape} depth at stride {s} is not the {h}x{w} grid")
+            return
+        rec.log(f"{base}/depth", depth_image(capture.depth_m[::s, ::s]))
+        if truth is None:
+            return
+        if truth.robot_mask.shape != capture.shape or truth.rock_ids.shape != capture.shape:
+            self._warn(f"camera {cam.name}: truth masks are not {capture.shape[0]}x{capture.shape[1]}")
+            return
+        if cam.name not in self._truth_contexts:
+            rec.log(f"{base}/truth/robot_mask", rr.AnnotationContext(_ROBOT_CLASSES), static=True)
+            rec.log(f"{base}/truth/rock_ids", rr.AnnotationContext(rock_annotations()), static=True)
+            self._truth_contexts.add(cam.name)
+        robot = truth.robot_mask[::s, ::s].astype(np.uint8) * ROBOT_CLASS
+        rec.log(f"{base}/truth/robot_mask", segmentation_image(robot, opacity=0.5))
+        rock_ids = truth.rock_ids[::s, ::s]
+        # uint8 while the ids fit (the usual case): half the bytes to convert and write.
+        dtype = np.uint8 if rock_ids.max(initial=0) <= np.iinfo(np.uint8).max else np.uint16
+        rock_ids = np.clip(rock_ids, 0, np.iinfo(dtype).max).astype(dtype)
+        rec.log(f"{base}/truth/rock_ids", segmentation_image(rock_ids, opacity=0.5))
 
     def _log_stacks(self, result: Result) -> None:
         """Each filter's output cloud, the rocks coloured by id, and the rocks' oriented boxes with their volumes."""

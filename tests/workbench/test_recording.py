@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +88,16 @@ def test_round_trip_is_exact(tmp_path: Path) -> None:
     assert back[1].truth is None
     for i, (a, b) in enumerate(zip(frames, back, strict=True)):
         assert_same(a, b, f"frame {i}")
+
+
+def test_without_truth_depth_maps_everything_else_is_read(tmp_path: Path) -> None:
+    frames = [make_frame(i) for i in range(2)]
+    write_recording(tmp_path / "rec", frames)
+    back = list(RecordingSource(tmp_path / "rec", truth_depth_maps=False))
+    no_map = np.zeros((0, 0), np.float32)
+    for i, (a, b) in enumerate(zip(frames, back, strict=True)):
+        cameras = tuple(replace(c, depth_ideal_m=no_map, depth_robot_free_m=no_map) for c in a.truth.cameras)
+        assert_same(replace(a, truth=replace(a.truth, cameras=cameras)), b, f"frame {i}")
 
 
 def test_sensor_arrays_are_stored_uncompressed_and_truth_deflated(tmp_path: Path) -> None:

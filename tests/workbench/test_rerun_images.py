@@ -29,7 +29,9 @@ def test_images_over_their_own_memory_log_as_the_archetype_constructors_do(tmp_p
     ids16 = rng.integers(0, 900, (30, 40), dtype=np.uint16)
     depth_m = rng.uniform(0.5, 3.0, (30, 40)).astype(np.float32)
     depth_m[::7] = np.nan
-    depth_mm = np.where(np.isfinite(depth_m), depth_m * np.float32(1000.0), 0.0).astype(np.uint16)
+    depth_m[1, :6] = [-1.0, 0.0, 0.0004, 70.0, np.inf, -np.inf]  # invalid: not positive, or beyond 65.534 m
+    depth_mm = np.where(np.isfinite(depth_m), np.rint(depth_m * np.float32(1000.0)), 0.0)
+    depth_mm = np.where((depth_mm > 0) & (depth_mm < 65535), depth_mm, 0).astype(np.uint16)
     rrd = tmp_path / "images.rrd"
     rec = rr.RecordingStream("test_images")
     rec.set_sinks(rr.FileSink(str(rrd)))

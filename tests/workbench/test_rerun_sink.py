@@ -141,8 +141,8 @@ def test_logs_a_valid_rrd_with_the_documented_layout(tmp_path: Path, urdf_path: 
     expected = {"/world", "/world/aux", "/world/robot/root", "/world/robot/joints/shoulder", "/timings/unproject"}
     for cam in CAMERAS:
         base = f"/world/aux/{cam}"
-        expected |= {base, f"{base}/image", f"{base}/image/rgb", f"{base}/image/depth", f"/world/aux/points/{cam}"}
-        expected |= {f"{base}/image/truth/robot_mask", f"{base}/image/truth/rock_ids"}
+        expected |= {base, f"{base}/image", f"{base}/image/rgb", f"{base}/grid/depth", f"/world/aux/points/{cam}"}
+        expected |= {f"{base}/grid/truth/robot_mask", f"{base}/grid/truth/rock_ids"}
         expected |= {f"{base}/grid/{m}" for m in ("depth_filtered", "robot_mask", "background", "dynamic", "filled")}
     expected |= {f"/world/aux/stacks/{s}" for s in ("workspace", "scene", "box", "box_robot_free", "rocks")}
     expected |= {"/world/aux/rocks"}
@@ -151,8 +151,9 @@ def test_logs_a_valid_rrd_with_the_documented_layout(tmp_path: Path, urdf_path: 
 
     rows = temporal_rows(rrd)
     for cam in CAMERAS:
-        for stream in ("rgb", "depth", "truth/robot_mask", "truth/rock_ids"):
-            assert rows[f"/world/aux/{cam}/image/{stream}"] == 5, stream
+        assert rows[f"/world/aux/{cam}/image/rgb"] == 5
+        for stream in ("depth", "truth/robot_mask", "truth/rock_ids"):
+            assert rows[f"/world/aux/{cam}/grid/{stream}"] == 5, stream
         for stream in ("depth_filtered", "robot_mask", "background", "dynamic", "filled"):
             assert rows[f"/world/aux/{cam}/grid/{stream}"] == 5, stream
         assert rows[f"/world/aux/points/{cam}"] == 5
@@ -163,20 +164,29 @@ def test_logs_a_valid_rrd_with_the_documented_layout(tmp_path: Path, urdf_path: 
     assert rows["/world/aux/stacks/scene"] == rows["/world/aux/rocks"] == 5
 
 
-def test_depth_is_millimetres_with_nan_as_zero(tmp_path: Path) -> None:
+def logged_grid_image(rrd: Path, entity: str, column: str, dtype: type, shape: tuple[int, int]) -> np.ndarray:
+    chunks = RrdReader(rrd).store().stream().filter(content=entity).to_chunks()
+    batch = next(c for c in chunks if not c.is_static).to_record_batch()
+    return np.asarray(batch.column(column).to_pylist()[0][0], np.uint8).view(dtype).reshape(shape)
+
+
+def test_the_depth_and_the_truth_are_logged_on_the_grid(tmp_path: Path) -> None:
     rrd = tmp_path / "run.rrd"
     frame, result = make_step(0)
     sink = RerunSink("test_depth", rrd)
     sink.log_frame(frame, result)
     sink.close()
-    chunks = RrdReader(rrd).store().stream().filter(content="/world/aux/left/image/depth").to_chunks()
-    batch = next(c for c in chunks if not c.is_static).to_record_batch()
-    buffer = np.asarray(batch.column("DepthImage:buffer").to_pylist()[0][0], np.uint8)
-    depth_mm = buffer.view(np.uint16).reshape(60, 96)
-    expected = frame.cameras[0].depth_m * 1000.0
+    grid = (30, 48)  # every 2nd pixel of the 60x96 camera, the pipeline's stride
+    depth_mm = logged_grid_image(rrd, "/world/aux/left/grid/depth", "DepthImage:buffer", np.uint16, grid)
+    expected = frame.cameras[0].depth_m[::2, ::2] * 1000.0
     valid = np.isfinite(expected)
-    assert np.all(depth_mm[~valid] == 0)
-    assert np.max(np.abs(depth_mm[valid] - expected[valid])) <= 1.0
+    assert np.all(depth_mm[~valid] == 0), "NaN is logged as 0, Rerun's invalid depth"
+    assert np.max(np.abs(depth_mm[valid] - expected[valid])) <= 0.5
+    truth = frame.truth.cameras[0]
+    ids = logged_grid_image(rrd, "/world/aux/left/grid/truth/rock_ids", "SegmentationImage:buffer", np.uint8, grid)
+    np.testing.assert_array_equal(ids, truth.rock_ids[::2, ::2])
+    robot = logged_grid_image(rrd, "/world/aux/left/grid/truth/robot_mask", "SegmentationImage:buffer", np.uint8, grid)
+    np.testing.assert_array_equal(robot > 0, truth.robot_mask[::2, ::2])
 
 
 def test_full_resolution_points_are_decimated(tmp_path: Path) -> None:
@@ -264,7 +274,7 @@ def test_the_logged_parts_write_the_same_recording(tmp_path: Path, urdf_path: Pa
             sink.log_frame(*prepare(frame, result))
         sink.close()
     whole, parts = logged_values(tmp_path / "whole.rrd"), logged_values(tmp_path / "parts.rrd")
-    assert "/world/aux/points/left" in whole and "/world/aux/left/image/truth/rock_ids" in whole
+    assert "/world/aux/points/left" in whole and "/world/aux/left/grid/truth/rock_ids" in whole
     assert parts == whole
     frame, result = steps[0]
     small_frame, small_result = logged_parts(frame, result)

@@ -40,10 +40,9 @@ def test_expected_entities_with_one_row_per_frame(rocks7_rrd):
     rows = frame_rows(rocks7_rrd)
     for cam in ("left", "right"):
         base = f"/world/aux/{cam}/image"
-        for stream in ("rgb", "depth", "truth/robot_mask", "truth/rock_ids"):
-            assert f"{base}/{stream}" in paths
-            assert rows[f"{base}/{stream}"] == 20, f"{base}/{stream}"
-        for stream in ("depth_filtered", "robot_mask", "background", "dynamic", "filled"):
+        assert rows[f"{base}/rgb"] == 20
+        grid_streams = ("depth", "truth/robot_mask", "truth/rock_ids", "depth_filtered", "robot_mask", "background")
+        for stream in (*grid_streams, "dynamic", "filled"):
             assert rows[f"/world/aux/{cam}/grid/{stream}"] == 20, stream
         assert f"{base}" in paths and f"/world/aux/{cam}" in paths
         assert rows[f"/world/aux/points/{cam}"] == 20
