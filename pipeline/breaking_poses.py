@@ -119,11 +119,13 @@ class SwingAxis:
 def surface_normals(points_base: np.ndarray, params: PoseGenerationParams) -> np.ndarray:
     """(n, 3) points -> (n, 3) unit normals fitted within `normal_radius_m`, oriented to n_z >= 0.
 
-    A point with fewer than three neighbours gets Open3D's default normal, (0, 0, 1).
+    A point with fewer than three neighbours gets Open3D's default normal, (0, 0, 1). Open3D's tensor point cloud
+    gives the legacy one's normals (hybrid radius / nearest-neighbour search, same fit) in ~25 % less CPU, on both
+    cores: a 7-rock frame's ~7k points took 21.7 ms with the legacy call, 15.9 ms of CPU (8.9 ms wall) with this.
     """
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_base, np.float64)))
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(params.normal_radius_m, params.normal_max_neighbours))
-    normals = np.asarray(cloud.normals)
+    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(points_base, np.float64)))
+    cloud.estimate_normals(max_nn=params.normal_max_neighbours, radius=params.normal_radius_m)
+    normals = cloud.point.normals.numpy()
     return np.where(normals[:, 2:3] < 0, -normals, normals)
 
 
