@@ -41,9 +41,6 @@ from workbench.train_segmenter import train_segmenter
 REPO_ROOT = Path(__file__).resolve().parent.parent
 JAX_CACHE_DIR = REPO_ROOT / ".cache" / "jax"
 RECORDINGS = REPO_ROOT / "recordings"
-# The sink's process yields the cores to the pipeline's threads (on 2 cores the loop's steady rate went from 5.5 to
-# 6.7 Hz with nice 10); its queue still holds the loop to the sink's pace, so no frame goes unlogged.
-SINK_NICE = 10
 
 
 def _bag(source: str | None) -> Path | None:
@@ -153,7 +150,9 @@ def run(
         focus_base=pipeline.grizzly.T_base_grizzly[:3, 3] if pipeline.grizzly is not None else None,
         name="rerun-sink",
         share=("viewer_url",),
-        nice=SINK_NICE,
+        # The sink runs on the time the pipeline leaves; its queue still holds the loop to the sink's pace, so
+        # no frame goes unlogged.
+        idle=True,
     )
     app = None
     # From here on the recording is finished however the run ends (the sink's close() in the finally).

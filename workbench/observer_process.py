@@ -140,6 +140,17 @@ def _receive(conn: Connection, reader: _RegionReader) -> tuple:
     return pickle.loads(header, buffers=reader.read(path, generation, size, spans))
 
 
+def run_when_idle() -> None:
+    """Schedule the calling thread, and the threads it starts from then on, only on CPU time no other thread wants:
+    Linux's SCHED_IDLE, which also gives the core back as soon as another thread wakes (nice 19 where the OS has no
+    SCHED_IDLE). With the sink's process at nice 10 the pipeline's parallel stages still waited for the core the
+    sink held: the replayed live loop ran at 9.2 Hz, with SCHED_IDLE at 9.6 Hz (medians of 4 interleaved runs)."""
+    if hasattr(os, "SCHED_IDLE"):
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    else:
+        os.nice(19)
+
+
 def _serve(
     conn: Connection,
     region: tuple[str, int, int],
@@ -147,12 +158,13 @@ def _serve(
     args: tuple,
     kwargs: dict,
     share: Sequence[str],
-    nice: int,
+    idle: bool,
 ) -> None:
     """The child: map the region (`(path, generation, size)`), build the object, then run the calls the parent sends
     until told to stop or the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    os.nice(nice)
+    if idle:
+        run_when_idle()
     reader = _RegionReader()
     reader.map(*region)
     try:
@@ -198,8 +210,8 @@ class ObserverProcess:
     """Proxy of an object built and run in a child process; see the module's docstring.
 
     `share` names attributes of the object that are read once it is built (e.g. the sink's `viewer_url`) and are
-    then available in `attributes`. `nice` lowers the child's scheduling priority: an observer that must not take
-    the cores from the pipeline (the sink) runs on the time the pipeline leaves.
+    then available in `attributes`. With `idle` the child runs on the time the pipeline leaves (`run_when_idle`):
+    for an observer that must not take the cores from the pipeline, the sink.
     """
 
     def __init__(
@@ -209,7 +221,7 @@ class ObserverProcess:
         *args: Any,
         name: str = "observer",
         share: Sequence[str] = (),
-        nice: int = 0,
+        idle: bool = False,
         start_timeout_s: float = 120.0,
         **kwargs: Any,
     ) -> None:
@@ -219,7 +231,7 @@ class ObserverProcess:
         self._region = _Region()
         region = (self._region.path, self._region.generation, self._region.size)
         self._process = context.Process(
-            target=_serve, args=(child_conn, region, make, args, kwargs, tuple(share), nice), name=name, daemon=True
+            target=_serve, args=(child_conn, region, make, args, kwargs, tuple(share), idle), name=name, daemon=True
         )
         self._process.start()
         child_conn.close()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -38,6 +39,14 @@ class Keeper:
     def die(self) -> None:
         os._exit(3)
 
+    def policies(self) -> tuple[int, int]:
+        """The scheduling policy of this thread and of a thread it starts."""
+        seen: list[int] = []
+        worker = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))
+        worker.start()
+        worker.join()
+        return os.sched_getscheduler(0), seen[0]
+
     def close(self) -> None:
         self.closed_file.write_text(f"{self.total}")
 
@@ -47,6 +56,18 @@ def keeper(tmp_path: Path):
     proc = ObserverProcess(Keeper, tmp_path / "closed.txt", name="keeper", share=("greeting", "missing"))
     yield proc
     proc.close()
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux's")
+def test_an_idle_child_and_its_threads_run_under_sched_idle(tmp_path: Path) -> None:
+    idle = ObserverProcess(Keeper, tmp_path / "closed.txt", idle=True)
+    normal = ObserverProcess(Keeper, tmp_path / "closed_too.txt")
+    try:
+        assert idle.call("policies") == (os.SCHED_IDLE, os.SCHED_IDLE)
+        assert normal.call("policies") == (os.sched_getscheduler(0),) * 2
+    finally:
+        idle.close()
+        normal.close()
 
 
 def test_calls_run_in_the_child_with_arrays_intact(keeper) -> None:
@@ -131,7 +152,7 @@ def test_the_object_is_closed_when_the_parent_goes_away_while_it_is_built(tmp_pa
     parent, child = context.Pipe()
     region = _Region()
     shared = (region.path, region.generation, region.size)
-    args = (child, shared, Keeper, (tmp_path / "closed.txt",), {"start_delay_s": 1.0}, (), 0)
+    args = (child, shared, Keeper, (tmp_path / "closed.txt",), {"start_delay_s": 1.0}, (), False)
     process = context.Process(target=_serve, args=args)
     process.start()
     child.close()
