@@ -233,8 +233,14 @@ class ObserverProcess:
         self._process = context.Process(
             target=_serve, args=(child_conn, region, make, args, kwargs, tuple(share), idle), name=name, daemon=True
         )
-        self._process.start()
-        child_conn.close()
+        try:
+            self._process.start()
+        except BaseException:  # e.g. started while this process is itself being spawned: no child maps the file
+            self._region.close()
+            self._conn.close()
+            raise
+        finally:
+            child_conn.close()
         self._lock = threading.Lock()
         self._gone: str | None = None
         try:

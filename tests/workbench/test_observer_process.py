@@ -147,6 +147,17 @@ def test_a_call_larger_than_the_shared_region_grows_it_and_no_file_is_left(tmp_p
         killed.close()
 
 
+def test_a_child_that_cannot_be_started_leaves_no_file(tmp_path: Path, monkeypatch) -> None:
+    def refuse(self) -> None:
+        raise RuntimeError("the current process has not finished its bootstrapping phase")
+
+    before = shared_files()
+    monkeypatch.setattr(mp.get_context("spawn").Process, "start", refuse)
+    with pytest.raises(RuntimeError, match="bootstrapping"):
+        ObserverProcess(Keeper, tmp_path / "closed.txt")
+    assert shared_files() == before
+
+
 def test_the_object_is_closed_when_the_parent_goes_away_while_it_is_built(tmp_path: Path) -> None:
     context = mp.get_context("spawn")
     parent, child = context.Pipe()
