@@ -106,6 +106,10 @@ class _StaticView:
     right_rays: np.ndarray  # (Q, 6) float32 their segment rays from the right eye
 
 
+# One camera's noise-free flat images: depth (NaN = no hit), robot mask, rock ids, right-eye occlusion, sRGB.
+_SceneView = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
 class Renderer:
     """Renders RGB-D frames of fixed static meshes plus per-frame dynamic (robot) meshes, for several cameras."""
 
@@ -133,6 +137,8 @@ class Renderer:
         # A robot link's texture is sampled at its vertices the first time it is seen, so it moves with the link.
         self._robot_texture: dict[tuple[str, int], np.ndarray] = {}
         self._views = [self._cache_static_view(cam) for cam in self.cameras]
+        self._last_pose_key: bytes | None = None
+        self._held_scene: tuple[bytes, list[_SceneView]] | None = None  # a pose that held, and its noise-free views
         shape = (max(c.height for c in cameras) + _NOISE_TABLE_PAD, max(c.width for c in cameras) + _NOISE_TABLE_PAD)
         table_rng = np.random.default_rng(0x5EED)
         self._sensor_noise = SENSOR_NOISE_SIGMA_8BIT * table_rng.standard_normal((*shape, 3), dtype=np.float32)
@@ -208,13 +214,31 @@ class Renderer:
             right_rays=right_rays[right_buckets.order],
         )
 
-    def render(self, dynamic_meshes: Sequence[SceneMesh], rng: np.random.Generator) -> list[CameraRender]:
-        """One CameraRender per camera, in the cameras' order; `rng` drives all noise."""
+    def render(
+        self, dynamic_meshes: Sequence[SceneMesh], rng: np.random.Generator, pose_key: bytes | None = None
+    ) -> list[CameraRender]:
+        """One CameraRender per camera, in the cameras' order; `rng` drives all noise.
+
+        `pose_key` names the dynamic meshes' pose (the source passes the robot's joint angles). Once a pose has
+        held for two calls its noise-free images are kept, and later calls with its key reuse them (as copies) and
+        only draw the noise anew; a moving robot costs nothing extra. A parked hammer makes that the common case:
+        casting the robot was ~80 % of a rocks-N frame's render (~57 ms per camera).
+        """
         dynamic = [m for m in dynamic_meshes if len(m.triangles)]
         if any(m.kind != SurfaceKind.ROBOT for m in dynamic):
             raise ValueError("Renderer.render: dynamic meshes must be ROBOT meshes (static ones go to __init__)")
-        frame = RobotFrame(dynamic, self._vertex_texture(dynamic), self._light_grid) if dynamic else None
-        return [self._render_view(cam, view, frame, rng) for cam, view in zip(self.cameras, self._views, strict=True)]
+        if pose_key is not None and self._held_scene is not None and self._held_scene[0] == pose_key:
+            scenes = [tuple(a.copy() for a in scene) for scene in self._held_scene[1]]
+        else:
+            frame = RobotFrame(dynamic, self._vertex_texture(dynamic), self._light_grid) if dynamic else None
+            scenes = [self._scene_view(cam, view, frame) for cam, view in zip(self.cameras, self._views, strict=True)]
+            held = pose_key is not None and pose_key == self._last_pose_key
+            self._held_scene = (pose_key, [tuple(a.copy() for a in s) for s in scenes]) if held else None
+        self._last_pose_key = pose_key
+        return [
+            self._render_view(cam, view, scene, rng)
+            for cam, view, scene in zip(self.cameras, self._views, scenes, strict=True)
+        ]
 
     def _vertex_texture(self, meshes: Sequence[SceneMesh]) -> np.ndarray:
         """(sum V,) float32 texture values at the meshes' vertices, sampled once per (name, vertex count)."""
@@ -229,9 +253,8 @@ class Renderer:
             values.append(self._robot_texture[key])
         return np.concatenate(values)
 
-    def _render_view(
-        self, cam: SimCamera, view: _StaticView, frame: RobotFrame | None, rng: np.random.Generator
-    ) -> CameraRender:
+    def _scene_view(self, cam: SimCamera, view: _StaticView, frame: RobotFrame | None) -> _SceneView:
+        """The noise-free flat per-pixel images of the whole scene: the static view with the robot composited."""
         depth = view.depth_nan.copy()
         robot_mask = np.zeros(cam.height * cam.width, dtype=bool)
         rock_ids = view.rock_ids.copy()
@@ -239,7 +262,12 @@ class Renderer:
         rgb = view.lit_rgb.copy()
         if frame is not None:
             self._composite_robot(cam, view, frame, depth, robot_mask, rock_ids, right_occluded, rgb)
+        return depth, robot_mask, rock_ids, right_occluded, rgb
 
+    def _render_view(
+        self, cam: SimCamera, view: _StaticView, scene: _SceneView, rng: np.random.Generator
+    ) -> CameraRender:
+        depth, robot_mask, rock_ids, right_occluded, rgb = scene
         shape = (cam.height, cam.width)
         depth_noisy = apply_stereo_noise(
             depth.reshape(shape), right_occluded.reshape(shape), cam.K[0, 0], cam.baseline_m, self.noise, rng

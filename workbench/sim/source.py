@@ -189,7 +189,8 @@ class SimSource:
         """Render frame `index` (independent of the others: same index, same frame)."""
         q_true = self.q_true[index]
         stamp = index * FRAME_PERIOD_S
-        renders = self.renderer.render(self.poser.meshes(q_true), np.random.default_rng([self._render_seed, index]))
+        rng = np.random.default_rng([self._render_seed, index])
+        renders = self.renderer.render(self.poser.meshes(q_true), rng, pose_key=q_true.tobytes())
         cameras, truths = [], []
         for cam, r in zip(self.cameras, renders, strict=True):
             cameras.append(

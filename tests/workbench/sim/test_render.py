@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -170,6 +172,21 @@ def test_same_seed_is_identical_and_another_seed_differs():
     np.testing.assert_array_equal(a.depth_m, b.depth_m)
     assert not np.array_equal(a.rgb, c.rgb)
     assert not np.allclose(a.depth_m, c.depth_m, equal_nan=True)
+
+
+def test_a_held_pose_reuses_its_images_and_draws_new_noise():
+    static, robot = ground_truth_scene()
+    moved = [replace(m, vertices=m.vertices + np.array([0.05, 0.0, 0.0])) for m in robot]
+    fresh = Renderer([camera()], static, SUN_FROM_ABOVE)
+    keyed = Renderer([camera()], static, SUN_FROM_ABOVE)
+    poses = [(robot, b"a")] * 4 + [(moved, b"b")] * 3 + [(robot, b"a")]
+    for k, (meshes, key) in enumerate(poses):
+        want = fresh.render(meshes, np.random.default_rng(k))[0]
+        got = keyed.render(meshes, np.random.default_rng(k), pose_key=key)[0]
+        for name in ("rgb", "depth_m", "depth_ideal_m", "depth_robot_free_m", "robot_mask", "rock_ids"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=f"frame {k}: {name}")
+        got.depth_ideal_m[:] = 0.0  # what a caller does to its frame does not reach the next one
+    assert keyed._held_scene is None, "the last pose was seen once: nothing is kept for it"
 
 
 @pytest.mark.parametrize("dynamic", [False, True], ids=["static caster", "robot caster"])
