@@ -20,6 +20,7 @@ import numpy as np
 from pipeline.config import PipelineParams
 from pipeline.frames import Frame
 from pipeline.runner import Pipeline
+from workbench.live import freeze_long_lived_objects
 
 WINDOWS = (20, 200)  # the paper's sliding-window sizes
 
@@ -92,12 +93,15 @@ def run_steps(
     warmup: int = 2,
     clock: Callable[[], float] = time.perf_counter,
 ) -> list[Step]:
-    """Step the pipeline on every frame, back to back; the first `warmup` steps (JIT compilation) are not kept."""
+    """Step the pipeline on every frame, back to back; the first `warmup` steps (JIT compilation) are not kept. As
+    in the live loop, the objects alive after the first step are frozen out of the garbage collector's reach."""
     steps = []
     for index, frame in enumerate(frames):
         start = clock()
         result = pipeline.step(frame, params)
         end = clock()
+        if index == 0:
+            freeze_long_lived_objects()
         if index >= warmup:
             steps.append(Step(start, end, dict(result.timings_s), dict(result.output_latency_s)))
     return steps

@@ -7,6 +7,7 @@ loop runs at the pace of the slowest of the three, not of their sum (where there
 
 from __future__ import annotations
 
+import gc
 import logging
 import queue
 import threading
@@ -121,6 +122,14 @@ def read_ahead(source: Iterable[Frame], max_pending: int = 2) -> Iterator[Frame]
         stop.set()
 
 
+def freeze_long_lived_objects() -> None:
+    """Move every object alive now out of the cyclic garbage collector's reach (`gc.freeze`). Called once the first
+    step has compiled the pipeline's kernels, when the process holds its long-lived objects (modules, JAX's caches,
+    the models): a full collection then walks only what came after. Without it a full collection took 124 ms in the
+    middle of a replayed run, a stall of the loop and of the poses' latency."""
+    gc.freeze()
+
+
 @dataclass
 class RunSummary:
     frames_ok: int = 0
@@ -224,6 +233,8 @@ def run_loop(
             summary.done_at_s.append(t2 - t_start)
             summary.step_s.append(t2 - t1)
             summary.frames_ok += 1
+            if summary.frames_ok == 1:
+                freeze_long_lived_objects()
             for worker in workers:
                 worker(frame, result)
             summary.observer_wait_s.append(time.perf_counter() - t2)

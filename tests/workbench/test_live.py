@@ -1,3 +1,4 @@
+import gc
 import threading
 import time
 
@@ -194,3 +195,18 @@ def test_the_steady_rate_leaves_the_warm_up_frames_out():
     assert summary.steady_rate_hz() > 30.0  # 10 frames of ~10 ms after it
     assert summary.steady_rate_hz(warmup=12) is None
     assert any("after the first 2 frames" in line for line in summary.lines())
+
+
+def test_what_the_first_step_leaves_is_frozen_out_of_the_collector():
+    class Remembers(FailsOnFrame):
+        def step(self, frame, params):
+            self.kept = [object() for _ in range(1000)]  # long-lived objects, as a first step's compilation leaves
+            return super().step(frame, params)
+
+    gc.unfreeze()
+    try:
+        pipeline = Remembers(-1)
+        run_loop(frames(3), pipeline, PipelineParams)
+        assert gc.get_freeze_count() >= 1000
+    finally:
+        gc.unfreeze()
