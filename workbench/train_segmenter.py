@@ -475,13 +475,22 @@ def losses(output, targets: dict) -> dict:
 
 def validate(net, samples: SegmentationSamples, confidence_threshold: float, batch_size: int = 4) -> dict:
     """Mask AP50 and exact-count rate of `net` on non-augmented `samples` (model-input resolution), and the loss."""
+    return validate_thresholds(net, samples, (confidence_threshold,), batch_size)[confidence_threshold]
+
+
+def validate_thresholds(
+    net, samples: SegmentationSamples, confidence_thresholds: Sequence[float], batch_size: int = 4
+) -> dict[float, dict]:
+    """`validate` at each of `confidence_thresholds`, from one forward pass over `samples`."""
     import torch
 
     from pipeline.rock_model import decode, normalise
     from workbench.eval.image_segmentation import MIN_TRUE_AREA_PX, MaskAP
 
     net.eval()
-    ap, exact, loss, n = MaskAP(), 0, 0.0, 0
+    aps = {t: MaskAP() for t in confidence_thresholds}
+    exact = dict.fromkeys(confidence_thresholds, 0)
+    loss, n = 0.0, 0
     with torch.inference_mode():
         for start in range(0, len(samples), batch_size):
             idx = range(start, min(start + batch_size, len(samples)))
@@ -491,16 +500,20 @@ def validate(net, samples: SegmentationSamples, confidence_threshold: float, bat
             targets = [make_targets(inst) for _, inst in items]
             t = {k: torch.from_numpy(np.stack([tt[k] for tt in targets])) for k in targets[0]}
             loss += float(losses(out, t)["total"]) * len(items)
-            for (_, inst), pred in zip(items, decode(out, net.config, confidence_threshold), strict=True):
-                area = np.bincount(pred.labels.ravel(), minlength=len(pred.scores) + 1)[1:]
-                keep = np.flatnonzero(area >= MIN_TRUE_AREA_PX)
-                relabel = np.zeros(len(pred.scores) + 1, np.int64)
-                relabel[keep + 1] = np.arange(1, len(keep) + 1)
-                ap.add("all", relabel[pred.labels], pred.scores[keep], inst)
-                true_area = np.bincount(inst.ravel())[1:]
-                exact += int(len(keep) == int((true_area >= MIN_TRUE_AREA_PX).sum()))
-                n += 1
-    return {"ap50": ap.ap("all"), "exact_count_pct": 100.0 * exact / max(n, 1), "loss": loss / max(n, 1)}
+            n += len(items)
+            for threshold in confidence_thresholds:
+                for (_, inst), pred in zip(items, decode(out, net.config, threshold), strict=True):
+                    area = np.bincount(pred.labels.ravel(), minlength=len(pred.scores) + 1)[1:]
+                    keep = np.flatnonzero(area >= MIN_TRUE_AREA_PX)
+                    relabel = np.zeros(len(pred.scores) + 1, np.int64)
+                    relabel[keep + 1] = np.arange(1, len(keep) + 1)
+                    aps[threshold].add("all", relabel[pred.labels], pred.scores[keep], inst)
+                    true_area = np.bincount(inst.ravel())[1:]
+                    exact[threshold] += int(len(keep) == int((true_area >= MIN_TRUE_AREA_PX).sum()))
+    return {
+        t: {"ap50": aps[t].ap("all"), "exact_count_pct": 100.0 * exact[t] / max(n, 1), "loss": loss / max(n, 1)}
+        for t in confidence_thresholds
+    }
 
 
 THRESHOLD_CANDIDATES = (0.3, 0.4, 0.5, 0.6, 0.7, 0.75)  # 0.75: the paper's (RTMDet's score)
@@ -515,7 +528,7 @@ def choose_threshold(
     from pipeline.rock_model import load_model_with_meta, save_model
 
     net, meta = load_model_with_meta(weights, fuse=False)
-    scan = {float(t): validate(net, samples, float(t)) for t in candidates}
+    scan = validate_thresholds(net, samples, [float(t) for t in candidates])
     best = max(scan, key=lambda t: (scan[t]["exact_count_pct"], scan[t]["ap50"] or 0.0, t))
     meta |= {"confidence_threshold": best, "threshold_scan": {str(t): m for t, m in scan.items()}}
     save_model(weights, net, meta)
