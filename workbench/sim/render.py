@@ -110,6 +110,13 @@ class _StaticView:
 _SceneView = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
+def _own_copy(scene: _SceneView) -> _SceneView:
+    """`scene` with its own copies of the arrays a CameraRender hands out (depth, robot mask, rock ids), which a
+    caller may change; the right-eye occlusion and the sRGB image are only read, so they are shared."""
+    depth, robot_mask, rock_ids, right_occluded, rgb = scene
+    return depth.copy(), robot_mask.copy(), rock_ids.copy(), right_occluded, rgb
+
+
 class Renderer:
     """Renders RGB-D frames of fixed static meshes plus per-frame dynamic (robot) meshes, for several cameras."""
 
@@ -220,7 +227,7 @@ class Renderer:
         """One CameraRender per camera, in the cameras' order; `rng` drives all noise.
 
         `pose_key` names the dynamic meshes' pose (the source passes the robot's joint angles). Once a pose has
-        held for two calls its noise-free images are kept, and later calls with its key reuse them (as copies) and
+        held for two calls its noise-free images are kept, and later calls with its key reuse them (`_own_copy`) and
         only draw the noise anew; a moving robot costs nothing extra. A parked hammer makes that the common case:
         casting the robot was ~80 % of a rocks-N frame's render (~57 ms per camera).
         """
@@ -228,12 +235,12 @@ class Renderer:
         if any(m.kind != SurfaceKind.ROBOT for m in dynamic):
             raise ValueError("Renderer.render: dynamic meshes must be ROBOT meshes (static ones go to __init__)")
         if pose_key is not None and self._held_scene is not None and self._held_scene[0] == pose_key:
-            scenes = [tuple(a.copy() for a in scene) for scene in self._held_scene[1]]
+            scenes = [_own_copy(scene) for scene in self._held_scene[1]]
         else:
             frame = RobotFrame(dynamic, self._vertex_texture(dynamic), self._light_grid) if dynamic else None
             scenes = [self._scene_view(cam, view, frame) for cam, view in zip(self.cameras, self._views, strict=True)]
             held = pose_key is not None and pose_key == self._last_pose_key
-            self._held_scene = (pose_key, [tuple(a.copy() for a in s) for s in scenes]) if held else None
+            self._held_scene = (pose_key, [_own_copy(s) for s in scenes]) if held else None
         self._last_pose_key = pose_key
         return [
             self._render_view(cam, view, scene, rng)
