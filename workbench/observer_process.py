@@ -233,19 +233,17 @@ class ObserverProcess:
         self._process = context.Process(
             target=_serve, args=(child_conn, region, make, args, kwargs, tuple(share), idle), name=name, daemon=True
         )
-        try:
-            self._process.start()
-        except BaseException:  # e.g. started while this process is itself being spawned: no child maps the file
-            self._region.close()
-            self._conn.close()
-            raise
-        finally:
-            child_conn.close()
         self._lock = threading.Lock()
         self._gone: str | None = None
+        # A child that cannot be started (e.g. while this process is itself being spawned) or that fails to build
+        # its object never maps the file, or maps it and is gone: either way it is removed here.
         try:
+            try:
+                self._process.start()
+            finally:
+                child_conn.close()
             self.attributes: dict[str, Any] = self._started(start_timeout_s)
-        except ObserverProcessError:
+        except BaseException:
             self._region.close()
             self._conn.close()
             raise
