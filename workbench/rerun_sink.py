@@ -183,9 +183,8 @@ def _blueprint(camera_names: Sequence[str], focus_base: np.ndarray | None = None
             )
         )
     # Depth maps under a pinhole are back-projected in 3D; only clouds belong in the 3D views. The world view shows
-    # the system's outputs; the filter stacks' intermediate clouds get a view of their own.
-    # The world view shows the system's two outputs (the robot-free cloud and the ranked poses); the filter
-    # stacks' intermediate clouds and stage 4's intermediates get views of their own.
+    # the system's two outputs (the robot-free cloud and the ranked poses); the filter stacks' intermediate clouds
+    # and stage 4's intermediates get views of their own.
     hidden = [f"- /world/aux/{cam}/{part}/**" for cam in camera_names for part in ("image", "grid")]
     intermediate = [
         "- /world/aux/points/**",
