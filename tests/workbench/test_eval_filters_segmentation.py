@@ -1,5 +1,6 @@
 """`workbench eval filters` and `workbench eval segmentation`: report keys, per-point truth labels, IoU matching."""
 
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -144,3 +145,13 @@ def test_segmentation_metrics_one_rock():
     assert 0.5 <= m["avg_count"] <= 2.0
     assert 0.5 <= m["f1"] <= 1.0
     assert m["counted_true_rocks_per_frame"] == 1.0
+
+
+@pytest.mark.slow
+def test_segmentation_is_scored_without_stage_4():
+    params = PipelineParams()
+    scored = segmentation.without_poses(params)
+    assert replace(scored, pose_generation=params.pose_generation) == params
+    result = new_pipeline().step(SimSource("rocks-1", 1, 1000).frame(0), scored)
+    assert len(result.rocks) >= 1
+    assert result.generated_poses == {} and result.poses == ()

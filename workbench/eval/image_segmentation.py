@@ -169,9 +169,9 @@ def evaluate(
     """metrics["img"]: rocks_<N> (the pcl table's entries), mask_ap50 per camera and pooled ("all"), inference_ms;
     with `with_pcl` also metrics["pcl"] from the same steps. `make_pipeline()` builds a fresh Pipeline (one per
     config) with an ImageSegmenter among its segmenters."""
-    from workbench.eval.segmentation import summarise
+    from workbench.eval.segmentation import summarise, without_poses
 
-    params = replace(params, image_segmentation=replace(params.image_segmentation, inference="sync"))
+    params = replace(without_poses(params), image_segmentation=replace(params.image_segmentation, inference="sync"))
     ap = MaskAP()
     img: dict[str, dict] = {}
     pcl: dict[str, dict] = {}

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -160,6 +160,12 @@ def match_instances(
     )
 
 
+def without_poses(params: PipelineParams) -> PipelineParams:
+    """`params` with no source for stage 4: segmentation is scored before it, so its poses would be computed for
+    nothing (~30 ms a frame for pcl, ~60 ms for pcl and img)."""
+    return replace(params, pose_generation=replace(params.pose_generation, sources=()))
+
+
 def evaluate_config(
     n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: PipelineParams
 ) -> list[FrameMatch]:
@@ -220,6 +226,7 @@ def evaluate(
     log: Callable[[str], None] | None = None,
 ) -> dict:
     """metrics["pcl"]["rocks_<N>"] for each rock count; `make_pipeline()` builds a fresh Pipeline (one per config)."""
+    params = without_poses(params)
     out: dict[str, dict] = {}
     for n in rock_counts:
         matches: list[FrameMatch] = []
