@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.frames import Result
 from pipeline.image_segmentation import ImageSegmentationDetails
-from workbench.rerun_images import MAX_ROCK_LABELS, depth_image, rock_annotations, segmentation_image
+from workbench.rerun_images import depth_image, rock_annotations, rock_ids_image
 
 MAX_POINTS_PER_CAMERA = 20_000
 
@@ -78,10 +78,7 @@ class ImageBranchLogger:
                     table = fused_label_table(cloud.point_labels, fused)
                     labels = table[np.minimum(labels, len(table) - 1)] * (labels < len(table))
                 self._context(rec, f"{base}/masks")
-                rec.log(
-                    f"{base}/masks",
-                    segmentation_image(np.clip(labels, 0, MAX_ROCK_LABELS).astype(np.uint8), opacity=0.5),
-                )
+                rec.log(f"{base}/masks", rock_ids_image(labels))
                 rec.log(f"img/{cm.name}/input", rr.Image(cm.model_input))
             self._scalar(rec, "img/mask_age_frames", details.mask_age_frames)
             self._scalar(rec, "img/mask_age_s", details.mask_age_s)
@@ -91,10 +88,7 @@ class ImageBranchLogger:
             table = fused_label_table(cloud.point_labels, fused)
             grid = f"world/aux/{name}/grid/img"
             self._context(rec, f"{grid}/labels")
-            rec.log(
-                f"{grid}/labels",
-                segmentation_image(np.clip(table[cloud.labels_grid], 0, MAX_ROCK_LABELS).astype(np.uint8), opacity=0.5),
-            )
+            rec.log(f"{grid}/labels", rock_ids_image(table[cloud.labels_grid]))
             rec.log(f"{grid}/masked_depth", depth_image(cloud.masked_depth_m))
             step = -(-len(cloud.points_aux) // MAX_POINTS_PER_CAMERA) or 1
             self._context(rec, f"world/aux/img_rocks/{name}")

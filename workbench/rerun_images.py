@@ -42,6 +42,14 @@ def segmentation_image(class_ids: np.ndarray, opacity: float | None = None) -> r
     return rr.SegmentationImage.from_fields(**image_fields(class_ids), opacity=opacity)
 
 
+def rock_ids_image(ids: np.ndarray, opacity: float | None = 0.5) -> rr.SegmentationImage:
+    """(H, W) integer rock ids / labels, 0 = none -> a SegmentationImage of them: uint8 while every id fits (the usual
+    case: half the bytes to convert and write), else uint16; negatives log as 0 and ids beyond 65535 as 65535."""
+    ids = np.asarray(ids)
+    dtype = np.uint8 if ids.max(initial=0) <= np.iinfo(np.uint8).max else np.uint16
+    return segmentation_image(np.clip(ids, 0, np.iinfo(dtype).max).astype(dtype), opacity=opacity)
+
+
 def depth_image(depth_m: np.ndarray) -> rr.DepthImage:
     """(H, W) float32 metres (NaN invalid) -> uint16 millimetres, rounded to the nearest, 0 = invalid (NaN, <= 0.5 mm
     or beyond the 65.534 m a uint16 holds): a quarter of the size of float32 in the .rrd. OpenCV converts in one

@@ -57,7 +57,7 @@ from pipeline.config import PipelineParams, PrioritisationParams, to_dict
 from pipeline.frames import CameraFrame, CameraResult, CameraTruth, Frame, Result
 from pipeline.image_segmentation import ImageSegmenter
 from workbench import rerun_image
-from workbench.rerun_images import depth_image, rock_annotations, segmentation_image
+from workbench.rerun_images import depth_image, rock_annotations, rock_ids_image, segmentation_image
 from workbench.rerun_poses import log_poses
 
 MAX_POINTS_PER_CAMERA = 30_000  # keeps a run's .rrd at a few hundred kB per frame
@@ -450,11 +450,7 @@ class RerunSink:
             self._truth_contexts.add(cam.name)
         robot = truth.robot_mask[::s, ::s].astype(np.uint8) * ROBOT_CLASS
         rec.log(f"{base}/truth/robot_mask", segmentation_image(robot, opacity=0.5))
-        rock_ids = truth.rock_ids[::s, ::s]
-        # uint8 while the ids fit (the usual case): half the bytes to convert and write.
-        dtype = np.uint8 if rock_ids.max(initial=0) <= np.iinfo(np.uint8).max else np.uint16
-        rock_ids = np.clip(rock_ids, 0, np.iinfo(dtype).max).astype(dtype)
-        rec.log(f"{base}/truth/rock_ids", segmentation_image(rock_ids, opacity=0.5))
+        rec.log(f"{base}/truth/rock_ids", rock_ids_image(truth.rock_ids[::s, ::s]))
 
     def _log_stacks(self, result: Result) -> None:
         """Each filter's output cloud, the rocks coloured by id, and the rocks' oriented boxes with their volumes."""

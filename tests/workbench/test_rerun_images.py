@@ -8,7 +8,7 @@ import numpy as np
 import rerun as rr
 from rerun.chunk import RrdReader
 
-from workbench.rerun_images import depth_image, segmentation_image
+from workbench.rerun_images import depth_image, rock_ids_image, segmentation_image
 
 
 def logged_values(path: Path) -> dict[str, list]:
@@ -47,4 +47,24 @@ def test_images_over_their_own_memory_log_as_the_archetype_constructors_do(tmp_p
     rec.disconnect()
     values = logged_values(rrd)
     for name in ("ids8", "ids16", "depth"):
+        assert values[f"/ours/{name}"] == values[f"/theirs/{name}"], name
+
+
+def test_rock_ids_log_as_uint8_while_they_fit_else_uint16(tmp_path: Path) -> None:
+    small = np.array([[0, 3], [255, -2]], np.int32)
+    large = np.array([[0, 300], [70000, -1]], np.int64)
+    rrd = tmp_path / "ids.rrd"
+    rec = rr.RecordingStream("test_rock_ids")
+    rec.set_sinks(rr.FileSink(str(rrd)))
+    rec.set_time("frame", sequence=0)
+    for name, ours, theirs in (
+        ("small", rock_ids_image(small), rr.SegmentationImage(np.array([[0, 3], [255, 0]], np.uint8), opacity=0.5)),
+        ("large", rock_ids_image(large, None), rr.SegmentationImage(np.array([[0, 300], [65535, 0]], np.uint16))),
+    ):
+        rec.log(f"ours/{name}", ours)
+        rec.log(f"theirs/{name}", theirs)
+    rec.flush()
+    rec.disconnect()
+    values = logged_values(rrd)
+    for name in ("small", "large"):
         assert values[f"/ours/{name}"] == values[f"/theirs/{name}"], name
