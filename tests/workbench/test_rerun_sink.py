@@ -6,8 +6,10 @@ import subprocess
 import urllib.request
 from collections import Counter
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import rerun as rr
@@ -187,6 +189,27 @@ def test_the_depth_and_the_truth_are_logged_on_the_grid(tmp_path: Path) -> None:
     np.testing.assert_array_equal(ids, truth.rock_ids[::2, ::2])
     robot = logged_grid_image(rrd, "/world/aux/left/grid/truth/robot_mask", "SegmentationImage:buffer", np.uint8, grid)
     np.testing.assert_array_equal(robot > 0, truth.robot_mask[::2, ::2])
+
+
+def test_rgb_is_logged_as_a_jpeg_of_the_cameras_colours(tmp_path: Path) -> None:
+    rrd = tmp_path / "run.rrd"
+    frame, result = make_step(0)
+    rgb = np.zeros((60, 96, 3), np.uint8)
+    rgb[:, :32] = (220, 30, 30)  # red, green and blue bands: a swapped channel order shows
+    rgb[:, 32:64] = (30, 220, 30)
+    rgb[:, 64:] = (30, 30, 220)
+    frame = replace(frame, cameras=(replace(frame.cameras[0], rgb=rgb), *frame.cameras[1:]))
+    sink = RerunSink("test_rgb", rrd)
+    sink.log_frame(frame, result)
+    sink.close()
+    chunks = RrdReader(rrd).store().stream().filter(content="/world/aux/left/image/rgb").to_chunks()
+    batch = next(c for c in chunks if not c.is_static).to_record_batch()
+    assert batch.column("EncodedImage:media_type").to_pylist()[0] == ["image/jpeg"]
+    jpeg = np.asarray(batch.column("EncodedImage:blob").to_pylist()[0][0], np.uint8)
+    decoded = cv2.cvtColor(cv2.imdecode(jpeg, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    assert decoded.shape == rgb.shape
+    inner = (slice(4, -4), np.r_[4:28, 36:60, 68:92])  # away from JPEG's ringing at the band edges
+    assert np.max(np.abs(decoded[inner].astype(int) - rgb[inner].astype(int))) <= 12
 
 
 def test_full_resolution_points_are_decimated(tmp_path: Path) -> None:
