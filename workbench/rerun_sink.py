@@ -100,13 +100,30 @@ _NO_POINTS = np.zeros((0, 3), np.float32)
 _NO_MAP = np.zeros((0, 0), np.float32)
 
 
+def _logged_truth(truth: CameraTruth, stride: int) -> CameraTruth:
+    """What the sink logs of a camera's truth: its masks on the cloud's grid, no depth maps."""
+    return replace(
+        truth,
+        robot_mask=np.ascontiguousarray(truth.robot_mask[::stride, ::stride]),
+        rock_ids=np.ascontiguousarray(truth.rock_ids[::stride, ::stride]),
+        depth_ideal_m=_NO_MAP,
+        depth_robot_free_m=_NO_MAP,
+    )
+
+
 def logged_parts(frame: Frame, result: Result) -> tuple[Frame, Result]:
-    """The frame and result with only what `RerunSink.log_frame` logs, clouds already decimated: ~20 of the
-    ~38 MB a 2-camera frame and its result hold, so that handing them to a sink in another process is cheap
+    """The frame and result with only what `RerunSink.log_frame` logs, clouds already decimated and the truth masks
+    already on the cloud's grid: 16.7 of the 28.4 MB a replayed 2-camera frame and its result hold (21.1 MB with
+    full-resolution truth masks), so that handing them to a sink in another process is cheap
     (workbench/observer_process.py). Logging the parts writes the same recording as logging the whole."""
     truth = frame.truth
     if truth is not None:
-        cameras = tuple(replace(c, depth_ideal_m=_NO_MAP, depth_robot_free_m=_NO_MAP) for c in truth.cameras)
+        strides = {c.name: c.stride for c in result.cameras}
+        if len(truth.cameras) == len(frame.cameras):
+            pairs = zip(frame.cameras, truth.cameras, strict=True)
+            cameras = tuple(_logged_truth(t, strides.get(c.name, 1)) for c, t in pairs)
+        else:  # the sink warns and logs no truth
+            cameras = tuple(_logged_truth(t, 1) for t in truth.cameras)
         truth = replace(truth, cameras=cameras, rocks=())
     kept_sources = {ImageSegmenter.name}
     result = replace(
@@ -443,8 +460,10 @@ class RerunSink:
         rec.log(f"{base}/depth", depth_image(capture.depth_m[::s, ::s]))
         if truth is None:
             return
-        if truth.robot_mask.shape != capture.shape or truth.rock_ids.shape != capture.shape:
-            self._warn(f"camera {cam.name}: truth masks are not {capture.shape[0]}x{capture.shape[1]}")
+        if truth.robot_mask.shape == truth.rock_ids.shape == (h, w):
+            s = 1  # already on the grid (`logged_parts`)
+        elif truth.robot_mask.shape != capture.shape or truth.rock_ids.shape != capture.shape:
+            self._warn(f"camera {cam.name}: truth masks are neither {capture.shape[0]}x{capture.shape[1]} nor {h}x{w}")
             return
         if cam.name not in self._truth_contexts:
             rec.log(f"{base}/truth/robot_mask", rr.AnnotationContext(_ROBOT_CLASSES), static=True)

@@ -302,4 +302,5 @@ def test_the_logged_parts_write_the_same_recording(tmp_path: Path, urdf_path: Pa
     frame, result = steps[0]
     small_frame, small_result = logged_parts(frame, result)
     assert small_result.cloud_aux.size == 0 and small_frame.truth.cameras[0].depth_ideal_m.size == 0
+    assert small_frame.truth.cameras[0].rock_ids.shape == small_result.cameras[0].filled_m.shape == (100, 160)
     assert len(small_result.cameras[0].points_aux) <= MAX_POINTS_PER_CAMERA
