@@ -60,7 +60,7 @@ from workbench import rerun_image
 from workbench.rerun_images import depth_image, rock_annotations, rock_ids_image, segmentation_image
 from workbench.rerun_poses import log_poses
 
-MAX_POINTS_PER_CAMERA = 30_000  # keeps a run's .rrd at a few hundred kB per frame
+MAX_POINTS_PER_CAMERA = 30_000  # 360 kB of positions a cloud: a frame logs six such clouds
 MAX_POINTS_PER_STACK = 30_000
 STACK_INTERMEDIATES = ("workspace", "box", "box_robot_free")
 JPEG_QUALITY = 80
