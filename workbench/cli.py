@@ -336,7 +336,8 @@ def bench(
     print(f"{len(loaded)} frames {verb} into memory in {load_s:.1f} s ({load_s / len(loaded) * 1e3:.0f} ms/frame)")
     t0 = time.perf_counter()
     metrics = benchmod.bench(loaded, pipeline, pipeline_params, warmup)
-    print(f"{metrics['frames']} frames timed after {warmup} warm-up, back to back: {time.perf_counter() - t0:.1f} s")
+    bench_s = time.perf_counter() - t0
+    print(f"{metrics['frames']} frames timed after {warmup} warm-up, back to back: {bench_s:.1f} s")
     print()
     for line in benchmod.table_lines(metrics):
         print(line)
@@ -352,7 +353,7 @@ def bench(
         "host": host,
         "params": to_dict(pipeline_params),
     }
-    write_report(json, "bench", metrics, config)
+    write_report(json, "bench", metrics, config, load_s + bench_s)
     return 0
 
 

@@ -302,3 +302,16 @@ def test_quick_report_end_to_end(tmp_path):
     assert "| 1 | `pcl` |" in md and "| 3 | `img` |" in md
     for png in ("segmentation_counts.png", "pressing_outcomes.png", "bench_stages.png"):
         assert (tmp_path / png).read_bytes().startswith(PNG_MAGIC)
+
+
+def test_wall_times_come_from_runs_json_else_from_the_suites_json(out_dir):
+    report = json.loads((out_dir / "segmentation.json").read_text())
+    write_report(out_dir / "segmentation.json", "segmentation", report["metrics"], report["config"], wall_s=5123.4)
+    md = review.render(out_dir).read_text()
+    assert "| `segmentation` | ok | – | 5123.4 |" in md  # a suite run by hand: its own record
+    assert "; wall time 5123.4 s)" in md
+    assert "| `filters` | ok | – | – |" in md  # no record anywhere
+    (out_dir / "runs.json").write_text(json.dumps({"suites": {"segmentation": {"rc": 0, "wall_s": 7.0}}}))
+    md = review.render(out_dir).read_text()
+    assert "| `segmentation` | ok | – | 7.0 |" in md  # the runner's record wins
+    assert "Total wall time of the suites above: 7 s" in md

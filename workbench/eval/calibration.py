@@ -182,11 +182,12 @@ def eval_calibration(
         "noise_draws": noise_draws,
         "icp_params": _icp_params_dict(),
     }
-    write_report(json, "calibration", metrics, config)
+    wall = time.perf_counter() - t0
+    write_report(json, "calibration", metrics, config, wall)
     summary = {k: v for k, v in metrics.items() if k != "icp"}
     summary["icp"] = {k: v for k, v in metrics["icp"].items() if k not in ("trials",)}
     print_metrics(summary)
-    print(f"wall time: {time.perf_counter() - t0:.1f} s")
+    print(f"wall time: {wall:.1f} s")
     return 0
 
 

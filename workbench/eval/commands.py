@@ -42,12 +42,15 @@ def eval_self_filter(
     from workbench.sim.source import SimSource
 
     pipeline_params = params_or_paper(params)
+    t0 = time.perf_counter()
     source = SimSource(scenario, frames, seed)
     metrics, _ = self_filter.evaluate(list(source), sim_pipeline, pipeline_params, paddings)
+    wall = time.perf_counter() - t0
     config = {"scenario": scenario, "frames": frames, "seed": seed, "paddings": list(paddings)}
-    write_report(json, "self-filter", metrics, {**config, "params": to_dict(pipeline_params)})
+    write_report(json, "self-filter", metrics, {**config, "params": to_dict(pipeline_params)}, wall)
     print(f"source: {source.name}")
     print_metrics(metrics)
+    print(f"wall time: {wall:.1f} s")
     return 0
 
 
@@ -74,13 +77,16 @@ def eval_occlusion(
     from workbench.sim.source import SimSource
 
     pipeline_params = params_or_paper(params)
+    t0 = time.perf_counter()
     source = SimSource(scenario, frames, seed)
     pipeline = sim_pipeline()
     metrics = occlusion.evaluate(source, pipeline, pipeline_params, warmup)
+    wall = time.perf_counter() - t0
     config = {"scenario": scenario, "frames": frames, "seed": seed, "warmup": warmup}
-    write_report(json, "occlusion", metrics, {**config, "params": to_dict(pipeline_params)})
+    write_report(json, "occlusion", metrics, {**config, "params": to_dict(pipeline_params)}, wall)
     print(f"source: {source.name}")
     print_metrics(metrics)
+    print(f"wall time: {wall:.1f} s")
     return 0
 
 
@@ -111,7 +117,7 @@ def eval_filters(
     metrics = filters.evaluate(source, pipeline, pipeline_params)
     wall = time.perf_counter() - t0
     config = {"scenario": scenario, "frames": frames, "seed": seed}
-    write_report(json, "filters", metrics, {**config, "params": to_dict(pipeline_params)})
+    write_report(json, "filters", metrics, {**config, "params": to_dict(pipeline_params)}, wall)
     print(f"source: {source.name}")
     filters.print_table(metrics)
     print(f"wall time: {wall:.1f} s")
@@ -167,7 +173,7 @@ def eval_segmentation(
     )
     wall = time.perf_counter() - t0
     config = {"branch": branch, "rocks": list(rocks), "configs": configs, "frames": frames, "seed_base": seed_base}
-    write_report(json, "segmentation", metrics, {**config, "params": to_dict(pipeline_params)})
+    write_report(json, "segmentation", metrics, {**config, "params": to_dict(pipeline_params)}, wall)
     if "pcl" in metrics:
         segmentation.print_table(metrics)
     if "img" in metrics:
@@ -225,7 +231,7 @@ def eval_poses(
     )
     wall = time.perf_counter() - t0
     config = {"rocks": list(rocks), "configs": configs, "frames": frames, "seed_base": seed_base}
-    write_report(json, "poses", metrics, {**config, "generator": generator, "params": to_dict(pipeline_params)})
+    write_report(json, "poses", metrics, {**config, "generator": generator, "params": to_dict(pipeline_params)}, wall)
     poses.print_table(metrics, generator)
     print(f"wall time: {wall:.1f} s")
     return 0
@@ -336,7 +342,7 @@ def eval_pressing(
         "outcome": to_dict(outcome),
         "params": to_dict(pipeline_params),
     }
-    write_report(json, "pressing", metrics, config)
+    write_report(json, "pressing", metrics, config, metrics["wall_s"])
     print(f"scenes: {configs} x rocks-{rocks} (seeds {seed_base}..{seed_base + configs - 1}), {frames} frames each")
     pressing.print_table(metrics)
     print(f"wall time: {metrics['wall_s']:.1f} s")

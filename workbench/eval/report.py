@@ -38,8 +38,12 @@ def ratio(numerator: float, denominator: float) -> float | None:
     return float(numerator / denominator) if denominator else None
 
 
-def write_report(path: Path | None, suite: str, metrics: dict, config: dict) -> dict:
+def write_report(path: Path | None, suite: str, metrics: dict, config: dict, wall_s: float | None = None) -> dict:
+    """The suite's report (JSON at `path`, written atomically): metrics, the config that reproduces them and, where
+    the command measured it, its wall time."""
     report = {"suite": suite, "metrics": metrics, "config": config}
+    if wall_s is not None:
+        report["wall_s"] = wall_s
     if path is not None:
         write_bytes_atomic(path, json.dumps(report, indent=2).encode())
     return report

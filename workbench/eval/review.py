@@ -280,6 +280,15 @@ def load_report(path: Path, kind: str) -> tuple[dict | None, str | None]:
     return report, None
 
 
+def _wall_s(run: dict | None, report: dict | None) -> float | None:
+    """A suite's wall time: that of its last run under `eval report` (runs.json), else what its own command recorded
+    in its JSON (a suite run by hand)."""
+    if run is not None and run.get("wall_s") is not None:
+        return run["wall_s"]
+    wall = report.get("wall_s") if report is not None else None
+    return wall if isinstance(wall, (int, float)) else None
+
+
 def _status(name: str, report: dict | None, problem: str | None, run: dict | None) -> str:
     """What the suites table says of a suite: "ok", or what is wrong with its JSON or its last run."""
     if run is not None and (run.get("error") or run.get("rc") != 0):
@@ -310,16 +319,17 @@ def render(out_dir: Path) -> Path:
         "",
     ]
     if runs_file.exists() and not runs["suites"]:
-        lines += [f"> `{RUNS}` could not be read: no wall times or failures shown.", ""]
-    total = sum(r.get("wall_s", 0.0) for n, r in runs["suites"].items() if n in status)
+        lines += [f"> `{RUNS}` could not be read: no failures shown, and only the wall times the JSON files hold.", ""]
+    walls = {name: _wall_s(runs["suites"].get(name), report) for name, (report, _) in loaded.items()}
+    total = sum(w for w in walls.values() if w is not None)
     rows = []
     for s in SUITES:
         run = runs["suites"].get(s.name, {})
-        wall = run.get("wall_s")
+        wall = walls[s.name]
         rows.append([f"`{s.name}`", status[s.name], run.get("preset", "–"), num(wall, 1) if wall is not None else "–"])
     lines += ["## Suites", "", *table(["suite", "status", "preset", "wall time [s]"], rows, left=3)]
     if total:
-        lines += [f"Total wall time of the runs recorded in `{RUNS}`: {total:.0f} s ({total / 60:.1f} min).", ""]
+        lines += [f"Total wall time of the suites above: {total:.0f} s ({total / 60:.1f} min).", ""]
     for title, names, section in SECTIONS:
         lines += [f"## {title}", ""]
         reports = {}
@@ -331,7 +341,7 @@ def render(out_dir: Path) -> Path:
                 continue
             reports[name] = report
             suite = _BY_NAME[name]
-            wall = runs["suites"].get(name, {}).get("wall_s")
+            wall = walls[name]
             command = reproducing_command(suite, report, out_dir / f"{name}.json")
             size = _size_line(suite, report) + (f"; wall time {wall:.1f} s" if wall is not None else "")
             lines += [f"- `{name}.json`: `{command}`", f"  (size: {size})"]
