@@ -5,7 +5,8 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import partial
 from typing import Any, Protocol
 
 import numpy as np
@@ -28,9 +29,26 @@ from pipeline.sdf_filter import primitives_at, sdf_self_filter
 from pipeline.self_filter import CameraView, DepthSelfFilter, apply_mask
 
 
+@contextmanager
+def _timed(timings: dict[str, float], stage: str) -> Iterator[None]:
+    """Adds the wall time of the block to `timings[stage]`."""
+    t0 = time.perf_counter()
+    yield
+    timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
+
+
 def grid_intrinsics(K: np.ndarray, stride: int) -> np.ndarray:
     """K of the image made of every `stride`-th pixel: pixel (r, c) of the grid is (stride r, stride c) of the image."""
     return np.diag([1.0 / stride, 1.0 / stride, 1.0]) @ K
+
+
+@dataclass(frozen=True, eq=False)
+class RocksStep:
+    """Stages 1 to 3 of one frame (`Pipeline.step_rocks`): what `Pipeline.step_poses` needs for stage 4."""
+
+    result: Result  # every intermediate up to the sources' rocks; no poses yet
+    q: np.ndarray  # (4,) the frame's joint readings
+    started_s: float  # time.perf_counter() at the start of the frame's step
 
 
 @dataclass(frozen=True, eq=False)
@@ -128,15 +146,17 @@ class Pipeline:
         return CameraView(grid_intrinsics(camera.K, stride), T_cam_base, h, w)
 
     def step(self, frame: Frame, params: PipelineParams) -> Result:
+        """Stages 1 to 4 of one frame."""
+        return self.step_poses(self.step_rocks(frame, params), params)
+
+    def step_rocks(self, frame: Frame, params: PipelineParams) -> RocksStep:
+        """Stages 1 to 3 of one frame: the robot-free cloud and every source's rocks, no poses yet. With
+        `step_poses` it splits `step` in two, so that stage 4 can run more than once on the same rocks (e.g. for
+        several pose sources, each with its own `PoseProcessor`)."""
         timings: dict[str, float] = {}
         latency: dict[str, float] = {}
         t_start = time.perf_counter()
-
-        @contextmanager
-        def timed(stage: str) -> Iterator[None]:
-            t0 = time.perf_counter()
-            yield
-            timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
+        timed = partial(_timed, timings)
 
         stride = params.acquisition.stride
         # Stage 1: the machine posed at the corrected configuration q + dq.
@@ -230,42 +250,7 @@ class Pipeline:
             with timed(f"{segmenter.name}_segmentation"):
                 out = segmenter.segment(frame, tuple(cameras), self.calibration.T_base_aux, params)
             rock_clouds[segmenter.name], details[segmenter.name] = out.rocks, out.details
-
-        # Stage 4: poses from each source's rocks, merged, checked reachable, tracked and ranked.
-        pg, pr = params.pose_generation, params.prioritisation
-        with timed("pose_generation"):
-            axis = self.swing_axis(frame.q)
-            generated: dict[str, GeneratedPoses] = {}
-            for source in pg.sources:
-                if source not in rock_clouds:
-                    continue
-                if pg.generator == "centroid":
-                    up = self.grizzly.T_base_grizzly[:3, 2] if self.grizzly is not None else np.array([0.0, 0, 1])
-                    generated[source] = centroid_poses(rock_clouds[source], source, axis, up, pg)
-                else:
-                    generated[source] = generate_poses(rock_clouds[source], source, axis, pg)
-        with timed("pose_processing"):
-            merged = [p for g in generated.values() for p in g.poses]
-            unique = remove_redundant(merged, pr.redundancy_distance_m)
-            ik = self._ik.solve(
-                np.array([p.position_base for p in unique]).reshape(-1, 3),
-                np.array([p.strike_axis_base for p in unique]).reshape(-1, 3),
-                frame.q,
-                params.reachability,
-            )
-            reachable = [p for p, ok in zip(unique, ik.reachable, strict=True) if ok]
-            eef_base = T_base_links[self.robot.link_names[self.robot.tip_index]][:3, 3]
-            poses = self.processor.process(reachable, ik.q[ik.reachable], eef_base, pr)
-        latency["poses"] = time.perf_counter() - t_start
-        pose_counts = {
-            "proto": sum(len(g.protos) for g in generated.values()),
-            "soft_rejected": sum(g.soft_rejected for g in generated.values()),
-            "hard_rejected": sum(g.hard_rejected for g in generated.values()),
-            "redundant": len(merged) - len(unique),
-            "unreachable": len(unique) - len(reachable),
-            "output": len(poses),
-        }
-        return Result(
+        result = Result(
             frame_index=frame.index,
             stamp=frame.stamp,
             cameras=tuple(cameras),
@@ -282,6 +267,57 @@ class Pipeline:
             rock_labels=rock_labels,
             rock_clouds=rock_clouds,
             segmentation_details=details,
+            timings_s=timings,
+            output_latency_s=latency,
+        )
+        return RocksStep(result, frame.q.copy(), t_start)
+
+    def step_poses(
+        self, rocks_step: RocksStep, params: PipelineParams, processor: PoseProcessor | None = None
+    ) -> Result:
+        """Stage 4 of a frame whose stages 1 to 3 `step_rocks` ran: poses from each source's rocks, merged, checked
+        reachable, tracked and ranked by `processor` (default: the pipeline's own, whose tracks and last visited pose
+        carry across frames). The poses' latency counts from the start of `step_rocks`."""
+        rocks_result, q = rocks_step.result, rocks_step.q
+        processor = self.processor if processor is None else processor
+        timings = dict(rocks_result.timings_s)
+        timed = partial(_timed, timings)
+        rock_clouds = rocks_result.rock_clouds
+        pg, pr = params.pose_generation, params.prioritisation
+        with timed("pose_generation"):
+            axis = self.swing_axis(q)
+            generated: dict[str, GeneratedPoses] = {}
+            for source in pg.sources:
+                if source not in rock_clouds:
+                    continue
+                if pg.generator == "centroid":
+                    up = self.grizzly.T_base_grizzly[:3, 2] if self.grizzly is not None else np.array([0.0, 0, 1])
+                    generated[source] = centroid_poses(rock_clouds[source], source, axis, up, pg)
+                else:
+                    generated[source] = generate_poses(rock_clouds[source], source, axis, pg)
+        with timed("pose_processing"):
+            merged = [p for g in generated.values() for p in g.poses]
+            unique = remove_redundant(merged, pr.redundancy_distance_m)
+            ik = self._ik.solve(
+                np.array([p.position_base for p in unique]).reshape(-1, 3),
+                np.array([p.strike_axis_base for p in unique]).reshape(-1, 3),
+                q,
+                params.reachability,
+            )
+            reachable = [p for p, ok in zip(unique, ik.reachable, strict=True) if ok]
+            eef_base = rocks_result.T_base_links[self.robot.link_names[self.robot.tip_index]][:3, 3]
+            poses = processor.process(reachable, ik.q[ik.reachable], eef_base, pr)
+        latency = {**rocks_result.output_latency_s, "poses": time.perf_counter() - rocks_step.started_s}
+        pose_counts = {
+            "proto": sum(len(g.protos) for g in generated.values()),
+            "soft_rejected": sum(g.soft_rejected for g in generated.values()),
+            "hard_rejected": sum(g.hard_rejected for g in generated.values()),
+            "redundant": len(merged) - len(unique),
+            "unreachable": len(unique) - len(reachable),
+            "output": len(poses),
+        }
+        return replace(
+            rocks_result,
             generated_poses=generated,
             poses=poses,
             pose_counts=pose_counts,

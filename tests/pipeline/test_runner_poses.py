@@ -8,6 +8,7 @@ import pytest
 from pipeline.breaking_poses import RockCloud
 from pipeline.config import PipelineParams
 from pipeline.grizzly_model import load_grizzly_description, load_grizzly_model
+from pipeline.prioritisation import PoseProcessor
 from pipeline.runner import Pipeline, SourceRocks
 from workbench.grizzly_build import DEFAULT_GRIZZLY_MODEL
 from workbench.sim.source import SimSource, nominal_calibration
@@ -104,3 +105,25 @@ def test_a_plugged_in_segmenter_feeds_stage_four(run):
     )
     result = make([FlatRockSegmenter()]).step(frames[0], only_pcl)
     assert all(p.pose.proto.source == "pcl" for p in result.poses)
+
+
+def test_step_is_step_rocks_then_step_poses_and_stage_4_can_run_again_with_its_own_processor(run):
+    _, frames, results = run
+    pipeline = make()
+    params = PipelineParams()
+    own = PoseProcessor()
+    for frame, expected in zip(frames, results, strict=True):
+        rocks = pipeline.step_rocks(frame, params)
+        assert rocks.result.poses == () and "pose_generation" not in rocks.result.timings_s
+        again = pipeline.step_poses(rocks, params, own)
+        result = pipeline.step_poses(rocks, params)
+        for r in (again, result):
+            assert [p.pose.position_base.tolist() for p in r.poses] == [
+                p.pose.position_base.tolist() for p in expected.poses
+            ]
+            assert set(r.timings_s) == set(expected.timings_s)
+            assert r.output_latency_s["poses"] >= r.output_latency_s["cloud"]
+        assert [p.temporal for p in result.poses] == [p.temporal for p in expected.poses]
+    # Each processor tracked the poses of every frame once: neither saw the other's calls.
+    assert own is not pipeline.processor
+    assert [p.temporal for p in again.poses] == [p.temporal for p in result.poses]

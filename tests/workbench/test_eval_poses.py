@@ -47,7 +47,7 @@ def test_summary_per_rock_count():
 
 
 @pytest.mark.slow
-def test_evaluate_report_keys():
+def test_labels_share_stages_1_to_3_and_get_what_each_gets_alone():
     desc = load_machine(DEFAULT_MACHINE)
     built: list[bool] = []
 
@@ -55,10 +55,14 @@ def test_evaluate_report_keys():
         built.append(image_branch)
         return make_pipeline(desc, nominal_calibration(), image_branch=image_branch)
 
-    metrics = poses.evaluate((1,), 1, 2, 0, pipeline, PipelineParams(), labels=("pcl", "pcl+img"))
-    assert built == [False, True]  # the image branch only where a source needs it
+    together = poses.evaluate((1,), 1, 3, 0, pipeline, PipelineParams(), labels=("pcl", "pcl+img"))
+    assert built == [True]  # one pipeline for the config, with the image branch that pcl+img needs
+    alone = {label: poses.evaluate((1,), 1, 3, 0, pipeline, PipelineParams(), labels=(label,)) for label in together}
+    assert built == [True, False, True]  # the image branch only where a source needs it
     for label in ("pcl", "pcl+img"):
-        row = metrics[label]["rocks_1"]
+        row = together[label]["rocks_1"]
+        assert row == alone[label][label]["rocks_1"]
         assert {"avg_count", "avg_abs_pitch_deg", "feasible_pct", "per_rock", "stage_counts_per_frame"} <= set(row)
-        assert row["frames"] == 2
+        assert row["frames"] == 3
         assert row["feasible_pct"] in (None, 100.0)
+    assert together["pcl"] != together["pcl+img"]  # each label's own sources

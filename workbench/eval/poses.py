@@ -24,6 +24,7 @@ import numpy as np
 
 from pipeline.config import PipelineParams
 from pipeline.frames import Result
+from pipeline.prioritisation import PoseProcessor
 from pipeline.runner import Pipeline
 from workbench.eval.report import fmt
 
@@ -73,17 +74,24 @@ class FramePoses:
 
 
 def evaluate_config(
-    n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: PipelineParams
-) -> list[FramePoses]:
-    """One config: scene "rocks-N" of `seed`, `frames` pipeline steps."""
+    n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: dict[str, PipelineParams]
+) -> dict[str, list[FramePoses]]:
+    """One config: scene "rocks-N" of `seed`, `frames` frames, per label its `params[label]` (they differ in the
+    pose sources only). Stages 1 to 3 run once a frame, under the first label's parameters; stage 4 runs once per
+    label, each with its own PoseProcessor (its tracks), as if each label had its own pipeline."""
     from workbench.sim.source import SimSource
 
     source = SimSource(f"rocks-{n_rocks}", frames, seed)
-    out = []
+    processors = {label: PoseProcessor() for label in params}
+    out: dict[str, list[FramePoses]] = {label: [] for label in params}
+    first = next(iter(params.values()))
     for index in range(frames):
-        result = pipeline.step(source.frame(index), params)
-        tilts = np.array([np.rad2deg(p.pose.tilt_rad) for p in result.poses])
-        out.append(FramePoses(len(result.poses), tilts, feasible(result, pipeline, params), dict(result.pose_counts)))
+        rocks = pipeline.step_rocks(source.frame(index), first)
+        for label, label_params in params.items():
+            result = pipeline.step_poses(rocks, label_params, processors[label])
+            tilts = np.array([np.rad2deg(p.pose.tilt_rad) for p in result.poses])
+            ok = feasible(result, pipeline, label_params)
+            out[label].append(FramePoses(len(result.poses), tilts, ok, dict(result.pose_counts)))
     return out
 
 
@@ -114,27 +122,31 @@ def evaluate(
     log: Callable[[str], None] | None = None,
     labels: Sequence[str] = tuple(SOURCES),
 ) -> dict:
-    """metrics[source]["rocks_<N>"] for each source label and rock count; make_pipeline(image_branch)."""
-    out: dict[str, dict] = {}
+    """metrics[source]["rocks_<N>"] for each source label and rock count; make_pipeline(image_branch), with the image
+    branch only where a label's sources need it. The labels share each frame's render and stages 1 to 3."""
     params = dataclasses.replace(
         params, image_segmentation=dataclasses.replace(params.image_segmentation, inference="sync")
     )
-    for label in labels:
-        sources = SOURCES[label]
-        source_params = dataclasses.replace(
-            params, pose_generation=dataclasses.replace(params.pose_generation, sources=sources)
+    label_params = {
+        label: dataclasses.replace(
+            params, pose_generation=dataclasses.replace(params.pose_generation, sources=SOURCES[label])
         )
-        out[label] = {}
-        for n in rock_counts:
-            results: list[FramePoses] = []
-            for c in range(configs):
-                t0 = time.perf_counter()
-                pipeline = make_pipeline("img" in sources)
-                results += evaluate_config(n, seed_base + c, frames, pipeline, source_params)
-                if log:
-                    log(f"{label} rocks-{n} config {c} (seed {seed_base + c}): {frames} frames in "
-                        f"{time.perf_counter() - t0:.1f} s")  # fmt: skip
-            out[label][f"rocks_{n}"] = summarise(n, results)
+        for label in labels
+    }
+    image_branch = any("img" in SOURCES[label] for label in labels)
+    out: dict[str, dict] = {label: {} for label in labels}
+    for n in rock_counts:
+        results: dict[str, list[FramePoses]] = {label: [] for label in labels}
+        for c in range(configs):
+            t0 = time.perf_counter()
+            for label, frame_poses in evaluate_config(
+                n, seed_base + c, frames, make_pipeline(image_branch), label_params
+            ).items():
+                results[label] += frame_poses
+            if log:
+                log(f"rocks-{n} config {c} (seed {seed_base + c}): {frames} frames in {time.perf_counter() - t0:.1f} s")
+        for label in labels:
+            out[label][f"rocks_{n}"] = summarise(n, results[label])
     return out
 
 
