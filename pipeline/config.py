@@ -244,10 +244,19 @@ class ImageSegmentationParams:
     """"async": the model runs on a worker thread; each step submits the newest images when the worker is free and
     uses the latest finished masks (their age is recorded), as the paper does; only the first step waits. "sync":
     every step runs the model on its own images (deterministic; for tests and evaluation)."""
+    worker_nice: int = 10
+    """Niceness (0-19) of the "async" model's thread and its own threads, set when the worker starts (Linux; elsewhere
+    it runs at the pipeline's priority). The model then takes the CPU the pipeline leaves: its masks get older, the
+    poses output faster where the CPU is short. Back-to-back steps of 64 recorded sweep-7 frames on 2 cores, rate and
+    mean mask age: nice 0: 6.69 Hz, 1.0 frames; 5: 7.13 Hz, 2.0; 10: 7.74 Hz, 3.1; 19: 8.63 Hz, 7.8. 10 keeps the
+    masks within ~0.3 s of the scene, which the paper's quasi-static grate allows. Where the model keeps up anyway
+    (`workbench bench --image-branch`: masks 1.0 frames old) it changes nothing."""
 
     def __post_init__(self) -> None:
         if self.inference not in ("async", "sync"):
             raise ConfigError(f"image_segmentation.inference: expected 'async' or 'sync', got {self.inference!r}")
+        if not 0 <= self.worker_nice <= 19:
+            raise ConfigError(f"image_segmentation.worker_nice: expected 0 to 19, got {self.worker_nice}")
         names = [r[0] for r in self.rois]
         if len(set(names)) != len(names):
             raise ConfigError(f"image_segmentation.rois: one ROI per camera, got {names}")

@@ -19,11 +19,14 @@ masks until new ones arrive (the paper's quasi-static assumption), recording the
 
 from __future__ import annotations
 
+import os
+import sys
 import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
@@ -335,6 +338,13 @@ class ImageSegmentationDetails:
     rock_ids: tuple[int, ...]  # the fused labels, one per rock
 
 
+def _lower_thread_priority(nice: int) -> None:
+    """Give the calling thread, and the threads it starts from then on, niceness `nice`. Only on Linux, whose niceness
+    is per thread: elsewhere it is the whole process's, the pipeline's included."""
+    if sys.platform.startswith("linux"):
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+
+
 class ImageSegmenter:
     """The image branch as a segmentation source of the runner (`Pipeline(..., segmenters=[ImageSegmenter()])`).
 
@@ -379,7 +389,13 @@ class ImageSegmenter:
             self._collect()
             if self._future is None:
                 if self._executor is None:
-                    self._executor = ThreadPoolExecutor(1, thread_name_prefix="image-segmentation")
+                    # The pipeline's threads wait for none of the model's results (only the first step does), so the
+                    # model runs at a lower priority (`worker_nice`) and leaves them the CPU they need.
+                    self._executor = ThreadPoolExecutor(
+                        1,
+                        thread_name_prefix="image-segmentation",
+                        initializer=partial(_lower_thread_priority, params.worker_nice),
+                    )
                 self._future = self._executor.submit(infer_masks, frame, model, params)
             if self._latest is None and self._wait_first:
                 self._future.result()

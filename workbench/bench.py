@@ -19,6 +19,7 @@ import numpy as np
 
 from pipeline.config import PipelineParams
 from pipeline.frames import Frame
+from pipeline.image_segmentation import ImageSegmentationDetails, ImageSegmenter
 from pipeline.runner import Pipeline
 from workbench.live import freeze_long_lived_objects
 
@@ -76,6 +77,7 @@ class Step:
     end_s: float
     timings_s: dict[str, float]
     output_latency_s: dict[str, float]
+    mask_age_frames: int | None = None  # age of the image branch's masks the step used; None without the branch
 
 
 def preload(source: Iterable[Frame], n: int) -> tuple[list[Frame], float]:
@@ -103,7 +105,9 @@ def run_steps(
         if index == 0:
             freeze_long_lived_objects()
         if index >= warmup:
-            steps.append(Step(start, end, dict(result.timings_s), dict(result.output_latency_s)))
+            details = result.segmentation_details.get(ImageSegmenter.name)
+            age = details.mask_age_frames if isinstance(details, ImageSegmentationDetails) else None
+            steps.append(Step(start, end, dict(result.timings_s), dict(result.output_latency_s), age))
     return steps
 
 
@@ -164,7 +168,7 @@ def profile(steps: Sequence[Step], windows: Sequence[int] = WINDOWS) -> dict:
         raise ValueError("bench: no timed steps (no more frames than warm-up ones)")
     step_p50, step_p95 = _p50_p95_ms([s.end_s - s.start_s for s in steps])
     untimed_p50, untimed_p95 = _p50_p95_ms([s.end_s - s.start_s - sum(s.timings_s.values()) for s in steps])
-    return {
+    metrics = {
         "frames": len(steps),
         "outputs": output_stats(steps),
         "windows": {str(w): output_stats(steps[-w:]) for w in windows if w <= len(steps)},
@@ -173,6 +177,14 @@ def profile(steps: Sequence[Step], windows: Sequence[int] = WINDOWS) -> dict:
         "step": {"ms_p50": step_p50, "ms_p95": step_p95},
         "untimed": {"ms_p50": untimed_p50, "ms_p95": untimed_p95},
     }
+    ages = np.array([s.mask_age_frames for s in steps if s.mask_age_frames is not None and s.mask_age_frames >= 0])
+    if len(ages):  # the asynchronous image branch trades the masks' age for the poses' rate (worker_nice)
+        metrics["image_masks"] = {
+            "age_frames_mean": float(ages.mean()),
+            "age_frames_p50": float(np.median(ages)),
+            "age_frames_max": int(ages.max()),
+        }
+    return metrics
 
 
 def bench(
@@ -218,6 +230,12 @@ def table_lines(metrics: dict) -> list[str]:
     for name in ("untimed", "step"):
         label = "untimed (step - stages)" if name == "untimed" else "step (whole)"
         lines.append(f"{label:32s} {metrics[name]['ms_p50']:8.1f} {metrics[name]['ms_p95']:8.1f}")
+    if "image_masks" in metrics:
+        m = metrics["image_masks"]
+        lines.append(
+            f"image branch: the masks in use were {m['age_frames_mean']:.1f} frames old on average "
+            f"(median {m['age_frames_p50']:g}, max {m['age_frames_max']})"
+        )
     lines += ["", f"{'paper node':36s} {'p50 ms':>8s} {'p95 ms':>8s} | {'paper ms w20':>12s} {'w200':>8s}"]
     for node in PAPER_NODES:
         ours = metrics["nodes"].get(node.name)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import sys
 import threading
 
 import numpy as np
@@ -308,6 +310,31 @@ def test_segmenter_asynchronous_reuses_latest_masks_and_records_their_age() -> N
     finally:
         model.release.set()
         segmenter.close()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is Linux's")
+def test_segmenter_asynchronous_model_runs_at_its_niceness() -> None:
+    class NiceModel(_SquareModel):
+        def predict(self, inputs, confidence_threshold, mask_threshold):
+            self.nice = os.getpriority(os.PRIO_PROCESS, 0)
+            return super().predict(inputs, confidence_threshold, mask_threshold)
+
+    caller_nice = os.getpriority(os.PRIO_PROCESS, 0)
+    if caller_nice >= 19:
+        pytest.skip("the tests already run at the lowest priority")
+    synchronous, asynchronous = NiceModel(), NiceModel()
+    ImageSegmenter(synchronous).segment(*_frame_and_cameras(0), np.eye(4), _params(False))
+    segmenter = ImageSegmenter(asynchronous)
+    params = _params(True)
+    params = dataclasses.replace(
+        params, image_segmentation=dataclasses.replace(params.image_segmentation, worker_nice=19)
+    )
+    try:
+        segmenter.segment(*_frame_and_cameras(0), np.eye(4), params)
+    finally:
+        segmenter.close()
+    assert asynchronous.nice == 19
+    assert synchronous.nice == caller_nice == os.getpriority(os.PRIO_PROCESS, 0)  # the caller's thread: as it was
 
 
 def test_segmenter_leaves_out_the_robots_pixels() -> None:

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import PipelineParams
+from pipeline.image_segmentation import ImageSegmentationDetails
 from workbench import cli
 from workbench.bench import bench, preload, table_lines, time_decoding
 from workbench.sim.source import SimSource
@@ -32,7 +33,7 @@ class StubPipeline:
     def step(self, frame, params):
         seconds, timings, latency = next(self.steps)
         self.clock.t += seconds
-        return SimpleNamespace(timings_s=timings, output_latency_s=latency)
+        return SimpleNamespace(timings_s=timings, output_latency_s=latency, segmentation_details={})
 
 
 def synthetic_run(warmup: int = 2):
@@ -150,3 +151,25 @@ def test_time_decoding_passes_through_the_source_again_until_enough_frames_are_t
     assert 0 <= timing["cpu_ms_p50"] <= timing["cpu_ms_p95"] and 0 <= timing["wall_ms_p50"] <= timing["wall_ms_p95"]
     with pytest.raises(ValueError, match="no frames"):
         time_decoding(Passes(0), 1)
+
+
+def test_the_image_branchs_mask_age_is_reported_when_it_runs():
+    assert "image_masks" not in synthetic_run()  # no image branch: nothing to report
+
+    class WithMasks(StubPipeline):
+        def __init__(self, clock, steps, ages):
+            super().__init__(clock, steps)
+            self.ages = iter(ages)
+
+        def step(self, frame, params):
+            result = super().step(frame, params)
+            details = ImageSegmentationDetails(None, next(self.ages), 0.0, (), (), ())
+            return SimpleNamespace(**vars(result) | {"segmentation_details": {"img": details}})
+
+    clock = FakeClock()
+    steps = [(0.1, {"bilateral": MS}, {"cloud": MS, "poses": 2 * MS})] * 6
+    ages = [0, 0, 1, 2, 3, 6]  # the first two are warm-up
+    metrics = bench(range(6), WithMasks(clock, steps, ages), PipelineParams(), warmup=2, clock=clock)
+    assert metrics["image_masks"] == {"age_frames_mean": 3.0, "age_frames_p50": 2.5, "age_frames_max": 6}
+    expected = "the masks in use were 3.0 frames old on average (median 2.5, max 6)"
+    assert any(expected in line for line in table_lines(metrics))
