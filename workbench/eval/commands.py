@@ -5,6 +5,9 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
 
 from pipeline.config import load_machine, to_dict
@@ -17,6 +20,27 @@ def sim_pipeline(image_branch: bool = False) -> Pipeline:
     from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
 
     return make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration(), image_branch=image_branch)
+
+
+@contextmanager
+def _config_bar(name: str, total: int, enabled: bool) -> Iterator[Callable[[str], None]]:
+    """A progress bar over an eval's configs, and the `log` its evaluate calls once per config: the config's line is
+    printed above the bar, which then moves on by one. Without the bar the lines are printed alone."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=name, unit="config", disable=not enabled)
+
+    def log(line: str) -> None:
+        if enabled:
+            bar.write(line)
+        else:
+            print(line, flush=True)
+        bar.update()
+
+    try:
+        yield log
+    finally:
+        bar.close()
 
 
 def eval_self_filter(
@@ -132,6 +156,7 @@ def eval_segmentation(
     seed_base: int = 1000,
     params: Path | None = None,
     json: Path | None = None,
+    progress: bool = True,
 ) -> int:
     """Rock segmentation against the simulator's rocks: counts (avg, MAE, consistent %), instance F1, merges; for
     the image branch also mask AP50 per camera and the inference time per image.
@@ -146,6 +171,7 @@ def eval_segmentation(
         seed_base: seed of config 0.
         params: pipeline parameters file; default: the paper's values.
         json: write the report here too.
+        progress: show a progress bar (over rock counts x configs, with the time left).
     """
     from workbench.eval import image_segmentation, segmentation
     from workbench.eval.report import write_report
@@ -161,16 +187,9 @@ def eval_segmentation(
     t0 = time.perf_counter()
     evaluate = image_segmentation.evaluate if image else segmentation.evaluate
     kwargs = {"with_pcl": branch == "all"} if image else {}
-    metrics = evaluate(
-        rocks,
-        configs,
-        frames,
-        seed_base,
-        lambda: sim_pipeline(image),
-        pipeline_params,
-        log=lambda line: print(line, flush=True),
-        **kwargs,
-    )
+    with _config_bar("segmentation", len(rocks) * configs, progress) as log:
+        make_pipeline = partial(sim_pipeline, image)
+        metrics = evaluate(rocks, configs, frames, seed_base, make_pipeline, pipeline_params, log, **kwargs)
     wall = time.perf_counter() - t0
     config = {"branch": branch, "rocks": list(rocks), "configs": configs, "frames": frames, "seed_base": seed_base}
     write_report(json, "segmentation", metrics, {**config, "params": to_dict(pipeline_params)}, wall)
@@ -191,6 +210,7 @@ def eval_poses(
     sources: tuple[str, ...] = ("pcl", "img", "pcl+img"),
     params: Path | None = None,
     json: Path | None = None,
+    progress: bool = True,
 ) -> int:
     """Rock-breaking poses per rock count: average pose count and |pitch| per source, and their feasibility.
 
@@ -203,6 +223,7 @@ def eval_poses(
         sources: segmentation sources to evaluate, each a column of the paper's table: pcl, img, pcl+img.
         params: pipeline parameters file; default: the paper's values.
         json: write the report here too.
+        progress: show a progress bar (over rock counts x configs, with the time left).
     """
     from workbench.eval import poses
     from workbench.eval.report import write_report
@@ -219,16 +240,10 @@ def eval_poses(
         pipeline_params, pose_generation=dataclasses.replace(pipeline_params.pose_generation, generator=generator)
     )
     t0 = time.perf_counter()
-    metrics = poses.evaluate(
-        rocks,
-        configs,
-        frames,
-        seed_base,
-        sim_pipeline,
-        pipeline_params,
-        log=lambda line: print(line, flush=True),
-        labels=sources,
-    )
+    with _config_bar("poses", len(rocks) * configs, progress) as log:
+        metrics = poses.evaluate(
+            rocks, configs, frames, seed_base, sim_pipeline, pipeline_params, log=log, labels=sources
+        )
     wall = time.perf_counter() - t0
     config = {"rocks": list(rocks), "configs": configs, "frames": frames, "seed_base": seed_base}
     write_report(json, "poses", metrics, {**config, "generator": generator, "params": to_dict(pipeline_params)}, wall)
