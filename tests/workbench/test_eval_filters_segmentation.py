@@ -1,6 +1,5 @@
 """`workbench eval filters` and `workbench eval segmentation`: report keys, per-point truth labels, IoU matching."""
 
-from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -149,9 +148,14 @@ def test_segmentation_metrics_one_rock():
 
 @pytest.mark.slow
 def test_segmentation_is_scored_without_stage_4():
-    params = PipelineParams()
-    scored = segmentation.without_poses(params)
-    assert replace(scored, pose_generation=params.pose_generation) == params
-    result = new_pipeline().step(SimSource("rocks-1", 1, 1000).frame(0), scored)
-    assert len(result.rocks) >= 1
-    assert result.generated_poses == {} and result.poses == ()
+    def pipeline_without_stage_4():
+        pipeline = new_pipeline()
+
+        def step_poses(*args, **kwargs):
+            raise AssertionError("eval segmentation ran stage 4")
+
+        pipeline.step_poses = step_poses
+        return pipeline
+
+    metrics = segmentation.evaluate([1], 1, 1, 1000, pipeline_without_stage_4, PipelineParams())
+    assert metrics["pcl"]["rocks_1"]["avg_count"] >= 1

@@ -109,7 +109,7 @@ def summarise(results: Sequence[Result]) -> dict:
 
 def evaluate(frames: Iterable[Frame], pipeline: Pipeline, params: PipelineParams) -> dict:
     """Run `pipeline` over `frames` (in order: the background model carries over) and summarise its filters."""
-    return summarise([pipeline.step(frame, params) for frame in frames])
+    return summarise([pipeline.step_rocks(frame, params).result for frame in frames])  # no stage 4: not scored
 
 
 def _cell(stats: dict[str, float | None]) -> str:

@@ -134,7 +134,7 @@ def evaluate_config(
     matches, pcl_matches, times = [], [], []
     for index in range(frames):
         frame = source.frame(index)
-        result = pipeline.step(frame, params)
+        result = pipeline.step_rocks(frame, params).result  # scored before stage 4, which is not run
         details: ImageSegmentationDetails = result.segmentation_details["img"]
         if details.masks is not None:
             times += [details.masks.inference_s / max(len(details.masks.cameras), 1)] * len(details.masks.cameras)
@@ -169,9 +169,9 @@ def evaluate(
     """metrics["img"]: rocks_<N> (the pcl table's entries), mask_ap50 per camera and pooled ("all"), inference_ms;
     with `with_pcl` also metrics["pcl"] from the same steps. `make_pipeline()` builds a fresh Pipeline (one per
     config) with an ImageSegmenter among its segmenters."""
-    from workbench.eval.segmentation import summarise, without_poses
+    from workbench.eval.segmentation import summarise
 
-    params = replace(without_poses(params), image_segmentation=replace(params.image_segmentation, inference="sync"))
+    params = replace(params, image_segmentation=replace(params.image_segmentation, inference="sync"))
     ap = MaskAP()
     img: dict[str, dict] = {}
     pcl: dict[str, dict] = {}

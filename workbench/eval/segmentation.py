@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -160,16 +160,12 @@ def match_instances(
     )
 
 
-def without_poses(params: PipelineParams) -> PipelineParams:
-    """`params` with no source for stage 4: segmentation is scored before it, so its poses would be computed for
-    nothing (~30 ms a frame for pcl, ~60 ms for pcl and img)."""
-    return replace(params, pose_generation=replace(params.pose_generation, sources=()))
-
-
 def evaluate_config(
     n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: PipelineParams
 ) -> list[FrameMatch]:
-    """One config: scene "rocks-N" of `seed`, one renderer, one truth KD-tree, `frames` pipeline steps."""
+    """One config: scene "rocks-N" of `seed`, one renderer, one truth KD-tree, `frames` pipeline steps up to the rocks
+    (`Pipeline.step_rocks`: segmentation is scored before stage 4, whose poses would cost ~30 ms a frame for pcl and
+    ~60 ms for pcl and img for nothing)."""
     from workbench.sim.source import SimSource
 
     source = SimSource(f"rocks-{n_rocks}", frames, seed)
@@ -177,7 +173,7 @@ def evaluate_config(
     matches = []
     for index in range(frames):
         frame = source.frame(index)
-        result = pipeline.step(frame, params)
+        result = pipeline.step_rocks(frame, params).result
         if labeller is None:
             labeller = TruthLabeller(frame.truth.rocks, frame.truth.T_base_aux)
         truth = labeller(result.cloud_rocks_aux)
@@ -226,7 +222,6 @@ def evaluate(
     log: Callable[[str], None] | None = None,
 ) -> dict:
     """metrics["pcl"]["rocks_<N>"] for each rock count; `make_pipeline()` builds a fresh Pipeline (one per config)."""
-    params = without_poses(params)
     out: dict[str, dict] = {}
     for n in rock_counts:
         matches: list[FrameMatch] = []
