@@ -460,8 +460,9 @@ class RerunSink:
         rec.log(f"{base}/depth", depth_image(capture.depth_m[::s, ::s]))
         if truth is None:
             return
+        truth_step = s  # the masks at the camera's resolution, sampled on the grid
         if truth.robot_mask.shape == truth.rock_ids.shape == (h, w):
-            s = 1  # already on the grid (`logged_parts`)
+            truth_step = 1  # already on the grid (`logged_parts`)
         elif truth.robot_mask.shape != capture.shape or truth.rock_ids.shape != capture.shape:
             self._warn(f"camera {cam.name}: truth masks are neither {capture.shape[0]}x{capture.shape[1]} nor {h}x{w}")
             return
@@ -469,9 +470,9 @@ class RerunSink:
             rec.log(f"{base}/truth/robot_mask", rr.AnnotationContext(_ROBOT_CLASSES), static=True)
             rec.log(f"{base}/truth/rock_ids", rr.AnnotationContext(rock_annotations()), static=True)
             self._truth_contexts.add(cam.name)
-        robot = truth.robot_mask[::s, ::s].astype(np.uint8) * ROBOT_CLASS
+        robot = truth.robot_mask[::truth_step, ::truth_step].astype(np.uint8) * ROBOT_CLASS
         rec.log(f"{base}/truth/robot_mask", segmentation_image(robot, opacity=0.5))
-        rec.log(f"{base}/truth/rock_ids", rock_ids_image(truth.rock_ids[::s, ::s]))
+        rec.log(f"{base}/truth/rock_ids", rock_ids_image(truth.rock_ids[::truth_step, ::truth_step]))
 
     def _log_stacks(self, result: Result) -> None:
         """Each filter's output cloud, the rocks coloured by id, and the rocks' oriented boxes with their volumes."""

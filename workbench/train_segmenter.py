@@ -501,15 +501,16 @@ def validate_thresholds(
             t = {k: torch.from_numpy(np.stack([tt[k] for tt in targets])) for k in targets[0]}
             loss += float(losses(out, t)["total"]) * len(items)
             n += len(items)
+            true_counts = [int((np.bincount(inst.ravel())[1:] >= MIN_TRUE_AREA_PX).sum()) for _, inst in items]
             for threshold in confidence_thresholds:
-                for (_, inst), pred in zip(items, decode(out, net.config, threshold), strict=True):
+                predictions = decode(out, net.config, threshold)
+                for (_, inst), true_count, pred in zip(items, true_counts, predictions, strict=True):
                     area = np.bincount(pred.labels.ravel(), minlength=len(pred.scores) + 1)[1:]
                     keep = np.flatnonzero(area >= MIN_TRUE_AREA_PX)
                     relabel = np.zeros(len(pred.scores) + 1, np.int64)
                     relabel[keep + 1] = np.arange(1, len(keep) + 1)
                     aps[threshold].add("all", relabel[pred.labels], pred.scores[keep], inst)
-                    true_area = np.bincount(inst.ravel())[1:]
-                    exact[threshold] += int(len(keep) == int((true_area >= MIN_TRUE_AREA_PX).sum()))
+                    exact[threshold] += int(len(keep) == true_count)
     return {
         t: {"ap50": aps[t].ap("all"), "exact_count_pct": 100.0 * exact[t] / max(n, 1), "loss": loss / max(n, 1)}
         for t in confidence_thresholds
