@@ -241,9 +241,11 @@ class ImageSegmentationParams:
     min_rock_points: int = 10
     """A detection whose masked depth leaves fewer valid points (on the stride grid) gives no rock cloud."""
     inference: str = "async"
-    """"async": the model runs on a worker thread; each step submits the newest images when the worker is free and
-    uses the latest finished masks (their age is recorded), as the paper does; only the first step waits. "sync":
-    every step runs the model on its own images (deterministic; for tests and evaluation)."""
+    """"async": the branch runs on a worker thread (the model, then the masked clouds of the same frame, their fusion
+    and the rocks' stage-4 poses); each step submits the newest frame when the worker is free and uses the latest
+    finished masks, rocks and poses (their age is recorded), as the paper reuses its masks; only the first step
+    waits. "sync": every step runs the branch on its own frame and stage 4 on its rocks (deterministic; for tests and
+    evaluation)."""
     worker_nice: int = 10
     """Niceness (0-19) of the "async" model's thread and its own threads, set when the worker starts (Linux; elsewhere
     it runs at the pipeline's priority). The model then takes the CPU the pipeline leaves: its masks get older, the

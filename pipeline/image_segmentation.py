@@ -8,13 +8,13 @@ The paper's steps ("Image rocks segmentation", "Masked point cloud generation an
    or an exported RTMDet-Ins, pipeline/onnx_rtmdet.py);
 3. the labels, on the depth's stride grid, select the bilateral-filtered depth (NaN elsewhere): the masked depth,
    unprojected into a labelled cloud in the aux frame (`labelled_cloud`). The pixels of the depth self-filter's
-   robot mask are left out too: masks reused from an earlier frame may cover pixels the arm has moved into since;
+   robot mask are left out too: a mask may spill onto the arm in front of a rock;
 4. the 3D centroids of the left and right detections are matched greedily by distance without repeats; a right
    detection closer than the fusion distance to its match takes the left's label, others keep their own
    (`match_detections`, `fuse_detections`);
 5. each fused label's points become a rock for stage 4 (base frame, PCA box).
-The model is slower than the frame rate on a CPU, so `ImageSegmenter` runs it on a worker thread and reuses the latest
-masks until new ones arrive (the paper's quasi-static assumption), recording their age.
+The model is slower than the frame rate on a CPU, so `ImageSegmenter` runs the branch on a worker thread and reuses
+its latest masks and rocks until new ones arrive (the paper's quasi-static assumption), recording their age.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import os
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Protocol
 import cv2
 import numpy as np
 
-from pipeline.breaking_poses import RockCloud
+from pipeline.breaking_poses import GeneratedPoses, RockCloud
 from pipeline.clouds import depth_points_aux
 from pipeline.config import ImageSegmentationParams, PipelineParams
 from pipeline.frames import CameraResult, Frame
@@ -41,7 +41,7 @@ from pipeline.geometry import transform_points
 from pipeline.rock_segmentation import fit_obb
 
 if TYPE_CHECKING:
-    from pipeline.runner import SourceRocks
+    from pipeline.runner import SourcePoseGenerator, SourceRocks
 
 PAPER_CONFIDENCE_THRESHOLD = 0.75  # the paper's RTMDet score threshold (table "RTMDet parameters")
 PAD_VALUE = 114  # grey of the padding (RTMDet's and YOLO's letterbox value)
@@ -322,6 +322,56 @@ def rocks_from_labels(
     return tuple(rocks)
 
 
+@dataclass(frozen=True, eq=False)
+class BranchOutput:
+    """Steps 1-5 on one frame: its masks, the labelled clouds of its depth, their fusion and the rocks; with the
+    rocks' stage-4 poses when they were generated with them (`poses_generator`)."""
+
+    masks: MaskSet
+    clouds: tuple[LabelledCloud, ...]  # per camera with masks
+    fused_labels: tuple[np.ndarray, ...]  # per camera, (N,) fused label of each point of its cloud
+    rocks: tuple[RockCloud, ...]
+    poses: GeneratedPoses | None = None
+    poses_generator: object = None  # the generator that made `poses` (the runner's SourcePoseGenerator)
+
+
+def run_branch(
+    frame: Frame,
+    cameras: tuple[CameraResult, ...],
+    T_base_aux: np.ndarray,
+    model: InstanceModel,
+    params: PipelineParams,
+    generator: Callable[[tuple[RockCloud, ...]], GeneratedPoses] | None = None,
+) -> BranchOutput:
+    """Steps 1-5 on `frame`, its stage-2 `cameras` giving the depth, then `generator(rocks)` when given."""
+    p = params.image_segmentation
+    masks = infer_masks(frame, model, p)
+    by_name = {c.name: c for c in masks.cameras}
+    clouds = []
+    for camera, result in zip(frame.cameras, cameras, strict=True):
+        cm = by_name.get(camera.name)
+        if cm is None or cm.instances.labels.shape != camera.rgb.shape[:2]:
+            continue
+        clouds.append(
+            labelled_cloud(
+                camera.name,
+                cm.instances.labels,
+                result.depth_self_filtered_m,  # bilateral-filtered, the robot's pixels NaN (see step 3)
+                result.stride,
+                result.K_grid,
+                camera.T_aux_cam,
+                p.mask_erosion_px,
+                p.min_rock_points,
+            )
+        )
+    fused = fuse_detections(clouds, p.fusion_distance_m)
+    points = np.concatenate([c.points_aux for c in clouds]).reshape(-1, 3) if clouds else np.zeros((0, 3))
+    labels = np.concatenate(fused) if fused else np.zeros(0, np.int32)
+    rocks = rocks_from_labels(points, labels, T_base_aux)
+    poses = generator(rocks) if generator is not None else None
+    return BranchOutput(masks, tuple(clouds), tuple(fused), rocks, poses, generator if poses is not None else None)
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # The plug-in source.
 
@@ -349,9 +399,13 @@ class ImageSegmenter:
     """The image branch as a segmentation source of the runner (`Pipeline(..., segmenters=[ImageSegmenter()])`).
 
     `model`: an InstanceModel; default: loaded from `params.image_segmentation.model` (and reloaded when it changes).
-    With `params.image_segmentation.inference` "async" the model runs on one worker thread; each step first takes the
-    masks that finished, then submits its own images if the worker is free, and uses the latest masks; only while
-    none have ever finished does a step wait for them (`wait_first`, default True; False: no rocks then).
+    With `params.image_segmentation.inference` "async" the branch runs on one worker thread: the model, then the
+    labelled clouds of the same frame's depth, their fusion and the rocks, then the rocks' stage-4 poses with the
+    generator the runner passes (so that the image branch adds next to nothing to the pipeline's thread). Each step
+    first takes the output that finished, then submits its own frame if the worker is free, and uses the latest
+    output: masks, rocks and poses as old as the frame they were computed on (the paper's quasi-static assumption;
+    their age is recorded). Only while none has ever finished does a step wait (`wait_first`, default True; False:
+    no rocks then). "sync" runs steps 1-5 on the step's own frame and leaves the poses to stage 4.
     """
 
     name = "img"
@@ -363,8 +417,8 @@ class ImageSegmenter:
         self._num_threads = num_threads
         self._wait_first = wait_first
         self._executor: ThreadPoolExecutor | None = None
-        self._future: Future[MaskSet] | None = None
-        self._latest: MaskSet | None = None
+        self._future: Future[BranchOutput] | None = None
+        self._latest: BranchOutput | None = None
         self._lock = threading.Lock()
 
     def model(self, params: ImageSegmentationParams) -> InstanceModel:
@@ -379,67 +433,61 @@ class ImageSegmenter:
             future, self._future = self._future, None
             self._latest = future.result()  # an exception in the worker surfaces here
 
-    def masks(self, frame: Frame, params: ImageSegmentationParams) -> MaskSet | None:
-        """The masks this step uses (see the class docstring)."""
-        model = self.model(params)
-        if params.inference == "sync":
-            self._latest = infer_masks(frame, model, params)
+    def output(
+        self,
+        frame: Frame,
+        cameras: tuple[CameraResult, ...],
+        T_base_aux: np.ndarray,
+        params: PipelineParams,
+        generator: Callable[[tuple[RockCloud, ...]], GeneratedPoses] | None = None,
+    ) -> BranchOutput | None:
+        """The branch's output this step uses (see the class docstring)."""
+        model = self.model(params.image_segmentation)
+        if params.image_segmentation.inference == "sync":
+            self._latest = run_branch(frame, cameras, T_base_aux, model, params)
             return self._latest
         with self._lock:
             self._collect()
             if self._future is None:
                 if self._executor is None:
-                    # The pipeline's threads wait for none of the model's results (only the first step does), so the
-                    # model runs at a lower priority (`worker_nice`) and leaves them the CPU they need.
+                    # The pipeline's threads wait for none of the worker's results (only the first step does), so it
+                    # runs at a lower priority (`worker_nice`) and leaves them the CPU they need.
                     self._executor = ThreadPoolExecutor(
                         1,
                         thread_name_prefix="image-segmentation",
-                        initializer=partial(_lower_thread_priority, params.worker_nice),
+                        initializer=partial(_lower_thread_priority, params.image_segmentation.worker_nice),
                     )
-                self._future = self._executor.submit(infer_masks, frame, model, params)
+                self._future = self._executor.submit(
+                    run_branch, frame, cameras, np.array(T_base_aux, np.float64), model, params, generator
+                )
             if self._latest is None and self._wait_first:
                 self._future.result()
                 self._collect()
             return self._latest
 
     def segment(
-        self, frame: Frame, cameras: tuple[CameraResult, ...], T_base_aux: np.ndarray, params: PipelineParams
+        self,
+        frame: Frame,
+        cameras: tuple[CameraResult, ...],
+        T_base_aux: np.ndarray,
+        params: PipelineParams,
+        generator: SourcePoseGenerator | None = None,
     ) -> SourceRocks:
         from pipeline.runner import SourceRocks  # here: the runner may come to import this module
 
-        p = params.image_segmentation
-        masks = self.masks(frame, p)
-        by_name = {c.name: c for c in masks.cameras} if masks is not None else {}
-        clouds = []
-        for camera, result in zip(frame.cameras, cameras, strict=True):
-            cm = by_name.get(camera.name)
-            if cm is None or cm.instances.labels.shape != camera.rgb.shape[:2]:
-                continue
-            clouds.append(
-                labelled_cloud(
-                    camera.name,
-                    cm.instances.labels,
-                    result.depth_self_filtered_m,  # bilateral-filtered, the robot's pixels NaN (see step 3)
-                    result.stride,
-                    result.K_grid,
-                    camera.T_aux_cam,
-                    p.mask_erosion_px,
-                    p.min_rock_points,
-                )
-            )
-        fused = fuse_detections(clouds, p.fusion_distance_m)
-        points = np.concatenate([c.points_aux for c in clouds]).reshape(-1, 3) if clouds else np.zeros((0, 3))
-        labels = np.concatenate(fused) if fused else np.zeros(0, np.int32)
-        rocks = rocks_from_labels(points, labels, T_base_aux)
+        out = self.output(frame, cameras, T_base_aux, params, generator)
+        if out is None:
+            return SourceRocks((), ImageSegmentationDetails(None, -1, float("nan"), (), (), ()))
+        masks = out.masks
         details = ImageSegmentationDetails(
             masks=masks,
-            mask_age_frames=frame.index - masks.frame_index if masks is not None else -1,
-            mask_age_s=frame.stamp - masks.stamp if masks is not None else float("nan"),
-            clouds=tuple(clouds),
-            fused_labels=tuple(fused),
-            rock_ids=tuple(r.rock_id for r in rocks),
+            mask_age_frames=frame.index - masks.frame_index,
+            mask_age_s=frame.stamp - masks.stamp,
+            clouds=out.clouds,
+            fused_labels=out.fused_labels,
+            rock_ids=tuple(r.rock_id for r in out.rocks),
         )
-        return SourceRocks(rocks, details)
+        return SourceRocks(out.rocks, details, out.poses, out.poses_generator)
 
     def close(self) -> None:
         """Stop the worker (waits for the inference in flight)."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import partial
 from typing import Any, Protocol
 
@@ -16,7 +16,7 @@ from pipeline.baselines import centroid_poses
 from pipeline.bilateral import bilateral_depth
 from pipeline.breaking_poses import GeneratedPoses, RockCloud, SwingAxis, generate_poses
 from pipeline.clouds import depth_points_aux, flying_pixels, workspace_filter
-from pipeline.config import PipelineParams, RobotCalibration
+from pipeline.config import PipelineParams, PoseGenerationParams, RobotCalibration
 from pipeline.frames import CameraFrame, CameraResult, Frame, Result
 from pipeline.geometry import invert, transform_points
 from pipeline.grizzly_model import GrizzlyDescription, GrizzlyFilter, GrizzlyModel, box_filter
@@ -49,6 +49,28 @@ class RocksStep:
     result: Result  # every intermediate up to the sources' rocks; no poses yet
     q: np.ndarray  # (4,) the frame's joint readings
     started_s: float  # time.perf_counter() at the start of the frame's step
+    # Per source that generated its rocks' poses itself (`SourceRocks.poses`): the generator it ran and the poses.
+    source_poses: dict[str, tuple[SourcePoseGenerator, GeneratedPoses]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SourcePoseGenerator:
+    """Stage 4's generator for one source's rocks, as the runner runs it: `generator(rocks)` gives their poses. Two
+    compare equal exactly when they give the same poses for the same rocks (the machine's swing axis and the grate's
+    normal are kept as tuples), so that poses a source generated off the pipeline's thread are used only under the
+    settings the step would generate them with."""
+
+    source: str
+    params: PoseGenerationParams
+    axis_origin_base: tuple[float, float, float]
+    axis_direction_base: tuple[float, float, float]
+    up_base: tuple[float, float, float]  # the grate's normal: the Centroid's strike direction
+
+    def __call__(self, rocks: Sequence[RockCloud]) -> GeneratedPoses:
+        axis = SwingAxis(np.array(self.axis_origin_base), np.array(self.axis_direction_base))
+        if self.params.generator == "centroid":
+            return centroid_poses(rocks, self.source, axis, np.array(self.up_base), self.params)
+        return generate_poses(rocks, self.source, axis, self.params)
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,15 +79,27 @@ class SourceRocks:
 
     rocks: tuple[RockCloud, ...]
     details: Any = None  # e.g. the image branch's masks and their age; lands in Result.segmentation_details
+    # The rocks' stage-4 poses, when the source generated them (the image branch's worker does, off the pipeline's
+    # thread), and the generator that made them; stage 4 generates them itself otherwise.
+    poses: GeneratedPoses | None = None
+    poses_generator: SourcePoseGenerator | None = None
 
 
 class RockSegmenter(Protocol):
-    """A segmentation source besides the point-cloud branch (e.g. the image branch): its rocks feed stage 4."""
+    """A segmentation source besides the point-cloud branch (e.g. the image branch): its rocks feed stage 4.
+
+    `generator` is stage 4's generator for its rocks this step (None when stage 4 does not take them): a source that
+    may generate their poses itself, e.g. on a thread of its own, returns them with the generator it used."""
 
     name: str  # the source's name in `PoseGenerationParams.sources` and in `Result.rock_clouds`
 
     def segment(
-        self, frame: Frame, cameras: tuple[CameraResult, ...], T_base_aux: np.ndarray, params: PipelineParams
+        self,
+        frame: Frame,
+        cameras: tuple[CameraResult, ...],
+        T_base_aux: np.ndarray,
+        params: PipelineParams,
+        generator: SourcePoseGenerator | None = None,
     ) -> SourceRocks: ...
 
 
@@ -127,6 +161,18 @@ class Pipeline:
     def pose_visited(self, position_base: np.ndarray) -> None:
         """The controller reports the chisel reached a pose; the processor then favours poses away from it."""
         self.processor.visited(position_base)
+
+    def pose_generator(self, source: str, q: np.ndarray, params: PipelineParams) -> SourcePoseGenerator:
+        """Stage 4's generator for `source`'s rocks at joint readings `q`."""
+        axis = self.swing_axis(q)
+        up = self.grizzly.T_base_grizzly[:3, 2] if self.grizzly is not None else np.array([0.0, 0.0, 1.0])
+        return SourcePoseGenerator(
+            source,
+            params.pose_generation,
+            tuple(float(v) for v in axis.origin_base),
+            tuple(float(v) for v in axis.direction_base),
+            tuple(float(v) for v in up),
+        )
 
     def swing_axis(self, q: np.ndarray) -> SwingAxis:
         """The swing joint's axis (joint 0) in the base frame, pointing up."""
@@ -245,11 +291,16 @@ class Pipeline:
         with timed("rock_segmentation"):
             rocks, rock_labels = segment_rocks(cloud_rocks, params.rock_segmentation)
         rock_clouds = {"pcl": rock_clouds_base(rocks, cloud_rocks, self.calibration.T_base_aux)}
-        details = {}
+        details, source_poses = {}, {}
         for segmenter in self.segmenters:
+            generator = None
+            if segmenter.name in params.pose_generation.sources:
+                generator = self.pose_generator(segmenter.name, frame.q, params)
             with timed(f"{segmenter.name}_segmentation"):
-                out = segmenter.segment(frame, tuple(cameras), self.calibration.T_base_aux, params)
+                out = segmenter.segment(frame, tuple(cameras), self.calibration.T_base_aux, params, generator)
             rock_clouds[segmenter.name], details[segmenter.name] = out.rocks, out.details
+            if out.poses is not None and out.poses_generator is not None:
+                source_poses[segmenter.name] = (out.poses_generator, out.poses)
         result = Result(
             frame_index=frame.index,
             stamp=frame.stamp,
@@ -270,14 +321,15 @@ class Pipeline:
             timings_s=timings,
             output_latency_s=latency,
         )
-        return RocksStep(result, frame.q.copy(), t_start)
+        return RocksStep(result, frame.q.copy(), t_start, source_poses)
 
     def step_poses(
         self, rocks_step: RocksStep, params: PipelineParams, processor: PoseProcessor | None = None
     ) -> Result:
         """Stage 4 of a frame whose stages 1 to 3 `step_rocks` ran: poses from each source's rocks, merged, checked
         reachable, tracked and ranked by `processor` (default: the pipeline's own, whose tracks and last visited pose
-        carry across frames). The poses' latency counts from the start of `step_rocks`."""
+        carry across frames). A source's own poses of its rocks (`SourceRocks.poses`) are used where their generator
+        is this step's. The poses' latency counts from the start of `step_rocks`."""
         rocks_result, q = rocks_step.result, rocks_step.q
         processor = self.processor if processor is None else processor
         timings = dict(rocks_result.timings_s)
@@ -285,16 +337,15 @@ class Pipeline:
         rock_clouds = rocks_result.rock_clouds
         pg, pr = params.pose_generation, params.prioritisation
         with timed("pose_generation"):
-            axis = self.swing_axis(q)
             generated: dict[str, GeneratedPoses] = {}
             for source in pg.sources:
                 if source not in rock_clouds:
                     continue
-                if pg.generator == "centroid":
-                    up = self.grizzly.T_base_grizzly[:3, 2] if self.grizzly is not None else np.array([0.0, 0, 1])
-                    generated[source] = centroid_poses(rock_clouds[source], source, axis, up, pg)
-                else:
-                    generated[source] = generate_poses(rock_clouds[source], source, axis, pg)
+                generator = self.pose_generator(source, q, params)
+                ready = rocks_step.source_poses.get(source)
+                generated[source] = (
+                    ready[1] if ready is not None and ready[0] == generator else generator(rock_clouds[source])
+                )
         with timed("pose_processing"):
             merged = [p for g in generated.values() for p in g.poses]
             unique = remove_redundant(merged, pr.redundancy_distance_m)

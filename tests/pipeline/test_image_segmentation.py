@@ -349,3 +349,23 @@ def test_segmenter_leaves_out_the_robots_pixels() -> None:
     n_full = sum(len(c.points_aux) for c in full.details.clouds)
     n_part = sum(len(c.points_aux) for c in part.details.clouds)
     assert 0 < n_part < n_full
+
+
+def test_segmenter_asynchronous_worker_generates_the_rocks_poses_synchronous_leaves_them_to_stage_4() -> None:
+    made = []
+
+    def generator(rocks):
+        made.append(rocks)
+        return ("poses of", len(rocks))
+
+    frame, cameras = _frame_and_cameras(0)
+    sync = ImageSegmenter(_SquareModel()).segment(frame, cameras, np.eye(4), _params(False), generator)
+    assert sync.poses is None and sync.poses_generator is None and made == []
+    segmenter = ImageSegmenter(_SquareModel())
+    try:
+        out = segmenter.segment(frame, cameras, np.eye(4), _params(True), generator)
+    finally:
+        segmenter.close()
+    assert out.poses == ("poses of", 1) and out.poses_generator is generator
+    assert made == [out.rocks]  # the worker's rocks, the ones the step reports
+    assert out.details.masks.frame_index == 0 and out.details.rock_ids == (1,)

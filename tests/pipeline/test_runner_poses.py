@@ -83,7 +83,7 @@ class FlatRockSegmenter:
 
     name = "img"
 
-    def segment(self, frame, cameras, T_base_aux, params):
+    def segment(self, frame, cameras, T_base_aux, params, generator=None):
         g = np.arange(-0.1, 0.1 + 1e-9, 0.01)
         x, y = (a.ravel() for a in np.meshgrid(g, g))
         points = np.column_stack([2.3 + x, 0.45 + y, np.full(len(x), 0.6)])
@@ -127,3 +127,35 @@ def test_step_is_step_rocks_then_step_poses_and_stage_4_can_run_again_with_its_o
     # Each processor tracked the poses of every frame once: neither saw the other's calls.
     assert own is not pipeline.processor
     assert [p.temporal for p in again.poses] == [p.temporal for p in result.poses]
+
+
+class PosingSegmenter(FlatRockSegmenter):
+    """A source that generates its rock's poses itself, with the generator the runner passes or with `own`."""
+
+    def __init__(self, own=None) -> None:
+        self.own = own
+
+    def segment(self, frame, cameras, T_base_aux, params, generator=None):
+        rocks = super().segment(frame, cameras, T_base_aux, params).rocks
+        used = self.own or generator
+        self.poses = used(rocks)
+        return SourceRocks(rocks, None, self.poses, used)
+
+
+def test_a_sources_own_poses_are_used_only_when_made_by_the_steps_generator(run):
+    _, frames, _ = run
+    segmenter = PosingSegmenter()
+    result = make([segmenter]).step(frames[0], PipelineParams())
+    assert result.generated_poses["img"] is segmenter.poses  # taken as they were, not generated again
+    assert any(p.pose.proto.source == "img" for p in result.poses)
+    # Poses made under other settings (here a P_min larger than the rock, which leaves its cluster out) are
+    # generated again under the step's.
+    pipeline = make()
+    params = PipelineParams()
+    stricter = dataclasses.replace(params.pose_generation, min_cluster_points=10_000)
+    other = pipeline.pose_generator("img", frames[0].q, dataclasses.replace(params, pose_generation=stricter))
+    assert other != pipeline.pose_generator("img", frames[0].q, params)
+    segmenter = PosingSegmenter(own=other)
+    result = make([segmenter]).step(frames[0], params)
+    assert segmenter.poses.poses == () and result.generated_poses["img"] is not segmenter.poses
+    assert len(result.generated_poses["img"].poses) == 1

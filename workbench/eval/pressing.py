@@ -245,16 +245,17 @@ class TruthRocks:
 
 class SharedSegmenter:
     """A segmentation source whose rocks, per frame, are computed once and handed to every method's pipeline: the
-    methods differ only in stage 4, so stages 1-3 (and the image branch's masks) are the same for all of them."""
+    methods differ only in stage 4, so stages 1-3 (and the image branch's masks) are the same for all of them. Poses
+    the source generated come with their generator, and a method whose generator differs makes its own."""
 
     def __init__(self, inner) -> None:
         self.inner = inner
         self.name = inner.name
         self._by_frame: dict[int, object] = {}
 
-    def segment(self, frame, cameras, T_base_aux, params):
+    def segment(self, frame, cameras, T_base_aux, params, generator=None):
         if frame.index not in self._by_frame:
-            self._by_frame[frame.index] = self.inner.segment(frame, cameras, T_base_aux, params)
+            self._by_frame[frame.index] = self.inner.segment(frame, cameras, T_base_aux, params, generator)
         return self._by_frame[frame.index]
 
 
