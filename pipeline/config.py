@@ -247,12 +247,13 @@ class ImageSegmentationParams:
     waits. "sync": every step runs the branch on its own frame and stage 4 on its rocks (deterministic; for tests and
     evaluation)."""
     worker_nice: int = 10
-    """Niceness (0-19) of the "async" model's thread and its own threads, set when the worker starts (Linux; elsewhere
-    it runs at the pipeline's priority). The model then takes the CPU the pipeline leaves: its masks get older, the
-    poses output faster where the CPU is short. Back-to-back steps of 64 recorded sweep-7 frames on 2 cores, rate and
-    mean mask age: nice 0: 6.69 Hz, 1.0 frames; 5: 7.13 Hz, 2.0; 10: 7.74 Hz, 3.1; 19: 8.63 Hz, 7.8. 10 keeps the
-    masks within ~0.3 s of the scene, which the paper's quasi-static grate allows. Where the model keeps up anyway
-    (`workbench bench --image-branch`: masks 1.0 frames old) it changes nothing."""
+    """Niceness (0-19) of the "async" branch's worker thread and the threads it starts, set when the worker starts
+    (Linux; elsewhere it runs at the pipeline's priority). The branch then takes the CPU the pipeline leaves: its
+    masks and rocks get older, the poses output faster where the CPU is short. Back-to-back steps of 64 recorded
+    sweep-7 frames on 2 cores, step rate (p50) and mean age of the masks: nice 0: 6.62 Hz, 1.9 frames; 5: 6.59 Hz,
+    2.7; 10: 8.31-8.75 Hz, 5.9-6.5; 19: 10.36 Hz, 13.0. At 10 the image branch's rocks are ~0.7 s old, which the
+    paper's quasi-static grate allows, and the point-cloud branch's poses keep most of their rate. Where the CPU is
+    not short (`workbench bench --image-branch`, no logging) the masks are ~2.4 frames old."""
 
     def __post_init__(self) -> None:
         if self.inference not in ("async", "sync"):

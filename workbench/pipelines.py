@@ -20,10 +20,10 @@ def make_pipeline(
     """The pipeline for a machine, its robot slices read from (or written to) the workbench's cache, and the grate
     (`grizzly`, default the simulator's) with its model (`grizzly_model`, from `workbench grizzly build`). With
     `image_branch`, the image branch is a second segmentation source ("img"; its model is loaded at its first step
-    from `image_segmentation.model` of the parameters). It is off unless asked for: on 2 CPU cores its inference and
-    a second source's pose generation take the poses output from ~95 to ~150 ms (p50, `workbench bench`), past the
-    120 ms target, and the shipped weights, though at mask AP50 0.92 on held-out seeds, count 5 and 7 rocks
-    exactly in only 83 and 64 % of frames."""
+    from `image_segmentation.model` of the parameters). It is off unless asked for: on 2 CPU cores its worker
+    (inference, masked clouds, the img rocks' poses) takes CPU from the pipeline, whose poses output goes from
+    ~80-90 to ~115-120 ms (p50, `workbench bench`), and the shipped weights, though at mask AP50 0.93 on held-out
+    seeds, count 5 and 7 rocks exactly in only 85 and 74 % of frames."""
     from pipeline.grizzly_model import load_grizzly_description, load_grizzly_model
     from pipeline.image_segmentation import ImageSegmenter
     from workbench.grizzly_build import DEFAULT_GRIZZLY_MODEL
