@@ -332,7 +332,7 @@ class BranchOutput:
     fused_labels: tuple[np.ndarray, ...]  # per camera, (N,) fused label of each point of its cloud
     rocks: tuple[RockCloud, ...]
     poses: GeneratedPoses | None = None
-    poses_generator: object = None  # the generator that made `poses` (the runner's SourcePoseGenerator)
+    poses_generator: Callable[[tuple[RockCloud, ...]], GeneratedPoses] | None = None  # made `poses`
 
 
 def run_branch(
@@ -490,7 +490,7 @@ class ImageSegmenter:
         return SourceRocks(out.rocks, details, out.poses, out.poses_generator)
 
     def close(self) -> None:
-        """Stop the worker (waits for the inference in flight)."""
+        """Stop the worker (waits for the run in flight)."""
         if self._executor is not None:
             self._executor.shutdown(wait=True)
             self._executor = None
