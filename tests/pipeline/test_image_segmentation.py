@@ -369,3 +369,29 @@ def test_segmenter_asynchronous_worker_generates_the_rocks_poses_synchronous_lea
     assert out.poses == ("poses of", 1) and out.poses_generator is generator
     assert made == [out.rocks]  # the worker's rocks, the ones the step reports
     assert out.details.masks.frame_index == 0 and out.details.rock_ids == (1,)
+
+
+def test_segmenter_asynchronous_failure_surfaces_on_a_later_step_and_the_worker_goes_on() -> None:
+    calls = []
+
+    def generator(rocks):
+        calls.append(len(rocks))
+        if len(calls) == 2:
+            raise RuntimeError("bad frame")
+        return ("poses of", len(rocks))
+
+    segmenter = ImageSegmenter(_SquareModel())
+    params = _params(True)
+    try:
+        assert segmenter.segment(*_frame_and_cameras(0), np.eye(4), params, generator).poses == ("poses of", 1)
+        segmenter.segment(*_frame_and_cameras(1), np.eye(4), params, generator)  # frame 1 fails on the worker
+        assert isinstance(segmenter._future.exception(10.0), RuntimeError)
+        with pytest.raises(RuntimeError, match="bad frame"):  # reported by the step that collects it
+            segmenter.segment(*_frame_and_cameras(2), np.eye(4), params, generator)
+        out = segmenter.segment(*_frame_and_cameras(3), np.eye(4), params, generator)
+        assert out.details.masks.frame_index == 0  # the last good output, while frame 3 runs
+        segmenter._future.result(10.0)
+        out = segmenter.segment(*_frame_and_cameras(4), np.eye(4), params, generator)
+        assert out.details.masks.frame_index == 3 and out.poses == ("poses of", 1)
+    finally:
+        segmenter.close()
