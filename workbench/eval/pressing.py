@@ -43,7 +43,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from pipeline.config import PipelineParams, PrioritisationParams
-from pipeline.prioritisation import ScoredPose, normalise, score
+from pipeline.frames import Result
+from pipeline.prioritisation import PoseProcessor, ScoredPose, normalise, score
 from pipeline.runner import Pipeline
 from workbench.eval.report import fmt
 from workbench.sim.pressing import PressingParams, PressingScene, PressTrace
@@ -243,35 +244,21 @@ class TruthRocks:
         return n / np.linalg.norm(n) if np.linalg.norm(n) > 0 else None
 
 
-class SharedSegmenter:
-    """A segmentation source whose rocks, per frame, are computed once and handed to every method's pipeline: the
-    methods differ only in stage 4, so stages 1-3 (and the image branch's masks) are the same for all of them. Poses
-    the source generated come with their generator, and a method whose generator differs makes its own."""
-
-    def __init__(self, inner) -> None:
-        self.inner = inner
-        self.name = inner.name
-        self._by_frame: dict[int, object] = {}
-
-    def segment(self, frame, cameras, T_base_aux, params, generator=None):
-        if frame.index not in self._by_frame:
-            self._by_frame[frame.index] = self.inner.segment(frame, cameras, T_base_aux, params, generator)
-        return self._by_frame[frame.index]
-
-
 def fixed_poses(
-    frames: Sequence, pipelines: dict[str, Pipeline], params: dict[str, PipelineParams]
+    frames: Sequence, pipeline: Pipeline, params: dict[str, PipelineParams]
 ) -> dict[str, tuple[tuple[ScoredPose, ...], np.ndarray]]:
-    """Per method: the ranked poses of the last of `frames`, and the chisel tip at home then (base frame)."""
-    out = {}
-    for name, pipeline in pipelines.items():
-        result = None
-        for frame in frames:
-            result = pipeline.step(frame, params[name])
-        assert result is not None
-        tip_link = pipeline.robot.link_names[pipeline.robot.tip_index]
-        out[name] = (result.poses, result.T_base_links[tip_link][:3, 3].copy())
-    return out
+    """Per method: the ranked poses of the last of `frames`, and the chisel tip at home then (base frame). The
+    methods differ only in stage 4 (`params[m]`: generator and sources), so stages 1-3 run once a frame, under the
+    first method's parameters, and stage 4 once per method with its own PoseProcessor, as if each had its own
+    pipeline."""
+    processors = {m: PoseProcessor() for m in params}
+    first = next(iter(params.values()), None)
+    results: dict[str, Result] = {}
+    for frame in frames:
+        rocks = pipeline.step_rocks(frame, first)
+        results = {m: pipeline.step_poses(rocks, p, processors[m]) for m, p in params.items()}
+    tip_link = pipeline.robot.link_names[pipeline.robot.tip_index]
+    return {m: (r.poses, r.T_base_links[tip_link][:3, 3].copy()) for m, r in results.items()}
 
 
 def run_trials(
@@ -387,12 +374,7 @@ def evaluate(
         seed = seed_base + c
         source = SimSource(f"rocks-{n_rocks}", frames, seed)
         rendered = [source.frame(i) for i in range(frames)]
-        pipelines = {m: make_pipeline("img" in needed) for m in available}
-        if pipelines:
-            shared = tuple(SharedSegmenter(s) for s in next(iter(pipelines.values())).segmenters if s.name in needed)
-            for pipeline in pipelines.values():
-                pipeline.segmenters = shared
-        fixed = fixed_poses(rendered, pipelines, method_params)
+        fixed = fixed_poses(rendered, make_pipeline("img" in needed), method_params) if available else {}
         scene = PressingScene(source.rocks, pressing)
         truth = TruthRocks(source.rocks)
         n_max = max((len(p) for p, _ in fixed.values()), default=0)
