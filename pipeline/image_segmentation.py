@@ -369,7 +369,7 @@ def run_branch(
     labels = np.concatenate(fused) if fused else np.zeros(0, np.int32)
     rocks = rocks_from_labels(points, labels, T_base_aux)
     poses = generator(rocks) if generator is not None else None
-    return BranchOutput(masks, tuple(clouds), tuple(fused), rocks, poses, generator if poses is not None else None)
+    return BranchOutput(masks, tuple(clouds), tuple(fused), rocks, poses, generator)
 
 
 # ---------------------------------------------------------------------------------------------------------------
