@@ -210,29 +210,44 @@ class GeneratedPoses:
     hard_rejected: int
 
 
+def laid_apart(clouds: list[np.ndarray], gap_m: float) -> np.ndarray:
+    """(n_k, 3) clouds -> (sum n_k, 3) float64 their points, cloud k shifted along x by k times their largest extent
+    plus `gap_m`, so that no two clouds come within `gap_m` of each other: one neighbour search over them all
+    finds what one search per cloud would (Open3D's and SciPy's per-call costs were ~40 % of a 7-rock frame's
+    normals and clusters)."""
+    every = np.concatenate(clouds).astype(np.float64, copy=False)
+    step = float(np.ptp(every, axis=0).max()) + gap_m
+    shift = np.repeat(np.arange(len(clouds)) * step, [len(c) for c in clouds])
+    return every + np.column_stack([shift, np.zeros_like(shift), np.zeros_like(shift)])
+
+
 def generate_poses(
     rocks: list[RockCloud] | tuple[RockCloud, ...], source: str, axis: SwingAxis, params: PoseGenerationParams
 ) -> GeneratedPoses:
-    """The paper's generator over the rocks of one segmentation source."""
-    points, normals, labels, protos = [], [], [], []
-    offset = 0
-    for rock in rocks:
-        if len(rock.points_base) == 0:
-            continue
-        rock_normals = surface_normals(rock.points_base, params)
-        rock_labels = cluster_normals(rock.points_base, rock_normals, params)
-        protos += proto_poses(rock, rock_normals, rock_labels, params)
-        points.append(rock.points_base)
-        normals.append(rock_normals)
-        labels.append(np.where(rock_labels >= 0, rock_labels + offset, -1))
-        offset += rock_labels.max(initial=-1) + 1
+    """The paper's generator over the rocks of one segmentation source.
+
+    The normals and the clusters of all its rocks come from one search over the rocks laid apart (`laid_apart`):
+    a rock's neighbours are its own points, as with one search per rock. DBSCAN numbers the clusters by their
+    lowest-index point, so those of each rock are consecutive and in its order."""
+    rocks = [rock for rock in rocks if len(rock.points_base)]
+    protos: list[ProtoPose] = []
+    if rocks:
+        gap_m = 1.0 + max(params.normal_radius_m, params.cluster_eps)
+        points_apart = laid_apart([rock.points_base for rock in rocks], gap_m)
+        normals = surface_normals(points_apart, params)
+        labels = cluster_normals(points_apart, normals, params)
+        start, first_label = 0, 0
+        for rock in rocks:
+            rock_slice = slice(start, start + len(rock.points_base))
+            rock_labels = labels[rock_slice]
+            local = np.where(rock_labels >= 0, rock_labels - first_label, -1)
+            protos += proto_poses(rock, normals[rock_slice], local, params)
+            start, first_label = rock_slice.stop, max(first_label, int(rock_labels.max(initial=-1)) + 1)
+        points = np.concatenate([rock.points_base for rock in rocks])
+    else:
+        points, normals, labels = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
     soft = [p for p in protos if passes_soft_filter(p, params)]
     oriented = [orient(p, axis, params) for p in soft]
     poses = tuple(p for p in oriented if p is not None)
-    clusters = NormalClusters(
-        source=source,
-        points_base=np.concatenate(points) if points else np.zeros((0, 3)),
-        normals_base=np.concatenate(normals) if normals else np.zeros((0, 3)),
-        labels=np.concatenate(labels) if labels else np.zeros(0, np.int64),
-    )
+    clusters = NormalClusters(source=source, points_base=points, normals_base=normals, labels=labels)
     return GeneratedPoses(clusters, tuple(protos), poses, len(protos) - len(soft), len(soft) - len(poses))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -164,6 +166,29 @@ def test_a_steep_face_yields_no_pose_and_small_clusters_none():
     assert len(generated.protos) == 1 and generated.soft_rejected == 1 and not generated.poses
     tiny = face(np.array([2.0, 0.0, 0.6]), np.array([0.0, 0.0, 1.0]), 0.02, 0.01, rng)  # 9 points <= P_min
     assert not generate_poses([rock_of(tiny)], "pcl", AXIS, PARAMS).protos
+
+
+def test_rocks_in_one_search_are_each_their_own_neighbourhood():
+    """The rocks are searched together, laid apart: two rocks whose points interleave (a ridge and a flat face over
+    the same ground, 2 mm apart) get exactly the normals, clusters and poses each gets alone."""
+    rng = np.random.default_rng(3)
+    ridge = roof(15.0, rng)
+    flat = face(np.array([2.0, 0.0, 0.602]), np.array([0.0, 0.0, 1.0]), 0.3, 0.01, rng)
+    rocks = [rock_of(ridge), replace(rock_of(flat), rock_id=2), replace(rock_of(flat), points_base=np.zeros((0, 3)))]
+    together = generate_poses(rocks, "pcl", AXIS, PARAMS)
+    alone = [generate_poses([rock], "pcl", AXIS, PARAMS) for rock in rocks[:2]]
+    np.testing.assert_allclose(
+        together.clusters.normals_base, np.concatenate([a.clusters.normals_base for a in alone]), atol=1e-9
+    )
+    first, second = (a.clusters.labels for a in alone)
+    expected = np.concatenate([first, np.where(second >= 0, second + first.max() + 1, -1)])
+    np.testing.assert_array_equal(together.clusters.labels, expected)
+    assert len(big_clusters(first)) == 2 and len(big_clusters(second)) == 1  # mixed, the flat face would blur both
+    assert [(p.rock_id, p.cluster_size) for p in together.protos] == [
+        (p.rock_id, p.cluster_size) for a in alone for p in a.protos
+    ]
+    for mine, theirs in zip(together.poses, [p for a in alone for p in a.poses], strict=True):
+        np.testing.assert_allclose(mine.position_base, theirs.position_base, atol=1e-12)
 
 
 def test_no_rocks_no_poses():
