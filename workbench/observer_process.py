@@ -80,7 +80,9 @@ class _Region:
         assert self._map is not None
         spans, offset = [], 0
         for view in views:
-            self._map[offset : offset + view.nbytes] = view
+            # NumPy's copy releases the GIL; the mmap's slice assignment holds it through the memcpy (~1.3 ms for a
+            # frame's ~17 MB), stalling the pipeline's thread.
+            np.frombuffer(self._map, np.uint8, view.nbytes, offset)[:] = np.frombuffer(view, np.uint8)
             spans.append((offset, view.nbytes))
             offset += view.nbytes
         return spans
