@@ -5,10 +5,12 @@ from __future__ import annotations
 import functools
 
 import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from pipeline.config import AcquisitionParams, WorkspaceParams
-from pipeline.geometry import pixel_rays
+from pipeline.geometry import padded_to_bucket, pixel_rays
 
 
 def valid_depth(depth_m: np.ndarray, params: AcquisitionParams) -> np.ndarray:
@@ -36,6 +38,15 @@ def flying_pixels(depth_m: np.ndarray, threshold_m: float, stride: int = 1) -> n
         return (grid - nearest > threshold_m) & (farthest - grid > threshold_m)
 
 
+def kept(rows: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """rows[keep] for an (N, ...) array and an (N,) bool mask. `np.compress` selects the rows of an (N, 3) cloud ~4x
+    faster than indexing with the mask or its indices (0.4 against 1.6 ms for 144k rows), but would silently
+    truncate to a shorter mask: a mask of another length is an error here, as it is for indexing."""
+    if keep.shape != rows.shape[:1] or keep.dtype != np.bool_:
+        raise IndexError(f"a mask of shape {keep.shape} and dtype {keep.dtype} for {rows.shape[0]} rows")
+    return np.compress(keep, rows, axis=0)
+
+
 @functools.lru_cache(maxsize=16)
 def _rays_aux(K_bytes: bytes, R_bytes: bytes, height: int, width: int) -> np.ndarray:
     """(H * W, 3) float32 R K^-1 u~ per pixel: the ray directions (z = 1 in the camera) expressed in the aux frame."""
@@ -47,14 +58,13 @@ def _rays_aux(K_bytes: bytes, R_bytes: bytes, height: int, width: int) -> np.nda
 def depth_points_aux(depth_m: np.ndarray, K: np.ndarray, T_aux_cam: np.ndarray) -> np.ndarray:
     """(N, 3) float32 points p = d K^-1 u~ of the valid pixels of a depth map with intrinsics K, in the aux frame.
 
-    The rays are cached per camera (intrinsics, rotation, size): per frame only the valid depths are scaled.
-    """
+    The rays are cached per camera (intrinsics, rotation, size): per frame only the valid depths are scaled."""
     K = np.ascontiguousarray(K, np.float64)
     R = np.ascontiguousarray(T_aux_cam[:3, :3], np.float64)
     rays = _rays_aux(K.tobytes(), R.tobytes(), *depth_m.shape)
     d = depth_m.reshape(-1)
-    valid = np.flatnonzero(np.isfinite(d))
-    return rays[valid] * d[valid, None] + T_aux_cam[:3, 3].astype(np.float32)
+    valid = np.isfinite(d)
+    return kept(rays, valid) * kept(d, valid)[:, None] + T_aux_cam[:3, 3].astype(np.float32)
 
 
 def workspace_filter(
@@ -64,26 +74,43 @@ def workspace_filter(
     keep: inside the cylindrical sector, above the floor plane by more than z_min and below the roof plane (paper's
     three conditions; the planes may be tilted independently).
 
-    The swing-frame x, y and the two plane heights are affine in the points, so one (4, 3) x (3, N) product gives all
-    four; the angular limits are half-plane tests on (x, y) when the sector spans at most pi (arctan2 otherwise)."""
+    The swing-frame x, y and the two plane heights are affine in the points, so four (3,) rows give all four; the
+    angular limits are half-plane tests on (x, y) when the sector spans at most pi (arctan2 otherwise). One fused
+    XLA kernel over the cloud: NumPy's ~20 passes over a 2-camera cloud's ~270k points took ~5.5 ms, this ~1 ms."""
+    points = np.asarray(points, np.float32).reshape(-1, 3)
+    if len(points) == 0:
+        return np.zeros(0, bool)
     T = np.eye(4) if T_swing_points is None else np.asarray(T_swing_points, np.float64)
     R, t = T[:3, :3], T[:3, 3]
     n_floor, n_roof = np.asarray(params.floor_normal, np.float64), np.asarray(params.roof_normal, np.float64)
     rows = np.stack([R[0], R[1], n_floor @ R, n_roof @ R])  # (4, 3)
     offsets = np.array([t[0], t[1], n_floor @ t - params.floor_offset_m, n_roof @ t - params.roof_offset_m])
-    # (4, 3) @ (3, N) gives the four quantities as contiguous rows: the (N, 4) product's columns are strided, which
-    # made every test below about twice as slow (8 vs 4.5 ms for 236k points).
-    xyzz = rows.astype(np.float32) @ np.asarray(points, np.float32).T + offsets.astype(np.float32)[:, None]
-    x, y, z_floor, z_roof = xyzz
+    lo, hi = params.theta_min_rad, params.theta_max_rad
+    width = hi - lo
+    sector = "half_planes" if width <= np.pi else "angles" if width < 2 * np.pi else "none"
+    limits = [params.r_min_m**2, params.r_max_m**2, params.z_min_m, np.cos(lo), np.sin(lo), np.cos(hi), np.sin(hi)]
+    keep = _in_workspace(
+        padded_to_bucket(points),
+        rows.astype(np.float32),
+        offsets.astype(np.float32),
+        np.array([*limits, lo, hi], np.float32),
+        sector,
+    )
+    return np.asarray(keep)[: len(points)]
+
+
+@functools.partial(jax.jit, static_argnames="sector")
+def _in_workspace(points: jax.Array, rows: jax.Array, offsets: jax.Array, limits: jax.Array, sector: str) -> jax.Array:
+    """`workspace_filter`'s tests on (N, 3) float32 points; limits: r_min^2, r_max^2, z_min, cos and sin of
+    theta_min, cos and sin of theta_max, theta_min, theta_max. Traced, so that the GUI's changes do not recompile."""
+    x, y, z_floor, z_roof = (sum(points[:, j] * rows[i, j] for j in range(3)) + offsets[i] for i in range(4))
     r2 = x * x + y * y
-    keep = (r2 >= params.r_min_m**2) & (r2 <= params.r_max_m**2) & (z_floor > params.z_min_m) & (z_roof < 0.0)
-    width = params.theta_max_rad - params.theta_min_rad
-    if width <= np.pi:
-        lo, hi = params.theta_min_rad, params.theta_max_rad
-        keep &= (np.cos(lo) * y - np.sin(lo) * x >= 0) & (x * np.sin(hi) - y * np.cos(hi) >= 0)
-    elif width < 2 * np.pi:
-        theta = np.arctan2(y, x)
-        keep &= (theta >= params.theta_min_rad) & (theta <= params.theta_max_rad)
+    keep = (r2 >= limits[0]) & (r2 <= limits[1]) & (z_floor > limits[2]) & (z_roof < 0.0)
+    if sector == "half_planes":
+        keep &= (limits[3] * y - limits[4] * x >= 0) & (x * limits[6] - y * limits[5] >= 0)
+    elif sector == "angles":
+        theta = jnp.arctan2(y, x)
+        keep &= (theta >= limits[7]) & (theta <= limits[8])
     return keep
 
 

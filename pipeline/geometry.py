@@ -5,6 +5,16 @@ from __future__ import annotations
 import numpy as np
 
 
+def padded_to_bucket(points: np.ndarray, min_bucket: int = 256) -> np.ndarray:
+    """(N, 3) -> (bucket(N), 3) float32, zero rows after the points: the next power of two, at least `min_bucket`.
+    Clouds change size every frame; padded, they share a few compiled JAX kernels instead of compiling one per
+    size (the rows past N are computed and discarded)."""
+    n = len(points)
+    out = np.zeros((max(min_bucket, 1 << max(n - 1, 0).bit_length()), 3), np.float32)
+    out[:n] = points
+    return out
+
+
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """(3, 3) rotation and (3,) translation -> (4, 4) transform."""
     T = np.eye(4)

@@ -23,10 +23,9 @@ from scipy.spatial import cKDTree
 
 from pipeline.clouds import voxelise
 from pipeline.config import ConfigError, GrizzlyFilterParams, read_mapping
-from pipeline.geometry import invert, transform_points
+from pipeline.geometry import invert, padded_to_bucket, transform_points
 from pipeline.sdf import box_sdf
 
-_MIN_BUCKET = 256
 _KMEANS_SEED = 0
 _KMEANS_ITERATIONS = 30
 # Candidate-box cells are this fraction of the median box side: small enough that a cell meets few boxes.
@@ -93,15 +92,6 @@ def _rigid(path: Path, name: str, value: object) -> np.ndarray:
     return T
 
 
-def _padded(points: np.ndarray) -> np.ndarray:
-    """(N, 3) -> (bucket(N), 3) float32, zero rows after the points: clouds change size every frame, and padding to
-    the next power of two lets them share a few compiled kernels instead of compiling one per size."""
-    n = len(points)
-    out = np.zeros((max(_MIN_BUCKET, 1 << max(n - 1, 0).bit_length()), 3), np.float32)
-    out[:n] = points
-    return out
-
-
 def _transformed_rows(points: jax.Array, R: jax.Array, t: jax.Array) -> jax.Array:
     """(N, 3) points -> (N, 3) R^T (p - t), written per coordinate row so that XLA fuses it with what follows
     (a (N, 3) @ (3, 3) product is a separate, ~5x slower kernel)."""
@@ -122,7 +112,7 @@ def box_filter(points_aux: np.ndarray, T_aux_box: np.ndarray, half_extents: np.n
         return np.zeros(0, bool)
     R = np.asarray(T_aux_box[:3, :3], np.float32)
     t = np.asarray(T_aux_box[:3, 3], np.float32)
-    keep = _inside_box(_padded(points), R, t, np.asarray(half_extents, np.float32))
+    keep = _inside_box(padded_to_bucket(points), R, t, np.asarray(half_extents, np.float32))
     return np.asarray(keep)[: len(points)]
 
 
@@ -336,7 +326,9 @@ class GrizzlyFilter:
             keep[undecided] = d > r
             return keep
         origin, inv_cell, cell_boxes, centres, half_extents = self._grid
-        keep = _outside_boxes(_padded(points), self._R, self._t, origin, inv_cell, cell_boxes, centres, half_extents)
+        keep = _outside_boxes(
+            padded_to_bucket(points), self._R, self._t, origin, inv_cell, cell_boxes, centres, half_extents
+        )
         return np.asarray(keep)[: len(points)]
 
 

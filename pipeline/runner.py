@@ -15,7 +15,7 @@ from pipeline.background import BackgroundModel
 from pipeline.baselines import centroid_poses
 from pipeline.bilateral import bilateral_depth
 from pipeline.breaking_poses import GeneratedPoses, RockCloud, SwingAxis, generate_poses
-from pipeline.clouds import depth_points_aux, flying_pixels, workspace_filter
+from pipeline.clouds import depth_points_aux, flying_pixels, kept, workspace_filter
 from pipeline.config import PipelineParams, PoseGenerationParams, RobotCalibration
 from pipeline.frames import CameraFrame, CameraResult, Frame, Result
 from pipeline.geometry import invert, transform_points
@@ -270,24 +270,24 @@ class Pipeline:
         self_filter_3d = params.self_filter.mode in ("3d", "both")
         with timed("workspace_filter"):
             T_swing_aux = invert(self.robot.joint_frame(0, frame.q, self._dq)) @ self.calibration.T_base_aux
-            cloud_w = cloud_aux[workspace_filter(cloud_aux, params.workspace, T_swing_aux)]
+            cloud_w = kept(cloud_aux, workspace_filter(cloud_aux, params.workspace, T_swing_aux))
         cloud_scene = cloud_w
         if self_filter_3d:
             with timed("sdf_self_filter_scene"):
-                cloud_scene = cloud_w[self.sdf_keep(cloud_w, T_base_links, cylinder_pins, params)]
+                cloud_scene = kept(cloud_w, self.sdf_keep(cloud_w, T_base_links, cylinder_pins, params))
         latency["cloud"] = time.perf_counter() - t_start
         cloud_b = cloud_bs = cloud_rocks = np.zeros((0, 3), np.float32)
         if self.grizzly is not None:
             with timed("box_filter"):
-                cloud_b = cloud_aux[box_filter(cloud_aux, self._T_aux_box, self.grizzly.box_half_extents)]
+                cloud_b = kept(cloud_aux, box_filter(cloud_aux, self._T_aux_box, self.grizzly.box_half_extents))
             cloud_bs = cloud_b
             if self_filter_3d:
                 with timed("sdf_self_filter_rocks"):
-                    cloud_bs = cloud_b[self.sdf_keep(cloud_b, T_base_links, cylinder_pins, params)]
+                    cloud_bs = kept(cloud_b, self.sdf_keep(cloud_b, T_base_links, cylinder_pins, params))
             cloud_rocks = cloud_bs
             if self._grizzly_filter is not None:
                 with timed("grizzly_filter"):
-                    cloud_rocks = cloud_bs[self._grizzly_filter.keep(cloud_bs, params.grizzly)]
+                    cloud_rocks = kept(cloud_bs, self._grizzly_filter.keep(cloud_bs, params.grizzly))
         with timed("rock_segmentation"):
             rocks, rock_labels = segment_rocks(cloud_rocks, params.rock_segmentation)
         rock_clouds = {"pcl": rock_clouds_base(rocks, cloud_rocks, self.calibration.T_base_aux)}

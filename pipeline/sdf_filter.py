@@ -22,6 +22,7 @@ import numpy as np
 import trimesh
 
 from pipeline.config import SelfFilterParams
+from pipeline.geometry import padded_to_bucket
 from pipeline.robot import Robot
 from pipeline.sdf import min_sdf
 
@@ -32,7 +33,6 @@ LinkSpheres = dict[str, tuple[np.ndarray, np.ndarray]]
 
 # The two phases round differently in float32; this keeps the broad phase conservative at its margin.
 _BROAD_SLACK_M = 1e-4
-_MIN_BUCKET = 256
 _CHUNK = 2048
 
 
@@ -183,21 +183,13 @@ def _min_sdf(points: jax.Array, *arrays: jax.Array) -> jax.Array:
     return jax.lax.map(lambda chunk: min_sdf(chunk, *arrays), chunks).reshape(-1)
 
 
-def _padded(points: np.ndarray) -> np.ndarray:
-    """(N, 3) -> (bucket(N), 3): the next power of two, zero rows after the points (their results are discarded)."""
-    n = len(points)
-    out = np.zeros((max(_MIN_BUCKET, 1 << (n - 1).bit_length()), 3), np.float32)
-    out[:n] = points
-    return out
-
-
 def robot_sdf(points: np.ndarray, primitives: RobotPrimitives) -> np.ndarray:
     """(N, 3) base-frame points -> (N,) float32 minimum signed distance over all primitives (+inf if there are none),
     with no culling."""
     points = _as_cloud(points)
     if len(points) == 0 or primitives.count == 0:
         return np.full(len(points), np.inf, np.float32)
-    return np.asarray(_min_sdf(_padded(points), *primitives._arrays()))[: len(points)]
+    return np.asarray(_min_sdf(padded_to_bucket(points), *primitives._arrays()))[: len(points)]
 
 
 def sdf_self_filter(points: np.ndarray, primitives: RobotPrimitives, threshold_m: float) -> np.ndarray:
@@ -209,7 +201,7 @@ def sdf_self_filter(points: np.ndarray, primitives: RobotPrimitives, threshold_m
     # Broad phase: a point farther than radius + threshold from every bounding sphere cannot be removed.
     centres, radii = primitives.bounding_spheres
     reach = np.maximum(radii + np.float32(threshold_m + _BROAD_SLACK_M), 0.0)
-    near = np.flatnonzero(np.asarray(_near_any(_padded(points), centres, reach))[: len(points)])
+    near = np.flatnonzero(np.asarray(_near_any(padded_to_bucket(points), centres, reach))[: len(points)])
     if len(near) == 0:
         return keep
     # Exact phase on the candidates only.

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pipeline.clouds import depth_points_aux, flying_pixels, valid_depth, workspace_filter
+from pipeline.clouds import depth_points_aux, flying_pixels, kept, valid_depth, workspace_filter
 from pipeline.config import AcquisitionParams, WorkspaceParams
 from pipeline.geometry import make_T, rot_z, transform_points, unproject
 
@@ -74,7 +74,7 @@ def test_flying_pixels_off_and_smooth_slopes_untouched():
     assert not flying_pixels(np.array([[2.0, 2.5, 3.0]], np.float32), 0.0).any()
 
 
-@pytest.mark.parametrize("theta", [(-1.0, 1.0), (-2.5, 2.5), (0.2, 0.9)])
+@pytest.mark.parametrize("theta", [(-1.0, 1.0), (-2.5, 2.5), (0.2, 0.9), (-np.pi, np.pi)])
 def test_workspace_filter_in_another_frame_matches_the_swing_frame(theta):
     rng = np.random.default_rng(3)
     params = WorkspaceParams(theta_min_rad=theta[0], theta_max_rad=theta[1])
@@ -87,3 +87,19 @@ def test_workspace_filter_in_another_frame_matches_the_swing_frame(theta):
     kept = workspace_filter(points_aux, params, T_swing_aux)
     assert kept.sum() > 500
     assert (kept != expected).mean() < 1e-3  # float32 rounding at the boundaries
+
+
+def test_workspace_filter_of_no_points():
+    assert workspace_filter(np.zeros((0, 3), np.float32), WorkspaceParams()).shape == (0,)
+
+
+def test_kept_rows_are_those_of_the_mask_and_a_wrong_mask_is_refused():
+    rng = np.random.default_rng(4)
+    cloud = rng.normal(size=(1000, 3)).astype(np.float32)
+    keep = rng.random(1000) < 0.3
+    np.testing.assert_array_equal(kept(cloud, keep), cloud[keep])
+    np.testing.assert_array_equal(kept(cloud[:, 0], keep), cloud[keep, 0])
+    with pytest.raises(IndexError, match="shape \\(999,\\)"):
+        kept(cloud, keep[:-1])  # np.compress alone would truncate the cloud to the mask
+    with pytest.raises(IndexError, match="dtype int64"):
+        kept(cloud, keep.astype(np.int64))

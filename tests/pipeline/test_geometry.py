@@ -3,7 +3,17 @@
 import numpy as np
 import pytest
 
-from pipeline.geometry import intrinsics_from_fov, invert, look_at, make_T, project, rot_z, transform_points, unproject
+from pipeline.geometry import (
+    intrinsics_from_fov,
+    invert,
+    look_at,
+    make_T,
+    padded_to_bucket,
+    project,
+    rot_z,
+    transform_points,
+    unproject,
+)
 
 # Asymmetric on purpose: fx != fy and the principal point off-centre, so a swapped axis shows.
 K = np.array([[500.0, 0.0, 40.0], [0.0, 400.0, 20.0], [0.0, 0.0, 1.0]])
@@ -64,3 +74,13 @@ def test_intrinsics_from_fov():
     K_fov = intrinsics_from_fov(960, 600, np.deg2rad(90.0))
     np.testing.assert_allclose(K_fov[0, 0], 480.0)
     np.testing.assert_allclose(K_fov[:2, 2], [479.5, 299.5])
+
+
+def test_padded_to_bucket_keeps_the_points_then_zeros_up_to_a_power_of_two():
+    points = np.arange(300 * 3, dtype=np.float64).reshape(300, 3)
+    padded = padded_to_bucket(points)
+    assert padded.shape == (512, 3) and padded.dtype == np.float32
+    np.testing.assert_array_equal(padded[:300], points.astype(np.float32))
+    assert not padded[300:].any()
+    assert [len(padded_to_bucket(np.zeros((n, 3)))) for n in (0, 1, 256, 257)] == [256, 256, 256, 512]
+    assert len(padded_to_bucket(np.zeros((5, 3)), min_bucket=4)) == 8
