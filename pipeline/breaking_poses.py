@@ -213,8 +213,8 @@ class GeneratedPoses:
 def laid_apart(clouds: list[np.ndarray], gap_m: float) -> np.ndarray:
     """(n_k, 3) clouds -> (sum n_k, 3) float64 their points, cloud k shifted along x by k times their largest extent
     plus `gap_m`, so that no two clouds come within `gap_m` of each other: one neighbour search over them all
-    finds what one search per cloud would (Open3D's and SciPy's per-call costs were ~40 % of a 7-rock frame's
-    normals and clusters)."""
+    finds what one search per cloud would, without Open3D's and SciPy's per-call costs (a 7-rock frame's normals and
+    clusters: ~20 ms in one search, 22-26 ms in seven)."""
     every = np.concatenate(clouds).astype(np.float64, copy=False)
     step = float(np.ptp(every, axis=0).max()) + gap_m
     shift = np.repeat(np.arange(len(clouds)) * step, [len(c) for c in clouds])

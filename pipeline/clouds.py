@@ -76,7 +76,8 @@ def workspace_filter(
 
     The swing-frame x, y and the two plane heights are affine in the points, so four (3,) rows give all four; the
     angular limits are half-plane tests on (x, y) when the sector spans at most pi (arctan2 otherwise). One fused
-    XLA kernel over the cloud: NumPy's ~20 passes over a 2-camera cloud's ~270k points took ~5.5 ms, this ~1 ms."""
+    XLA kernel over the cloud: NumPy's ~20 passes over a 2-camera cloud of 222k points took 3.5-4.5 ms, this 1.5-1.9
+    (the padding's copy included), with the same masks."""
     points = np.asarray(points, np.float32).reshape(-1, 3)
     if len(points) == 0:
         return np.zeros(0, bool)
