@@ -53,8 +53,8 @@ def rock_ids_image(ids: np.ndarray, opacity: float | None = 0.5) -> rr.Segmentat
 def depth_image(depth_m: np.ndarray) -> rr.DepthImage:
     """(H, W) float32 metres (NaN invalid) -> uint16 millimetres, rounded to the nearest, 0 = invalid (NaN, <= 0.5 mm
     or beyond the 65.534 m a uint16 holds): a quarter of the size of float32 in the .rrd. OpenCV converts in one
-    saturating pass (negatives to 0; NaN and what lies beyond to the maximum, which is then set to 0): ~0.15 ms at
-    960x600, numpy's masked conversion ~2 ms."""
+    saturating pass (negatives to 0; NaN and what lies beyond to the maximum) and a threshold sets the maximum to 0:
+    ~0.035 ms at 480x300, where setting it through a boolean mask took 0.56 ms (a frame logs ~10 depth images)."""
     depth_mm = cv2.multiply(np.ascontiguousarray(depth_m, np.float32), 1000.0, dtype=cv2.CV_16U)
-    depth_mm[depth_mm == np.iinfo(np.uint16).max] = 0
+    depth_mm = cv2.threshold(depth_mm, np.iinfo(np.uint16).max - 1, 0, cv2.THRESH_TOZERO_INV)[1]
     return rr.DepthImage.from_fields(**image_fields(depth_mm), meter=1000.0, colormap="turbo")

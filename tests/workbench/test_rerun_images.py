@@ -30,6 +30,7 @@ def test_images_over_their_own_memory_log_as_the_archetype_constructors_do(tmp_p
     depth_m = rng.uniform(0.5, 3.0, (30, 40)).astype(np.float32)
     depth_m[::7] = np.nan
     depth_m[1, :6] = [-1.0, 0.0, 0.0004, 70.0, np.inf, -np.inf]  # invalid: not positive, or beyond 65.534 m
+    depth_m[2, :2] = [65.534, 65.5346]  # the largest depth a uint16 holds in millimetres, and one that rounds past it
     depth_mm = np.where(np.isfinite(depth_m), np.rint(depth_m * np.float32(1000.0)), 0.0)
     depth_mm = np.where((depth_mm > 0) & (depth_mm < 65535), depth_mm, 0).astype(np.uint16)
     rrd = tmp_path / "images.rrd"
