@@ -251,8 +251,10 @@ def fixed_poses(
     methods differ only in stage 4 (`params[m]`: generator and sources), so stages 1-3 run once a frame, under the
     first method's parameters, and stage 4 once per method with its own PoseProcessor, as if each had its own
     pipeline."""
+    if not params:
+        return {}
     processors = {m: PoseProcessor() for m in params}
-    first = next(iter(params.values()), None)
+    first = next(iter(params.values()))
     results: dict[str, Result] = {}
     for frame in frames:
         rocks = pipeline.step_rocks(frame, first)
