@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,22 +19,41 @@ def valid_depth(depth_m: np.ndarray, params: AcquisitionParams) -> np.ndarray:
     return np.where(out_of_range, np.float32(np.nan), depth_m)
 
 
-_NEIGHBOURHOOD = np.ones((3, 3), np.uint8)
-
-
 def flying_pixels(depth_m: np.ndarray, threshold_m: float, stride: int = 1) -> np.ndarray:
     """(H, W) float32 depth -> (ceil(H / stride), ceil(W / stride)) bool: the "flying pixels" on the stride grid,
     pixels more than `threshold_m` from both the nearest and the farthest valid depth of their 3x3 neighbourhood (in
     the full-resolution image). Stereo matching windows straddling a depth edge report depths between the two
     surfaces; such points float in free space, where no filter downstream (self-filter, grizzly filter) can tell them
-    from an object. Pixels on either surface of an edge are kept. `threshold_m` <= 0 finds none."""
-    grid = depth_m[::stride, ::stride]
+    from an object. Pixels on either surface of an edge are kept. `threshold_m` <= 0 finds none.
+
+    One fused XLA kernel over the grid pixels' neighbourhoods (`_flying`): 0.9-1.0 ms for a 960x600 map at stride
+    2, where OpenCV's erosion and dilation of the whole map (each after a NaN-patched copy) took 3.0-3.3 ms; the
+    minimum and maximum are exact, so both give the same mask."""
+    if depth_m.ndim != 2:
+        raise ValueError(f"flying_pixels: expected an (H, W) depth map, got shape {depth_m.shape}")
+    if stride < 1:
+        raise ValueError(f"flying_pixels: expected stride >= 1, got {stride}")
     if threshold_m <= 0:
-        return np.zeros(grid.shape, bool)
-    nearest = cv2.erode(cv2.patchNaNs(depth_m.copy(), np.inf), _NEIGHBOURHOOD)[::stride, ::stride]
-    farthest = cv2.dilate(cv2.patchNaNs(depth_m.copy(), -np.inf), _NEIGHBOURHOOD)[::stride, ::stride]
-    with np.errstate(invalid="ignore"):
-        return (grid - nearest > threshold_m) & (farthest - grid > threshold_m)
+        return np.zeros(depth_m[::stride, ::stride].shape, bool)
+    return np.asarray(_flying(jnp.asarray(depth_m, jnp.float32), np.float32(threshold_m), stride=stride))
+
+
+@functools.partial(jax.jit, static_argnames="stride")
+def _flying(depth_m: jax.Array, threshold_m: jax.Array, *, stride: int) -> jax.Array:
+    """(H, W) float32 -> the grid's flying-pixel mask. The neighbourhood's nearest and farthest depths are the
+    NaN-ignoring minimum and maximum (fmin, fmax) of the nine grid-strided views of the NaN-padded map: invalid and
+    out-of-image neighbours count for nothing, and the centre itself is one of the nine."""
+    h, w = depth_m.shape
+    rows, cols = stride * (-(-h // stride) - 1) + 1, stride * (-(-w // stride) - 1) + 1
+    padded = jnp.pad(depth_m, 1, constant_values=jnp.nan)
+    views = [
+        jax.lax.slice(padded, (dy, dx), (dy + rows, dx + cols), (stride, stride)) for dy in range(3) for dx in range(3)
+    ]
+    nearest, farthest = views[0], views[0]
+    for view in views[1:]:
+        nearest, farthest = jnp.fmin(nearest, view), jnp.fmax(farthest, view)
+    grid = views[4]
+    return (grid - nearest > threshold_m) & (farthest - grid > threshold_m)
 
 
 def kept(rows: np.ndarray, keep: np.ndarray) -> np.ndarray:

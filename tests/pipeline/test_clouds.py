@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -66,6 +67,32 @@ def test_flying_pixels_between_two_surfaces_are_dropped():
     # on the stride-2 grid, the 3x3 neighbourhood is still the full-resolution one
     depth[2, 4] = 2.5
     assert np.argwhere(flying_pixels(depth, 0.1, stride=2)).tolist() == [[1, 2]]
+
+
+def test_flying_pixels_match_a_morphological_oracle():
+    # The definition spelled out with OpenCV: erosion (dilation) of the map with NaN read as +inf (-inf) over the
+    # full-resolution 3x3 neighbourhood, sampled on the grid. Random maps with holes, odd sizes and strides 1-3.
+    def oracle(depth: np.ndarray, threshold: float, stride: int) -> np.ndarray:
+        kernel = np.ones((3, 3), np.uint8)
+        nearest = cv2.erode(np.where(np.isnan(depth), np.inf, depth).astype(np.float32), kernel)[::stride, ::stride]
+        farthest = cv2.dilate(np.where(np.isnan(depth), -np.inf, depth).astype(np.float32), kernel)[::stride, ::stride]
+        grid = depth[::stride, ::stride]
+        with np.errstate(invalid="ignore"):
+            return (grid - nearest > threshold) & (farthest - grid > threshold)
+
+    rng = np.random.default_rng(3)
+    found = 0
+    for shape in ((1, 1), (2, 7), (5, 4), (9, 12), (31, 17)):
+        depth = rng.uniform(1.0, 3.0, shape).astype(np.float32)
+        depth[rng.random(shape) < 0.3] = np.nan
+        for stride in (1, 2, 3):
+            flying = flying_pixels(depth, 0.4, stride)
+            assert flying.shape == depth[::stride, ::stride].shape
+            np.testing.assert_array_equal(flying, oracle(depth, 0.4, stride))
+            found += int(flying.sum())
+    assert found > 50  # the maps do have flying pixels to find
+    with pytest.raises(ValueError, match="stride"):
+        flying_pixels(depth, 0.4, 0)
 
 
 def test_flying_pixels_off_and_smooth_slopes_untouched():
