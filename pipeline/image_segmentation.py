@@ -247,7 +247,9 @@ def labelled_cloud(
     masked = np.where(labels_grid > 0, depth_grid_m, np.float32(np.nan)).astype(np.float32)
     flat = masked.reshape(-1)
     valid = np.isfinite(flat)
-    counts = np.bincount(labels_grid.reshape(-1)[valid], minlength=1)
+    # Every label's count, those without any valid depth (e.g. a mask over the robot's NaN pixels) included: a count
+    # only up to the largest label with depth left such instances on the grid without a point.
+    counts = np.bincount(labels_grid.reshape(-1)[valid], minlength=int(labels_grid.max(initial=0)) + 1)
     small = np.flatnonzero(counts < min_points)
     drop = np.isin(labels_grid, small[small > 0])
     if drop.any():

@@ -159,6 +159,18 @@ def test_labelled_cloud_masks_invalid_depth_and_drops_small_instances() -> None:
     assert np.isnan(cloud.masked_depth_m[16, 31])
 
 
+def test_labelled_cloud_drops_the_last_instance_when_it_has_no_depth() -> None:
+    # The highest-numbered instance lies wholly on invalid depth (e.g. over the robot's NaN pixels): it must leave
+    # the grid too, or the grid holds a label no point has (the sink's label table would not cover it).
+    depth_grid = np.full((10, 20), 3.0, np.float32)
+    depth_grid[:, 15:] = np.nan  # image columns 30 and on
+    labels_image = np.zeros((20, 40), np.int32)
+    labels_image[0:10, 0:10] = 1
+    labels_image[5:15, 32:38] = 2
+    cloud = labelled_cloud("cam", labels_image, depth_grid, 2, np.eye(3), np.eye(4), min_points=1)
+    assert set(np.unique(cloud.labels_grid)) == {0, 1} == {0, *np.unique(cloud.point_labels)}
+
+
 def test_labelled_cloud_shape_mismatch_raises() -> None:
     with pytest.raises(ValueError, match="labels on the grid"):
         labelled_cloud("cam", np.zeros((10, 10), np.int32), np.zeros((4, 4), np.float32), 2, np.eye(3), np.eye(4))

@@ -25,7 +25,7 @@ class _SquareModel:
         return [Instances(labels, np.array([0.9, 0.8], np.float32)) for _ in inputs]
 
 
-def _step() -> tuple[Frame, Result]:
+def _step(no_depth_under_rock_2: bool = False) -> tuple[Frame, Result]:
     h, w, stride = 60, 80, 2
     K = np.array([[80.0, 0.0, 39.5], [0.0, 80.0, 29.5], [0.0, 0.0, 1.0]])
     cams, results = [], []
@@ -33,6 +33,8 @@ def _step() -> tuple[Frame, Result]:
         T = np.eye(4)
         T[0, 3] = x
         depth = np.full((h, w), 2.0, np.float32)
+        if no_depth_under_rock_2:  # e.g. the mask lies over the robot, whose pixels stage 2 leaves NaN
+            depth[:22, :22] = np.nan
         cams.append(CameraFrame(name, np.zeros((h, w, 3), np.uint8), depth, K, T, 0.0))
         g = depth[::stride, ::stride].copy()
         z = np.zeros(g.shape, bool)
@@ -93,6 +95,19 @@ def test_logs_the_documented_entities(tmp_path: Path) -> None:
             assert p in paths, p
     assert {"/world/img_rocks", "/img/mask_age_frames", "/img/inference_ms", "/img/rocks"} <= paths
     assert len(camera_views("left")) == 2
+
+
+def test_an_instance_without_depth_is_logged(tmp_path: Path) -> None:
+    # The model's last instance has no valid depth in either camera: it yields no rock and no point, and logging the
+    # step must not fail on it (the live loop's sink did on ~30 % of the frames of a sweep before this was fixed).
+    _, result = _step(no_depth_under_rock_2=True)
+    assert len(result.rock_clouds["img"]) == 1
+    rec = rr.RecordingStream("test_img_no_depth")
+    rec.save(str(tmp_path / "no_depth.rrd"))
+    rec.set_time("frame", sequence=0)
+    ImageBranchLogger().log(rec, result)
+    rec.flush()
+    rec.disconnect()
 
 
 def test_no_details_logs_nothing(tmp_path: Path) -> None:
