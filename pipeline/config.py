@@ -249,11 +249,12 @@ class ImageSegmentationParams:
     worker_nice: int = 10
     """Niceness (0-19) of the "async" branch's worker thread and the threads it starts, set when the worker starts
     (Linux; elsewhere it runs at the pipeline's priority). The branch then takes the CPU the pipeline leaves: its
-    masks and rocks get older, the poses output faster where the CPU is short. Back-to-back steps of 64 recorded
-    sweep-7 frames on 2 cores, step rate (p50) and mean age of the masks: nice 0: 6.62 Hz, 1.9 frames; 5: 6.59 Hz,
-    2.7; 10: 8.31-8.75 Hz, 5.9-6.5; 19: 10.36 Hz, 13.0. At 10 the image branch's rocks are ~0.7 s old, which the
-    paper's quasi-static grate allows, and the point-cloud branch's poses keep most of their rate. Where the CPU is
-    not short (`workbench bench --image-branch`, no logging) the masks are ~2.4 frames old."""
+    masks and rocks get older, the poses output faster where the CPU is short. On 2 cores, 64 recorded sweep-7
+    frames, loop rate and mean age of the masks: in the live loop with the Rerun sink (`workbench run --replay
+    --image-branch`, 3 runs each) nice 0: 6.4-7.4 Hz, 1.6-2.0 frames; 10: 6.9-8.2 Hz, 2.4-2.8; 19: 7.3-8.0 Hz,
+    2.8-3.0. Stepped back to back without logging, where the CPU is not short, the niceness hardly matters (0:
+    10.6 Hz, 2.3 frames; 10: 9.8-11.5 Hz, 2.4-2.6; 19: 10.1-11.2 Hz, 2.5). At 10 the image branch's rocks are ~0.3
+    s old, which the paper's quasi-static grate allows."""
 
     def __post_init__(self) -> None:
         if self.inference not in ("async", "sync"):
