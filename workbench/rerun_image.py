@@ -1,5 +1,10 @@
 """Log the image branch (pipeline/image_segmentation.py) of a step to Rerun, beside workbench/rerun_sink.py's layout.
 
+A mask set (the masks of one inference, and the clouds, fusion and rocks made from them) is logged once, at the first
+step that uses it; the steps that reuse it while the model runs asynchronously log only its age, and the viewer,
+which shows an entity's latest value at the selected time, shows the set those steps used. With `inference: sync`
+every step has its own set.
+
 Entity layout (one colour per fused rock label, the same in the masks, the grid labels and the clouds):
     world/aux/<cam>/image/img/roi           Boxes2D: the camera's region of interest, over its RGB
     world/aux/<cam>/image/img/masks         SegmentationImage: the masks in use, as fused rock labels
@@ -7,22 +12,25 @@ Entity layout (one colour per fused rock label, the same in the masks, the grid 
     world/aux/<cam>/grid/img/masked_depth   DepthImage: the bilateral-filtered depth inside the masks
     world/aux/img_rocks/<cam>               Points3D: the camera's labelled cloud (aux frame), fused labels
     world/img_rocks                         Boxes3D: the fused rocks stage 4 gets (base frame), with their volumes
-    img/<cam>/input                         Image: the model input (ROI letterboxed to the input size)
-    img/mask_age_frames, img/mask_age_s     Scalars: how old the masks in use are
+    img/<cam>/input                         EncodedImage (JPEG): the model input (ROI letterboxed to the input size)
+    img/mask_age_frames, img/mask_age_s     Scalars: how old the masks in use are (every step)
     img/inference_ms                        Scalars: the inference that produced them, per image
-    img/rocks                               Scalars: fused rocks this step
+    img/rocks                               Scalars: fused rocks this step (every step)
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 from scipy.spatial.transform import Rotation
 
+from pipeline.breaking_poses import RockCloud
 from pipeline.frames import Result
 from pipeline.image_segmentation import ImageSegmentationDetails
-from workbench.rerun_images import depth_image, rock_annotations, rock_ids_image
+from workbench.rerun_images import depth_image, jpeg_image, rock_annotations, rock_ids_image
 
 MAX_POINTS_PER_CAMERA = 20_000
 
@@ -42,6 +50,7 @@ class ImageBranchLogger:
         self.source = source
         self._contexts: set[str] = set()
         self._series: set[str] = set()
+        self._logged: tuple[int, float] | bool | None = False  # the mask set last logged (False: none yet)
 
     def _context(self, rec: rr.RecordingStream, path: str) -> None:
         if path not in self._contexts:
@@ -54,12 +63,15 @@ class ImageBranchLogger:
             self._series.add(path)
         rec.log(path, rr.Scalars(float(value)))
 
-    def log(self, rec: rr.RecordingStream, result: Result) -> None:
-        details = result.segmentation_details.get(self.source)
-        if not isinstance(details, ImageSegmentationDetails):
-            return
+    def _log_mask_set(
+        self, rec: rr.RecordingStream, details: ImageSegmentationDetails, rocks: Sequence[RockCloud]
+    ) -> None:
+        """The entities of one mask set: ROIs, masks and model inputs (JPEG), the inference time, the labelled clouds
+        and the fused rocks."""
         clouds = {c.name: (c, f) for c, f in zip(details.clouds, details.fused_labels, strict=True)}
         if details.masks is not None:
+            per_image = details.masks.inference_s / max(len(details.masks.cameras), 1)
+            self._scalar(rec, "img/inference_ms", per_image * 1e3)
             for cm in details.masks.cameras:
                 base = f"world/aux/{cm.name}/image/img"
                 x0, y0, x1, y1 = cm.box.roi
@@ -79,11 +91,9 @@ class ImageBranchLogger:
                     labels = table[np.minimum(labels, len(table) - 1)] * (labels < len(table))
                 self._context(rec, f"{base}/masks")
                 rec.log(f"{base}/masks", rock_ids_image(labels))
-                rec.log(f"img/{cm.name}/input", rr.Image(cm.model_input))
-            self._scalar(rec, "img/mask_age_frames", details.mask_age_frames)
-            self._scalar(rec, "img/mask_age_s", details.mask_age_s)
-            per_image = details.masks.inference_s / max(len(details.masks.cameras), 1)
-            self._scalar(rec, "img/inference_ms", per_image * 1e3)
+                model_input = jpeg_image(cm.model_input)
+                if model_input is not None:
+                    rec.log(f"img/{cm.name}/input", model_input)
         for name, (cloud, fused) in clouds.items():
             table = fused_label_table(cloud.point_labels, fused)
             grid = f"world/aux/{name}/grid/img"
@@ -96,7 +106,6 @@ class ImageBranchLogger:
                 f"world/aux/img_rocks/{name}",
                 rr.Points3D(cloud.points_aux[::step], class_ids=np.asarray(fused[::step], np.uint16), radii=0.005),
             )
-        rocks = result.rock_clouds.get(self.source, ())
         self._context(rec, "world/img_rocks")
         rec.log(
             "world/img_rocks",
@@ -109,6 +118,21 @@ class ImageBranchLogger:
                 fill_mode="MajorWireframe",
             ),
         )
+
+    def log(self, rec: rr.RecordingStream, result: Result) -> None:
+        details = result.segmentation_details.get(self.source)
+        if not isinstance(details, ImageSegmentationDetails):
+            return
+        if details.masks is not None:
+            self._scalar(rec, "img/mask_age_frames", details.mask_age_frames)
+            self._scalar(rec, "img/mask_age_s", details.mask_age_s)
+        rocks = result.rock_clouds.get(self.source, ())
+        # The masks, their clouds and rocks change only with an inference: the steps that reuse a mask set (~2-3 of
+        # them while the model runs asynchronously) log only its age, and the viewer shows the set logged last.
+        mask_set = None if details.masks is None else (details.masks.frame_index, details.masks.stamp)
+        if mask_set != self._logged:
+            self._log_mask_set(rec, details, rocks)
+            self._logged = mask_set
         self._scalar(rec, "img/rocks", len(rocks))
 
 

@@ -45,7 +45,6 @@ from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -57,13 +56,12 @@ from pipeline.config import PipelineParams, PrioritisationParams, to_dict
 from pipeline.frames import CameraFrame, CameraResult, CameraTruth, Frame, Result
 from pipeline.image_segmentation import ImageSegmenter
 from workbench import rerun_image
-from workbench.rerun_images import depth_image, rock_annotations, rock_ids_image, segmentation_image
+from workbench.rerun_images import depth_image, jpeg_image, rock_annotations, rock_ids_image, segmentation_image
 from workbench.rerun_poses import log_poses
 
 MAX_POINTS_PER_CAMERA = 30_000  # 360 kB of positions a cloud: a frame logs six such clouds
 MAX_POINTS_PER_STACK = 30_000
 STACK_INTERMEDIATES = ("workspace", "box", "box_robot_free")
-JPEG_QUALITY = 80
 ROBOT_CLASS = 1
 # Per-camera point colours (RGB), cycled when there are more cameras.
 STACK_COLOURS = {
@@ -420,12 +418,9 @@ class RerunSink:
             rec.log(f"{base}/image", pinhole)
             self._last_pinhole[cam.name] = (cam.K.copy(), (h, w))
 
-        # OpenCV's encoder takes ~3 ms at 960x600 where Image.compress takes 10-35 ms: it keeps log_frame cheap. Its
-        # BGR order comes from cvtColor (0.1 ms) where a reversed view would be copied byte by byte (~1.9 ms).
-        bgr = cv2.cvtColor(cam.rgb, cv2.COLOR_RGB2BGR)
-        ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-        if ok:
-            rec.log(f"{base}/image/rgb", rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
+        jpeg = jpeg_image(cam.rgb)
+        if jpeg is not None:
+            rec.log(f"{base}/image/rgb", jpeg)
         else:
             self._warn(f"camera {cam.name}: JPEG encoding failed")
 

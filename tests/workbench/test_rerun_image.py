@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -108,6 +109,37 @@ def test_an_instance_without_depth_is_logged(tmp_path: Path) -> None:
     ImageBranchLogger().log(rec, result)
     rec.flush()
     rec.disconnect()
+
+
+def _rows(path: Path) -> dict[str, int]:
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(path).store().stream().to_chunks():
+        if not chunk.is_static:
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    return rows
+
+
+def test_a_mask_set_is_logged_once_and_its_age_every_step(tmp_path: Path) -> None:
+    # Steps 0 and 1 use one mask set (as the asynchronous branch reuses its latest), step 2 a new one.
+    _, result = _step()
+    details = result.segmentation_details["img"]
+    newer = dataclasses.replace(details, masks=dataclasses.replace(details.masks, frame_index=2, stamp=0.2))
+    steps = [result, result, dataclasses.replace(result, segmentation_details={"img": newer})]
+    rrd = tmp_path / "sets.rrd"
+    rec = rr.RecordingStream("test_img_sets")
+    rec.save(str(rrd))
+    logger = ImageBranchLogger()
+    for t, step in enumerate(steps):
+        rec.set_time("frame", sequence=t)
+        logger.log(rec, step)
+    rec.flush()
+    rec.disconnect()
+    rows = _rows(rrd)
+    for cam in ("left", "right"):
+        for path in (f"/world/aux/{cam}/image/img/masks", f"/img/{cam}/input", f"/world/aux/{cam}/grid/img/labels"):
+            assert rows[path] == 2, path
+    assert rows["/img/inference_ms"] == rows["/world/img_rocks"] == 2
+    assert rows["/img/mask_age_frames"] == rows["/img/rocks"] == 3
 
 
 def test_no_details_logs_nothing(tmp_path: Path) -> None:

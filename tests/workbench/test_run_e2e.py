@@ -51,16 +51,20 @@ def test_expected_entities_with_one_row_per_frame(rocks7_rrd):
     assert any(p.startswith("/timings/") for p in paths)
 
 
-def test_image_branch_is_logged_on_every_frame(tmp_path):
-    # The image branch runs asynchronously; each step logs the masks it uses, however old they are.
+def test_image_branch_is_logged_with_each_mask_set(tmp_path):
+    # The image branch runs asynchronously: each mask set is logged with the first step that uses it, its age with
+    # every step.
     rrd = tmp_path / "rocks7_img.rrd"
     assert run(scenario="rocks-7", frames=6, seed=0, rrd=rrd, image_branch=True) == 0
     rows = frame_rows(rrd)
+    sets = rows["/img/inference_ms"]
+    assert 1 <= sets <= 6
     for cam in ("left", "right"):
-        assert rows[f"/world/aux/{cam}/image/img/roi"] == 6
-        assert rows[f"/world/aux/{cam}/image/img/masks"] == 6
-        assert rows[f"/img/{cam}/input"] == 6
-    for stream in ("/img/mask_age_frames", "/img/mask_age_s", "/img/inference_ms", "/world/img_rocks"):
+        for stream in ("image/img/roi", "image/img/masks", "grid/img/labels"):
+            assert rows[f"/world/aux/{cam}/{stream}"] == sets, stream
+        assert rows[f"/img/{cam}/input"] == sets
+    assert rows["/world/img_rocks"] == sets
+    for stream in ("/img/mask_age_frames", "/img/mask_age_s", "/img/rocks"):
         assert rows[stream] == 6, stream
 
 
