@@ -94,6 +94,9 @@ class ImageBranchLogger:
                 model_input = jpeg_image(cm.model_input)
                 if model_input is not None:
                     rec.log(f"img/{cm.name}/input", model_input)
+                else:
+                    message = f"camera {cm.name}: JPEG encoding of the model input failed"
+                    rec.log("log", rr.TextLog(message, level=rr.TextLogLevel.WARN))
         for name, (cloud, fused) in clouds.items():
             table = fused_label_table(cloud.point_labels, fused)
             grid = f"world/aux/{name}/grid/img"

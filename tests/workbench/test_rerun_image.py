@@ -142,6 +142,23 @@ def test_a_mask_set_is_logged_once_and_its_age_every_step(tmp_path: Path) -> Non
     assert rows["/img/mask_age_frames"] == rows["/img/rocks"] == 3
 
 
+def test_a_model_input_that_fails_to_encode_is_a_warning(tmp_path: Path, monkeypatch) -> None:
+    import workbench.rerun_images
+
+    monkeypatch.setattr(workbench.rerun_images.cv2, "imencode", lambda *args: (False, np.zeros(0, np.uint8)))
+    _, result = _step()
+    rrd = tmp_path / "no_jpeg.rrd"
+    rec = rr.RecordingStream("test_img_no_jpeg")
+    rec.save(str(rrd))
+    rec.set_time("frame", sequence=0)
+    ImageBranchLogger().log(rec, result)
+    rec.flush()
+    rec.disconnect()
+    rows = _rows(rrd)
+    assert rows["/log"] == 2 and "/img/left/input" not in rows
+    assert rows["/world/aux/left/image/img/masks"] == 1
+
+
 def test_no_details_logs_nothing(tmp_path: Path) -> None:
     _, result = _step()
     rec = rr.RecordingStream("test_img_none")
