@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -172,7 +173,11 @@ def decode(
     size = size or output.shape[-1] * OUTPUT_STRIDE
     heat = torch.sigmoid(output[:, 0:1])
     k = 2 * config.peak_radius + 1
-    peaks = (F.max_pool2d(heat, k, 1, config.peak_radius) == heat) & (heat >= confidence_threshold)
+    # The window's maximum by OpenCV's dilation (out-of-image cells count for nothing, as max_pool2d's implicit -inf
+    # padding does): the same values, ~0.05 against 1.6-3.2 ms for two 120x120 maps (torch's max_pool2d).
+    window = np.ones((k, k), np.uint8)
+    pooled = torch.from_numpy(np.stack([cv2.dilate(h, window) for h in heat[:, 0].numpy()]))[:, None]
+    peaks = (pooled == heat) & (heat >= confidence_threshold)
     # Foreground probability and offsets at the input resolution (align_corners=False: cell i covers pixels
     # [4 i, 4 i + 4), its centre at 4 i + 1.5).
     up = F.interpolate(output[:, 1:4], size=(size, size), mode="bilinear", align_corners=False)

@@ -14,6 +14,7 @@ from pipeline.rock_model import (
     RockNet,
     RockNetConfig,
     RockNetModel,
+    _suppress_ties,
     decode,
     fuse_batchnorm,
     load_model,
@@ -75,6 +76,28 @@ def test_decode_saturated_plateau_is_one_peak() -> None:
     assert len(inst.scores) == 2
     assert sorted(inst.centres_px[:, 0].tolist()) == pytest.approx([17.5, 41.5])  # the plateaus' first cells
     assert inst.labels[29, 18] != inst.labels[29, 48] and (inst.labels[29, [18, 48]] > 0).all()
+
+
+def test_decode_peaks_are_torch_max_pool_peaks() -> None:
+    # decode finds a window's maximum with OpenCV's dilation; the peaks must be those of torch's max_pool2d (with its
+    # implicit -inf padding), on random heatmaps whose maxima also sit on the border and in quantised plateaus.
+    import torch.nn.functional as F
+
+    config = RockNetConfig()
+    k, r = 2 * config.peak_radius + 1, config.peak_radius
+    generator = torch.Generator().manual_seed(0)
+    for trial in range(20):
+        out = torch.randn((2, 4, 24, 28), generator=generator) * 3
+        if trial % 2:
+            out[:, 0] = torch.round(out[:, 0])  # ties: plateaus of equal cells
+        found = decode(out, config, confidence_threshold=0.6, size=96)
+        heat = torch.sigmoid(out[:, 0:1])
+        reference = (F.max_pool2d(heat, k, 1, r) == heat) & (heat >= 0.6)
+        for b, instances in enumerate(found):
+            rows, cols = _suppress_ties(*torch.nonzero(reference[b, 0], as_tuple=True), heat[b, 0], r)
+            cells = [(int(y), int(x)) for y, x in zip(rows, cols, strict=True)]
+            decoded = [(int(cy) // OUTPUT_STRIDE, int(cx) // OUTPUT_STRIDE) for cx, cy in instances.centres_px]
+            assert decoded == cells and cells  # the same peaks in the same order; random maps at 0.6 have some
 
 
 def test_fuse_batchnorm_keeps_outputs(tmp_path: Path) -> None:
