@@ -104,19 +104,14 @@ class Letterbox:
         s = np.array([self.scale_x, self.scale_y])
         return (xy + 0.5) / s - 0.5 + np.array(self.roi[:2])
 
-    def labels_to_roi(self, labels: np.ndarray) -> np.ndarray:
-        """(size, size) int label map of the input -> (y1 - y0, x1 - x0) labels of the ROI's pixels. Each image pixel
+    def labels_to_image(self, labels: np.ndarray, image_shape: Sequence[int]) -> np.ndarray:
+        """(size, size) int label map of the input -> (H, W) int32 of the image, 0 outside the ROI. Each image pixel
         takes the label of the input pixel its centre falls in (nearest neighbour)."""
         x0, y0, x1, y1 = self.roi
         cols = np.minimum(((np.arange(x0, x1) - x0 + 0.5) * self.scale_x).astype(np.int64), self.resized[0] - 1)
         rows = np.minimum(((np.arange(y0, y1) - y0 + 0.5) * self.scale_y).astype(np.int64), self.resized[1] - 1)
-        return np.asarray(labels)[rows[:, None], cols[None, :]]
-
-    def labels_to_image(self, labels: np.ndarray, image_shape: Sequence[int]) -> np.ndarray:
-        """(size, size) int label map of the input -> (H, W) int32 of the image, 0 outside the ROI."""
-        x0, y0, x1, y1 = self.roi
         out = np.zeros((int(image_shape[0]), int(image_shape[1])), np.int32)
-        out[y0:y1, x0:x1] = self.labels_to_roi(labels)
+        out[y0:y1, x0:x1] = np.asarray(labels)[rows[:, None], cols[None, :]]
         return out
 
 
@@ -161,16 +156,15 @@ def load_instance_model(path: str | Path = "", num_threads: int | None = None) -
 def to_image_instances(instances: Instances, box: Letterbox, image_shape: Sequence[int], min_area_px: int) -> Instances:
     """Model-input instances -> full-image instances: mapped back, those under `min_area_px` dropped, renumbered by
     decreasing score (label 1 = the most confident)."""
-    # Counted and relabelled over the ROI only (a third of a 960x600 image), the rest of the image being 0.
-    in_roi = box.labels_to_roi(instances.labels)
+    full = box.labels_to_image(instances.labels, image_shape)
+    x0, y0, x1, y1 = box.roi
+    in_roi = full[y0:y1, x0:x1]  # counted and relabelled over the ROI only (a third of a 960x600 image), the rest 0
     k = len(instances.scores)
     area = np.bincount(in_roi.ravel(), minlength=k + 1)[1 : k + 1]
     order = [i for i in np.argsort(-instances.scores, kind="stable") if area[i] >= min_area_px]
     relabel = np.zeros(k + 1, np.int32)
     relabel[np.asarray(order, np.int64) + 1] = np.arange(1, len(order) + 1)
-    full = np.zeros((int(image_shape[0]), int(image_shape[1])), np.int32)
-    x0, y0, x1, y1 = box.roi
-    full[y0:y1, x0:x1] = relabel[in_roi]
+    in_roi[...] = relabel[in_roi]
     centres = instances.centres_px.reshape(-1, 2)
     centres = box.input_to_image(centres[order]).astype(np.float32) if len(centres) == k else np.zeros((0, 2))
     return Instances(full, instances.scores[order].astype(np.float32), centres)
