@@ -23,6 +23,7 @@ limits) is checked afterwards on the merged poses (`pipeline.kinematics`).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -210,15 +211,15 @@ class GeneratedPoses:
     hard_rejected: int
 
 
-def laid_apart(clouds: list[np.ndarray], gap_m: float) -> np.ndarray:
-    """(n_k, 3) clouds -> (sum n_k, 3) float64 their points, cloud k shifted along x by k times their largest extent
-    plus `gap_m`, so that no two clouds come within `gap_m` of each other: one neighbour search over them all
-    finds what one search per cloud would, without Open3D's and SciPy's per-call costs (a 7-rock frame's normals and
-    clusters: ~20 ms in one search, 22-26 ms in seven)."""
-    every = np.concatenate(clouds).astype(np.float64, copy=False)
-    step = float(np.ptp(every, axis=0).max()) + gap_m
-    shift = np.repeat(np.arange(len(clouds)) * step, [len(c) for c in clouds])
-    return every + np.column_stack([shift, np.zeros_like(shift), np.zeros_like(shift)])
+def laid_apart(points: np.ndarray, sizes: Sequence[int], gap_m: float) -> np.ndarray:
+    """(sum n_k, 3) points of consecutive clouds of `sizes` n_k -> float64 the same points, cloud k shifted along x
+    by k times their largest extent plus `gap_m`, so that no two clouds come within `gap_m` of each other: one
+    neighbour search over them all finds what one search per cloud would, without Open3D's and SciPy's per-call
+    costs (a 7-rock frame's normals and clusters: ~20 ms in one search, 22-26 ms in seven)."""
+    points = np.asarray(points, np.float64)
+    step = float(np.ptp(points, axis=0).max()) + gap_m
+    shift = np.repeat(np.arange(len(sizes)) * step, sizes)
+    return points + np.column_stack([shift, np.zeros_like(shift), np.zeros_like(shift)])
 
 
 def generate_poses(
@@ -232,8 +233,9 @@ def generate_poses(
     rocks = [rock for rock in rocks if len(rock.points_base)]
     protos: list[ProtoPose] = []
     if rocks:
+        points = np.concatenate([rock.points_base for rock in rocks])
         gap_m = 1.0 + max(params.normal_radius_m, params.cluster_eps)
-        points_apart = laid_apart([rock.points_base for rock in rocks], gap_m)
+        points_apart = laid_apart(points, [len(rock.points_base) for rock in rocks], gap_m)
         normals = surface_normals(points_apart, params)
         labels = cluster_normals(points_apart, normals, params)
         start, first_label = 0, 0
@@ -243,7 +245,6 @@ def generate_poses(
             local = np.where(rock_labels >= 0, rock_labels - first_label, -1)
             protos += proto_poses(rock, normals[rock_slice], local, params)
             start, first_label = rock_slice.stop, max(first_label, int(rock_labels.max(initial=-1)) + 1)
-        points = np.concatenate([rock.points_base for rock in rocks])
     else:
         points, normals, labels = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
     soft = [p for p in protos if passes_soft_filter(p, params)]
