@@ -25,12 +25,11 @@ from collections.abc import Sequence
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
-from scipy.spatial.transform import Rotation
 
 from pipeline.breaking_poses import RockCloud
 from pipeline.frames import Result
 from pipeline.image_segmentation import ImageSegmentationDetails
-from workbench.rerun_images import depth_image, jpeg_image, rock_annotations, rock_ids_image
+from workbench.rerun_images import depth_image, jpeg_image, rock_annotations, rock_boxes, rock_ids_image
 
 MAX_POINTS_PER_CAMERA = 20_000
 
@@ -112,13 +111,12 @@ class ImageBranchLogger:
         self._context(rec, "world/img_rocks")
         rec.log(
             "world/img_rocks",
-            rr.Boxes3D(
-                centers=[r.centre_base for r in rocks],
-                half_sizes=[r.half_extents for r in rocks],
-                quaternions=[rr.Quaternion(xyzw=Rotation.from_matrix(r.rotation_base).as_quat()) for r in rocks],
-                class_ids=[r.rock_id for r in rocks],
-                labels=[f"img rock {r.rock_id}: {r.volume_m3 * 1e3:.1f} L" for r in rocks],
-                fill_mode="MajorWireframe",
+            rock_boxes(
+                [r.rock_id for r in rocks],
+                [r.centre_base for r in rocks],
+                [r.rotation_base for r in rocks],
+                [r.half_extents for r in rocks],
+                [f"img rock {r.rock_id}: {r.volume_m3 * 1e3:.1f} L" for r in rocks],
             ),
         )
 

@@ -50,13 +50,19 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun_cli
 from rerun.urdf import UrdfJoint, UrdfTree
-from scipy.spatial.transform import Rotation
 
 from pipeline.config import PipelineParams, PrioritisationParams, to_dict
 from pipeline.frames import CameraFrame, CameraResult, CameraTruth, Frame, Result
 from pipeline.image_segmentation import ImageSegmenter
 from workbench import rerun_image
-from workbench.rerun_images import depth_image, jpeg_image, rock_annotations, rock_ids_image, segmentation_image
+from workbench.rerun_images import (
+    depth_image,
+    jpeg_image,
+    rock_annotations,
+    rock_boxes,
+    rock_ids_image,
+    segmentation_image,
+)
 from workbench.rerun_poses import log_poses
 
 MAX_POINTS_PER_CAMERA = 30_000  # 360 kB of positions a cloud: a frame logs six such clouds
@@ -490,18 +496,14 @@ class RerunSink:
             rr.Points3D(result.cloud_rocks_aux, class_ids=np.asarray(result.rock_labels, np.uint16), radii=0.005),
         )
         rocks = result.rocks
-        # One Rotation for all the boxes: 0.07 against 0.43 ms for 7 rocks, a call each.
-        xyzw = Rotation.from_matrix(np.stack([r.rotation for r in rocks])).as_quat() if rocks else np.zeros((0, 4))
-        quaternions = [rr.Quaternion(xyzw=q) for q in xyzw]
         rec.log(
             "world/aux/rocks",
-            rr.Boxes3D(
-                centers=[r.centre for r in rocks],
-                half_sizes=[r.half_extents for r in rocks],
-                quaternions=quaternions,
-                class_ids=[r.rock_id for r in rocks],
-                labels=[f"rock {r.rock_id}: {r.volume_m3 * 1e3:.1f} L" for r in rocks],
-                fill_mode="MajorWireframe",
+            rock_boxes(
+                [r.rock_id for r in rocks],
+                [r.centre for r in rocks],
+                [r.rotation for r in rocks],
+                [r.half_extents for r in rocks],
+                [f"rock {r.rock_id}: {r.volume_m3 * 1e3:.1f} L" for r in rocks],
             ),
         )
 

@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 from rerun.chunk import RrdReader
+from scipy.spatial.transform import Rotation
 
-from workbench.rerun_images import depth_image, rock_ids_image, segmentation_image
+from workbench.rerun_images import depth_image, rock_boxes, rock_ids_image, segmentation_image
 
 
 def logged_values(path: Path) -> dict[str, list]:
@@ -69,3 +70,29 @@ def test_rock_ids_log_as_uint8_while_they_fit_else_uint16(tmp_path: Path) -> Non
     values = logged_values(rrd)
     for name in ("small", "large"):
         assert values[f"/ours/{name}"] == values[f"/theirs/{name}"], name
+
+
+def test_rock_boxes_log_as_one_rotation_per_box_does(tmp_path: Path) -> None:
+    # The rotations converted in one call give each box the quaternion a call of its own gives; no rocks, no boxes.
+    rotations = Rotation.from_euler("xyz", [[0.1, 0.2, 0.3], [1.0, -0.5, 2.0]]).as_matrix()
+    centres, half = np.array([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]), np.array([[0.1, 0.2, 0.3], [0.2, 0.2, 0.1]])
+    theirs = rr.Boxes3D(
+        centers=centres,
+        half_sizes=half,
+        quaternions=[rr.Quaternion(xyzw=Rotation.from_matrix(R).as_quat()) for R in rotations],
+        class_ids=[1, 2],
+        labels=["a", "b"],
+        fill_mode="MajorWireframe",
+    )
+    rrd = tmp_path / "boxes.rrd"
+    rec = rr.RecordingStream("test_rock_boxes")
+    rec.set_sinks(rr.FileSink(str(rrd)))
+    rec.set_time("frame", sequence=0)
+    rec.log("ours", rock_boxes([1, 2], centres, rotations, half, ["a", "b"]))
+    rec.log("theirs", theirs)
+    rec.log("none", rock_boxes([], [], [], [], []))
+    rec.flush()
+    rec.disconnect()
+    values = logged_values(rrd)
+    assert values["/ours"] == values["/theirs"]
+    assert "/none" in values
