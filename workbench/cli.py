@@ -17,7 +17,6 @@ from pipeline.config import (
     load_robot_calibration,
     to_dict,
 )
-from pipeline.frames import Frame, Result
 from workbench.bags import BagError, BagSink, BagSource, output_stamps
 from workbench.calibrate import calibrate_icp, calibrate_keypoint_dataset, calibrate_keypoints, gui
 from workbench.eval.calibration import eval_calibration
@@ -119,7 +118,7 @@ def run(
             one; off by default (on 2 cores it takes the poses output past 120 ms; see workbench/pipelines.py).
     """
     from workbench.observer_process import ObserverProcess
-    from workbench.rerun_sink import RerunSink, logged_parts
+    from workbench.rerun_sink import RerunSink, SinkFeed
     from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
 
     machine_path = machine or DEFAULT_MACHINE
@@ -167,10 +166,7 @@ def run(
 
             frames_in = calibrated_frames(frame_source, load_camera_calibration(cameras))
 
-        def log_frame(frame: Frame, result: Result) -> None:
-            sink.call("log_frame", *logged_parts(frame, result))
-
-        observers, current_params = [log_frame], (lambda: pipeline_params)
+        observers, current_params = [SinkFeed(sink.method("log_frame"))], (lambda: pipeline_params)
         if out_sink is not None:
             observers.append(out_sink.log_frame)
         if serve:

@@ -21,6 +21,7 @@ Entity layout (one colour per fused rock label, the same in the masks, the grid 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 import rerun as rr
@@ -32,6 +33,19 @@ from pipeline.image_segmentation import ImageSegmentationDetails
 from workbench.rerun_images import depth_image, jpeg_image, rock_annotations, rock_boxes, rock_ids_image
 
 MAX_POINTS_PER_CAMERA = 20_000
+
+
+def mask_set_key(details: ImageSegmentationDetails) -> tuple[int, float] | None:
+    """Which mask set `details` holds: the frame index and stamp its inference ran on; None before the first one."""
+    return None if details.masks is None else (details.masks.frame_index, details.masks.stamp)
+
+
+def without_mask_set(details: ImageSegmentationDetails) -> ImageSegmentationDetails:
+    """`details` less its mask set's arrays (masks, model inputs, labelled clouds): all that `ImageBranchLogger` reads
+    of a step that reuses a set it has logged (its key and age)."""
+    if details.masks is None:
+        return details
+    return replace(details, masks=replace(details.masks, cameras=()), clouds=(), fused_labels=())
 
 
 def fused_label_table(point_labels: np.ndarray, fused_labels: np.ndarray) -> np.ndarray:
@@ -130,7 +144,7 @@ class ImageBranchLogger:
         rocks = result.rock_clouds.get(self.source, ())
         # The masks, their clouds and rocks change only with an inference: the steps that reuse a mask set (~2-3 of
         # them while the model runs asynchronously) log only its age, and the viewer shows the set logged last.
-        mask_set = None if details.masks is None else (details.masks.frame_index, details.masks.stamp)
+        mask_set = mask_set_key(details)
         if mask_set != self._logged:
             self._log_mask_set(rec, details, rocks)
             self._logged = mask_set

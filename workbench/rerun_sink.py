@@ -41,7 +41,7 @@ import subprocess
 import time
 import urllib.parse
 import urllib.request
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -53,7 +53,7 @@ from rerun.urdf import UrdfJoint, UrdfTree
 
 from pipeline.config import PipelineParams, PrioritisationParams, to_dict
 from pipeline.frames import CameraFrame, CameraResult, CameraTruth, Frame, Result
-from pipeline.image_segmentation import ImageSegmenter
+from pipeline.image_segmentation import ImageSegmentationDetails, ImageSegmenter
 from workbench import rerun_image
 from workbench.rerun_images import (
     depth_image,
@@ -115,11 +115,15 @@ def _logged_truth(truth: CameraTruth, stride: int) -> CameraTruth:
     )
 
 
-def logged_parts(frame: Frame, result: Result) -> tuple[Frame, Result]:
+def logged_parts(frame: Frame, result: Result, logged_mask_set: object = False) -> tuple[Frame, Result]:
     """The frame and result with only what `RerunSink.log_frame` logs, clouds already decimated and the truth masks
     already on the cloud's grid: 16.7 of the 28.4 MB a replayed 2-camera frame and its result hold (21.1 MB with
     full-resolution truth masks), so that handing them to a sink in another process is cheap
-    (workbench/observer_process.py). Logging the parts writes the same recording as logging the whole."""
+    (workbench/observer_process.py). Logging the parts writes the same recording as logging the whole.
+
+    `logged_mask_set`: the key (`rerun_image.mask_set_key`) of the image branch's mask set the sink has logged; a
+    step that reuses that set comes without its arrays (`rerun_image.without_mask_set`), which the sink would not
+    log again. The default, False, is no set's key."""
     truth = frame.truth
     if truth is not None:
         strides = {c.name: c.stride for c in result.cameras}
@@ -146,9 +150,35 @@ def logged_parts(frame: Frame, result: Result) -> tuple[Frame, Result]:
         cloud_box_aux=_decimated(result.cloud_box_aux, MAX_POINTS_PER_STACK),
         cloud_box_robot_free_aux=_decimated(result.cloud_box_robot_free_aux, MAX_POINTS_PER_STACK),
         rock_clouds={k: v for k, v in result.rock_clouds.items() if k in kept_sources},
-        segmentation_details={k: v for k, v in result.segmentation_details.items() if k in kept_sources},
+        segmentation_details={
+            k: rerun_image.without_mask_set(v) if _reuses(v, logged_mask_set) else v
+            for k, v in result.segmentation_details.items()
+            if k in kept_sources
+        },
     )
     return replace(frame, truth=truth), result
+
+
+def _reuses(details: object, logged_mask_set: object) -> bool:
+    return isinstance(details, ImageSegmentationDetails) and rerun_image.mask_set_key(details) == logged_mask_set
+
+
+class SinkFeed:
+    """An observer of the live loop that hands each step's `logged_parts` to `log_frame` (a sink's, e.g. through
+    `ObserverProcess.method`), each mask set of the image branch with its arrays until one call has taken it: the
+    ~2-3 steps that reuse a set while the model runs asynchronously then send ~8.4 MB less (two cameras' full-image
+    masks, model inputs and labelled clouds), which the sink would skip. A call that raises leaves the set to be sent
+    whole again."""
+
+    def __init__(self, log_frame: Callable[[Frame, Result], object]) -> None:
+        self._log_frame = log_frame
+        self._logged: object = False  # mask_set_key of the last set a call took (False: none)
+
+    def __call__(self, frame: Frame, result: Result) -> None:
+        self._log_frame(*logged_parts(frame, result, self._logged))
+        details = result.segmentation_details.get(ImageSegmenter.name)
+        if isinstance(details, ImageSegmentationDetails):
+            self._logged = rerun_image.mask_set_key(details)
 
 
 def _transform(T_parent_child: np.ndarray) -> rr.Transform3D:

@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
 
@@ -13,6 +14,7 @@ from pipeline.config import ImageSegmentationParams, PipelineParams
 from pipeline.frames import CameraFrame, CameraResult, Frame, Result
 from pipeline.image_segmentation import ImageSegmenter, Instances
 from workbench.rerun_image import ImageBranchLogger, camera_views, fused_label_table
+from workbench.rerun_sink import RerunSink, SinkFeed
 
 
 class _SquareModel:
@@ -140,6 +142,63 @@ def test_a_mask_set_is_logged_once_and_its_age_every_step(tmp_path: Path) -> Non
             assert rows[path] == 2, path
     assert rows["/img/inference_ms"] == rows["/world/img_rocks"] == 2
     assert rows["/img/mask_age_frames"] == rows["/img/rocks"] == 3
+
+
+def _reused_then_new() -> list[tuple[Frame, Result]]:
+    """Frames 0 and 1 use one mask set, frame 2 a new one."""
+    frame, result = _step()
+    details = result.segmentation_details["img"]
+    newer = dataclasses.replace(details, masks=dataclasses.replace(details.masks, frame_index=2, stamp=0.2))
+    results = [result, result, dataclasses.replace(result, segmentation_details={"img": newer})]
+    return [(dataclasses.replace(frame, index=t), r) for t, r in enumerate(results)]
+
+
+def _values(path: Path) -> dict[str, list]:
+    """Entity path -> its rows' component values on the `frame` timeline, in order."""
+    values: dict[str, list] = {}
+    for chunk in RrdReader(path).store().stream().to_chunks():
+        if not chunk.is_static and "frame" in chunk.timeline_names:
+            batch = chunk.to_record_batch()
+            columns = sorted(name for name in batch.schema.names if ":" in name)
+            values.setdefault(chunk.entity_path, []).append({c: batch.column(c).to_pylist() for c in columns})
+    return values
+
+
+def test_the_sink_feed_sends_each_mask_set_once_and_logs_what_the_whole_results_log(tmp_path: Path) -> None:
+    steps = _reused_then_new()
+    taken: list[Result] = []
+    feed = SinkFeed(lambda frame, result: taken.append(result))
+    for step in steps:
+        feed(*step)
+    sent = [r.segmentation_details["img"] for r in taken]
+    assert [len(d.masks.cameras) for d in sent] == [2, 0, 2] and [len(d.clouds) for d in sent] == [2, 0, 2]
+    assert [d.mask_age_frames for d in sent] == [0, 0, 0] and len(taken[1].rock_clouds["img"]) == 2
+
+    for name, feed_of in (("whole", lambda sink: sink.log_frame), ("fed", lambda sink: SinkFeed(sink.log_frame))):
+        sink = RerunSink("test_feed", tmp_path / f"{name}.rrd")
+        observe = feed_of(sink)
+        for step in steps:
+            observe(*step)
+        sink.close()
+    whole, fed = _values(tmp_path / "whole.rrd"), _values(tmp_path / "fed.rrd")
+    assert "/world/aux/left/image/img/masks" in whole and fed == whole
+
+
+def test_the_sink_feed_sends_a_set_whole_again_after_a_failed_call() -> None:
+    steps = _reused_then_new()
+    taken: list[Result] = []
+
+    def fails_first(frame: Frame, result: Result) -> None:
+        taken.append(result)
+        if len(taken) == 1:
+            raise RuntimeError("the sink is gone")
+
+    feed = SinkFeed(fails_first)
+    with pytest.raises(RuntimeError, match="gone"):
+        feed(*steps[0])
+    feed(*steps[1])
+    feed(*steps[1])
+    assert [len(r.segmentation_details["img"].masks.cameras) for r in taken] == [2, 2, 0]
 
 
 def test_a_model_input_that_fails_to_encode_is_a_warning(tmp_path: Path, monkeypatch) -> None:
