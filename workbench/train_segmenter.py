@@ -38,6 +38,10 @@ After the second run the heatmap's peaks were under-confident (many true rocks p
 0.75: validation AP50 0.84 at 0.5, 0.20 at 0.75); the validation AP50 rose with more epochs. (10
 epochs from scratch on 192x192 crops learned far slower: heatmap loss ~1.8 after 5 epochs against 0.86 after 3 on
 256x256 crops.) Evaluation seeds are >= 1000.
+Two further fine-tunes of these weights were not shipped: more epochs (seed 4, 40 epochs, lr 0.0015) and twice the
+data (`--sim-configs 240 --seed 5 --epochs 22 --lr 0.0015`: 33.6 min, validation AP50 0.93, exact count 73.8 %).
+On seeds 1000-1029 (30 configs x 10 frames) the second counted 1/2/3/5/7 rocks exactly in 99.0/99.3/96.7/85.3/69.0
+% of frames against these weights' 99.0/98.7/93.3/85.0/74.3 %: better with few rocks, worse with seven.
 """
 
 from __future__ import annotations
