@@ -81,16 +81,38 @@ def test_click_on_the_image_stores_the_keypoint_at_that_pixel(browser):
     try:
         page, client = _open(browser, app)
         app.gui_frame.value = "hammer"
+        reports: list[tuple[float, np.ndarray, np.ndarray]] = []  # when the page reported its view: position, forward
+        client.camera.on_update(
+            lambda cam: reports.append((time.monotonic(), np.array(cam.position), vtf.SO3(cam.wxyz).as_matrix()[:, 2]))
+        )
         app.view_from_camera(client)
         eye = app.session.cameras.T_aux_cams["left"][:3, 3]
-        wait_for(lambda: np.allclose(client.camera.position, eye, atol=1e-3), what="the view to move")
-        time.sleep(1.0)  # let the page render the new view
+        towards_image = app.plane().T_aux_plane[:3, 3] - eye
+        towards_image /= np.linalg.norm(towards_image)
+        canvas = page.query_selector("canvas")
+
+        def view_settled() -> bool:
+            # The server's copy of the view changes the moment it is set; the page applies it over a few frames, and
+            # a fixed wait once let CI click a view that was not yet the one set (20 image pixels off).
+            if not reports:
+                return False
+            t, position, forward = reports[-1]
+            if (
+                time.monotonic() - t < 0.5
+                or not np.allclose(position, eye, atol=1e-3)
+                or forward @ towards_image < 0.9999
+            ):
+                return False
+            box, cam = canvas.bounding_box(), client.camera
+            return abs(box["width"] / box["height"] - cam.image_width / cam.image_height) < 1e-2
+
+        wait_for(view_settled, what="the page to report the new view and hold it")
         u, v = 30.0, 17.0
         cam = client.camera
         T_world_view = vtf.SE3.from_rotation_and_translation(vtf.SO3(np.asarray(cam.wxyz)), np.asarray(cam.position))
         p = T_world_view.inverse().apply(app.plane().world(u, v))  # OpenCV view frame: x right, y down, z forward
         f = 0.5 * cam.image_height / np.tan(cam.fov / 2)
-        box = page.query_selector("canvas").bounding_box()
+        box = canvas.bounding_box()
         scale = box["height"] / cam.image_height
         x = box["x"] + box["width"] / 2 + f * p[0] / p[2] * scale
         y = box["y"] + box["height"] / 2 + f * p[1] / p[2] * scale
@@ -98,7 +120,7 @@ def test_click_on_the_image_stores_the_keypoint_at_that_pixel(browser):
         wait_for(lambda: app.session.get("left", 0, "hammer") is not None, what="the keypoint")
         k = app.session.get("left", 0, "hammer")
         # One image pixel spans ~10 screen pixels here; a click lands within a fraction of one.
-        assert abs(k.u - u) < 0.5 and abs(k.v - v) < 0.5, (k.u, k.v)
+        assert abs(k.u - u) < 0.5 and abs(k.v - v) < 0.5, (k.u, k.v, len(reports), cam.position, cam.wxyz, cam.fov, box)
         page.wait_for_function("() => document.body.innerText.includes('hammer')")
     finally:
         app.server.stop()
