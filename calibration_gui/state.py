@@ -63,6 +63,7 @@ TUNABLES: tuple[Tunable, ...] = (
     Tunable("background.lambda_frames", "background lambda [frames]", 0, 100, 1, integer=True),
     Tunable("self_filter.link_padding_m", "self-filter link padding [m]", 0.0, 0.3, 0.005),
     Tunable("self_filter.cylinder_padding_m", "self-filter cylinder padding [m]", 0.0, 0.3, 0.005),
+    Tunable("image_segmentation.min_interval_s", "image masks min interval [s]", 0.0, 2.0, 0.05),
 )
 
 

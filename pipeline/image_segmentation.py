@@ -407,10 +407,11 @@ class ImageSegmenter:
     With `params.image_segmentation.inference` "async" the branch runs on one worker thread: the model, then the
     labelled clouds of the same frame's depth, their fusion and the rocks, then the rocks' stage-4 poses with the
     generator the runner passes (so that the image branch adds next to nothing to the pipeline's thread). Each step
-    first takes the output that finished, then submits its own frame if the worker is free, and uses the latest
-    output: masks, rocks and poses as old as the frame they were computed on (the paper's quasi-static assumption;
-    their age is recorded). Only while none has ever finished does a step wait (`wait_first`, default True; False:
-    no rocks then). "sync" runs steps 1-5 on the step's own frame and leaves the poses to stage 4.
+    first takes the output that finished, then submits its own frame if the worker is free and `min_interval_s` has
+    passed since the frame it took last (by their stamps), and uses the latest output: masks, rocks and poses as old
+    as the frame they were computed on (the paper's quasi-static assumption; their age is recorded). Only while none
+    has ever finished does a step wait (`wait_first`, default True; False: no rocks then). "sync" runs steps 1-5 on
+    the step's own frame and leaves the poses to stage 4.
     """
 
     name = "img"
@@ -424,6 +425,7 @@ class ImageSegmenter:
         self._executor: ThreadPoolExecutor | None = None
         self._future: Future[BranchOutput] | None = None
         self._latest: BranchOutput | None = None
+        self._submitted_stamp: float | None = None  # of the last frame the worker took
         self._lock = threading.Lock()
 
     def model(self, params: ImageSegmentationParams) -> InstanceModel:
@@ -437,6 +439,13 @@ class ImageSegmenter:
         if self._future is not None and self._future.done():
             future, self._future = self._future, None
             self._latest = future.result()  # an exception in the worker surfaces here
+
+    def _due(self, stamp: float, min_interval_s: float) -> bool:
+        """Whether a frame stamped `stamp` goes to the free worker: the first, one `min_interval_s` or more after the
+        last it took, or one stamped before it (a source that started again)."""
+        last = self._submitted_stamp
+        # The tolerance keeps 10 Hz stamps (0.1 s apart in floating point) from missing an interval of 0.5 s.
+        return last is None or stamp < last or stamp - last >= min_interval_s - 1e-6
 
     def output(
         self,
@@ -453,7 +462,8 @@ class ImageSegmenter:
             return self._latest
         with self._lock:
             self._collect()
-            if self._future is None:
+            if self._future is None and self._due(frame.stamp, params.image_segmentation.min_interval_s):
+                self._submitted_stamp = frame.stamp
                 if self._executor is None:
                     # The pipeline's threads wait for none of the worker's results (only the first step does), so it
                     # runs at a lower priority (`worker_nice`) and leaves them the CPU they need.
@@ -500,3 +510,4 @@ class ImageSegmenter:
             self._executor.shutdown(wait=True)
             self._executor = None
         self._future = None
+        self._submitted_stamp = None

@@ -178,7 +178,7 @@ def profile(steps: Sequence[Step], windows: Sequence[int] = WINDOWS) -> dict:
         "untimed": {"ms_p50": untimed_p50, "ms_p95": untimed_p95},
     }
     ages = np.array([s.mask_age_frames for s in steps if s.mask_age_frames is not None and s.mask_age_frames >= 0])
-    if len(ages):  # the asynchronous image branch trades the masks' age for the poses' rate (worker_nice)
+    if len(ages):  # the asynchronous image branch trades the masks' age for the poses' rate
         metrics["image_masks"] = {
             "age_frames_mean": float(ages.mean()),
             "age_frames_p50": float(np.median(ages)),

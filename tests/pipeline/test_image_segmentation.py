@@ -286,9 +286,11 @@ def _frame_and_cameras(index: int) -> tuple[Frame, tuple[CameraResult, ...]]:
     return Frame(index, index * 0.1, tuple(cams), np.zeros(4)), tuple(results)
 
 
-def _params(asynchronous: bool) -> PipelineParams:
+def _params(asynchronous: bool, min_interval_s: float = 0.0) -> PipelineParams:
     inference = "async" if asynchronous else "sync"
-    seg = ImageSegmentationParams(rois=(), min_mask_area_px=1, inference=inference, mask_erosion_px=0)
+    seg = ImageSegmentationParams(
+        rois=(), min_mask_area_px=1, inference=inference, mask_erosion_px=0, min_interval_s=min_interval_s
+    )
     return PipelineParams(image_segmentation=seg)
 
 
@@ -322,6 +324,27 @@ def test_segmenter_asynchronous_reuses_latest_masks_and_records_their_age() -> N
     finally:
         model.release.set()
         segmenter.close()
+
+
+def test_segmenter_asynchronous_takes_a_frame_once_its_interval_has_passed() -> None:
+    segmenter = ImageSegmenter(_SquareModel())
+    params = _params(True, min_interval_s=0.3)
+    used = []  # the frame whose masks each step used, the worker left free before every step
+    try:
+        for index in range(8):  # stamps 0.0, 0.1, ..., 0.7 s
+            used.append(segmenter.segment(*_frame_and_cameras(index), np.eye(4), params).details.masks.frame_index)
+            if segmenter._future is not None:
+                segmenter._future.result(10.0)
+        # Frames 0, 3 and 6 went to the worker (each 0.3 s after the last); a step uses the latest that finished.
+        assert used == [0, 0, 0, 0, 3, 3, 3, 6]
+        restarted = segmenter.segment(*_frame_and_cameras(1), np.eye(4), params)  # a stamp before the last one
+        segmenter._future.result(10.0)
+        assert restarted.details.masks.frame_index == 6
+        assert segmenter.segment(*_frame_and_cameras(2), np.eye(4), params).details.masks.frame_index == 1
+    finally:
+        segmenter.close()
+    with pytest.raises(ConfigError, match="min_interval_s"):
+        ImageSegmentationParams(min_interval_s=-0.1)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is Linux's")
