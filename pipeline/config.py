@@ -249,11 +249,11 @@ class ImageSegmentationParams:
     min_interval_s: float = 0.5
     """"async": a frame goes to the worker only when its stamp is at least this much after the last frame it took
     (0: whenever the worker is free), so that the branch leaves the pipeline the CPU it needs; its masks are then up
-    to this much older. On 2 cores, 64 recorded sweep-7 frames at 10 Hz, in the live loop with the Rerun sink
-    (`workbench run --replay --image-branch`), 3 interleaved pairs: 0.5 s: 8.2-9.2 Hz, masks 3.9 frames old on
-    average; 0: 7.0-7.4 Hz, 2.4-2.7 frames. Later, 3 rounds: without the branch 10.4-11.6 Hz, 0.5 s 9.2-10.3 Hz, 1 s
-    8.8-10.6 Hz (6.0-6.7 frames). `workbench bench --image-branch` (no logging): poses at 10.1 Hz (p50 97 ms) against
-    8.9-9.8 Hz (98-110 ms) at 0. So 0.5 s (~0.4 s old masks, which the paper's quasi-static grate allows)."""
+    to this much older. On 2 cores, recorded sweep-7 frames at 10 Hz: the live loop with the Rerun sink (`workbench
+    run --replay --image-branch`, 64 frames, 3 interleaved pairs) at 0.5 s: 8.2-9.2 Hz, masks 3.9 frames old on
+    average; at 0: 7.0-7.4 Hz, 2.4-2.7 frames; at 1 s no faster than 0.5 s. `workbench bench --image-branch` (200
+    frames, no logging): poses at 12.9 / 10.9 Hz, 4.0 frames, against 10.3 Hz, 2.4 frames at 0, and 12.8 / 12.0 Hz
+    without the branch. At 0.5 s the masks are ~0.4 s old, which the paper's quasi-static grate allows."""
     worker_nice: int = 10
     """Niceness (0-19) of the "async" branch's worker thread and the threads it starts, set when the worker starts
     (Linux; elsewhere it runs at the pipeline's priority). The branch then takes the CPU the pipeline leaves: its
