@@ -442,10 +442,11 @@ class ImageSegmenter:
 
     def _due(self, stamp: float, min_interval_s: float) -> bool:
         """Whether a frame stamped `stamp` goes to the free worker: the first, one `min_interval_s` or more after the
-        last it took, or one stamped before it (a source that started again)."""
+        last it took, or one stamped at or before it (a source that started again, or a clock that stands still,
+        which would otherwise keep the first masks for ever)."""
         last = self._submitted_stamp
         # The tolerance keeps 10 Hz stamps (0.1 s apart in floating point) from missing an interval of 0.5 s.
-        return last is None or stamp < last or stamp - last >= min_interval_s - 1e-6
+        return last is None or stamp <= last or stamp - last >= min_interval_s - 1e-6
 
     def output(
         self,

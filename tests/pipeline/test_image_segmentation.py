@@ -341,6 +341,12 @@ def test_segmenter_asynchronous_takes_a_frame_once_its_interval_has_passed() -> 
         segmenter._future.result(10.0)
         assert restarted.details.masks.frame_index == 6
         assert segmenter.segment(*_frame_and_cameras(2), np.eye(4), params).details.masks.frame_index == 1
+        frame, cameras = _frame_and_cameras(1)  # stamped as frame 1, the last one taken
+        for index in (3, 4):  # a clock that stands still: each frame goes, rather than none ever again
+            segmenter.segment(dataclasses.replace(frame, index=index), cameras, np.eye(4), params)
+            assert segmenter._future is not None
+            segmenter._future.result(10.0)
+        assert segmenter.segment(*_frame_and_cameras(5), np.eye(4), params).details.masks.frame_index == 4
     finally:
         segmenter.close()
     with pytest.raises(ConfigError, match="min_interval_s"):
