@@ -42,6 +42,10 @@ Two further fine-tunes of these weights were not shipped: more epochs (seed 4, 4
 data (`--sim-configs 240 --seed 5 --epochs 22 --lr 0.0015`: 33.6 min, validation AP50 0.93, exact count 73.8 %).
 On seeds 1000-1029 (30 configs x 10 frames) the second counted 1/2/3/5/7 rocks exactly in 99.0/99.3/96.7/85.3/69.0
 % of frames against these weights' 99.0/98.7/93.3/85.0/74.3 %: better with few rocks, worse with seven.
+Three more fine-tunes of these weights, judged on rocks-7 seeds 920-959 (20 + 20 configs x 2 frames, seeds no run
+trains or evaluates on; these weights: 27 + 38 of 80 frames counted exactly), were not shipped either: the 1120
+images of the 240 configs that hold >= 5 rocks (8 epochs, lr 0.001: 29 + 37 at threshold 0.6); 384 x 384 crops for
+more context (5 epochs, lr 0.001: 27 + 38), then 10 epochs more (26 + 37). Merges fall and splits rise, or neither.
 """
 
 from __future__ import annotations
