@@ -115,7 +115,9 @@ def _logged_truth(truth: CameraTruth, stride: int) -> CameraTruth:
     )
 
 
-def logged_parts(frame: Frame, result: Result, logged_mask_set: object = False) -> tuple[Frame, Result]:
+def logged_parts(
+    frame: Frame, result: Result, logged_mask_set: tuple[int, float] | None = None
+) -> tuple[Frame, Result]:
     """The frame and result with only what `RerunSink.log_frame` logs, clouds already decimated and the truth masks
     already on the cloud's grid: 16.7 of the 28.4 MB a replayed 2-camera frame and its result hold (21.1 MB with
     full-resolution truth masks), so that handing them to a sink in another process is cheap
@@ -123,7 +125,7 @@ def logged_parts(frame: Frame, result: Result, logged_mask_set: object = False) 
 
     `logged_mask_set`: the key (`rerun_image.mask_set_key`) of the image branch's mask set the sink has logged; a
     step that reuses that set comes without its arrays (`rerun_image.without_mask_set`), which the sink would not
-    log again. The default, False, is no set's key."""
+    log again. None: no set logged yet (a step without masks has nothing to strip)."""
     truth = frame.truth
     if truth is not None:
         strides = {c.name: c.stride for c in result.cameras}
@@ -159,7 +161,7 @@ def logged_parts(frame: Frame, result: Result, logged_mask_set: object = False) 
     return replace(frame, truth=truth), result
 
 
-def _reuses(details: object, logged_mask_set: object) -> bool:
+def _reuses(details: object, logged_mask_set: tuple[int, float] | None) -> bool:
     return isinstance(details, ImageSegmentationDetails) and rerun_image.mask_set_key(details) == logged_mask_set
 
 
@@ -172,7 +174,7 @@ class SinkFeed:
 
     def __init__(self, log_frame: Callable[[Frame, Result], object]) -> None:
         self._log_frame = log_frame
-        self._logged: object = False  # mask_set_key of the last set a call took (False: none)
+        self._logged: tuple[int, float] | None = None  # mask_set_key of the last set a call took
 
     def __call__(self, frame: Frame, result: Result) -> None:
         self._log_frame(*logged_parts(frame, result, self._logged))
