@@ -8,7 +8,9 @@ The paper's steps ("Image rocks segmentation", "Masked point cloud generation an
    or an exported RTMDet-Ins, pipeline/onnx_rtmdet.py);
 3. the labels, on the depth's stride grid, select the bilateral-filtered depth (NaN elsewhere): the masked depth,
    unprojected into a labelled cloud in the aux frame (`labelled_cloud`). The pixels of the depth self-filter's
-   robot mask are left out too: a mask may spill onto the arm in front of a rock;
+   robot mask are left out too: a mask may spill onto the arm in front of a rock. So are the points the rocks
+   stack's box and grizzly filters remove (the runner's `keep_rock_points`), as in the point-cloud branch: a mask's
+   edge on the grate behind a rock, and a false detection on the grate or the floor, whose points all go;
 4. the 3D centroids of the left and right detections are matched greedily by distance without repeats; a right
    detection closer than the fusion distance to its match takes the left's label, others keep their own
    (`match_detections`, `fuse_detections`);
@@ -226,7 +228,7 @@ class LabelledCloud:
 
     name: str
     labels_grid: np.ndarray  # (h, w) int32 instance labels (eroded), 0 = no rock
-    masked_depth_m: np.ndarray  # (h, w) float32 the bilateral-filtered depth, NaN outside the rocks
+    masked_depth_m: np.ndarray  # (h, w) float32 the bilateral-filtered depth, NaN outside the rocks and where removed
     points_aux: np.ndarray  # (N, 3) float32
     point_labels: np.ndarray  # (N,) int32 camera-local instance label of each point
 
@@ -240,27 +242,35 @@ def labelled_cloud(
     T_aux_cam: np.ndarray,
     erosion_px: int = 0,
     min_points: int = 1,
+    keep_points: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> LabelledCloud:
     """Full-image labels + the depth on the stride grid (pixel (r, c) = image pixel (stride r, stride c), intrinsics
-    K_grid) -> the labelled cloud p = d K_grid^-1 (c, r, 1) in the aux frame. Instances with fewer than `min_points`
-    valid depths are dropped."""
+    K_grid) -> the labelled cloud p = d K_grid^-1 (c, r, 1) in the aux frame. `keep_points` ((N, 3) aux points ->
+    (N,) bool) removes points, e.g. the rocks stack's box and grizzly filters; their depth is NaN in the masked depth.
+    Instances left with fewer than `min_points` points are dropped."""
     labels_grid = erode_labels(labels_image, erosion_px)[::stride, ::stride]
     if labels_grid.shape != depth_grid_m.shape:
         raise ValueError(f"camera {name}: labels on the grid are {labels_grid.shape}, depth is {depth_grid_m.shape}")
     masked = np.where(labels_grid > 0, depth_grid_m, np.float32(np.nan)).astype(np.float32)
-    flat = masked.reshape(-1)
-    valid = np.isfinite(flat)
-    # Every label's count, those without any valid depth (e.g. a mask over the robot's NaN pixels) included: a count
-    # only up to the largest label with depth left such instances on the grid without a point.
-    counts = np.bincount(labels_grid.reshape(-1)[valid], minlength=int(labels_grid.max(initial=0)) + 1)
+    points = depth_points_aux(masked, K_grid, T_aux_cam).astype(np.float32)
+    pixels = np.flatnonzero(np.isfinite(masked.reshape(-1)))  # the points' grid pixels (row-major)
+    if keep_points is not None and len(points):
+        keep = np.asarray(keep_points(points), bool)
+        masked.reshape(-1)[pixels[~keep]] = np.nan
+        points, pixels = points[keep], pixels[keep]
+    point_labels = labels_grid.reshape(-1)[pixels].astype(np.int32)
+    # Every label's count, those without any point (e.g. a mask over the robot's NaN pixels) included: a count only
+    # up to the largest label with points left such instances on the grid without a point.
+    counts = np.bincount(point_labels, minlength=int(labels_grid.max(initial=0)) + 1)
     small = np.flatnonzero(counts < min_points)
-    drop = np.isin(labels_grid, small[small > 0])
-    if drop.any():
+    small = small[small > 0]
+    if len(small):
+        drop = np.isin(labels_grid, small)
         labels_grid = np.where(drop, 0, labels_grid)
         masked[drop] = np.nan
-    points = depth_points_aux(masked, K_grid, T_aux_cam)
-    point_labels = labels_grid.reshape(-1)[np.flatnonzero(np.isfinite(masked.reshape(-1)))].astype(np.int32)
-    return LabelledCloud(name, labels_grid.astype(np.int32), masked, points.astype(np.float32), point_labels)
+        kept_points = ~np.isin(point_labels, small)
+        points, point_labels = points[kept_points], point_labels[kept_points]
+    return LabelledCloud(name, labels_grid.astype(np.int32), masked, points, point_labels)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -347,8 +357,10 @@ def run_branch(
     model: InstanceModel,
     params: PipelineParams,
     generator: Callable[[tuple[RockCloud, ...]], GeneratedPoses] | None = None,
+    keep_points: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> BranchOutput:
-    """Steps 1-5 on `frame`, its stage-2 `cameras` giving the depth, then `generator(rocks)` when given."""
+    """Steps 1-5 on `frame`, its stage-2 `cameras` giving the depth, then `generator(rocks)` when given.
+    `keep_points` ((N, 3) aux points -> (N,) bool) filters the labelled clouds (see `labelled_cloud`)."""
     p = params.image_segmentation
     masks = infer_masks(frame, model, p)
     by_name = {c.name: c for c in masks.cameras}
@@ -367,6 +379,7 @@ def run_branch(
                 camera.T_aux_cam,
                 p.mask_erosion_px,
                 p.min_rock_points,
+                keep_points,
             )
         )
     fused = fuse_detections(clouds, p.fusion_distance_m)
@@ -455,11 +468,12 @@ class ImageSegmenter:
         T_base_aux: np.ndarray,
         params: PipelineParams,
         generator: Callable[[tuple[RockCloud, ...]], GeneratedPoses] | None = None,
+        keep_points: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> BranchOutput | None:
         """The branch's output this step uses (see the class docstring)."""
         model = self.model(params.image_segmentation)
         if params.image_segmentation.inference == "sync":
-            self._latest = run_branch(frame, cameras, T_base_aux, model, params)
+            self._latest = run_branch(frame, cameras, T_base_aux, model, params, keep_points=keep_points)
             return self._latest
         with self._lock:
             self._collect()
@@ -474,7 +488,7 @@ class ImageSegmenter:
                         initializer=partial(_lower_thread_priority, params.image_segmentation.worker_nice),
                     )
                 self._future = self._executor.submit(
-                    run_branch, frame, cameras, np.array(T_base_aux, np.float64), model, params, generator
+                    run_branch, frame, cameras, np.array(T_base_aux, np.float64), model, params, generator, keep_points
                 )
             if self._latest is None and self._wait_first:
                 self._future.result()
@@ -488,10 +502,11 @@ class ImageSegmenter:
         T_base_aux: np.ndarray,
         params: PipelineParams,
         generator: SourcePoseGenerator | None = None,
+        keep_rock_points: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> SourceRocks:
         from pipeline.runner import SourceRocks  # here: the runner may come to import this module
 
-        out = self.output(frame, cameras, T_base_aux, params, generator)
+        out = self.output(frame, cameras, T_base_aux, params, generator, keep_rock_points)
         if out is None:
             return SourceRocks((), ImageSegmentationDetails(None, -1, float("nan"), (), (), ()))
         masks = out.masks

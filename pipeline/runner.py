@@ -89,7 +89,9 @@ class RockSegmenter(Protocol):
     """A segmentation source besides the point-cloud branch (e.g. the image branch): its rocks feed stage 4.
 
     `generator` is stage 4's generator for its rocks this step (None when stage 4 does not take them): a source that
-    may generate their poses itself, e.g. on a thread of its own, returns them with the generator it used."""
+    may generate their poses itself, e.g. on a thread of its own, returns them with the generator it used.
+    `keep_rock_points` ((N, 3) aux points -> (N,) bool, callable from any thread) is the rocks stack's box and
+    grizzly filters under this step's parameters, for a source to clean its rock clouds as the point-cloud branch's."""
 
     name: str  # the source's name in `PoseGenerationParams.sources` and in `Result.rock_clouds`
 
@@ -100,6 +102,7 @@ class RockSegmenter(Protocol):
         T_base_aux: np.ndarray,
         params: PipelineParams,
         generator: SourcePoseGenerator | None = None,
+        keep_rock_points: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> SourceRocks: ...
 
 
@@ -290,6 +293,7 @@ class Pipeline:
                     cloud_rocks = kept(cloud_bs, self._grizzly_filter.keep(cloud_bs, params.grizzly))
         with timed("rock_segmentation"):
             rocks, rock_labels = segment_rocks(cloud_rocks, params.rock_segmentation)
+        keep_rock_points = partial(self.grate_keep, params=params)
         rock_clouds = {"pcl": rock_clouds_base(rocks, cloud_rocks, self.calibration.T_base_aux)}
         details, source_poses = {}, {}
         for segmenter in self.segmenters:
@@ -297,7 +301,9 @@ class Pipeline:
             if segmenter.name in params.pose_generation.sources:
                 generator = self.pose_generator(segmenter.name, frame.q, params)
             with timed(f"{segmenter.name}_segmentation"):
-                out = segmenter.segment(frame, tuple(cameras), self.calibration.T_base_aux, params, generator)
+                out = segmenter.segment(
+                    frame, tuple(cameras), self.calibration.T_base_aux, params, generator, keep_rock_points
+                )
             rock_clouds[segmenter.name], details[segmenter.name] = out.rocks, out.details
             if out.poses is not None and out.poses_generator is not None:
                 source_poses[segmenter.name] = (out.poses_generator, out.poses)
@@ -375,6 +381,17 @@ class Pipeline:
             timings_s=timings,
             output_latency_s=latency,
         )
+
+    def grate_keep(self, points_aux: np.ndarray, params: PipelineParams) -> np.ndarray:
+        """(N, 3) aux-frame points -> (N,) bool keep of the rocks stack's box and grizzly filters: inside the grate's
+        box and off the grate (all kept without a grate, inside the box without its model)."""
+        keep = np.ones(len(points_aux), bool)
+        if self.grizzly is None or not len(points_aux):
+            return keep
+        keep = np.array(box_filter(points_aux, self._T_aux_box, self.grizzly.box_half_extents), bool)
+        if self._grizzly_filter is not None and keep.any():
+            keep[keep] = self._grizzly_filter.keep(points_aux[keep], params.grizzly)
+        return keep
 
     def sdf_keep(
         self,

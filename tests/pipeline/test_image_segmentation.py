@@ -171,6 +171,30 @@ def test_labelled_cloud_drops_the_last_instance_when_it_has_no_depth() -> None:
     assert set(np.unique(cloud.labels_grid)) == {0, 1} == {0, *np.unique(cloud.point_labels)}
 
 
+def test_labelled_cloud_removes_the_points_keep_points_rejects_and_then_drops_small_instances() -> None:
+    # Instance 1 straddles x = 0 in the aux frame (a mask's edge over the grate): its points at x < 0 go. Instance 2
+    # lies wholly at x < 0 (a false detection on the grate): it loses every point and leaves the grid.
+    K_grid = np.array([[100.0, 0.0, 20.0], [0.0, 100.0, 10.0], [0.0, 0.0, 1.0]])
+    depth = np.full((20, 40), 1.0, np.float32)
+    labels_image = np.zeros((20, 40), np.int32)
+    labels_image[0:10, 15:25] = 1  # columns 15-19 at x < 0, 20-24 at x >= 0
+    labels_image[12:16, 0:6] = 2
+    seen = []
+
+    def keep(points_aux: np.ndarray) -> np.ndarray:
+        seen.append(len(points_aux))
+        return points_aux[:, 0] >= 0.0
+
+    cloud = labelled_cloud("cam", labels_image, depth, 1, K_grid, np.eye(4), min_points=10, keep_points=keep)
+    assert seen == [100 + 24]  # one call over every masked point
+    assert (cloud.points_aux[:, 0] >= 0.0).all()
+    assert cloud.point_labels.tolist() == [1] * 50
+    assert set(np.unique(cloud.labels_grid)) == {0, 1}
+    assert np.isfinite(cloud.masked_depth_m).sum() == 50 and np.isnan(cloud.masked_depth_m[0:10, 15:20]).all()
+    untouched = labelled_cloud("cam", labels_image, depth, 1, K_grid, np.eye(4), min_points=10)
+    assert len(untouched.points_aux) == 124
+
+
 def test_labelled_cloud_shape_mismatch_raises() -> None:
     with pytest.raises(ValueError, match="labels on the grid"):
         labelled_cloud("cam", np.zeros((10, 10), np.int32), np.zeros((4, 4), np.float32), 2, np.eye(3), np.eye(4))

@@ -7,6 +7,7 @@ import pytest
 
 from pipeline.breaking_poses import RockCloud
 from pipeline.config import PipelineParams
+from pipeline.geometry import invert, transform_points
 from pipeline.grizzly_model import load_grizzly_description, load_grizzly_model
 from pipeline.prioritisation import PoseProcessor
 from pipeline.runner import Pipeline, SourceRocks
@@ -83,7 +84,7 @@ class FlatRockSegmenter:
 
     name = "img"
 
-    def segment(self, frame, cameras, T_base_aux, params, generator=None):
+    def segment(self, frame, cameras, T_base_aux, params, generator=None, keep_rock_points=None):
         g = np.arange(-0.1, 0.1 + 1e-9, 0.01)
         x, y = (a.ravel() for a in np.meshgrid(g, g))
         points = np.column_stack([2.3 + x, 0.45 + y, np.full(len(x), 0.6)])
@@ -105,6 +106,35 @@ def test_a_plugged_in_segmenter_feeds_stage_four(run):
     )
     result = make([FlatRockSegmenter()]).step(frames[0], only_pcl)
     assert all(p.pose.proto.source == "pcl" for p in result.poses)
+
+
+class KeepRecordingSegmenter:
+    """A source that keeps the rocks-stack filter the runner hands it each step, and gives no rocks."""
+
+    name = "img"
+
+    def __init__(self) -> None:
+        self.keeps = []
+
+    def segment(self, frame, cameras, T_base_aux, params, generator=None, keep_rock_points=None):
+        self.keeps.append(keep_rock_points)
+        return SourceRocks(())
+
+
+def test_sources_get_the_rocks_stacks_box_and_grizzly_filters(run):
+    _, frames, _ = run
+    recorder = KeepRecordingSegmenter()
+    pipeline = make([recorder])
+    result = pipeline.step(frames[0], PipelineParams())
+    keep = recorder.keeps[0]
+    # What the point-cloud branch kept as rock points passes; the grate's own points and the floor far off do not.
+    assert len(result.cloud_rocks_aux) > 100 and keep(result.cloud_rocks_aux).all()
+    T_aux_grizzly = invert(pipeline.calibration.T_base_aux) @ pipeline.grizzly.T_base_grizzly
+    on_grate = transform_points(T_aux_grizzly, load_grizzly_model(DEFAULT_GRIZZLY_MODEL).points_grizzly[::25])
+    assert len(on_grate) > 100 and not keep(on_grate.astype(np.float32)).any()
+    off_box = result.cloud_rocks_aux[:10] + np.float32([5.0, 5.0, 0.0])
+    assert not keep(off_box).any()
+    assert keep(np.zeros((0, 3), np.float32)).shape == (0,)
 
 
 def test_step_is_step_rocks_then_step_poses_and_stage_4_can_run_again_with_its_own_processor(run):
@@ -135,7 +165,7 @@ class PosingSegmenter(FlatRockSegmenter):
     def __init__(self, own=None) -> None:
         self.own = own
 
-    def segment(self, frame, cameras, T_base_aux, params, generator=None):
+    def segment(self, frame, cameras, T_base_aux, params, generator=None, keep_rock_points=None):
         rocks = super().segment(frame, cameras, T_base_aux, params).rocks
         used = self.own or generator
         self.poses = used(rocks)
