@@ -210,9 +210,10 @@ class RockSegmentationParams:
 class ImageSegmentationParams:
     """The image branch (paper, "Image rocks segmentation", "Masked point cloud generation and fusion")."""
 
-    input_size: int = 480
-    """Square model input side [px]; ROIs are resized with the aspect ratio kept and padded (paper: 480x480). A model
-    with a fixed input shape (an ONNX export) uses its own."""
+    input_size: int | None = None
+    """Square model input side [px]; ROIs are resized with the aspect ratio kept and padded. None: the model's own,
+    i.e. the size RockNet weights were trained at (640 for the shipped ones), else the paper's 480. A model with a
+    fixed input shape (an ONNX export) uses its own whatever this says."""
     confidence_threshold: float | None = None
     """Detections below this score are dropped. None: the model's own. An RTMDet export's is the paper's 0.75
     (table "RTMDet parameters"); a RockNet's is chosen on its validation split when it is trained and kept with its
@@ -271,6 +272,8 @@ class ImageSegmentationParams:
             raise ConfigError(f"image_segmentation.min_interval_s: expected >= 0 s, got {self.min_interval_s}")
         if not 0 <= self.worker_nice <= 19:
             raise ConfigError(f"image_segmentation.worker_nice: expected 0 to 19, got {self.worker_nice}")
+        if self.input_size is not None and not (self.input_size >= 32 and self.input_size % 32 == 0):
+            raise ConfigError(f"image_segmentation.input_size: a multiple of 32 or null, got {self.input_size}")
         names = [r[0] for r in self.rois]
         if len(set(names)) != len(names):
             raise ConfigError(f"image_segmentation.rois: one ROI per camera, got {names}")

@@ -46,6 +46,7 @@ if TYPE_CHECKING:
     from pipeline.runner import SourcePoseGenerator, SourceRocks
 
 PAPER_CONFIDENCE_THRESHOLD = 0.75  # the paper's RTMDet score threshold (table "RTMDet parameters")
+PAPER_INPUT_SIZE = 480  # the paper's model input side [px]
 PAD_VALUE = 114  # grey of the padding (RTMDet's and YOLO's letterbox value)
 DEFAULT_WEIGHTS = Path(__file__).parent / "assets" / "rock_segmenter.pt"
 
@@ -133,7 +134,8 @@ class Instances:
 class InstanceModel(Protocol):
     """An instance segmentation model over square uint8 RGB inputs."""
 
-    input_size: int | None  # the fixed input side it needs, None = any (the parameters' input_size)
+    input_size: int | None  # its own input side: the one it needs (fixed) or was trained at; None = not known
+    fixed_input_size: bool  # True: it runs at `input_size` only, whatever the parameters say
     confidence_threshold: float  # its own, used where the parameters give none
 
     def predict(
@@ -192,10 +194,18 @@ class MaskSet:
     inference_s: float  # preprocessing, model and mapping back, all cameras
 
 
+def model_input_size(model: InstanceModel, params: ImageSegmentationParams) -> int:
+    """The input side `model` runs at under `params`: a fixed one's own, else the parameters', else the model's
+    own, else the paper's."""
+    if model.fixed_input_size and model.input_size:
+        return model.input_size
+    return params.input_size or model.input_size or PAPER_INPUT_SIZE
+
+
 def infer_masks(frame: Frame, model: InstanceModel, params: ImageSegmentationParams) -> MaskSet:
     """Steps 1-2 for every camera of `frame` in one batch."""
     t0 = time.perf_counter()
-    size = model.input_size or params.input_size
+    size = model_input_size(model, params)
     boxes = [Letterbox.fit(params.roi(c.name), c.rgb.shape, size) for c in frame.cameras]
     inputs = np.stack([b.crop(c.rgb) for b, c in zip(boxes, frame.cameras, strict=True)])
     threshold = model.confidence_threshold if params.confidence_threshold is None else params.confidence_threshold

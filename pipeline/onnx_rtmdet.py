@@ -56,6 +56,7 @@ class OnnxRTMDetIns:
         if isinstance(h, int) and isinstance(w, int) and h != w:
             raise ValueError(f"{path}: expected a square input, got {h}x{w}")
         self.input_size = h if isinstance(h, int) else None
+        self.fixed_input_size = self.input_size is not None
         self.confidence_threshold = PAPER_CONFIDENCE_THRESHOLD
         self._fixed_batch = shape[0] if isinstance(shape[0], int) else None
         names = [o.name for o in self.session.get_outputs()]

@@ -20,6 +20,7 @@ The encoder is a plain VGG/ResNet-like stack (3x3 conv + BN + ReLU, stride 2 at 
 
 from __future__ import annotations
 
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -206,10 +207,14 @@ def decode(
 
 
 def save_model(path: Path, model: RockNet, meta: dict | None = None) -> int:
-    """Weights (float16) and architecture to `path`; returns its size in bytes."""
+    """Weights (float16) and architecture to `path`, atomically (a stopped run leaves the old file whole); returns
+    its size in bytes."""
+    path = Path(path)
     state = {k: v.half() if v.is_floating_point() else v for k, v in model.state_dict().items()}
-    torch.save({"config": asdict(model.config), "state_dict": state, "meta": meta or {}}, path)
-    return Path(path).stat().st_size
+    partial = path.with_name(f".{path.name}.partial")
+    torch.save({"config": asdict(model.config), "state_dict": state, "meta": meta or {}}, partial)
+    os.replace(partial, path)
+    return path.stat().st_size
 
 
 def load_model_with_meta(path: Path, fuse: bool = True) -> tuple[RockNet, dict]:
@@ -229,15 +234,17 @@ def load_model(path: Path, fuse: bool = True) -> RockNet:
 
 
 class RockNetModel:
-    """A RockNet as the image branch's InstanceModel (any input size that is a multiple of 32)."""
+    """A RockNet as the image branch's InstanceModel: any input size that is a multiple of 32, by default the one its
+    weights were trained at (their meta's "input_size"; weights without one: the parameters', or the paper's)."""
 
-    input_size = None
+    fixed_input_size = False
 
     def __init__(self, path: Path, num_threads: int | None = None) -> None:
         if num_threads is not None:
             torch.set_num_threads(num_threads)
         self.net, meta = load_model_with_meta(path)
         self.confidence_threshold = float(meta.get("confidence_threshold", PAPER_CONFIDENCE_THRESHOLD))
+        self.input_size = int(meta["input_size"]) if meta.get("input_size") else None
 
     def predict(self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float) -> list[Instances]:
         """(B, S, S, 3) uint8 RGB -> per input its instances at (S, S)."""

@@ -626,7 +626,7 @@ def train(
         score = (metrics.get("ap50") or 0.0, -metrics.get("loss", 0.0)) if metrics else (epoch, 0.0)
         if best is None or score >= best:
             best = score
-            save_model(out, net, {"epoch": epoch + 1, "seed": seed, "history": history})
+            save_model(out, net, {"epoch": epoch + 1, "seed": seed, "input_size": input_size, "history": history})
     return history
 
 

@@ -29,7 +29,7 @@ def test_defaults_are_the_papers_values():
         5,
         15,
     )
-    assert (p.image_segmentation.input_size, p.image_segmentation.confidence_threshold) == (480, None)
+    assert (p.image_segmentation.input_size, p.image_segmentation.confidence_threshold) == (None, None)
 
 
 def test_params_are_frozen_and_replaced_not_mutated():

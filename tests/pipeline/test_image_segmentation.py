@@ -6,6 +6,7 @@ import dataclasses
 import os
 import sys
 import threading
+import types
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from pipeline.image_segmentation import (
     fuse_detections,
     labelled_cloud,
     match_detections,
+    model_input_size,
     rocks_from_labels,
     to_image_instances,
 )
@@ -269,6 +271,24 @@ def test_params_round_trip_with_rois() -> None:
         ImageSegmentationParams(rois=(("left", 1, 2, 3, 4), ("left", 0, 0, 9, 9)))
     with pytest.raises(ConfigError, match="inference"):
         ImageSegmentationParams(inference="later")
+    for bad in (0, 100, -32):
+        with pytest.raises(ConfigError, match="input_size"):
+            ImageSegmentationParams(input_size=bad)
+
+
+@pytest.mark.parametrize(
+    ("own", "fixed", "param", "expected"),
+    [
+        (640, False, None, 640),  # weights trained at 640
+        (640, False, 480, 480),  # the parameters choose for a model that takes any size
+        (None, False, None, 480),  # nothing known: the paper's
+        (None, False, 512, 512),
+        (320, True, 480, 320),  # a fixed-shape export runs at its own
+    ],
+)
+def test_model_input_size_resolution(own: int | None, fixed: bool, param: int | None, expected: int) -> None:
+    model = types.SimpleNamespace(input_size=own, fixed_input_size=fixed)
+    assert model_input_size(model, ImageSegmentationParams(input_size=param)) == expected
 
 
 # --- The segmenter: synchronous and asynchronous ---------------------------------------------------------------
@@ -278,6 +298,7 @@ class _SquareModel:
     """A fake InstanceModel: one square instance in the input's centre; optionally blocks after its first call."""
 
     input_size = 64
+    fixed_input_size = True
     confidence_threshold = 0.75
 
     def __init__(self, block_after_first: bool = False) -> None:

@@ -131,3 +131,14 @@ def test_save_load_and_model_wrapper(tmp_path: Path) -> None:
     assert len(out) == 2 and out[0].labels.shape == (64, 64)
     with pytest.raises(ValueError, match="multiple of 32"):
         model.predict(np.zeros((1, 60, 60, 3), np.uint8), 0.75, 0.5)
+
+
+def test_weights_carry_their_input_size_and_a_save_replaces_the_file_whole(tmp_path: Path) -> None:
+    net = RockNet(RockNetConfig(widths=(8, 8, 16, 16, 16), decoder_width=8)).eval()
+    path = tmp_path / "w.pt"
+    save_model(path, net, {"seed": 1})
+    model = RockNetModel(path)
+    assert model.input_size is None and not model.fixed_input_size  # older weights: the parameters' size
+    save_model(path, net, {"seed": 1, "input_size": 640})
+    assert RockNetModel(path).input_size == 640
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w.pt"]  # no partial file left beside it

@@ -19,6 +19,7 @@ from workbench.rerun_sink import RerunSink, SinkFeed
 
 class _SquareModel:
     input_size = 64
+    fixed_input_size = True
     confidence_threshold = 0.75
 
     def predict(self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float) -> list[Instances]:

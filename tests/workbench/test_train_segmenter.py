@@ -224,6 +224,7 @@ def test_the_chosen_threshold_is_the_best_on_validation_and_reaches_the_pipeline
         images[:3], images[3:], out, epochs=1, batch_size=2, input_size=64, crop=64, progress=False, log=lambda s: None
     )
     assert RockNetModel(out).confidence_threshold == 0.75, "without a choice, the paper's"
+    assert RockNetModel(out).input_size == 64, "the weights say the input size they were trained at"
     val = SegmentationSamples(images[3:], 64, augment=False)
     chosen = choose_threshold(out, val, candidates=(0.01, 0.5, 0.99))
     scan = chosen["scan"]
