@@ -134,7 +134,7 @@ class Instances:
 class InstanceModel(Protocol):
     """An instance segmentation model over square uint8 RGB inputs."""
 
-    input_size: int | None  # its own input side: the one it needs (fixed) or was trained at; None = not known
+    input_size: int | None  # its own input side: the one it needs (fixed) or runs best at; None = not known
     fixed_input_size: bool  # True: it runs at `input_size` only, whatever the parameters say
     confidence_threshold: float  # its own, used where the parameters give none
 

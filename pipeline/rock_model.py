@@ -15,7 +15,8 @@ contact line, not by a foreground gap.
 
 The encoder is a plain VGG/ResNet-like stack (3x3 conv + BN + ReLU, stride 2 at each level, residual blocks at
 1/8-1/32 and a dilated context block) with an FPN-style decoder back to 1/4; ~0.4 M parameters, ~0.7 GMAC at
-480x480. Batch norms are folded into the convolutions at load time (`fuse_batchnorm`).
+480x480 (~1.2 at 640x640, the input of the shipped weights). Batch norms are folded into the convolutions at load
+time (`fuse_batchnorm`).
 """
 
 from __future__ import annotations
@@ -211,9 +212,9 @@ def save_model(path: Path, model: RockNet, meta: dict | None = None) -> int:
     its size in bytes."""
     path = Path(path)
     state = {k: v.half() if v.is_floating_point() else v for k, v in model.state_dict().items()}
-    partial = path.with_name(f".{path.name}.partial")
-    torch.save({"config": asdict(model.config), "state_dict": state, "meta": meta or {}}, partial)
-    os.replace(partial, path)
+    partial_path = path.with_name(f".{path.name}.partial")
+    torch.save({"config": asdict(model.config), "state_dict": state, "meta": meta or {}}, partial_path)
+    os.replace(partial_path, path)
     return path.stat().st_size
 
 
@@ -235,7 +236,7 @@ def load_model(path: Path, fuse: bool = True) -> RockNet:
 
 class RockNetModel:
     """A RockNet as the image branch's InstanceModel: any input size that is a multiple of 32, by default the one its
-    weights were trained at (their meta's "input_size"; weights without one: the parameters', or the paper's)."""
+    weights record (their meta's "input_size"; weights without one: the parameters', or the paper's)."""
 
     fixed_input_size = False
 

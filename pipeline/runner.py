@@ -385,9 +385,8 @@ class Pipeline:
     def grate_keep(self, points_aux: np.ndarray, params: PipelineParams) -> np.ndarray:
         """(N, 3) aux-frame points -> (N,) bool keep of the rocks stack's box and grizzly filters: inside the grate's
         box and off the grate (all kept without a grate, inside the box without its model)."""
-        keep = np.ones(len(points_aux), bool)
         if self.grizzly is None or not len(points_aux):
-            return keep
+            return np.ones(len(points_aux), bool)
         keep = np.array(box_filter(points_aux, self._T_aux_box, self.grizzly.box_half_extents), bool)
         if self._grizzly_filter is not None and keep.any():
             keep[keep] = self._grizzly_filter.keep(points_aux[keep], params.grizzly)

@@ -46,6 +46,15 @@ Three more fine-tunes of these weights, judged on rocks-7 seeds 920-959 (20 + 20
 trains or evaluates on; these weights: 27 + 38 of 80 frames counted exactly), were not shipped either: the 1120
 images of the 240 configs that hold >= 5 rocks (8 epochs, lr 0.001: 29 + 37 at threshold 0.6); 384 x 384 crops for
 more context (5 epochs, lr 0.001: 27 + 38), then 10 epochs more (26 + 37). Merges fall and splits rise, or neither.
+Input size. These weights were trained at 480 (256 px crops of it) but run at 640: `input_size` 640 was written
+into their meta afterwards (`load_model_with_meta(path, fuse=False)`, then `save_model` with the meta extended),
+chosen by the pipeline's exact count on rocks-7 seeds 920-979 (`workbench eval segmentation --branch img --rocks 7
+--configs 60 --frames 1 --seed-base 920 --params P`, P setting `image_segmentation.input_size`): 480 / 576 / 640 /
+704 counted 46 / 48 / 51 / 44 of 60 frames exactly. At 640 a small rock beside a big one is merged with it less
+often (frames with a merge: 28 % -> 15 %). On rocks-5 / 3 / 1 (same seeds) 640 gave 54 / 57 / 60 against 480's
+53 / 57 / 60. The validation split's single-image exact count does not show it (71.9 % at 480, 68.1 % at 640).
+A fine-tune at 640 (`--init <these> --input-size 640 --crop 320 --epochs 8 --lr 0.001 --seed 6`: 35 min,
+validation AP50 0.92, exact count 70.0 %) counted rocks-7 exactly in 44 of 60 frames only: not shipped.
 """
 
 from __future__ import annotations
