@@ -212,9 +212,10 @@ class ImageSegmentationParams:
 
     input_size: int | None = None
     """Square model input side [px]; ROIs are resized with the aspect ratio kept and padded. None: the model's own,
-    i.e. the size recorded with RockNet weights (the size they were trained at, or one chosen for them afterwards: 640
-    for the shipped ones, which count small rocks beside big ones better there than at the 480 they were trained
-    at), else the paper's 480. A model with a fixed input shape (an ONNX export) uses its own whatever this says."""
+    i.e. the size RockNet weights record (the size they were trained at), else the paper's 480 (the shipped weights
+    record none: they were trained at 480). A model with a fixed input shape (an ONNX export) uses its own whatever
+    this says. The shipped weights at 640: mask AP50 0.95 against 0.93, rock counts no better at 5 and 7 rocks, the
+    model ~1.5x slower (`workbench/train_segmenter.py` has the figures)."""
     confidence_threshold: float | None = None
     """Detections below this score are dropped. None: the model's own. An RTMDet export's is the paper's 0.75
     (table "RTMDet parameters"); a RockNet's is chosen on its validation split when it is trained and kept with its

@@ -15,8 +15,7 @@ contact line, not by a foreground gap.
 
 The encoder is a plain VGG/ResNet-like stack (3x3 conv + BN + ReLU, stride 2 at each level, residual blocks at
 1/8-1/32 and a dilated context block) with an FPN-style decoder back to 1/4; ~0.4 M parameters, ~0.7 GMAC at
-480x480 (~1.2 at 640x640, the input of the shipped weights). Batch norms are folded into the convolutions at load
-time (`fuse_batchnorm`).
+480x480. Batch norms are folded into the convolutions at load time (`fuse_batchnorm`).
 """
 
 from __future__ import annotations

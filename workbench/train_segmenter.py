@@ -46,15 +46,17 @@ Three more fine-tunes of these weights, judged on rocks-7 seeds 920-959 (20 + 20
 trains or evaluates on; these weights: 27 + 38 of 80 frames counted exactly), were not shipped either: the 1120
 images of the 240 configs that hold >= 5 rocks (8 epochs, lr 0.001: 29 + 37 at threshold 0.6); 384 x 384 crops for
 more context (5 epochs, lr 0.001: 27 + 38), then 10 epochs more (26 + 37). Merges fall and splits rise, or neither.
-Input size. These weights were trained at 480 (256 px crops of it) but run at 640: `input_size` 640 was written
-into their meta afterwards (`load_model_with_meta(path, fuse=False)`, then `save_model` with the meta extended),
-chosen by the pipeline's exact count on rocks-7 seeds 920-979 (`workbench eval segmentation --branch img --rocks 7
---configs 60 --frames 1 --seed-base 920 --params P`, P setting `image_segmentation.input_size`): 480 / 576 / 640 /
-704 counted 46 / 48 / 51 / 44 of 60 frames exactly. At 640 a small rock beside a big one is merged with it less
-often (frames with a merge: 28 % -> 15 %). On rocks-5 / 3 / 1 (same seeds) 640 gave 54 / 57 / 60 against 480's
-53 / 57 / 60. The validation split's single-image exact count does not show it (71.9 % at 480, 68.1 % at 640).
-A fine-tune at 640 (`--init <these> --input-size 640 --crop 320 --epochs 8 --lr 0.001 --seed 6`: 35 min,
-validation AP50 0.92, exact count 70.0 %) counted rocks-7 exactly in 44 of 60 frames only: not shipped.
+Input size: these weights run at the 480 they were trained at (they record no `input_size`), though a larger
+input was tried (`image_segmentation.input_size` in `--params P`). On rocks-7 seeds 920-979 (`workbench eval
+segmentation --branch img --rocks 7 --configs 60 --frames 1 --seed-base 920 --params P`) 480 / 576 / 640 / 704
+counted 46 / 48 / 51 / 44 of 60 frames exactly: at 640 a small rock beside a big one was merged with it less often
+(frames with a merge 28 % -> 15 %). On the held-out seeds (`--configs 30 --frames 4`, seeds 1000-1029) that did not
+hold: 640 counted 98.3 / 99.2 / 96.7 / 86.7 / 75.0 % of frames exactly for 1 / 2 / 3 / 5 / 7 rocks against 480's
+98.3 / 97.5 / 93.3 / 89.2 / 75.8 % (mask AP50 0.95 against 0.93), and its model takes ~1.5x as long (24.8 against
+16.6 ms per image), so the poses output ran at 10.2 / 10.7 Hz with the branch against 10.8 / 12.1 Hz at 480
+(`workbench bench --image-branch`, 200 frames). A fine-tune at 640 (`--init <these> --input-size 640 --crop 320
+--epochs 8 --lr 0.001 --seed 6`: 35 min, validation AP50 0.92, exact count 70.0 %) counted rocks-7 seeds 920-979
+exactly in 44 of 60 frames only. Neither is shipped.
 """
 
 from __future__ import annotations
