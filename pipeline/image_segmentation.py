@@ -262,7 +262,7 @@ def labelled_cloud(
     if labels_grid.shape != depth_grid_m.shape:
         raise ValueError(f"camera {name}: labels on the grid are {labels_grid.shape}, depth is {depth_grid_m.shape}")
     masked = np.where(labels_grid > 0, depth_grid_m, np.float32(np.nan)).astype(np.float32)
-    points = depth_points_aux(masked, K_grid, T_aux_cam).astype(np.float32)
+    points = depth_points_aux(masked, K_grid, T_aux_cam)
     pixels = np.flatnonzero(np.isfinite(masked.reshape(-1)))  # the points' grid pixels (row-major)
     if keep_points is not None and len(points):
         keep = np.asarray(keep_points(points), bool)
