@@ -137,6 +137,31 @@ def fuse_batchnorm(model: nn.Module) -> nn.Module:
     return model
 
 
+def widened(net: RockNet, config: RockNetConfig) -> RockNet:
+    """`net` with the (wider or equal) channel counts of `config`, computing the same output: each old tensor fills
+    the leading slice of the new one, the weights from new input channels into old output channels are zero and the
+    new output channels start from the default initialisation. Training then grows the new channels from there, so
+    a wider model is fine-tuned from a narrower one's weights instead of trained from scratch."""
+    old = net.config
+    if len(config.widths) != len(old.widths) or any(
+        n < o for n, o in zip((*config.widths, config.decoder_width), (*old.widths, old.decoder_width), strict=True)
+    ):
+        raise ValueError(f"widened: {config} must be at least as wide as {old} at every level")
+    wide = RockNet(config)
+    state = {k: v.clone() for k, v in wide.state_dict().items()}
+    with torch.no_grad():
+        for name, value in net.state_dict().items():
+            target = state[name]
+            if target.ndim == 0:
+                target.copy_(value)
+                continue
+            if target.ndim == 4:  # (out, in, k, k): new inputs must not reach the old outputs
+                target[: value.shape[0], value.shape[1] :] = 0.0
+            target[tuple(slice(0, n) for n in value.shape)] = value
+    wide.load_state_dict(state)
+    return wide
+
+
 def normalise(images: np.ndarray) -> torch.Tensor:
     """(B, S, S, 3) uint8 RGB -> (B, 3, S, S) float32 normalised tensor."""
     x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float()

@@ -64,13 +64,17 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from pipeline.image_segmentation import Letterbox
+
+if TYPE_CHECKING:
+    from pipeline.rock_model import RockNetConfig
 
 DEFAULT_DATA_DIR = Path("/tmp/hammer_workbench/segmenter_data")
 TRAIN_SEEDS = (100, 220)  # [first, last) simulator seeds of the training configs
@@ -578,17 +582,24 @@ def train(
     seed: int = 0,
     confidence_threshold: float = 0.75,
     init: Path | None = None,
+    config: RockNetConfig | None = None,
     log: Callable[[str], None] = print,
     progress: bool = True,
 ) -> list[dict]:
     """Train a RockNet (from scratch, or from the weights at `init`) and write the best epoch's weights to `out`.
-    Returns each epoch's losses and validation metrics."""
+    `config` sets the architecture; with `init`, its weights are widened to it (`widened`: the same output at the
+    start). Returns each epoch's losses and validation metrics."""
     import torch
 
-    from pipeline.rock_model import RockNet, load_model, normalise, save_model
+    from pipeline.rock_model import RockNet, load_model, normalise, save_model, widened
 
     torch.manual_seed(seed)
-    net = load_model(init, fuse=False) if init else RockNet()
+    if init:
+        net = load_model(init, fuse=False)
+        if config is not None and config != net.config:
+            net = widened(net, config)
+    else:
+        net = RockNet(config)
     net.train()
     optimiser = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
     samples = SegmentationSamples(train_images, input_size, augment=True, seed=seed, cache=True)
@@ -663,6 +674,8 @@ def train_segmenter(
     crop: int = 256,
     seed: int = 0,
     init: Path | None = None,
+    widths: tuple[int, int, int, int, int] | None = None,
+    decoder_width: int | None = None,
     threads: int = 2,
     out: Path | None = None,
 ) -> int:
@@ -688,6 +701,9 @@ def train_segmenter(
             whole input afterwards); smaller is faster.
         seed: seed of the initialisation, the augmentations and the sample order.
         init: weights to start from (fine-tuning, e.g. the shipped ones on a user's dataset); default: from scratch.
+        widths: channels at strides 2-32 (default: `init`'s, else RockNetConfig's); wider than `init`'s, its weights
+            are widened to them and fine-tuned from there.
+        decoder_width: channels of the decoder and heads (default as for `widths`).
         threads: torch CPU threads.
         out: weights file to write; default pipeline/assets/rock_segmenter.pt (the one the pipeline loads).
     """
@@ -695,6 +711,7 @@ def train_segmenter(
 
     from pipeline.config import ImageSegmentationParams
     from pipeline.image_segmentation import DEFAULT_WEIGHTS
+    from pipeline.rock_model import RockNetConfig, load_model
 
     torch.set_num_threads(threads)
     t_start = time.perf_counter()
@@ -726,8 +743,23 @@ def train_segmenter(
     out.parent.mkdir(parents=True, exist_ok=True)
     print(f"{len(train_images)} training images, {len(val_images)} validation images ({t_data:.0f} s to prepare)")
     t0 = time.perf_counter()
+    config = None
+    if widths is not None or decoder_width is not None:
+        base = load_model(init, fuse=False).config if init else RockNetConfig()
+        config = replace(base, widths=widths or base.widths, decoder_width=decoder_width or base.decoder_width)
     history = train(
-        train_images, val_images, out, epochs, batch_size, lr, weight_decay, input_size, crop, seed, init=init
+        train_images,
+        val_images,
+        out,
+        epochs,
+        batch_size,
+        lr,
+        weight_decay,
+        input_size,
+        crop,
+        seed,
+        init=init,
+        config=config,
     )
     best = max(history, key=lambda e: (e.get("val_ap50") or 0.0, -e.get("val_loss", 0.0)))
     print(f"training: {time.perf_counter() - t0:.0f} s; best epoch {best['epoch']} (val AP50 {best.get('val_ap50')})")

@@ -20,6 +20,7 @@ from pipeline.rock_model import (
     load_model,
     normalise,
     save_model,
+    widened,
 )
 
 
@@ -113,6 +114,26 @@ def test_fuse_batchnorm_keeps_outputs(tmp_path: Path) -> None:
         ref = net(x)
         fused = fuse_batchnorm(net)(x)
     assert torch.allclose(ref, fused, atol=1e-4)
+
+
+def test_a_widened_net_computes_the_same_output_and_its_new_channels_learn() -> None:
+    torch.manual_seed(2)
+    narrow = RockNet(RockNetConfig(widths=(8, 8, 16, 16, 16), decoder_width=8))
+    with torch.no_grad():
+        narrow.train()
+        narrow(torch.randn(2, 3, 64, 64))  # running statistics away from their initial values
+    narrow.eval()
+    config = RockNetConfig(widths=(8, 12, 16, 24, 32), decoder_width=12)
+    wide = widened(narrow, config).eval()
+    assert wide.config == config and wide.head.in_channels == 12
+    x = torch.randn(2, 3, 64, 64)
+    with torch.inference_mode():
+        assert torch.equal(narrow(x), wide(x))
+    wide.train()
+    wide(x).square().mean().backward()
+    assert wide.head.weight.grad[:, 8:].abs().sum() > 0, "the zero weights from the new channels get gradients"
+    with pytest.raises(ValueError, match="at least as wide"):
+        widened(narrow, RockNetConfig(widths=(8, 8, 16, 16, 8), decoder_width=8))
 
 
 def test_save_load_and_model_wrapper(tmp_path: Path) -> None:

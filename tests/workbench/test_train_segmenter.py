@@ -212,6 +212,33 @@ def test_train_runs_and_writes_weights(tmp_path: Path) -> None:
     assert {"train_total", "val_ap50", "val_exact_count_pct", "val_loss"} <= history[0].keys()
 
 
+def test_train_widens_its_init_weights_to_the_config_it_is_given(tmp_path: Path) -> None:
+    import torch
+
+    from pipeline.rock_model import RockNet, RockNetConfig, load_model, save_model
+
+    torch.set_num_threads(1)
+    images = _tiny_dataset(tmp_path)
+    init = tmp_path / "narrow.pt"
+    save_model(init, RockNet(RockNetConfig(widths=(8, 8, 16, 16, 16), decoder_width=8)))
+    out = tmp_path / "wide.pt"
+    config = RockNetConfig(widths=(8, 12, 16, 24, 32), decoder_width=12)
+    train(
+        images[:3],
+        images[3:],
+        out,
+        epochs=1,
+        batch_size=2,
+        input_size=64,
+        crop=64,
+        init=init,
+        config=config,
+        progress=False,
+        log=lambda s: None,
+    )
+    assert load_model(out).config == config
+
+
 def test_the_chosen_threshold_is_the_best_on_validation_and_reaches_the_pipeline(tmp_path: Path) -> None:
     import torch
 
