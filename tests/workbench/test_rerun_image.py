@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -154,18 +155,9 @@ def _reused_then_new() -> list[tuple[Frame, Result]]:
     return [(dataclasses.replace(frame, index=t), r) for t, r in enumerate(results)]
 
 
-def _values(path: Path) -> dict[str, list]:
-    """Entity path -> its rows' component values on the `frame` timeline, in order."""
-    values: dict[str, list] = {}
-    for chunk in RrdReader(path).store().stream().to_chunks():
-        if not chunk.is_static and "frame" in chunk.timeline_names:
-            batch = chunk.to_record_batch()
-            columns = sorted(name for name in batch.schema.names if ":" in name)
-            values.setdefault(chunk.entity_path, []).append({c: batch.column(c).to_pylist() for c in columns})
-    return values
-
-
-def test_the_sink_feed_sends_each_mask_set_once_and_logs_what_the_whole_results_log(tmp_path: Path) -> None:
+def test_the_sink_feed_sends_each_mask_set_once_and_logs_what_the_whole_results_log(
+    tmp_path: Path, logged_values: Callable[..., dict[str, list]]
+) -> None:
     steps = _reused_then_new()
     taken: list[Result] = []
     feed = SinkFeed(lambda frame, result: taken.append(result))
@@ -181,7 +173,7 @@ def test_the_sink_feed_sends_each_mask_set_once_and_logs_what_the_whole_results_
         for step in steps:
             observe(*step)
         sink.close()
-    whole, fed = _values(tmp_path / "whole.rrd"), _values(tmp_path / "fed.rrd")
+    whole, fed = logged_values(tmp_path / "whole.rrd"), logged_values(tmp_path / "fed.rrd")
     assert "/world/aux/left/image/img/masks" in whole and fed == whole
 
 

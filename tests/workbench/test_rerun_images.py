@@ -2,29 +2,19 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
-from rerun.chunk import RrdReader
 from scipy.spatial.transform import Rotation
 
 from workbench.rerun_images import depth_image, rock_boxes, rock_ids_image, segmentation_image
 
 
-def logged_values(path: Path) -> dict[str, list]:
-    """Entity path -> the component values of its rows (row ids left out)."""
-    values: dict[str, list] = {}
-    for chunk in RrdReader(path).store().stream().to_chunks():
-        if chunk.is_static:
-            continue
-        batch = chunk.to_record_batch()
-        columns = sorted(name for name in batch.schema.names if ":" in name)
-        values.setdefault(chunk.entity_path, []).append({name: batch.column(name).to_pylist() for name in columns})
-    return values
-
-
-def test_images_over_their_own_memory_log_as_the_archetype_constructors_do(tmp_path: Path) -> None:
+def test_images_over_their_own_memory_log_as_the_archetype_constructors_do(
+    tmp_path: Path, logged_values: Callable[..., dict[str, list]]
+) -> None:
     rng = np.random.default_rng(0)
     ids8 = rng.integers(0, 6, (30, 40), dtype=np.uint8)
     ids16 = rng.integers(0, 900, (30, 40), dtype=np.uint16)
@@ -47,12 +37,14 @@ def test_images_over_their_own_memory_log_as_the_archetype_constructors_do(tmp_p
         rec.log(f"theirs/{name}", theirs)
     rec.flush()
     rec.disconnect()
-    values = logged_values(rrd)
+    values = logged_values(rrd, timeline=None)
     for name in ("ids8", "ids16", "depth"):
         assert values[f"/ours/{name}"] == values[f"/theirs/{name}"], name
 
 
-def test_rock_ids_log_as_uint8_while_they_fit_else_uint16(tmp_path: Path) -> None:
+def test_rock_ids_log_as_uint8_while_they_fit_else_uint16(
+    tmp_path: Path, logged_values: Callable[..., dict[str, list]]
+) -> None:
     small = np.array([[0, 3], [255, -2]], np.int32)
     large = np.array([[0, 300], [70000, -1]], np.int64)
     rrd = tmp_path / "ids.rrd"
@@ -67,12 +59,14 @@ def test_rock_ids_log_as_uint8_while_they_fit_else_uint16(tmp_path: Path) -> Non
         rec.log(f"theirs/{name}", theirs)
     rec.flush()
     rec.disconnect()
-    values = logged_values(rrd)
+    values = logged_values(rrd, timeline=None)
     for name in ("small", "large"):
         assert values[f"/ours/{name}"] == values[f"/theirs/{name}"], name
 
 
-def test_rock_boxes_log_as_one_rotation_per_box_does(tmp_path: Path) -> None:
+def test_rock_boxes_log_as_one_rotation_per_box_does(
+    tmp_path: Path, logged_values: Callable[..., dict[str, list]]
+) -> None:
     # The rotations converted in one call give each box the quaternion a call of its own gives; no rocks, no boxes.
     rotations = Rotation.from_euler("xyz", [[0.1, 0.2, 0.3], [1.0, -0.5, 2.0]]).as_matrix()
     centres, half = np.array([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]), np.array([[0.1, 0.2, 0.3], [0.2, 0.2, 0.1]])
@@ -93,6 +87,6 @@ def test_rock_boxes_log_as_one_rotation_per_box_does(tmp_path: Path) -> None:
     rec.log("none", rock_boxes([], [], [], [], []))
     rec.flush()
     rec.disconnect()
-    values = logged_values(rrd)
+    values = logged_values(rrd, timeline=None)
     assert values["/ours"] == values["/theirs"]
     assert "/none" in values

@@ -5,7 +5,7 @@ from __future__ import annotations
 import subprocess
 import urllib.request
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -277,19 +277,9 @@ def test_parameter_changes_are_logged_as_the_changed_values(tmp_path, monkeypatc
     sink.close()
 
 
-def logged_values(path: Path) -> dict[str, list]:
-    """Entity path -> the component values of its rows on the `frame` timeline, in order (row ids left out)."""
-    values: dict[str, list] = {}
-    for chunk in RrdReader(path).store().stream().to_chunks():
-        if chunk.is_static or "frame" not in chunk.timeline_names:
-            continue
-        batch = chunk.to_record_batch()
-        columns = sorted(name for name in batch.schema.names if ":" in name)
-        values.setdefault(chunk.entity_path, []).append({name: batch.column(name).to_pylist() for name in columns})
-    return values
-
-
-def test_the_logged_parts_write_the_same_recording(tmp_path: Path, urdf_path: Path) -> None:
+def test_the_logged_parts_write_the_same_recording(
+    tmp_path: Path, urdf_path: Path, logged_values: Callable[..., dict[str, list]]
+) -> None:
     steps = [make_step(i, h=200, w=320, n_points=40_000) for i in range(2)]
     for name, prepare in (("whole", lambda f, r: (f, r)), ("parts", logged_parts)):
         sink = RerunSink("test_parts", tmp_path / f"{name}.rrd", urdf_path=urdf_path, joint_names=["shoulder"])
