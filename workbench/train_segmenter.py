@@ -714,6 +714,21 @@ def train_segmenter(
     from pipeline.rock_model import RockNetConfig, load_model
 
     torch.set_num_threads(threads)
+    config = None
+    if widths is not None or decoder_width is not None:
+        base = load_model(init, fuse=False).config if init else RockNetConfig()
+        config = replace(
+            base,
+            widths=base.widths if widths is None else tuple(widths),
+            decoder_width=base.decoder_width if decoder_width is None else decoder_width,
+        )
+        new, old = (*config.widths, config.decoder_width), (*base.widths, base.decoder_width)
+        if min(new) < 1 or (init and any(n < o for n, o in zip(new, old, strict=True))):
+            print(
+                f"train-segmenter: widths {config.widths} / decoder {config.decoder_width} must be positive and, "
+                f"with --init, at least {base.widths} / {base.decoder_width} (its weights are widened, not cut)"
+            )
+            return 2
     t_start = time.perf_counter()
     rois = {r[0]: tuple(r[1:]) for r in ImageSegmentationParams().rois}
 
@@ -743,10 +758,6 @@ def train_segmenter(
     out.parent.mkdir(parents=True, exist_ok=True)
     print(f"{len(train_images)} training images, {len(val_images)} validation images ({t_data:.0f} s to prepare)")
     t0 = time.perf_counter()
-    config = None
-    if widths is not None or decoder_width is not None:
-        base = load_model(init, fuse=False).config if init else RockNetConfig()
-        config = replace(base, widths=widths or base.widths, decoder_width=decoder_width or base.decoder_width)
     history = train(
         train_images,
         val_images,

@@ -28,6 +28,7 @@ from workbench.train_segmenter import (
     segmentation_decode,
     split_images,
     train,
+    train_segmenter,
 )
 
 # --- COCO masks ---------------------------------------------------------------------------------------------
@@ -237,6 +238,20 @@ def test_train_widens_its_init_weights_to_the_config_it_is_given(tmp_path: Path)
         log=lambda s: None,
     )
     assert load_model(out).config == config
+
+
+def test_train_segmenter_refuses_widths_narrower_than_its_init_before_it_renders_data(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from pipeline.rock_model import RockNet, RockNetConfig, save_model
+
+    init = tmp_path / "w.pt"
+    save_model(init, RockNet(RockNetConfig(widths=(8, 8, 16, 16, 16), decoder_width=8)))
+    data_dir = tmp_path / "data"
+    assert train_segmenter(data_dir=data_dir, init=init, widths=(8, 8, 16, 16, 8)) == 2
+    assert train_segmenter(data_dir=data_dir, decoder_width=0) == 2
+    assert "at least (8, 8, 16, 16, 16) / 8" in capsys.readouterr().out
+    assert not data_dir.exists()
 
 
 def test_the_chosen_threshold_is_the_best_on_validation_and_reaches_the_pipeline(tmp_path: Path) -> None:
