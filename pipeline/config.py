@@ -212,14 +212,14 @@ class ImageSegmentationParams:
 
     input_size: int | None = None
     """Square model input side [px]; ROIs are resized with the aspect ratio kept and padded. None: the model's own,
-    i.e. the size RockNet weights record (the size they were trained at), else the paper's 480 (the shipped weights
-    record none: they were trained at 480). A model with a fixed input shape (an ONNX export) uses its own whatever
-    this says. The shipped weights at 640: mask AP50 0.95 against 0.93, rock counts no better at 5 and 7 rocks, the
-    model ~1.5x slower (`workbench/train_segmenter.py` has the figures)."""
+    i.e. the size RockNet weights record (the size they were trained at; the shipped ones: 480), else the paper's 480.
+    A model with a fixed input shape (an ONNX export) uses its own whatever this says. The earlier, narrower shipped
+    weights at 640: mask AP50 0.95 against 0.93, rock counts no better at 5 and 7 rocks, the model ~1.5x slower
+    (`workbench/train_segmenter.py` has the figures)."""
     confidence_threshold: float | None = None
     """Detections below this score are dropped. None: the model's own. An RTMDet export's is the paper's 0.75
     (table "RTMDet parameters"); a RockNet's is chosen on its validation split when it is trained and kept with its
-    weights (0.5 for the shipped ones: a centre heatmap's peak is not RTMDet's score, and at 0.75 it missed rocks)."""
+    weights (0.6 for the shipped ones: a centre heatmap's peak is not RTMDet's score, and at 0.75 it missed rocks)."""
     rois: tuple[tuple[str, int, int, int, int], ...] = (("left", 250, 96, 680, 520), ("right", 280, 96, 712, 520))
     """Per camera, its region of interest around the grate: (camera name, x0, y0, x1, y1) [px of the full image, end
     exclusive], fixed and calibrated offline; a camera without one uses its whole image, a ROI is clipped to the

@@ -13,9 +13,9 @@ CenterNet focal loss on the centre heatmap, BCE + Dice on the foreground, L1 on 
 (pipeline/rock_model.py). Adam, cosine learning rate; the validation split reports mask AP50 and the exact-count rate
 after every epoch; the best epoch (by validation AP50, then loss) is written.
 
-The shipped weights (pipeline/assets/rock_segmenter.pt) were made in five runs, all on the simulator datasets of
-the default seeds (120 training configs, seeds 100-219: 1056 images; 16 validation configs, seeds 900-915: 160
-images; rendered once into the data folder in 19.3 min):
+The shipped weights (pipeline/assets/rock_segmenter.pt) were made in seven runs. The first five trained the default
+widths (~0.4 M parameters), all on the simulator datasets of the default seeds (120 training configs, seeds 100-219:
+1056 images; 16 validation configs, seeds 900-915: 160 images; rendered once into the data folder in 19.3 min):
 
     workbench train-segmenter --seed 0 --epochs 12 --crop 256
         stopped after its epoch 3 (the best so far, written as it ended): 10.1 min
@@ -57,6 +57,22 @@ hold: 640 counted 98.3 / 99.2 / 96.7 / 86.7 / 75.0 % of frames exactly for 1 / 2
 (`workbench bench --image-branch`, 200 frames). A fine-tune at 640 (`--init <these> --input-size 640 --crop 320
 --epochs 8 --lr 0.001 --seed 6`: 35 min, validation AP50 0.92, exact count 70.0 %) counted rocks-7 seeds 920-979
 exactly in 44 of 60 frames only. Neither is shipped.
+The last two runs widened the fifth run's weights (`widened`: the same output at the start) and fine-tuned them:
+
+    workbench train-segmenter --init <the fifth run's weights> --widths 16 32 64 128 160 --decoder-width 48
+        --epochs 14 --crop 256 --lr 0.0015 --seed 7
+        best epoch 14 (validation AP50 0.88 at 0.75; 0.93 and exact count 72.5 % at 0.5): 12.5 min
+    workbench train-segmenter --init <those weights> --sim-configs 240 --epochs 16 --crop 256 --lr 0.0007 --seed 8
+        best epoch 14 (validation AP50 0.89 at 0.75), validation loss 0.50 against the fifth run's 0.55; threshold
+        chosen 0.6 (AP50 0.93, exact count 71.9 %): 29.5 min. The 240 configs are seeds 100-339 (2072 images,
+        rendered into the data folder once).
+
+These are the shipped weights: ~1.2 M parameters, 20.0 against 14.9 ms per image at 480 (`infer_masks`, 2 threads,
+interleaved). On the held-out seeds 1000-1029 (`workbench eval segmentation --branch img --configs 30 --frames 4`)
+they count 1 / 2 / 3 / 5 / 7 rocks exactly in 99.2 / 97.5 / 96.7 / 93.3 / 80.0 % of frames (the fifth run's:
+98.3 / 97.5 / 93.3 / 89.2 / 75.8 %), mask AP50 0.95 (0.93); on rocks-7 and rocks-5 seeds 920-979 (60 x 1) 47 and 57
+of 60 (46 and 53). The widened weights after the first of the two runs alone counted rocks-7 seeds 920-979 exactly
+in only 43 of 60: the gain needs the second run's data and lower learning rate.
 """
 
 from __future__ import annotations
