@@ -57,7 +57,8 @@ hold: 640 counted 98.3 / 99.2 / 96.7 / 86.7 / 75.0 % of frames exactly for 1 / 2
 (`workbench bench --image-branch`, 200 frames). A fine-tune at 640 (`--init <these> --input-size 640 --crop 320
 --epochs 8 --lr 0.001 --seed 6`: 35 min, validation AP50 0.92, exact count 70.0 %) counted rocks-7 seeds 920-979
 exactly in 44 of 60 frames only. Neither is shipped.
-The last two runs widened the fifth run's weights (`widened`: the same output at the start) and fine-tuned them:
+The last two runs widened the fifth run's weights (the file shipped until commit 9eee235; `widened`: the same output
+at the start) and fine-tuned them:
 
     workbench train-segmenter --init <the fifth run's weights> --widths 16 32 64 128 160 --decoder-width 48
         --epochs 14 --crop 256 --lr 0.0015 --seed 7
@@ -73,6 +74,9 @@ they count 1 / 2 / 3 / 5 / 7 rocks exactly in 99.2 / 97.5 / 96.7 / 93.3 / 80.0 %
 98.3 / 97.5 / 93.3 / 89.2 / 75.8 %), mask AP50 0.95 (0.93); on rocks-7 and rocks-5 seeds 920-979 (60 x 1) 47 and 57
 of 60 (46 and 53). The widened weights after the first of the two runs alone counted rocks-7 seeds 920-979 exactly
 in only 43 of 60: the gain needs the second run's data and lower learning rate.
+A further fine-tune of the shipped weights (`--init <them> --sim-configs 240 --epochs 14 --crop 256 --lr 0.0005
+--seed 9`: 31.1 min; validation loss 0.475, exact count 74.4 % at 0.6) did not count better on the held-out seeds:
+99.2 / 96.7 / 96.7 / 92.5 / 77.5 %, mask AP50 0.95. Not shipped.
 """
 
 from __future__ import annotations
