@@ -139,15 +139,20 @@ def fuse_batchnorm(model: nn.Module) -> nn.Module:
     return model
 
 
+def at_least_as_wide(config: RockNetConfig, base: RockNetConfig) -> bool:
+    """Whether `config` has at least `base`'s channels at every level and in the decoder (so `widened` can grow
+    `base` into it)."""
+    new, old = (*config.widths, config.decoder_width), (*base.widths, base.decoder_width)
+    return len(new) == len(old) and all(n >= o for n, o in zip(new, old, strict=True))
+
+
 def widened(net: RockNet, config: RockNetConfig) -> RockNet:
     """`net` with the (wider or equal) channel counts of `config`, computing the same output: each old tensor fills
     the leading slice of the new one, the weights from new input channels into old output channels are zero and the
     new output channels start from the default initialisation. Training then grows the new channels from there, so
     a wider model is fine-tuned from a narrower one's weights instead of trained from scratch."""
     old = net.config
-    if len(config.widths) != len(old.widths) or any(
-        n < o for n, o in zip((*config.widths, config.decoder_width), (*old.widths, old.decoder_width), strict=True)
-    ):
+    if not at_least_as_wide(config, old):
         raise ValueError(f"widened: {config} must be at least as wide as {old} at every level")
     wide = RockNet(config)
     state = {k: v.clone() for k, v in wide.state_dict().items()}

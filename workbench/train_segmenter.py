@@ -46,8 +46,8 @@ Three more fine-tunes of these weights, judged on rocks-7 seeds 920-959 (20 + 20
 trains or evaluates on; these weights: 27 + 38 of 80 frames counted exactly), were not shipped either: the 1120
 images of the 240 configs that hold >= 5 rocks (8 epochs, lr 0.001: 29 + 37 at threshold 0.6); 384 x 384 crops for
 more context (5 epochs, lr 0.001: 27 + 38), then 10 epochs more (26 + 37). Merges fall and splits rise, or neither.
-Input size: these weights run at the 480 they were trained at (they record no `input_size`), though a larger
-input was tried (`image_segmentation.input_size` in `--params P`). On rocks-7 seeds 920-979 (`workbench eval
+Input size: the fifth run's weights run at the 480 they were trained at (they record no `input_size`), though a
+larger input was tried (`image_segmentation.input_size` in `--params P`). On rocks-7 seeds 920-979 (`workbench eval
 segmentation --branch img --rocks 7 --configs 60 --frames 1 --seed-base 920 --params P`) 480 / 576 / 640 / 704
 counted 46 / 48 / 51 / 44 of 60 frames exactly: at 640 a small rock beside a big one was merged with it less often
 (frames with a merge 28 % -> 15 %). On the held-out seeds (`--configs 30 --frames 4`, seeds 1000-1029) that did not
@@ -731,7 +731,7 @@ def train_segmenter(
 
     from pipeline.config import ImageSegmentationParams
     from pipeline.image_segmentation import DEFAULT_WEIGHTS
-    from pipeline.rock_model import RockNetConfig, load_model
+    from pipeline.rock_model import RockNetConfig, at_least_as_wide, load_model
 
     torch.set_num_threads(threads)
     config = None
@@ -742,8 +742,7 @@ def train_segmenter(
             widths=base.widths if widths is None else tuple(widths),
             decoder_width=base.decoder_width if decoder_width is None else decoder_width,
         )
-        new, old = (*config.widths, config.decoder_width), (*base.widths, base.decoder_width)
-        if min(new) < 1 or (init and any(n < o for n, o in zip(new, old, strict=True))):
+        if min(*config.widths, config.decoder_width) < 1 or (init and not at_least_as_wide(config, base)):
             print(
                 f"train-segmenter: widths {config.widths} / decoder {config.decoder_width} must be positive and, "
                 f"with --init, at least {base.widths} / {base.decoder_width} (its weights are widened, not cut)"
