@@ -95,6 +95,18 @@ class Letterbox:
         )
         return out
 
+    def crop_nearest(self, values: np.ndarray, fill: float) -> np.ndarray:
+        """(H, W) per-pixel values that must not be blended (instance ids, depth with NaN) -> (size, size) of the
+        same dtype: each input pixel takes the value of the image pixel its centre falls in; `fill` in the
+        padding."""
+        x0, y0, x1, y1 = self.roi
+        rw, rh = self.resized
+        cols = np.minimum(x0 + ((np.arange(rw) + 0.5) / self.scale_x).astype(np.int64), x1 - 1)
+        rows = np.minimum(y0 + ((np.arange(rh) + 0.5) / self.scale_y).astype(np.int64), y1 - 1)
+        out = np.full((self.size, self.size), fill, values.dtype)
+        out[:rh, :rw] = values[rows[:, None], cols[None, :]]
+        return out
+
     def image_to_input(self, xy: np.ndarray) -> np.ndarray:
         """(N, 2) image pixel coordinates (x, y) -> (N, 2) input coordinates."""
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
@@ -132,15 +144,16 @@ class Instances:
 
 
 class InstanceModel(Protocol):
-    """An instance segmentation model over square uint8 RGB inputs."""
+    """An instance segmentation model over square uint8 RGB inputs (and, if it `uses_depth`, the registered depth)."""
 
     input_size: int | None  # its own input side: the one it needs (fixed) or runs best at; None = not known
     fixed_input_size: bool  # True: it runs at `input_size` only, whatever the parameters say
     confidence_threshold: float  # its own, used where the parameters give none
+    uses_depth: bool  # True: `predict` takes `depth_m`, (B, S, S) float32 metres (NaN invalid) letterboxed like RGB
 
     def predict(
-        self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float
-    ) -> list[Instances]: ...  # (B, S, S, 3) uint8 -> per input its instances at (S, S)
+        self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float, depth_m: np.ndarray | None = None
+    ) -> list[Instances]: ...  # (B, S, S, 3) uint8 -> per input its instances at (S, S); depth only if uses_depth
 
 
 def load_instance_model(path: str | Path = "", num_threads: int | None = None) -> InstanceModel:
@@ -203,13 +216,18 @@ def model_input_size(model: InstanceModel, params: ImageSegmentationParams) -> i
 
 
 def infer_masks(frame: Frame, model: InstanceModel, params: ImageSegmentationParams) -> MaskSet:
-    """Steps 1-2 for every camera of `frame` in one batch."""
+    """Steps 1-2 for every camera of `frame` in one batch (an RGB-D model also gets each camera's sensor depth, which
+    is registered to its RGB)."""
     t0 = time.perf_counter()
     size = model_input_size(model, params)
     boxes = [Letterbox.fit(params.roi(c.name), c.rgb.shape, size) for c in frame.cameras]
     inputs = np.stack([b.crop(c.rgb) for b, c in zip(boxes, frame.cameras, strict=True)])
     threshold = model.confidence_threshold if params.confidence_threshold is None else params.confidence_threshold
-    predicted = model.predict(inputs, threshold, params.mask_threshold)
+    if model.uses_depth:
+        depth_m = np.stack([b.crop_nearest(c.depth_m, np.nan) for b, c in zip(boxes, frame.cameras, strict=True)])
+        predicted = model.predict(inputs, threshold, params.mask_threshold, depth_m=depth_m)
+    else:
+        predicted = model.predict(inputs, threshold, params.mask_threshold)
     cameras = tuple(
         CameraMasks(c.name, b, x, to_image_instances(p, b, c.rgb.shape, params.min_mask_area_px))
         for c, b, x, p in zip(frame.cameras, boxes, inputs, predicted, strict=True)

@@ -58,6 +58,7 @@ class OnnxRTMDetIns:
         self.input_size = h if isinstance(h, int) else None
         self.fixed_input_size = self.input_size is not None
         self.confidence_threshold = PAPER_CONFIDENCE_THRESHOLD
+        self.uses_depth = False  # RTMDet-Ins is an RGB model
         self._fixed_batch = shape[0] if isinstance(shape[0], int) else None
         names = [o.name for o in self.session.get_outputs()]
         if len(names) < 3:

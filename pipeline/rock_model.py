@@ -13,6 +13,10 @@ foreground pixel votes for the centre its offset points to and joins the nearest
 `max_vote_distance_px` of that vote. Touching rocks are separated by the offsets, which change direction across the
 contact line, not by a foreground gap.
 
+RGB-D weights (`RockNetConfig.in_channels` 4) also take the sensor depth registered to the image, letterboxed like
+it (nearest pixel) and normalised to a fourth input channel: the image alone does not always show where a rock ends
+and the one beside it begins when both have the same colour and texture, while the depth steps there.
+
 The encoder is a plain VGG/ResNet-like stack (3x3 conv + BN + ReLU, stride 2 at each level, residual blocks at
 1/8-1/32 and a dilated context block) with an FPN-style decoder back to 1/4; ~0.4 M parameters at the default
 widths, ~0.7 GMAC at 480x480. The shipped weights are wider (`widened` from default-width ones: 16-160 channels,
@@ -38,12 +42,20 @@ OFFSET_SCALE_PX = 32.0  # offsets are predicted in units of this many input pixe
 OUTPUT_STRIDE = 4
 IMAGE_MEAN = (0.485 * 255, 0.456 * 255, 0.406 * 255)  # RGB normalisation of the input
 IMAGE_STD = (0.229 * 255, 0.224 * 255, 0.225 * 255)
+# Depth normalisation of RGB-D models, fixed like the RGB one (so that a random training crop sees the values the
+# whole input does): about the sensor depth's median and spread inside the simulator's ROIs [m] (validation images:
+# median 2.86, standard deviation 0.58 with the arm's pixels, 1st-99th percentile 1.07-3.85).
+DEPTH_MEAN_M = 2.9
+DEPTH_STD_M = 0.5
+DEPTH_CLIP = 4.0  # normalised depth is clipped to +-this (flying pixels, far background)
 
 
 @dataclass(frozen=True)
 class RockNetConfig:
     """Architecture of a RockNet (stored with its weights)."""
 
+    in_channels: int = 3
+    """3: RGB; 4: RGB and the sensor depth registered to it (RGB-D), normalised by `normalise`."""
     widths: tuple[int, int, int, int, int] = (16, 24, 48, 64, 96)
     """Channels at strides 2, 4, 8, 16 and 32."""
     decoder_width: int = 32
@@ -75,7 +87,8 @@ class _Residual(nn.Module):
 
 
 class RockNet(nn.Module):
-    """(B, 3, S, S) normalised RGB -> (B, 4, S/4, S/4): heatmap logit, foreground logit, offset (dx, dy)."""
+    """(B, C, S, S) normalised RGB (and depth, C = 4) -> (B, 4, S/4, S/4): heatmap logit, foreground logit, offset
+    (dx, dy)."""
 
     def __init__(self, config: RockNetConfig | None = None) -> None:
         super().__init__()
@@ -83,7 +96,9 @@ class RockNet(nn.Module):
         self.config = config
         w2, w4, w8, w16, w32 = config.widths
         d = config.decoder_width
-        self.s2 = _conv(3, w2, 2)
+        if config.in_channels not in (3, 4):
+            raise ValueError(f"RockNet: in_channels must be 3 (RGB) or 4 (RGB-D), got {config.in_channels}")
+        self.s2 = _conv(config.in_channels, w2, 2)
         self.s4 = nn.Sequential(_conv(w2, w4, 2), _conv(w4, w4))
         self.s8 = nn.Sequential(_conv(w4, w8, 2), _Residual(w8))
         self.s16 = nn.Sequential(_conv(w8, w16, 2), _Residual(w16))
@@ -140,9 +155,10 @@ def fuse_batchnorm(model: nn.Module) -> nn.Module:
 
 
 def at_least_as_wide(config: RockNetConfig, base: RockNetConfig) -> bool:
-    """Whether `config` has at least `base`'s channels at every level and in the decoder (so `widened` can grow
-    `base` into it)."""
-    new, old = (*config.widths, config.decoder_width), (*base.widths, base.decoder_width)
+    """Whether `config` has at least `base`'s channels at every level, in the decoder and at its input (so `widened`
+    can grow `base` into it)."""
+    new = (config.in_channels, *config.widths, config.decoder_width)
+    old = (base.in_channels, *base.widths, base.decoder_width)
     return len(new) == len(old) and all(n >= o for n, o in zip(new, old, strict=True))
 
 
@@ -150,7 +166,8 @@ def widened(net: RockNet, config: RockNetConfig) -> RockNet:
     """`net` with the (wider or equal) channel counts of `config`, computing the same output: each old tensor fills
     the leading slice of the new one, the weights from new input channels into old output channels are zero and the
     new output channels start from the default initialisation. Training then grows the new channels from there, so
-    a wider model is fine-tuned from a narrower one's weights instead of trained from scratch."""
+    a wider model is fine-tuned from a narrower one's weights instead of trained from scratch. A depth input added
+    to an RGB net (in_channels 3 -> 4) is such a new input channel: it starts with no effect on the output."""
     old = net.config
     if not at_least_as_wide(config, old):
         raise ValueError(f"widened: {config} must be at least as wide as {old} at every level")
@@ -169,12 +186,18 @@ def widened(net: RockNet, config: RockNetConfig) -> RockNet:
     return wide
 
 
-def normalise(images: np.ndarray) -> torch.Tensor:
-    """(B, S, S, 3) uint8 RGB -> (B, 3, S, S) float32 normalised tensor."""
+def normalise(images: np.ndarray, depth_m: np.ndarray | None = None) -> torch.Tensor:
+    """(B, S, S, 3) uint8 RGB [and (B, S, S) float32 depth in metres, NaN invalid] -> (B, 3 [4], S, S) float32
+    normalised tensor; invalid depth becomes 0 (the mean)."""
     x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float()
     mean = torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1)
     std = torch.tensor(IMAGE_STD).view(1, 3, 1, 1)
-    return (x - mean) / std
+    x = (x - mean) / std
+    if depth_m is None:
+        return x
+    d = np.clip((np.asarray(depth_m, np.float32) - DEPTH_MEAN_M) / DEPTH_STD_M, -DEPTH_CLIP, DEPTH_CLIP)
+    d = torch.from_numpy(np.nan_to_num(d, nan=0.0))[:, None]
+    return torch.cat([x, d], dim=1)
 
 
 def _suppress_ties(
@@ -267,7 +290,8 @@ def load_model(path: Path, fuse: bool = True) -> RockNet:
 
 class RockNetModel:
     """A RockNet as the image branch's InstanceModel: any input size that is a multiple of 32, by default the one its
-    weights record (their meta's "input_size"; weights without one: the parameters', or the paper's)."""
+    weights record (their meta's "input_size"; weights without one: the parameters', or the paper's). RGB-D
+    weights (in_channels 4) take the depth too."""
 
     fixed_input_size = False
 
@@ -277,11 +301,22 @@ class RockNetModel:
         self.net, meta = load_model_with_meta(path)
         self.confidence_threshold = float(meta.get("confidence_threshold", PAPER_CONFIDENCE_THRESHOLD))
         self.input_size = int(meta["input_size"]) if meta.get("input_size") else None
+        self.uses_depth = self.net.config.in_channels == 4
 
-    def predict(self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float) -> list[Instances]:
-        """(B, S, S, 3) uint8 RGB -> per input its instances at (S, S)."""
+    def predict(
+        self,
+        inputs: np.ndarray,
+        confidence_threshold: float,
+        mask_threshold: float,
+        depth_m: np.ndarray | None = None,
+    ) -> list[Instances]:
+        """(B, S, S, 3) uint8 RGB [, (B, S, S) float32 depth, which RGB-D weights need] -> per input its instances
+        at (S, S)."""
         if inputs.shape[1] % 32 or inputs.shape[2] % 32:
             raise ValueError(f"RockNet: input side must be a multiple of 32, got {inputs.shape[1:3]}")
+        if self.uses_depth and (depth_m is None or depth_m.shape != inputs.shape[:3]):
+            got = None if depth_m is None else depth_m.shape
+            raise ValueError(f"RockNet: RGB-D weights need depth of shape {inputs.shape[:3]}, got {got}")
         with torch.inference_mode():
-            out = self.net(normalise(inputs))
+            out = self.net(normalise(inputs, depth_m if self.uses_depth else None))
             return decode(out, self.net.config, confidence_threshold, mask_threshold, inputs.shape[1])

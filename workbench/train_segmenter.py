@@ -4,11 +4,14 @@ images or from a user's COCO instance dataset.
 Data. `generate_sim_dataset` renders simulator scenes (seeded configs of 0-10 rocks; hammer parked, sweeping over
 the grate or striking; both cameras; the lighting varies with the seed) into a COCO dataset: PNG images plus one
 `annotations.json` whose masks are compressed RLE from the simulator's per-pixel rock ids, each image carrying its
-camera name and ROI as extra keys. `load_coco` reads that and any user dataset in COCO instance format (polygons,
-compressed or uncompressed RLE); the loader is the one path into training.
+camera name and ROI as extra keys, and its sensor depth (registered to it, noise and all) as a 16-bit PNG in mm
+named by a "depth_file" key. `load_coco` reads that and any user dataset in COCO instance format (polygons,
+compressed or uncompressed RLE; depth where its images have that key); the loader is the one path into training.
 
 Training. Each sample is its image's ROI (jittered in position and scale), cropped, resized with the aspect ratio
-kept and padded to the model input (the pipeline's exact preprocessing), flipped and colour-jittered. Losses: the
+kept and padded to the model input (the pipeline's exact preprocessing), flipped and colour-jittered; an RGB-D
+model's depth (`--depth`) is cropped with it (nearest pixel), flipped with it, offset and scaled a little and
+given random holes. Losses: the
 CenterNet focal loss on the centre heatmap, BCE + Dice on the foreground, L1 on the offsets to the instance centre
 (pipeline/rock_model.py). Adam, cosine learning rate; the validation split reports mask AP50 and the exact-count rate
 after every epoch; the best epoch (by validation AP50, then loss) is written.
@@ -214,6 +217,7 @@ class CocoImage:
     roi: tuple[int, int, int, int]  # the image's "roi" key if any, else the whole image
     camera: str  # the image's "camera" key if any, else ""
     annotations: tuple[dict, ...]  # the COCO annotations of the image (category filtered)
+    depth_path: Path | None = None  # its registered depth (the image's "depth_file" key), 16-bit PNG in mm, 0 invalid
 
     def instance_ids(self) -> np.ndarray:
         """(H, W) int32 instance map: 0 background, k = k-th annotation (later annotations win overlaps)."""
@@ -228,6 +232,26 @@ class CocoImage:
         if bgr is None:
             raise FileNotFoundError(f"COCO image {self.path} cannot be read")
         return np.ascontiguousarray(bgr[:, :, ::-1])
+
+    def depth_mm(self) -> np.ndarray:
+        """(H, W) uint16 depth registered to the image [mm], 0 where invalid."""
+        if self.depth_path is None:
+            raise FileNotFoundError(f'COCO image {self.path} has no depth (no "depth_file" key)')
+        depth = cv2.imread(str(self.depth_path), cv2.IMREAD_UNCHANGED)
+        if depth is None or depth.dtype != np.uint16 or depth.shape != (self.height, self.width):
+            raise ValueError(f"depth {self.depth_path} of {self.path} is not a {self.width}x{self.height} 16-bit PNG")
+        return depth
+
+
+def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """(H, W) float32 depth [m], NaN invalid -> (H, W) uint16 [mm], 0 invalid (the RGB-D cameras' z16 format)."""
+    mm = np.rint(np.nan_to_num(depth_m, nan=0.0) * 1000.0)
+    return np.where((mm > 0) & (mm < 65536), mm, 0).astype(np.uint16)
+
+
+def depth_from_mm(depth_mm: np.ndarray) -> np.ndarray:
+    """(H, W) uint16 [mm], 0 invalid -> (H, W) float32 [m], NaN invalid."""
+    return np.where(depth_mm > 0, depth_mm.astype(np.float32) / 1000.0, np.float32(np.nan)).astype(np.float32)
 
 
 def load_coco(
@@ -251,7 +275,9 @@ def load_coco(
         path = path or Path(roots[0]) / img["file_name"]
         w, h = int(img["width"]), int(img["height"])
         roi = tuple(int(v) for v in img.get("roi", (0, 0, w, h)))
-        out.append(CocoImage(path, w, h, roi, str(img.get("camera", "")), tuple(by_image.get(img["id"], ()))))  # type: ignore[arg-type]
+        depth = annotations.parent / img["depth_file"] if img.get("depth_file") else None
+        anns = tuple(by_image.get(img["id"], ()))
+        out.append(CocoImage(path, w, h, roi, str(img.get("camera", "")), anns, depth))  # type: ignore[arg-type]
     return out
 
 
@@ -296,12 +322,14 @@ def generate_sim_dataset(
     log: Callable[[str], None] = print,
     min_area_px: int = 1,
 ) -> Path:
-    """Render the configs `seeds` (see `sim_config`) into a COCO dataset at `out` (images/ and annotations.json;
-    written last, so a complete file means a complete dataset). Returns the annotations path."""
+    """Render the configs `seeds` (see `sim_config`) into a COCO dataset at `out` (images/, the sensor depth of each
+    in depth/ and annotations.json, written last, so a complete file means a complete dataset). Returns the
+    annotations path."""
     from workbench.sim.source import SimSource
 
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "depth").mkdir(exist_ok=True)
     images, anns = [], []
     t0 = time.perf_counter()
     for i, seed in enumerate(seeds):
@@ -313,9 +341,10 @@ def generate_sim_dataset(
                 image_id = len(images) + 1
                 name = f"{seed:05d}_{scenario}_{index:03d}_{camera.name}.png"
                 cv2.imwrite(str(out / "images" / name), camera.rgb[:, :, ::-1])
+                cv2.imwrite(str(out / "depth" / name), depth_to_mm(camera.depth_m))
                 h, w = camera.rgb.shape[:2]
                 roi = rois.get(camera.name, (0, 0, w, h))
-                entry = {"id": image_id, "file_name": name, "width": w, "height": h}
+                entry = {"id": image_id, "file_name": name, "width": w, "height": h, "depth_file": f"depth/{name}"}
                 entry |= {"camera": camera.name, "roi": list(roi), "seed": seed, "scenario": scenario, "frame": index}
                 images.append(entry)
                 for rock_id in np.unique(truth.rock_ids):
@@ -336,17 +365,6 @@ def generate_sim_dataset(
 
 # ---------------------------------------------------------------------------------------------------------------
 # Training samples: the pipeline's own preprocessing, augmented, and the network's targets.
-
-
-def ids_to_input(ids: np.ndarray, box: Letterbox) -> np.ndarray:
-    """(H, W) instance map of the image -> (S, S) int32 of the model input (nearest pixel; 0 in the padding)."""
-    x0, y0, _, _ = box.roi
-    rw, rh = box.resized
-    cols = np.minimum(x0 + ((np.arange(rw) + 0.5) / box.scale_x).astype(np.int64), box.roi[2] - 1)
-    rows = np.minimum(y0 + ((np.arange(rh) + 0.5) / box.scale_y).astype(np.int64), box.roi[3] - 1)
-    out = np.zeros((box.size, box.size), np.int32)
-    out[:rh, :rw] = ids[rows[:, None], cols[None, :]]
-    return out
 
 
 MIN_TARGET_AREA_PX = 40  # instances with fewer input pixels are foreground but no detection target
@@ -423,75 +441,115 @@ def colour_jitter(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(out + noise, 0, 255).astype(np.uint8)
 
 
+def depth_jitter(depth_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(S, S) float32 depth [m] -> the same with a random offset and scale (another mounting height) and, sometimes,
+    holes where a stereo matcher would find no match (NaN blobs)."""
+    out = depth_m * np.float32(rng.uniform(0.93, 1.07)) + np.float32(rng.uniform(-0.15, 0.15))
+    if rng.random() < 0.3:
+        holes = cv2.resize(rng.random((8, 8), dtype=np.float32), out.shape[::-1], interpolation=cv2.INTER_LINEAR)
+        out[holes < rng.uniform(0.02, 0.12)] = np.nan
+    return out.astype(np.float32)
+
+
+@dataclass(frozen=True, eq=False)
+class Sample:
+    """One model input and its instances."""
+
+    rgb: np.ndarray  # (S, S, 3) uint8
+    instances: np.ndarray  # (S, S) int32 instance map, 0 background
+    depth_m: np.ndarray | None  # (S, S) float32 registered depth [m], NaN invalid (only for RGB-D training)
+
+
 class SegmentationSamples:
-    """Training or validation samples of COCO images: (S, S, 3) uint8 input and the targets; augmented samples are
-    deterministic in (seed, epoch, index). With `cache`, each image and its decoded instance map are kept in memory
-    after their first use (~2.3 MB per 960x600 image): decoding the PNG and the RLEs of every sample of every epoch
-    would cost about as much as the training step itself on a 2-core CPU."""
+    """Training or validation samples of COCO images (the model input and its instances; the depth too with
+    `depth`, which every image must then have); augmented samples are deterministic in (seed, epoch, index). With
+    `cache`, each image, its depth and its decoded instance map are kept in memory after their first use (~2.3 MB
+    per 960x600 image, 3.5 MB with depth): decoding the PNGs and the RLEs of every sample of every epoch would cost
+    about as much as the training step itself on a 2-core CPU."""
 
     def __init__(
-        self, images: Sequence[CocoImage], size: int, augment: bool, seed: int = 0, cache: bool = False
+        self,
+        images: Sequence[CocoImage],
+        size: int,
+        augment: bool,
+        seed: int = 0,
+        cache: bool = False,
+        depth: bool = False,
     ) -> None:
-        self.images, self.size, self.augment, self.seed = list(images), size, augment, seed
+        self.images, self.size, self.augment, self.seed, self.depth = list(images), size, augment, seed, depth
         self.epoch = 0
-        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] | None = {} if cache else None
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray | None]] | None = {} if cache else None
+        if depth:
+            missing = [str(image.path) for image in self.images if image.depth_path is None]
+            if missing:
+                raise ValueError(f"RGB-D training needs every image's depth; {len(missing)} have none: {missing[:3]}")
 
     def __len__(self) -> int:
         return len(self.images)
 
-    def _load(self, index: int) -> tuple[np.ndarray, np.ndarray]:
-        """(H, W, 3) uint8 RGB and (H, W) instance map of image `index` (uint8 in the cache when it fits)."""
+    def _load(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(H, W, 3) uint8 RGB, (H, W) instance map (uint8 in the cache when it fits) and (H, W) uint16 depth [mm]
+        or None of image `index`."""
         if self._cache is not None and index in self._cache:
             return self._cache[index]
         image = self.images[index]
         rgb, ids = image.rgb(), image.instance_ids()
+        depth_mm = image.depth_mm() if self.depth else None
         if self._cache is not None:
-            self._cache[index] = rgb, ids.astype(np.uint8) if ids.max(initial=0) < 256 else ids
-        return rgb, ids
+            self._cache[index] = rgb, ids.astype(np.uint8) if ids.max(initial=0) < 256 else ids, depth_mm
+        return rgb, ids, depth_mm
 
-    def sample(self, index: int) -> tuple[np.ndarray, np.ndarray]:
-        """(S, S, 3) uint8 input and (S, S) int32 instance map of image `index`."""
+    def sample(self, index: int) -> Sample:
+        """The model input of image `index` and its instances (augmented when `augment`)."""
         image = self.images[index]
-        rgb, ids = self._load(index)
+        rgb, ids, depth_mm = self._load(index)
         roi = image.roi
         rng = np.random.default_rng([self.seed, self.epoch, index])
         if self.augment:
             roi = jitter_roi(roi, rng)
         box = Letterbox.fit(roi, rgb.shape, self.size)
-        x, inst = box.crop(rgb), ids_to_input(ids, box)
+        x, inst = box.crop(rgb), box.crop_nearest(ids, 0).astype(np.int32)
+        depth = None if depth_mm is None else depth_from_mm(box.crop_nearest(depth_mm, 0))
         if self.augment:
             if rng.random() < 0.5:
                 # Flip the ROI's content in place, the padding staying bottom-right.
                 rw, rh = box.resized
                 x[:rh, :rw], inst[:rh, :rw] = x[:rh, :rw][:, ::-1], inst[:rh, :rw][:, ::-1]
+                if depth is not None:
+                    depth[:rh, :rw] = depth[:rh, :rw][:, ::-1]
             x = colour_jitter(x, rng)
-        return x, inst
-
-    def __getitem__(self, index: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        x, inst = self.sample(index)
-        return x, make_targets(inst)
+            if depth is not None:
+                depth = depth_jitter(depth, rng)
+        return Sample(x, inst, depth)
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # Training.
 
 
-def _batch(samples: SegmentationSamples, indices: Sequence[int]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    items = [samples[i] for i in indices]
-    return np.stack([x for x, _ in items]), {k: np.stack([t[k] for _, t in items]) for k in items[0][1]}
+def _stack(items: Sequence[Sample]) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
+    """(B, S, S, 3) RGB, (B, S, S) depth (None without) and the stacked targets of `items`."""
+    targets = [make_targets(item.instances) for item in items]
+    depth = None if items[0].depth_m is None else np.stack([item.depth_m for item in items])
+    return np.stack([item.rgb for item in items]), depth, {k: np.stack([t[k] for t in targets]) for k in targets[0]}
 
 
 def random_crop(
-    x: np.ndarray, targets: dict[str, np.ndarray], crop: int, rng: np.random.Generator, stride: int = 4
-) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """The same random crop (side `crop`, on the stride grid) of a batch of inputs and their targets."""
-    size = x.shape[1]
+    inputs: Sequence[np.ndarray | None],
+    targets: dict[str, np.ndarray],
+    crop: int,
+    rng: np.random.Generator,
+    stride: int = 4,
+) -> tuple[list[np.ndarray | None], dict[str, np.ndarray]]:
+    """The same random crop (side `crop`, on the stride grid) of batches of inputs ((B, S, S, ...) each, or None)
+    and their targets."""
+    size = next(x for x in inputs if x is not None).shape[1]
     if crop >= size:
-        return x, targets
+        return list(inputs), targets
     r, c = (int(rng.integers(0, (size - crop) // stride + 1)) * stride for _ in range(2))
     cs, rs, cc = crop // stride, r // stride, c // stride
-    x = x[:, r : r + crop, c : c + crop]
-    return x, {k: v[..., rs : rs + cs, cc : cc + cs] for k, v in targets.items()}
+    cropped = [None if x is None else x[:, r : r + crop, c : c + crop] for x in inputs]
+    return cropped, {k: v[..., rs : rs + cs, cc : cc + cs] for k, v in targets.items()}
 
 
 def losses(output, targets: dict) -> dict:
@@ -538,16 +596,15 @@ def validate_thresholds(
         for start in range(0, len(samples), batch_size):
             idx = range(start, min(start + batch_size, len(samples)))
             items = [samples.sample(i) for i in idx]
-            x = np.stack([a for a, _ in items])
-            out = net(normalise(x))
-            targets = [make_targets(inst) for _, inst in items]
-            t = {k: torch.from_numpy(np.stack([tt[k] for tt in targets])) for k in targets[0]}
-            loss += float(losses(out, t)["total"]) * len(items)
-            n += len(items)
-            true_counts = [int((np.bincount(inst.ravel())[1:] >= MIN_TRUE_AREA_PX).sum()) for _, inst in items]
+            x, depth, targets = _stack(items)
+            out = net(normalise(x, depth))
+            loss += float(losses(out, {k: torch.from_numpy(v) for k, v in targets.items()})["total"]) * len(idx)
+            n += len(idx)
+            truths = [item.instances for item in items]
+            true_counts = [int((np.bincount(inst.ravel())[1:] >= MIN_TRUE_AREA_PX).sum()) for inst in truths]
             for threshold in confidence_thresholds:
                 predictions = decode(out, net.config, threshold)
-                for (_, inst), true_count, pred in zip(items, true_counts, predictions, strict=True):
+                for inst, true_count, pred in zip(truths, true_counts, predictions, strict=True):
                     area = np.bincount(pred.labels.ravel(), minlength=len(pred.scores) + 1)[1:]
                     keep = np.flatnonzero(area >= MIN_TRUE_AREA_PX)
                     relabel = np.zeros(len(pred.scores) + 1, np.int64)
@@ -622,8 +679,9 @@ def train(
         net = RockNet(config)
     net.train()
     optimiser = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
-    samples = SegmentationSamples(train_images, input_size, augment=True, seed=seed, cache=True)
-    val = SegmentationSamples(val_images, input_size, augment=False, cache=True)
+    depth = net.config.in_channels == 4
+    samples = SegmentationSamples(train_images, input_size, augment=True, seed=seed, cache=True, depth=depth)
+    val = SegmentationSamples(val_images, input_size, augment=False, cache=True, depth=depth)
     steps_per_epoch = max(1, len(samples) // batch_size)
     schedule = torch.optim.lr_scheduler.OneCycleLR(
         optimiser, max_lr=lr, total_steps=epochs * steps_per_epoch, pct_start=0.1
@@ -636,9 +694,10 @@ def train(
         net.train()
         t0, sums = time.perf_counter(), {}
         for step in range(steps_per_epoch):
-            x, targets = _batch(samples, order[step * batch_size : (step + 1) * batch_size])
-            x, targets = random_crop(x, targets, crop, rng)
-            out_t = net(normalise(x))
+            batch = order[step * batch_size : (step + 1) * batch_size]
+            x, depth_m, targets = _stack([samples.sample(i) for i in batch])
+            (x, depth_m), targets = random_crop((x, depth_m), targets, crop, rng)
+            out_t = net(normalise(x, depth_m))
             parts = losses(out_t, {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in targets.items()})
             optimiser.zero_grad()
             parts["total"].backward()
@@ -696,6 +755,7 @@ def train_segmenter(
     init: Path | None = None,
     widths: tuple[int, int, int, int, int] | None = None,
     decoder_width: int | None = None,
+    depth: bool = False,
     threads: int = 2,
     out: Path | None = None,
 ) -> int:
@@ -724,6 +784,9 @@ def train_segmenter(
         widths: channels at strides 2-32 (default: `init`'s, else RockNetConfig's); wider than `init`'s, its weights
             are widened to them and fine-tuned from there.
         decoder_width: channels of the decoder and heads (default as for `widths`).
+        depth: train an RGB-D model: the sensor depth registered to the image is a fourth input (every image needs
+            it: the simulator datasets have it, a COCO image through its "depth_file" key). RGB weights given as
+            `init` are widened to take it, the depth starting with no effect on their output.
         threads: torch CPU threads.
         out: weights file to write; default pipeline/assets/rock_segmenter.pt (the one the pipeline loads).
     """
@@ -735,12 +798,13 @@ def train_segmenter(
 
     torch.set_num_threads(threads)
     config = None
-    if widths is not None or decoder_width is not None:
+    if widths is not None or decoder_width is not None or depth:
         base = load_model(init, fuse=False).config if init else RockNetConfig()
         config = replace(
             base,
             widths=base.widths if widths is None else tuple(widths),
             decoder_width=base.decoder_width if decoder_width is None else decoder_width,
+            in_channels=4 if depth else base.in_channels,
         )
         if min(*config.widths, config.decoder_width) < 1 or (init and not at_least_as_wide(config, base)):
             print(
@@ -756,7 +820,8 @@ def train_segmenter(
             return []
         folder = Path(data_dir) / f"{name}-{first_seed}-{n}"
         path = folder / "annotations.json"
-        if not path.exists():
+        # Datasets cached before the depth was written with each image are rendered again.
+        if not path.exists() or any(image.depth_path is None for image in load_coco(path)):
             print(f"rendering {n} simulator configs (seeds {first_seed}-{first_seed + n - 1}) into {folder}")
             generate_sim_dataset(folder, range(first_seed, first_seed + n), rois, log=lambda s: print(s, flush=True))
         return load_coco(path)
@@ -794,7 +859,8 @@ def train_segmenter(
     best = max(history, key=lambda e: (e.get("val_ap50") or 0.0, -e.get("val_loss", 0.0)))
     print(f"training: {time.perf_counter() - t0:.0f} s; best epoch {best['epoch']} (val AP50 {best.get('val_ap50')})")
     if val_images:
-        chosen = choose_threshold(out, SegmentationSamples(val_images, input_size, augment=False))
+        uses_depth = load_model(out, fuse=False).config.in_channels == 4
+        chosen = choose_threshold(out, SegmentationSamples(val_images, input_size, augment=False, depth=uses_depth))
         for t, m in chosen["scan"].items():
             print(
                 f"confidence threshold {t:.2f}: val AP50 {m['ap50'] or 0:.3f}, exact count {m['exact_count_pct']:.1f} %"

@@ -21,6 +21,7 @@ from pipeline.image_segmentation import (
     Letterbox,
     erode_labels,
     fuse_detections,
+    infer_masks,
     labelled_cloud,
     match_detections,
     model_input_size,
@@ -300,6 +301,7 @@ class _SquareModel:
     input_size = 64
     fixed_input_size = True
     confidence_threshold = 0.75
+    uses_depth = False
 
     def __init__(self, block_after_first: bool = False) -> None:
         self.calls = 0
@@ -348,6 +350,28 @@ def test_segmenter_synchronous_fuses_both_cameras_into_one_rock() -> None:
     assert d.mask_age_frames == 0 and len(d.clouds) == 2 and d.rock_ids == (1,)
     assert all(c.point_labels.size for c in d.clouds)
     assert out.rocks[0].points_base.shape[0] == sum(len(c.points_aux) for c in d.clouds)
+
+
+def test_an_rgbd_model_gets_each_camera_s_depth_letterboxed_like_its_rgb() -> None:
+    class DepthModel(_SquareModel):
+        uses_depth = True
+
+        def predict(self, inputs, confidence_threshold, mask_threshold, depth_m=None):
+            self.depth_m = depth_m
+            return super().predict(inputs, confidence_threshold, mask_threshold)
+
+    model = DepthModel()
+    frame, _ = _frame_and_cameras(0)
+    frame.cameras[1].depth_m[:, 40:] = 3.0  # the right camera's right half is farther
+    frame.cameras[1].depth_m[0, 0] = np.nan
+    infer_masks(frame, model, _params(False).image_segmentation)
+    box = Letterbox.fit(None, (60, 80), 64)  # 80x60 -> 64x48, rows 48-63 padding
+    assert model.depth_m.shape == (2, 64, 64) and model.depth_m.dtype == np.float32
+    for depth, camera in zip(model.depth_m, frame.cameras, strict=True):
+        np.testing.assert_array_equal(depth, box.crop_nearest(camera.depth_m, np.nan))
+    right = model.depth_m[1]
+    assert np.isnan(right[0, 0]) and np.isnan(right[48:]).all()
+    assert (right[:48, 1:32] == 2.0).all() and (right[:48, 32:] == 3.0).all(), "no blending across the step"
 
 
 def test_segmenter_asynchronous_reuses_latest_masks_and_records_their_age() -> None:

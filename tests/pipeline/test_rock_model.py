@@ -9,6 +9,9 @@ import pytest
 import torch
 
 from pipeline.rock_model import (
+    DEPTH_CLIP,
+    DEPTH_MEAN_M,
+    DEPTH_STD_M,
     OFFSET_SCALE_PX,
     OUTPUT_STRIDE,
     RockNet,
@@ -134,6 +137,31 @@ def test_a_widened_net_computes_the_same_output_and_its_new_channels_learn() -> 
     assert wide.head.weight.grad[:, 8:].abs().sum() > 0, "the zero weights from the new channels get gradients"
     with pytest.raises(ValueError, match="at least as wide"):
         widened(narrow, RockNetConfig(widths=(8, 8, 16, 16, 8), decoder_width=8))
+
+
+def test_an_rgb_net_widened_to_take_depth_ignores_it_until_trained() -> None:
+    torch.manual_seed(3)
+    rgb = RockNet(RockNetConfig(widths=(8, 8, 16, 16, 16), decoder_width=8)).eval()
+    rgbd = widened(rgb, RockNetConfig(in_channels=4, widths=(8, 8, 16, 16, 16), decoder_width=8)).eval()
+    images = np.random.default_rng(0).integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
+    near, far = np.full((2, 64, 64), 1.5, np.float32), np.full((2, 64, 64), np.nan, np.float32)
+    with torch.inference_mode():
+        x = normalise(images)
+        # Equal up to float round-off: a fourth input channel may change the convolution's summation order.
+        torch.testing.assert_close(rgbd(normalise(images, near)), rgb(x), rtol=0, atol=1e-5)
+        torch.testing.assert_close(rgbd(normalise(images, far)), rgb(x), rtol=0, atol=1e-5)
+    rgbd.train()
+    rgbd(normalise(images, near)).square().mean().backward()
+    assert rgbd.s2[0].weight.grad[:, 3].abs().sum() > 0, "the depth's zero weights get gradients"
+
+
+def test_depth_is_normalised_with_invalid_at_the_mean_and_outliers_clipped() -> None:
+    depth = np.array([[[DEPTH_MEAN_M, np.nan], [DEPTH_MEAN_M + DEPTH_STD_M, 100.0]]], np.float32)
+    x = normalise(np.zeros((1, 2, 2, 3), np.uint8), depth)
+    assert x.shape == (1, 4, 2, 2)
+    np.testing.assert_allclose(x[0, 3].numpy(), [[0.0, 0.0], [1.0, DEPTH_CLIP]], atol=1e-6)
+    with pytest.raises(ValueError, match="in_channels must be 3"):
+        RockNet(RockNetConfig(in_channels=1))
 
 
 def test_save_load_and_model_wrapper(tmp_path: Path) -> None:

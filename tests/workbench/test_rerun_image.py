@@ -22,6 +22,7 @@ class _SquareModel:
     input_size = 64
     fixed_input_size = True
     confidence_threshold = 0.75
+    uses_depth = False
 
     def predict(self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float) -> list[Instances]:
         labels = np.zeros((64, 64), np.int32)

@@ -3,6 +3,7 @@ training run."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -16,7 +17,9 @@ from workbench.train_segmenter import (
     SegmentationSamples,
     choose_threshold,
     coco_annotation,
-    ids_to_input,
+    depth_from_mm,
+    depth_to_mm,
+    generate_sim_dataset,
     interior_centre,
     load_coco,
     make_targets,
@@ -139,14 +142,22 @@ def test_load_coco_polygons_and_rle(tmp_path: Path) -> None:
 # --- Samples and targets -------------------------------------------------------------------------------------
 
 
-def test_ids_to_input_matches_letterbox_crop() -> None:
+def test_instance_ids_cropped_to_the_input_map_back_exactly() -> None:
     ids = np.zeros((600, 960), np.int32)
     ids[100:140, 300:360] = 7
     box = Letterbox.fit((100, 50, 400, 250), ids.shape, 480)
-    inst = ids_to_input(ids, box)
+    inst = box.crop_nearest(ids, 0)
     back = box.labels_to_image(inst, ids.shape)
     assert (back == ids).all()  # upsampling ROI: exact round trip
     assert inst[320:].max() == 0  # padding
+
+
+def test_depth_is_stored_in_millimetres_with_0_for_invalid() -> None:
+    depth_m = np.array([[2.5, np.nan], [0.0004, 70.0]], np.float32)
+    mm = depth_to_mm(depth_m)
+    assert mm.dtype == np.uint16 and mm.tolist() == [[2500, 0], [0, 0]]  # under 0.5 mm and beyond 65.5 m: invalid
+    back = depth_from_mm(mm)
+    assert back[0, 0] == pytest.approx(2.5) and np.isnan(back[0, 1]) and np.isnan(back[1, 1])
 
 
 def test_make_targets_centre_offsets_and_foreground() -> None:
@@ -163,41 +174,65 @@ def test_make_targets_centre_offsets_and_foreground() -> None:
     assert t["fg"][3, 3] == 1.0 and t["fg"][2, 2] == pytest.approx(0.25)  # cell rows/cols 8-11: 2 x 2 of 16 px
 
 
-def _tiny_dataset(tmp_path: Path, n: int = 4) -> list[CocoImage]:
+def _tiny_dataset(tmp_path: Path, n: int = 4, depth: bool = False) -> list[CocoImage]:
+    """n 96x64 images of two bright 14x14 rocks each; with `depth`, the background brightens from left to right and
+    a depth image has a plane receding from 2.4 to 2.6 m the same way, the rocks standing 0.2 m proud of it."""
     rng = np.random.default_rng(0)
     images = []
     (tmp_path / "img").mkdir()
     for k in range(n):
         rgb = np.full((64, 96, 3), 60, np.uint8)
+        depth_m = np.broadcast_to(np.linspace(2.4, 2.6, 96, dtype=np.float32), (64, 96)).copy()
+        if depth:
+            rgb[:] = np.linspace(30, 90, 96).astype(np.uint8)[None, :, None]
         ann = []
         for j in range(2):
             y, x = rng.integers(8, 40), rng.integers(8, 70)
             m = np.zeros((64, 96), bool)
             m[y : y + 14, x : x + 14] = True
             rgb[m] = (200, 150, 100)
+            depth_m[m] -= 0.2
             ann.append(coco_annotation(m, j + 1, k + 1))
         path = tmp_path / "img" / f"{k}.png"
         cv2.imwrite(str(path), rgb[:, :, ::-1])
-        images.append(CocoImage(path, 96, 64, (0, 0, 96, 64), "", tuple(ann)))
+        depth_path = None
+        if depth:
+            depth_path = tmp_path / "img" / f"{k}_depth.png"
+            cv2.imwrite(str(depth_path), depth_to_mm(depth_m))
+        images.append(CocoImage(path, 96, 64, (0, 0, 96, 64), "", tuple(ann), depth_path))
     return images
+
+
+def _train_tiny(images: list[CocoImage], out: Path, **kwargs) -> list[dict]:
+    """One epoch on the first three of `images`, validated on the rest, at 64x64."""
+    return train(
+        images[:3],
+        images[3:],
+        out,
+        epochs=1,
+        batch_size=2,
+        input_size=64,
+        crop=64,
+        progress=False,
+        log=lambda s: None,
+        **kwargs,
+    )
 
 
 def test_samples_are_deterministic_and_augmented(tmp_path: Path) -> None:
     images = _tiny_dataset(tmp_path)
     a = SegmentationSamples(images, 64, augment=True, seed=3)
     b = SegmentationSamples(images, 64, augment=True, seed=3)
-    x1, inst1 = a.sample(1)
-    x2, inst2 = b.sample(1)
-    assert (x1 == x2).all() and (inst1 == inst2).all()
+    s1, s2 = a.sample(1), b.sample(1)
+    assert (s1.rgb == s2.rgb).all() and (s1.instances == s2.instances).all()
     cached = SegmentationSamples(images, 64, augment=True, seed=3, cache=True)
     for _ in range(2):  # the first call fills the cache, the second reads it: the augmentation must not alter it
-        xc, instc = cached.sample(1)
-        assert (xc == x1).all() and (instc == inst1).all()
+        sc = cached.sample(1)
+        assert (sc.rgb == s1.rgb).all() and (sc.instances == s1.instances).all()
     a.epoch = 1
-    assert not (a.sample(1)[0] == x1).all()
-    plain = SegmentationSamples(images, 64, augment=False)
-    x, inst = plain.sample(0)
-    assert x.shape == (64, 64, 3) and inst.max() == 2
+    assert not (a.sample(1).rgb == s1.rgb).all()
+    plain = SegmentationSamples(images, 64, augment=False).sample(0)
+    assert plain.rgb.shape == (64, 64, 3) and plain.instances.max() == 2 and plain.depth_m is None
 
 
 def test_train_runs_and_writes_weights(tmp_path: Path) -> None:
@@ -206,9 +241,7 @@ def test_train_runs_and_writes_weights(tmp_path: Path) -> None:
     torch.set_num_threads(1)
     images = _tiny_dataset(tmp_path)
     out = tmp_path / "w.pt"
-    history = train(
-        images[:3], images[3:], out, epochs=1, batch_size=2, input_size=64, crop=64, progress=False, log=lambda s: None
-    )
+    history = _train_tiny(images, out)
     assert len(history) == 1 and out.exists()
     assert {"train_total", "val_ap50", "val_exact_count_pct", "val_loss"} <= history[0].keys()
 
@@ -224,19 +257,7 @@ def test_train_widens_its_init_weights_to_the_config_it_is_given(tmp_path: Path)
     save_model(init, RockNet(RockNetConfig(widths=(8, 8, 16, 16, 16), decoder_width=8)))
     out = tmp_path / "wide.pt"
     config = RockNetConfig(widths=(8, 12, 16, 24, 32), decoder_width=12)
-    train(
-        images[:3],
-        images[3:],
-        out,
-        epochs=1,
-        batch_size=2,
-        input_size=64,
-        crop=64,
-        init=init,
-        config=config,
-        progress=False,
-        log=lambda s: None,
-    )
+    _train_tiny(images, out, init=init, config=config)
     assert load_model(out).config == config
 
 
@@ -262,9 +283,7 @@ def test_the_chosen_threshold_is_the_best_on_validation_and_reaches_the_pipeline
     torch.set_num_threads(1)
     images = _tiny_dataset(tmp_path)
     out = tmp_path / "w.pt"
-    train(
-        images[:3], images[3:], out, epochs=1, batch_size=2, input_size=64, crop=64, progress=False, log=lambda s: None
-    )
+    _train_tiny(images, out)
     assert RockNetModel(out).confidence_threshold == 0.75, "without a choice, the paper's"
     assert RockNetModel(out).input_size == 64, "the weights say the input size they were trained at"
     val = SegmentationSamples(images[3:], 64, augment=False)
@@ -276,3 +295,87 @@ def test_the_chosen_threshold_is_the_best_on_validation_and_reaches_the_pipeline
     assert meta["confidence_threshold"] == chosen["confidence_threshold"]
     assert meta["epoch"] == 1, "the training's meta is kept"
     assert RockNetModel(out).confidence_threshold == chosen["confidence_threshold"]
+
+
+# --- RGB-D ---------------------------------------------------------------------------------------------------
+
+
+def test_rgbd_samples_carry_the_depth_through_crop_flip_and_jitter(tmp_path: Path) -> None:
+    images = _tiny_dataset(tmp_path, depth=True)
+    plain = SegmentationSamples(images, 96, augment=False, depth=True).sample(0)
+    assert plain.depth_m.shape == (96, 96) and plain.depth_m.dtype == np.float32
+    ground = np.linspace(2.4, 2.6, 96, dtype=np.float32)[None, :].repeat(64, 0)
+    np.testing.assert_allclose(plain.depth_m[:64], np.where(plain.instances[:64] > 0, ground - 0.2, ground), atol=1e-3)
+    assert np.isnan(plain.depth_m[64:]).all(), "the padding has no depth"
+    augmented = SegmentationSamples(images, 96, augment=True, seed=1, depth=True)
+    slopes = []
+    for epoch in range(10):
+        augmented.epoch = epoch
+        sample = augmented.sample(1)
+        d, inst, grey = sample.depth_m, sample.instances, sample.rgb[..., 0].astype(float)
+        # Rocks and background keep their depth through the jittered crop and the flip: 0.2 m apart (scaled <= 7 %).
+        rocks = inst > 0
+        ring = (cv2.dilate(rocks.astype(np.uint8), np.ones((5, 5))) > 0) & ~rocks & np.isfinite(d)
+        step = np.median(d[ring]) - np.nanmedian(d[rocks])
+        assert 0.16 < step < 0.24
+        # The depth is flipped with the image: both recede the way the background brightens.
+        background = (inst == 0) & np.isfinite(d)
+        cols = np.nonzero(background)[1]
+        depth_slope, grey_slope = np.polyfit(cols, d[background], 1)[0], np.polyfit(cols, grey[background], 1)[0]
+        assert depth_slope * grey_slope > 0
+        slopes.append(depth_slope)
+    assert min(slopes) < 0 < max(slopes), "some samples are flipped, some not"
+
+
+def test_rgbd_samples_refuse_images_without_depth(tmp_path: Path) -> None:
+    images = _tiny_dataset(tmp_path)
+    with pytest.raises(ValueError, match="4 have none"):
+        SegmentationSamples(images, 64, augment=False, depth=True)
+
+
+def test_load_coco_reads_the_depth_file_key(tmp_path: Path) -> None:
+    path = _write_dataset(tmp_path)
+    data = json.loads(path.read_text())
+    data["images"][0]["depth_file"] = "depth/a.png"
+    path.write_text(json.dumps(data))
+    (tmp_path / "depth").mkdir()
+    cv2.imwrite(str(tmp_path / "depth" / "a.png"), np.full((40, 60), 2500, np.uint16))
+    a, b = load_coco(path)
+    assert a.depth_path == tmp_path / "depth" / "a.png" and b.depth_path is None
+    assert a.depth_mm().shape == (40, 60) and int(a.depth_mm()[0, 0]) == 2500
+    cv2.imwrite(str(a.depth_path), np.full((40, 60), 9, np.uint8))
+    with pytest.raises(ValueError, match="not a 60x40 16-bit PNG"):
+        a.depth_mm()
+
+
+def test_the_simulator_dataset_holds_each_image_s_sensor_depth(tmp_path: Path) -> None:
+    from workbench.sim.source import SimSource
+
+    path = generate_sim_dataset(tmp_path / "sim", [100], {}, log=lambda s: None)  # config 100: rocks-7, 2 frames
+    images = load_coco(path)
+    assert len(images) == 4 and all(image.depth_path is not None for image in images)
+    frame = SimSource("rocks-7", 84, 100).frame(0)
+    left = next(image for image in images if image.camera == "left")
+    np.testing.assert_array_equal(left.depth_mm(), depth_to_mm(frame.cameras[0].depth_m))
+
+
+def test_an_rgbd_model_is_trained_from_rgb_weights_and_needs_depth_to_predict(tmp_path: Path) -> None:
+    import torch
+
+    from pipeline.rock_model import RockNet, RockNetConfig, RockNetModel, save_model
+
+    torch.set_num_threads(1)
+    images = _tiny_dataset(tmp_path, depth=True)
+    init = tmp_path / "rgb.pt"
+    rgb_config = RockNetConfig(widths=(8, 8, 16, 16, 16), decoder_width=8)
+    save_model(init, RockNet(rgb_config))
+    out = tmp_path / "rgbd.pt"
+    rgbd = dataclasses.replace(rgb_config, in_channels=4)
+    history = _train_tiny(images, out, init=init, config=rgbd)
+    assert "val_ap50" in history[0]
+    model = RockNetModel(out)
+    assert model.uses_depth and model.net.config == rgbd
+    rgb = np.zeros((2, 64, 64, 3), np.uint8)
+    assert len(model.predict(rgb, 0.75, 0.5, depth_m=np.full((2, 64, 64), 2.5, np.float32))) == 2
+    with pytest.raises(ValueError, match="need depth of shape"):
+        model.predict(rgb, 0.75, 0.5)
