@@ -219,7 +219,7 @@ class ImageSegmentationParams:
     confidence_threshold: float | None = None
     """Detections below this score are dropped. None: the model's own. An RTMDet export's is the paper's 0.75
     (table "RTMDet parameters"); a RockNet's is chosen on its validation split when it is trained and kept with its
-    weights (0.6 for the shipped ones: a centre heatmap's peak is not RTMDet's score, and at 0.75 it missed rocks)."""
+    weights (0.4 for the shipped ones: a centre heatmap's peak is not RTMDet's score, and at 0.75 it missed rocks)."""
     rois: tuple[tuple[str, int, int, int, int], ...] = (("left", 250, 96, 680, 520), ("right", 280, 96, 712, 520))
     """Per camera, its region of interest around the grate: (camera name, x0, y0, x1, y1) [px of the full image, end
     exclusive], fixed and calibrated offline; a camera without one uses its whole image, a ROI is clipped to the

@@ -1,11 +1,12 @@
-"""Stage 3, image branch: rock instance masks on RGB, masked depth, labelled clouds and their left/right fusion.
+"""Stage 3, image branch: rock instance masks on RGB(-D), masked depth, labelled clouds and their left/right fusion.
 
 The paper's steps ("Image rocks segmentation", "Masked point cloud generation and fusion"):
 1. per camera, its fixed region of interest around the grate is cropped, resized with the aspect ratio kept and
    padded to the square model input (`Letterbox`);
 2. the instance segmentation model gives masks with scores; those above the confidence threshold are mapped back
    to the full image: the camera's "labelled" image (`InstanceModel`: the shipped RockNet, pipeline/rock_model.py,
-   or an exported RTMDet-Ins, pipeline/onnx_rtmdet.py);
+   or an exported RTMDet-Ins, pipeline/onnx_rtmdet.py). The shipped RockNet is RGB-D: it also takes the camera's
+   sensor depth, letterboxed like the image (nearest pixel), where the paper's RTMDet has RGB only;
 3. the labels, on the depth's stride grid, select the bilateral-filtered depth (NaN elsewhere): the masked depth,
    unprojected into a labelled cloud in the aux frame (`labelled_cloud`). The pixels of the depth self-filter's
    robot mask are left out too: a mask may spill onto the arm in front of a rock. So are the points the rocks

@@ -20,7 +20,7 @@ and the one beside it begins when both have the same colour and texture, while t
 The encoder is a plain VGG/ResNet-like stack (3x3 conv + BN + ReLU, stride 2 at each level, residual blocks at
 1/8-1/32 and a dilated context block) with an FPN-style decoder back to 1/4; ~0.4 M parameters at the default
 widths, ~0.7 GMAC at 480x480. The shipped weights are wider (`widened` from default-width ones: 16-160 channels,
-decoder 48, ~1.2 M parameters; `workbench/train_segmenter.py` has the runs). Batch norms are folded into the
+decoder 48, ~1.2 M parameters) and RGB-D (`workbench/train_segmenter.py` has the runs). Batch norms are folded into the
 convolutions at load time (`fuse_batchnorm`).
 """
 

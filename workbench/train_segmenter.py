@@ -71,15 +71,35 @@ at the start) and fine-tuned them:
         chosen 0.6 (AP50 0.93, exact count 71.9 %): 29.5 min. The 240 configs are seeds 100-339 (2072 images,
         rendered into the data folder once).
 
-These are the shipped weights: ~1.2 M parameters, 20.0 against 14.9 ms per image at 480 (`infer_masks`, 2 threads,
-interleaved). On the held-out seeds 1000-1029 (`workbench eval segmentation --branch img --configs 30 --frames 4`)
-they count 1 / 2 / 3 / 5 / 7 rocks exactly in 99.2 / 97.5 / 96.7 / 93.3 / 80.0 % of frames (the fifth run's:
-98.3 / 97.5 / 93.3 / 89.2 / 75.8 %), mask AP50 0.95 (0.93); on rocks-7 and rocks-5 seeds 920-979 (60 x 1) 47 and 57
-of 60 (46 and 53). The widened weights after the first of the two runs alone counted rocks-7 seeds 920-979 exactly
-in only 43 of 60: the gain needs the second run's data and lower learning rate.
-A further fine-tune of the shipped weights (`--init <them> --sim-configs 240 --epochs 14 --crop 256 --lr 0.0005
+These weights (shipped until the RGB-D ones below): ~1.2 M parameters, 20.0 against 14.9 ms per image at 480
+(`infer_masks`, 2 threads, interleaved). On the held-out seeds 1000-1029 (`workbench eval segmentation --branch img
+--configs 30 --frames 4`) they count 1 / 2 / 3 / 5 / 7 rocks exactly in 99.2 / 97.5 / 96.7 / 93.3 / 80.0 % of
+frames (the fifth run's: 98.3 / 97.5 / 93.3 / 89.2 / 75.8 %), mask AP50 0.95 (0.93); on rocks-7 and rocks-5 seeds
+920-979 (60 x 1) 47 and 57 of 60 (46 and 53). The widened weights after the first of the two runs alone counted
+rocks-7 seeds 920-979 exactly in only 43 of 60: the gain needs the second run's data and lower learning rate.
+A further fine-tune of these weights (`--init <them> --sim-configs 240 --epochs 14 --crop 256 --lr 0.0005
 --seed 9`: 31.1 min; validation loss 0.475, exact count 74.4 % at 0.6) did not count better on the held-out seeds:
 99.2 / 96.7 / 96.7 / 92.5 / 77.5 %, mask AP50 0.95. Not shipped.
+The shipped weights are RGB-D: the same network with the sensor depth as a fourth input, widened from the RGB
+weights above (the depth's weights start at zero, so training starts from their output) and fine-tuned in two runs
+on the 240 configs, rendered again with their depth (2 processes of 120 configs: 12 min):
+
+    workbench train-segmenter --init <the RGB weights> --depth --sim-configs 240 --epochs 16 --crop 256 --lr 0.001
+        --seed 10
+        best epoch 14 (validation AP50 0.92 at 0.75), validation loss 0.38 against the RGB weights' 0.50; threshold
+        chosen 0.4 (AP50 0.95, exact count 88.8 % against the RGB weights' 71.9 %): 36.5 min
+    workbench train-segmenter --init <those weights> --sim-configs 240 --epochs 10 --crop 256 --lr 0.0005 --seed 11
+        best epoch 10 (validation AP50 0.92 at 0.75), validation loss 0.36; threshold chosen 0.4 (AP50 0.95, exact
+        count 87.5 %): 26.4 min
+
+The second run was chosen over the first on rocks-5 and rocks-7 seeds 920-979 (60 x 1, `workbench eval segmentation
+--branch img --rocks 5 7 --configs 60 --frames 1 --seed-base 920 --params P`): 58 and 54 of 60 frames counted
+exactly against 56 and 53 (the RGB weights: 57 and 47). On the held-out seeds 1000-1029 (30 x 4) the first run's
+weights counted 1 / 2 / 3 / 5 / 7 rocks exactly in 99.2 / 97.5 / 100.0 / 95.0 / 92.5 % of frames, and the shipped
+(second run's) weights in 98.3 / 95.8 / 100.0 / 95.8 / 92.5 %, both with mask AP50 0.98 (the RGB weights': 0.95).
+At 7 rocks their average count is 6.92 on the held-out seeds (precision 0.99, recall 0.98) but 7.05 on seeds
+920-979: splits are now about as common as merges and misses. Per image they take 37.6 / 41.2 ms against the RGB
+weights' 34.8 / 34.8 ms (`infer_masks`, 2 threads, interleaved, two runs on a slower VM than the figures above).
 """
 
 from __future__ import annotations
