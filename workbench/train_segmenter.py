@@ -11,10 +11,9 @@ compressed or uncompressed RLE; depth where its images have that key); the loade
 Training. Each sample is its image's ROI (jittered in position and scale), cropped, resized with the aspect ratio
 kept and padded to the model input (the pipeline's exact preprocessing), flipped and colour-jittered; an RGB-D
 model's depth (`--depth`) is cropped with it (nearest pixel), flipped with it, offset and scaled a little and
-given random holes. Losses: the
-CenterNet focal loss on the centre heatmap, BCE + Dice on the foreground, L1 on the offsets to the instance centre
-(pipeline/rock_model.py). Adam, cosine learning rate; the validation split reports mask AP50 and the exact-count rate
-after every epoch; the best epoch (by validation AP50, then loss) is written.
+given random holes. Losses: the CenterNet focal loss on the centre heatmap, BCE + Dice on the foreground, L1 on the
+offsets to the instance centre (pipeline/rock_model.py). Adam, cosine learning rate; the validation split reports mask
+AP50 and the exact-count rate after every epoch; the best epoch (by validation AP50, then loss) is written.
 
 The shipped weights (pipeline/assets/rock_segmenter.pt) were made in seven runs. The first five trained the default
 widths (~0.4 M parameters), all on the simulator datasets of the default seeds (120 training configs, seeds 100-219:
