@@ -65,6 +65,11 @@ class RockNetConfig:
     max_vote_distance_px: float = 24.0
     """A foreground pixel joins the nearest peak only if its vote lands within this distance of it [input px]."""
 
+    @property
+    def uses_depth(self) -> bool:
+        """Whether the net takes the depth as its fourth input (RGB-D)."""
+        return self.in_channels == 4
+
 
 def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
     return nn.Sequential(
@@ -301,7 +306,7 @@ class RockNetModel:
         self.net, meta = load_model_with_meta(path)
         self.confidence_threshold = float(meta.get("confidence_threshold", PAPER_CONFIDENCE_THRESHOLD))
         self.input_size = int(meta["input_size"]) if meta.get("input_size") else None
-        self.uses_depth = self.net.config.in_channels == 4
+        self.uses_depth = self.net.config.uses_depth
 
     def predict(
         self,

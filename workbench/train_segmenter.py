@@ -467,7 +467,7 @@ def depth_jitter(depth_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     if rng.random() < 0.3:
         holes = cv2.resize(rng.random((8, 8), dtype=np.float32), out.shape[::-1], interpolation=cv2.INTER_LINEAR)
         out[holes < rng.uniform(0.02, 0.12)] = np.nan
-    return out.astype(np.float32)
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -640,14 +640,19 @@ THRESHOLD_CANDIDATES = (0.3, 0.4, 0.5, 0.6, 0.7, 0.75)  # 0.75: the paper's (RTM
 
 
 def choose_threshold(
-    weights: Path, samples: SegmentationSamples, candidates: Sequence[float] = THRESHOLD_CANDIDATES
+    weights: Path,
+    images: Sequence[CocoImage],
+    input_size: int,
+    candidates: Sequence[float] = THRESHOLD_CANDIDATES,
 ) -> dict:
-    """Pick the weights' confidence threshold on the validation `samples`: the candidate with the highest
-    exact-count rate, then AP50, then the highest threshold; it is written into the weights' meta, where the
-    pipeline reads it (`ImageSegmentationParams.confidence_threshold` None). Returns the scan."""
+    """Pick the weights' confidence threshold on the validation `images` (at `input_size`, with their depth for RGB-D
+    weights): the candidate with the highest exact-count rate, then AP50, then the highest threshold; it is written
+    into the weights' meta, where the pipeline reads it (`ImageSegmentationParams.confidence_threshold` None).
+    Returns the scan."""
     from pipeline.rock_model import load_model_with_meta, save_model
 
     net, meta = load_model_with_meta(weights, fuse=False)
+    samples = SegmentationSamples(images, input_size, augment=False, depth=net.config.uses_depth)
     scan = validate_thresholds(net, samples, [float(t) for t in candidates])
     best = max(scan, key=lambda t: (scan[t]["exact_count_pct"], scan[t]["ap50"] or 0.0, t))
     meta |= {"confidence_threshold": best, "threshold_scan": {str(t): m for t, m in scan.items()}}
@@ -698,7 +703,7 @@ def train(
         net = RockNet(config)
     net.train()
     optimiser = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
-    depth = net.config.in_channels == 4
+    depth = net.config.uses_depth
     samples = SegmentationSamples(train_images, input_size, augment=True, seed=seed, cache=True, depth=depth)
     val = SegmentationSamples(val_images, input_size, augment=False, cache=True, depth=depth)
     steps_per_epoch = max(1, len(samples) // batch_size)
@@ -839,11 +844,13 @@ def train_segmenter(
             return []
         folder = Path(data_dir) / f"{name}-{first_seed}-{n}"
         path = folder / "annotations.json"
+        images = load_coco(path) if path.exists() else []
         # Datasets cached before the depth was written with each image are rendered again.
-        if not path.exists() or any(image.depth_path is None for image in load_coco(path)):
+        if not images or any(image.depth_path is None for image in images):
             print(f"rendering {n} simulator configs (seeds {first_seed}-{first_seed + n - 1}) into {folder}")
             generate_sim_dataset(folder, range(first_seed, first_seed + n), rois, log=lambda s: print(s, flush=True))
-        return load_coco(path)
+            images = load_coco(path)
+        return images
 
     train_images = sim_split("train", TRAIN_SEEDS[0], sim_configs)
     val_images = sim_split("val", VAL_SEEDS[0], sim_val_configs)
@@ -878,8 +885,7 @@ def train_segmenter(
     best = max(history, key=lambda e: (e.get("val_ap50") or 0.0, -e.get("val_loss", 0.0)))
     print(f"training: {time.perf_counter() - t0:.0f} s; best epoch {best['epoch']} (val AP50 {best.get('val_ap50')})")
     if val_images:
-        uses_depth = load_model(out, fuse=False).config.in_channels == 4
-        chosen = choose_threshold(out, SegmentationSamples(val_images, input_size, augment=False, depth=uses_depth))
+        chosen = choose_threshold(out, val_images, input_size)
         for t, m in chosen["scan"].items():
             print(
                 f"confidence threshold {t:.2f}: val AP50 {m['ap50'] or 0:.3f}, exact count {m['exact_count_pct']:.1f} %"

@@ -286,8 +286,7 @@ def test_the_chosen_threshold_is_the_best_on_validation_and_reaches_the_pipeline
     _train_tiny(images, out)
     assert RockNetModel(out).confidence_threshold == 0.75, "without a choice, the paper's"
     assert RockNetModel(out).input_size == 64, "the weights say the input size they were trained at"
-    val = SegmentationSamples(images[3:], 64, augment=False)
-    chosen = choose_threshold(out, val, candidates=(0.01, 0.5, 0.99))
+    chosen = choose_threshold(out, images[3:], 64, candidates=(0.01, 0.5, 0.99))
     scan = chosen["scan"]
     key = lambda t: (scan[t]["exact_count_pct"], scan[t]["ap50"] or 0.0, t)  # noqa: E731
     assert chosen["confidence_threshold"] == max(scan, key=key)
