@@ -343,17 +343,25 @@ def generate_sim_dataset(
 ) -> Path:
     """Render the configs `seeds` (see `sim_config`) into a COCO dataset at `out` (images/, the sensor depth of each
     in depth/ and annotations.json, written last, so a complete file means a complete dataset). Returns the
-    annotations path."""
+    annotations path. A config whose rocks never come to rest (e.g. seed 418: 10 rocks) has no scene: it is logged,
+    listed under the dataset's "info" as skipped_seeds and left out, instead of losing the configs rendered before
+    it."""
+    from workbench.sim.physics import UnsettledLayoutError
     from workbench.sim.source import SimSource
 
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "depth").mkdir(exist_ok=True)
-    images, anns = [], []
+    images, anns, skipped = [], [], []
     t0 = time.perf_counter()
     for i, seed in enumerate(seeds):
         scenario, frame_indices = sim_config(seed)
-        source = SimSource(scenario, SIM_FRAMES, seed)
+        try:
+            source = SimSource(scenario, SIM_FRAMES, seed)
+        except UnsettledLayoutError as e:
+            skipped.append(seed)
+            log(f"config {i + 1}/{len(seeds)} seed {seed} {scenario}: skipped, {e}")
+            continue
         for index in frame_indices:
             frame = source.frame(index)
             for camera, truth in zip(frame.cameras, frame.truth.cameras, strict=True):
@@ -375,7 +383,7 @@ def generate_sim_dataset(
             f"{time.perf_counter() - t0:.0f} s"
         )
     path = out / "annotations.json"
-    data = {"images": images, "annotations": anns, "categories": [ROCK_CATEGORY]}
+    data = {"info": {"skipped_seeds": skipped}, "images": images, "annotations": anns, "categories": [ROCK_CATEGORY]}
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(data))
     tmp.replace(path)

@@ -358,6 +358,26 @@ def test_the_simulator_dataset_holds_each_image_s_sensor_depth(tmp_path: Path) -
     np.testing.assert_array_equal(left.depth_mm(), depth_to_mm(frame.cameras[0].depth_m))
 
 
+def test_a_config_without_a_resting_layout_is_skipped_not_the_dataset(tmp_path: Path, monkeypatch) -> None:
+    import workbench.sim.source as sim_source
+    from workbench.sim.physics import UnsettledLayoutError
+
+    real = sim_source.SimSource
+
+    def source(scenario: str, frames: int, seed: int):
+        if seed == 101:
+            raise UnsettledLayoutError(f"settle_rocks: no resting layout (seed {seed})")
+        return real(scenario, frames, seed)
+
+    monkeypatch.setattr(sim_source, "SimSource", source)
+    lines: list[str] = []
+    path = generate_sim_dataset(tmp_path / "sim", [101, 100], {}, log=lines.append)
+    images = load_coco(path)
+    assert len(images) == 4 and all(image.path.name.startswith("00100_") for image in images)
+    assert json.loads(path.read_text())["info"] == {"skipped_seeds": [101]}
+    assert "seed 101" in lines[0] and "skipped" in lines[0] and "no resting layout" in lines[0]
+
+
 def test_an_rgbd_model_is_trained_from_rgb_weights_and_needs_depth_to_predict(tmp_path: Path) -> None:
     import torch
 

@@ -46,6 +46,10 @@ LEAN_HALF_ANGLE_RAD = np.pi / 2
 PARK_XY_M = (100.0, 0.0)  # rocks not yet released wait here, far from anything they could touch
 
 
+class UnsettledLayoutError(RuntimeError):
+    """No drop of a seed's rocks came to rest on the grate within MAX_ATTEMPTS: the seed has no scene."""
+
+
 @dataclass(frozen=True, eq=False)
 class SettledRock:
     """A rock at rest on the grate, with its appearance."""
@@ -215,7 +219,9 @@ def settle_rocks(n_rocks: int, seed: int) -> list[SettledRock]:
                 SettledRock(i + 1, v, f, T, look.albedo, look.texture_scale_m, look.texture_strength)
                 for i, ((v, f), T, look) in enumerate(zip(meshes, poses, looks, strict=True))
             ]
-    raise RuntimeError(f"settle_rocks: no resting layout for {n_rocks} rocks (seed {seed}) in {MAX_ATTEMPTS} drops")
+    raise UnsettledLayoutError(
+        f"settle_rocks: no resting layout for {n_rocks} rocks (seed {seed}) in {MAX_ATTEMPTS} drops"
+    )
 
 
 def settle_report(rocks: list[SettledRock], contact_m: float = 0.005) -> dict:
