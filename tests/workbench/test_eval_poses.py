@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import PipelineParams, load_machine
+from pipeline.frames import RockTruth
 from workbench.eval import poses
 from workbench.pipelines import make_pipeline
 from workbench.sim.source import DEFAULT_MACHINE, SimSource, nominal_calibration
@@ -36,6 +37,30 @@ def test_feasibility_check_accepts_the_outputs_and_catches_a_wrong_joint_solutio
     assert poses.feasible(result, pipeline, strict).tolist() == expected and not all(expected)
 
 
+def _cube(T_base_rock: np.ndarray) -> RockTruth:
+    import trimesh
+
+    box = trimesh.creation.box((0.2, 0.2, 0.2))
+    return RockTruth(1, np.asarray(box.vertices), np.asarray(box.faces, np.int32), T_base_rock)
+
+
+def test_upward_area_within_the_angles_on_cubes():
+    up, angles = np.array([0.0, 0.0, 1.0]), (np.deg2rad(32.0), np.deg2rad(47.0))
+    # Upright: only the top faces up (the sides are vertical), and it is flat.
+    assert poses.upward_area_within([_cube(np.eye(4))], up, angles).tolist() == [100.0, 100.0]
+    # Rolled 45 deg about x: two faces up, each 45 deg from z; then 40 deg: faces at 40 and 50 deg, the 40-deg one
+    # within 47 deg only, the 50-deg one in neither; equal areas, so half the upward area.
+    rolled = np.eye(4)
+    for roll_deg, expected in ((45.0, [0.0, 100.0]), (40.0, [0.0, 50.0])):
+        c, s = np.cos(np.deg2rad(roll_deg)), np.sin(np.deg2rad(roll_deg))
+        rolled[:3, :3] = [[1, 0, 0], [0, c, -s], [0, s, c]]
+        np.testing.assert_allclose(poses.upward_area_within([_cube(rolled)], up, angles), expected, atol=1e-9)
+    # Two rocks pool their areas; no rock, no upward surface.
+    both = poses.upward_area_within([_cube(np.eye(4)), _cube(rolled)], up, angles)
+    np.testing.assert_allclose(both, [100 / 3, 200 / 3], atol=1e-9)
+    assert np.isnan(poses.upward_area_within([], up, angles)).all()
+
+
 def test_summary_per_rock_count():
     frames = [
         poses.FramePoses(2, np.array([5.0, 15.0]), np.array([True, True]), {"output": 2, "proto": 4}),
@@ -44,6 +69,10 @@ def test_summary_per_rock_count():
     m = poses.summarise(2, frames)
     assert m["avg_count"] == 1.0 and m["per_rock"] == 0.5 and m["avg_abs_pitch_deg"] == 10.0
     assert m["feasible_pct"] == 100.0 and m["stage_counts_per_frame"]["proto"] == 2.5 and m["frames"] == 2
+    assert m["upward_area_within_soft_pct"] is None  # FramePoses made without the scene's truth
+    frames = [dataclasses.replace(f, upward_area_within_pct=(20.0 + 10 * i, 5.0)) for i, f in enumerate(frames)]
+    m = poses.summarise(2, frames)
+    assert m["upward_area_within_soft_pct"] == 25.0 and m["upward_area_within_hard_pct"] == 5.0
 
 
 @pytest.mark.slow

@@ -11,7 +11,13 @@ synchronously, each frame on its own images, and only where a source needs it):
   constraint (mean normal within theta_soft of z), the hard one (projected normal within theta_hard) and are
   reachable (FK at q + dq puts the chisel tip within the position tolerance of the pose and the chisel axis within
   the axis tolerance of its strike axis, with q + dq inside the joint limits);
-- the stage's pipeline counts per frame: proto poses, soft and hard rejections, redundant and unreachable poses.
+- the stage's pipeline counts per frame: proto poses, soft and hard rejections, redundant and unreachable poses;
+- upward_area_within_soft_pct / _hard_pct: of the true rocks' surface that faces up (its normal has a positive
+  component along the base z axis), the share of the area whose normal lies within theta_soft / theta_hard of that
+  axis, which the angle filters measure against. Poses come only from such faces, so this ties the pose counts to
+  the rocks' shapes: a scene of rounded or steep-faced rocks gives fewer poses whatever the pipeline does. For
+  reference, a sphere gives 1 - cos(theta): 15.4 % within theta_soft and 6.5 % within theta_hard; a block lying on
+  a face 100 %.
 """
 
 from __future__ import annotations
@@ -23,7 +29,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from pipeline.config import PipelineParams
-from pipeline.frames import Result
+from pipeline.frames import Result, RockTruth
+from pipeline.geometry import transform_points
 from pipeline.prioritisation import PoseProcessor
 from pipeline.runner import Pipeline
 from workbench.eval.report import fmt
@@ -63,14 +70,37 @@ def feasible(result: Result, pipeline: Pipeline, params: PipelineParams) -> np.n
     return ok
 
 
+def upward_area_within(rocks: Sequence[RockTruth], up: np.ndarray, angles_rad: Sequence[float]) -> np.ndarray:
+    """The true rocks' upward-facing surface (triangles whose normal n has n . up > 0, all rocks together) ->
+    (len(angles_rad),) the share [%] of its area with n within each angle of `up` (NaN without such a surface)."""
+    up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    areas, cosines = [], []
+    for rock in rocks:
+        vertices = transform_points(rock.T_base_rock, rock.vertices_rock)
+        a, b, c = (vertices[rock.triangles[:, k]] for k in range(3))
+        cross = np.cross(b - a, c - a)  # outward for the simulator's outward-oriented meshes
+        double_area = np.linalg.norm(cross, axis=1)
+        facing = double_area > 0
+        areas.append(double_area[facing] / 2)
+        cosines.append(cross[facing] @ up / double_area[facing])
+    area, cosine = (np.concatenate(x) if x else np.zeros(0) for x in (areas, cosines))
+    upward = cosine > 0
+    total = area[upward].sum()
+    if total <= 0:
+        return np.full(len(angles_rad), np.nan)
+    return np.array([100.0 * area[upward & (cosine >= np.cos(angle))].sum() / total for angle in angles_rad])
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class FramePoses:
-    """One frame's output poses: their count, tilts, feasibility and the stage's counts."""
+    """One frame's output poses: their count, tilts, feasibility and the stage's counts, and the scene's upward
+    rock area within theta_soft and theta_hard of the base z axis [%] (`upward_area_within`)."""
 
     n_poses: int
     abs_pitch_deg: np.ndarray  # (P,)
     feasible: np.ndarray  # (P,) bool
     counts: dict[str, int]
+    upward_area_within_pct: tuple[float, float] = (float("nan"), float("nan"))
 
 
 def evaluate_config(
@@ -85,14 +115,23 @@ def evaluate_config(
     processors = {label: PoseProcessor() for label in params}
     out: dict[str, list[FramePoses]] = {label: [] for label in params}
     first = next(iter(params.values()))
+    pg = first.pose_generation
     for index in range(frames):
-        rocks = pipeline.step_rocks(source.frame(index), first)
+        frame = source.frame(index)
+        rocks = pipeline.step_rocks(frame, first)
+        angles = (pg.theta_soft_rad, pg.theta_hard_rad)
+        within = tuple(float(v) for v in upward_area_within(frame.truth.rocks, np.array([0.0, 0.0, 1.0]), angles))
         for label, label_params in params.items():
             result = pipeline.step_poses(rocks, label_params, processors[label])
             tilts = np.array([np.rad2deg(p.pose.tilt_rad) for p in result.poses])
             ok = feasible(result, pipeline, label_params)
-            out[label].append(FramePoses(len(result.poses), tilts, ok, dict(result.pose_counts)))
+            out[label].append(FramePoses(len(result.poses), tilts, ok, dict(result.pose_counts), within))
     return out
+
+
+def _mean_or_none(values: Sequence[float]) -> float | None:
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.mean(finite)) if finite else None
 
 
 def summarise(n_rocks: int, frames: Sequence[FramePoses]) -> dict:
@@ -108,6 +147,10 @@ def summarise(n_rocks: int, frames: Sequence[FramePoses]) -> dict:
         "feasible_pct": float(100.0 * ok.mean()) if len(ok) else None,
         "poses": len(ok),
         "stage_counts_per_frame": {k: float(np.mean([f.counts.get(k, 0) for f in frames])) for k in COUNTS},
+        **{
+            f"upward_area_within_{name}_pct": _mean_or_none([f.upward_area_within_pct[k] for f in frames])
+            for k, name in enumerate(("soft", "hard"))
+        },
         "frames": len(frames),
     }
 
@@ -155,6 +198,7 @@ def print_table(metrics: dict, generator: str) -> None:
     header = (
         f"{'source':>8s}{'# rocks':>8s}{'avg poses':>17s}{'paper':>7s}{'/rock':>7s}{'avg |pitch| deg':>19s}"
         f"{'paper':>7s}{'feasible %':>11s}{'proto':>7s}{'soft x':>7s}{'hard x':>7s}{'redund.':>8s}{'unreach.':>9s}"
+        f"{'up<=soft %':>11s}{'up<=hard %':>11s}"
     )
     print(f"generator: {generator}")
     print(header)
@@ -170,6 +214,8 @@ def print_table(metrics: dict, generator: str) -> None:
                 f"{label:>8s}{n:8d}{m['avg_count']:8.2f} ± {m['avg_count_std']:5.2f}{fmt(paper[0])}"
                 f"{m['per_rock']:7.2f}{pitch:>19s}{fmt(paper[1])}{fmt(m['feasible_pct'], 11)}"
                 f"{c['proto']:7.2f}{c['soft_rejected']:7.2f}{c['hard_rejected']:7.2f}{c['redundant']:8.2f}"
-                f"{c['unreachable']:9.2f}"
+                f"{c['unreachable']:9.2f}{fmt(m['upward_area_within_soft_pct'], 11)}"
+                f"{fmt(m['upward_area_within_hard_pct'], 11)}"
             )
     print("avg |pitch|: the strike's deviation from the base z axis; stage counts are per frame")
+    print("up<=soft / up<=hard: share of the true rocks' upward-facing area within theta_soft / theta_hard of z")
