@@ -115,11 +115,10 @@ def evaluate_config(
     processors = {label: PoseProcessor() for label in params}
     out: dict[str, list[FramePoses]] = {label: [] for label in params}
     first = next(iter(params.values()))
-    pg = first.pose_generation
+    angles = (first.pose_generation.theta_soft_rad, first.pose_generation.theta_hard_rad)
     for index in range(frames):
         frame = source.frame(index)
         rocks = pipeline.step_rocks(frame, first)
-        angles = (pg.theta_soft_rad, pg.theta_hard_rad)
         within = tuple(float(v) for v in upward_area_within(frame.truth.rocks, np.array([0.0, 0.0, 1.0]), angles))
         for label, label_params in params.items():
             result = pipeline.step_poses(rocks, label_params, processors[label])
