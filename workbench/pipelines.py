@@ -22,9 +22,9 @@ def make_pipeline(
     `image_branch`, the image branch is a second segmentation source ("img"; its model is loaded at its first step
     from `image_segmentation.model` of the parameters). It is off unless asked for: on 2 CPU cores its worker
     (inference, masked clouds, the img rocks' poses) takes CPU from the pipeline, whose poses output goes from
-    ~68-70 to ~78-79 ms (p50, `workbench bench` on a 200-frame sweep-7 recording, 2 interleaved runs each). The
-    shipped RGB-D weights reach mask AP50 0.98 on held-out seeds, but count 7 rocks exactly in only 92.5 % of
-    frames."""
+    79.3 / 71.5 to 81.2 / 83.7 ms (p50, `workbench bench` on a 200-frame sweep-7 recording, 2 interleaved runs
+    each, the RGB-D weights, 2026-12-18). The shipped RGB-D weights reach mask AP50 0.98 on held-out seeds, but
+    count 7 rocks exactly in only 92.5 % of frames."""
     from pipeline.grizzly_model import load_grizzly_description, load_grizzly_model
     from pipeline.image_segmentation import ImageSegmenter
     from workbench.grizzly_build import DEFAULT_GRIZZLY_MODEL
