@@ -118,7 +118,8 @@ def decode_colour(msg: object, msgtype: str) -> np.ndarray:
     raise MessageError(f"unknown colour encoding {msg.encoding!r} (known: rgb8, bgr8, rgba8, bgra8, mono8)")  # type: ignore[attr-defined]
 
 
-def _millimetres_to_metres(mm: np.ndarray) -> np.ndarray:
+def millimetres_to_metres(mm: np.ndarray) -> np.ndarray:
+    """(H, W) uint16 millimetres, 0 invalid -> float32 metres, NaN invalid."""
     depth = mm.astype(np.float32)
     depth *= np.float32(0.001)
     depth[mm == 0] = np.nan
@@ -150,7 +151,7 @@ def decode_depth(msg: object, msgtype: str) -> np.ndarray:
                     f"depth {fmt!r}: expected a 16-bit single-channel PNG, got {image.dtype} {image.shape}"
                 )
             if original in ("16uc1", "mono16"):
-                return _millimetres_to_metres(image)
+                return millimetres_to_metres(image)
             if original == "32fc1":  # quantised inverse depth: d = A / (v - B), v = 0 invalid
                 depth = np.full(image.shape, np.nan, np.float32)
                 valid = image > 0
@@ -160,13 +161,13 @@ def decode_depth(msg: object, msgtype: str) -> np.ndarray:
         if data[:4].tobytes().startswith(PNG_MAGIC):
             image = _imdecode(data, cv2.IMREAD_UNCHANGED, f"depth {fmt!r}")
             if image.dtype == np.uint16 and image.ndim == 2:
-                return _millimetres_to_metres(image)
+                return millimetres_to_metres(image)
         raise MessageError(f"unknown depth encoding {fmt!r} (known: compressedDepth png, 16-bit PNG in mm)")
     encoding = str(msg.encoding).lower()  # type: ignore[attr-defined]
     if encoding == "32fc1":
         return _metres(_image_array(msg, 1, np.dtype(np.float32)))
     if encoding in ("16uc1", "mono16"):
-        return _millimetres_to_metres(_image_array(msg, 1, np.dtype(np.uint16)))
+        return millimetres_to_metres(_image_array(msg, 1, np.dtype(np.uint16)))
     raise MessageError(f"unknown depth encoding {msg.encoding!r} (known: 32FC1 metres, 16UC1 millimetres)")  # type: ignore[attr-defined]
 
 

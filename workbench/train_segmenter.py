@@ -114,6 +114,7 @@ import cv2
 import numpy as np
 
 from pipeline.image_segmentation import Letterbox
+from workbench.bag_messages import metres_to_millimetres, millimetres_to_metres
 
 if TYPE_CHECKING:
     from pipeline.rock_model import RockNetConfig
@@ -262,17 +263,6 @@ class CocoImage:
         return depth
 
 
-def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
-    """(H, W) float32 depth [m], NaN invalid -> (H, W) uint16 [mm], 0 invalid (the RGB-D cameras' z16 format)."""
-    mm = np.rint(np.nan_to_num(depth_m, nan=0.0) * 1000.0)
-    return np.where((mm > 0) & (mm < 65536), mm, 0).astype(np.uint16)
-
-
-def depth_from_mm(depth_mm: np.ndarray) -> np.ndarray:
-    """(H, W) uint16 [mm], 0 invalid -> (H, W) float32 [m], NaN invalid."""
-    return np.where(depth_mm > 0, depth_mm.astype(np.float32) / 1000.0, np.float32(np.nan)).astype(np.float32)
-
-
 def load_coco(
     annotations: Path, image_root: Path | None = None, categories: Sequence[str] | None = None
 ) -> list[CocoImage]:
@@ -368,7 +358,7 @@ def generate_sim_dataset(
                 image_id = len(images) + 1
                 name = f"{seed:05d}_{scenario}_{index:03d}_{camera.name}.png"
                 cv2.imwrite(str(out / "images" / name), camera.rgb[:, :, ::-1])
-                cv2.imwrite(str(out / "depth" / name), depth_to_mm(camera.depth_m))
+                cv2.imwrite(str(out / "depth" / name), metres_to_millimetres(camera.depth_m))
                 h, w = camera.rgb.shape[:2]
                 roi = rois.get(camera.name, (0, 0, w, h))
                 entry = {"id": image_id, "file_name": name, "width": w, "height": h, "depth_file": f"depth/{name}"}
@@ -536,7 +526,7 @@ class SegmentationSamples:
             roi = jitter_roi(roi, rng)
         box = Letterbox.fit(roi, rgb.shape, self.size)
         x, inst = box.crop(rgb), box.crop_nearest(ids, 0).astype(np.int32)
-        depth = None if depth_mm is None else depth_from_mm(box.crop_nearest(depth_mm, 0))
+        depth = None if depth_mm is None else millimetres_to_metres(box.crop_nearest(depth_mm, 0))
         if self.augment:
             if rng.random() < 0.5:
                 # Flip the ROI's content in place, the padding staying bottom-right.

@@ -12,13 +12,12 @@ import numpy as np
 import pytest
 
 from pipeline.image_segmentation import Letterbox
+from workbench.bag_messages import metres_to_millimetres, millimetres_to_metres
 from workbench.train_segmenter import (
     CocoImage,
     SegmentationSamples,
     choose_threshold,
     coco_annotation,
-    depth_from_mm,
-    depth_to_mm,
     generate_sim_dataset,
     interior_centre,
     load_coco,
@@ -154,9 +153,9 @@ def test_instance_ids_cropped_to_the_input_map_back_exactly() -> None:
 
 def test_depth_is_stored_in_millimetres_with_0_for_invalid() -> None:
     depth_m = np.array([[2.5, np.nan], [0.0004, 70.0]], np.float32)
-    mm = depth_to_mm(depth_m)
+    mm = metres_to_millimetres(depth_m)
     assert mm.dtype == np.uint16 and mm.tolist() == [[2500, 0], [0, 0]]  # under 0.5 mm and beyond 65.5 m: invalid
-    back = depth_from_mm(mm)
+    back = millimetres_to_metres(mm)
     assert back[0, 0] == pytest.approx(2.5) and np.isnan(back[0, 1]) and np.isnan(back[1, 1])
 
 
@@ -198,7 +197,7 @@ def _tiny_dataset(tmp_path: Path, n: int = 4, depth: bool = False) -> list[CocoI
         depth_path = None
         if depth:
             depth_path = tmp_path / "img" / f"{k}_depth.png"
-            cv2.imwrite(str(depth_path), depth_to_mm(depth_m))
+            cv2.imwrite(str(depth_path), metres_to_millimetres(depth_m))
         images.append(CocoImage(path, 96, 64, (0, 0, 96, 64), "", tuple(ann), depth_path))
     return images
 
@@ -355,7 +354,7 @@ def test_the_simulator_dataset_holds_each_image_s_sensor_depth(tmp_path: Path) -
     assert len(images) == 4 and all(image.depth_path is not None for image in images)
     frame = SimSource("rocks-7", 84, 100).frame(0)
     left = next(image for image in images if image.camera == "left")
-    np.testing.assert_array_equal(left.depth_mm(), depth_to_mm(frame.cameras[0].depth_m))
+    np.testing.assert_array_equal(left.depth_mm(), metres_to_millimetres(frame.cameras[0].depth_m))
 
 
 def test_a_config_without_a_resting_layout_is_skipped_not_the_dataset(tmp_path: Path, monkeypatch) -> None:
