@@ -1,5 +1,6 @@
 from functools import cache
 
+import mujoco
 import numpy as np
 import pytest
 import trimesh
@@ -87,6 +88,21 @@ def test_dumped_rocks_settle_touching_and_leaning_on_each_other():
     # Rocks dumped from a truck arrive as a pile: on most grates several pairs touch, not just the odd one.
     touching = [settle_report(_settled(7, seed))["n_touching_pairs"] for seed in range(5)]
     assert sum(t >= 2 for t in touching) >= 4
+
+
+def test_settled_layouts_are_those_of_the_pinned_mujoco():
+    # Every seed's scene, hence every eval figure and the shipped segmenter's training data, rests on these
+    # layouts; settling is chaotic, so another MuJoCo moves them by centimetres (4.2.0: up to 7 cm here).
+    expected = {
+        (1, 0): [[1.837938, -0.051432, 0.466874]],
+        (3, 0): [[2.224971, 0.199816, 0.466810], [2.475106, -0.104128, 0.475330], [1.729219, 0.291069, 0.491731]],
+    }
+    for (n_rocks, seed), centres in expected.items():
+        got = np.stack([r.T_base_rock[:3, 3] for r in _settled(n_rocks, seed)])
+        assert np.abs(got - np.array(centres)).max() < 1e-4, (
+            f"rocks-{n_rocks} seed {seed} settles at {got.round(6).tolist()}: the simulator's scenes changed "
+            f"(mujoco {mujoco.__version__}; constraints.txt pins the version the figures were measured with)"
+        )
 
 
 def test_settling_is_deterministic():
