@@ -64,6 +64,7 @@ TUNABLES: tuple[Tunable, ...] = (
     Tunable("self_filter.link_padding_m", "self-filter link padding [m]", 0.0, 0.3, 0.005),
     Tunable("self_filter.cylinder_padding_m", "self-filter cylinder padding [m]", 0.0, 0.3, 0.005),
     Tunable("image_segmentation.min_interval_s", "image masks min interval [s]", 0.0, 2.0, 0.05),
+    Tunable("image_segmentation.confirm_below", "image rocks confirmed below [score]", 0.0, 1.0, 0.01),
 )
 
 

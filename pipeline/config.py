@@ -241,6 +241,14 @@ class ImageSegmentationParams:
     distance, no repeats) when their clouds' centroids are closer than this; else it keeps its own label. Each camera
     sees its own side of a rock, so the centroids of one rock differ by up to ~a third of its size (~0.1 m for a
     0.3 m rock); neighbouring rocks' centroids are farther apart."""
+    confirm_below: float = 0.6
+    """Left/right fusion: a detection scoring below this is a rock only when another camera's detection is fused
+    with it (a strong one is matched first; `fuse_detections`). The model's least certain detections are mostly a
+    fragment of a rock it split or a speck on the grate, seen by one camera. 0: every detection is a rock (the paper's
+    fusion). Chosen on selection seeds 920-979 (never trained on, not the held-out 1000-1029), frame 0 of rocks-1, 2,
+    3, 5 and 7: exact fused counts 60, 60, 58, 59, 55 of 60 each, against 60, 60, 57, 58, 54 at 0; 291-292 of 300
+    anywhere from 0.5 to 0.68, the middle of which this is, 290 at 0.7, where rocks only one camera tells apart
+    (scoring ~0.6-0.7) begin to go."""
     min_rock_points: int = 10
     """A detection whose masked depth leaves fewer valid points (on the stride grid) gives no rock cloud."""
     inference: str = "async"
@@ -274,6 +282,8 @@ class ImageSegmentationParams:
             raise ConfigError(f"image_segmentation.min_interval_s: expected >= 0 s, got {self.min_interval_s}")
         if not 0 <= self.worker_nice <= 19:
             raise ConfigError(f"image_segmentation.worker_nice: expected 0 to 19, got {self.worker_nice}")
+        if not 0 <= self.confirm_below <= 1:
+            raise ConfigError(f"image_segmentation.confirm_below: expected a score in [0, 1], got {self.confirm_below}")
         if self.input_size is not None and not (self.input_size >= 32 and self.input_size % 32 == 0):
             raise ConfigError(f"image_segmentation.input_size: a multiple of 32 or null, got {self.input_size}")
         names = [r[0] for r in self.rois]

@@ -14,7 +14,8 @@ The paper's steps ("Image rocks segmentation", "Masked point cloud generation an
    edge on the grate behind a rock, and a false detection on the grate or the floor, whose points all go;
 4. the 3D centroids of the left and right detections are matched greedily by distance without repeats; a right
    detection closer than the fusion distance to its match takes the left's label, others keep their own
-   (`match_detections`, `fuse_detections`);
+   (`match_detections`, `fuse_detections`). Beyond the paper, a detection scoring below `confirm_below` counts only
+   when the other camera's detection is fused with it;
 5. each fused label's points become a rock for stage 4 (base frame, PCA box).
 The model is slower than the frame rate on a CPU, so `ImageSegmenter` runs the branch on a worker thread and reuses
 its latest masks and rocks until new ones arrive (the paper's quasi-static assumption), recording their age.
@@ -325,20 +326,43 @@ def match_detections(a: np.ndarray, b: np.ndarray, max_distance_m: float) -> lis
     return pairs
 
 
-def fuse_detections(clouds: Sequence[LabelledCloud], max_distance_m: float) -> list[np.ndarray]:
-    """Per camera, (N,) fused label of each point. The first camera's instances keep their labels (1..n); each next
-    camera's are matched against the fused rocks so far (their points' centroids): a match takes that rock's label,
-    the others get new labels."""
+def fuse_detections(
+    clouds: Sequence[LabelledCloud],
+    max_distance_m: float,
+    scores: Sequence[np.ndarray] | None = None,
+    confirm_below: float = 0.0,
+) -> list[np.ndarray]:
+    """Per camera, (N,) fused label of each point of its cloud, 0 for a detection left unconfirmed (below).
+
+    The first camera's instances keep their labels (1..n); each next camera's are matched against the fused rocks
+    so far (their points' centroids, `match_detections`): a match takes that rock's label, the others get new
+    labels. `scores` (per camera, the score of instance k at index k - 1) with `confirm_below` > 0 make a detection
+    scoring below it a weak one: the strong detections are matched with the rocks holding a strong one first, then
+    the rest by distance, and a rock made of one weak detection alone is dropped. A rock the model is unsure of and
+    no other camera confirms is most often a fragment of a rock it split in two, or a speck."""
     fused: list[np.ndarray] = []
     rock_points: dict[int, list[np.ndarray]] = {}
-    for cloud in clouds:
+    rock_strong: dict[int, bool] = {}
+    for index, cloud in enumerate(clouds):
         local = np.unique(cloud.point_labels)
         centroids = np.array([cloud.points_aux[cloud.point_labels == k].mean(axis=0) for k in local]).reshape(-1, 3)
+        strong = np.ones(len(local), bool)
+        if scores is not None and confirm_below > 0:
+            strong = np.asarray(scores[index], np.float64)[local - 1] >= confirm_below
         known = sorted(rock_points)
         known_centroids = np.array([np.concatenate(rock_points[k]).mean(axis=0) for k in known]).reshape(-1, 3)
-        label_of = {}
-        for i, j in match_detections(known_centroids, centroids, max_distance_m):
-            label_of[int(local[j])] = known[i]
+        known_strong = np.array([rock_strong[k] for k in known], bool)
+        label_of: dict[int, int] = {}
+        # Strong with strong first; then what is left of either, whatever its strength (all at once without scores).
+        for known_subset, local_subset in (
+            (np.flatnonzero(known_strong), np.flatnonzero(strong)),
+            (np.arange(len(known)), np.arange(len(local))),
+        ):
+            known_left = [i for i in known_subset if known[i] not in label_of.values()]
+            local_left = [j for j in local_subset if int(local[j]) not in label_of]
+            pairs = match_detections(known_centroids[known_left], centroids[local_left], max_distance_m)
+            for i, j in pairs:
+                label_of[int(local[local_left[j]])] = known[known_left[i]]
         next_label = max(known, default=0) + 1
         for k in local:
             if int(k) not in label_of:
@@ -347,10 +371,14 @@ def fuse_detections(clouds: Sequence[LabelledCloud], max_distance_m: float) -> l
         table = np.zeros(int(local.max(initial=0)) + 1, np.int32)
         for k, v in label_of.items():
             table[k] = v
-        labels = table[np.asarray(cloud.point_labels, np.int64)]
-        for k in local:
-            rock_points.setdefault(label_of[int(k)], []).append(cloud.points_aux[cloud.point_labels == k])
-        fused.append(labels)
+        fused.append(table[np.asarray(cloud.point_labels, np.int64)])
+        for j, k in enumerate(local):
+            label = label_of[int(k)]
+            rock_points.setdefault(label, []).append(cloud.points_aux[cloud.point_labels == k])
+            rock_strong[label] = rock_strong.get(label, False) or bool(strong[j])
+    unconfirmed = [k for k, parts in rock_points.items() if len(parts) == 1 and not rock_strong[k]]
+    if unconfirmed:
+        fused = [np.where(np.isin(labels, unconfirmed), 0, labels).astype(np.int32) for labels in fused]
     return fused
 
 
@@ -411,7 +439,8 @@ def run_branch(
                 keep_points,
             )
         )
-    fused = fuse_detections(clouds, p.fusion_distance_m)
+    scores = [by_name[c.name].instances.scores for c in clouds]
+    fused = fuse_detections(clouds, p.fusion_distance_m, scores, p.confirm_below)
     points = np.concatenate([c.points_aux for c in clouds]).reshape(-1, 3) if clouds else np.zeros((0, 3))
     labels = np.concatenate(fused) if fused else np.zeros(0, np.int32)
     rocks = rocks_from_labels(points, labels, T_base_aux)

@@ -246,6 +246,36 @@ def test_fuse_detections_propagates_left_labels_and_keeps_unmatched() -> None:
     assert [f.tolist() for f in fuse_detections([_cloud("l", {}), right], 0.1)][1] == right.point_labels.tolist()
 
 
+def test_fuse_detections_drops_weak_detections_no_camera_confirms() -> None:
+    left = _cloud("left", {1: (0.0, 0.0, 0.0), 2: (1.0, 0.0, 0.0), 3: (2.0, 0.0, 0.0)})
+    right = _cloud("right", {1: (0.02, 0.0, 0.0), 2: (1.03, 0.0, 0.0), 3: (3.0, 0.0, 0.0), 4: (4.0, 0.0, 0.0)})
+    left_scores, right_scores = np.array([0.9, 0.5, 0.5]), np.array([0.5, 0.9, 0.5, 0.9])
+    fused_left, fused_right = fuse_detections([left, right], 0.1, [left_scores, right_scores], confirm_below=0.6)
+    by_left = {int(k): int(fused_left[left.point_labels == k][0]) for k in np.unique(left.point_labels)}
+    by_right = {int(k): int(fused_right[right.point_labels == k][0]) for k in np.unique(right.point_labels)}
+    assert by_left[1] == by_right[1] == 1  # weak on the right, confirmed by the left
+    assert by_left[2] == by_right[2] == 2  # weak on the left, confirmed by the right
+    assert by_left[3] == 0 and by_right[3] == 0  # weak, seen by one camera each: dropped
+    assert by_right[4] not in (0, 1, 2, 3)  # strong, seen by one camera: a rock
+    # Without a confirmation threshold every detection is a rock, as in the paper's fusion.
+    paper = fuse_detections([left, right], 0.1, [left_scores, right_scores], confirm_below=0.0)
+    assert [f.tolist() for f in paper] == [f.tolist() for f in fuse_detections([left, right], 0.1)]
+    assert all((f > 0).all() for f in paper)
+
+
+def test_fuse_detections_matches_strong_detections_first() -> None:
+    # The right camera splits the left's rock in two: a weak fragment next to its centroid, a strong one further.
+    left = _cloud("left", {1: (0.0, 0.0, 0.0)})
+    right = _cloud("right", {1: (0.01, 0.0, 0.0), 2: (0.06, 0.0, 0.0)})
+    scores = [np.array([0.9]), np.array([0.5, 0.9])]
+    fused_left, fused_right = fuse_detections([left, right], 0.1, scores, confirm_below=0.6)
+    assert set(fused_left.tolist()) == {1}
+    assert fused_right[right.point_labels == 2].tolist() == [1] * 4  # the strong fragment takes the rock
+    assert fused_right[right.point_labels == 1].tolist() == [0] * 4  # the weak one is left alone: dropped
+    _, by_distance = fuse_detections([left, right], 0.1)
+    assert by_distance[right.point_labels == 1].tolist() == [1] * 4 and set(by_distance.tolist()) == {1, 2}
+
+
 def test_rocks_from_labels_in_base_frame() -> None:
     T_base_aux = np.eye(4)
     T_base_aux[:3, 3] = [2.0, 0.0, 0.4]
@@ -272,6 +302,8 @@ def test_params_round_trip_with_rois() -> None:
         ImageSegmentationParams(rois=(("left", 1, 2, 3, 4), ("left", 0, 0, 9, 9)))
     with pytest.raises(ConfigError, match="inference"):
         ImageSegmentationParams(inference="later")
+    with pytest.raises(ConfigError, match="confirm_below"):
+        ImageSegmentationParams(confirm_below=1.5)
     for bad in (0, 100, -32):
         with pytest.raises(ConfigError, match="input_size"):
             ImageSegmentationParams(input_size=bad)
