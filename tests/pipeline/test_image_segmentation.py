@@ -384,6 +384,32 @@ def test_segmenter_synchronous_fuses_both_cameras_into_one_rock() -> None:
     assert out.rocks[0].points_base.shape[0] == sum(len(c.points_aux) for c in d.clouds)
 
 
+def test_segmenter_keeps_a_weak_detection_only_where_the_other_camera_confirms_it() -> None:
+    class ScoredModel(_SquareModel):
+        def __init__(self, scores: tuple[float, ...]) -> None:
+            super().__init__()
+            self.scores = scores
+
+        def predict(self, inputs, confidence_threshold, mask_threshold):
+            out = super().predict(inputs, confidence_threshold, mask_threshold)
+            return [Instances(o.labels, np.array([s], np.float32)) for o, s in zip(out, self.scores, strict=True)]
+
+    def rocks(scores: tuple[float, ...], confirm_below: float) -> int:
+        params = _params(False)
+        seg = dataclasses.replace(params.image_segmentation, confirm_below=confirm_below)
+        frame, cameras = _frame_and_cameras(0)
+        if len(scores) == 1:  # the right camera sees nothing
+            frame, cameras = dataclasses.replace(frame, cameras=frame.cameras[:1]), cameras[:1]
+        out = ImageSegmenter(ScoredModel(scores)).segment(
+            frame, cameras, np.eye(4), PipelineParams(image_segmentation=seg)
+        )
+        return len(out.rocks)
+
+    assert rocks((0.5, 0.5), 0.6) == 1  # weak in both cameras: each confirms the other
+    assert rocks((0.5,), 0.6) == 0  # weak, one camera only: dropped
+    assert rocks((0.5,), 0.0) == 1 and rocks((0.9,), 0.6) == 1
+
+
 def test_an_rgbd_model_gets_each_camera_s_depth_letterboxed_like_its_rgb() -> None:
     class DepthModel(_SquareModel):
         uses_depth = True
