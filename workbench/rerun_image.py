@@ -5,7 +5,8 @@ step that uses it; the steps that reuse it while the model runs asynchronously l
 which shows an entity's latest value at the selected time, shows the set those steps used. With `inference: sync`
 every step has its own set.
 
-Entity layout (one colour per fused rock label, the same in the masks, the grid labels and the clouds):
+Entity layout (one colour per fused rock label, the same in the masks, the grid labels and the clouds; grey, label
+UNCONFIRMED_LABEL, for the detections the fusion dropped because no other camera confirmed them):
     world/aux/<cam>/image/img/roi           Boxes2D: the camera's region of interest, over its RGB
     world/aux/<cam>/image/img/masks         SegmentationImage: the masks in use, as fused rock labels
     world/aux/<cam>/grid/img/labels         SegmentationImage: the eroded labels on the depth's grid (fused labels)
@@ -30,9 +31,17 @@ import rerun.blueprint as rrb
 from pipeline.breaking_poses import RockCloud
 from pipeline.frames import Result
 from pipeline.image_segmentation import ImageSegmentationDetails
-from workbench.rerun_images import depth_image, jpeg_image, rock_annotations, rock_boxes, rock_ids_image
+from workbench.rerun_images import (
+    MAX_ROCK_LABELS,
+    depth_image,
+    jpeg_image,
+    rock_annotations,
+    rock_boxes,
+    rock_ids_image,
+)
 
 MAX_POINTS_PER_CAMERA = 20_000
+UNCONFIRMED_LABEL = MAX_ROCK_LABELS  # a fused label no rock reaches in practice (it would take 255 rocks)
 
 
 def mask_set_key(details: ImageSegmentationDetails) -> tuple[int, float] | None:
@@ -48,11 +57,26 @@ def without_mask_set(details: ImageSegmentationDetails) -> ImageSegmentationDeta
     return replace(details, masks=replace(details.masks, cameras=()), clouds=(), fused_labels=())
 
 
+def shown_labels(fused_labels: np.ndarray) -> np.ndarray:
+    """(N,) fused labels -> the labels logged: those the fusion dropped (0: `image_segmentation.confirm_below`)
+    as UNCONFIRMED_LABEL, so that the operator sees them."""
+    return np.where(fused_labels > 0, fused_labels, UNCONFIRMED_LABEL).astype(np.int32)
+
+
 def fused_label_table(point_labels: np.ndarray, fused_labels: np.ndarray) -> np.ndarray:
-    """camera-local label -> fused label (0 for instances without points, i.e. without a rock)."""
+    """camera-local label -> logged fused label (`shown_labels`; 0 for instances without points, i.e. without a
+    rock)."""
     table = np.zeros(int(point_labels.max(initial=0)) + 1, np.int32)
-    table[point_labels] = fused_labels
+    table[point_labels] = shown_labels(fused_labels)
     return table
+
+
+def _annotations() -> list[rr.AnnotationInfo]:
+    infos = rock_annotations("img rock")
+    infos[UNCONFIRMED_LABEL] = rr.AnnotationInfo(
+        id=UNCONFIRMED_LABEL, label="unconfirmed: one camera, score below confirm_below", color=(150, 150, 150)
+    )
+    return infos
 
 
 class ImageBranchLogger:
@@ -67,7 +91,7 @@ class ImageBranchLogger:
 
     def _context(self, rec: rr.RecordingStream, path: str) -> None:
         if path not in self._contexts:
-            rec.log(path, rr.AnnotationContext(rock_annotations("img rock")), static=True)
+            rec.log(path, rr.AnnotationContext(_annotations()), static=True)
             self._contexts.add(path)
 
     def _scalar(self, rec: rr.RecordingStream, path: str, value: float) -> None:
@@ -120,7 +144,9 @@ class ImageBranchLogger:
             self._context(rec, f"world/aux/img_rocks/{name}")
             rec.log(
                 f"world/aux/img_rocks/{name}",
-                rr.Points3D(cloud.points_aux[::step], class_ids=np.asarray(fused[::step], np.uint16), radii=0.005),
+                rr.Points3D(
+                    cloud.points_aux[::step], class_ids=shown_labels(fused[::step]).astype(np.uint16), radii=0.005
+                ),
             )
         self._context(rec, "world/img_rocks")
         rec.log(

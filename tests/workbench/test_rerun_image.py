@@ -14,7 +14,7 @@ from rerun.chunk import RrdReader
 from pipeline.config import ImageSegmentationParams, PipelineParams
 from pipeline.frames import CameraFrame, CameraResult, Frame, Result
 from pipeline.image_segmentation import ImageSegmenter, Instances
-from workbench.rerun_image import ImageBranchLogger, camera_views, fused_label_table
+from workbench.rerun_image import UNCONFIRMED_LABEL, ImageBranchLogger, camera_views, fused_label_table
 from workbench.rerun_sink import RerunSink, SinkFeed
 
 
@@ -31,7 +31,16 @@ class _SquareModel:
         return [Instances(labels, np.array([0.9, 0.8], np.float32)) for _ in inputs]
 
 
-def _step(no_depth_under_rock_2: bool = False) -> tuple[Frame, Result]:
+class _WeakInLeftModel(_SquareModel):
+    """The left camera also sees a second instance, scoring 0.5; the right one sees only the first."""
+
+    def predict(self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float) -> list[Instances]:
+        left, right = super().predict(inputs, confidence_threshold, mask_threshold)
+        right_labels = np.where(right.labels == 2, 0, right.labels)
+        return [Instances(left.labels, np.array([0.9, 0.5], np.float32)), Instances(right_labels, right.scores[:1])]
+
+
+def _step(no_depth_under_rock_2: bool = False, model: _SquareModel | None = None) -> tuple[Frame, Result]:
     h, w, stride = 60, 80, 2
     K = np.array([[80.0, 0.0, 39.5], [0.0, 80.0, 29.5], [0.0, 0.0, 1.0]])
     cams, results = [], []
@@ -49,7 +58,7 @@ def _step(no_depth_under_rock_2: bool = False) -> tuple[Frame, Result]:
         )
     frame = Frame(0, 0.0, tuple(cams), np.zeros(4))
     params = PipelineParams(image_segmentation=ImageSegmentationParams(rois=(), min_mask_area_px=1, inference="sync"))
-    out = ImageSegmenter(_SquareModel()).segment(frame, tuple(results), np.eye(4), params)
+    out = ImageSegmenter(model or _SquareModel()).segment(frame, tuple(results), np.eye(4), params)
     empty = np.zeros((0, 3), np.float32)
     result = Result(
         0,
@@ -72,8 +81,35 @@ def _step(no_depth_under_rock_2: bool = False) -> tuple[Frame, Result]:
     return frame, result
 
 
+def _log_once(result: Result, rrd: Path) -> Path:
+    """Log `result`'s image branch at frame 0 into a new recording at `rrd`."""
+    rec = rr.RecordingStream(f"test_{rrd.stem}")
+    rec.save(str(rrd))
+    rec.set_time("frame", sequence=0)
+    ImageBranchLogger().log(rec, result)
+    rec.flush()
+    rec.disconnect()
+    return rrd
+
+
 def test_fused_label_table() -> None:
     assert fused_label_table(np.array([1, 1, 3]), np.array([2, 2, 5])).tolist() == [0, 2, 0, 5]
+    # Instance 2's points were dropped by the fusion (fused label 0): logged as unconfirmed, not as no rock.
+    assert fused_label_table(np.array([1, 2, 2]), np.array([3, 0, 0])).tolist() == [0, 3, UNCONFIRMED_LABEL]
+
+
+def test_a_detection_the_fusion_dropped_is_logged_as_unconfirmed(
+    tmp_path: Path, logged_values: Callable[..., dict[str, list]]
+) -> None:
+    _, result = _step(model=_WeakInLeftModel())
+    assert len(result.rock_clouds["img"]) == 1  # the 0.5 detection only the left camera saw is no rock
+    values = logged_values(_log_once(result, tmp_path / "unconfirmed.rrd"))
+
+    def class_ids(camera: str) -> set[int]:
+        rows = values[f"/world/aux/img_rocks/{camera}"]
+        return {int(c) for row in rows for batch in row["Points3D:class_ids"] for c in batch}
+
+    assert class_ids("left") == {1, UNCONFIRMED_LABEL} and class_ids("right") == {1}
 
 
 def test_logs_the_documented_entities(tmp_path: Path) -> None:
@@ -108,12 +144,7 @@ def test_an_instance_without_depth_is_logged(tmp_path: Path) -> None:
     # step must not fail on it (the live loop's sink did on ~30 % of the frames of a sweep before this was fixed).
     _, result = _step(no_depth_under_rock_2=True)
     assert len(result.rock_clouds["img"]) == 1
-    rec = rr.RecordingStream("test_img_no_depth")
-    rec.save(str(tmp_path / "no_depth.rrd"))
-    rec.set_time("frame", sequence=0)
-    ImageBranchLogger().log(rec, result)
-    rec.flush()
-    rec.disconnect()
+    _log_once(result, tmp_path / "no_depth.rrd")
 
 
 def _rows(path: Path) -> dict[str, int]:
@@ -200,14 +231,7 @@ def test_a_model_input_that_fails_to_encode_is_a_warning(tmp_path: Path, monkeyp
 
     monkeypatch.setattr(workbench.rerun_images.cv2, "imencode", lambda *args: (False, np.zeros(0, np.uint8)))
     _, result = _step()
-    rrd = tmp_path / "no_jpeg.rrd"
-    rec = rr.RecordingStream("test_img_no_jpeg")
-    rec.save(str(rrd))
-    rec.set_time("frame", sequence=0)
-    ImageBranchLogger().log(rec, result)
-    rec.flush()
-    rec.disconnect()
-    rows = _rows(rrd)
+    rows = _rows(_log_once(result, tmp_path / "no_jpeg.rrd"))
     assert rows["/log"] == 2 and "/img/left/input" not in rows
     assert rows["/world/aux/left/image/img/masks"] == 1
 
