@@ -352,17 +352,18 @@ def fuse_detections(
         known = sorted(rock_points)
         known_centroids = np.array([np.concatenate(rock_points[k]).mean(axis=0) for k in known]).reshape(-1, 3)
         known_strong = np.array([rock_strong[k] for k in known], bool)
-        label_of: dict[int, int] = {}
-        # Strong with strong first; then what is left of either, whatever its strength (all at once without scores).
+        label_of: dict[int, int] = {}  # local label -> rock label
+        taken: set[int] = set()  # the rocks a detection of this camera took
+        # Strong with strong first, then what is left of either (without scores all are strong: the first matches all).
         for known_subset, local_subset in (
             (np.flatnonzero(known_strong), np.flatnonzero(strong)),
             (np.arange(len(known)), np.arange(len(local))),
         ):
-            known_left = [i for i in known_subset if known[i] not in label_of.values()]
+            known_left = [i for i in known_subset if known[i] not in taken]
             local_left = [j for j in local_subset if int(local[j]) not in label_of]
-            pairs = match_detections(known_centroids[known_left], centroids[local_left], max_distance_m)
-            for i, j in pairs:
+            for i, j in match_detections(known_centroids[known_left], centroids[local_left], max_distance_m):
                 label_of[int(local[local_left[j]])] = known[known_left[i]]
+                taken.add(known[known_left[i]])
         next_label = max(known, default=0) + 1
         for k in local:
             if int(k) not in label_of:
