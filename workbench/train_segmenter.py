@@ -617,7 +617,7 @@ def validate_thresholds(
             idx = range(start, min(start + batch_size, len(samples)))
             items = [samples.sample(i) for i in idx]
             x, depth, targets = _stack(items)
-            out = net(normalise(x, depth))
+            out = net(normalise(x, depth, net.config.uses_relief))
             loss += float(losses(out, {k: torch.from_numpy(v) for k, v in targets.items()})["total"]) * len(idx)
             n += len(idx)
             truths = [item.instances for item in items]
@@ -722,7 +722,7 @@ def train(
             batch = order[step * batch_size : (step + 1) * batch_size]
             x, depth_m, targets = _stack([samples.sample(i) for i in batch])
             (x, depth_m), targets = random_crop((x, depth_m), targets, crop, rng)
-            out_t = net(normalise(x, depth_m))
+            out_t = net(normalise(x, depth_m, net.config.uses_relief))
             parts = losses(out_t, {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in targets.items()})
             optimiser.zero_grad()
             parts["total"].backward()
@@ -781,6 +781,7 @@ def train_segmenter(
     widths: tuple[int, int, int, int, int] | None = None,
     decoder_width: int | None = None,
     depth: bool = False,
+    relief: bool = False,
     threads: int = 2,
     out: Path | None = None,
 ) -> int:
@@ -812,6 +813,9 @@ def train_segmenter(
         depth: train an RGB-D model: the sensor depth registered to the image is a fourth input (every image needs
             it: the simulator datasets have it, a COCO image through its "depth_file" key). RGB weights given as
             `init` are widened to take it, the depth starting with no effect on their output.
+        relief: also give it the depth's relief (its difference from its local average, where the crease between
+            two touching rocks stands out) as a fifth input; implies `depth`. RGB or RGB-D weights given as `init`
+            are widened to take it, as for `depth`.
         threads: torch CPU threads.
         out: weights file to write; default pipeline/assets/rock_segmenter.pt (the one the pipeline loads).
     """
@@ -823,13 +827,14 @@ def train_segmenter(
 
     torch.set_num_threads(threads)
     config = None
+    depth = depth or relief
     if widths is not None or decoder_width is not None or depth:
         base = load_model(init, fuse=False).config if init else RockNetConfig()
         config = replace(
             base,
             widths=base.widths if widths is None else tuple(widths),
             decoder_width=base.decoder_width if decoder_width is None else decoder_width,
-            in_channels=4 if depth else base.in_channels,
+            in_channels=max(base.in_channels, 5 if relief else 4 if depth else 3),
         )
         if min(*config.widths, config.decoder_width) < 1 or (init and not at_least_as_wide(config, base)):
             print(
