@@ -15,10 +15,7 @@ contact line, not by a foreground gap.
 
 RGB-D weights (`RockNetConfig.in_channels` 4) also take the sensor depth registered to the image, letterboxed like
 it (nearest pixel) and normalised to a fourth input channel: the image alone does not always show where a rock ends
-and the one beside it begins when both have the same colour and texture, while the depth steps there. With
-`in_channels` 5 a fifth channel is the depth's relief, its difference from its own Gaussian average over
-RELIEF_SIGMA_PX, in units of RELIEF_SCALE_M: the crease where two touching rocks meet lies a few centimetres behind
-the caps on either side, which the normalised depth (whose unit is DEPTH_STD_M, half a metre) shows only faintly.
+and the one beside it begins when both have the same colour and texture, while the depth steps there.
 
 The encoder is a plain VGG/ResNet-like stack (3x3 conv + BN + ReLU, stride 2 at each level, residual blocks at
 1/8-1/32 and a dilated context block) with an FPN-style decoder back to 1/4; ~0.4 M parameters at the default
@@ -50,11 +47,7 @@ IMAGE_STD = (0.229 * 255, 0.224 * 255, 0.225 * 255)
 # median 2.86, standard deviation 0.58 with the arm's pixels, 1st-99th percentile 1.07-3.85).
 DEPTH_MEAN_M = 2.9
 DEPTH_STD_M = 0.5
-DEPTH_CLIP = 4.0  # normalised depth (and relief) is clipped to +-this (flying pixels, far background)
-# Relief (in_channels 5): about a third of the smallest rock's side at the input's scale (a 0.15 m rock at ~2.9 m is
-# ~35 input px at 480), so a cap stays one bump and the crease between two caps stands out.
-RELIEF_SIGMA_PX = 12.0
-RELIEF_SCALE_M = 0.02
+DEPTH_CLIP = 4.0  # normalised depth is clipped to +-this (flying pixels, far background)
 
 
 @dataclass(frozen=True)
@@ -62,7 +55,7 @@ class RockNetConfig:
     """Architecture of a RockNet (stored with its weights)."""
 
     in_channels: int = 3
-    """3: RGB; 4: RGB and the sensor depth registered to it (RGB-D); 5: RGB-D and the depth's relief (`normalise`)."""
+    """3: RGB; 4: RGB and the sensor depth registered to it (RGB-D), normalised by `normalise`."""
     widths: tuple[int, int, int, int, int] = (16, 24, 48, 64, 96)
     """Channels at strides 2, 4, 8, 16 and 32."""
     decoder_width: int = 32
@@ -74,13 +67,8 @@ class RockNetConfig:
 
     @property
     def uses_depth(self) -> bool:
-        """Whether the net takes the depth (RGB-D, with or without its relief)."""
-        return self.in_channels >= 4
-
-    @property
-    def uses_relief(self) -> bool:
-        """Whether the net takes the depth's relief as its fifth input."""
-        return self.in_channels == 5
+        """Whether the net takes the depth as its fourth input (RGB-D)."""
+        return self.in_channels == 4
 
 
 def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
@@ -113,10 +101,8 @@ class RockNet(nn.Module):
         self.config = config
         w2, w4, w8, w16, w32 = config.widths
         d = config.decoder_width
-        if config.in_channels not in (3, 4, 5):
-            raise ValueError(
-                f"RockNet: in_channels must be 3 (RGB), 4 (RGB-D) or 5 (RGB-D and relief), got {config.in_channels}"
-            )
+        if config.in_channels not in (3, 4):
+            raise ValueError(f"RockNet: in_channels must be 3 (RGB) or 4 (RGB-D), got {config.in_channels}")
         self.s2 = _conv(config.in_channels, w2, 2)
         self.s4 = nn.Sequential(_conv(w2, w4, 2), _conv(w4, w4))
         self.s8 = nn.Sequential(_conv(w4, w8, 2), _Residual(w8))
@@ -205,43 +191,18 @@ def widened(net: RockNet, config: RockNetConfig) -> RockNet:
     return wide
 
 
-def depth_relief(depth_m: np.ndarray, sigma_px: float = RELIEF_SIGMA_PX) -> np.ndarray:
-    """(H, W) float32 depth [m], NaN or <= 0 invalid -> (H, W) float32 its difference from its Gaussian average over
-    the valid pixels (normalised convolution, so holes and the letterbox's padding do not pull it), NaN where the
-    depth is invalid. Positive where the surface lies behind its surroundings: creases, gaps.
-
-    The average is smooth, so it is computed at a quarter of the resolution (area-downsampled, blurred, upsampled
-    bilinearly): ~1 ms at 480x480, where the full-resolution blur took several."""
-    depth = np.asarray(depth_m, np.float32)
-    valid = np.isfinite(depth) & (depth > 0)
-    h, w = depth.shape
-    small = (max(1, w // 4), max(1, h // 4))
-    sums = [
-        cv2.GaussianBlur(cv2.resize(a, small, interpolation=cv2.INTER_AREA), (0, 0), sigma_px / 4)
-        for a in (valid.astype(np.float32), np.where(valid, depth, 0.0).astype(np.float32))
-    ]
-    weight, total = (cv2.resize(a, (w, h), interpolation=cv2.INTER_LINEAR) for a in sums)
-    return np.where(valid, depth - total / np.maximum(weight, 1e-6), np.nan).astype(np.float32)
-
-
-def normalise(images: np.ndarray, depth_m: np.ndarray | None = None, relief: bool = False) -> torch.Tensor:
-    """(B, S, S, 3) uint8 RGB [and (B, S, S) float32 depth in metres, NaN invalid] -> (B, 3 [4 [5]], S, S) float32
-    normalised tensor; invalid depth becomes 0 (the mean). `relief` adds the depth's relief (`depth_relief`) as the
-    fifth channel."""
+def normalise(images: np.ndarray, depth_m: np.ndarray | None = None) -> torch.Tensor:
+    """(B, S, S, 3) uint8 RGB [and (B, S, S) float32 depth in metres, NaN invalid] -> (B, 3 [4], S, S) float32
+    normalised tensor; invalid depth becomes 0 (the mean)."""
     x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float()
     mean = torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1)
     std = torch.tensor(IMAGE_STD).view(1, 3, 1, 1)
     x = (x - mean) / std
     if depth_m is None:
-        if relief:
-            raise ValueError("normalise: the relief needs the depth")
         return x
-    depth_m = np.asarray(depth_m, np.float32)
-    channels = [(depth_m - DEPTH_MEAN_M) / DEPTH_STD_M]
-    if relief:
-        channels.append(np.stack([depth_relief(d) for d in depth_m]) / RELIEF_SCALE_M)
-    extra = np.nan_to_num(np.clip(np.stack(channels, axis=1), -DEPTH_CLIP, DEPTH_CLIP), nan=0.0)
-    return torch.cat([x, torch.from_numpy(extra)], dim=1)
+    d = np.clip((np.asarray(depth_m, np.float32) - DEPTH_MEAN_M) / DEPTH_STD_M, -DEPTH_CLIP, DEPTH_CLIP)
+    d = torch.from_numpy(np.nan_to_num(d, nan=0.0))[:, None]
+    return torch.cat([x, d], dim=1)
 
 
 def _suppress_ties(
@@ -362,5 +323,5 @@ class RockNetModel:
             got = None if depth_m is None else depth_m.shape
             raise ValueError(f"RockNet: RGB-D weights need depth of shape {inputs.shape[:3]}, got {got}")
         with torch.inference_mode():
-            out = self.net(normalise(inputs, depth_m if self.uses_depth else None, self.net.config.uses_relief))
+            out = self.net(normalise(inputs, depth_m if self.uses_depth else None))
             return decode(out, self.net.config, confidence_threshold, mask_threshold, inputs.shape[1])

@@ -102,6 +102,15 @@ the rocks elsewhere, and the figures move with them.
 At 7 rocks their average count is 6.92 on the held-out seeds (precision 0.99, recall 0.98) but 7.05 on seeds
 920-979: splits are now about as common as merges and misses. Per image they take 37.6 / 41.2 ms against the RGB
 weights' 34.8 / 34.8 ms (`infer_masks`, 2 threads, interleaved, two runs on a slower VM than the figures above).
+A fifth input was tried for the 7-rock merges and not kept (commit bd25498 has the code, reverted after it): the
+depth's relief, its difference from its Gaussian average over 12 input px in units of 2 cm, where the crease
+between two touching rocks stands out (the normalised depth's unit is 0.5 m). The shipped weights widened to take it
+(`--init <them> --relief --sim-configs 240 --epochs 12 --crop 256 --lr 0.001 --seed 12`: 31 min; validation loss
+0.347 against 0.364, exact count 90.0 % at the threshold chosen, 0.3, against 87.5 %) counted rocks-5 and rocks-7
+seeds 920-979 (60 x 1) exactly in 58 and 56 of 60 frames against the shipped weights' 59 and 55 in the same run,
+at 36.8 against 32.7 ms per image; both merged rocks in 13.3 % of the rocks-7 frames. One such merge of the shipped
+weights (seed 928, both cameras) is a rock lying partly under another, seen as a crescent around it: it gets no
+centre peak of its own, though its colour and texture differ from the other's.
 """
 
 from __future__ import annotations
@@ -617,7 +626,7 @@ def validate_thresholds(
             idx = range(start, min(start + batch_size, len(samples)))
             items = [samples.sample(i) for i in idx]
             x, depth, targets = _stack(items)
-            out = net(normalise(x, depth, net.config.uses_relief))
+            out = net(normalise(x, depth))
             loss += float(losses(out, {k: torch.from_numpy(v) for k, v in targets.items()})["total"]) * len(idx)
             n += len(idx)
             truths = [item.instances for item in items]
@@ -722,7 +731,7 @@ def train(
             batch = order[step * batch_size : (step + 1) * batch_size]
             x, depth_m, targets = _stack([samples.sample(i) for i in batch])
             (x, depth_m), targets = random_crop((x, depth_m), targets, crop, rng)
-            out_t = net(normalise(x, depth_m, net.config.uses_relief))
+            out_t = net(normalise(x, depth_m))
             parts = losses(out_t, {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in targets.items()})
             optimiser.zero_grad()
             parts["total"].backward()
@@ -781,7 +790,6 @@ def train_segmenter(
     widths: tuple[int, int, int, int, int] | None = None,
     decoder_width: int | None = None,
     depth: bool = False,
-    relief: bool = False,
     threads: int = 2,
     out: Path | None = None,
 ) -> int:
@@ -813,9 +821,6 @@ def train_segmenter(
         depth: train an RGB-D model: the sensor depth registered to the image is a fourth input (every image needs
             it: the simulator datasets have it, a COCO image through its "depth_file" key). RGB weights given as
             `init` are widened to take it, the depth starting with no effect on their output.
-        relief: also give it the depth's relief (its difference from its local average, where the crease between
-            two touching rocks stands out) as a fifth input; implies `depth`. RGB or RGB-D weights given as `init`
-            are widened to take it, as for `depth`.
         threads: torch CPU threads.
         out: weights file to write; default pipeline/assets/rock_segmenter.pt (the one the pipeline loads).
     """
@@ -827,14 +832,13 @@ def train_segmenter(
 
     torch.set_num_threads(threads)
     config = None
-    depth = depth or relief
     if widths is not None or decoder_width is not None or depth:
         base = load_model(init, fuse=False).config if init else RockNetConfig()
         config = replace(
             base,
             widths=base.widths if widths is None else tuple(widths),
             decoder_width=base.decoder_width if decoder_width is None else decoder_width,
-            in_channels=max(base.in_channels, 5 if relief else 4 if depth else 3),
+            in_channels=4 if depth else base.in_channels,
         )
         if min(*config.widths, config.decoder_width) < 1 or (init and not at_least_as_wide(config, base)):
             print(

@@ -14,13 +14,11 @@ from pipeline.rock_model import (
     DEPTH_STD_M,
     OFFSET_SCALE_PX,
     OUTPUT_STRIDE,
-    RELIEF_SCALE_M,
     RockNet,
     RockNetConfig,
     RockNetModel,
     _suppress_ties,
     decode,
-    depth_relief,
     fuse_batchnorm,
     load_model,
     normalise,
@@ -164,39 +162,6 @@ def test_depth_is_normalised_with_invalid_at_the_mean_and_outliers_clipped() -> 
     np.testing.assert_allclose(x[0, 3].numpy(), [[0.0, 0.0], [1.0, DEPTH_CLIP]], atol=1e-6)
     with pytest.raises(ValueError, match="in_channels must be 3"):
         RockNet(RockNetConfig(in_channels=1))
-
-
-def test_relief_shows_the_crease_between_two_touching_caps_and_ignores_holes() -> None:
-    rows, cols = np.mgrid[:96, :160].astype(np.float32)
-    caps = [np.maximum(0.0, 0.12 - 0.004 * np.hypot(cols - c, rows - 48)) for c in (56, 104)]
-    depth = (3.0 - np.maximum(*caps)).astype(np.float32)  # two 0.12 m high cones meeting in a valley at column 80
-    depth[:10, :] = np.nan  # a hole, and the letterbox's padding reads as 0
-    depth[:, 150:] = 0.0
-    relief = depth_relief(depth)
-    assert np.isnan(relief[:10]).all() and np.isnan(relief[:, 150:]).all()
-    crease, cap = relief[48, 80], relief[48, 56]
-    assert crease > 0.01 and cap < -0.03, (crease, cap)  # behind its surroundings, and in front of them
-    flat = depth_relief(np.where(np.isfinite(depth), 2.5, np.nan).astype(np.float32))
-    np.testing.assert_allclose(flat[np.isfinite(flat)], 0.0, atol=1e-5)  # holes and borders do not pull a plane
-
-
-def test_an_rgbd_net_widened_to_take_the_relief_ignores_it_until_trained() -> None:
-    torch.manual_seed(4)
-    small = {"widths": (8, 8, 16, 16, 16), "decoder_width": 8}
-    rgbd = RockNet(RockNetConfig(in_channels=4, **small)).eval()
-    with_relief = widened(rgbd, RockNetConfig(in_channels=5, **small)).eval()
-    assert with_relief.config.uses_depth and with_relief.config.uses_relief and not rgbd.config.uses_relief
-    images = np.random.default_rng(1).integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
-    depth = np.random.default_rng(2).uniform(2.6, 3.2, (2, 64, 64)).astype(np.float32)
-    x5 = normalise(images, depth, relief=True)
-    assert x5.shape == (2, 5, 64, 64)
-    np.testing.assert_allclose(x5[:, :4].numpy(), normalise(images, depth).numpy())
-    expected = np.clip(np.stack([depth_relief(d) for d in depth]) / RELIEF_SCALE_M, -DEPTH_CLIP, DEPTH_CLIP)
-    np.testing.assert_allclose(x5[:, 4].numpy(), expected, atol=1e-5)
-    with torch.inference_mode():
-        torch.testing.assert_close(with_relief(x5), rgbd(normalise(images, depth)), rtol=0, atol=1e-5)
-    with pytest.raises(ValueError, match="relief needs the depth"):
-        normalise(images, relief=True)
 
 
 def test_save_load_and_model_wrapper(tmp_path: Path) -> None:

@@ -397,29 +397,3 @@ def test_an_rgbd_model_is_trained_from_rgb_weights_and_needs_depth_to_predict(tm
     assert len(model.predict(rgb, 0.75, 0.5, depth_m=np.full((2, 64, 64), 2.5, np.float32))) == 2
     with pytest.raises(ValueError, match="need depth of shape"):
         model.predict(rgb, 0.75, 0.5)
-
-
-def test_a_relief_model_is_trained_from_rgbd_weights_and_computes_its_relief_from_the_depth(tmp_path: Path) -> None:
-    import torch
-
-    from pipeline.rock_model import RockNet, RockNetConfig, RockNetModel, normalise, save_model
-
-    torch.set_num_threads(1)
-    images = _tiny_dataset(tmp_path, depth=True)
-    init = tmp_path / "rgbd.pt"
-    rgbd_config = RockNetConfig(in_channels=4, widths=(8, 8, 16, 16, 16), decoder_width=8)
-    save_model(init, RockNet(rgbd_config))
-    out = tmp_path / "relief.pt"
-    relief_config = dataclasses.replace(rgbd_config, in_channels=5)
-    _train_tiny(images, out, init=init, config=relief_config, lr=0.01)
-    model = RockNetModel(out)
-    assert model.uses_depth and model.net.config == relief_config
-    rgb = np.zeros((1, 64, 64, 3), np.uint8)
-    bumpy = np.full((1, 64, 64), 2.5, np.float32)
-    bumpy[0, 20:40, 20:40] -= 0.2
-    assert len(model.predict(rgb, 0.75, 0.5, depth_m=bumpy)) == 1
-    x = normalise(rgb, bumpy, relief=True)
-    no_relief = x.clone()
-    no_relief[:, 4] = 0.0
-    with torch.inference_mode():  # the relief's weights started at zero; training gave them an effect
-        assert not torch.equal(model.net(x), model.net(no_relief))
