@@ -31,7 +31,7 @@ from workbench.eval.commands import (
 )
 from workbench.eval.report import write_report
 from workbench.files import write_yaml_atomic
-from workbench.live import run_loop
+from workbench.live import cpu_ticks, run_loop, steal_pct
 from workbench.pipelines import make_pipeline, params_or_paper
 from workbench.recording import RecordingError
 from workbench.sources import Source
@@ -193,11 +193,15 @@ def run(
             current_params = store.get
         # Each observer runs on a thread beside the pipeline (run_loop), the sink's work in its process: the loop's
         # rate is that of the slowest.
+        sink_cpu_start = sink.cpu_s()
         try:
             summary = run_loop(frames_in, pipeline, current_params, observers)
         finally:
             if out_sink is not None:  # also when a bag became unreadable part way: the outputs so far are kept
                 out_sink.close()
+        sink_cpu_end = sink.cpu_s()
+        if sink_cpu_start is not None and sink_cpu_end is not None:
+            summary.helper_cpu_s["the Rerun sink"] = sink_cpu_end - sink_cpu_start
         print(f"source: {frame_source.name}")
         for line in summary.lines() + (frame_source.summary_lines() if isinstance(frame_source, BagSource) else []):
             print(line)
@@ -330,10 +334,16 @@ def bench(
     verb = "read" if replay or bag else "rendered"
     print(f"source: {frame_source.name}")
     print(f"{len(loaded)} frames {verb} into memory in {load_s:.1f} s ({load_s / len(loaded) * 1e3:.0f} ms/frame)")
-    t0 = time.perf_counter()
+    t0, ticks_start = time.perf_counter(), cpu_ticks()
     metrics = benchmod.bench(loaded, pipeline, pipeline_params, warmup)
     bench_s = time.perf_counter() - t0
+    host["cpu_steal_pct"] = steal_pct(ticks_start, cpu_ticks())
     print(f"{metrics['frames']} frames timed after {warmup} warm-up, back to back: {bench_s:.1f} s")
+    if host["cpu_steal_pct"] is not None:
+        print(
+            f"the hypervisor took {host['cpu_steal_pct']:.1f} % of the cores' time meanwhile (steal): more than a few"
+            " % slows every figure below"
+        )
     print()
     for line in benchmod.table_lines(metrics):
         print(line)

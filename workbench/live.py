@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import os
 import queue
 import threading
 import time
@@ -130,6 +131,28 @@ def freeze_long_lived_objects() -> None:
     gc.freeze()
 
 
+def cpu_ticks() -> tuple[int, int] | None:
+    """(steal, total) clock ticks of all the machine's cores since boot (/proc/stat), or None where the OS does not
+    say. Steal is the time a virtual machine's cores were ready to run but the hypervisor ran another machine's: on a
+    shared VM it varies from minute to minute, and every timing taken meanwhile is slowed by it."""
+    try:
+        with open("/proc/stat") as f:
+            name, *ticks = f.readline().split()
+    except OSError:
+        return None
+    if name != "cpu" or len(ticks) < 8:
+        return None
+    values = [int(t) for t in ticks[:8]]  # user nice system idle iowait irq softirq steal (guest time is in user)
+    return values[7], sum(values)
+
+
+def steal_pct(start: tuple[int, int] | None, end: tuple[int, int] | None) -> float | None:
+    """The share of the cores' time between two `cpu_ticks` readings that the hypervisor took [%]."""
+    if start is None or end is None or end[1] <= start[1]:
+        return None
+    return 100.0 * (end[0] - start[0]) / (end[1] - start[1])
+
+
 @dataclass
 class RunSummary:
     frames_ok: int = 0
@@ -140,6 +163,9 @@ class RunSummary:
     wall_s: float = 0.0  # from the first frame asked for until the last one observed
     done_at_s: list[float] = field(default_factory=list)  # per frame, when its step ended (from the loop's start)
     errors: list[str] = field(default_factory=list)
+    cpu_s: float = 0.0  # CPU time of this process (pipeline, source and observer threads) over `wall_s`
+    helper_cpu_s: dict[str, float] = field(default_factory=dict)  # other processes' CPU time over it, by name
+    steal_pct: float | None = None  # the share of the cores' time the hypervisor took over it (`cpu_ticks`)
 
     @property
     def rate_hz(self) -> float:
@@ -175,8 +201,20 @@ class RunSummary:
             f"waiting for the source (render/read, ahead): {stats(self.source_s)}",
             f"waiting for observers: {stats(self.observer_wait_s)}",
         ]
+        if self.wall_s > 0:
+            out.append(self.cpu_line(os.cpu_count() or 1))
         out += [f"error: {e}" for e in self.errors[:5]]
         return out
+
+    def cpu_line(self, cores: int) -> str:
+        """How busy the machine's `cores` were, by process: where the total nears all of them, the loop's rate is
+        bound by the CPU and the step slows as the processes take the cores from each other."""
+        loads = {"this process": self.cpu_s / self.wall_s} | {k: v / self.wall_s for k, v in self.helper_cpu_s.items()}
+        parts = ", ".join(f"{name} {load:.2f}" for name, load in loads.items())
+        line = f"CPU: {sum(loads.values()):.2f} of {cores} cores busy ({parts})"
+        if self.steal_pct is not None:
+            line += f"; the hypervisor took {self.steal_pct:.1f} % of the cores' time (steal)"
+        return line
 
 
 def run_loop(
@@ -210,7 +248,7 @@ def run_loop(
                     summary.frames_ok -= 1
                     summary.frames_failed += 1
 
-    t_start = time.perf_counter()
+    t_start, cpu_start, ticks_start = time.perf_counter(), time.process_time(), cpu_ticks()
     workers = [ThreadedObserver(o, max_pending, f"observer-{i}") for i, o in enumerate(observers)]
     try:
         frames = read_ahead(source, max_pending)
@@ -244,4 +282,6 @@ def run_loop(
             worker.close()
     collect(workers)
     summary.wall_s = time.perf_counter() - t_start
+    summary.cpu_s = time.process_time() - cpu_start
+    summary.steal_pct = steal_pct(ticks_start, cpu_ticks())
     return summary

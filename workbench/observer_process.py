@@ -286,6 +286,18 @@ class ObserverProcess:
             raise ObserverProcessError(f"{self.name}.{method}: {value}")
         return value
 
+    def cpu_s(self) -> float | None:
+        """CPU time (user + system, all its threads) the child has used so far [s]; None where the OS does not say
+        (it is read from /proc) or once the child has exited (its process id may then be another process's)."""
+        if self._process.pid is None or self._process.exitcode is not None:
+            return None
+        try:
+            fields = Path(f"/proc/{self._process.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            return None
+        # After the ")" that ends the command's name: state is field 3 of proc(5), utime and stime fields 14 and 15.
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
     def method(self, name: str) -> Callable[..., Any]:
         """`call(name, ...)` as a function, e.g. an observer for the live loop or a GUI callback."""
         return lambda *args: self.call(name, *args)

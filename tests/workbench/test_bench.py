@@ -122,7 +122,11 @@ def test_bench_command_writes_the_json_report(tmp_path, capsys):
         assert set(stage) == {"ms_p50", "ms_p95"} and 0 <= stage["ms_p50"] <= stage["ms_p95"]
     assert (config["scenario"], config["frames"], config["warmup"], config["seed"]) == ("sweep-1", 2, 1, 0)
     assert config["machine"].endswith("machine.yaml")
-    assert "rendered into memory" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "rendered into memory" in out
+    if config["host"]["cpu_steal_pct"] is not None:  # Linux: the hypervisor's share, said beside the timings
+        assert 0 <= config["host"]["cpu_steal_pct"] <= 100
+        assert f"the hypervisor took {config['host']['cpu_steal_pct']:.1f} %" in out
 
 
 def test_no_timed_steps_is_an_error_not_a_table_of_nans():

@@ -7,7 +7,7 @@ import pytest
 
 from pipeline.config import PipelineParams
 from pipeline.frames import CameraFrame, Frame
-from workbench.live import ThreadedObserver, read_ahead, run_loop
+from workbench.live import RunSummary, ThreadedObserver, cpu_ticks, read_ahead, run_loop, steal_pct
 
 
 def frames(n):
@@ -210,3 +210,34 @@ def test_what_the_first_step_leaves_is_frozen_out_of_the_collector():
         assert gc.get_freeze_count() >= 1000
     finally:
         gc.unfreeze()
+
+
+def test_the_summary_says_how_busy_the_cores_were_and_what_the_hypervisor_took():
+    summary = RunSummary(wall_s=10.0, cpu_s=13.0, helper_cpu_s={"the Rerun sink": 4.0}, steal_pct=12.5)
+    assert summary.cpu_line(2) == (
+        "CPU: 1.70 of 2 cores busy (this process 1.30, the Rerun sink 0.40); "
+        "the hypervisor took 12.5 % of the cores' time (steal)"
+    )
+    assert summary.cpu_line(2) in summary.lines()
+    assert "hypervisor" not in RunSummary(wall_s=1.0, cpu_s=0.5).cpu_line(2)  # where the OS does not say
+
+
+def test_steal_is_the_share_of_the_ticks_between_two_readings():
+    assert steal_pct((100, 1000), (150, 2000)) == pytest.approx(5.0)
+    assert steal_pct(None, (150, 2000)) is None and steal_pct((100, 1000), (100, 1000)) is None
+    ticks = cpu_ticks()
+    if ticks is not None:  # Linux
+        steal, total = ticks
+        assert 0 <= steal <= total
+
+
+def test_the_loop_counts_its_process_cpu_time():
+    class Busy(FailsOnFrame):
+        def step(self, frame, params):
+            end = time.process_time() + 0.02
+            while time.process_time() < end:
+                pass
+            return super().step(frame, params)
+
+    summary = run_loop(frames(10), Busy(-1), PipelineParams)
+    assert summary.cpu_s >= 0.2 and summary.cpu_s <= summary.wall_s * 3

@@ -39,6 +39,11 @@ class Keeper:
     def die(self) -> None:
         os._exit(3)
 
+    def spin(self, seconds: float) -> None:
+        end = time.process_time() + seconds
+        while time.process_time() < end:
+            pass
+
     def policies(self) -> tuple[int, int]:
         """The scheduling policy of this thread and of a thread it starts."""
         seen: list[int] = []
@@ -172,3 +177,15 @@ def test_the_object_is_closed_when_the_parent_goes_away_while_it_is_built(tmp_pa
     region.close()
     assert process.exitcode == 0
     assert (tmp_path / "closed.txt").read_text() == "0.0"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="the child's CPU time is read from /proc")
+def test_the_childs_cpu_time_counts_what_it_ran_and_is_none_once_it_has_exited(tmp_path: Path) -> None:
+    proc = ObserverProcess(Keeper, tmp_path / "closed.txt")
+    before = proc.cpu_s()
+    proc.call("spin", 0.3)
+    after = proc.cpu_s()
+    assert before is not None and after is not None
+    assert 0.25 <= after - before <= 1.0  # clock ticks of 10 ms, and the call's own unpickling
+    proc.close()
+    assert proc.cpu_s() is None

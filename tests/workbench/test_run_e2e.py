@@ -1,5 +1,7 @@
 """End to end: `workbench run` on the simulator writes a valid Rerun recording with one row per frame per stream."""
 
+import contextlib
+import io
 import subprocess
 import sys
 from collections import Counter
@@ -23,10 +25,25 @@ def frame_rows(path: Path) -> Counter[str]:
 
 
 @pytest.fixture(scope="module")
-def rocks7_rrd(tmp_path_factory) -> Path:
+def rocks7_run(tmp_path_factory) -> tuple[Path, str]:
+    """The recording of a 20-frame run and what the run printed."""
     rrd = tmp_path_factory.mktemp("run") / "rocks7.rrd"
-    assert run(scenario="rocks-7", frames=20, seed=0, rrd=rrd) == 0
-    return rrd
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert run(scenario="rocks-7", frames=20, seed=0, rrd=rrd) == 0
+    return rrd, printed.getvalue()
+
+
+@pytest.fixture(scope="module")
+def rocks7_rrd(rocks7_run) -> Path:
+    return rocks7_run[0]
+
+
+def test_the_run_says_how_busy_the_cores_were_by_process(rocks7_run):
+    cpu = [line for line in rocks7_run[1].splitlines() if line.startswith("CPU: ")]
+    assert len(cpu) == 1 and "this process" in cpu[0], rocks7_run[1]
+    if Path("/proc/self/stat").exists():  # where the sink's process can say its CPU time
+        assert "the Rerun sink" in cpu[0] and "the hypervisor took" in cpu[0], cpu[0]
 
 
 def test_rrd_verifies(rocks7_rrd):
