@@ -31,7 +31,7 @@ from workbench.eval.commands import (
 )
 from workbench.eval.report import write_report
 from workbench.files import write_yaml_atomic
-from workbench.live import cpu_ticks, run_loop, steal_pct
+from workbench.live import cpu_ticks, run_loop, steal_pct, steal_phrase
 from workbench.pipelines import make_pipeline, params_or_paper
 from workbench.recording import RecordingError
 from workbench.sources import Source
@@ -340,10 +340,7 @@ def bench(
     host["cpu_steal_pct"] = steal_pct(ticks_start, cpu_ticks())
     print(f"{metrics['frames']} frames timed after {warmup} warm-up, back to back: {bench_s:.1f} s")
     if host["cpu_steal_pct"] is not None:
-        print(
-            f"the hypervisor took {host['cpu_steal_pct']:.1f} % of the cores' time meanwhile (steal): more than a few"
-            " % slows every figure below"
-        )
+        print(f"{steal_phrase(host['cpu_steal_pct'])} meanwhile: more than a few % slows every figure below")
     print()
     for line in benchmod.table_lines(metrics):
         print(line)

@@ -153,6 +153,11 @@ def steal_pct(start: tuple[int, int] | None, end: tuple[int, int] | None) -> flo
     return 100.0 * (end[0] - start[0]) / (end[1] - start[1])
 
 
+def steal_phrase(pct: float) -> str:
+    """How the run and the bench say a `steal_pct`."""
+    return f"the hypervisor took {pct:.1f} % of the cores' time (steal)"
+
+
 @dataclass
 class RunSummary:
     frames_ok: int = 0
@@ -213,7 +218,7 @@ class RunSummary:
         parts = ", ".join(f"{name} {load:.2f}" for name, load in loads.items())
         line = f"CPU: {sum(loads.values()):.2f} of {cores} cores busy ({parts})"
         if self.steal_pct is not None:
-            line += f"; the hypervisor took {self.steal_pct:.1f} % of the cores' time (steal)"
+            line += f"; {steal_phrase(self.steal_pct)}"
         return line
 
 
