@@ -6,6 +6,12 @@ A recording is a folder:
     frame_000001.npz ... uncompressed, the truth deflated (a replay reads a frame in ~25 ms of CPU, where a fully
                          compressed one took ~75 ms: the float depth maps hardly compress and inflate slowly)
 
+A replay reads the large uncompressed members (the images and depth maps, ~8 MB a frame) straight from the file
+into their arrays, one copy and no CRC-32: through `zipfile` they took ~12 ms of CPU a frame (a copy into a bytes
+object, the CRC, and numpy's copy out of it), ~3 ms this way, on a 2-core machine whose live loop is bound by its
+CPU. Their sizes and headers are still checked, so a truncated or damaged frame is still an error naming the file;
+a flipped bit inside an image is not (every other member is checked against its CRC as before).
+
 Every file is written to a temporary name in the same folder and moved into place with `os.replace`, so a reader
 (or a crash) never sees a half-written file under its final name.
 """
@@ -15,6 +21,7 @@ from __future__ import annotations
 import io
 import json
 import re
+import struct
 import zipfile
 import zlib
 from collections.abc import Iterator
@@ -178,21 +185,50 @@ _TRUTH_DEPTH_MAPS = ("depth_ideal_m", "depth_robot_free_m")
 _NO_MAP = np.zeros((0, 0), np.float32)
 
 
+_LOCAL_HEADER = struct.Struct("<4s22xHH")  # a zip member's local header: signature, ..., name and extra lengths
+
+
+def read_stored_member(file: Any, info: zipfile.ZipInfo) -> np.ndarray:
+    """The array of an uncompressed .npy member, read from the open zip `file` into it directly (no CRC-32 check;
+    see the module's docstring). Raises zipfile.BadZipFile, ValueError or EOFError for a damaged member."""
+    file.seek(info.header_offset)
+    signature, name_len, extra_len = _LOCAL_HEADER.unpack(file.read(_LOCAL_HEADER.size))
+    if signature != b"PK\x03\x04":
+        raise zipfile.BadZipFile(f"member {info.filename}: no local header at offset {info.header_offset}")
+    file.seek(info.header_offset + _LOCAL_HEADER.size + name_len + extra_len)
+    version = np.lib.format.read_magic(file)
+    read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, fortran_order, dtype = read_header(file)
+    if dtype.hasobject:
+        raise ValueError(f"member {info.filename}: object arrays need pickles, which a recording never holds")
+    array = np.empty(shape, dtype, order="F" if fortran_order else "C")
+    header_bytes = file.tell() - (info.header_offset + _LOCAL_HEADER.size + name_len + extra_len)
+    if header_bytes + array.nbytes != info.file_size:
+        raise ValueError(f"member {info.filename}: a {shape} {dtype} array in {info.file_size} bytes")
+    got = file.readinto(memoryview(array.reshape(-1, order="A")).cast("B"))
+    if got != array.nbytes:
+        raise EOFError(f"member {info.filename}: {got} of its {array.nbytes} bytes")
+    return array
+
+
 class _FrameMembers:
     """One frame's members, as `_frame_from_arrays` reads them (`members[key]`). A small member is decoded only when
     it differs from the previous frame's member of that name (by the zip's CRC-32 and size): a sequence's rock
     meshes, intrinsics and extrinsics are the same in every frame, and decoding their ~50 small members cost ~9 ms of
     a ~35 ms read. A reused array is a copy of the one kept in `last`, so no two frames share memory. Without
-    `truth_depth_maps` the truth's depth maps are not inflated (~14 ms of a frame's read) and read as (0, 0)."""
+    `truth_depth_maps` the truth's depth maps are not inflated (~14 ms of a frame's read) and read as (0, 0). Large
+    uncompressed members are read from `file` (the zip's) by `read_stored_member`."""
 
-    def __init__(self, npz: Any, last: Decoded, truth_depth_maps: bool = True) -> None:
-        self._npz, self._last, self._truth_depth_maps = npz, last, truth_depth_maps
+    def __init__(self, npz: Any, file: Any, last: Decoded, truth_depth_maps: bool = True) -> None:
+        self._npz, self._file, self._last, self._truth_depth_maps = npz, file, last, truth_depth_maps
 
     def __getitem__(self, key: str) -> np.ndarray:
         info = self._npz.zip.getinfo(f"{key}.npy")
         if not self._truth_depth_maps and key.startswith("truth.cam") and key.endswith(_TRUTH_DEPTH_MAPS):
             return _NO_MAP.copy()
         if info.file_size > _REUSE_MAX_BYTES:
+            if info.compress_type == zipfile.ZIP_STORED:
+                return read_stored_member(self._file, info)
             return self._npz[key]
         signature = (info.CRC, info.file_size)
         cached = self._last.get(key)
@@ -240,8 +276,8 @@ class RecordingSource:
 
     def _load(self, path: Path, decoded: Decoded) -> Frame:
         try:
-            with np.load(path, allow_pickle=False) as npz:
-                frame = _frame_from_arrays(_FrameMembers(npz, decoded, self.truth_depth_maps))
+            with open(path, "rb") as file, np.load(file, allow_pickle=False) as npz:
+                frame = _frame_from_arrays(_FrameMembers(npz, file, decoded, self.truth_depth_maps))
         except KeyError as e:
             raise RecordingError(f"{path}: missing key {e}") from e
         except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:

@@ -196,3 +196,39 @@ def test_members_unchanged_from_the_previous_frame_are_reused_as_copies(tmp_path
     back.truth.rocks[0].vertices_rock[:] = 0.0  # a consumer writing into its frame must not change the next one
     for original in (same_rock, other_rock):
         assert_same(original, next(frames))
+
+
+def test_large_stored_members_are_read_in_place_exactly(tmp_path: Path, monkeypatch) -> None:
+    """With the size limit at 0 every uncompressed member takes the direct read (the test frames are small)."""
+    from workbench import recording
+
+    monkeypatch.setattr(recording, "_REUSE_MAX_BYTES", 0)
+    calls = []
+    direct = recording.read_stored_member
+    monkeypatch.setattr(recording, "read_stored_member", lambda f, info: calls.append(info.filename) or direct(f, info))
+    frames = [make_frame(i) for i in range(2)]
+    write_recording(tmp_path / "rec", frames)
+    for i, (a, b) in enumerate(zip(frames, RecordingSource(tmp_path / "rec"), strict=True)):
+        assert_same(a, b, f"frame {i}")
+    assert "cam0.rgb.npy" in calls and "cam1.depth_m.npy" in calls
+    assert not any(name.startswith("truth.") for name in calls)  # deflated: read through zipfile, CRC checked
+
+
+@pytest.mark.parametrize("damage", ["local header", "array header"])
+def test_a_damaged_member_read_in_place_names_the_file(tmp_path: Path, monkeypatch, damage: str) -> None:
+    from workbench import recording
+
+    monkeypatch.setattr(recording, "_REUSE_MAX_BYTES", 0)
+    write_recording(tmp_path / "rec", [make_frame(0)])
+    path = tmp_path / "rec" / "frame_000000.npz"
+    with zipfile.ZipFile(path) as archive:
+        info = archive.getinfo("cam0.rgb.npy")
+    data = bytearray(path.read_bytes())
+    if damage == "local header":
+        data[info.header_offset : info.header_offset + 4] = b"XXXX"
+    else:  # the .npy header claims another shape: its bytes no longer match the member's size
+        start = data.index(b"'shape': (", info.header_offset)
+        data[start + 10] = ord("9") if data[start + 10] != ord("9") else ord("8")
+    path.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match=r"frame_000000\.npz: corrupt or truncated"):
+        next(iter(RecordingSource(tmp_path / "rec")))
