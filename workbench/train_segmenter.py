@@ -111,6 +111,14 @@ seeds 920-979 (60 x 1) exactly in 58 and 56 of 60 frames against the shipped wei
 at 36.8 against 32.7 ms per image; both merged rocks in 13.3 % of the rocks-7 frames. One such merge of the shipped
 weights (seed 928, both cameras) is a rock lying partly under another, seen as a crescent around it: it gets no
 centre peak of its own, though its colour and texture differ from the other's.
+Weighting such rocks in training did not help either (commit 495738f has the code, reverted after it): each rock's
+heatmap positives and offsets weighted by 1 + 4 x the share of its boundary along a rock at least 1 cm closer to the
+camera (5 % of the training rocks have a share above 0.3; the crescent of seed 928 has 0.36). The shipped weights
+fine-tuned that way (`--init <them> --occlusion-gain 4 --sim-configs 240 --epochs 12 --crop 256 --lr 0.001
+--seed 13`: 35 min; validation loss 0.358, exact count 90.0 % at the threshold chosen, 0.3) counted rocks-5 and
+rocks-7 seeds 920-979 (60 x 1) exactly in 58 and 53 of 60 frames (the same at threshold 0.4) against the shipped
+weights' 59 and 55; the crescent's heatmap peak, 0.31 with the shipped weights, rose to 0.49 after 2 epochs and fell
+to 0.24 by the best epoch, 11, its pixels' offsets still pointing at the rock on top of it.
 """
 
 from __future__ import annotations
@@ -410,55 +418,18 @@ def interior_centre(mask: np.ndarray) -> tuple[int, int]:
     return int(rows[i]), int(cols[i])
 
 
-OCCLUSION_STEP_M = 0.01  # a neighbour this much closer to the camera lies over the rock, not beside it
-
-
-def occluded_fractions(inst: np.ndarray, depth_m: np.ndarray) -> dict[int, float]:
-    """(S, S) instance map and registered depth [m] (NaN invalid) -> per instance id the share of its boundary
-    pixels that border another rock lying over it (4-neighbours of another instance at least OCCLUSION_STEP_M closer
-    to the camera): ~0 for a rock on its own or beside another, large for one seen as a crescent around a rock on
-    top of it."""
-    # Edge padding: the image's border is no rock's boundary.
-    inst_pad, depth_pad = np.pad(inst, 1, mode="edge"), np.pad(depth_m, 1, mode="edge")
-    h, w = inst.shape
-    boundary = np.zeros(inst.shape, bool)
-    under = np.zeros(inst.shape, bool)
-    for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-        other = inst_pad[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w]
-        other_depth = depth_pad[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w]
-        differs = other != inst
-        boundary |= differs
-        with np.errstate(invalid="ignore"):
-            under |= differs & (other > 0) & (other_depth < depth_m - OCCLUSION_STEP_M)
-    ids = inst[(inst > 0) & boundary]
-    n_boundary = np.bincount(ids.ravel())
-    n_under = np.bincount(inst[(inst > 0) & under].ravel(), minlength=len(n_boundary))
-    return {int(k): float(n_under[k] / n_boundary[k]) for k in np.flatnonzero(n_boundary)}
-
-
-def make_targets(
-    inst: np.ndarray,
-    stride: int = 4,
-    offset_scale_px: float = 32.0,
-    depth_m: np.ndarray | None = None,
-    occlusion_gain: float = 0.0,
-) -> dict[str, np.ndarray]:
+def make_targets(inst: np.ndarray, stride: int = 4, offset_scale_px: float = 32.0) -> dict[str, np.ndarray]:
     """(S, S) instance map of the input -> targets at stride `stride`: heat (s, s) Gaussian bumps at the instances'
     interior centres (1 on the centre's cell and its 8 neighbours), fg (s, s) rock share of each cell, offset
-    (2, s, s) from each cell's centre to its instance's centre [offset_scale_px], offset_weight (s, s) where the
-    cell's centre pixel is rock, heat_weight (s, s) of the heatmap's positives. Both weights are 1, or with
-    `occlusion_gain` and the input's depth `depth_m` 1 + occlusion_gain x the instance's `occluded_fractions`: a
-    rock partly under another is the one the network merges with it."""
+    (2, s, s) from each cell's centre to its instance's centre [offset_scale_px], offset_weight (s, s) 1 where the
+    cell's centre pixel is rock."""
     size = inst.shape[0]
     s = size // stride
     cell = (np.arange(s) * stride + (stride - 1) / 2).astype(np.float32)
     heat = np.zeros((s, s), np.float32)
-    heat_weight = np.ones((s, s), np.float32)
     offset = np.zeros((2, s, s), np.float32)
     fg = (inst > 0).reshape(s, stride, s, stride).mean(axis=(1, 3)).astype(np.float32)
     centre_ids = inst[stride // 2 :: stride, stride // 2 :: stride]
-    offset_weight = (centre_ids > 0).astype(np.float32)
-    occluded = occluded_fractions(inst, depth_m) if occlusion_gain and depth_m is not None else {}
     for k in np.unique(inst[inst > 0]):
         mask = (inst == k).astype(np.uint8)
         area = int(mask.sum())
@@ -466,8 +437,6 @@ def make_targets(
         sel = centre_ids == k
         offset[0][sel] = (cx - cell[None, :].repeat(s, 0)[sel]) / offset_scale_px
         offset[1][sel] = (cy - cell[:, None].repeat(s, 1)[sel]) / offset_scale_px
-        weight = 1.0 + occlusion_gain * occluded.get(int(k), 0.0)
-        offset_weight[sel] *= weight
         if area < MIN_TARGET_AREA_PX:
             continue
         sigma = max(0.8, 0.15 * np.sqrt(area) / stride)
@@ -478,8 +447,7 @@ def make_targets(
         # by about one, and a plateau lets confident peaks reach the paper's 0.75 threshold.
         r, c = min(cy // stride, s - 1), min(cx // stride, s - 1)
         heat[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2] = 1.0
-        heat_weight[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2] = weight
-    return {"heat": heat, "heat_weight": heat_weight, "fg": fg, "offset": offset, "offset_weight": offset_weight}
+    return {"heat": heat, "fg": fg, "offset": offset, "offset_weight": (centre_ids > 0).astype(np.float32)}
 
 
 def jitter_roi(roi: Sequence[int], rng: np.random.Generator) -> tuple[int, int, int, int]:
@@ -596,11 +564,9 @@ class SegmentationSamples:
 # Training.
 
 
-def _stack(
-    items: Sequence[Sample], occlusion_gain: float = 0.0
-) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
-    """(B, S, S, 3) RGB, (B, S, S) depth (None without) and the stacked targets of `items` (`make_targets`)."""
-    targets = [make_targets(item.instances, depth_m=item.depth_m, occlusion_gain=occlusion_gain) for item in items]
+def _stack(items: Sequence[Sample]) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
+    """(B, S, S, 3) RGB, (B, S, S) depth (None without) and the stacked targets of `items`."""
+    targets = [make_targets(item.instances) for item in items]
     depth = None if items[0].depth_m is None else np.stack([item.depth_m for item in items])
     return np.stack([item.rgb for item in items]), depth, {k: np.stack([t[k] for t in targets]) for k in targets[0]}
 
@@ -632,7 +598,7 @@ def losses(output, targets: dict) -> dict:
     heat = torch.sigmoid(output[:, 0]).clamp(1e-4, 1 - 1e-4)
     gt = targets["heat"]
     pos = gt >= 1.0
-    focal_pos = -(targets["heat_weight"] * ((1 - heat) ** 2) * torch.log(heat))[pos].sum()
+    focal_pos = -(((1 - heat) ** 2) * torch.log(heat))[pos].sum()
     focal_neg = -(((1 - gt) ** 4) * heat**2 * torch.log(1 - heat))[~pos].sum()
     focal = (focal_pos + focal_neg) / pos.sum().clamp(min=1)
     fg_logit, fg = output[:, 1], targets["fg"]
@@ -738,12 +704,10 @@ def train(
     config: RockNetConfig | None = None,
     log: Callable[[str], None] = print,
     progress: bool = True,
-    occlusion_gain: float = 0.0,
 ) -> list[dict]:
     """Train a RockNet (from scratch, or from the weights at `init`) and write the best epoch's weights to `out`.
     `config` sets the architecture; with `init`, its weights are widened to it (`widened`: the same output at the
-    start). `occlusion_gain` weights the training losses of rocks lying partly under another (`make_targets`; the
-    validation loss stays unweighted). Returns each epoch's losses and validation metrics."""
+    start). Returns each epoch's losses and validation metrics."""
     import torch
 
     from pipeline.rock_model import RockNet, load_model, normalise, save_model, widened
@@ -773,7 +737,7 @@ def train(
         t0, sums = time.perf_counter(), {}
         for step in range(steps_per_epoch):
             batch = order[step * batch_size : (step + 1) * batch_size]
-            x, depth_m, targets = _stack([samples.sample(i) for i in batch], occlusion_gain)
+            x, depth_m, targets = _stack([samples.sample(i) for i in batch])
             (x, depth_m), targets = random_crop((x, depth_m), targets, crop, rng)
             out_t = net(normalise(x, depth_m))
             parts = losses(out_t, {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in targets.items()})
@@ -834,7 +798,6 @@ def train_segmenter(
     widths: tuple[int, int, int, int, int] | None = None,
     decoder_width: int | None = None,
     depth: bool = False,
-    occlusion_gain: float = 0.0,
     threads: int = 2,
     out: Path | None = None,
 ) -> int:
@@ -866,8 +829,6 @@ def train_segmenter(
         depth: train an RGB-D model: the sensor depth registered to the image is a fourth input (every image needs
             it: the simulator datasets have it, a COCO image through its "depth_file" key). RGB weights given as
             `init` are widened to take it, the depth starting with no effect on their output.
-        occlusion_gain: weight the heatmap and offset losses of each rock by 1 + occlusion_gain x the share of its
-            boundary along rocks lying over it (seen from the depth, so RGB-D training only; 0: all rocks alike).
         threads: torch CPU threads.
         out: weights file to write; default pipeline/assets/rock_segmenter.pt (the one the pipeline loads).
     """
@@ -938,7 +899,6 @@ def train_segmenter(
         seed,
         init=init,
         config=config,
-        occlusion_gain=occlusion_gain,
     )
     best = max(history, key=lambda e: (e.get("val_ap50") or 0.0, -e.get("val_loss", 0.0)))
     print(f"training: {time.perf_counter() - t0:.0f} s; best epoch {best['epoch']} (val AP50 {best.get('val_ap50')})")

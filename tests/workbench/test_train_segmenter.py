@@ -21,9 +21,7 @@ from workbench.train_segmenter import (
     generate_sim_dataset,
     interior_centre,
     load_coco,
-    losses,
     make_targets,
-    occluded_fractions,
     polygons_decode,
     rle_decode,
     rle_encode,
@@ -173,55 +171,6 @@ def test_make_targets_centre_offsets_and_foreground() -> None:
     assert t["offset"][:, 3, 3] == pytest.approx([(19 - 13.5) / 32, (24 - 13.5) / 32])
     assert t["offset_weight"][3, 3] == 1 and t["offset_weight"][0, 0] == 0
     assert t["fg"][3, 3] == 1.0 and t["fg"][2, 2] == pytest.approx(0.25)  # cell rows/cols 8-11: 2 x 2 of 16 px
-
-
-def _rock_under_rock() -> tuple[np.ndarray, np.ndarray]:
-    """A 64x64 input: rock 1 (depth 2.5 m) lies partly under rock 2 (2.3 m), which covers its right half; rock 3
-    (2.5 m) touches rock 1's left side at the same depth; rock 4 reaches the image's border."""
-    inst = np.zeros((64, 64), np.int32)
-    depth = np.full((64, 64), 2.7, np.float32)
-    inst[10:40, 10:40], depth[10:40, 10:40] = 1, 2.5
-    inst[5:45, 25:55], depth[5:45, 25:55] = 2, 2.3
-    inst[15:35, 2:10], depth[15:35, 2:10] = 3, 2.5
-    inst[50:64, 50:64], depth[50:64, 50:64] = 4, 2.5
-    return inst, depth
-
-
-def test_occluded_fractions_count_the_boundary_along_rocks_lying_over_it() -> None:
-    inst, depth = _rock_under_rock()
-    fractions = occluded_fractions(inst, depth)
-    # Rock 1's visible part is 30 x 15: its boundary pixels are 2 * 30 + 2 * 15 - 4 = 86, of which the 30 of its
-    # right column touch rock 2.
-    assert fractions[1] == pytest.approx(30 / 86)
-    assert fractions[2] == 0.0  # on top
-    assert fractions[3] == 0.0  # beside rock 1 at the same depth
-    assert fractions[4] == 0.0  # the border is no boundary, and nothing lies over it
-    # Without a depth step (a hole in the depth) rock 2 is not seen over rock 1.
-    depth[:, 25] = np.nan
-    assert occluded_fractions(inst, depth)[1] == 0.0
-
-
-def test_occlusion_gain_weights_the_losses_of_a_rock_under_another() -> None:
-    inst, depth = _rock_under_rock()
-    plain = make_targets(inst)
-    weighted = make_targets(inst, depth_m=depth, occlusion_gain=4.0)
-    assert (plain["heat_weight"] == 1).all()
-    assert weighted["heat"] == pytest.approx(plain["heat"])
-    w1 = 1 + 4.0 * 30 / 86
-    r, c = (v // 4 for v in interior_centre(inst == 1))
-    centre_cells = np.zeros((16, 16), bool)
-    centre_cells[r - 1 : r + 2, c - 1 : c + 2] = True  # rock 1's plateau of positives
-    assert weighted["heat_weight"][centre_cells] == pytest.approx(w1)
-    assert weighted["heat_weight"][~centre_cells].max() == 1.0
-    assert weighted["offset_weight"][inst[2::4, 2::4] == 1] == pytest.approx(w1)
-    assert weighted["offset_weight"][inst[2::4, 2::4] == 2] == pytest.approx(1.0)
-    # An under-confident peak costs more where it is weighted; the validation loss's unweighted targets are unchanged.
-    import torch
-
-    output = torch.zeros((1, 4, 16, 16))
-    to_torch = lambda t: {k: torch.from_numpy(v[None]) for k, v in t.items()}  # noqa: E731
-    assert float(losses(output, to_torch(weighted))["heat"]) > float(losses(output, to_torch(plain))["heat"])
-    assert make_targets(inst, depth_m=depth)["heat_weight"] == pytest.approx(plain["heat_weight"])
 
 
 def _tiny_dataset(tmp_path: Path, n: int = 4, depth: bool = False) -> list[CocoImage]:
