@@ -119,6 +119,10 @@ fine-tuned that way (`--init <them> --occlusion-gain 4 --sim-configs 240 --epoch
 rocks-7 seeds 920-979 (60 x 1) exactly in 58 and 53 of 60 frames (the same at threshold 0.4) against the shipped
 weights' 59 and 55; the crescent's heatmap peak, 0.31 with the shipped weights, rose to 0.49 after 2 epochs and fell
 to 0.24 by the best epoch, 11, its pixels' offsets still pointing at the rock on top of it.
+Nor did more capacity: the shipped weights widened to `--widths 16 32 64 192 256 --decoder-width 64` (~2.65 M
+parameters, 5.4 MB) and fine-tuned (`--sim-configs 240 --epochs 12 --crop 256 --lr 0.001 --seed 14`: 41 min;
+validation loss 0.352, exact count 84.4 % at the threshold chosen, 0.4) counted the same seeds exactly in 57 and 52
+of 60 frames, at 45.7 ms per image (the eval's median).
 """
 
 from __future__ import annotations
