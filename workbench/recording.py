@@ -8,9 +8,11 @@ A recording is a folder:
 
 A replay reads the large uncompressed members (the images and depth maps, ~8 MB a frame) straight from the file
 into their arrays, one copy and no CRC-32: through `zipfile` they took ~12 ms of CPU a frame (a copy into a bytes
-object, the CRC, and numpy's copy out of it), ~3 ms this way, on a 2-core machine whose live loop is bound by its
-CPU. Their sizes and headers are still checked, so a truncated or damaged frame is still an error naming the file;
-a flipped bit inside an image is not (every other member is checked against its CRC as before).
+object, the CRC, and numpy's copy out of it), 2.5-5 ms this way, and a whole frame as the live loop reads it (no
+truth depth maps) ~10 against ~14 ms (medians of 30 frames, 5 interleaved pairs), on a 2-core machine whose live
+loop is bound by its CPU. Their sizes and headers are still checked, so a truncated or damaged frame is still an
+error naming the file; a flipped bit inside an image is not (every other member is checked against its CRC as
+before).
 
 Every file is written to a temporary name in the same folder and moved into place with `os.replace`, so a reader
 (or a crash) never sees a half-written file under its final name.
