@@ -199,8 +199,10 @@ def read_stored_member(file: Any, info: zipfile.ZipInfo) -> np.ndarray:
         raise zipfile.BadZipFile(f"member {info.filename}: no local header at offset {info.header_offset}")
     file.seek(info.header_offset + _LOCAL_HEADER.size + name_len + extra_len)
     version = np.lib.format.read_magic(file)
-    read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-    shape, fortran_order, dtype = read_header(file)
+    read_header = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+    if version not in read_header:  # 3.0 (UTF-8 field names) is never written for a frame's arrays
+        raise ValueError(f"member {info.filename}: .npy format {version[0]}.{version[1]}, expected 1.0 or 2.0")
+    shape, fortran_order, dtype = read_header[version](file)
     if dtype.hasobject:
         raise ValueError(f"member {info.filename}: object arrays need pickles, which a recording never holds")
     array = np.empty(shape, dtype, order="F" if fortran_order else "C")
