@@ -3,8 +3,9 @@
 A recording is a folder:
     meta.json            {"format": "hammer-workbench-recording", "version": 1, "source": {...}, "camera_names": [...]}
     frame_000000.npz     everything in one `Frame`, truth included (npz, no pickles): the sensor arrays stored
-    frame_000001.npz ... uncompressed, the truth deflated (a replay reads a frame in ~25 ms of CPU, where a fully
-                         compressed one took ~75 ms: the float depth maps hardly compress and inflate slowly)
+    frame_000001.npz ... uncompressed, the truth deflated (a frame with the truth's depth maps read in ~25 ms of
+                         CPU, where a fully compressed one took ~75 ms: float depth maps hardly compress and inflate
+                         slowly)
 
 A replay reads the large uncompressed members (the images and depth maps, ~8 MB a frame) straight from the file
 into their arrays, one copy and no CRC-32: through `zipfile` they took ~12 ms of CPU a frame (a copy into a bytes
