@@ -180,7 +180,8 @@ class RecordingWriter:
         return write_frame(self.path, frame)
 
 
-_REUSE_MAX_BYTES = 1 << 20  # larger members (images, depth maps) change from frame to frame
+# Larger members (images, depth maps) change from frame to frame; stored uncompressed, they are read in place.
+_REUSE_MAX_BYTES = 1 << 20
 Decoded = dict[str, tuple[tuple[int, int], np.ndarray]]  # member -> ((CRC-32, size), its array)
 
 
@@ -198,7 +199,8 @@ def read_stored_member(file: Any, info: zipfile.ZipInfo) -> np.ndarray:
     signature, name_len, extra_len = _LOCAL_HEADER.unpack(file.read(_LOCAL_HEADER.size))
     if signature != b"PK\x03\x04":
         raise zipfile.BadZipFile(f"member {info.filename}: no local header at offset {info.header_offset}")
-    file.seek(info.header_offset + _LOCAL_HEADER.size + name_len + extra_len)
+    data_offset = info.header_offset + _LOCAL_HEADER.size + name_len + extra_len
+    file.seek(data_offset)
     version = np.lib.format.read_magic(file)
     read_header = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
     if version not in read_header:  # 3.0 (UTF-8 field names) is never written for a frame's arrays
@@ -207,8 +209,7 @@ def read_stored_member(file: Any, info: zipfile.ZipInfo) -> np.ndarray:
     if dtype.hasobject:
         raise ValueError(f"member {info.filename}: object arrays need pickles, which a recording never holds")
     array = np.empty(shape, dtype, order="F" if fortran_order else "C")
-    header_bytes = file.tell() - (info.header_offset + _LOCAL_HEADER.size + name_len + extra_len)
-    if header_bytes + array.nbytes != info.file_size:
+    if file.tell() - data_offset + array.nbytes != info.file_size:
         raise ValueError(f"member {info.filename}: a {shape} {dtype} array in {info.file_size} bytes")
     got = file.readinto(memoryview(array.reshape(-1, order="A")).cast("B"))
     if got != array.nbytes:
