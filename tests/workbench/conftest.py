@@ -10,15 +10,17 @@ from rerun.chunk import RrdReader
 
 
 def _logged_values(path: Path, timeline: str | None = "frame") -> dict[str, list]:
-    """Entity path -> the component values of its non-static rows (row ids left out), in order; only the rows on
-    `timeline` when one is given."""
+    """Entity path -> per non-static row its component values ({component: [value]}, row ids left out), in order;
+    only the rows on `timeline` when one is given. One element per row, not per chunk: how the SDK's batcher groups
+    rows into chunks depends on timing (a loaded machine groups two rows that an idle one sends apart)."""
     values: dict[str, list] = {}
     for chunk in RrdReader(path).store().stream().to_chunks():
         if chunk.is_static or (timeline is not None and timeline not in chunk.timeline_names):
             continue
         batch = chunk.to_record_batch()
-        columns = sorted(name for name in batch.schema.names if ":" in name)
-        values.setdefault(chunk.entity_path, []).append({name: batch.column(name).to_pylist() for name in columns})
+        columns = {name: batch.column(name).to_pylist() for name in sorted(batch.schema.names) if ":" in name}
+        rows = values.setdefault(chunk.entity_path, [])
+        rows += [{name: [column[i]] for name, column in columns.items()} for i in range(batch.num_rows)]
     return values
 
 
