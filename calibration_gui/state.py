@@ -65,7 +65,6 @@ TUNABLES: tuple[Tunable, ...] = (
     Tunable("self_filter.cylinder_padding_m", "self-filter cylinder padding [m]", 0.0, 0.3, 0.005),
     Tunable("image_segmentation.min_interval_s", "image masks min interval [s]", 0.0, 2.0, 0.05),
     Tunable("image_segmentation.confirm_below", "image rocks confirmed below [score]", 0.0, 1.0, 0.01),
-    Tunable("image_segmentation.depth_split_jump_m", "image masks split at depth jumps [m]", 0.0, 0.1, 0.0025),
 )
 
 

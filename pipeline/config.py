@@ -233,15 +233,6 @@ class ImageSegmentationParams:
     min_mask_area_px: int = 60
     """Instances with fewer pixels in the full image are dropped (a 0.15 m rock at 3 m covers ~500 px; slivers of
     rocks hidden behind others and specks are smaller)."""
-    depth_split_jump_m: float = 0.0075
-    """An instance whose depth jumps by more than this inside it (a rock lying on, or in front of, another: the model
-    gave both one centre) is split along the jump into instances of at least `depth_split_min_area_px` model-input
-    pixels (`split_at_depth_jumps`); 0: no split. A jump is a step beyond the slopes on either side, so a steep face
-    of one rock does not split it. On the rocks-5/7 selection seeds 920-979 the fused counts were exact in 58 / 56 of
-    60 frames against 58 / 54 without it; jumps of 0.0075 m also split single rocks, 0.015 m missed a small rock."""
-    depth_split_min_area_px: int = 120
-    """A piece split off by a depth jump becomes an instance when it has at least this many model-input pixels;
-    smaller pieces (flying pixels along the jump, a facet's rim) join the nearest larger piece."""
     mask_erosion_px: int = 1
     """Each mask is eroded by this many full-image pixels before it selects depth, so that its boundary pixels, whose
     depth may belong to the grate behind the rock (flying pixels, mask edge error), stay out of the rock's cloud."""

@@ -6,8 +6,7 @@ The paper's steps ("Image rocks segmentation", "Masked point cloud generation an
 2. the instance segmentation model gives masks with scores; those above the confidence threshold are mapped back
    to the full image: the camera's "labelled" image (`InstanceModel`: the shipped RockNet, pipeline/rock_model.py,
    or an exported RTMDet-Ins, pipeline/onnx_rtmdet.py). The shipped RockNet is RGB-D: it also takes the camera's
-   sensor depth, letterboxed like the image (nearest pixel), where the paper's RTMDet has RGB only. Beyond the
-   paper, an instance is split where its depth jumps (a rock lying on another, given one centre by the model);
+   sensor depth, letterboxed like the image (nearest pixel), where the paper's RTMDet has RGB only;
 3. the labels, on the depth's stride grid, select the bilateral-filtered depth (NaN elsewhere): the masked depth,
    unprojected into a labelled cloud in the aux frame (`labelled_cloud`). The pixels of the depth self-filter's
    robot mask are left out too: a mask may spill onto the arm in front of a rock. So are the points the rocks
@@ -20,6 +19,13 @@ The paper's steps ("Image rocks segmentation", "Masked point cloud generation an
 5. each fused label's points become a rock for stage 4 (base frame, PCA box).
 The model is slower than the frame rate on a CPU, so `ImageSegmenter` runs the branch on a worker thread and reuses
 its latest masks and rocks until new ones arrive (the paper's quasi-static assumption), recording their age.
+
+Tried and not kept (8c9e391, with tests): splitting each instance where its registered depth jumps (a step beyond
+the median of the steps beside it, 5 x 5 median-filtered depth, 0.0075 m; pieces of >= 120 input pixels; a piece
+joining an instance it continues into with no jump). It fixed the two rocks-7 selection seeds it was made for (928,
+a crescent under another rock; 932, a small rock merged into its neighbour) but on the held-out seeds 1000-1029
+(`workbench eval segmentation --branch img --rocks 7 --configs 30 --frames 4`) it counted 110 of 120 frames
+exactly against 111 without it (mask AP50 0.96-0.98 against 0.96), at ~8 ms more per image.
 """
 
 from __future__ import annotations
@@ -37,7 +43,6 @@ from typing import TYPE_CHECKING, Protocol
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from pipeline.breaking_poses import GeneratedPoses, RockCloud
 from pipeline.clouds import depth_points_aux
@@ -191,105 +196,6 @@ def to_image_instances(instances: Instances, box: Letterbox, image_shape: Sequen
     return Instances(full, instances.scores[order].astype(np.float32), centres)
 
 
-def depth_jumps(depth_m: np.ndarray, jump_m: float) -> np.ndarray:
-    """(H, W) depth [m] (NaN invalid) -> (H, W) bool: the pixels on either side of a depth jump, and invalid ones.
-
-    A jump between pixels i and i + 1 (along rows or columns) is their depth step less the median of it and the steps
-    just before and after it, so a steep but continuous surface (a rock's face seen at a grazing angle, steps of
-    several cm per pixel) and a crease (where the slope changes) have none, while the edge of a rock lying on another
-    has the whole height difference. The depth is median-filtered (5 x 5) first: the sensor's speckle is a jump too."""
-    valid = np.isfinite(depth_m)
-    d = cv2.medianBlur(np.where(valid, depth_m, 0.0).astype(np.float32), 5)
-    edges = ~valid
-    for along, marked in ((d, edges), (d.T, edges.T)):  # along rows, then along columns (views)
-        step = along[:, 1:] - along[:, :-1]  # between pixel i and i + 1
-        padded = np.concatenate([step[:, :1], step, step[:, -1:]], axis=1)
-        before, after = padded[:, :-2], padded[:, 2:]
-        median = np.maximum(np.minimum(before, step), np.minimum(np.maximum(before, step), after))
-        jump = np.abs(step - median) > jump_m
-        marked[:, :-1] |= jump
-        marked[:, 1:] |= jump
-    return edges
-
-
-JOIN_MIN_CONTACT_PX = 5  # a split-off piece joins an instance it touches smoothly along at least this many pixels
-
-
-def _smooth_neighbour(labels: np.ndarray, piece: np.ndarray, edges: np.ndarray, parent: int) -> int:
-    """The instance (other than `parent`) that `piece` touches along the most pixels with no depth jump, if it is at
-    least JOIN_MIN_CONTACT_PX of them and most of their contact; else 0. All three arrays are one window."""
-    ring = cv2.dilate(piece.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~piece
-    touching = labels[ring]
-    smooth = ~edges[ring]
-    best, best_smooth = 0, 0
-    for other in np.unique(touching):
-        if other in (0, parent):
-            continue
-        contact = touching == other
-        n_smooth = int((contact & smooth).sum())
-        if n_smooth >= JOIN_MIN_CONTACT_PX and 2 * n_smooth > contact.sum() and n_smooth > best_smooth:
-            best, best_smooth = int(other), n_smooth
-    return best
-
-
-def split_at_depth_jumps(instances: Instances, depth_m: np.ndarray, jump_m: float, min_area_px: int) -> Instances:
-    """Model-input instances and the depth letterboxed like them -> each instance cut along the depth jumps inside
-    it into its connected pieces of at least `min_area_px` pixels. The piece holding the instance's centre (else the
-    largest) keeps its label. Each other piece joins an instance it touches with no jump between them (a part of
-    another detected rock, that the model gave to this one), else it becomes a new instance (labels after the
-    existing ones) with its parent's score and its centroid as centre. Pixels on the jumps and in smaller pieces
-    join the nearest kept piece.
-
-    Why: a rock lying partly under another shows as a crescent that the centre heatmap may not give a peak of its
-    own, so its pixels vote for the rock on top; the registered depth steps there by the upper rock's height."""
-    if jump_m <= 0 or not len(instances.scores):
-        return instances
-    edges = depth_jumps(depth_m, jump_m)
-    labels = instances.labels.copy()
-    k_in = len(instances.scores)
-    has_centres = len(instances.centres_px) == k_in
-    scores, centres = list(instances.scores), list(instances.centres_px.reshape(-1, 2))
-    changed = False
-    for k, found in enumerate(ndimage.find_objects(labels, max_label=k_in), start=1):
-        if found is None:
-            continue
-        # The instance's box and one pixel around it, where the instances it touches are.
-        y0, x0 = max(found[0].start - 1, 0), max(found[1].start - 1, 0)
-        window = labels[y0 : found[0].stop + 1, x0 : found[1].stop + 1]
-        mask = window == k
-        if mask.sum() < 2 * min_area_px:
-            continue
-        edges_window = edges[y0 : y0 + window.shape[0], x0 : x0 + window.shape[1]]
-        n, pieces, stats, _ = cv2.connectedComponentsWithStats((mask & ~edges_window).astype(np.uint8), 4)
-        kept = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_area_px]
-        if len(kept) < 2:
-            continue
-        kept.sort(key=lambda i: -stats[i, cv2.CC_STAT_AREA])
-        if has_centres:
-            cx, cy = np.rint(instances.centres_px[k - 1]).astype(int) - (x0, y0)
-            at_centre = int(pieces[np.clip(cy, 0, window.shape[0] - 1), np.clip(cx, 0, window.shape[1] - 1)])
-            if at_centre in kept:
-                kept.remove(at_centre)
-                kept.insert(0, at_centre)
-        distance = np.stack([cv2.distanceTransform((pieces != i).astype(np.uint8), cv2.DIST_L2, 3) for i in kept])
-        owner = np.argmin(distance, axis=0)
-        changed = True
-        for j in range(1, len(kept)):
-            piece = mask & (owner == j)
-            neighbour = _smooth_neighbour(window, piece, edges_window, k)
-            if neighbour:
-                window[piece] = neighbour
-                continue
-            window[piece] = len(scores) + 1
-            scores.append(instances.scores[k - 1])
-            py, px = np.nonzero(piece)
-            centres.append(np.array([px.mean() + x0, py.mean() + y0], np.float32))
-    if not changed:
-        return instances
-    centres_px = np.asarray(centres, np.float32).reshape(-1, 2) if has_centres else instances.centres_px
-    return Instances(labels, np.asarray(scores, np.float32), centres_px)
-
-
 @dataclass(frozen=True, eq=False)
 class CameraMasks:
     """One camera's model input and its instances in the full image."""
@@ -320,24 +226,17 @@ def model_input_size(model: InstanceModel, params: ImageSegmentationParams) -> i
 
 def infer_masks(frame: Frame, model: InstanceModel, params: ImageSegmentationParams) -> MaskSet:
     """Steps 1-2 for every camera of `frame` in one batch (an RGB-D model also gets each camera's sensor depth, which
-    is registered to its RGB), then each instance split at the depth jumps inside it (`split_at_depth_jumps`)."""
+    is registered to its RGB)."""
     t0 = time.perf_counter()
     size = model_input_size(model, params)
     boxes = [Letterbox.fit(params.roi(c.name), c.rgb.shape, size) for c in frame.cameras]
     inputs = np.stack([b.crop(c.rgb) for b, c in zip(boxes, frame.cameras, strict=True)])
     threshold = model.confidence_threshold if params.confidence_threshold is None else params.confidence_threshold
-    depth_m = None
-    if model.uses_depth or params.depth_split_jump_m > 0:
-        depth_m = np.stack([b.crop_nearest(c.depth_m, np.nan) for b, c in zip(boxes, frame.cameras, strict=True)])
     if model.uses_depth:
+        depth_m = np.stack([b.crop_nearest(c.depth_m, np.nan) for b, c in zip(boxes, frame.cameras, strict=True)])
         predicted = model.predict(inputs, threshold, params.mask_threshold, depth_m=depth_m)
     else:
         predicted = model.predict(inputs, threshold, params.mask_threshold)
-    if params.depth_split_jump_m > 0:
-        predicted = [
-            split_at_depth_jumps(p, d, params.depth_split_jump_m, params.depth_split_min_area_px)
-            for p, d in zip(predicted, depth_m, strict=True)
-        ]
     cameras = tuple(
         CameraMasks(c.name, b, x, to_image_instances(p, b, c.rgb.shape, params.min_mask_area_px))
         for c, b, x, p in zip(frame.cameras, boxes, inputs, predicted, strict=True)

@@ -19,7 +19,6 @@ from pipeline.image_segmentation import (
     Instances,
     LabelledCloud,
     Letterbox,
-    depth_jumps,
     erode_labels,
     fuse_detections,
     infer_masks,
@@ -27,7 +26,6 @@ from pipeline.image_segmentation import (
     match_detections,
     model_input_size,
     rocks_from_labels,
-    split_at_depth_jumps,
     to_image_instances,
 )
 
@@ -117,81 +115,6 @@ def test_to_image_instances_drops_small_and_orders_by_score() -> None:
     assert out.scores.tolist() == pytest.approx([0.95, 0.8])
     assert set(np.unique(out.labels)) == {0, 1, 2}
     assert (out.labels == 1).sum() == 625 and out.labels[50 + 70, 100 + 70] == 1
-
-
-# --- Splitting instances at depth jumps ------------------------------------------------------------------------
-
-
-def _dome(shape: tuple[int, int], centre: tuple[float, float], radius: float, top_m: float) -> tuple[np.ndarray, ...]:
-    """A rock seen from above: its mask and its depth, a hemisphere (steep at its rim) topped at `top_m`."""
-    ys, xs = np.mgrid[: shape[0], : shape[1]]
-    r2 = ((xs - centre[0]) ** 2 + (ys - centre[1]) ** 2) / radius**2
-    mask = r2 < 1.0
-    return mask, np.where(mask, top_m + 0.002 * radius * (1.0 - np.sqrt(np.clip(1.0 - r2, 0, 1))), np.nan)
-
-
-def test_depth_jumps_marks_a_step_but_neither_a_steep_ramp_nor_speckle() -> None:
-    rng = np.random.default_rng(0)
-    depth = np.full((40, 60), 3.0, np.float32)
-    depth[:, 10:30] += 0.04 * np.arange(20)  # a face 4 cm deeper per pixel: steep, but continuous
-    depth[:, 30:] = depth[:, 29:30]
-    depth[:, 45:] -= 0.03  # a rock 3 cm above the surface beside it
-    depth += rng.normal(0, 0.002, depth.shape).astype(np.float32)
-    depth[20, 5] = 2.0  # one speckle
-    edges = depth_jumps(depth, 0.01)
-    assert edges[:, 44:46].all(), "both sides of the step"
-    assert not edges[:, :44].any() and not edges[:, 46:].any()
-    depth[5, 50] = np.nan
-    assert depth_jumps(depth, 0.01)[5, 50], "invalid depth is an edge"
-
-
-def test_split_at_depth_jumps_separates_a_rock_lying_on_another() -> None:
-    shape = (120, 120)
-    under_mask, under_depth = _dome(shape, (50, 60), 36, 3.0)
-    over_mask, over_depth = _dome(shape, (82, 60), 22, 2.92)
-    depth = np.where(over_mask, over_depth, under_depth).astype(np.float32)
-    labels = np.zeros(shape, np.int32)
-    labels[under_mask | over_mask] = 1  # the model gave both one instance, centred on the upper rock
-    labels[5:15, 5:15] = 2  # another instance, flat
-    depth[5:15, 5:15] = 3.0
-    instances = Instances(labels, np.array([0.9, 0.7], np.float32), np.array([[82, 60], [10, 10]], np.float32))
-    out = split_at_depth_jumps(instances, depth, 0.01, 120)
-    assert out.scores.tolist() == pytest.approx([0.9, 0.7, 0.9])
-    crescent = under_mask & ~over_mask
-    assert (out.labels[over_mask] == 1).mean() > 0.97, "the piece at the instance's centre keeps its label"
-    assert (out.labels[crescent] == 3).mean() > 0.97
-    assert (out.labels[5:15, 5:15] == 2).all() and (out.labels[labels == 0] == 0).all()
-    ys, xs = np.nonzero(out.labels == 3)
-    np.testing.assert_allclose(out.centres_px[2], [xs.mean(), ys.mean()], atol=1e-3)
-    assert split_at_depth_jumps(instances, depth, 0.0, 120) is instances, "jump 0: no split"
-    assert split_at_depth_jumps(instances, depth, 0.01, 5000) is instances, "pieces below the minimum area"
-    no_centres = split_at_depth_jumps(Instances(labels, instances.scores), depth, 0.01, 120)
-    assert no_centres.centres_px.shape == (0, 2)
-    assert (no_centres.labels[crescent] == 1).mean() > 0.97, "no centres: the largest piece keeps the label"
-    assert (no_centres.labels[over_mask] == 3).mean() > 0.97
-
-
-def test_split_at_depth_jumps_gives_a_piece_to_the_instance_it_continues_smoothly_into() -> None:
-    shape = (120, 120)
-    under_mask, under_depth = _dome(shape, (50, 60), 36, 3.0)
-    over_mask, over_depth = _dome(shape, (90, 60), 22, 2.92)
-    depth = np.where(over_mask, over_depth, under_depth).astype(np.float32)
-    xs = np.arange(shape[1])[None, :]
-    labels = np.zeros(shape, np.int32)
-    labels[over_mask | (under_mask & (xs >= 55))] = 1  # the upper rock and the part of the lower one beside it
-    labels[under_mask & ~over_mask & (xs < 55)] = 2  # the rest of the lower rock, detected on its own
-    instances = Instances(labels, np.array([0.9, 0.7], np.float32), np.array([[90, 60], [35, 60]], np.float32))
-    out = split_at_depth_jumps(instances, depth, 0.01, 120)
-    assert out.scores.tolist() == pytest.approx([0.9, 0.7]), "no new instance: the piece is part of instance 2"
-    assert (out.labels[over_mask] == 1).mean() > 0.97
-    assert (out.labels[under_mask & ~over_mask] == 2).mean() > 0.97
-
-
-def test_split_at_depth_jumps_keeps_one_steep_rock_whole() -> None:
-    mask, depth = _dome((120, 120), (60, 60), 40, 2.9)  # flanks ~8 cm deeper per pixel at its rim
-    depth = np.where(mask, depth, 3.1).astype(np.float32)  # on a floor 20 cm below
-    instances = Instances(mask.astype(np.int32), np.array([0.8], np.float32), np.array([[60, 60]], np.float32))
-    assert split_at_depth_jumps(instances, depth, 0.01, 120) is instances
 
 
 # --- Masked depth and labelled clouds -------------------------------------------------------------------------
@@ -507,16 +430,6 @@ def test_an_rgbd_model_gets_each_camera_s_depth_letterboxed_like_its_rgb() -> No
     right = model.depth_m[1]
     assert np.isnan(right[0, 0]) and np.isnan(right[48:]).all()
     assert (right[:48, 1:32] == 2.0).all() and (right[:48, 32:] == 3.0).all(), "no blending across the step"
-
-
-def test_infer_masks_splits_an_instance_across_a_depth_step_unless_told_not_to() -> None:
-    frame, _ = _frame_and_cameras(0)
-    frame.cameras[1].depth_m[:, 40:] = 3.0  # the right camera's square (input columns 24-39) straddles this step
-    params = _params(False).image_segmentation
-    split = infer_masks(frame, _SquareModel(), dataclasses.replace(params, depth_split_min_area_px=100))
-    assert [len(c.instances.scores) for c in split.cameras] == [1, 2]
-    whole = infer_masks(frame, _SquareModel(), dataclasses.replace(params, depth_split_jump_m=0.0))
-    assert [len(c.instances.scores) for c in whole.cameras] == [1, 1]
 
 
 def test_segmenter_asynchronous_reuses_latest_masks_and_records_their_age() -> None:
