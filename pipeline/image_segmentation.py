@@ -25,7 +25,8 @@ the median of the steps beside it, 5 x 5 median-filtered depth, 0.0075 m; pieces
 joining an instance it continues into with no jump). It fixed the two rocks-7 selection seeds it was made for (928,
 a crescent under another rock; 932, a small rock merged into its neighbour) but on the held-out seeds 1000-1029
 (`workbench eval segmentation --branch img --rocks 7 --configs 30 --frames 4`) it counted 110 of 120 frames
-exactly against 111 without it (mask AP50 0.96-0.98 against 0.96), at ~8 ms more per image.
+exactly, with or without the join, against 111 without the split (mask AP50 0.96 either way), at ~8 ms more per
+image (eval medians 50.9 against 42.5 ms, run one after the other).
 """
 
 from __future__ import annotations
