@@ -236,11 +236,17 @@ class ImageSegmentationParams:
     mask_erosion_px: int = 1
     """Each mask is eroded by this many full-image pixels before it selects depth, so that its boundary pixels, whose
     depth may belong to the grate behind the rock (flying pixels, mask edge error), stay out of the rock's cloud."""
-    fusion_distance_m: float = 0.12
+    fusion_distance_m: float = 0.15
     """Left/right fusion: a right detection takes the label of the left one assigned to it (greedy by centroid
     distance, no repeats) when their clouds' centroids are closer than this; else it keeps its own label. Each camera
-    sees its own side of a rock, so the centroids of one rock differ by up to ~a third of its size (~0.1 m for a
-    0.3 m rock); neighbouring rocks' centroids are farther apart."""
+    sees its own side of a rock, so the centroids of one rock's two views differ by up to ~a third of its size; the
+    greedy assignment pairs them before any pair of neighbouring rocks. Measured on selection seeds 920-949 (rocks-1,
+    2, 3, 5, 7, 4 frames each; never trained on, not the held-out 1000-1029) with the shipped weights: the two views of
+    one rock lie 0.052 m apart at the median and up to 0.126 m (2003 pairs, a 0.3-0.4 m rock at the top), views of
+    different rocks at least 0.11 m apart (1st percentile 0.156 m, 7633 pairs). The exact fused counts there: 576 of
+    600 frames at 0.12 m, 584 anywhere from 0.13 to 0.25 m (rocks 1-3 lose none to a rock counted twice); this is
+    near the bottom of that range, to keep rocks whose partner the other camera misses apart from their
+    neighbours."""
     confirm_below: float = 0.6
     """Left/right fusion: a detection scoring below this is a rock only when another camera's detection is fused
     with it (a strong one is matched first; `fuse_detections`). The model's least certain detections are mostly a

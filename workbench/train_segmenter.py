@@ -97,8 +97,9 @@ exactly against 56 and 53 (the RGB weights: 57 and 47). On the held-out seeds 10
 weights counted 1 / 2 / 3 / 5 / 7 rocks exactly in 99.2 / 97.5 / 100.0 / 95.0 / 92.5 % of frames, and the shipped
 (second run's) weights in 98.3 / 95.8 / 100.0 / 95.8 / 92.5 %, both with mask AP50 0.98 (the RGB weights': 0.95);
 with the fusion's confirmation of weak detections (`image_segmentation.confirm_below` 0.6, added later) the shipped
-weights count 98.3 / 95.8 / 100.0 / 96.7 / 92.5 %. These scenes are MuJoCo 4.1.0's (constraints.txt): 4.2.0 settles
-the rocks elsewhere, and the figures move with them.
+weights count 98.3 / 95.8 / 100.0 / 96.7 / 92.5 %, and with the fusion distance raised from 0.12 to 0.15 m (later
+still; `image_segmentation.fusion_distance_m`) 100.0 / 99.2 / 100.0 / 96.7 / 92.5 %. These scenes are MuJoCo 4.1.0's
+(constraints.txt): 4.2.0 settles the rocks elsewhere, and the figures move with them.
 At 7 rocks their average count is 6.92 on the held-out seeds (precision 0.99, recall 0.98) but 7.05 on seeds
 920-979: splits are now about as common as merges and misses. Per image they take 37.6 / 41.2 ms against the RGB
 weights' 34.8 / 34.8 ms (`infer_masks`, 2 threads, interleaved, two runs on a slower VM than the figures above).

@@ -276,6 +276,17 @@ def test_fuse_detections_matches_strong_detections_first() -> None:
     assert by_distance[right.point_labels == 1].tolist() == [1] * 4 and set(by_distance.tolist()) == {1, 2}
 
 
+def test_default_fusion_distance_joins_far_views_of_one_rock_and_not_neighbours() -> None:
+    # The bounds measured on the selection seeds (ImageSegmentationParams.fusion_distance_m): two views of one rock
+    # lay up to 0.126 m apart; a rock's view and its neighbour's, seen by the other camera only, 0.156 m (1st pct).
+    distance = ImageSegmentationParams().fusion_distance_m
+    left = _cloud("left", {1: (0.0, 0.0, 0.0), 2: (1.0, 0.0, 0.0)})
+    right = _cloud("right", {1: (0.0, 0.126, 0.0), 2: (1.0, 0.156, 0.0)})
+    _, fused_right = fuse_detections([left, right], distance)
+    assert fused_right[right.point_labels == 1].tolist() == [1] * 4
+    assert set(fused_right[right.point_labels == 2].tolist()) == {3}
+
+
 def test_rocks_from_labels_in_base_frame() -> None:
     T_base_aux = np.eye(4)
     T_base_aux[:3, 3] = [2.0, 0.0, 0.4]
