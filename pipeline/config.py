@@ -254,7 +254,11 @@ class ImageSegmentationParams:
     fusion). Chosen on selection seeds 920-979 (never trained on, not the held-out 1000-1029), frame 0 of rocks-1, 2,
     3, 5 and 7: exact fused counts 60, 60, 58, 59, 55 of 60 each, against 60, 60, 57, 58, 54 at 0; 291-292 of 300
     anywhere from 0.5 to 0.68, the middle of which this is, 290 at 0.7, where rocks only one camera tells apart
-    (scoring ~0.6-0.7) begin to go."""
+    (scoring ~0.6-0.7) begin to go. With the fusion distance at 0.15 m, 4 frames per config and 60 rocks-7 configs
+    (920-979; 920-949 for the other counts), 0.7 counted 695 of 720 frames exactly against 685 at 0.6 (rocks-7: 219
+    against 210 of 240; fragments of split rocks go), but on the held-out seeds (`workbench eval segmentation --branch
+    img --configs 30 --frames 4`) 100 / 100 / 100 / 96.67 / 90.83 % against 100 / 99.17 / 100 / 96.67 / 92.50 % for
+    1 / 2 / 3 / 5 / 7 rocks: not kept."""
     min_rock_points: int = 10
     """A detection whose masked depth leaves fewer valid points (on the stride grid) gives no rock cloud."""
     inference: str = "async"
