@@ -1,13 +1,16 @@
-"""The image branch's evaluation: mask AP matching on hand-made masks; the shipped segmenter on simulator frames."""
+"""The image branch's evaluation: mask AP matching on hand-made masks, the unmatched rocks' visible areas; the shipped
+segmenter on simulator frames."""
 
 from __future__ import annotations
+
+import types
 
 import numpy as np
 import pytest
 
-from pipeline.config import PipelineParams, load_machine
+from pipeline.config import ImageSegmentationParams, PipelineParams, load_machine
 from pipeline.image_segmentation import DEFAULT_WEIGHTS
-from workbench.eval.image_segmentation import MaskAP, average_precision, evaluate, match_masks
+from workbench.eval.image_segmentation import MaskAP, average_precision, evaluate, match_masks, visible_areas
 
 
 def _truth() -> np.ndarray:
@@ -60,6 +63,24 @@ def test_point_matching_counts_the_given_rocks_for_recall() -> None:
     assert (m.n_true, m.matched_true) == (1, 1)
     m = match_instances([np.arange(30)], truth, min_true_points=20, counted_ids=np.array([1, 2]))
     assert (m.n_true, m.matched_true, m.matched_predicted) == (2, 1, 1)
+    assert m.unmatched_true_ids == (2,)
+
+
+def test_visible_areas_in_the_roi_of_the_camera_that_sees_most() -> None:
+    left, right = np.zeros((20, 30), np.int32), np.zeros((20, 30), np.int32)
+    left[0:4, 0:5] = 3  # 20 px, but left of the left camera's ROI: not counted
+    left[10:12, 10:15] = 3  # 10 px inside it
+    right[5:8, 20:26] = 3  # 18 px; the right camera has no ROI: its whole image
+    left[10:20, 20:30] = 4  # 100 px
+    frame = types.SimpleNamespace(
+        cameras=(types.SimpleNamespace(name="left"), types.SimpleNamespace(name="right")),
+        truth=types.SimpleNamespace(
+            cameras=(types.SimpleNamespace(rock_ids=left), types.SimpleNamespace(rock_ids=right))
+        ),
+    )
+    params = PipelineParams(image_segmentation=ImageSegmentationParams(rois=(("left", 8, 0, 30, 20),)))
+    assert visible_areas(frame, params, [3, 4, 7]) == [18, 100, 0]
+    assert visible_areas(frame, params, []) == []
 
 
 @pytest.mark.slow
@@ -76,3 +97,4 @@ def test_shipped_segmenter_on_simulator_frames() -> None:
     assert metrics["rocks_3"]["f1"] > 0.8
     assert metrics["mask_ap50"]["all"] > 0.8
     assert metrics["inference_ms"]["images"] == 2  # 2 frames x 2 cameras, the first frame left out
+    assert len(metrics["rocks_3"]["unmatched_visible_px"]) == 2 * metrics["rocks_3"]["unmatched_rocks_per_frame"]

@@ -13,6 +13,9 @@ per config with the image branch synchronous (each frame segmented on its own im
   simulator's rock ids, in the ROI. True rocks with fewer than MIN_TRUE_AREA_PX visible pixels (slivers behind other
   rocks) are "ignore" regions, as COCO does with crowds: they count neither as misses nor, when matched, as false
   positives;
+- unmatched rocks: the counted true rocks no fused rock matched (missed, or merged into another), per frame, and
+  the visible area of each in the camera that sees most of it (full-image pixels in the ROI): where the counts go
+  wrong, slivers of rocks under others (~100-300 px) and merges (~1000 px and more) tell apart;
 - inference_ms: per image, preprocessing + model + mapping the masks back (median and p95; the first step is left
   out: warm-up).
 """
@@ -26,6 +29,7 @@ from dataclasses import replace
 import numpy as np
 
 from pipeline.config import PipelineParams
+from pipeline.frames import Frame
 from pipeline.image_segmentation import ImageSegmentationDetails, ImageSegmenter
 from pipeline.runner import Pipeline
 from workbench.eval.report import fmt
@@ -123,15 +127,15 @@ class MaskAP:
 
 def evaluate_config(
     n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: PipelineParams, ap: MaskAP
-) -> tuple[list, list, list[float]]:
+) -> tuple[list, list, list[float], list[int]]:
     """One config -> (per frame the image branch's point-instance match, the point-cloud branch's, per image the
-    inference times [s])."""
+    inference times [s], per unmatched true rock its visible area in the camera that sees most of it [px])."""
     from workbench.eval.segmentation import MIN_TRUE_POINTS, TruthLabeller, match_instances
     from workbench.sim.source import SimSource
 
     source = SimSource(f"rocks-{n_rocks}", frames, seed)
     labeller = None
-    matches, pcl_matches, times = [], [], []
+    matches, pcl_matches, times, unmatched_px = [], [], [], []
     for index in range(frames):
         frame = source.frame(index)
         result = pipeline.step_rocks(frame, params).result  # scored before stage 4, which is not run
@@ -153,7 +157,22 @@ def evaluate_config(
         visible = np.flatnonzero(np.bincount(pcl_truth) >= MIN_TRUE_POINTS)
         matches.append(match_instances(segments, labeller(points), counted_ids=visible[visible > 0]))
         pcl_matches.append(match_instances([r.point_indices for r in result.rocks], pcl_truth))
-    return matches, pcl_matches, times
+        unmatched_px += visible_areas(frame, params, matches[-1].unmatched_true_ids)
+    return matches, pcl_matches, times, unmatched_px
+
+
+def visible_areas(frame: Frame, params: PipelineParams, rock_ids: Sequence[int]) -> list[int]:
+    """Per rock id, its visible pixels in the camera whose ROI (the whole image without one) shows most of it."""
+    if not rock_ids:
+        return []
+    ids = np.asarray(rock_ids, np.int64)
+    areas = np.zeros(len(ids), np.int64)
+    for camera, truth in zip(frame.cameras, frame.truth.cameras, strict=True):
+        h, w = truth.rock_ids.shape
+        x0, y0, x1, y1 = params.image_segmentation.roi(camera.name) or (0, 0, w, h)
+        counts = np.bincount(truth.rock_ids[y0:y1, x0:x1].ravel(), minlength=int(ids.max()) + 1)
+        areas = np.maximum(areas, counts[ids])
+    return areas.tolist()
 
 
 def evaluate(
@@ -177,20 +196,24 @@ def evaluate(
     pcl: dict[str, dict] = {}
     times: list[float] = []
     for n in rock_counts:
-        matches, pcl_matches = [], []
+        matches, pcl_matches, unmatched_px = [], [], []
         for c in range(configs):
             t0 = time.perf_counter()
             pipeline = make_pipeline()
-            m, m_pcl, t = evaluate_config(n, seed_base + c, frames, pipeline, params, ap)
+            m, m_pcl, t, px = evaluate_config(n, seed_base + c, frames, pipeline, params, ap)
             for segmenter in pipeline.segmenters:
                 if isinstance(segmenter, ImageSegmenter):
                     segmenter.close()
             matches += m
             pcl_matches += m_pcl
+            unmatched_px += px
             times += t[len(t) // frames :] if c == 0 and n == rock_counts[0] else t  # the first step warms up
             if log:
                 log(f"rocks-{n} config {c} (seed {seed_base + c}): {frames} frames in {time.perf_counter() - t0:.1f} s")
-        img[f"rocks_{n}"] = summarise(n, matches)
+        img[f"rocks_{n}"] = summarise(n, matches) | {
+            "unmatched_rocks_per_frame": len(unmatched_px) / max(len(matches), 1),
+            "unmatched_visible_px": sorted(unmatched_px),
+        }
         pcl[f"rocks_{n}"] = summarise(n, pcl_matches)
     img["mask_ap50"] = {key: ap.ap(key) for key in ap.scores} | {"all": ap.ap()}
     t_ms = np.array(times) * 1e3
@@ -202,11 +225,16 @@ def evaluate(
     return {"img": img, "pcl": pcl} if with_pcl else {"img": img}
 
 
+def _median_px(areas: Sequence[int]) -> str:
+    return f"{np.median(areas):.0f}" if len(areas) else "-"
+
+
 def print_table(metrics: dict) -> None:
-    """Per rock count: ours beside the paper's img row, then F1; then mask AP50 per camera and inference time."""
+    """Per rock count: ours beside the paper's img row, then F1 and the unmatched rocks (per frame, median visible
+    area); then mask AP50 per camera and inference time."""
     header = (
         f"{'# rocks':>7s}{'avg count':>17s}{'paper':>7s}{'MAE':>17s}{'paper':>7s}{'cons. %':>9s}{'paper':>7s}"
-        f"{'prec.':>7s}{'recall':>7s}{'F1':>7s}"
+        f"{'prec.':>7s}{'recall':>7s}{'F1':>7s}{'unm./fr':>9s}{'unm. px':>9s}"
     )
     print(header)
     print("-" * len(header))
@@ -220,6 +248,7 @@ def print_table(metrics: dict) -> None:
             f"{n:7d}{m['avg_count']:8.2f} ± {m['avg_count_std']:5.2f}{fmt(paper[0])}"
             f"{m['mae']:8.2f} ± {m['mae_std']:5.2f}{fmt(paper[1])}{m['consistent_pct']:9.2f}{fmt(paper[2])}"
             f"{fmt(m['precision'])}{fmt(m['recall'])}{fmt(m['f1'])}"
+            f"{m['unmatched_rocks_per_frame']:9.2f}{_median_px(m['unmatched_visible_px']):>9s}"
         )
     aps = ", ".join(f"{k} {fmt(v, 0)}" for k, v in img["mask_ap50"].items())
     print(f"mask AP50 (IoU >= {IOU_THRESHOLD}, true rocks under {MIN_TRUE_AREA_PX} px ignored): {aps}")

@@ -111,6 +111,7 @@ class FrameMatch:
     matched_true: int  # counted true rocks matched to a segment
     merging_segments: int  # segments holding >= merge_share of each of two or more counted rocks
     merged_rocks: int  # counted rocks inside those segments
+    unmatched_true_ids: tuple[int, ...] = ()  # counted true rocks no segment matched (missed, or merged into another)
 
 
 def match_instances(
@@ -157,6 +158,7 @@ def match_instances(
         matched_true=sum(1 for r in used_rock if counted[r]),
         merging_segments=int((per_segment >= 2).sum()),
         merged_rocks=int(per_segment[per_segment >= 2].sum()),
+        unmatched_true_ids=tuple(int(r) for r in np.flatnonzero(counted) if r not in used_rock),
     )
 
 
