@@ -14,8 +14,12 @@ per config with the image branch synchronous (each frame segmented on its own im
   rocks) are "ignore" regions, as COCO does with crowds: they count neither as misses nor, when matched, as false
   positives;
 - unmatched rocks: the counted true rocks no fused rock matched (missed, or merged into another), per frame, and
-  the visible area of each in the camera that sees most of it (full-image pixels in the ROI): where the counts go
-  wrong, slivers of rocks under others (~100-300 px) and merges (~1000 px and more) tell apart;
+  the visible area of each in the camera that sees most of it (full-image pixels in the ROI), which tells a sliver
+  of a rock under others from a rock merged into its neighbour. With the shipped weights, held-out rocks-7 seeds
+  1000-1029 (30 x 4 frames): 14 unmatched rocks of 130-825 px, 8 of them in the two configs whose count fails in
+  every frame, slivers of 130 and 152 px (seed 1003: no detection on it in either camera even at a 0.05 threshold;
+  1016: seen by the left camera only, as a 0.47 detection of 30 px, which the mask area rule drops); the two merges
+  of a rock lying on another on selection seeds 928 and 932: 777 and 356 px;
 - inference_ms: per image, preprocessing + model + mapping the masks back (median and p95; the first step is left
   out: warm-up).
 """
