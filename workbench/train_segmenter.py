@@ -124,8 +124,8 @@ Nor did more capacity: the shipped weights widened to `--widths 16 32 64 192 256
 parameters, 5.4 MB) and fine-tuned (`--sim-configs 240 --epochs 12 --crop 256 --lr 0.001 --seed 14`: 41 min;
 validation loss 0.352, exact count 84.4 % at the threshold chosen, 0.4) counted the same seeds exactly in 57 and 52
 of 60 frames, at 45.7 ms per image (the eval's median).
-Nor did weighting small instances, for the slivers of rocks under others (130-270 px) that the held-out 7-rock
-counts miss (`workbench eval segmentation --branch img`, column "unm. px"; the change was not committed): the
+Nor did weighting small instances, for the slivers of rocks under others that the 7-rock counts miss (130-270 px
+on the held-out and selection seeds; `workbench eval segmentation --branch img`, "unm. px"; not committed): the
 heatmap positives and offset cells of each instance under 400 input px weighted 5 x. The shipped weights fine-tuned
 that way (`--init <them> --sim-configs 240 --epochs 8 --crop 256 --lr 0.001 --seed 15`: 23.5 min, data rendered in
 2 processes in 12 min; threshold chosen 0.4: validation AP50 0.97, exact count 91.9 %, against 0.95 and 87.5 % in
