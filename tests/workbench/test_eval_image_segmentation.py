@@ -3,12 +3,10 @@ segmenter on simulator frames."""
 
 from __future__ import annotations
 
-import types
-
 import numpy as np
 import pytest
 
-from pipeline.config import ImageSegmentationParams, PipelineParams, load_machine
+from pipeline.config import PipelineParams, load_machine
 from pipeline.image_segmentation import DEFAULT_WEIGHTS
 from workbench.eval.image_segmentation import MaskAP, average_precision, evaluate, match_masks, visible_areas
 
@@ -66,21 +64,13 @@ def test_point_matching_counts_the_given_rocks_for_recall() -> None:
     assert m.unmatched_true_ids == (2,)
 
 
-def test_visible_areas_in_the_roi_of_the_camera_that_sees_most() -> None:
-    left, right = np.zeros((20, 30), np.int32), np.zeros((20, 30), np.int32)
-    left[0:4, 0:5] = 3  # 20 px, but left of the left camera's ROI: not counted
-    left[10:12, 10:15] = 3  # 10 px inside it
-    right[5:8, 20:26] = 3  # 18 px; the right camera has no ROI: its whole image
-    left[10:20, 20:30] = 4  # 100 px
-    frame = types.SimpleNamespace(
-        cameras=(types.SimpleNamespace(name="left"), types.SimpleNamespace(name="right")),
-        truth=types.SimpleNamespace(
-            cameras=(types.SimpleNamespace(rock_ids=left), types.SimpleNamespace(rock_ids=right))
-        ),
-    )
-    params = PipelineParams(image_segmentation=ImageSegmentationParams(rois=(("left", 8, 0, 30, 20),)))
-    assert visible_areas(frame, params, [3, 4, 7]) == [18, 100, 0]
-    assert visible_areas(frame, params, []) == []
+def test_visible_areas_in_the_camera_that_sees_most() -> None:
+    left, right = np.zeros((20, 22), np.int32), np.zeros((20, 30), np.int32)  # the left one cropped to its ROI
+    left[10:12, 2:7] = 3  # 10 px
+    right[5:8, 20:26] = 3  # 18 px
+    left[10:20, 12:22] = 4  # 100 px
+    assert visible_areas([left, right], [3, 4, 7]) == [18, 100, 0]
+    assert visible_areas([left, right], []) == []
 
 
 @pytest.mark.slow

@@ -33,7 +33,6 @@ from dataclasses import replace
 import numpy as np
 
 from pipeline.config import PipelineParams
-from pipeline.frames import Frame
 from pipeline.image_segmentation import ImageSegmentationDetails, ImageSegmenter
 from pipeline.runner import Pipeline
 from workbench.eval.report import fmt
@@ -144,13 +143,14 @@ def evaluate_config(
         frame = source.frame(index)
         result = pipeline.step_rocks(frame, params).result  # scored before stage 4, which is not run
         details: ImageSegmentationDetails = result.segmentation_details["img"]
+        roi_truths = []  # per camera, the true rock ids inside the ROI its masks were made in
         if details.masks is not None:
             times += [details.masks.inference_s / max(len(details.masks.cameras), 1)] * len(details.masks.cameras)
             truths = {c.name: t for c, t in zip(frame.cameras, frame.truth.cameras, strict=True)}
             for cm in details.masks.cameras:
                 x0, y0, x1, y1 = cm.box.roi
-                truth = truths[cm.name].rock_ids[y0:y1, x0:x1]
-                ap.add(cm.name, cm.instances.labels[y0:y1, x0:x1], cm.instances.scores, truth)
+                roi_truths.append(truths[cm.name].rock_ids[y0:y1, x0:x1])
+                ap.add(cm.name, cm.instances.labels[y0:y1, x0:x1], cm.instances.scores, roi_truths[-1])
         if labeller is None:
             labeller = TruthLabeller(frame.truth.rocks, frame.truth.T_base_aux)
         points = np.concatenate([c.points_aux for c in details.clouds]).reshape(-1, 3)
@@ -161,21 +161,19 @@ def evaluate_config(
         visible = np.flatnonzero(np.bincount(pcl_truth) >= MIN_TRUE_POINTS)
         matches.append(match_instances(segments, labeller(points), counted_ids=visible[visible > 0]))
         pcl_matches.append(match_instances([r.point_indices for r in result.rocks], pcl_truth))
-        unmatched_px += visible_areas(frame, params, matches[-1].unmatched_true_ids)
+        unmatched_px += visible_areas(roi_truths, matches[-1].unmatched_true_ids)
     return matches, pcl_matches, times, unmatched_px
 
 
-def visible_areas(frame: Frame, params: PipelineParams, rock_ids: Sequence[int]) -> list[int]:
-    """Per rock id, its visible pixels in the camera whose ROI (the whole image without one) shows most of it."""
+def visible_areas(roi_truths: Sequence[np.ndarray], rock_ids: Sequence[int]) -> list[int]:
+    """Per rock id, its visible pixels in the camera that shows most of it: `roi_truths` holds each camera's true
+    rock ids ((h, w) int) inside its ROI."""
     if not rock_ids:
         return []
     ids = np.asarray(rock_ids, np.int64)
     areas = np.zeros(len(ids), np.int64)
-    for camera, truth in zip(frame.cameras, frame.truth.cameras, strict=True):
-        h, w = truth.rock_ids.shape
-        x0, y0, x1, y1 = params.image_segmentation.roi(camera.name) or (0, 0, w, h)
-        counts = np.bincount(truth.rock_ids[y0:y1, x0:x1].ravel(), minlength=int(ids.max()) + 1)
-        areas = np.maximum(areas, counts[ids])
+    for truth in roi_truths:
+        areas = np.maximum(areas, np.bincount(truth.ravel(), minlength=int(ids.max()) + 1)[ids])
     return areas.tolist()
 
 
