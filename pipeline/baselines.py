@@ -8,14 +8,14 @@ Per segmented rock:
     4. the orientation is orthogonal to the grate: the chisel strikes along minus the grate normal.
 
 At most one pose per rock, whatever its size or shape. The pose is expressed with the same roll/pitch/yaw as the
-surface generator's (`breaking_poses.orient` of the grate normal), so both feed the same processor.
+surface generator's (`breaking_poses.orient_all` of the grate normal), so both feed the same processor.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from pipeline.breaking_poses import GeneratedPoses, NormalClusters, ProtoPose, RockCloud, SwingAxis, orient
+from pipeline.breaking_poses import GeneratedPoses, NormalClusters, ProtoPose, RockCloud, SwingAxis, orient_all
 from pipeline.config import PoseGenerationParams
 
 
@@ -59,7 +59,7 @@ def centroid_poses(
         for rock in rocks
         if len(rock.points_base)
     ]
-    oriented = [orient(p, axis, params) for p in protos]
+    oriented = orient_all(protos, axis, params)
     poses = tuple(p for p in oriented if p is not None)
     points = [r.points_base for r in rocks]
     clusters = NormalClusters(

@@ -123,6 +123,11 @@ def surface_normals(points_base: np.ndarray, params: PoseGenerationParams) -> np
     A point with fewer than three neighbours gets Open3D's default normal, (0, 0, 1). Open3D's tensor point cloud
     gives the legacy one's normals (hybrid radius / nearest-neighbour search, same fit) in ~25 % less CPU, on both
     cores: a 7-rock frame's ~7k points took 21.7 ms with the legacy call, 15.9 ms of CPU (8.9 ms wall) with this.
+    A fit in array code was tried and not kept: a scipy search for the pairs within the radius, their covariances
+    by `np.bincount` and closed-form eigenvectors took 11-13 ms (search 5, covariances 5-6, eigenvectors 2), no
+    less than this, and fits every point within the radius, not the 30 nearest: on held-out seeds 1000-1009
+    (`workbench eval poses --configs 10 --frames 5 --sources pcl`) that gave 5-9 % fewer poses per frame at 2-7
+    rocks (7.88 against 8.38 at 7), further below the paper's.
     """
     cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(points_base, np.float64)))
     cloud.estimate_normals(max_nn=params.normal_max_neighbours, radius=params.normal_radius_m)
@@ -140,25 +145,29 @@ def proto_poses(
     rock: RockCloud, normals_base: np.ndarray, labels: np.ndarray, params: PoseGenerationParams
 ) -> list[ProtoPose]:
     """One proto pose per cluster of more than P_min pairs, in cluster order."""
-    protos = []
-    for c in range(labels.max(initial=-1) + 1):
-        members = np.flatnonzero(labels == c)
-        if len(members) <= params.min_cluster_points:
-            continue
-        points = rock.points_base[members]
-        closest = members[np.argmin(np.linalg.norm(points - points.mean(axis=0), axis=1))]
-        mean_normal = normals_base[members].mean(axis=0)
-        protos.append(
-            ProtoPose(
-                source=rock.source,
-                rock_id=rock.rock_id,
-                cluster_size=len(members),
-                rock_volume_m3=rock.volume_m3,
-                position_base=rock.points_base[closest].copy(),
-                normal_base=mean_normal / np.linalg.norm(mean_normal),
-            )
+    in_cluster = np.flatnonzero(labels >= 0)
+    members = in_cluster[np.argsort(labels[in_cluster], kind="stable")]  # by cluster, then by index
+    if len(members) == 0:
+        return []
+    clusters, starts, sizes = np.unique(labels[members], return_index=True, return_counts=True)
+    points, normals = rock.points_base[members], normals_base[members]
+    centroids = np.add.reduceat(points, starts) / sizes[:, None]
+    mean_normals = np.add.reduceat(normals, starts)
+    group = np.repeat(np.arange(len(clusters)), sizes)
+    distance = np.linalg.norm(points - centroids[group], axis=1)
+    # Per cluster, its point closest to its centroid (the lowest index among equally close ones).
+    closest = members[np.lexsort((members, distance, group))[starts]]
+    return [
+        ProtoPose(
+            source=rock.source,
+            rock_id=rock.rock_id,
+            cluster_size=int(sizes[k]),
+            rock_volume_m3=rock.volume_m3,
+            position_base=rock.points_base[closest[k]].copy(),
+            normal_base=mean_normals[k] / np.linalg.norm(mean_normals[k]),
         )
-    return protos
+        for k in np.flatnonzero(sizes > params.min_cluster_points)
+    ]
 
 
 def passes_soft_filter(proto: ProtoPose, params: PoseGenerationParams) -> bool:
@@ -167,37 +176,41 @@ def passes_soft_filter(proto: ProtoPose, params: PoseGenerationParams) -> bool:
 
 
 def t_plane_normal(radial_base: np.ndarray, axis_direction_base: np.ndarray = _Z) -> np.ndarray:
-    """(3,) offset p_t of a position from the swing axis -> (3,) unit n_t = (p_t x z) / |p_t x z|, z the axis."""
+    """(..., 3) offsets p_t of positions from the swing axis -> (..., 3) unit n_t = (p_t x z) / |p_t x z|, z the
+    axis."""
     n_t = np.cross(radial_base, axis_direction_base)
-    norm = np.linalg.norm(n_t)
-    if norm < 1e-9:
+    norm = np.linalg.norm(n_t, axis=-1, keepdims=True)
+    if np.any(norm < 1e-9):
         raise ValueError("t-plane: the position lies on the swing axis, where the plane is undefined")
     return n_t / norm
 
 
 def project_normal(normal_base: np.ndarray, n_t: np.ndarray) -> np.ndarray:
-    """n_proj = n - (n . n_t) n_t, the normal's component in the t-plane (not normalised)."""
-    return normal_base - (normal_base @ n_t) * n_t
+    """(..., 3) normals, (..., 3) unit n_t -> (..., 3) n_proj = n - (n . n_t) n_t, the normals' components in their
+    t-planes (not normalised)."""
+    return normal_base - np.sum(normal_base * n_t, axis=-1, keepdims=True) * n_t
 
 
-def orient(proto: ProtoPose, axis: SwingAxis, params: PoseGenerationParams) -> BreakingPose | None:
-    """The proto pose oriented for the 4-DOF arm (steps 5-7), or None when the hard filter rejects it."""
-    radial = axis.radial(proto.position_base[None])[0]
-    n_proj = project_normal(proto.normal_base, t_plane_normal(radial, axis.direction_base))
-    norm = np.linalg.norm(n_proj)
-    if norm < 1e-9:  # a normal along n_t, horizontal: never within the soft filter, kept safe here
-        return None
-    n_proj = n_proj / norm
-    alpha = float(np.arccos(np.clip(n_proj @ radial / np.linalg.norm(radial), -1.0, 1.0)))
-    if abs(np.pi / 2 - alpha) > params.theta_hard_rad:
-        return None
-    return BreakingPose(
-        proto=proto,
-        normal_projected_base=n_proj,
-        roll=0.0,
-        pitch=-alpha - np.pi / 2,
-        yaw=float(np.arctan2(radial[1], radial[0])),
-    )
+def orient_all(protos: Sequence[ProtoPose], axis: SwingAxis, params: PoseGenerationParams) -> list[BreakingPose | None]:
+    """Each proto pose oriented for the 4-DOF arm (steps 5-7), or None where the hard filter rejects it."""
+    if not protos:
+        return []
+    radial = axis.radial(np.array([p.position_base for p in protos]))
+    n_proj = project_normal(np.array([p.normal_base for p in protos]), t_plane_normal(radial, axis.direction_base))
+    norm = np.linalg.norm(n_proj, axis=1, keepdims=True)
+    # A normal along n_t is horizontal: never within the soft filter, and rejected here rather than divided by 0.
+    in_plane = norm[:, 0] >= 1e-9
+    n_proj = n_proj / np.where(in_plane[:, None], norm, 1.0)
+    cos_alpha = np.sum(n_proj * radial, axis=1) / np.linalg.norm(radial, axis=1)
+    alpha = np.arccos(np.clip(cos_alpha, -1.0, 1.0))
+    feasible = in_plane & (np.abs(np.pi / 2 - alpha) <= params.theta_hard_rad)
+    yaw = np.arctan2(radial[:, 1], radial[:, 0])
+    return [
+        BreakingPose(proto, n_proj[k], roll=0.0, pitch=float(-alpha[k] - np.pi / 2), yaw=float(yaw[k]))
+        if feasible[k]
+        else None
+        for k, proto in enumerate(protos)
+    ]
 
 
 @dataclass(frozen=True, eq=False)
@@ -248,7 +261,7 @@ def generate_poses(
     else:
         points, normals, labels = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
     soft = [p for p in protos if passes_soft_filter(p, params)]
-    oriented = [orient(p, axis, params) for p in soft]
+    oriented = orient_all(soft, axis, params)
     poses = tuple(p for p in oriented if p is not None)
     clusters = NormalClusters(source=source, points_base=points, normals_base=normals, labels=labels)
     return GeneratedPoses(clusters, tuple(protos), poses, len(protos) - len(soft), len(soft) - len(poses))

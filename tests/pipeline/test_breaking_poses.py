@@ -13,9 +13,10 @@ from pipeline.breaking_poses import (
     SwingAxis,
     cluster_normals,
     generate_poses,
-    orient,
+    orient_all,
     passes_soft_filter,
     project_normal,
+    proto_poses,
     surface_normals,
     t_plane_normal,
 )
@@ -28,6 +29,11 @@ PARAMS = PoseGenerationParams()
 def proto(position: tuple[float, float, float], normal: np.ndarray, size: int = 50) -> ProtoPose:
     normal = np.asarray(normal, np.float64)
     return ProtoPose("pcl", 1, size, 0.01, np.asarray(position, np.float64), normal / np.linalg.norm(normal))
+
+
+def orient(p: ProtoPose, axis: SwingAxis, params: PoseGenerationParams):
+    """One proto pose oriented alone."""
+    return orient_all([p], axis, params)[0]
 
 
 def tilted(deg: float, towards: tuple[float, float, float]) -> np.ndarray:
@@ -116,6 +122,47 @@ def test_soft_and_hard_filters():
     for sign in (1.0, -1.0):
         assert orient(proto((2, 0, 0), tilted(sign * (limit_hard - 0.1), (1, 0, 0))), AXIS, PARAMS) is not None
         assert orient(proto((2, 0, 0), tilted(sign * (limit_hard + 0.1), (1, 0, 0))), AXIS, PARAMS) is None
+
+
+def test_orienting_many_protos_at_once_is_orienting_each():
+    limit_hard = np.rad2deg(PARAMS.theta_hard_rad)
+    protos = [
+        proto((2.0, 0.0, 0.5), tilted(10.0, (1.0, 0.0, 0.0))),
+        proto((2.0, 0.0, 0.5), tilted(limit_hard + 0.1, (1.0, 0.0, 0.0))),  # rejected by the hard filter
+        proto((0.0, 2.0, 0.5), tilted(15.0, (0.0, 1.0, 0.0))),
+        proto((-1.0, -1.0, 0.5), [0.0, 0.0, 1.0]),
+        proto((2.0, 0.0, 0.5), [0.0, 1.0, 0.0]),  # along n_t: no component in the t-plane
+    ]
+    together = orient_all(protos, AXIS, PARAMS)
+    assert [p is None for p in together] == [False, True, False, False, True]
+    for pose, alone in zip(together, (orient(p, AXIS, PARAMS) for p in protos), strict=True):
+        if pose is not None:
+            assert (pose.pitch, pose.yaw, pose.roll) == (alone.pitch, alone.yaw, alone.roll)
+            np.testing.assert_array_equal(pose.normal_projected_base, alone.normal_projected_base)
+    assert orient_all([], AXIS, PARAMS) == []
+    with pytest.raises(ValueError, match="swing axis"):
+        orient_all([protos[0], proto((0.0, 0.0, 0.5), [0.0, 0.0, 1.0])], AXIS, PARAMS)
+
+
+def test_proto_poses_hand_computed():
+    # Cluster 1 (points 0, 2, 3, 4, 6): its centroid (0.2, 0, 0) is nearest to point 3. Cluster 0: two points
+    # equally close to their centroid, so the lower index wins. Cluster 2 is too small; -1 is noise.
+    points = np.array(
+        [[-1, 0, 0], [5, 0, 0], [1, 0, 0], [0.25, 0, 0], [0, -1, 0], [5.2, 0, 0], [0.75, 1, 0], [0, -3, 0], [9, 9, 9]],
+        float,
+    )
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    normals[4] = [0.0, 0.6, 0.8]
+    labels = np.array([1, 0, 1, 1, 1, 0, 1, 2, -1])
+    rock = rock_of(points)
+    protos = proto_poses(rock, normals, labels, replace(PARAMS, min_cluster_points=1))
+    assert [p.cluster_size for p in protos] == [2, 5]  # in cluster order, cluster 2 (1 point) dropped
+    np.testing.assert_array_equal(protos[0].position_base, points[1])
+    np.testing.assert_array_equal(protos[1].position_base, points[3])
+    mean = np.array([0.0, 0.6, 4.8]) / 5
+    np.testing.assert_allclose(protos[1].normal_base, mean / np.linalg.norm(mean))
+    assert proto_poses(rock, normals, np.full(len(points), -1), PARAMS) == []
+    assert len(proto_poses(rock, normals, labels, replace(PARAMS, min_cluster_points=2))) == 1
 
 
 def test_normals_are_oriented_up_and_follow_the_face():
