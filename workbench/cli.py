@@ -92,6 +92,7 @@ def run(
     topics: Path | None = None,
     out_bag: Path | None = None,
     image_branch: bool = False,
+    overlap: bool = True,
 ) -> int:
     """Run the pipeline on the simulator (or a saved recording, or a ROS bag) and log every intermediate to Rerun.
 
@@ -116,6 +117,8 @@ def run(
             (sensor_msgs/PointCloud2), in the base frame, with the input stamps.
         image_branch: also run the image branch (RGB instance segmentation, asynchronous) beside the point-cloud
             one; off by default (on 2 cores it takes the poses output past 120 ms; see workbench/pipelines.py).
+        overlap: run stage 4 of each frame on a thread beside stages 1-3 of the next (workbench/live.py); with
+            --no-overlap each frame's whole step runs before the next one's starts.
     """
     from workbench.observer_process import ObserverProcess
     from workbench.rerun_sink import RerunSink, SinkFeed
@@ -195,7 +198,7 @@ def run(
         # rate is that of the slowest.
         sink_cpu_start = sink.cpu_s()
         try:
-            summary = run_loop(frames_in, pipeline, current_params, observers)
+            summary = run_loop(frames_in, pipeline, current_params, observers, overlap=overlap)
         finally:
             if out_sink is not None:  # also when a bag became unreadable part way: the outputs so far are kept
                 out_sink.close()

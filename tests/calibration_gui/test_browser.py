@@ -140,16 +140,19 @@ def test_tuning_slider_changes_the_running_pipelines_next_result(browser):
     results: list[tuple[int, float, int]] = []  # frame index, padding the step used, robot pixels masked
 
     class Spy:
-        """The real pipeline; records the parameters each step was given."""
+        """The real pipeline; records the parameters each frame's stages 1-3 were given."""
 
         def __init__(self) -> None:
             self.used: dict[int, float] = {}
             self.last_index = -1
 
-        def step(self, frame, params):
+        def step_rocks(self, frame, params):
             self.used[frame.index] = params.self_filter.link_padding_m
             self.last_index = frame.index
-            return pipeline.step(frame, params)
+            return pipeline.step_rocks(frame, params)
+
+        def step_poses(self, rocks, params):
+            return pipeline.step_poses(rocks, params)
 
     spy = Spy()
 

@@ -19,22 +19,34 @@ def frames(n):
 
 
 class FailsOnFrame:
-    """Stands in for the Pipeline: returns the frame index, raises on one frame as a corrupt input would."""
+    """Stands in for the Pipeline: stages 1-3 give the frame index and stage 4 passes it on; stages 1-3 raise on one
+    frame as a corrupt input would, stage 4 on another."""
 
-    def __init__(self, bad_index):
-        self.bad_index = bad_index
+    def __init__(self, bad_index, bad_stage4_index=-1):
+        self.bad_index, self.bad_stage4_index = bad_index, bad_stage4_index
         self.params_seen = []
+        self.stage4_params_seen = []
 
-    def step(self, frame, params):
+    def step_rocks(self, frame, params):
         self.params_seen.append(params)
         if frame.index == self.bad_index:
             raise ValueError("depth map is all NaN")
         return frame.index
 
+    def step_poses(self, rocks, params):
+        self.stage4_params_seen.append(params)
+        if rocks == self.bad_stage4_index:
+            raise FloatingPointError("IK diverged")
+        return rocks
 
-def test_loop_survives_a_bad_frame_and_says_so(caplog):
+    def step(self, frame, params):
+        return self.step_poses(self.step_rocks(frame, params), params)
+
+
+@pytest.mark.parametrize("overlap", [True, False])
+def test_loop_survives_a_bad_frame_and_says_so(caplog, overlap):
     observed = []
-    summary = run_loop(frames(5), FailsOnFrame(2), PipelineParams, [lambda f, r: observed.append(r)])
+    summary = run_loop(frames(5), FailsOnFrame(2), PipelineParams, [lambda f, r: observed.append(r)], overlap=overlap)
     assert observed == [0, 1, 3, 4]
     assert (summary.frames_ok, summary.frames_failed) == (4, 1)
     assert "frame 2: ValueError: depth map is all NaN" in summary.errors[0]
@@ -42,11 +54,54 @@ def test_loop_survives_a_bad_frame_and_says_so(caplog):
     assert any("1 failed" in line for line in summary.lines())
 
 
-def test_params_are_read_every_frame():
+@pytest.mark.parametrize("overlap", [True, False])
+def test_a_stage4_failure_fails_its_frame_only_and_frames_leave_in_order(overlap):
+    observed = []
+    pipeline = FailsOnFrame(1, bad_stage4_index=3)
+    summary = run_loop(frames(6), pipeline, PipelineParams, [lambda f, r: observed.append(r)], overlap=overlap)
+    assert observed == [0, 2, 4, 5]
+    assert (summary.frames_ok, summary.frames_failed) == (4, 2)
+    assert summary.errors == ["frame 1: ValueError: depth map is all NaN", "frame 3: FloatingPointError: IK diverged"]
+    assert len(summary.done_at_s) == 6 and summary.done_at_s == sorted(summary.done_at_s)
+
+
+@pytest.mark.parametrize("overlap", [True, False])
+def test_params_are_read_every_frame_and_both_stages_of_a_frame_get_the_same(overlap):
     versions = iter(range(100))
     pipeline = FailsOnFrame(-1)
-    run_loop(frames(3), pipeline, lambda: next(versions))
-    assert pipeline.params_seen == [0, 1, 2]
+    run_loop(frames(3), pipeline, lambda: next(versions), overlap=overlap)
+    assert pipeline.params_seen == pipeline.stage4_params_seen == [0, 1, 2]
+
+
+@pytest.mark.parametrize("overlap", [True, False])
+def test_a_source_failing_part_way_raises_after_every_frame_before_it_was_observed(overlap):
+    def source():
+        yield from frames(3)
+        raise OSError("recording truncated")
+
+    observed = []
+    with pytest.raises(OSError, match="truncated"):
+        run_loop(source(), FailsOnFrame(-1), PipelineParams, [lambda f, r: observed.append(r)], overlap=overlap)
+    assert observed == [0, 1, 2]
+
+
+def test_stage4_of_a_frame_runs_beside_stages_1_to_3_of_the_next():
+    """Frame k's stage 4 can wait for frame k + 1's stages 1-3 to start: impossible if one ran after the other."""
+    started = [threading.Event() for _ in range(4)]
+    overlapped = []
+
+    class SignalsStages(FailsOnFrame):
+        def step_rocks(self, frame, params):
+            started[frame.index].set()
+            return super().step_rocks(frame, params)
+
+        def step_poses(self, rocks, params):
+            if rocks + 1 < len(started):
+                overlapped.append(started[rocks + 1].wait(timeout=5.0))
+            return super().step_poses(rocks, params)
+
+    summary = run_loop(frames(4), SignalsStages(-1), PipelineParams)
+    assert overlapped == [True, True, True] and summary.frames_ok == 4
 
 
 def test_failing_observer_does_not_stop_the_loop():
@@ -77,9 +132,9 @@ def test_observer_runs_beside_the_pipeline():
     overlapped = []
 
     class SignalsSteps(FailsOnFrame):
-        def step(self, frame, params):
-            stepped[frame.index].set()
-            return super().step(frame, params)
+        def step_poses(self, rocks, params):
+            stepped[rocks].set()
+            return super().step_poses(rocks, params)
 
     def observer(frame, result):
         if frame.index + 1 < len(stepped):
@@ -144,10 +199,10 @@ def test_the_source_is_read_ahead_of_the_pipeline():
             yield frame
 
     class WaitsForTheNextRead(FailsOnFrame):
-        def step(self, frame, params):
+        def step_rocks(self, frame, params):
             if frame.index + 1 < len(read):
                 waited.append(read[frame.index + 1].wait(timeout=5.0))
-            return super().step(frame, params)
+            return super().step_rocks(frame, params)
 
     summary = run_loop(source(), WaitsForTheNextRead(-1), PipelineParams)
     assert waited == [True, True] and summary.frames_ok == 3
@@ -183,9 +238,9 @@ def test_stopping_early_stops_the_reader():
 class SlowFirstStep(FailsOnFrame):
     """The first step takes long, as the one that compiles the JAX kernels does."""
 
-    def step(self, frame, params):
+    def step_rocks(self, frame, params):
         time.sleep(0.5 if frame.index == 0 else 0.01)
-        return super().step(frame, params)
+        return super().step_rocks(frame, params)
 
 
 def test_the_steady_rate_leaves_the_warm_up_frames_out():
@@ -199,9 +254,9 @@ def test_the_steady_rate_leaves_the_warm_up_frames_out():
 
 def test_what_the_first_step_leaves_is_frozen_out_of_the_collector():
     class Remembers(FailsOnFrame):
-        def step(self, frame, params):
+        def step_rocks(self, frame, params):
             self.kept = [object() for _ in range(1000)]  # long-lived objects, as a first step's compilation leaves
-            return super().step(frame, params)
+            return super().step_rocks(frame, params)
 
     gc.unfreeze()
     try:
@@ -233,11 +288,11 @@ def test_steal_is_the_share_of_the_ticks_between_two_readings():
 
 def test_the_loop_counts_its_process_cpu_time():
     class Busy(FailsOnFrame):
-        def step(self, frame, params):
+        def step_rocks(self, frame, params):
             end = time.process_time() + 0.02
             while time.process_time() < end:
                 pass
-            return super().step(frame, params)
+            return super().step_rocks(frame, params)
 
     summary = run_loop(frames(10), Busy(-1), PipelineParams)
     assert summary.cpu_s >= 0.2 and summary.cpu_s <= summary.wall_s * 3
