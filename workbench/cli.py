@@ -116,7 +116,8 @@ def run(
             ROS 2 folder): per frame the ranked poses (geometry_msgs/PoseArray, best first) and the robot-free cloud
             (sensor_msgs/PointCloud2), in the base frame, with the input stamps.
         image_branch: also run the image branch (RGB instance segmentation, asynchronous) beside the point-cloud
-            one; off by default (on 2 cores it takes the poses output past 120 ms; see workbench/pipelines.py).
+            one; off by default (on 2 cores it takes CPU from the pipeline and slows the poses output; figures in
+            workbench/pipelines.py).
         overlap: run stage 4 of each frame on a thread beside stages 1-3 of the next (workbench/live.py); with
             --no-overlap each frame's whole step runs before the next one's starts.
     """
