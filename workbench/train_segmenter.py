@@ -132,6 +132,16 @@ that way (`--init <them> --sim-configs 240 --epochs 8 --crop 256 --lr 0.001 --se
 the shipped weights' own record) counted the selection seeds (`--seed-base 920 --frames 4`, rocks-7 60 configs,
 rocks-5 30) exactly in 208 of 240 and 112 of 120 frames, against the shipped weights' 210 and 116 (the same frames,
 from a dump of their detections): the average counts rose to 7.00 and 5.07, more rocks split.
+Nor did drawing the images that hold such slivers more often, with the epoch chosen by the validation exact count
+(not committed): each training image drawn, with replacement, with weight 1 + 2 x its instances of 80-400 px (at
+most two; 559 of the 2072 images hold one), and the epoch written the one with the best exact count at 0.4, then
+AP50. The shipped weights fine-tuned that way (`--init <them> --sim-configs 240 --epochs 8 --crop 256 --lr 0.001
+--seed 16`: 20.2 min; best epoch 6; threshold chosen 0.4: validation AP50 0.97, exact count 95.9 %, against the
+shipped weights' 0.97 and 90.5 % on the same 148 validation images) counted the selection seeds (`--seed-base 920
+--frames 4`) exactly in 215 of 240 rocks-7 frames and 112 of 120 rocks-5 frames, against the shipped weights' 210
+and 116 in the same session. Short of the bar set before the run (6 more at rocks-7, none fewer at rocks-5), it was
+not run on the held-out seeds. Its average counts, 7.00 and 5.00 (shipped: 6.99 and 5.03), moved little: the
+validation split's gain did not carry over to the selection seeds.
 """
 
 from __future__ import annotations
