@@ -145,29 +145,25 @@ def proto_poses(
     rock: RockCloud, normals_base: np.ndarray, labels: np.ndarray, params: PoseGenerationParams
 ) -> list[ProtoPose]:
     """One proto pose per cluster of more than P_min pairs, in cluster order."""
-    in_cluster = np.flatnonzero(labels >= 0)
-    members = in_cluster[np.argsort(labels[in_cluster], kind="stable")]  # by cluster, then by index
-    if len(members) == 0:
-        return []
-    clusters, starts, sizes = np.unique(labels[members], return_index=True, return_counts=True)
-    points, normals = rock.points_base[members], normals_base[members]
-    centroids = np.add.reduceat(points, starts) / sizes[:, None]
-    mean_normals = np.add.reduceat(normals, starts)
-    group = np.repeat(np.arange(len(clusters)), sizes)
-    distance = np.linalg.norm(points - centroids[group], axis=1)
-    # Per cluster, its point closest to its centroid (the lowest index among equally close ones).
-    closest = members[np.lexsort((members, distance, group))[starts]]
-    return [
-        ProtoPose(
-            source=rock.source,
-            rock_id=rock.rock_id,
-            cluster_size=int(sizes[k]),
-            rock_volume_m3=rock.volume_m3,
-            position_base=rock.points_base[closest[k]].copy(),
-            normal_base=mean_normals[k] / np.linalg.norm(mean_normals[k]),
+    protos = []
+    for c in range(labels.max(initial=-1) + 1):
+        members = np.flatnonzero(labels == c)
+        if len(members) <= params.min_cluster_points:
+            continue
+        points = rock.points_base[members]
+        closest = members[np.argmin(np.linalg.norm(points - points.mean(axis=0), axis=1))]
+        mean_normal = normals_base[members].mean(axis=0)
+        protos.append(
+            ProtoPose(
+                source=rock.source,
+                rock_id=rock.rock_id,
+                cluster_size=len(members),
+                rock_volume_m3=rock.volume_m3,
+                position_base=rock.points_base[closest].copy(),
+                normal_base=mean_normal / np.linalg.norm(mean_normal),
+            )
         )
-        for k in np.flatnonzero(sizes > params.min_cluster_points)
-    ]
+    return protos
 
 
 def passes_soft_filter(proto: ProtoPose, params: PoseGenerationParams) -> bool:
