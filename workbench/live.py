@@ -306,16 +306,16 @@ def run_loop(
             if stage4 is None:
                 finish(frame, partial(pipeline.step, frame, frame_params), t1)
                 continue
-            rocks: RocksStep | None = None
+            rocks: RocksStep | Exception
             try:
                 rocks = pipeline.step_rocks(frame, frame_params)
             except Exception as e:  # reported once the frame before it has left, so that frames leave in order
-                rocks_error = e
+                rocks = e
             if in_stage4 is not None:
                 finish(*in_stage4)
                 in_stage4 = None
-            if rocks is None:
-                failed(frame, rocks_error)
+            if isinstance(rocks, Exception):
+                failed(frame, rocks)
                 continue
             in_stage4 = (frame, stage4.submit(pipeline.step_poses, rocks, frame_params).result, t1)
     finally:
