@@ -312,8 +312,9 @@ def run_loop(
             except Exception as e:  # reported once the frame before it has left, so that frames leave in order
                 rocks = e
             if in_stage4 is not None:
-                finish(*in_stage4)
-                in_stage4 = None
+                # Cleared first: an interrupt while it finishes must not have the `finally` finish it again.
+                previous, in_stage4 = in_stage4, None
+                finish(*previous)
             if isinstance(rocks, Exception):
                 failed(frame, rocks)
                 continue

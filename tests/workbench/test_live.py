@@ -85,6 +85,20 @@ def test_a_source_failing_part_way_raises_after_every_frame_before_it_was_observ
     assert observed == [0, 1, 2]
 
 
+def test_an_interrupt_in_stage4_stops_the_loop_once_and_leaves_no_thread():
+    class Interrupted(FailsOnFrame):
+        def step_poses(self, rocks, params):
+            if rocks == 1:
+                raise KeyboardInterrupt
+            return super().step_poses(rocks, params)
+
+    observed = []
+    with pytest.raises(KeyboardInterrupt):
+        run_loop(frames(4), Interrupted(-1), PipelineParams, [lambda f, r: observed.append(r)])
+    assert observed == [0]
+    assert not [t for t in threading.enumerate() if t.name.startswith(("stage4", "observer-"))]
+
+
 def test_stage4_of_a_frame_runs_beside_stages_1_to_3_of_the_next():
     """Frame k's stage 4 can wait for frame k + 1's stages 1-3 to start: impossible if one ran after the other."""
     started = [threading.Event() for _ in range(4)]
