@@ -219,7 +219,7 @@ class ImageSegmentationParams:
     confidence_threshold: float | None = None
     """Detections below this score are dropped. None: the model's own. An RTMDet export's is the paper's 0.75
     (table "RTMDet parameters"); a RockNet's is chosen on its validation split when it is trained and kept with its
-    weights (0.4 for the shipped ones: a centre heatmap's peak is not RTMDet's score, and at 0.75 it missed rocks)."""
+    weights (0.5 for the shipped ones: a centre heatmap's peak is not RTMDet's score, and at 0.75 it missed rocks)."""
     rois: tuple[tuple[str, int, int, int, int], ...] = (("left", 250, 96, 680, 520), ("right", 280, 96, 712, 520))
     """Per camera, its region of interest around the grate: (camera name, x0, y0, x1, y1) [px of the full image, end
     exclusive], fixed and calibrated offline; a camera without one uses its whole image, a ROI is clipped to the
@@ -247,18 +247,17 @@ class ImageSegmentationParams:
     600 frames at 0.12 m, 584 anywhere from 0.13 to 0.25 m (rocks 1-3 lose none to a rock counted twice); this is
     near the bottom of that range, to keep rocks whose partner the other camera misses apart from their
     neighbours."""
-    confirm_below: float = 0.6
+    confirm_below: float = 0.0
     """Left/right fusion: a detection scoring below this is a rock only when another camera's detection is fused
-    with it (a strong one is matched first; `fuse_detections`). The model's least certain detections are mostly a
-    fragment of a rock it split or a speck on the grate, seen by one camera. 0: every detection is a rock (the paper's
-    fusion). Chosen on selection seeds 920-979 (never trained on, not the held-out 1000-1029), frame 0 of rocks-1, 2,
-    3, 5 and 7: exact fused counts 60, 60, 58, 59, 55 of 60 each, against 60, 60, 57, 58, 54 at 0; 291-292 of 300
-    anywhere from 0.5 to 0.68, the middle of which this is, 290 at 0.7, where rocks only one camera tells apart
-    (scoring ~0.6-0.7) begin to go. With the fusion distance at 0.15 m, 4 frames per config and 60 rocks-7 configs
-    (920-979; 920-949 for the other counts), 0.7 counted 695 of 720 frames exactly against 685 at 0.6 (rocks-7: 219
-    against 210 of 240; fragments of split rocks go), but on the held-out seeds (`workbench eval segmentation --branch
-    img --configs 30 --frames 4`) 100 / 100 / 100 / 96.67 / 90.83 % against 100 / 99.17 / 100 / 96.67 / 92.50 % for
-    1 / 2 / 3 / 5 / 7 rocks: not kept."""
+    with it (a strong one is matched first; `fuse_detections`). 0: every detection is a rock (the paper's fusion).
+    For a model whose least certain detections are mostly a fragment of a rock it split or a speck on the grate,
+    seen by one camera. The shipped weights (mask head) need none: on selection seeds 920-979 (never trained on, not
+    the held-out 1000-1029; rocks-7 4 frames per config, rocks-5 2, rocks-3 1) they count 212 of 240, 117 of 120 and
+    60 of 60 frames exactly anywhere from 0 to 0.5 (their confidence threshold, 0.5: nothing is weaker), 208-212,
+    115-116 and 59 at 0.55-0.65, where the slivers of rocks under others (scoring 0.5-0.6, often seen by one camera)
+    go; 219, 116 and 59 at 0.7, but 217 at 0.75, and 0.7 did not carry over to the held-out seeds with the earlier
+    weights. Those (offset votes, no mask head) were shipped with 0.6, chosen the same way: frame 0 of rocks-1, 2, 3, 5
+    and 7 counted 291-292 of 300 frames exactly anywhere from 0.5 to 0.68, against 289 at 0 (fusion distance 0.12 m)."""
     min_rock_points: int = 10
     """A detection whose masked depth leaves fewer valid points (on the stride grid) gives no rock cloud."""
     inference: str = "async"

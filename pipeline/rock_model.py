@@ -13,6 +13,14 @@ foreground pixel votes for the centre its offset points to and joins the nearest
 `max_vote_distance_px` of that vote. Touching rocks are separated by the offsets, which change direction across the
 contact line, not by a foreground gap.
 
+With `RockNetConfig.mask_head`, each peak draws its own mask instead (CondInst's dynamic mask head): the network
+also predicts a shared map of MASK_FEATURES mask features and, at every cell, the DYNAMIC_PARAMS weights of three 1x1
+layers; a peak's weights, applied to the features and to each cell's coordinates relative to the peak, give its mask
+logits. Grouping by votes loses a rock seen only as a sliver beside the rock on top of it (its pixels' offsets point
+at the neighbour's centre, so its peak keeps a few pixels), where a mask drawn from the sliver's own peak need not.
+A second peak on a rock that draws the rock's mask again is dropped as a duplicate by the masks' IoU
+(`mask_nms_iou`); one that draws only a part of it (a rock the arm or another rock cuts in two) is not.
+
 RGB-D weights (`RockNetConfig.in_channels` 4) also take the sensor depth registered to the image, letterboxed like
 it (nearest pixel) and normalised to a fourth input channel: the image alone does not always show where a rock ends
 and the one beside it begins when both have the same colour and texture, while the depth steps there.
@@ -20,8 +28,8 @@ and the one beside it begins when both have the same colour and texture, while t
 The encoder is a plain VGG/ResNet-like stack (3x3 conv + BN + ReLU, stride 2 at each level, residual blocks at
 1/8-1/32 and a dilated context block) with an FPN-style decoder back to 1/4; ~0.4 M parameters at the default
 widths, ~0.7 GMAC at 480x480. The shipped weights are wider (`widened` from default-width ones: 16-160 channels,
-decoder 48, ~1.2 M parameters) and RGB-D (`workbench/train_segmenter.py` has the runs). Batch norms are folded into the
-convolutions at load time (`fuse_batchnorm`).
+decoder 48, ~1.2 M parameters), RGB-D and with the mask head (`workbench/train_segmenter.py` has the runs). Batch
+norms are folded into the convolutions at load time (`fuse_batchnorm`).
 """
 
 from __future__ import annotations
@@ -64,6 +72,10 @@ class RockNetConfig:
     """Half-window of the heatmap's local-maximum test [output cells]: peaks closer than this merge."""
     max_vote_distance_px: float = 24.0
     """A foreground pixel joins the nearest peak only if its vote lands within this distance of it [input px]."""
+    mask_head: bool = False
+    """Whether each peak gets its own mask from a dynamic mask head (CondInst) instead of the offsets' votes."""
+    mask_nms_iou: float = 0.5
+    """With the mask head: a peak whose mask overlaps a higher peak's by more than this IoU is a duplicate."""
 
     @property
     def uses_depth(self) -> bool:
@@ -91,9 +103,51 @@ class _Residual(nn.Module):
         return F.relu(x + self.b(self.a(x)))
 
 
+MASK_FEATURES = 8  # channels of the mask head's shared feature map
+MASK_HIDDEN = 8  # channels of the dynamic mask head's two hidden 1x1 layers
+MASK_COORD_SCALE_PX = 64.0  # the dynamic head's relative coordinates are in units of this many input pixels
+_DYNAMIC_SHAPES = (
+    (MASK_HIDDEN, MASK_FEATURES + 2),
+    (MASK_HIDDEN,),
+    (MASK_HIDDEN, MASK_HIDDEN),
+    (MASK_HIDDEN,),
+    (1, MASK_HIDDEN),
+    (1,),
+)
+DYNAMIC_PARAMS = sum(int(np.prod(shape)) for shape in _DYNAMIC_SHAPES)  # 169
+
+
+def output_channels(config: RockNetConfig) -> int:
+    """Channels of a RockNet's output: heatmap, foreground and offset (4), then with the mask head its shared mask
+    features and the dynamic head's parameters at each cell."""
+    return 4 + (MASK_FEATURES + DYNAMIC_PARAMS if config.mask_head else 0)
+
+
+def dynamic_mask_logits(features: torch.Tensor, params: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    """CondInst's dynamic mask head. (N, F, h, w) shared mask features of each instance's image, (N, DYNAMIC_PARAMS)
+    parameters predicted at each instance's peak and (N, 2) the peak's (row, col) cell -> (N, h, w) mask logits:
+    three 1x1 layers (ReLU between) whose weights are that instance's own, applied to the features and to each
+    cell's coordinates relative to the peak [MASK_COORD_SCALE_PX input px]."""
+    n, _, h, w = features.shape
+    rows = torch.arange(h, dtype=features.dtype, device=features.device)
+    cols = torch.arange(w, dtype=features.dtype, device=features.device)
+    scale = OUTPUT_STRIDE / MASK_COORD_SCALE_PX
+    cells = cells.to(features.dtype)
+    rel_x = ((cols[None, None, :] - cells[:, 1, None, None]) * scale).expand(n, h, w)
+    rel_y = ((rows[None, :, None] - cells[:, 0, None, None]) * scale).expand(n, h, w)
+    x = torch.cat([features, rel_x[:, None], rel_y[:, None]], dim=1).flatten(2)  # (N, F + 2, h w)
+    weights = torch.split(params, [int(np.prod(shape)) for shape in _DYNAMIC_SHAPES], dim=1)
+    for layer in range(3):
+        weight = weights[2 * layer].reshape(n, *_DYNAMIC_SHAPES[2 * layer])
+        x = torch.bmm(weight, x) + weights[2 * layer + 1][:, :, None]
+        if layer < 2:
+            x = F.relu(x)
+    return x.reshape(n, h, w)
+
+
 class RockNet(nn.Module):
-    """(B, C, S, S) normalised RGB (and depth, C = 4) -> (B, 4, S/4, S/4): heatmap logit, foreground logit, offset
-    (dx, dy)."""
+    """(B, C, S, S) normalised RGB (and depth, C = 4) -> (B, output_channels, S/4, S/4): heatmap logit, foreground
+    logit, offset (dx, dy) [, mask features, dynamic mask head parameters]."""
 
     def __init__(self, config: RockNetConfig | None = None) -> None:
         super().__init__()
@@ -119,6 +173,13 @@ class RockNet(nn.Module):
         nn.init.constant_(self.head.bias, 0.0)
         with torch.no_grad():
             self.head.bias[0] = -2.19  # prior 0.1 on the heatmap (CenterNet)
+        if config.mask_head:
+            self.mask_features = nn.Sequential(
+                _conv(d, 2 * MASK_FEATURES), nn.Conv2d(2 * MASK_FEATURES, MASK_FEATURES, 1)
+            )
+            self.controller = nn.Conv2d(d, DYNAMIC_PARAMS, 1)
+            nn.init.normal_(self.controller.weight, std=0.01)
+            nn.init.constant_(self.controller.bias, 0.0)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         c4 = self.s4(self.s2(x))
@@ -129,7 +190,9 @@ class RockNet(nn.Module):
         p = self.smooth16(self.lat16(c16) + F.interpolate(p, size=c16.shape[-2:], mode="nearest"))
         p = self.smooth8(self.lat8(c8) + F.interpolate(p, size=c8.shape[-2:], mode="nearest"))
         p = self.smooth4(self.lat4(c4) + F.interpolate(p, size=c4.shape[-2:], mode="nearest"))
-        return self.head(p)
+        if not self.config.mask_head:
+            return self.head(p)
+        return torch.cat([self.head(p), self.mask_features(p), self.controller(p)], dim=1)
 
 
 def fuse_batchnorm(model: nn.Module) -> nn.Module:
@@ -223,6 +286,20 @@ def _suppress_ties(
     return rows[keep], cols[keep]
 
 
+def _mask_nms(masks: torch.Tensor, iou_threshold: float) -> torch.Tensor:
+    """(P, h, w) boolean masks by decreasing score -> (P,) which to keep: greedily, those whose IoU with every kept
+    higher one is at most `iou_threshold` (two peaks on one rock predict the same mask)."""
+    flat = masks.flatten(1).float()
+    inter = flat @ flat.T
+    area = flat.sum(1)
+    iou = inter / (area[:, None] + area[None] - inter).clamp(min=1.0)
+    keep = torch.ones(len(masks), dtype=torch.bool)
+    for i in range(len(masks)):  # over the few peaks, not over pixels
+        if keep[i]:
+            keep[i + 1 :] &= iou[i, i + 1 :] <= iou_threshold
+    return keep & (area > 0)
+
+
 def decode(
     output: torch.Tensor,
     config: RockNetConfig,
@@ -230,7 +307,10 @@ def decode(
     mask_threshold: float = 0.5,
     size: int | None = None,
 ) -> list[Instances]:
-    """(B, 4, s, s) network output -> per image the instances at the input resolution (size = 4 s by default)."""
+    """(B, output_channels, s, s) network output -> per image the instances at the input resolution (size = 4 s by
+    default). Without the mask head, each foreground pixel joins the peak its offset votes for; with it, each peak
+    has its own mask, duplicates are suppressed (`mask_nms_iou`) and a pixel that several masks claim goes to the
+    one whose logit is highest there."""
     size = size or output.shape[-1] * OUTPUT_STRIDE
     heat = torch.sigmoid(output[:, 0:1])
     k = 2 * config.peak_radius + 1
@@ -241,10 +321,15 @@ def decode(
     peaks = (pooled == heat) & (heat >= confidence_threshold)
     # Foreground probability and offsets at the input resolution (align_corners=False: cell i covers pixels
     # [4 i, 4 i + 4), its centre at 4 i + 1.5).
-    up = F.interpolate(output[:, 1:4], size=(size, size), mode="bilinear", align_corners=False)
+    up = None
+    if not config.mask_head:
+        up = F.interpolate(output[:, 1:4], size=(size, size), mode="bilinear", align_corners=False)
     out = []
     for b in range(output.shape[0]):
         rows, cols = _suppress_ties(*torch.nonzero(peaks[b, 0], as_tuple=True), heat[b, 0], config.peak_radius)
+        labels = np.zeros((size, size), np.int32)
+        if config.mask_head:
+            rows, cols, labels = _peak_mask_labels(output[b], rows, cols, config, mask_threshold, size)
         scores = heat[b, 0, rows, cols].numpy().astype(np.float32)
         centres = np.stack(
             [
@@ -253,17 +338,43 @@ def decode(
             ],
             axis=1,
         ).astype(np.float32)
-        labels = np.zeros((size, size), np.int32)
-        fg = torch.sigmoid(up[b, 0]) >= mask_threshold
-        ys, xs = torch.nonzero(fg, as_tuple=True)
-        if len(scores) and len(ys):
-            votes = torch.stack([xs.float(), ys.float()], 1) + up[b, 1:3, ys, xs].T * OFFSET_SCALE_PX
-            dist = torch.cdist(votes, torch.from_numpy(centres))
-            best, nearest = dist.min(dim=1)
-            keep = best <= config.max_vote_distance_px
-            labels[ys[keep].numpy(), xs[keep].numpy()] = nearest[keep].numpy() + 1
+        if up is not None:
+            fg = torch.sigmoid(up[b, 0]) >= mask_threshold
+            ys, xs = torch.nonzero(fg, as_tuple=True)
+            if len(scores) and len(ys):
+                votes = torch.stack([xs.float(), ys.float()], 1) + up[b, 1:3, ys, xs].T * OFFSET_SCALE_PX
+                dist = torch.cdist(votes, torch.from_numpy(centres))
+                best, nearest = dist.min(dim=1)
+                keep = best <= config.max_vote_distance_px
+                labels[ys[keep].numpy(), xs[keep].numpy()] = nearest[keep].numpy() + 1
         out.append(Instances(labels, scores, centres.reshape(-1, 2)))
     return out
+
+
+def _peak_mask_labels(
+    output: torch.Tensor,
+    rows: torch.Tensor,
+    cols: torch.Tensor,
+    config: RockNetConfig,
+    mask_threshold: float,
+    size: int,
+) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+    """One image's (C, s, s) output and its peaks (by decreasing score) -> the peaks left after mask NMS and the
+    (size, size) label image of their masks (label i + 1: peak i)."""
+    if len(rows) == 0:
+        return rows, cols, np.zeros((size, size), np.int32)
+    features = output[4 : 4 + MASK_FEATURES][None].expand(len(rows), -1, -1, -1)
+    params = output[4 + MASK_FEATURES :, rows, cols].T
+    logits = dynamic_mask_logits(features, params, torch.stack([rows, cols], 1))
+    threshold = float(np.log(mask_threshold / (1.0 - mask_threshold)))
+    keep = _mask_nms(logits >= threshold, config.mask_nms_iou)
+    rows, cols, logits = rows[keep], cols[keep], logits[keep]
+    if len(rows) == 0:
+        return rows, cols, np.zeros((size, size), np.int32)
+    up = F.interpolate(logits[None], size=(size, size), mode="bilinear", align_corners=False)[0]
+    best, owner = up.max(dim=0)
+    labels = torch.where(best >= threshold, owner + 1, 0).to(torch.int32).numpy()
+    return rows, cols, labels
 
 
 def save_model(path: Path, model: RockNet, meta: dict | None = None) -> int:

@@ -142,6 +142,31 @@ shipped weights' 0.97 and 90.5 % on the same 148 validation images) counted the 
 and 116 in the same session. Short of the bar set before the run (6 more at rocks-7, none fewer at rocks-5), it was
 not run on the held-out seeds. Its average counts, 7.00 and 5.00 (shipped: 6.99 and 5.03), moved little: the
 validation split's gain did not carry over to the selection seeds.
+Those slivers have a heatmap peak but few pixels: their pixels' offsets vote for the neighbour's centre. A dynamic
+mask head (CondInst; `--mask-head`, pipeline/rock_model.py) gives each peak its own mask instead. Two runs:
+
+    workbench train-segmenter --init <the RGB-D weights above> --mask-head --sim-configs 240 --epochs 8 --crop 256
+        --lr 0.001 --seed 17
+        the head trained at the heatmap's positive cells only; best epoch 7 (validation AP50 0.93 at 0.75); threshold
+        chosen 0.5 (AP50 0.98, exact count 93.9 %): 29.3 min
+    workbench train-segmenter --init <those weights> --sim-configs 240 --epochs 6 --crop 256 --lr 0.0007 --seed 18
+        the head also trained at ~8 random cells of each rock (`MASK_INTERIOR_SAMPLES`), so that a second peak on a
+        rock draws the whole rock and mask NMS drops it; best epoch 6 (0.93 at 0.75); threshold chosen 0.5 (AP50 0.98,
+        exact count 91.9 %): 31.2 min
+
+The second run's weights are shipped. Chosen on the selection seeds (`--seed-base 920`: rocks-7 60 configs x 4
+frames, rocks-5 x 2, rocks-3 x 1; from a dump of the branch's labelled clouds, re-fused offline for each fusion
+setting): with no confirmation of weak detections (`image_segmentation.confirm_below` 0, which they now ship with)
+they count 212 of 240, 117 of 120 and 60 of 60 frames exactly and the first run's 216, 114 and 59; at 0.6, 210,
+115 and 59 and the first run's 209, 116 and 59; the RGB-D weights above, at their 0.6, 210 of 240 and 116 of 120
+(rocks-7, rocks-5). The slivers of rocks under others (973, 977) now have
+masks of their own; the splits and the merges of rocks lying partly under another are left. Trained at the
+positive cells only, a second peak on a rock drew a fragment; trained at its interior cells too, it still does
+where the rock's visible part is cut in two (949, 955, 961, 969), and mask NMS cannot drop a fragment. On the
+held-out seeds 1000-1029 (`workbench eval segmentation --branch img --configs 30 --frames 4`) they count 1 / 2 / 3 / 5
+/ 7 rocks exactly in 100.0 / 99.17 / 100.0 / 97.50 / 95.00 % of frames (the RGB-D weights above: 100.0 / 99.17 /
+100.0 / 96.67 / 92.50 %), mask AP50 0.98 (0.98), 50.6 ms per image (the eval's median); `infer_masks`-like
+batches of 2, 2 threads, interleaved: 32.6 against 25.8 ms per image.
 """
 
 from __future__ import annotations
@@ -445,7 +470,9 @@ def make_targets(inst: np.ndarray, stride: int = 4, offset_scale_px: float = 32.
     """(S, S) instance map of the input -> targets at stride `stride`: heat (s, s) Gaussian bumps at the instances'
     interior centres (1 on the centre's cell and its 8 neighbours), fg (s, s) rock share of each cell, offset
     (2, s, s) from each cell's centre to its instance's centre [offset_scale_px], offset_weight (s, s) 1 where the
-    cell's centre pixel is rock."""
+    cell's centre pixel is rock, and for the mask head cell_instance (s, s) the instance of each cell's centre pixel
+    and mask_centre (s, s) the instance whose mask the dynamic head at that cell must draw (the positive cells of
+    each detection target's heatmap, where its peak can be), 0 elsewhere."""
     size = inst.shape[0]
     s = size // stride
     cell = (np.arange(s) * stride + (stride - 1) / 2).astype(np.float32)
@@ -453,6 +480,7 @@ def make_targets(inst: np.ndarray, stride: int = 4, offset_scale_px: float = 32.
     offset = np.zeros((2, s, s), np.float32)
     fg = (inst > 0).reshape(s, stride, s, stride).mean(axis=(1, 3)).astype(np.float32)
     centre_ids = inst[stride // 2 :: stride, stride // 2 :: stride]
+    mask_centre = np.zeros((s, s), np.int32)
     for k in np.unique(inst[inst > 0]):
         mask = (inst == k).astype(np.uint8)
         area = int(mask.sum())
@@ -470,7 +498,15 @@ def make_targets(inst: np.ndarray, stride: int = 4, offset_scale_px: float = 32.
         # by about one, and a plateau lets confident peaks reach the paper's 0.75 threshold.
         r, c = min(cy // stride, s - 1), min(cx // stride, s - 1)
         heat[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2] = 1.0
-    return {"heat": heat, "fg": fg, "offset": offset, "offset_weight": (centre_ids > 0).astype(np.float32)}
+        mask_centre[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2] = k
+    return {
+        "heat": heat,
+        "fg": fg,
+        "offset": offset,
+        "offset_weight": (centre_ids > 0).astype(np.float32),
+        "cell_instance": centre_ids.astype(np.int32),
+        "mask_centre": mask_centre,
+    }
 
 
 def jitter_roi(roi: Sequence[int], rng: np.random.Generator) -> tuple[int, int, int, int]:
@@ -614,7 +650,8 @@ def random_crop(
 
 def losses(output, targets: dict) -> dict:
     """The network's losses: CenterNet focal loss on the heatmap, BCE + soft Dice on the foreground, L1 on the
-    offsets of the rock cells (torch tensors in, a dict of scalar tensors out, "total" their weighted sum)."""
+    offsets of the rock cells, and with the mask head BCE + Dice on the masks its dynamic head draws (torch tensors
+    in, a dict of scalar tensors out, "total" their weighted sum)."""
     import torch
     import torch.nn.functional as F
 
@@ -630,8 +667,50 @@ def losses(output, targets: dict) -> dict:
     dice = 1 - (2 * (p * fg).sum() + 1) / (p.sum() + fg.sum() + 1)
     w = targets["offset_weight"]
     l1 = ((output[:, 2:4] - targets["offset"]).abs().sum(1) * w).sum() / w.sum().clamp(min=1)
+    parts = {"heat": focal, "fg_bce": bce, "fg_dice": dice, "offset": l1}
     total = focal + bce + dice + 2.0 * l1
-    return {"total": total, "heat": focal, "fg_bce": bce, "fg_dice": dice, "offset": l1}
+    if output.shape[1] > 4:
+        parts |= _mask_head_losses(output, targets)
+        total = total + parts["mask_bce"] + parts["mask_dice"]
+    return {"total": total} | parts
+
+
+MASK_INTERIOR_SAMPLES = 8  # cells per instance, on average, where the mask head also learns its mask
+
+
+def _mask_head_losses(output, targets: dict) -> dict:
+    """BCE and Dice (averaged over the positions) of the masks the dynamic head draws, against the cells of
+    `cell_instance` that are the position's instance. The positions: each cell of `mask_centre` (where a rock's peak
+    should be) and about MASK_INTERIOR_SAMPLES random other cells of each of those rocks, so that a spurious second
+    peak on a rock draws the whole rock too (and mask NMS drops it as a duplicate) instead of a fragment."""
+    import torch
+    import torch.nn.functional as F
+
+    from pipeline.rock_model import MASK_FEATURES, dynamic_mask_logits
+
+    centre, cell_instance = targets["mask_centre"], targets["cell_instance"]
+    b, r, c = torch.nonzero(centre > 0, as_tuple=True)
+    if len(b) == 0:
+        zero = output.sum() * 0.0
+        return {"mask_bce": zero, "mask_dice": zero}
+    n_ids = int(cell_instance.max()) + 1
+    is_target = torch.zeros((len(centre), n_ids), dtype=torch.bool)
+    is_target[b, centre[b, r, c].long()] = True
+    bi, ri, ci = torch.nonzero((cell_instance > 0) & (centre == 0), as_tuple=True)
+    ids = cell_instance[bi, ri, ci].long()
+    counts = torch.zeros((len(centre), n_ids)).index_put_((bi, ids), torch.ones(len(bi)), accumulate=True)
+    drawn = is_target[bi, ids] & (torch.rand(len(bi)) < MASK_INTERIOR_SAMPLES / counts[bi, ids])
+    b, r, c = torch.cat([b, bi[drawn]]), torch.cat([r, ri[drawn]]), torch.cat([c, ci[drawn]])
+    ids = torch.cat([centre[centre > 0], cell_instance[bi[drawn], ri[drawn], ci[drawn]]])
+    features = output[b, 4 : 4 + MASK_FEATURES]
+    params = output[b, 4 + MASK_FEATURES :, r, c]
+    logits = dynamic_mask_logits(features, params, torch.stack([r, c], 1))
+    truth = (cell_instance[b] == ids[:, None, None]).float()
+    bce = F.binary_cross_entropy_with_logits(logits, truth)
+    prob = torch.sigmoid(logits).flatten(1)
+    truth = truth.flatten(1)
+    dice = 1 - (2 * (prob * truth).sum(1) + 1) / (prob.sum(1) + truth.sum(1) + 1)
+    return {"mask_bce": bce, "mask_dice": dice.mean()}
 
 
 def validate(net, samples: SegmentationSamples, confidence_threshold: float, batch_size: int = 4) -> dict:
@@ -821,6 +900,7 @@ def train_segmenter(
     widths: tuple[int, int, int, int, int] | None = None,
     decoder_width: int | None = None,
     depth: bool = False,
+    mask_head: bool = False,
     threads: int = 2,
     out: Path | None = None,
 ) -> int:
@@ -852,6 +932,9 @@ def train_segmenter(
         depth: train an RGB-D model: the sensor depth registered to the image is a fourth input (every image needs
             it: the simulator datasets have it, a COCO image through its "depth_file" key). RGB weights given as
             `init` are widened to take it, the depth starting with no effect on their output.
+        mask_head: give each peak its own mask from a dynamic mask head (CondInst: 1x1 layers whose weights are
+            predicted at the peak, applied to a shared mask feature map) instead of the offsets' votes; `init`
+            weights without one get it, newly initialised.
         threads: torch CPU threads.
         out: weights file to write; default pipeline/assets/rock_segmenter.pt (the one the pipeline loads).
     """
@@ -863,13 +946,14 @@ def train_segmenter(
 
     torch.set_num_threads(threads)
     config = None
-    if widths is not None or decoder_width is not None or depth:
+    if widths is not None or decoder_width is not None or depth or mask_head:
         base = load_model(init, fuse=False).config if init else RockNetConfig()
         config = replace(
             base,
             widths=base.widths if widths is None else tuple(widths),
             decoder_width=base.decoder_width if decoder_width is None else decoder_width,
             in_channels=4 if depth else base.in_channels,
+            mask_head=mask_head or base.mask_head,
         )
         if min(*config.widths, config.decoder_width) < 1 or (init and not at_least_as_wide(config, base)):
             print(

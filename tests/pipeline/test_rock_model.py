@@ -1,4 +1,5 @@
-"""RockNet: shapes, decoding of centre heatmap + offsets into instances, batch-norm folding, save and load."""
+"""RockNet: shapes, decoding of centre heatmap + offsets (or the dynamic mask head) into instances, batch-norm
+folding, save and load."""
 
 from __future__ import annotations
 
@@ -12,6 +13,10 @@ from pipeline.rock_model import (
     DEPTH_CLIP,
     DEPTH_MEAN_M,
     DEPTH_STD_M,
+    DYNAMIC_PARAMS,
+    MASK_COORD_SCALE_PX,
+    MASK_FEATURES,
+    MASK_HIDDEN,
     OFFSET_SCALE_PX,
     OUTPUT_STRIDE,
     RockNet,
@@ -19,9 +24,11 @@ from pipeline.rock_model import (
     RockNetModel,
     _suppress_ties,
     decode,
+    dynamic_mask_logits,
     fuse_batchnorm,
     load_model,
     normalise,
+    output_channels,
     save_model,
     widened,
 )
@@ -102,6 +109,75 @@ def test_decode_peaks_are_torch_max_pool_peaks() -> None:
             cells = [(int(y), int(x)) for y, x in zip(rows, cols, strict=True)]
             decoded = [(int(cy) // OUTPUT_STRIDE, int(cx) // OUTPUT_STRIDE) for cx, cy in instances.centres_px]
             assert decoded == cells and cells  # the same peaks in the same order; random maps at 0.6 have some
+
+
+def test_dynamic_mask_head_is_a_per_cell_mlp_on_features_and_coordinates_relative_to_its_peak() -> None:
+    generator = torch.Generator().manual_seed(4)
+    features = torch.randn((2, MASK_FEATURES, 5, 6), generator=generator)
+    params = torch.randn((2, DYNAMIC_PARAMS), generator=generator)
+    cells = torch.tensor([[1, 2], [4, 0]])
+    logits = dynamic_mask_logits(features, params, cells)
+    assert logits.shape == (2, 5, 6)
+    f, h = MASK_FEATURES, MASK_HIDDEN
+    for n in range(2):
+        w = params[n].numpy().astype(np.float64)
+        w1, w = w[: h * (f + 2)].reshape(h, f + 2), w[h * (f + 2) :]
+        b1, w = w[:h], w[h:]
+        w2, w = w[: h * h].reshape(h, h), w[h * h :]
+        b2, w = w[:h], w[h:]
+        w3, b3 = w[:h], w[h]
+        for y in range(5):
+            for x in range(6):
+                rel = [(x - int(cells[n, 1])) * OUTPUT_STRIDE, (y - int(cells[n, 0])) * OUTPUT_STRIDE]
+                v = np.concatenate([features[n, :, y, x].numpy(), np.array(rel) / MASK_COORD_SCALE_PX])
+                hidden = np.maximum(w2 @ np.maximum(w1 @ v + b1, 0) + b2, 0)
+                assert float(logits[n, y, x]) == pytest.approx(w3 @ hidden + b3, abs=1e-4)
+
+
+def _diamond_params(radius_px: float) -> torch.Tensor:
+    """Dynamic head parameters whose mask logit is radius - |dx| - |dy| (in MASK_COORD_SCALE_PX units) around the
+    peak: hidden units relu(+-dx), relu(+-dy), passed through, summed with weight -1."""
+    f, h = MASK_FEATURES, MASK_HIDDEN
+    w1, b1 = torch.zeros(h, f + 2), torch.zeros(h)
+    w1[0, f], w1[1, f], w1[2, f + 1], w1[3, f + 1] = 1.0, -1.0, 1.0, -1.0
+    w2, b2 = torch.eye(h), torch.zeros(h)
+    w3, b3 = -torch.ones(h), torch.tensor([radius_px / MASK_COORD_SCALE_PX])
+    return torch.cat([w1.flatten(), b1, w2.flatten(), b2, w3, b3])
+
+
+def test_decode_with_the_mask_head_gives_each_peak_its_mask_and_drops_duplicates() -> None:
+    config = RockNetConfig(mask_head=True)
+    s = 16
+    out = torch.full((1, output_channels(config), s, s), -10.0)
+    peaks = {(4, 4): (3.0, 14.0), (4, 9): (2.0, 14.0), (11, 11): (1.0, 10.0), (11, 12): (0.5, 12.0)}
+    for (r, c), (logit, radius_px) in peaks.items():
+        out[0, 0, r, c] = logit
+        out[0, 4 + MASK_FEATURES :, r, c] = _diamond_params(radius_px)
+    (inst,) = decode(out, config, confidence_threshold=0.6)  # (11, 12) scores 0.62, (11, 11) 0.73
+    # (11, 11) and (11, 12) draw nearly the same diamond: the weaker is a duplicate. The other two overlap little.
+    assert len(inst.scores) == 3
+    assert inst.scores == pytest.approx(torch.sigmoid(torch.tensor([3.0, 2.0, 1.0])).numpy(), abs=1e-4)
+    centre = [(4 * r + 1.5, 4 * c + 1.5) for r, c in [(4, 4), (4, 9), (11, 11)]]
+    assert inst.centres_px.tolist() == [[x, y] for y, x in centre]
+    for label, (y, x) in enumerate(centre, start=1):
+        assert inst.labels[round(y), round(x)] == label
+    assert inst.labels[17, 5] == 1 and inst.labels[17, 1] == 0  # 12.5 and 16.5 px from the first peak (14 px)
+    # Between the first two peaks (20 px apart, both 14 px diamonds) each pixel goes to the nearer: higher logit.
+    assert inst.labels[17, 26] == 1 and inst.labels[17, 30] == 2
+    assert inst.labels[45, 45] == 3 and inst.labels[45, 58] == 0  # the kept diamond is 10 px, not the dropped 12
+
+
+def test_a_net_given_the_mask_head_keeps_its_other_outputs() -> None:
+    torch.manual_seed(5)
+    net = RockNet(RockNetConfig(widths=(8, 8, 16, 16, 16), decoder_width=8)).eval()
+    config = RockNetConfig(widths=(8, 8, 16, 16, 16), decoder_width=8, mask_head=True)
+    with_head = widened(net, config).eval()
+    x = torch.randn(1, 3, 64, 64)
+    with torch.inference_mode():
+        out = with_head(x)
+        assert out.shape == (1, 4 + MASK_FEATURES + DYNAMIC_PARAMS, 16, 16) == (1, output_channels(config), 16, 16)
+        assert torch.equal(out[:, :4], net(x))
+        assert torch.allclose(fuse_batchnorm(with_head)(x), out, atol=1e-4)
 
 
 def test_fuse_batchnorm_keeps_outputs(tmp_path: Path) -> None:

@@ -57,8 +57,10 @@ def _step(no_depth_under_rock_2: bool = False, model: _SquareModel | None = None
             CameraResult(name, stride, np.diag([0.5, 0.5, 1.0]) @ K, g, z, g, g, z.astype(np.int32), 0.0, g, g)
         )
     frame = Frame(0, 0.0, tuple(cams), np.zeros(4))
-    params = PipelineParams(image_segmentation=ImageSegmentationParams(rois=(), min_mask_area_px=1, inference="sync"))
-    out = ImageSegmenter(model or _SquareModel()).segment(frame, tuple(results), np.eye(4), params)
+    seg = ImageSegmentationParams(rois=(), min_mask_area_px=1, inference="sync", confirm_below=0.6)
+    out = ImageSegmenter(model or _SquareModel()).segment(
+        frame, tuple(results), np.eye(4), PipelineParams(image_segmentation=seg)
+    )
     empty = np.zeros((0, 3), np.float32)
     result = Result(
         0,

@@ -16,11 +16,13 @@ from workbench.bag_messages import metres_to_millimetres, millimetres_to_metres
 from workbench.train_segmenter import (
     CocoImage,
     SegmentationSamples,
+    _stack,
     choose_threshold,
     coco_annotation,
     generate_sim_dataset,
     interior_centre,
     load_coco,
+    losses,
     make_targets,
     polygons_decode,
     rle_decode,
@@ -171,6 +173,9 @@ def test_make_targets_centre_offsets_and_foreground() -> None:
     assert t["offset"][:, 3, 3] == pytest.approx([(19 - 13.5) / 32, (24 - 13.5) / 32])
     assert t["offset_weight"][3, 3] == 1 and t["offset_weight"][0, 0] == 0
     assert t["fg"][3, 3] == 1.0 and t["fg"][2, 2] == pytest.approx(0.25)  # cell rows/cols 8-11: 2 x 2 of 16 px
+    # The mask head's targets: each cell's instance (by its centre pixel), and where rock 1's mask is to be drawn.
+    assert t["cell_instance"][3, 3] == 1 and t["cell_instance"][12, 12] == 2 and t["cell_instance"][0, 0] == 0
+    assert ((t["mask_centre"] == 1) == (t["heat"] == 1)).all() and not (t["mask_centre"] == 2).any()
 
 
 def _tiny_dataset(tmp_path: Path, n: int = 4, depth: bool = False) -> list[CocoImage]:
@@ -258,6 +263,36 @@ def test_train_widens_its_init_weights_to_the_config_it_is_given(tmp_path: Path)
     config = RockNetConfig(widths=(8, 12, 16, 24, 32), decoder_width=12)
     _train_tiny(images, out, init=init, config=config)
     assert load_model(out).config == config
+
+
+def test_the_mask_head_learns_an_image_s_masks_and_train_gives_init_weights_one(tmp_path: Path) -> None:
+    import torch
+
+    from pipeline.rock_model import RockNet, RockNetConfig, RockNetModel, load_model, normalise, save_model
+
+    torch.set_num_threads(1)
+    torch.manual_seed(6)
+    images = _tiny_dataset(tmp_path)
+    config = RockNetConfig(widths=(8, 8, 16, 16, 16), decoder_width=8, mask_head=True)
+    net = RockNet(config).train()
+    x, _, targets = _stack([SegmentationSamples(images, 64, augment=False).sample(0)])
+    targets = {k: torch.from_numpy(v) for k, v in targets.items()}
+    optimiser = torch.optim.Adam(net.parameters(), lr=0.01)
+    history = []
+    for _ in range(60):
+        parts = losses(net(normalise(x)), targets)
+        optimiser.zero_grad()
+        parts["total"].backward()
+        optimiser.step()
+        history.append(float(parts["mask_dice"].detach()))
+    assert history[-1] < 0.5 * history[0], history[::10]
+    init = tmp_path / "plain.pt"
+    save_model(init, RockNet(RockNetConfig(widths=(8, 8, 16, 16, 16), decoder_width=8)))
+    out = tmp_path / "masks.pt"
+    _train_tiny(images, out, init=init, config=config)
+    assert load_model(out).config.mask_head
+    (found,) = RockNetModel(out).predict(x, 0.0, 0.5)
+    assert found.labels.shape == (64, 64)
 
 
 def test_train_segmenter_refuses_widths_narrower_than_its_init_before_it_renders_data(
