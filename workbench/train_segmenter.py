@@ -145,12 +145,12 @@ validation split's gain did not carry over to the selection seeds.
 Those slivers have a heatmap peak but few pixels: their pixels' offsets vote for the neighbour's centre. A dynamic
 mask head (CondInst; `--mask-head`, pipeline/rock_model.py) gives each peak its own mask instead. Two runs:
 
-    workbench train-segmenter --init <the RGB-D weights above> --mask-head --sim-configs 240 --epochs 8 --crop 256
-        --lr 0.001 --seed 17
+    workbench train-segmenter --init <the RGB-D weights above> --mask-head --mask-interior-samples 0
+        --sim-configs 240 --epochs 8 --crop 256 --lr 0.001 --seed 17
         the head trained at the heatmap's positive cells only; best epoch 7 (validation AP50 0.93 at 0.75); threshold
         chosen 0.5 (AP50 0.98, exact count 93.9 %): 29.3 min
     workbench train-segmenter --init <those weights> --sim-configs 240 --epochs 6 --crop 256 --lr 0.0007 --seed 18
-        the head also trained at ~8 random cells of each rock (`MASK_INTERIOR_SAMPLES`), so that a second peak on a
+        the head also trained at ~8 random cells of each rock (`--mask-interior-samples`), so that a second peak on a
         rock draws the whole rock and mask NMS drops it; best epoch 6 (0.93 at 0.75); threshold chosen 0.5 (AP50 0.98,
         exact count 91.9 %): 31.2 min
 
@@ -159,10 +159,10 @@ frames, rocks-5 x 2, rocks-3 x 1; from a dump of the branch's labelled clouds, r
 setting): with no confirmation of weak detections (`image_segmentation.confirm_below` 0, which they now ship with)
 they count 212 of 240, 117 of 120 and 60 of 60 frames exactly and the first run's 216, 114 and 59; at 0.6, 210,
 115 and 59 and the first run's 209, 116 and 59; the RGB-D weights above, at their 0.6, 210 of 240 and 116 of 120
-(rocks-7, rocks-5). The slivers of rocks under others (973, 977) now have
-masks of their own; the splits and the merges of rocks lying partly under another are left. Trained at the
-positive cells only, a second peak on a rock drew a fragment; trained at its interior cells too, it still does
-where the rock's visible part is cut in two (949, 955, 961, 969), and mask NMS cannot drop a fragment. On the
+(rocks-7, rocks-5). The slivers of rocks under others (973, 977) now have masks of their own; the splits and the
+merges of rocks lying partly under another are left. Trained at the positive cells only, a second peak on a rock
+drew a fragment; trained at its interior cells too, it still does where the rock's visible part is cut in two (949,
+955, 961, 969), and mask NMS cannot drop a fragment. On the
 held-out seeds 1000-1029 (`workbench eval segmentation --branch img --configs 30 --frames 4`) they count 1 / 2 / 3 / 5
 / 7 rocks exactly in 100.0 / 99.17 / 100.0 / 97.50 / 95.00 % of frames (the RGB-D weights above: 100.0 / 99.17 /
 100.0 / 96.67 / 92.50 %), mask AP50 0.98 (0.98), 50.6 ms per image (the eval's median); `infer_masks`-like
@@ -648,10 +648,10 @@ def random_crop(
     return cropped, {k: v[..., rs : rs + cs, cc : cc + cs] for k, v in targets.items()}
 
 
-def losses(output, targets: dict) -> dict:
+def losses(output, targets: dict, interior_samples: int = 8) -> dict:
     """The network's losses: CenterNet focal loss on the heatmap, BCE + soft Dice on the foreground, L1 on the
-    offsets of the rock cells, and with the mask head BCE + Dice on the masks its dynamic head draws (torch tensors
-    in, a dict of scalar tensors out, "total" their weighted sum)."""
+    offsets of the rock cells, and with the mask head BCE + Dice on the masks its dynamic head draws
+    (`_mask_head_losses`; torch tensors in, a dict of scalar tensors out, "total" their weighted sum)."""
     import torch
     import torch.nn.functional as F
 
@@ -670,18 +670,15 @@ def losses(output, targets: dict) -> dict:
     parts = {"heat": focal, "fg_bce": bce, "fg_dice": dice, "offset": l1}
     total = focal + bce + dice + 2.0 * l1
     if output.shape[1] > 4:
-        parts |= _mask_head_losses(output, targets)
+        parts |= _mask_head_losses(output, targets, interior_samples)
         total = total + parts["mask_bce"] + parts["mask_dice"]
     return {"total": total} | parts
 
 
-MASK_INTERIOR_SAMPLES = 8  # cells per instance, on average, where the mask head also learns its mask
-
-
-def _mask_head_losses(output, targets: dict) -> dict:
+def _mask_head_losses(output, targets: dict, interior_samples: int) -> dict:
     """BCE and Dice (averaged over the positions) of the masks the dynamic head draws, against the cells of
     `cell_instance` that are the position's instance. The positions: each cell of `mask_centre` (where a rock's peak
-    should be) and about MASK_INTERIOR_SAMPLES random other cells of each of those rocks, so that a spurious second
+    should be) and about `interior_samples` random other cells of each of those rocks, so that a spurious second
     peak on a rock draws the whole rock too (and mask NMS drops it as a duplicate) instead of a fragment."""
     import torch
     import torch.nn.functional as F
@@ -699,7 +696,7 @@ def _mask_head_losses(output, targets: dict) -> dict:
     bi, ri, ci = torch.nonzero((cell_instance > 0) & (centre == 0), as_tuple=True)
     ids = cell_instance[bi, ri, ci].long()
     counts = torch.zeros((len(centre), n_ids)).index_put_((bi, ids), torch.ones(len(bi)), accumulate=True)
-    drawn = is_target[bi, ids] & (torch.rand(len(bi)) < MASK_INTERIOR_SAMPLES / counts[bi, ids])
+    drawn = is_target[bi, ids] & (torch.rand(len(bi)) < interior_samples / counts[bi, ids])
     b, r, c = torch.cat([b, bi[drawn]]), torch.cat([r, ri[drawn]]), torch.cat([c, ci[drawn]])
     ids = torch.cat([centre[centre > 0], cell_instance[bi[drawn], ri[drawn], ci[drawn]]])
     features = output[b, 4 : 4 + MASK_FEATURES]
@@ -804,12 +801,13 @@ def train(
     confidence_threshold: float = 0.75,
     init: Path | None = None,
     config: RockNetConfig | None = None,
+    mask_interior_samples: int = 8,
     log: Callable[[str], None] = print,
     progress: bool = True,
 ) -> list[dict]:
     """Train a RockNet (from scratch, or from the weights at `init`) and write the best epoch's weights to `out`.
     `config` sets the architecture; with `init`, its weights are widened to it (`widened`: the same output at the
-    start). Returns each epoch's losses and validation metrics."""
+    start). `mask_interior_samples`: see `_mask_head_losses`. Returns each epoch's losses and validation metrics."""
     import torch
 
     from pipeline.rock_model import RockNet, load_model, normalise, save_model, widened
@@ -842,7 +840,8 @@ def train(
             x, depth_m, targets = _stack([samples.sample(i) for i in batch])
             (x, depth_m), targets = random_crop((x, depth_m), targets, crop, rng)
             out_t = net(normalise(x, depth_m))
-            parts = losses(out_t, {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in targets.items()})
+            batch_targets = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in targets.items()}
+            parts = losses(out_t, batch_targets, mask_interior_samples)
             optimiser.zero_grad()
             parts["total"].backward()
             optimiser.step()
@@ -901,6 +900,7 @@ def train_segmenter(
     decoder_width: int | None = None,
     depth: bool = False,
     mask_head: bool = False,
+    mask_interior_samples: int = 8,
     threads: int = 2,
     out: Path | None = None,
 ) -> int:
@@ -935,6 +935,8 @@ def train_segmenter(
         mask_head: give each peak its own mask from a dynamic mask head (CondInst: 1x1 layers whose weights are
             predicted at the peak, applied to a shared mask feature map) instead of the offsets' votes; `init`
             weights without one get it, newly initialised.
+        mask_interior_samples: cells of each rock, on average, where the mask head also learns to draw the rock's
+            mask besides the cells where its peak should be (0: those only).
         threads: torch CPU threads.
         out: weights file to write; default pipeline/assets/rock_segmenter.pt (the one the pipeline loads).
     """
@@ -1006,6 +1008,7 @@ def train_segmenter(
         seed,
         init=init,
         config=config,
+        mask_interior_samples=mask_interior_samples,
     )
     best = max(history, key=lambda e: (e.get("val_ap50") or 0.0, -e.get("val_loss", 0.0)))
     print(f"training: {time.perf_counter() - t0:.0f} s; best epoch {best['epoch']} (val AP50 {best.get('val_ap50')})")
