@@ -14,12 +14,13 @@ foreground pixel votes for the centre its offset points to and joins the nearest
 contact line, not by a foreground gap.
 
 With `RockNetConfig.mask_head`, each peak draws its own mask instead (CondInst's dynamic mask head): the network
-also predicts a shared map of MASK_FEATURES mask features and, at every cell, the DYNAMIC_PARAMS weights of three 1x1
-layers; a peak's weights, applied to the features and to each cell's coordinates relative to the peak, give its mask
-logits. Grouping by votes loses a rock seen only as a sliver beside the rock on top of it (its pixels' offsets point
-at the neighbour's centre, so its peak keeps a few pixels), where a mask drawn from the sliver's own peak need not.
-A second peak on a rock that draws the rock's mask again is dropped as a duplicate by the masks' IoU
-(`mask_nms_iou`); one that draws only a part of it (a rock the arm or another rock cuts in two) is not.
+also outputs a shared map of MASK_FEATURES mask features and its decoder features, from which a 1x1 controller makes,
+at each peak only (`peak_params`), the DYNAMIC_PARAMS weights of three 1x1 layers; a peak's weights, applied to the
+mask features and to each cell's coordinates relative to the peak, give its mask logits. Grouping by votes loses a
+rock seen only as a sliver beside the rock on top of it (its pixels' offsets point at the neighbour's centre, so its
+peak keeps a few pixels), where a mask drawn from the sliver's own peak need not. A second peak on a rock that draws
+the rock's mask again is dropped as a duplicate by the masks' IoU (`mask_nms_iou`); one that draws only a part of it
+(a rock the arm or another rock cuts in two) is not.
 
 RGB-D weights (`RockNetConfig.in_channels` 4) also take the sensor depth registered to the image, letterboxed like
 it (nearest pixel) and normalised to a fourth input channel: the image alone does not always show where a rock ends
@@ -119,8 +120,18 @@ DYNAMIC_PARAMS = sum(int(np.prod(shape)) for shape in _DYNAMIC_SHAPES)  # 169
 
 def output_channels(config: RockNetConfig) -> int:
     """Channels of a RockNet's output: heatmap, foreground and offset (4), then with the mask head its shared mask
-    features and the dynamic head's parameters at each cell."""
-    return 4 + (MASK_FEATURES + DYNAMIC_PARAMS if config.mask_head else 0)
+    features and the decoder features the controller turns into a peak's dynamic head parameters."""
+    return 4 + (MASK_FEATURES + config.decoder_width if config.mask_head else 0)
+
+
+def peak_params(
+    output: torch.Tensor, controller: nn.Conv2d, b: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor
+) -> torch.Tensor:
+    """(B, output_channels, s, s) output of a net with the mask head, its 1x1 `controller` and (N,) cells (image,
+    row, col) -> (N, DYNAMIC_PARAMS) the dynamic head's parameters there: the controller applied at those cells only,
+    not over the whole map (at 480 px that would cost ~a quarter of the network's time, for the few peaks)."""
+    features = output[b, 4 + MASK_FEATURES :, rows, cols]  # (N, decoder_width)
+    return F.linear(features, controller.weight.flatten(1), controller.bias)
 
 
 def dynamic_mask_logits(features: torch.Tensor, params: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
@@ -147,7 +158,7 @@ def dynamic_mask_logits(features: torch.Tensor, params: torch.Tensor, cells: tor
 
 class RockNet(nn.Module):
     """(B, C, S, S) normalised RGB (and depth, C = 4) -> (B, output_channels, S/4, S/4): heatmap logit, foreground
-    logit, offset (dx, dy) [, mask features, dynamic mask head parameters]."""
+    logit, offset (dx, dy) [, mask features, decoder features (`peak_params` turns them into a peak's mask head)]."""
 
     def __init__(self, config: RockNetConfig | None = None) -> None:
         super().__init__()
@@ -173,6 +184,8 @@ class RockNet(nn.Module):
         nn.init.constant_(self.head.bias, 0.0)
         with torch.no_grad():
             self.head.bias[0] = -2.19  # prior 0.1 on the heatmap (CenterNet)
+        self.mask_features: nn.Module | None = None
+        self.controller: nn.Conv2d | None = None
         if config.mask_head:
             self.mask_features = nn.Sequential(
                 _conv(d, 2 * MASK_FEATURES), nn.Conv2d(2 * MASK_FEATURES, MASK_FEATURES, 1)
@@ -190,9 +203,9 @@ class RockNet(nn.Module):
         p = self.smooth16(self.lat16(c16) + F.interpolate(p, size=c16.shape[-2:], mode="nearest"))
         p = self.smooth8(self.lat8(c8) + F.interpolate(p, size=c8.shape[-2:], mode="nearest"))
         p = self.smooth4(self.lat4(c4) + F.interpolate(p, size=c4.shape[-2:], mode="nearest"))
-        if not self.config.mask_head:
+        if self.mask_features is None:
             return self.head(p)
-        return torch.cat([self.head(p), self.mask_features(p), self.controller(p)], dim=1)
+        return torch.cat([self.head(p), self.mask_features(p), p], dim=1)
 
 
 def fuse_batchnorm(model: nn.Module) -> nn.Module:
@@ -306,11 +319,14 @@ def decode(
     confidence_threshold: float,
     mask_threshold: float = 0.5,
     size: int | None = None,
+    controller: nn.Conv2d | None = None,
 ) -> list[Instances]:
     """(B, output_channels, s, s) network output -> per image the instances at the input resolution (size = 4 s by
-    default). Without the mask head, each foreground pixel joins the peak its offset votes for; with it, each peak
-    has its own mask, duplicates are suppressed (`mask_nms_iou`) and a pixel that several masks claim goes to the
-    one whose logit is highest there."""
+    default). Without the mask head, each foreground pixel joins the peak its offset votes for; with it (the net's
+    `controller` then needed), each peak has its own mask, duplicates are suppressed (`mask_nms_iou`) and a pixel
+    that several masks claim goes to the one whose logit is highest there."""
+    if config.mask_head and controller is None:
+        raise ValueError("decode: a RockNet with the mask head needs its controller")
     size = size or output.shape[-1] * OUTPUT_STRIDE
     heat = torch.sigmoid(output[:, 0:1])
     k = 2 * config.peak_radius + 1
@@ -319,18 +335,11 @@ def decode(
     window = np.ones((k, k), np.uint8)
     pooled = torch.from_numpy(np.stack([cv2.dilate(h, window) for h in heat[:, 0].numpy()]))[:, None]
     peaks = (pooled == heat) & (heat >= confidence_threshold)
-    # Foreground probability and offsets at the input resolution (align_corners=False: cell i covers pixels
-    # [4 i, 4 i + 4), its centre at 4 i + 1.5).
-    up = None
-    if not config.mask_head:
-        up = F.interpolate(output[:, 1:4], size=(size, size), mode="bilinear", align_corners=False)
     out = []
     for b in range(output.shape[0]):
         rows, cols = _suppress_ties(*torch.nonzero(peaks[b, 0], as_tuple=True), heat[b, 0], config.peak_radius)
-        labels = np.zeros((size, size), np.int32)
         if config.mask_head:
-            rows, cols, labels = _peak_mask_labels(output[b], rows, cols, config, mask_threshold, size)
-        scores = heat[b, 0, rows, cols].numpy().astype(np.float32)
+            rows, cols, labels = _peak_mask_labels(output, b, rows, cols, controller, config, mask_threshold, size)
         centres = np.stack(
             [
                 cols.numpy() * OUTPUT_STRIDE + (OUTPUT_STRIDE - 1) / 2,
@@ -338,42 +347,56 @@ def decode(
             ],
             axis=1,
         ).astype(np.float32)
-        if up is not None:
-            fg = torch.sigmoid(up[b, 0]) >= mask_threshold
-            ys, xs = torch.nonzero(fg, as_tuple=True)
-            if len(scores) and len(ys):
-                votes = torch.stack([xs.float(), ys.float()], 1) + up[b, 1:3, ys, xs].T * OFFSET_SCALE_PX
-                dist = torch.cdist(votes, torch.from_numpy(centres))
-                best, nearest = dist.min(dim=1)
-                keep = best <= config.max_vote_distance_px
-                labels[ys[keep].numpy(), xs[keep].numpy()] = nearest[keep].numpy() + 1
+        if not config.mask_head:
+            labels = _vote_labels(output[b], centres, config, mask_threshold, size)
+        scores = heat[b, 0, rows, cols].numpy().astype(np.float32)
         out.append(Instances(labels, scores, centres.reshape(-1, 2)))
     return out
 
 
+def _vote_labels(
+    output: torch.Tensor, centres: np.ndarray, config: RockNetConfig, mask_threshold: float, size: int
+) -> np.ndarray:
+    """One image's (4, s, s) output and its peaks' (P, 2) centres [input px] -> the (size, size) label image of the
+    foreground pixels whose offsets vote within `max_vote_distance_px` of a centre (label i + 1: peak i)."""
+    labels = np.zeros((size, size), np.int32)
+    # Foreground probability and offsets at the input resolution (align_corners=False: cell i covers pixels
+    # [4 i, 4 i + 4), its centre at 4 i + 1.5).
+    up = F.interpolate(output[None, 1:4], size=(size, size), mode="bilinear", align_corners=False)[0]
+    ys, xs = torch.nonzero(torch.sigmoid(up[0]) >= mask_threshold, as_tuple=True)
+    if len(centres) and len(ys):
+        votes = torch.stack([xs.float(), ys.float()], 1) + up[1:3, ys, xs].T * OFFSET_SCALE_PX
+        best, nearest = torch.cdist(votes, torch.from_numpy(centres)).min(dim=1)
+        keep = best <= config.max_vote_distance_px
+        labels[ys[keep].numpy(), xs[keep].numpy()] = nearest[keep].numpy() + 1
+    return labels
+
+
 def _peak_mask_labels(
     output: torch.Tensor,
+    b: int,
     rows: torch.Tensor,
     cols: torch.Tensor,
+    controller: nn.Conv2d,
     config: RockNetConfig,
     mask_threshold: float,
     size: int,
 ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
-    """One image's (C, s, s) output and its peaks (by decreasing score) -> the peaks left after mask NMS and the
-    (size, size) label image of their masks (label i + 1: peak i)."""
+    """Image `b` of the (B, C, s, s) output and its peaks (by decreasing score) -> the peaks left after mask NMS and
+    the (size, size) label image of their masks (label i + 1: peak i)."""
+    labels = np.zeros((size, size), np.int32)
     if len(rows) == 0:
-        return rows, cols, np.zeros((size, size), np.int32)
-    features = output[4 : 4 + MASK_FEATURES][None].expand(len(rows), -1, -1, -1)
-    params = output[4 + MASK_FEATURES :, rows, cols].T
+        return rows, cols, labels
+    features = output[b, 4 : 4 + MASK_FEATURES][None].expand(len(rows), -1, -1, -1)
+    params = peak_params(output, controller, torch.full_like(rows, b), rows, cols)
     logits = dynamic_mask_logits(features, params, torch.stack([rows, cols], 1))
     threshold = float(np.log(mask_threshold / (1.0 - mask_threshold)))
     keep = _mask_nms(logits >= threshold, config.mask_nms_iou)
     rows, cols, logits = rows[keep], cols[keep], logits[keep]
-    if len(rows) == 0:
-        return rows, cols, np.zeros((size, size), np.int32)
-    up = F.interpolate(logits[None], size=(size, size), mode="bilinear", align_corners=False)[0]
-    best, owner = up.max(dim=0)
-    labels = torch.where(best >= threshold, owner + 1, 0).to(torch.int32).numpy()
+    if len(rows):
+        up = F.interpolate(logits[None], size=(size, size), mode="bilinear", align_corners=False)[0]
+        best, owner = up.max(dim=0)
+        labels = torch.where(best >= threshold, owner + 1, 0).to(torch.int32).numpy()
     return rows, cols, labels
 
 
@@ -435,4 +458,6 @@ class RockNetModel:
             raise ValueError(f"RockNet: RGB-D weights need depth of shape {inputs.shape[:3]}, got {got}")
         with torch.inference_mode():
             out = self.net(normalise(inputs, depth_m if self.uses_depth else None))
-            return decode(out, self.net.config, confidence_threshold, mask_threshold, inputs.shape[1])
+            return decode(
+                out, self.net.config, confidence_threshold, mask_threshold, inputs.shape[1], self.net.controller
+            )

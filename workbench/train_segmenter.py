@@ -497,8 +497,9 @@ def make_targets(inst: np.ndarray, stride: int = 4, offset_scale_px: float = 32.
         # The centre's cell and its 8 neighbours are all positives: which cell holds an interior centre is ambiguous
         # by about one, and a plateau lets confident peaks reach the paper's 0.75 threshold.
         r, c = min(cy // stride, s - 1), min(cx // stride, s - 1)
-        heat[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2] = 1.0
-        mask_centre[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2] = k
+        plateau = slice(max(r - 1, 0), r + 2), slice(max(c - 1, 0), c + 2)
+        heat[plateau] = 1.0
+        mask_centre[plateau] = k
     return {
         "heat": heat,
         "fg": fg,
@@ -648,10 +649,14 @@ def random_crop(
     return cropped, {k: v[..., rs : rs + cs, cc : cc + cs] for k, v in targets.items()}
 
 
-def losses(output, targets: dict, interior_samples: int = 8) -> dict:
+MASK_INTERIOR_SAMPLES = 8  # default of `--mask-interior-samples` (see `_mask_head_losses`)
+
+
+def losses(output, targets: dict, controller=None, interior_samples: int = MASK_INTERIOR_SAMPLES) -> dict:
     """The network's losses: CenterNet focal loss on the heatmap, BCE + soft Dice on the foreground, L1 on the
-    offsets of the rock cells, and with the mask head BCE + Dice on the masks its dynamic head draws
-    (`_mask_head_losses`; torch tensors in, a dict of scalar tensors out, "total" their weighted sum)."""
+    offsets of the rock cells, and with the mask head (its `controller` then needed) BCE + Dice on the masks its
+    dynamic head draws (`_mask_head_losses`; torch tensors in, a dict of scalar tensors out, "total" their weighted
+    sum)."""
     import torch
     import torch.nn.functional as F
 
@@ -669,13 +674,13 @@ def losses(output, targets: dict, interior_samples: int = 8) -> dict:
     l1 = ((output[:, 2:4] - targets["offset"]).abs().sum(1) * w).sum() / w.sum().clamp(min=1)
     parts = {"heat": focal, "fg_bce": bce, "fg_dice": dice, "offset": l1}
     total = focal + bce + dice + 2.0 * l1
-    if output.shape[1] > 4:
-        parts |= _mask_head_losses(output, targets, interior_samples)
+    if controller is not None:
+        parts |= _mask_head_losses(output, targets, controller, interior_samples)
         total = total + parts["mask_bce"] + parts["mask_dice"]
     return {"total": total} | parts
 
 
-def _mask_head_losses(output, targets: dict, interior_samples: int) -> dict:
+def _mask_head_losses(output, targets: dict, controller, interior_samples: int) -> dict:
     """BCE and Dice (averaged over the positions) of the masks the dynamic head draws, against the cells of
     `cell_instance` that are the position's instance. The positions: each cell of `mask_centre` (where a rock's peak
     should be) and about `interior_samples` random other cells of each of those rocks, so that a spurious second
@@ -683,25 +688,25 @@ def _mask_head_losses(output, targets: dict, interior_samples: int) -> dict:
     import torch
     import torch.nn.functional as F
 
-    from pipeline.rock_model import MASK_FEATURES, dynamic_mask_logits
+    from pipeline.rock_model import MASK_FEATURES, dynamic_mask_logits, peak_params
 
     centre, cell_instance = targets["mask_centre"], targets["cell_instance"]
     b, r, c = torch.nonzero(centre > 0, as_tuple=True)
     if len(b) == 0:
         zero = output.sum() * 0.0
         return {"mask_bce": zero, "mask_dice": zero}
+    centre_ids = centre[b, r, c].long()
     n_ids = int(cell_instance.max()) + 1
     is_target = torch.zeros((len(centre), n_ids), dtype=torch.bool)
-    is_target[b, centre[b, r, c].long()] = True
+    is_target[b, centre_ids] = True
     bi, ri, ci = torch.nonzero((cell_instance > 0) & (centre == 0), as_tuple=True)
     ids = cell_instance[bi, ri, ci].long()
     counts = torch.zeros((len(centre), n_ids)).index_put_((bi, ids), torch.ones(len(bi)), accumulate=True)
     drawn = is_target[bi, ids] & (torch.rand(len(bi)) < interior_samples / counts[bi, ids])
     b, r, c = torch.cat([b, bi[drawn]]), torch.cat([r, ri[drawn]]), torch.cat([c, ci[drawn]])
-    ids = torch.cat([centre[centre > 0], cell_instance[bi[drawn], ri[drawn], ci[drawn]]])
+    ids = torch.cat([centre_ids, ids[drawn]])
     features = output[b, 4 : 4 + MASK_FEATURES]
-    params = output[b, 4 + MASK_FEATURES :, r, c]
-    logits = dynamic_mask_logits(features, params, torch.stack([r, c], 1))
+    logits = dynamic_mask_logits(features, peak_params(output, controller, b, r, c), torch.stack([r, c], 1))
     truth = (cell_instance[b] == ids[:, None, None]).float()
     bce = F.binary_cross_entropy_with_logits(logits, truth)
     prob = torch.sigmoid(logits).flatten(1)
@@ -734,12 +739,14 @@ def validate_thresholds(
             items = [samples.sample(i) for i in idx]
             x, depth, targets = _stack(items)
             out = net(normalise(x, depth))
-            loss += float(losses(out, {k: torch.from_numpy(v) for k, v in targets.items()})["total"]) * len(idx)
+            loss += float(
+                losses(out, {k: torch.from_numpy(v) for k, v in targets.items()}, net.controller)["total"]
+            ) * len(idx)
             n += len(idx)
             truths = [item.instances for item in items]
             true_counts = [int((np.bincount(inst.ravel())[1:] >= MIN_TRUE_AREA_PX).sum()) for inst in truths]
             for threshold in confidence_thresholds:
-                predictions = decode(out, net.config, threshold)
+                predictions = decode(out, net.config, threshold, controller=net.controller)
                 for inst, true_count, pred in zip(truths, true_counts, predictions, strict=True):
                     area = np.bincount(pred.labels.ravel(), minlength=len(pred.scores) + 1)[1:]
                     keep = np.flatnonzero(area >= MIN_TRUE_AREA_PX)
@@ -801,7 +808,7 @@ def train(
     confidence_threshold: float = 0.75,
     init: Path | None = None,
     config: RockNetConfig | None = None,
-    mask_interior_samples: int = 8,
+    mask_interior_samples: int = MASK_INTERIOR_SAMPLES,
     log: Callable[[str], None] = print,
     progress: bool = True,
 ) -> list[dict]:
@@ -841,7 +848,7 @@ def train(
             (x, depth_m), targets = random_crop((x, depth_m), targets, crop, rng)
             out_t = net(normalise(x, depth_m))
             batch_targets = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in targets.items()}
-            parts = losses(out_t, batch_targets, mask_interior_samples)
+            parts = losses(out_t, batch_targets, net.controller, mask_interior_samples)
             optimiser.zero_grad()
             parts["total"].backward()
             optimiser.step()
@@ -900,7 +907,7 @@ def train_segmenter(
     decoder_width: int | None = None,
     depth: bool = False,
     mask_head: bool = False,
-    mask_interior_samples: int = 8,
+    mask_interior_samples: int = MASK_INTERIOR_SAMPLES,
     threads: int = 2,
     out: Path | None = None,
 ) -> int:

@@ -150,10 +150,21 @@ def test_decode_with_the_mask_head_gives_each_peak_its_mask_and_drops_duplicates
     s = 16
     out = torch.full((1, output_channels(config), s, s), -10.0)
     peaks = {(4, 4): (3.0, 14.0), (4, 9): (2.0, 14.0), (11, 11): (1.0, 10.0), (11, 12): (0.5, 12.0)}
-    for (r, c), (logit, radius_px) in peaks.items():
+    # Peak k's decoder features are the k-th unit vector, and the controller's k-th column is its head's parameters.
+    controller = torch.nn.Conv2d(config.decoder_width, DYNAMIC_PARAMS, 1)
+    torch.nn.init.zeros_(controller.weight)
+    torch.nn.init.zeros_(controller.bias)
+    for k, ((r, c), (logit, radius_px)) in enumerate(peaks.items()):
         out[0, 0, r, c] = logit
-        out[0, 4 + MASK_FEATURES :, r, c] = _diamond_params(radius_px)
-    (inst,) = decode(out, config, confidence_threshold=0.6)  # (11, 12) scores 0.62, (11, 11) 0.73
+        out[0, 4 + MASK_FEATURES :, r, c] = 0.0
+        out[0, 4 + MASK_FEATURES + k, r, c] = 1.0
+        with torch.no_grad():
+            controller.weight[:, k, 0, 0] = _diamond_params(radius_px)
+    with pytest.raises(ValueError, match="needs its controller"):
+        decode(out, config, confidence_threshold=0.6)
+    (inst,) = decode(
+        out, config, confidence_threshold=0.6, controller=controller
+    )  # (11, 12) scores 0.62, (11, 11) 0.73
     # (11, 11) and (11, 12) draw nearly the same diamond: the weaker is a duplicate. The other two overlap little.
     assert len(inst.scores) == 3
     assert inst.scores == pytest.approx(torch.sigmoid(torch.tensor([3.0, 2.0, 1.0])).numpy(), abs=1e-4)
@@ -175,7 +186,7 @@ def test_a_net_given_the_mask_head_keeps_its_other_outputs() -> None:
     x = torch.randn(1, 3, 64, 64)
     with torch.inference_mode():
         out = with_head(x)
-        assert out.shape == (1, 4 + MASK_FEATURES + DYNAMIC_PARAMS, 16, 16) == (1, output_channels(config), 16, 16)
+        assert out.shape == (1, 4 + MASK_FEATURES + 8, 16, 16) == (1, output_channels(config), 16, 16)
         assert torch.equal(out[:, :4], net(x))
         assert torch.allclose(fuse_batchnorm(with_head)(x), out, atol=1e-4)
 

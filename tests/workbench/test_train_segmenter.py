@@ -280,7 +280,7 @@ def test_the_mask_head_learns_an_image_s_masks_and_train_gives_init_weights_one(
     optimiser = torch.optim.Adam(net.parameters(), lr=0.01)
     history = []
     for _ in range(60):
-        parts = losses(net(normalise(x)), targets)
+        parts = losses(net(normalise(x)), targets, net.controller)
         optimiser.zero_grad()
         parts["total"].backward()
         optimiser.step()
