@@ -36,7 +36,7 @@ from pipeline.config import ConfigError, RobotCalibration, from_dict, read_mappi
 from pipeline.frames import CameraFrame, Frame, check_transform
 from pipeline.geometry import invert, make_T, transform_points, unproject
 from pipeline.o3d import o3d
-from pipeline.robot import Robot
+from pipeline.robot import Robot, Role
 
 # ---------------------------------------------------------------------------------------------------------------
 # Camera extrinsics by ICP
@@ -326,13 +326,13 @@ class KeypointModel:
         axis: the arm's side surfaces at the joint, where the pins are clicked."""
         meshes = robot.link_meshes()
         names, links, axes, widths = [], [], [], []
-        for i in range(1, len(robot.joint_names)):  # the swing joint is left out, as in the paper
-            link = int(np.flatnonzero(robot.q_index == i)[0])
+        for role in (Role.BOOM, Role.ARM, Role.HAMMER):  # the swing joint is left out, as in the paper
+            link = int(np.flatnonzero(robot.q_index == role)[0])
             axis = robot.axis[link]
             v = meshes.get(robot.link_names[link], (np.zeros((0, 3)), None))[0]
             near = v[np.linalg.norm(v, axis=1) < radius_m]
             d = (near if len(near) else v) @ axis
-            names.append(robot.joint_names[i])
+            names.append(robot.joint_names[role])
             links.append(link)
             axes.append(axis)
             widths.append((min(d.min(), 0.0), max(d.max(), 0.0)) if len(d) else (0.0, 0.0))

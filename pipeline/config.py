@@ -153,28 +153,35 @@ class BackgroundParams(_Section):
 
 @dataclass(frozen=True)
 class WorkspaceParams(_Section):
-    """The cylindrical sector about the swing axis that the hammer can work in (paper, "Workspace filter")."""
+    """The cylindrical sector about the swing axis that the hammer can work in (paper, "Workspace filter"), in the
+    swing joint's frame (z its axis). A rig gives it or the workbench derives it from the rig (pipeline/rig.py)."""
 
-    r_min_m: float = 0.9
-    """Smallest radial distance from the swing axis kept (inside it: the cab and tracks)."""
-    r_max_m: float = 3.3
+    r_min_m: float
+    """Smallest radial distance from the swing axis kept (inside it: the machine's own body)."""
+    r_max_m: float
     """Largest radial distance kept (the chisel's reach)."""
-    theta_min_rad: float = -1.0
+    theta_min_rad: float
     """Smallest swing-frame azimuth atan2(y, x) kept."""
-    theta_max_rad: float = 1.0
+    theta_max_rad: float
     """Largest azimuth kept."""
+    floor_offset_m: float
+    """Floor plane: points p with floor_normal . p = floor_offset_m."""
+    roof_offset_m: float
+    """Roof plane: points p with roof_normal . p = roof_offset_m; points must lie below it."""
     floor_normal: tuple[float, float, float] = (0.0, 0.0, 1.0)
     """Floor plane normal in the swing-axis frame (pointing into the workspace)."""
-    floor_offset_m: float = -0.36
-    """Floor plane: points p with floor_normal . p = floor_offset_m (the simulated excavator's swing frame is 0.36 m
-    above the floor)."""
     z_min_m: float = 0.05
     """Points must be more than this above the floor plane (the floor itself is removed)."""
     roof_normal: tuple[float, float, float] = (0.0, 0.0, 1.0)
     """Roof plane normal in the swing-axis frame (pointing out of the workspace, up)."""
-    roof_offset_m: float = 2.4
-    """Roof plane: points p with roof_normal . p = roof_offset_m; points must lie below it (the simulated lab's roof
-    cameras are 2.9 m above the floor)."""
+
+    def _check(self) -> None:
+        if not 0 <= self.r_min_m < self.r_max_m:
+            raise ConfigError(f"workspace: expected 0 <= r_min_m < r_max_m, got {self.r_min_m} and {self.r_max_m}")
+        if not self.theta_min_rad < self.theta_max_rad:
+            raise ConfigError(
+                f"workspace: expected theta_min_rad < theta_max_rad, got {self.theta_min_rad} and {self.theta_max_rad}"
+            )
 
 
 @dataclass(frozen=True)
@@ -255,10 +262,10 @@ class ImageSegmentationParams(_Section):
     """Detections below this score are dropped. None: the model's own. An RTMDet export's is the paper's 0.75
     (table "RTMDet parameters"); a RockNet's is chosen on its validation split when it is trained and kept with its
     weights (a centre heatmap's peak is not RTMDet's score: at 0.75 the shipped weights miss rocks)."""
-    rois: tuple[tuple[str, int, int, int, int], ...] = (("left", 250, 96, 680, 520), ("right", 280, 96, 712, 520))
+    rois: tuple[tuple[str, int, int, int, int], ...] = ()
     """Per camera, its region of interest around the grate: (camera name, x0, y0, x1, y1) [px of the full image, end
-    exclusive], fixed and calibrated offline; a camera without one uses its whole image, a ROI is clipped to the
-    image. Defaults: the simulated cameras' view of the grate and of 0.5 m above it, plus a margin."""
+    exclusive], fixed and calibrated offline; a camera without one here uses the rig's, else its whole image; a ROI
+    is clipped to the image."""
     model: str = ""
     """The segmentation model: "" = the shipped RockNet weights (pipeline/assets/rock_segmenter.pt); a path to other
     RockNet weights (.pt, from `workbench train-segmenter`) or to an ONNX export of an RTMDet-Ins model (.onnx,
@@ -397,7 +404,8 @@ class PipelineParams:
     bilateral: BilateralParams = field(default_factory=BilateralParams)
     self_filter: SelfFilterParams = field(default_factory=SelfFilterParams)
     background: BackgroundParams = field(default_factory=BackgroundParams)
-    workspace: WorkspaceParams = field(default_factory=WorkspaceParams)
+    workspace: WorkspaceParams | None = None
+    """The workspace filter's sector; None: the rig's (given in it or derived from it)."""
     grizzly: GrizzlyFilterParams = field(default_factory=GrizzlyFilterParams)
     rock_segmentation: RockSegmentationParams = field(default_factory=RockSegmentationParams)
     image_segmentation: ImageSegmentationParams = field(default_factory=ImageSegmentationParams)
@@ -487,7 +495,8 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
 
 
 def from_dict(cls: type[T], data: Any, path: str = "params") -> T:
-    """Build `cls` from a (possibly partial) dict; missing fields keep their defaults, unknown ones are an error."""
+    """Build `cls` from a (possibly partial) dict; missing fields keep their defaults, unknown ones and missing
+    required ones are an error."""
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
@@ -495,6 +504,13 @@ def from_dict(cls: type[T], data: Any, path: str = "params") -> T:
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ConfigError(f"{path}: unknown field(s) {', '.join(unknown)}; known: {', '.join(fields)}")
+    required = [
+        name
+        for name, f in fields.items()
+        if f.init and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    ]
+    if missing := [name for name in required if name not in data]:
+        raise ConfigError(f"{path}: missing field(s) {', '.join(missing)}")
     kwargs = {name: _convert(value, hints[name], f"{path}.{name}") for name, value in data.items()}
     try:
         return cls(**kwargs)
@@ -534,6 +550,43 @@ def load_params(path: Path) -> PipelineParams:
 
 
 @dataclass(frozen=True)
+class JointRoles:
+    """The URDF joint that plays each role of the 4-DOF hammer; q holds their readings in this order."""
+
+    swing: str
+    """Turns the whole arm about a vertical axis (the first actuated joint from the base)."""
+    boom: str
+    """Raises the boom."""
+    arm: str
+    """Folds the arm (stick) at the boom's end."""
+    hammer: str
+    """Pitches the hammer at the arm's end."""
+
+
+@dataclass(frozen=True)
+class ChiselShape:
+    """What of the hammer touches the rock in a pressing trial, in the tip frame (tip at z = 0, z up the chisel): a
+    cone point, the shank above it and the bottom of the hammer body."""
+
+    point_length_m: float
+    """Length of the cone point [m]."""
+    point_tip_radius_m: float
+    """Radius of the point's blunt end [m]."""
+    shank_radius_m: float
+    """Radius of the chisel's shank, where the point widens to [m]."""
+    shank_top_m: float
+    """Height of the shank's top above the tip [m]."""
+    body_bottom_m: float
+    """Height of the hammer body's bottom above the tip [m]."""
+    body_top_m: float
+    """Height of the hammer body's top above the tip [m]."""
+    body_radius_m: float
+    """Radius of the hammer body [m]."""
+    mass_kg: float
+    """The moving mass the rock feels (the chisel and a share of the hammer) [kg]."""
+
+
+@dataclass(frozen=True)
 class MachineDescription:
     """The machine the pipeline works for: nothing about a particular excavator is hard-coded elsewhere."""
 
@@ -541,14 +594,24 @@ class MachineDescription:
     """URDF with triangle-mesh links (paths in it are relative to the URDF's folder)."""
     cylinders: Path
     """YAML with the hydraulic cylinders' pin points and radii (URDF cannot express closed chains)."""
-    joint_names: tuple[str, str, str, str]
-    """The four actuated joints in the order of q: swing, boom, arm, hammer."""
+    joints: JointRoles
+    """The four actuated joints by role (swing, boom, arm, hammer): the order of q."""
     tip_frame: str
     """The chisel-tip frame (a URDF link, usually massless, on the hammer)."""
+    chisel_link: str
+    """The link that carries the chisel (the hammer's): its frame and the tip frame give the strike axis."""
+    chisel: ChiselShape | None = None
+    """The chisel's shape, for the pressing trials (which need it); None: no pressing trials on this machine."""
     base_frame: str = "base"
     """The robot base link."""
     home_q: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     """The parked configuration (hammer raised, clear of the grate)."""
+
+    @property
+    def joint_names(self) -> tuple[str, str, str, str]:
+        """The actuated joints in the order of q: swing, boom, arm, hammer."""
+        r = self.joints
+        return (r.swing, r.boom, r.arm, r.hammer)
 
 
 def load_machine(path: Path) -> MachineDescription:

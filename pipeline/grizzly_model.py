@@ -1,6 +1,6 @@
 """The steel grate ("grizzly") as the pipeline knows it (paper, "Point cloud filters": box filter, grizzly filter).
 
-- `GrizzlyDescription`: where the grate and the box around it are, read from the grizzly file.
+- `GrizzlyDescription`: where the grate and the box around it are (the rig's grate, pipeline/rig.py).
 - `box_filter`: keep the points inside that box, SDF_box(p_box, s) <= 0.
 - `GrizzlyModel`, `build_grizzly_model`: the grate model P_grizzly, fused from snapshots of the empty grate,
   box-filtered and voxelised, and its k-means boxes B_box; built offline, stored as arrays in an .npz file.
@@ -22,7 +22,7 @@ from scipy.cluster.vq import kmeans2
 from scipy.spatial import cKDTree
 
 from pipeline.clouds import voxelise
-from pipeline.config import ConfigError, GrizzlyFilterParams, read_mapping
+from pipeline.config import GrizzlyFilterParams
 from pipeline.geometry import invert, padded_to_bucket, transform_points
 from pipeline.sdf import box_sdf
 from pipeline.shapes import Bool, Float, checked
@@ -53,44 +53,6 @@ class GrizzlyDescription:
     def T_grizzly_box(self) -> np.ndarray:
         """(4, 4) the box in the grizzly frame, the frame the model is built in."""
         return invert(self.T_base_grizzly) @ self.T_base_box
-
-
-def load_grizzly_description(path: Path) -> GrizzlyDescription:
-    """Read a grizzly file (`T_base_grizzly`, `box_filter: {T_base_box, half_extents_m}`); a bad entry raises
-    `ConfigError` naming the file and the field. Other entries (the grate's bar sizes) are the simulator's."""
-    path = Path(path)
-    data = read_mapping(path)
-    box = data.get("box_filter")
-    if not isinstance(box, dict):
-        raise ConfigError(f"{path}: box_filter: expected a mapping with T_base_box and half_extents_m, got {box!r}")
-    half_extents = _array(path, "box_filter.half_extents_m", box.get("half_extents_m"), (3,))
-    if np.any(half_extents <= 0):
-        raise ConfigError(f"{path}: box_filter.half_extents_m: expected 3 positive numbers, got {half_extents}")
-    return GrizzlyDescription(
-        T_base_grizzly=_rigid(path, "T_base_grizzly", data.get("T_base_grizzly")),
-        T_base_box=_rigid(path, "box_filter.T_base_box", box.get("T_base_box")),
-        box_half_extents=half_extents,
-    )
-
-
-def _array(path: Path, name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
-    if value is None:
-        raise ConfigError(f"{path}: {name}: missing")
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"{path}: {name}: expected a numeric array of shape {shape}, got {value!r}") from e
-    if arr.shape != shape or not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{path}: {name}: expected finite numbers of shape {shape}, got {value!r}")
-    return arr
-
-
-def _rigid(path: Path, name: str, value: object) -> np.ndarray:
-    T = _array(path, name, value, (4, 4))
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise ConfigError(f"{path}: {name}: expected a 4x4 rigid transform")
-    return T
 
 
 def _transformed_rows(points: jax.Array, R: jax.Array, t: jax.Array) -> jax.Array:

@@ -8,6 +8,7 @@ the corrected one, q + dq (paper, "Reprojection error"), where dq are the joint 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntEnum
 from functools import cached_property
 from pathlib import Path
 
@@ -92,6 +93,15 @@ def _joint_motion(kind: jnp.ndarray, axis: jnp.ndarray, s: jnp.ndarray) -> jnp.n
     return jnp.concatenate([top, bottom], axis=-2)
 
 
+class Role(IntEnum):
+    """The actuated joints' roles, each one's index in q (the order `MachineDescription.joints` names them in)."""
+
+    SWING = 0
+    BOOM = 1
+    ARM = 2
+    HAMMER = 3
+
+
 @dataclass(frozen=True, eq=False)
 class Robot:
     """A tree of links driven by the actuated joints' values q; link 0 is the URDF root, parents precede children.
@@ -110,13 +120,19 @@ class Robot:
     joint_limits: np.ndarray  # (4, 2) lower, upper
     base_index: int
     tip_index: int
+    chisel_index: int  # the link that carries the chisel: it and the tip give the strike axis
     cylinders: tuple[Cylinder, ...] = ()
 
     @classmethod
     def from_machine(cls, desc: MachineDescription) -> Robot:
         """The machine's robot; its joint offsets live in the calibration and are passed to FK as dq."""
         return cls.from_urdf(
-            desc.urdf, desc.joint_names, desc.tip_frame, desc.base_frame, load_cylinders(desc.cylinders)
+            desc.urdf,
+            desc.joint_names,
+            desc.tip_frame,
+            desc.base_frame,
+            load_cylinders(desc.cylinders),
+            desc.chisel_link,
         )
 
     @classmethod
@@ -127,8 +143,10 @@ class Robot:
         tip_frame: str,
         base_frame: str = "base",
         cylinders: tuple[Cylinder, ...] = (),
+        chisel_link: str | None = None,
     ) -> Robot:
-        """Walk the URDF's tree once; joints other than `joint_names` (the order of q) must be fixed."""
+        """Walk the URDF's tree once; joints other than `joint_names` (the order of q) must be fixed. The chisel's
+        link defaults to the link the last actuated joint moves."""
         urdf_path = Path(urdf_path)
         urdf = yourdfpy.URDF.load(str(urdf_path), build_scene_graph=False, load_meshes=False)
         joint_names = tuple(joint_names)
@@ -177,7 +195,9 @@ class Robot:
             q_index.append(joint_names.index(joint.name) if driven else -1)
             if driven and joint.type != "continuous" and joint.limit is not None:
                 limits[q_index[-1]] = joint.limit.lower, joint.limit.upper
-        for frame, what in ((base_frame, "base_frame"), (tip_frame, "tip_frame")):
+        if chisel_link is None:
+            chisel_link = names[q_index.index(len(joint_names) - 1)]
+        for frame, what in ((base_frame, "base_frame"), (tip_frame, "tip_frame"), (chisel_link, "chisel_link")):
             if frame not in names:
                 raise ValueError(f"{urdf_path}: {what} {frame!r} is not a link; links: {', '.join(names)}")
         for cyl in cylinders:
@@ -196,6 +216,7 @@ class Robot:
             joint_limits=limits,
             base_index=names.index(base_frame),
             tip_index=names.index(tip_frame),
+            chisel_index=names.index(chisel_link),
             cylinders=tuple(cylinders),
         )
 
@@ -256,8 +277,8 @@ class Robot:
     def joint_frame(
         self, i: int, q: Float[np.ndarray, " J"], dq: Float[np.ndarray, " J"] | None = None
     ) -> Float64[np.ndarray, "4 4"]:
-        """T_base_joint: the origin frame of actuated joint i (the order of q), which its own motion does not
-        move; its axis is fixed in it (e.g. the swing axis frame for i = 0)."""
+        """T_base_joint: the origin frame of actuated joint i (the order of q, e.g. `Role.SWING`), which its own
+        motion does not move; its axis is fixed in it."""
         link = int(np.flatnonzero(self.q_index == i)[0])
         T_base_parent = self.fk(np.asarray(q, np.float64), dq)[self.parent[link]]
         return T_base_parent @ self.T_parent_origin[link]

@@ -15,13 +15,13 @@ from pipeline.baselines import centroid_poses
 from pipeline.bilateral import bilateral_depth
 from pipeline.breaking_poses import GeneratedPoses, RockCloud, SwingAxis, generate_poses
 from pipeline.clouds import depth_points_aux, flying_pixels, kept, workspace_filter
-from pipeline.config import PipelineParams, RobotCalibration
+from pipeline.config import PipelineParams, RobotCalibration, WorkspaceParams
 from pipeline.frames import CameraFrame, CameraResult, Frame, Result, RockSegmenter, SourceRocks
 from pipeline.geometry import invert, transform_points
 from pipeline.grizzly_model import GrizzlyDescription, GrizzlyFilter, GrizzlyModel, box_filter
 from pipeline.kinematics import HammerIK
 from pipeline.prioritisation import PoseProcessor, remove_redundant
-from pipeline.robot import Robot
+from pipeline.robot import Robot, Role
 from pipeline.robot_slices import RobotSlices, compute_slices
 from pipeline.rock_segmentation import RockSegment, segment_rocks
 from pipeline.sdf_filter import primitives_at, sdf_self_filter
@@ -84,6 +84,7 @@ class Pipeline:
     `grizzly` (the grate's pose and box) and `grizzly_model` (its point model) enable the rocks filter stack.
     `segmenters` are segmentation sources besides the point-cloud branch; stage 4 takes the rocks of every source
     named in `params.pose_generation.sources`. The pose processor (tracks, last visited pose) lives across frames.
+    `workspace` and `rois` are the site's (the rig's): what a step's parameters leave out (`effective_params`).
     """
 
     def __init__(
@@ -94,6 +95,8 @@ class Pipeline:
         grizzly: GrizzlyDescription | None = None,
         grizzly_model: GrizzlyModel | None = None,
         segmenters: Sequence[RockSegmenter] = (),
+        workspace: WorkspaceParams | None = None,
+        rois: Sequence[tuple[str, int, int, int, int]] = (),
     ) -> None:
         self.robot = robot
         self.calibration = calibration
@@ -109,11 +112,26 @@ class Pipeline:
         self._self_filter: DepthSelfFilter | None = None
         self.backgrounds: dict[str, BackgroundModel] = {}
         self.segmenters = tuple(segmenters)
+        self.workspace = workspace
+        self.rois = tuple(rois)
         self.processor = PoseProcessor()
         self._ik = HammerIK(robot, self._dq)
         self.swing_axis = self._swing_axis()
 
     @checked
+    def effective_params(self, params: PipelineParams) -> PipelineParams:
+        """`params` with what they leave to the site filled in: the workspace (None there) and each camera's ROI (a
+        camera the parameters give none gets the site's)."""
+        workspace = params.workspace if params.workspace is not None else self.workspace
+        if workspace is None:
+            raise ValueError("no workspace: the parameters give none and the pipeline was built without a rig's")
+        seg = params.image_segmentation
+        named = {r[0] for r in seg.rois}
+        rois = seg.rois + tuple(r for r in self.rois if r[0] not in named)
+        if workspace is params.workspace and rois == seg.rois:
+            return params
+        return replace(params, workspace=workspace, image_segmentation=replace(seg, rois=rois))
+
     def pose_visited(self, position_base: Float[np.ndarray, " 3"]) -> None:
         """The controller reports the chisel reached a pose; the processor then favours poses away from it."""
         self.processor.visited(position_base)
@@ -128,10 +146,10 @@ class Pipeline:
         return generate_poses(rocks, source, self.swing_axis, pg)
 
     def _swing_axis(self) -> SwingAxis:
-        """The swing joint's axis (joint 0) in the base frame, pointing up. The swing joint turns the whole arm about
-        this axis, so the axis does not move with the joints' readings."""
-        link = int(np.flatnonzero(self.robot.q_index == 0)[0])
-        T_base_joint = self.robot.joint_frame(0, np.zeros(len(self.robot.joint_names)), self._dq)
+        """The swing joint's axis in the base frame, pointing up. The swing joint turns the whole arm about this
+        axis, so the axis does not move with the joints' readings."""
+        link = int(np.flatnonzero(self.robot.q_index == Role.SWING)[0])
+        T_base_joint = self.robot.joint_frame(Role.SWING, np.zeros(len(self.robot.joint_names)), self._dq)
         direction = T_base_joint[:3, :3] @ self.robot.axis[link]
         return SwingAxis(T_base_joint[:3, 3].copy(), direction if direction[2] >= 0 else -direction)
 
@@ -157,6 +175,7 @@ class Pipeline:
         latency: dict[str, float] = {}
         t_start = time.perf_counter()
         timed = partial(_timed, timings)
+        params = self.effective_params(params)
 
         stride = params.acquisition.stride
         # Stage 1: the machine posed at the corrected configuration q + dq.
@@ -223,7 +242,7 @@ class Pipeline:
         # Stage 3, point-cloud branch: the paper's two filter stacks over the fused cloud.
         self_filter_3d = params.self_filter.mode in ("3d", "both")
         with timed("workspace_filter"):
-            T_swing_aux = invert(self.robot.joint_frame(0, frame.q, self._dq)) @ self.calibration.T_base_aux
+            T_swing_aux = invert(self.robot.joint_frame(Role.SWING, frame.q, self._dq)) @ self.calibration.T_base_aux
             cloud_w = kept(cloud_aux, workspace_filter(cloud_aux, params.workspace, T_swing_aux))
         cloud_scene = cloud_w
         if self_filter_3d:

@@ -1,4 +1,5 @@
-"""Fixtures shared by every test: the simulated excavator (its machine description and robot) and pipelines for it.
+"""Fixtures shared by every test: the simulated lab's rig, its excavator (machine description and robot) and
+pipelines for it.
 
 Session-scoped where the object is immutable and costly to build (the robot parses its URDF and meshes); a pipeline
 holds state across frames, so tests get a factory that builds a new one each time.
@@ -18,23 +19,28 @@ os.environ.setdefault("PIPELINE_CHECK_SHAPES", "1")
 
 if TYPE_CHECKING:
     from pipeline.config import MachineDescription
+    from pipeline.rig import Rig
     from pipeline.robot import Robot
     from pipeline.runner import Pipeline
 
 
 @pytest.fixture(scope="session")
-def machine_path() -> Path:
-    """The simulated excavator's machine.yaml: the machine every command defaults to."""
-    from workbench.sim.source import DEFAULT_MACHINE
+def rig() -> Rig:
+    """The simulated lab's rig: the site every command defaults to."""
+    from workbench.sim.source import default_rig
 
-    return DEFAULT_MACHINE
+    return default_rig()
 
 
 @pytest.fixture(scope="session")
-def machine(machine_path: Path) -> MachineDescription:
-    from pipeline.config import load_machine
+def machine_path(rig: Rig) -> Path:
+    """The lab's machine.yaml (the simulated excavator)."""
+    return rig.machine
 
-    return load_machine(machine_path)
+
+@pytest.fixture(scope="session")
+def machine(rig: Rig) -> MachineDescription:
+    return rig.machine_description()
 
 
 @pytest.fixture(scope="session")
@@ -45,13 +51,12 @@ def robot(machine: MachineDescription) -> Robot:
 
 
 @pytest.fixture(scope="session")
-def new_pipeline(machine: MachineDescription) -> Callable[..., Pipeline]:
-    """`new_pipeline(image_branch=False)`: a new workbench pipeline for the excavator at its nominal calibration, as
+def new_pipeline(rig: Rig) -> Callable[..., Pipeline]:
+    """`new_pipeline(image_branch=False)`: a new workbench pipeline for the lab at its nominal calibration, as
     `workbench run` builds it."""
     from workbench.pipelines import make_pipeline
-    from workbench.sim.source import nominal_calibration
 
     def build(image_branch: bool = False) -> Pipeline:
-        return make_pipeline(machine, nominal_calibration(), image_branch=image_branch)
+        return make_pipeline(rig, image_branch=image_branch)
 
     return build

@@ -22,6 +22,7 @@ import numpy as np
 from pipeline.config import PipelineParams
 from pipeline.frames import Frame
 from pipeline.image_segmentation import ImageSegmentationDetails, ImageSegmenter
+from pipeline.rig import Rig
 from pipeline.runner import Pipeline
 from workbench.live.loop import freeze_long_lived_objects
 from workbench.sources import SourceArgs
@@ -310,22 +311,21 @@ def host_description() -> dict:
 def run_bench(
     source_args: SourceArgs,
     pipeline_params: PipelineParams,
-    machine: Path,
+    rig: Rig,
     warmup: int = 2,
     json: Path | None = None,
     decode_only: bool = False,
     image_branch: bool = False,
 ) -> int:
     """`workbench bench` (see its --help): print the tables and write the JSON report."""
-    from pipeline.config import load_machine, to_dict
+    from pipeline.config import to_dict
     from workbench.eval.report import write_report
     from workbench.live.host import cpu_ticks, steal_pct, steal_phrase
     from workbench.live.segmenters import run_segmenters_asynchronously
     from workbench.pipelines import make_pipeline
-    from workbench.sim.source import nominal_calibration
 
     frames = source_args.frames
-    frame_source = source_args.open(machine, frames=frames + warmup)
+    frame_source = source_args.open(rig, frames=frames + warmup)
     host = host_description()
     if decode_only:
         decoding = time_decoding(frame_source, frames, warmup)
@@ -336,7 +336,8 @@ def run_bench(
         print(f"host: {host['cpus']} CPUs, 1-min load average {host['load_avg_1min']:.2f} before the run")
         write_report(json, "bench-decode", decoding, {"source": frame_source.name, "warmup": warmup, "host": host})
         return 0
-    pipeline = make_pipeline(load_machine(machine), nominal_calibration(), image_branch=image_branch)
+    pipeline = make_pipeline(rig, image_branch=image_branch)
+    pipeline_params = pipeline.effective_params(pipeline_params)
     loaded, load_s = preload(frame_source, frames + warmup)
     if len(loaded) <= warmup:
         print(f"bench: {frame_source.name} gave {len(loaded)} frames, not more than {warmup} warm-up", file=sys.stderr)
@@ -366,7 +367,8 @@ def run_bench(
         "frames": frames,
         "warmup": warmup,
         "seed": source_args.seed,
-        "machine": str(machine),
+        "rig": rig.name,
+        "machine": str(rig.machine),
         "load_s": load_s,
         "host": host,
         "params": to_dict(pipeline_params),

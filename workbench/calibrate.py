@@ -36,11 +36,12 @@ from pipeline.calibration import (
     reprojection_errors,
     rms,
 )
-from pipeline.config import ConfigError, RobotCalibration, load_machine, load_robot_calibration
+from pipeline.config import ConfigError, RobotCalibration, load_robot_calibration
 from pipeline.frames import Frame
 from pipeline.geometry import invert, project
 from pipeline.robot import Robot
 from workbench.files import write_bytes_atomic, write_yaml_atomic
+from workbench.pipelines import resolve_rig
 from workbench.sources import SourceArgs
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -63,7 +64,7 @@ def select_keypoint_frames(source, model: KeypointModel, n: int, cycle: int = 84
     Visibility is cheap here: a ray from each camera to each keypoint against the posed robot alone."""
     from pipeline.o3d import o3d
 
-    robot, rig = source.robot, source.rig
+    robot, rig = source.robot, source.rig_truth
     candidates = np.arange(min(cycle, len(source)))
     tips, total = np.zeros(len(candidates)), np.zeros(len(candidates))
     for i in candidates:
@@ -220,7 +221,7 @@ def solve_keypoints(
 
 def calibrate_icp(
     source: Annotated[SourceArgs, tyro.conf.OmitArgPrefixes] = SourceArgs(scenario="calibration", frames=8),
-    machine: Path | None = None,
+    rig: Path | None = None,
     initial: Path | None = None,
     out: Path = CALIBRATION_DIR / "cameras.yaml",
 ) -> int:
@@ -233,18 +234,15 @@ def calibrate_icp(
         source: frames of a static scene (--frames: how many; their median depth is registered, fewer: noisier). A
             simulator scenario's hammer is parked for ICP (calibration: the perturbed rig of `workbench run
             --scenario calibration` with the same seed); a recording or a bag gives its first frames.
-        machine: machine description (machine.yaml) a bag's joint names are read from; default: the simulated
-            excavator.
+        rig: the site's rig file (its cameras; a bag's joint names are its machine's); default: the simulated lab.
         initial: a cameras file to start from: its `fixed` camera and pose (set by inspection) and the others'
             initial guesses; default: what the frames report, the first camera fixed.
         out: cameras file to write (load it in runs with the cameras calibration option).
     """
-    from workbench.sim.source import DEFAULT_MACHINE
-
     frames = source.frames
     if source.replay is None and source.bag is None:
         source = dataclasses.replace(source, scenario=static_scenario(source.scenario))
-    source = source.open(machine or DEFAULT_MACHINE)
+    source = source.open(resolve_rig(rig))
     loaded = list(islice(iter(source), frames))
     start = load_camera_calibration(initial) if initial else cameras_from_frame(loaded[0])
     cameras, results = icp_from_frames(loaded, start, IcpParams())
@@ -267,6 +265,7 @@ def calibrate_keypoint_dataset(
     noise_px: float = KEYPOINT_NOISE_PX,
     out: Path = CALIBRATION_DIR / "keypoints.csv",
     captures: Path | None = None,
+    rig: Path | None = None,
 ) -> int:
     """Make the keypoint dataset an engineer would click on the simulator's frames (true pixels + click noise).
 
@@ -277,11 +276,12 @@ def calibrate_keypoint_dataset(
         noise_px: standard deviation of a click [px], per image axis.
         out: keypoint dataset file (CSV, documented in its header) to write.
         captures: also save the stored frames as a recording folder here (for `workbench gui --captures`).
+        rig: the simulated site's rig file; default: the lab.
     """
     from workbench.sim.source import SimSource
 
     t0 = time.perf_counter()
-    source = SimSource(scenario, max(frames, 84), seed)
+    source = SimSource(scenario, max(frames, 84), seed, resolve_rig(rig))
     model = KeypointModel.from_robot(source.robot)
     stored = [source.frame(int(i)) for i in select_keypoint_frames(source, model, frames)]
     keypoints = keypoints_from_frames(stored, source.robot, model, noise_px, np.random.default_rng(seed))
@@ -302,7 +302,7 @@ def calibrate_keypoint_dataset(
 def calibrate_keypoints(
     dataset: tyro.conf.Positional[Path],
     cameras: Path = CALIBRATION_DIR / "cameras.yaml",
-    machine: Path | None = None,
+    rig: Path | None = None,
     calibration: Path | None = None,
     lam: float = 0.2,
     out: Path = CALIBRATION_DIR / "robot.yaml",
@@ -313,18 +313,17 @@ def calibrate_keypoints(
     Args:
         dataset: keypoint dataset file (CSV: camera, sample, frame, side, u_px, v_px, q0..q3).
         cameras: cameras file (from `workbench calibrate icp`): extrinsics and intrinsics.
-        machine: machine description (machine.yaml); default: the simulated excavator.
-        calibration: robot calibration to start from (its aux rotation is kept); default: the nominal one.
+        rig: the site's rig file (its machine); default: the simulated lab.
+        calibration: robot calibration to start from (its aux rotation is kept); default: the rig's.
         lam: weight lambda of the joint frames against the tip in step 2 (paper: 0.2).
         out: robot calibration file to write (T_base_aux, joint_offsets), as `workbench run --calibration` loads.
     """
-    from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
-
     try:
-        robot = Robot.from_machine(load_machine(machine or DEFAULT_MACHINE))
+        site = resolve_rig(rig)
+        robot = Robot.from_machine(site.machine_description())
         keypoints = read_keypoints(dataset)
         camera_calibration = load_camera_calibration(cameras)
-        initial = load_robot_calibration(calibration) if calibration else nominal_calibration()
+        initial = load_robot_calibration(calibration) if calibration else site.robot_calibration()
         model = KeypointModel.from_robot(robot)
         final, report = solve_keypoints(robot, model, keypoints, camera_calibration, initial, lam)
     except (ConfigError, ValueError) as e:
@@ -408,7 +407,7 @@ def gui(
     calibration: Path | None = None,
     results: Path = CALIBRATION_DIR / "robot.yaml",
     params: Path = CALIBRATION_DIR / "params.yaml",
-    machine: Path | None = None,
+    rig: Path | None = None,
     live: bool = True,
     scenario: str = "calibration",
     seed: int = 0,
@@ -426,7 +425,7 @@ def gui(
         calibration: robot calibration to start from; default: the simulator's nominal one.
         results: robot calibration file "Save results" writes and "Load results" reads.
         params: pipeline parameters file: loaded if it exists, written by "Save parameters file".
-        machine: machine description (machine.yaml); default: the simulated excavator.
+        rig: the site's rig file (its machine, cameras and calibration); default: the simulated lab.
         live: also run the pipeline on the simulator, so the scene shows the robot and the fused cloud and the
             Tuning tab acts on a running pipeline.
         scenario: simulator scenario of the live pipeline.
@@ -439,9 +438,10 @@ def gui(
 
     from calibration_gui import ParamStore
     from pipeline.config import PipelineParams, load_params
-    from workbench.sim.source import DEFAULT_MACHINE, SimSource, nominal_calibration
+    from workbench.sim.source import SimSource
 
-    desc = load_machine(machine or DEFAULT_MACHINE)
+    site = resolve_rig(rig)
+    desc = site.machine_description()
     robot = Robot.from_machine(desc)
     if captures is not None:
         from workbench.sources.recording import RecordingSource
@@ -449,13 +449,17 @@ def gui(
         stored = list(RecordingSource(captures))
     else:
         print("rendering the calibration scenario's stored frames ...", flush=True)
-        source = SimSource("calibration", 84, seed, machine or DEFAULT_MACHINE)
+        source = SimSource("calibration", 84, seed, site)
         picks = select_keypoint_frames(source, KeypointModel.from_robot(robot), 30)
         stored = [source.frame(int(i)) for i in picks]
     camera_calibration = load_camera_calibration(cameras) if cameras else cameras_from_frame(stored[0])
-    robot_calibration = load_robot_calibration(calibration) if calibration else nominal_calibration()
+    robot_calibration = load_robot_calibration(calibration) if calibration else site.robot_calibration()
     keypoints = read_keypoints(dataset) if Path(dataset).exists() else []
-    store = ParamStore(load_params(params) if Path(params).exists() else PipelineParams())
+    from workbench.pipelines import make_pipeline
+
+    pipeline = make_pipeline(site, robot_calibration)
+    # The app edits the parameters the pipeline steps with: the file's, the rig's workspace and ROIs where it has none.
+    store = ParamStore(pipeline.effective_params(load_params(params) if Path(params).exists() else PipelineParams()))
     app = start_gui(
         robot,
         desc.urdf,
@@ -474,10 +478,8 @@ def gui(
     try:
         if live:
             from workbench.live.loop import run_loop
-            from workbench.pipelines import make_pipeline
 
-            pipeline = make_pipeline(desc, robot_calibration)
-            source = SimSource(scenario, frames, seed, machine or DEFAULT_MACHINE)
+            source = SimSource(scenario, frames, seed, site)
             summary = run_loop(source, pipeline, store.get, [app.observe])
             print(f"live pipeline on {source.name}:", flush=True)
             for line in summary.lines():

@@ -25,6 +25,7 @@ from workbench.eval.commands import (
     eval_segmentation,
     eval_self_filter,
 )
+from workbench.pipelines import resolve_rig
 from workbench.ros.bagfile import BagError
 from workbench.sources import SourceArgs, SourceError
 from workbench.sources.recording import RecordingError
@@ -38,19 +39,13 @@ RECORDINGS = REPO_ROOT / "recordings"
 Source = Annotated[SourceArgs, tyro.conf.OmitArgPrefixes]
 
 
-def _machine(machine: Path | None) -> Path:
-    from workbench.sim.source import DEFAULT_MACHINE
-
-    return machine or DEFAULT_MACHINE
-
-
 def run(
     source: Source = SourceArgs(),
     rrd: Path | None = None,
     serve: bool = False,
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
-    machine: Path | None = None,
+    rig: Path | None = None,
     calibration: Path | None = None,
     cameras: Path | None = None,
     gui_port: int = 8080,
@@ -66,8 +61,8 @@ def run(
         serve: also serve the Rerun web viewer on 127.0.0.1 and keep serving after the run until Ctrl-C.
         params: pipeline parameters file (YAML or TOML) under the --pipeline flags; default: the paper's values.
         pipeline: the pipeline's parameters.
-        machine: machine description (machine.yaml); default: the simulated excavator.
-        calibration: robot calibration file (T_base_aux, joint offsets); default: the simulator's nominal one.
+        rig: the site's rig file (machine, grate, cameras; docs in pipeline/rig.py); default: the simulated lab.
+        calibration: robot calibration file (T_base_aux, joint offsets); default: the rig's.
         cameras: camera calibration file from `workbench calibrate icp`; default: the extrinsics the source gives
             (a bag's /tf_static).
         gui_port: with --serve, the calibration and tuning app's port on 127.0.0.1.
@@ -84,7 +79,7 @@ def run(
 
     rrd = rrd or RECORDINGS / f"{source.label}.rrd"
     return run_live(
-        source, pipeline, rrd, _machine(machine), calibration, cameras, params, serve, gui_port, out_bag,
+        source, pipeline, rrd, resolve_rig(rig), calibration, cameras, params, serve, gui_port, out_bag,
         image_branch, overlap,
     )  # fmt: skip
 
@@ -92,7 +87,7 @@ def run(
 def record(
     source: Source = SourceArgs(scenario="sweep", frames=50),
     out: Path | None = None,
-    machine: Path | None = None,
+    rig: Path | None = None,
     bag: bool = False,
     colour: Literal["jpeg", "raw"] = "jpeg",
     depth: Literal["16UC1", "32FC1"] = "16UC1",
@@ -108,15 +103,15 @@ def record(
     Args:
         source: the frames to record.
         out: recording folder or bag; default recordings/<scenario>-seed<seed>/ (with --bag, a bag folder there).
-        machine: machine description whose joint names the bag's JointState carries; default: the simulated
-            excavator.
+        rig: the rig the frames come from (the simulator's scene, a bag's cameras; the JointState's joint names are
+            its machine's); default: the simulated lab.
         bag: write a ROS 2 bag folder (metadata.yaml + MCAP) at --out whatever its name.
         colour: bag colour images: jpeg (CompressedImage on <topic>/compressed, quality 90) or raw (rgb8, lossless).
         depth: bag depth images: 16UC1 (millimetres) or 32FC1 (metres, lossless).
     """
     from workbench.record import record as record_source
 
-    return record_source(source, out or RECORDINGS / source.label, _machine(machine), bag, colour, depth)
+    return record_source(source, out or RECORDINGS / source.label, resolve_rig(rig), bag, colour, depth)
 
 
 def bench(
@@ -124,7 +119,7 @@ def bench(
     warmup: int = 2,
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
-    machine: Path | None = None,
+    rig: Path | None = None,
     json: Path | None = None,
     decode_only: bool = False,
     image_branch: bool = False,
@@ -142,21 +137,20 @@ def bench(
         warmup: frames run first and not timed (JIT compilation).
         params: pipeline parameters file under the --pipeline flags; default: the paper's values.
         pipeline: the pipeline's parameters.
-        machine: machine description (machine.yaml); default: the simulated excavator.
+        rig: the site's rig file; default: the simulated lab.
         json: also write the figures to this JSON file.
         decode_only: time reading and decoding the source's frames, not the pipeline.
         image_branch: also run the image branch (on its worker, as in `workbench run --image-branch`).
     """
     from workbench.bench import run_bench
 
-    return run_bench(source, pipeline, _machine(machine), warmup, json, decode_only, image_branch)
+    return run_bench(source, pipeline, resolve_rig(rig), warmup, json, decode_only, image_branch)
 
 
 def grizzly_build(
     source: Source = SourceArgs(scenario="empty", frames=10),
     out: Path | None = None,
-    machine: Path | None = None,
-    grizzly: Path | None = None,
+    rig: Path | None = None,
     calibration: Path | None = None,
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
@@ -166,21 +160,20 @@ def grizzly_build(
     Args:
         source: frames of the empty grate (--frames: how many are fused into the model; a recording's or a bag's
             first ones).
-        out: model file to write; default workbench/sim/assets/grizzly_model.npz (the one the pipeline loads).
-        machine: machine description (machine.yaml); default: the simulated excavator.
-        grizzly: grizzly description (T_base_grizzly, box filter); default: the simulated grate's.
-        calibration: robot calibration file (T_base_aux); default: the simulator's nominal one.
+        out: model file to write; default: the rig's grate model (the one the pipeline loads), else grizzly_model.npz
+            beside the rig file.
+        rig: the site's rig file (its grate: where and how large); default: the simulated lab.
+        calibration: robot calibration file (T_base_aux); default: the rig's.
         params: pipeline parameters file under the --pipeline flags (grizzly.voxel_m, grizzly.n_boxes among them).
         pipeline: the pipeline's parameters.
     """
     from pipeline.config import load_robot_calibration
-    from workbench.grizzly_build import DEFAULT_GRIZZLY_MODEL, build_from_source
-    from workbench.sim.source import nominal_calibration
-    from workbench.sim.world import GRIZZLY_FILE
+    from workbench.grizzly_build import build_from_source
 
-    robot_calibration = load_robot_calibration(calibration) if calibration else nominal_calibration()
-    out = out or DEFAULT_GRIZZLY_MODEL
-    return build_from_source(source, pipeline, out, _machine(machine), grizzly or GRIZZLY_FILE, robot_calibration)
+    site = resolve_rig(rig)
+    robot_calibration = load_robot_calibration(calibration) if calibration else site.robot_calibration()
+    out = out or site.grate.model or (site.path.parent if site.path else Path.cwd()) / "grizzly_model.npz"
+    return build_from_source(source, pipeline, out, site, robot_calibration)
 
 
 COMMANDS = {"run": run, "record": record, "bench": bench, "gui": gui, "train-segmenter": train_segmenter}

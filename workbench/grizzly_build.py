@@ -19,11 +19,10 @@ from pipeline.config import PipelineParams, RobotCalibration
 from pipeline.frames import Frame
 from pipeline.geometry import invert, transform_points
 from pipeline.grizzly_model import GrizzlyDescription, GrizzlyModel
+from pipeline.rig import Rig
 from pipeline.runner import Pipeline
 from workbench.files import write_bytes_atomic
 from workbench.sources import SourceArgs
-
-DEFAULT_GRIZZLY_MODEL = Path(__file__).parent / "sim" / "assets" / "grizzly_model.npz"
 
 
 def snapshot_clouds_grizzly(
@@ -54,18 +53,17 @@ def build_from_source(
     source_args: SourceArgs,
     pipeline_params: PipelineParams,
     out: Path,
-    machine: Path,
-    grizzly: Path,
+    rig: Rig,
     calibration: RobotCalibration,
 ) -> int:
-    """`workbench grizzly build` (see its --help): the model from the first frames of the source, written to `out`."""
-    from pipeline.config import load_machine
-    from pipeline.grizzly_model import build_grizzly_model, load_grizzly_description
+    """`workbench grizzly build` (see its --help): the model of the rig's grate from the first frames of the source,
+    written to `out`."""
+    from pipeline.grizzly_model import build_grizzly_model
     from workbench.pipelines import make_pipeline
 
-    description = load_grizzly_description(grizzly)
-    source = source_args.open(machine)
-    pipeline = make_pipeline(load_machine(machine), calibration)
+    description = rig.grate.description()
+    source = source_args.open(rig)
+    pipeline = make_pipeline(rig, calibration)
     t0 = time.perf_counter()
     frames = islice(iter(source), source_args.frames)
     clouds = snapshot_clouds_grizzly(frames, pipeline, calibration, description, pipeline_params)

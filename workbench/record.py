@@ -4,15 +4,17 @@ CameraInfo, the JointState and /tf_static)."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.frames import Frame
 from pipeline.geometry import invert
+from pipeline.rig import Rig
 from workbench.ros import messages as m
 from workbench.ros.bagfile import BagWriter, is_bag_path
-from workbench.ros.topics import R_LINK_OPTICAL, CameraTopics, TopicMap, zed_frames
+from workbench.ros.topics import R_LINK_OPTICAL, TopicMap, rig_topic_map, zed_frames, zed_topics
 from workbench.sources import Source, SourceArgs
 
 
@@ -75,13 +77,13 @@ def write_tf_static(writer: BagWriter, frame: Frame, topic_map: TopicMap, stamp_
 def record_bag(
     source: Source,
     out: Path,
-    joint_names: tuple[str, ...],
+    rig: Rig,
     colour: str = "jpeg",
     depth: str = "16UC1",
     jpeg_quality: int = 90,
     storage: str = "mcap",
 ) -> tuple[Path, int]:
-    """Write a source's frames as a bag with the default topic map's topics (ZED names) for its cameras.
+    """Write a source's frames as a bag with the rig's topics (`rig_topic_map`), the JointState named by its machine.
 
     `out`: NAME.bag (ROS 1), NAME.mcap (one-file ROS 2) or a folder (ROS 2). Stamps are those a `BagSink` writes
     for the source (a bag's own; the simulator's t = 0 at `SIM_STAMP_ORIGIN_NS`); /tf_static carries the first
@@ -91,12 +93,15 @@ def record_bag(
 
     writer = BagWriter(out, storage)  # first: an existing `out` fails before any frame is made
     stamps = output_stamps(source)
+    rig_topics = rig_topic_map(rig)
+    joint_names = tuple(rig.machine_description().joint_names)
     written = 0
     try:
         for frame in source:
             stamp = stamps(frame)
             if written == 0:
-                topic_map = TopicMap(cameras={c.name: CameraTopics.zed(c.name) for c in frame.cameras})
+                cameras = {c.name: rig_topics.cameras.get(c.name) or zed_topics(c.name) for c in frame.cameras}
+                topic_map = dataclasses.replace(rig_topics, cameras=cameras)
                 write_tf_static(writer, frame, topic_map, stamp)
             write_frame_messages(writer, frame, topic_map, joint_names, stamp, colour, depth, jpeg_quality)
             written += 1
@@ -119,13 +124,11 @@ def record_folder(source: Source, out: Path) -> int:
     return written
 
 
-def record(source_args: SourceArgs, out: Path, machine: Path, bag: bool, colour: str, depth: str) -> int:
+def record(source_args: SourceArgs, out: Path, rig: Rig, bag: bool, colour: str, depth: str) -> int:
     """`workbench record` (see its --help): the source's frames to a bag or a recording folder."""
-    from pipeline.config import load_machine
-
-    source = source_args.open(machine, truth_depth_maps=True)
+    source = source_args.open(rig, truth_depth_maps=True)
     if bag or is_bag_path(out):
-        path, written = record_bag(source, out, tuple(load_machine(machine).joint_names), colour, depth)
+        path, written = record_bag(source, out, rig, colour, depth)
         print(f"wrote {written} frames of {source.name} to the bag {path}")
         return 0
     written = record_folder(source, out)

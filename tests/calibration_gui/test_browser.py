@@ -143,12 +143,12 @@ def test_click_on_the_image_stores_the_keypoint_at_that_pixel(browser, robot):
 def test_tuning_slider_changes_the_running_pipelines_next_result(browser):
     from workbench.live.loop import run_loop
     from workbench.pipelines import make_pipeline
-    from workbench.sim.source import SimSource, nominal_calibration
+    from workbench.sim.source import SimSource
 
     source = SimSource("empty", 1, 0)
     frame0 = source.frame(0)
     assert frame0.truth.cameras[0].robot_mask.any(), "the parked arm must be in view for the mask to change"
-    pipeline = make_pipeline(source.machine, nominal_calibration())
+    pipeline = make_pipeline(source.rig)
     store = ParamStore()
     stop = threading.Event()
     results: list[tuple[int, float, int]] = []  # frame index, padding the step used, robot pixels masked
@@ -181,7 +181,7 @@ def test_tuning_slider_changes_the_running_pipelines_next_result(browser):
 
     K, (H, W) = frame0.cameras[0].K, frame0.cameras[0].shape
     captures = [Capture(frame0.q, {c.name: c.rgb for c in frame0.cameras})]
-    session = _session(pipeline.robot, captures, nominal_calibration().T_base_aux, K, W, H)
+    session = _session(pipeline.robot, captures, source.rig.T_base_aux, K, W, H)
     app = start(session, store, port=0)
     loop = threading.Thread(target=run_loop, args=(frames(), spy, store.get, [app.observe, observe]), daemon=True)
     loop.start()

@@ -1,3 +1,5 @@
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -8,6 +10,10 @@ from pipeline.config import AcquisitionParams, WorkspaceParams
 from pipeline.geometry import make_T, rot_z, transform_points, unproject
 
 K = np.array([[500.0, 0.0, 40.0], [0.0, 400.0, 20.0], [0.0, 0.0, 1.0]])
+# A sector about the swing axis: 0.9-3.3 m, +-1 rad, floor 0.36 m below the swing frame, roof 2.4 m above it.
+SECTOR = WorkspaceParams(
+    r_min_m=0.9, r_max_m=3.3, theta_min_rad=-1.0, theta_max_rad=1.0, floor_offset_m=-0.36, roof_offset_m=2.4
+)
 
 
 def test_depth_points_aux_is_unproject_then_transform():
@@ -45,13 +51,15 @@ def test_valid_depth_range():
     ],
 )
 def test_workspace_filter_conditions(point, kept):
-    assert workspace_filter(np.array([point], np.float32), WorkspaceParams())[0] == kept
+    assert workspace_filter(np.array([point], np.float32), SECTOR)[0] == kept
 
 
 def test_workspace_planes_are_oriented_independently():
     # A roof sloping down towards +x: z < 2.8 - 0.5 x.
     n = np.array([0.5, 0.0, 1.0]) / np.linalg.norm([0.5, 0.0, 1.0])
-    params = WorkspaceParams(roof_normal=tuple(n), roof_offset_m=2.8 / np.linalg.norm([0.5, 0.0, 1.0]), z_min_m=-10)
+    params = dataclasses.replace(
+        SECTOR, roof_normal=tuple(n), roof_offset_m=2.8 / np.linalg.norm([0.5, 0.0, 1.0]), z_min_m=-10
+    )
     points = np.array([[1.0, 0.0, 2.2], [3.0, 0.0, 2.2]], np.float32)
     np.testing.assert_array_equal(workspace_filter(points, params), [True, False])
 
@@ -105,7 +113,7 @@ def test_flying_pixels_off_and_smooth_slopes_untouched():
 @pytest.mark.parametrize("theta", [(-1.0, 1.0), (-2.5, 2.5), (0.2, 0.9), (-np.pi, np.pi)])
 def test_workspace_filter_in_another_frame_matches_the_swing_frame(theta):
     rng = np.random.default_rng(3)
-    params = WorkspaceParams(theta_min_rad=theta[0], theta_max_rad=theta[1])
+    params = dataclasses.replace(SECTOR, theta_min_rad=theta[0], theta_max_rad=theta[1])
     T_swing_aux = make_T(rot_z(0.4), np.array([2.0, 0.1, 0.04]))
     points_aux = rng.uniform([-4, -4, -1], [2, 4, 3], (20000, 3)).astype(np.float32)
     points_swing = transform_points(T_swing_aux, points_aux.astype(np.float64))
@@ -118,7 +126,7 @@ def test_workspace_filter_in_another_frame_matches_the_swing_frame(theta):
 
 
 def test_workspace_filter_of_no_points():
-    assert workspace_filter(np.zeros((0, 3), np.float32), WorkspaceParams()).shape == (0,)
+    assert workspace_filter(np.zeros((0, 3), np.float32), SECTOR).shape == (0,)
 
 
 def test_kept_rows_are_those_of_the_mask_and_a_wrong_mask_is_refused():

@@ -52,6 +52,7 @@ def test_round_trip_through_files(tmp_path, suffix):
         lines = [
             f"[{section}]\n" + "".join(f"{k} = {v!r}\n" for k, v in values.items() if v is not None)
             for section, values in to_dict(p).items()
+            if values is not None  # the workspace: None, the rig's
         ]
         path.write_text("\n".join(lines))
     assert load_params(path) == p

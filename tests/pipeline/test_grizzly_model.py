@@ -3,14 +3,13 @@ import pytest
 from support.shapes import unchecked
 
 from pipeline.clouds import voxelise
-from pipeline.config import ConfigError, GrizzlyFilterParams
+from pipeline.config import GrizzlyFilterParams
 from pipeline.geometry import invert, make_T, rot_x, rot_z, transform_points
 from pipeline.grizzly_model import (
     GrizzlyFilter,
     GrizzlyModel,
     box_filter,
     build_grizzly_model,
-    load_grizzly_description,
     load_grizzly_model,
 )
 from pipeline.sdf import boxes_sdf
@@ -68,53 +67,6 @@ def test_box_filter_shapes():
     assert box_filter(np.zeros((300, 3)), np.eye(4), HALF).all()  # another bucket size, float64 input
     with unchecked(), pytest.raises(ValueError, match=r"\(N, 3\)"):
         box_filter(np.zeros((4, 2)), np.eye(4), HALF)
-
-
-GRIZZLY_YAML = """
-T_base_grizzly: [[1, 0, 0, 2], [0, 1, 0, 0], [0, 0, 1, 0.4], [0, 0, 0, 1]]
-size_m: 1.5
-box_filter:
-  T_base_box: [[1, 0, 0, 2], [0, 1, 0, 0], [0, 0, 1, 0.885], [0, 0, 0, 1]]
-  half_extents_m: [0.75, 0.75, 0.515]
-"""
-
-
-def test_load_grizzly_description(tmp_path):
-    path = tmp_path / "grizzly.yaml"
-    path.write_text(GRIZZLY_YAML)
-    desc = load_grizzly_description(path)
-    np.testing.assert_array_equal(desc.box_half_extents, [0.75, 0.75, 0.515])
-    np.testing.assert_allclose(desc.T_grizzly_box[:3, 3], [0.0, 0.0, 0.485])
-
-
-@pytest.mark.parametrize(
-    ("old", "new", "message"),
-    [
-        ("T_base_grizzly: [[1, 0, 0, 2], ", "T_base_grizzly: [", "T_base_grizzly: expected finite numbers"),
-        (
-            "[[1, 0, 0, 2], [0, 1, 0, 0], [0, 0, 1, 0.885]",
-            "[[2, 0, 0, 2], [0, 1, 0, 0], [0, 0, 1, 0.885]",
-            "T_base_box",
-        ),
-        ("half_extents_m: [0.75, 0.75, 0.515]", "half_extents_m: [0.75, 0.75]", "box_filter.half_extents_m"),
-        ("half_extents_m: [0.75, 0.75, 0.515]", "half_extents_m: [0.75, -0.1, 1]", "3 positive numbers"),
-        ("half_extents_m: [0.75, 0.75, 0.515]", "half_extents_m: [a, b, c]", "box_filter.half_extents_m"),
-        ("  half_extents_m: [0.75, 0.75, 0.515]", "", "box_filter.half_extents_m: missing"),
-        ("box_filter:", "box_filterz:", "box_filter: expected a mapping"),
-    ],
-)
-def test_grizzly_description_errors_name_the_field(tmp_path, old, new, message):
-    path = tmp_path / "grizzly.yaml"
-    assert old in GRIZZLY_YAML
-    path.write_text(GRIZZLY_YAML.replace(old, new))
-    with pytest.raises(ConfigError, match=message) as e:
-        load_grizzly_description(path)
-    assert str(path) in str(e.value)
-
-
-def test_missing_grizzly_file(tmp_path):
-    with pytest.raises(ConfigError, match="cannot read"):
-        load_grizzly_description(tmp_path / "none.yaml")
 
 
 # A synthetic grate in its own frame: three bars along x and three along y, 3 cm wide, 8 cm tall, tops at z = 0,

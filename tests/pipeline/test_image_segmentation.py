@@ -306,7 +306,7 @@ def test_params_round_trip_with_rois() -> None:
     p = ImageSegmentationParams(rois=(("left", 1, 2, 3, 4),), fusion_distance_m=0.2)
     q = from_dict(ImageSegmentationParams, to_dict(p))
     assert q == p and q.roi("left") == (1, 2, 3, 4) and q.roi("right") is None
-    assert ImageSegmentationParams().roi("right") == (280, 96, 712, 520)
+    assert ImageSegmentationParams().roi("right") is None  # the rig's, filled in by Pipeline.effective_params
     with pytest.raises(ConfigError, match="one ROI per camera"):
         ImageSegmentationParams(rois=(("left", 1, 2, 3, 4), ("left", 0, 0, 9, 9)))
     with pytest.raises(ConfigError, match="inference"):

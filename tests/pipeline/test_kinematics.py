@@ -30,7 +30,7 @@ def ik(robot: Robot) -> HammerIK:
 def _tip_and_axis(robot: Robot, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N, 4) readings -> (N, 3) tip and (N, 3) chisel axis (hammer joint origin -> tip), straight from FK."""
     T = robot.fk(q, dq)
-    hammer = int(np.flatnonzero(robot.q_index == 3)[0])
+    hammer = robot.chisel_index
     tip = T[:, robot.tip_index, :3, 3]
     d = tip - T[:, hammer, :3, 3]
     return tip, d / np.linalg.norm(d, axis=1, keepdims=True)

@@ -7,13 +7,13 @@ import pytest
 
 from pipeline.config import PipelineParams, SelfFilterParams
 from pipeline.runner import Pipeline, grid_intrinsics
-from workbench.sim.source import SimSource, nominal_calibration
+from workbench.sim.source import SimSource
 
 
 @pytest.fixture(scope="module")
 def run():
     source = SimSource("sweep-2", n_frames=24, seed=5)
-    pipeline = Pipeline(source.robot, nominal_calibration())
+    pipeline = Pipeline(source.robot, source.rig.robot_calibration(), workspace=source.rig.workspace)
     frames = [source.frame(i) for i in range(0, 24, 3)]
     results = [pipeline.step(f, PipelineParams()) for f in frames]
     return source, pipeline, frames, results
@@ -80,7 +80,7 @@ def test_slice_count_change_rebuilds_the_self_filter(run):
 
         return compute_slices(source.robot, n)
 
-    pipeline = Pipeline(source.robot, nominal_calibration(), slices_for)
+    pipeline = Pipeline(source.robot, source.rig.robot_calibration(), slices_for, workspace=source.rig.workspace)
     params = PipelineParams()
     pipeline.step(frames[0], params)
     pipeline.step(frames[1], params)
@@ -116,7 +116,8 @@ def test_sdf_3d_self_filter_removes_points_on_the_robot(run):
     near_robot = cKDTree(robot_surface)
 
     def points_on_robot(self_filter):
-        result = Pipeline(source.robot, nominal_calibration()).step(frame, PipelineParams(self_filter=self_filter))
+        pipeline = Pipeline(source.robot, source.rig.robot_calibration(), workspace=source.rig.workspace)
+        result = pipeline.step(frame, PipelineParams(self_filter=self_filter))
         near = near_robot.query(result.cloud_scene_aux, distance_upper_bound=0.01)[0]
         return int(np.isfinite(near).sum()), result
 

@@ -8,22 +8,22 @@ import pytest
 from pipeline.breaking_poses import RockCloud
 from pipeline.config import PipelineParams
 from pipeline.geometry import invert, transform_points
-from pipeline.grizzly_model import load_grizzly_description, load_grizzly_model
+from pipeline.grizzly_model import load_grizzly_model
 from pipeline.prioritisation import PoseProcessor
+from pipeline.robot import Role
 from pipeline.runner import Pipeline, SourceRocks
-from workbench.grizzly_build import DEFAULT_GRIZZLY_MODEL
-from workbench.sim.source import SimSource, nominal_calibration
-from workbench.sim.world import GRIZZLY_FILE
+from workbench.sim.source import SimSource, default_rig
 
 
 def make(segmenters=()) -> Pipeline:
     source = SimSource("rocks-3", n_frames=1, seed=7)
     return Pipeline(
         source.robot,
-        nominal_calibration(),
-        grizzly=load_grizzly_description(GRIZZLY_FILE),
-        grizzly_model=load_grizzly_model(DEFAULT_GRIZZLY_MODEL),
+        source.rig.robot_calibration(),
+        grizzly=source.rig.grate.description(),
+        grizzly_model=load_grizzly_model(source.rig.grate.model),
         segmenters=segmenters,
+        workspace=source.rig.workspace,
     )
 
 
@@ -130,7 +130,8 @@ def test_sources_get_the_rocks_stacks_box_and_grizzly_filters(run):
     # What the point-cloud branch kept as rock points passes; the grate's own points and the floor far off do not.
     assert len(result.cloud_rocks_aux) > 100 and keep(result.cloud_rocks_aux).all()
     T_aux_grizzly = invert(pipeline.calibration.T_base_aux) @ pipeline.grizzly.T_base_grizzly
-    on_grate = transform_points(T_aux_grizzly, load_grizzly_model(DEFAULT_GRIZZLY_MODEL).points_grizzly[::25])
+    model = load_grizzly_model(default_rig().grate.model)
+    on_grate = transform_points(T_aux_grizzly, model.points_grizzly[::25])
     assert len(on_grate) > 100 and not keep(on_grate.astype(np.float32)).any()
     off_box = result.cloud_rocks_aux[:10] + np.float32([5.0, 5.0, 0.0])
     assert not keep(off_box).any()
@@ -193,8 +194,8 @@ def test_a_sources_own_poses_are_used_only_when_made_under_the_steps_parameters(
 def test_the_swing_axis_is_the_same_at_every_configuration():
     """Stage 4 takes the swing axis once: the swing joint turns the arm about it, so no reading moves it."""
     pipeline = make()
-    axis = pipeline.swing_axis
+    axis, dq = pipeline.swing_axis, np.asarray(pipeline.calibration.joint_offsets)
     for q in ([0.0, 0.0, 0.0, 0.0], [0.8, -0.4, 0.9, -0.7], [-1.0, 0.3, -0.2, 0.5]):
-        T_base_joint = pipeline.robot.joint_frame(0, np.array(q), np.asarray(pipeline.calibration.joint_offsets))
+        T_base_joint = pipeline.robot.joint_frame(Role.SWING, np.array(q), dq)
         np.testing.assert_allclose(T_base_joint[:3, 3], axis.origin_base, atol=1e-12)
     assert axis.direction_base[2] > 0.99

@@ -13,10 +13,12 @@ from rerun.chunk import RrdReader
 
 from pipeline.frames import CameraFrame, Frame
 from pipeline.geometry import intrinsics_from_fov, make_T, rot_x, rot_z
+from pipeline.rig import CameraSpec
 from workbench.record import write_frame_messages, write_tf_static
 from workbench.ros import messages as m
 from workbench.ros.bagfile import BagWriter
-from workbench.ros.topics import TopicMap
+from workbench.ros.topics import rig_topic_map
+from workbench.sim.source import default_rig
 
 BAG_FORMATS = ("ros1.bag", "ros2.mcap", "ros2-sqlite3")
 
@@ -100,7 +102,9 @@ class SyntheticBags:
     JOINTS = ("swing", "boom", "arm", "hammer")  # the simulated excavator's, which open_bag_source checks by default
     T0 = 1_700_000_000 * 10**9
     PERIOD = 100_000_000  # 10 Hz
-    TM = TopicMap()
+    # The lab's cameras and machine, their intrinsics and poses left to the bags (the synthetic frames have their own).
+    RIG = dataclasses.replace(default_rig(), cameras=tuple(CameraSpec(c.name) for c in default_rig().cameras))
+    TM = rig_topic_map(RIG)
     LEFT, RIGHT = TM.cameras["left"], TM.cameras["right"]
 
     def make_frame(self, i: int, h: int = H, w: int = W, smooth: bool = False) -> Frame:

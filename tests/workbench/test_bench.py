@@ -10,9 +10,11 @@ from pipeline.image_segmentation import ImageSegmentationDetails
 from workbench import cli
 from workbench.bench import bench, preload, table_lines, time_decoding
 from workbench.record import record_bag
-from workbench.sim.source import SimSource
+from workbench.sim.source import SimSource, default_rig
 from workbench.sources import SourceArgs
 from workbench.sources.bag import open_bag_source
+
+LAB = default_rig()
 
 MS = 1e-3
 
@@ -190,8 +192,8 @@ def test_decode_timing_reads_both_cameras_at_960x600(tmp_path, machine):
     to report, not a test's)."""
     from workbench.sim.source import SimSource
 
-    path, _ = record_bag(SimSource("sweep-7", 10, 0), tmp_path / "sweep.mcap", tuple(machine.joint_names))
-    timing = time_decoding(open_bag_source(path), 20, warmup=2)
+    path, _ = record_bag(SimSource("sweep-7", 10, 0), tmp_path / "sweep.mcap", LAB)
+    timing = time_decoding(open_bag_source(path, LAB), 20, warmup=2)
     print(f"decode per frame: {timing} (load {os.getloadavg()[0]:.1f})")
     assert timing["frames"] == 20 and timing["image_sizes"] == [((600, 960), (600, 960))]
     for key in ("wall_ms_p50", "wall_ms_p95", "cpu_ms_p50", "cpu_ms_p95"):

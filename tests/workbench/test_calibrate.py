@@ -142,7 +142,7 @@ def test_calibrate_icp_brings_the_other_camera_towards_its_true_pose(tmp_path: P
     assert f"wrote {out}" in capsys.readouterr().out
     calibrated = load_camera_calibration(out)
     source = SimSource(static_scenario("calibration"), 2, 0)
-    rig = source.rig
+    rig = source.rig_truth
     assert calibrated.fixed == "left"
     np.testing.assert_allclose(calibrated.T_aux_cams["left"], rig.T_aux_cams_reported["left"], atol=1e-12)
     true, reported, found = (T["right"] for T in (rig.T_aux_cams_true, rig.T_aux_cams_reported, calibrated.T_aux_cams))

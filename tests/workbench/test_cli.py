@@ -8,11 +8,29 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from workbench.cli import main
+from workbench.sim.source import default_rig
 from workbench.sinks.bag import read_output_bag
 from workbench.sources import SourceArgs
 from workbench.sources.bag import open_bag_source
+
+LAB = default_rig()
+
+
+def _rig_without_a_chisel(tmp: Path) -> Path:
+    """The lab's rig with a machine.yaml that gives no chisel shape."""
+    machine = yaml.safe_load(LAB.machine.read_text())
+    del machine["chisel"]
+    machine.update(
+        urdf=str(LAB.machine.parent / machine["urdf"]), cylinders=str(LAB.machine.parent / machine["cylinders"])
+    )
+    (tmp / "machine.yaml").write_text(yaml.safe_dump(machine))
+    rig = yaml.safe_load(LAB.path.read_text())
+    rig.update(machine="machine.yaml", grate={k: v for k, v in rig["grate"].items() if k != "model"})
+    (tmp / "rig.yaml").write_text(yaml.safe_dump(rig))
+    return tmp / "rig.yaml"
 
 
 @pytest.mark.parametrize(
@@ -20,6 +38,10 @@ from workbench.sources.bag import open_bag_source
     [
         (lambda tmp: ["run", "--params", str(tmp / "missing.yaml")], "missing.yaml: cannot read"),
         (lambda tmp: ["run", "--replay", str(tmp)], "meta.json: missing"),
+        (
+            lambda tmp: ["eval", "pressing", "--rig", str(_rig_without_a_chisel(tmp))],
+            "machine.chisel: the pressing trials need the chisel's shape",
+        ),
     ],
 )
 def test_an_unusable_file_is_one_line_not_a_traceback(tmp_path: Path, capsys, args, message) -> None:
@@ -84,7 +106,7 @@ def test_run_plays_the_sample_and_writes_its_outputs_with_the_input_stamps(tmp_p
 
     out = tmp_path / "outputs.bag"  # ROS 1 out of a ROS 2 bag: the formats are independent
     assert run(SourceArgs(source=f"bag:{sample_bag}"), rrd=tmp_path / "sample.rrd", out_bag=out) == 0
-    source = open_bag_source(sample_bag)
+    source = open_bag_source(sample_bag, LAB)
     stamps = [source.stamp_ns(f.index) for f in source]
     poses, clouds = read_output_bag(out)
     assert [p.stamp_ns for p in poses] == [c.stamp_ns for c in clouds] == stamps

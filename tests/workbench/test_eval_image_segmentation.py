@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.config import PipelineParams, load_machine
+from pipeline.config import PipelineParams
 from pipeline.image_segmentation import DEFAULT_WEIGHTS
 from workbench.eval.image_segmentation import MaskAP, evaluate, visible_areas
 
@@ -99,11 +99,18 @@ def test_visible_areas_in_the_camera_that_sees_most() -> None:
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped segmenter weights")
 def test_shipped_segmenter_on_simulator_frames() -> None:
     from workbench.pipelines import make_pipeline
-    from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
+    from workbench.sim.source import default_rig
 
-    desc = load_machine(DEFAULT_MACHINE)
+    rig = default_rig()
+    pipeline = make_pipeline(rig, image_branch=True)
     metrics = evaluate(
-        (3,), 1, 2, 1000, lambda: make_pipeline(desc, nominal_calibration(), image_branch=True), PipelineParams()
+        (3,),
+        1,
+        2,
+        1000,
+        lambda: make_pipeline(rig, image_branch=True),
+        pipeline.effective_params(PipelineParams()),
+        rig=rig,
     )["img"]
     assert metrics["rocks_3"]["consistent_pct"] == 100.0
     assert metrics["rocks_3"]["f1"] > 0.8

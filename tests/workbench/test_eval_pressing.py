@@ -8,9 +8,13 @@ from pipeline.breaking_poses import BreakingPose, ProtoPose
 from pipeline.config import PrioritisationParams
 from pipeline.prioritisation import ScoredPose
 from workbench.eval import pressing
-from workbench.sim.layout import GRATE_CENTRE_TOP
 from workbench.sim.physics import SettledRock
 from workbench.sim.pressing import PressingParams, PressingScene
+from workbench.sim.source import default_rig
+
+RIG = default_rig()
+CHISEL = RIG.machine_description().chisel
+GRATE_CENTRE_TOP = RIG.grate.T_base_grizzly[:3, 3]
 
 DT = 0.01
 POSE = np.array([2.0, 0.0, 0.6])
@@ -133,7 +137,7 @@ def _cube_rock(side: float) -> SettledRock:
 
 @pytest.fixture(scope="module")
 def cube_scene():
-    return PressingScene([_cube_rock(0.3)], PressingParams(duration_s=2.0))
+    return PressingScene([_cube_rock(0.3)], RIG.grate, CHISEL, PressingParams(duration_s=2.0))
 
 
 def test_press_on_a_flat_top_holds(cube_scene):
@@ -158,7 +162,7 @@ def test_an_untouched_layout_stays_at_rest():
     is the chisel's doing, not creep of the contact model."""
     from workbench.sim.physics import settle_rocks
 
-    scene = PressingScene(settle_rocks(6, 1003), PressingParams(duration_s=3.0))
+    scene = PressingScene(settle_rocks(6, 1003, RIG.grate), RIG.grate, CHISEL, PressingParams(duration_s=3.0))
     far = np.array([50.0, 0.0, 5.0])
     moved = [scene.press(far, DOWN, i).target_displacement_m.max() for i in range(len(scene.rocks))]
     assert max(moved) < 0.002

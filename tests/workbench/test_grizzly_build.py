@@ -5,14 +5,11 @@ import pytest
 
 from pipeline.config import GrizzlyFilterParams
 from pipeline.geometry import invert, transform_points
-from pipeline.grizzly_model import GrizzlyFilter, load_grizzly_description, load_grizzly_model
+from pipeline.grizzly_model import GrizzlyFilter, load_grizzly_model
 from workbench.cli import main
-from workbench.grizzly_build import DEFAULT_GRIZZLY_MODEL
-from workbench.sim import layout
-from workbench.sim.world import GRIZZLY_FILE
 
 
-def test_cli_builds_a_model_of_the_grate(tmp_path, capsys):
+def test_cli_builds_a_model_of_the_grate(tmp_path, capsys, rig):
     out = tmp_path / "sub" / "grizzly_model.npz"
     with pytest.raises(SystemExit) as e:
         main(["grizzly", "build", "--frames", "2", "--seed", "1", "--out", str(out)])
@@ -26,16 +23,15 @@ def test_cli_builds_a_model_of_the_grate(tmp_path, capsys):
     # The model is the grate's top: inside the box filter's footprint, at the top face (z = 0) within stereo noise.
     points = model.points_grizzly
     assert len(points) > 5000
-    assert np.all(np.abs(points[:, :2]) <= layout.GRATE_SIZE_M / 2 + 1e-4)
+    assert np.all(np.abs(points[:, :2]) <= rig.grate.size_m / 2 + 1e-4)
     assert -0.031 <= points[:, 2].min() and np.median(np.abs(points[:, 2])) < 0.02
 
 
-def test_committed_model_removes_the_grate_and_keeps_what_is_above_it():
-    desc = load_grizzly_description(GRIZZLY_FILE)
-    model = load_grizzly_model(DEFAULT_GRIZZLY_MODEL)
-    assert DEFAULT_GRIZZLY_MODEL.stat().st_size < 3e6
+def test_committed_model_removes_the_grate_and_keeps_what_is_above_it(rig):
+    model = load_grizzly_model(rig.grate.model)
+    assert rig.grate.model.stat().st_size < 3e6
     assert len(model.box_centres) == GrizzlyFilterParams().n_boxes
-    T_aux_grizzly = invert(layout.T_BASE_AUX) @ desc.T_base_grizzly
+    T_aux_grizzly = invert(rig.T_base_aux) @ rig.grate.T_base_grizzly
     grizzly_filter = GrizzlyFilter(model, T_aux_grizzly)
     on_grate = model.points_grizzly[::7]
     above = on_grate.copy()

@@ -12,8 +12,11 @@ import pytest
 from pipeline.frames import CameraFrame, Frame
 from workbench.record import record_bag
 from workbench.ros import messages as m
+from workbench.sim.source import default_rig
 from workbench.sinks.bag import BagSink, output_stamps, read_output_bag
 from workbench.sources.bag import open_bag_source
+
+LAB = default_rig()
 
 
 @pytest.mark.slow
@@ -24,7 +27,7 @@ def test_record_writes_a_bag_by_suffix_or_flag_and_a_recording_folder_otherwise(
             capsys.readouterr().err,
         )
         assert code == 0, err
-        source = open_bag_source(tmp_path / out)
+        source = open_bag_source(tmp_path / out, LAB)
         assert source.is_ros1 == ros1 and len(list(source)) == 2, out
     assert (tmp_path / "c_bag" / "metadata.yaml").exists()
     code, err = (
@@ -44,7 +47,7 @@ def test_record_converts_a_recording_into_a_bag_with_the_same_frames(tmp_path, c
     args = ["record", "--replay", str(folder), "--out", str(bag), "--colour", "raw", "--depth", "32FC1"]
     assert run_cli(args) == 0, capsys.readouterr().err
     assert f"wrote 2 frames of recording {folder}" in capsys.readouterr().out
-    source = open_bag_source(bag)
+    source = open_bag_source(bag, LAB)
     recorded, played = list(RecordingSource(folder)), list(source)
     assert len(played) == 2
     stamps = output_stamps(recorded)
@@ -110,20 +113,20 @@ def test_simulator_recorded_to_a_bag_and_played_back_gives_the_same_outputs(tmp_
 
     from workbench.sim.source import SimSource
 
-    scenario, n, joints = "rocks-7", 4, tuple(machine.joint_names)
+    scenario, n = "rocks-7", 4
     sim_frames = list(SimSource(scenario, n, 0))
     direct = pipeline_outputs(sim_frames)
     assert sum(len(p) for p, _, _ in direct) > 0, "the check needs poses"
 
-    lossless, _ = record_bag(SimSource(scenario, n, 0), tmp_path / "lossless.mcap", joints, colour="raw", depth="32FC1")
-    played = pipeline_outputs(open_bag_source(lossless), tmp_path / "out_lossless.mcap")
+    lossless, _ = record_bag(SimSource(scenario, n, 0), tmp_path / "lossless.mcap", LAB, colour="raw", depth="32FC1")
+    played = pipeline_outputs(open_bag_source(lossless, LAB), tmp_path / "out_lossless.mcap")
     for (p0, r0, c0), (p1, r1, c1) in zip(direct, played, strict=True):
         np.testing.assert_array_equal(p0, p1)
         np.testing.assert_allclose(r0, r1, atol=1e-12)  # through a quaternion in the PoseArray
         np.testing.assert_array_equal(c0, c1)
 
-    sample, _ = record_bag(SimSource(scenario, n, 0), tmp_path / "sample.mcap", joints)  # JPEG colour, 16UC1 depth
-    played = pipeline_outputs(open_bag_source(sample), tmp_path / "out_sample.mcap")
+    sample, _ = record_bag(SimSource(scenario, n, 0), tmp_path / "sample.mcap", LAB)  # JPEG colour, 16UC1 depth
+    played = pipeline_outputs(open_bag_source(sample, LAB), tmp_path / "out_sample.mcap")
     expected = pipeline_outputs([quantised(f) for f in sim_frames])
     for (p0, r0, c0), (p1, r1, c1) in zip(expected, played, strict=True):
         np.testing.assert_array_equal(p0, p1)

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.calibration import CameraCalibration, IcpParams, KeypointModel, perturb, pose_error
+from pipeline.rig import Rig
 from workbench.calibrate import (
     cameras_from_frame,
     icp_from_frames,
@@ -24,6 +25,7 @@ from workbench.calibrate import (
     solve_keypoints,
     static_scenario,
 )
+from workbench.pipelines import resolve_rig
 
 
 def evaluate(
@@ -37,13 +39,16 @@ def evaluate(
     lam: float = 0.2,
     noise_draws: int = 1,
     log=print,
+    rig: Rig | None = None,
 ) -> dict:
-    from workbench.sim.source import SimSource, nominal_calibration
+    from workbench.sim.source import SimSource, default_rig
+
+    rig = rig or default_rig()
 
     rng = np.random.default_rng(seed)
     params = IcpParams()
     t0 = time.perf_counter()
-    static = SimSource(static_scenario("calibration"), icp_frames, seed)
+    static = SimSource(static_scenario("calibration"), icp_frames, seed, rig)
     frames = list(static)
     render_s = time.perf_counter() - t0
     reported = cameras_from_frame(frames[0])
@@ -88,29 +93,30 @@ def evaluate(
     )
 
     t0 = time.perf_counter()
-    source = SimSource("calibration", max(keypoint_frames, 84), seed)
+    source = SimSource("calibration", max(keypoint_frames, 84), seed, rig)
     robot = source.robot
     model = KeypointModel.from_robot(robot)
     stored = [source.frame(int(i)) for i in select_keypoint_frames(source, model, keypoint_frames)]
     render_s += time.perf_counter() - t0
-    rig = source.rig
+    actual = source.rig_truth
+    nominal = rig.robot_calibration()
 
     def solve(draw: int) -> tuple[dict, dict]:
         keypoints = keypoints_from_frames(stored, robot, model, noise_px, np.random.default_rng([seed, draw]))
         quiet = log if draw == 0 else (lambda line: None)
-        final, report = solve_keypoints(robot, model, keypoints, cameras, nominal_calibration(), lam, log=quiet)
-        dq_err = np.rad2deg(np.abs(np.asarray(final.joint_offsets) - rig.dq))
-        p_err = float(np.linalg.norm(final.T_base_aux[:3, 3] - rig.T_base_aux[:3, 3]))
+        final, report = solve_keypoints(robot, model, keypoints, cameras, nominal, lam, log=quiet)
+        dq_err = np.rad2deg(np.abs(np.asarray(final.joint_offsets) - actual.dq))
+        p_err = float(np.linalg.norm(final.T_base_aux[:3, 3] - actual.T_base_aux[:3, 3]))
         return {"p_aux_err_m": p_err, "dq_err_deg": dq_err.tolist(), "dq_err_deg_max": float(dq_err.max())}, report
 
     draws = [solve(d) for d in range(noise_draws)]
     first, report = draws[0]
     keypoint_metrics = {
         "p_aux_err_m": first["p_aux_err_m"],
-        "p_aux_err_m_initial": float(np.linalg.norm(nominal_calibration().T_base_aux[:3, 3] - rig.T_base_aux[:3, 3])),
+        "p_aux_err_m_initial": float(np.linalg.norm(nominal.T_base_aux[:3, 3] - actual.T_base_aux[:3, 3])),
         "dq_err_deg_max": first["dq_err_deg_max"],
         "dq_err_deg": dict(zip(robot.joint_names, first["dq_err_deg"], strict=True)),
-        "dq_true_deg": dict(zip(robot.joint_names, np.rad2deg(rig.dq).tolist(), strict=True)),
+        "dq_true_deg": dict(zip(robot.joint_names, np.rad2deg(actual.dq).tolist(), strict=True)),
         "stored_frames": len(stored),
         "stored_frame_indices": [f.index for f in stored],
         "noise_px": noise_px,
@@ -151,6 +157,7 @@ def eval_calibration(
     keypoint_frames: int = 30,
     noise_px: float = 2.0,
     noise_draws: int = 10,
+    rig: Path | None = None,
     json: Path | None = None,
 ) -> int:
     """Calibration on the simulator's perturbed rig: ICP extrinsics, aux position and joint offsets vs. the truth.
@@ -163,16 +170,25 @@ def eval_calibration(
         noise_px: click noise [px], standard deviation per image axis.
         noise_draws: datasets clicked on the same frames with fresh noise; the first gives the headline figures,
             all of them the share within 1 cm and 0.3 deg.
+        rig: the simulated site's rig file; default: the lab.
         json: write the report here too.
     """
     from workbench.eval.report import print_metrics, write_report
 
     t0 = time.perf_counter()
+    site = resolve_rig(rig)
     metrics = evaluate(
-        seed, icp_frames, icp_trials, keypoint_frames=keypoint_frames, noise_px=noise_px, noise_draws=noise_draws
+        seed,
+        icp_frames,
+        icp_trials,
+        keypoint_frames=keypoint_frames,
+        noise_px=noise_px,
+        noise_draws=noise_draws,
+        rig=site,
     )
     config = {
         "scenario": "calibration",
+        "rig": site.name,
         "seed": seed,
         "icp_frames": icp_frames,
         "icp_trials": icp_trials,

@@ -12,12 +12,13 @@ from typing import Annotated, Literal
 
 import tyro
 
-from pipeline.config import PipelineParams, load_machine, to_dict
+from pipeline.config import ConfigError, PipelineParams, to_dict
 from pipeline.frames import Frame
+from pipeline.rig import Rig
 from pipeline.runner import Pipeline
 from workbench.eval.pressing import METHOD_NAMES, MethodName, OutcomeParams, ReachingParams
 from workbench.eval.review import SuiteName
-from workbench.pipelines import make_pipeline
+from workbench.pipelines import make_pipeline, resolve_rig
 from workbench.sim.pressing import PressingParams
 from workbench.sources import SourceArgs, SourceError
 
@@ -25,21 +26,17 @@ from workbench.sources import SourceArgs, SourceError
 Source = Annotated[SourceArgs, tyro.conf.OmitArgPrefixes]
 
 
-def sim_pipeline(image_branch: bool = False) -> Pipeline:
-    """A fresh pipeline of the simulated machine with its nominal calibration: what every suite evaluates."""
-    from workbench.sim.source import DEFAULT_MACHINE, nominal_calibration
-
-    return make_pipeline(load_machine(DEFAULT_MACHINE), nominal_calibration(), image_branch=image_branch)
+def sim_pipeline(rig: Rig, image_branch: bool = False) -> Pipeline:
+    """A fresh pipeline of the rig's machine with the rig's calibration: what every suite evaluates."""
+    return make_pipeline(rig, image_branch=image_branch)
 
 
-def _frames_with_truth(source: SourceArgs, suite: str) -> Iterator[Frame]:
+def _frames_with_truth(source: SourceArgs, rig: Rig, suite: str) -> Iterator[Frame]:
     """The source's frames, one at a time, each with the simulator's truth (a scenario or a recording of one);
     SourceError at the first without."""
-    from workbench.sim.source import DEFAULT_MACHINE
-
     if source.bag is not None:
         raise SourceError(f"eval {suite} scores against the simulator's truth, which a bag does not hold")
-    opened = source.open(DEFAULT_MACHINE, truth_depth_maps=True)
+    opened = source.open(rig, truth_depth_maps=True)
     print(f"source: {opened.name}")
     for frame in opened:
         if frame.truth is None:
@@ -47,11 +44,11 @@ def _frames_with_truth(source: SourceArgs, suite: str) -> Iterator[Frame]:
         yield frame
 
 
-def _source_config(source: SourceArgs) -> dict:
+def _source_config(source: SourceArgs, rig: Rig) -> dict:
     """What a suite's JSON records of its source."""
     if source.replay is not None:
-        return {"replay": str(source.replay)}
-    return {"scenario": source.scenario, "frames": source.frames, "seed": source.seed}
+        return {"replay": str(source.replay), "rig": rig.name}
+    return {"scenario": source.scenario, "frames": source.frames, "seed": source.seed, "rig": rig.name}
 
 
 @contextmanager
@@ -80,6 +77,7 @@ def eval_self_filter(
     paddings: tuple[float, ...] = (0.0, 0.02, 0.05, 0.12),
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
+    rig: Path | None = None,
     json: Path | None = None,
 ) -> int:
     """Depth self-filter masks (recall, precision per padding) and the 3D SDF self-filter against the true robot.
@@ -89,16 +87,19 @@ def eval_self_filter(
         paddings: link and cylinder paddings [m] to sweep for the masks.
         params: pipeline parameters file under the --pipeline flags; its padding is the one the 3D filter uses.
         pipeline: the pipeline's parameters.
+        rig: the simulated site's rig file; default: the lab.
         json: write the report here too.
     """
     from workbench.eval import self_filter
     from workbench.eval.report import print_metrics, write_report
 
+    site = resolve_rig(rig)
+    pipeline = sim_pipeline(site).effective_params(pipeline)
     t0 = time.perf_counter()
-    frames = list(_frames_with_truth(source, "self-filter"))
-    metrics, _ = self_filter.evaluate(frames, sim_pipeline, pipeline, paddings)
+    frames = list(_frames_with_truth(source, site, "self-filter"))
+    metrics, _ = self_filter.evaluate(frames, partial(sim_pipeline, site), pipeline, paddings)
     wall = time.perf_counter() - t0
-    config = {**_source_config(source), "paddings": list(paddings)}
+    config = {**_source_config(source, site), "paddings": list(paddings)}
     write_report(json, "self-filter", metrics, {**config, "params": to_dict(pipeline)}, wall)
     print_metrics(metrics)
     print(f"wall time: {wall:.1f} s")
@@ -110,6 +111,7 @@ def eval_occlusion(
     warmup: int = 84,
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
+    rig: Path | None = None,
     json: Path | None = None,
 ) -> int:
     """Filled depth inside the robot mask against the robot-free truth, once the arm has swept the grate.
@@ -119,16 +121,20 @@ def eval_occlusion(
         warmup: frames before this index build the background model and are not scored.
         params: pipeline parameters file under the --pipeline flags; default: the paper's values.
         pipeline: the pipeline's parameters.
+        rig: the simulated site's rig file; default: the lab.
         json: write the report here too.
     """
     from workbench.eval import occlusion
     from workbench.eval.report import print_metrics, write_report
 
+    site = resolve_rig(rig)
+    evaluated = sim_pipeline(site)
+    pipeline = evaluated.effective_params(pipeline)
     t0 = time.perf_counter()
-    frames = _frames_with_truth(source, "occlusion")
-    metrics = occlusion.evaluate(frames, sim_pipeline(), pipeline, warmup)
+    frames = _frames_with_truth(source, site, "occlusion")
+    metrics = occlusion.evaluate(frames, evaluated, pipeline, warmup)
     wall = time.perf_counter() - t0
-    config = {**_source_config(source), "warmup": warmup}
+    config = {**_source_config(source, site), "warmup": warmup}
     write_report(json, "occlusion", metrics, {**config, "params": to_dict(pipeline)}, wall)
     print_metrics(metrics)
     print(f"wall time: {wall:.1f} s")
@@ -139,6 +145,7 @@ def eval_filters(
     source: Source = SourceArgs(scenario="sweep", frames=200),
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
+    rig: Path | None = None,
     json: Path | None = None,
 ) -> int:
     """Points removed (absolute and relative %) and time per point-cloud filter, both stacks (paper's appendix).
@@ -148,16 +155,20 @@ def eval_filters(
             The first two frames are left out of the times (JIT).
         params: pipeline parameters file under the --pipeline flags; default: the paper's values.
         pipeline: the pipeline's parameters.
+        rig: the simulated site's rig file; default: the lab.
         json: write the report here too.
     """
     from workbench.eval import filters
     from workbench.eval.report import write_report
 
-    frames = _frames_with_truth(source, "filters")
+    site = resolve_rig(rig)
+    evaluated = sim_pipeline(site)
+    pipeline = evaluated.effective_params(pipeline)
+    frames = _frames_with_truth(source, site, "filters")
     t0 = time.perf_counter()
-    metrics = filters.evaluate(frames, sim_pipeline(), pipeline)
+    metrics = filters.evaluate(frames, evaluated, pipeline)
     wall = time.perf_counter() - t0
-    write_report(json, "filters", metrics, {**_source_config(source), "params": to_dict(pipeline)}, wall)
+    write_report(json, "filters", metrics, {**_source_config(source, site), "params": to_dict(pipeline)}, wall)
     filters.print_table(metrics)
     print(f"wall time: {wall:.1f} s")
     return 0
@@ -171,6 +182,7 @@ def eval_segmentation(
     seed_base: int = 1000,
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
+    rig: Path | None = None,
     json: Path | None = None,
     progress: bool = True,
 ) -> int:
@@ -187,6 +199,7 @@ def eval_segmentation(
         seed_base: seed of config 0.
         params: pipeline parameters file under the --pipeline flags; default: the paper's values.
         pipeline: the pipeline's parameters.
+        rig: the simulated site's rig file; default: the lab.
         json: write the report here too.
         progress: show a progress bar (over rock counts x configs, with the time left).
     """
@@ -197,11 +210,13 @@ def eval_segmentation(
     t0 = time.perf_counter()
     evaluate = image_segmentation.evaluate if image else segmentation.evaluate
     kwargs = {"with_pcl": branch == "all"} if image else {}
+    site = resolve_rig(rig)
     with _config_bar("segmentation", len(rocks) * configs, progress) as log:
-        make = partial(sim_pipeline, image)
-        metrics = evaluate(rocks, configs, frames, seed_base, make, pipeline, log, **kwargs)
+        make = partial(sim_pipeline, site, image)
+        metrics = evaluate(rocks, configs, frames, seed_base, make, pipeline, log, rig=site, **kwargs)
     wall = time.perf_counter() - t0
     config = {"branch": branch, "rocks": list(rocks), "configs": configs, "frames": frames, "seed_base": seed_base}
+    config["rig"] = site.name
     write_report(json, "segmentation", metrics, {**config, "params": to_dict(pipeline)}, wall)
     if "pcl" in metrics:
         segmentation.print_table(metrics)
@@ -220,6 +235,7 @@ def eval_poses(
     sources: tuple[Literal["pcl", "img", "pcl+img"], ...] = ("pcl", "img", "pcl+img"),
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
+    rig: Path | None = None,
     json: Path | None = None,
     progress: bool = True,
 ) -> int:
@@ -235,6 +251,7 @@ def eval_poses(
         sources: segmentation sources to evaluate, each a column of the paper's table: pcl, img, pcl+img.
         params: pipeline parameters file under the --pipeline flags; default: the paper's values.
         pipeline: the pipeline's parameters.
+        rig: the simulated site's rig file; default: the lab.
         json: write the report here too.
         progress: show a progress bar (over rock counts x configs, with the time left).
     """
@@ -247,10 +264,12 @@ def eval_poses(
         pipeline, pose_generation=dataclasses.replace(pipeline.pose_generation, generator=generator)
     )
     t0 = time.perf_counter()
+    site = resolve_rig(rig)
     with _config_bar("poses", len(rocks) * configs, progress) as log:
-        metrics = poses.evaluate(rocks, configs, frames, seed_base, sim_pipeline, pipeline, log=log, labels=sources)
+        make = partial(sim_pipeline, site)
+        metrics = poses.evaluate(rocks, configs, frames, seed_base, make, pipeline, log=log, labels=sources, rig=site)
     wall = time.perf_counter() - t0
-    config = {"rocks": list(rocks), "configs": configs, "frames": frames, "seed_base": seed_base}
+    config = {"rocks": list(rocks), "configs": configs, "frames": frames, "seed_base": seed_base, "rig": site.name}
     write_report(json, "poses", metrics, {**config, "generator": generator, "params": to_dict(pipeline)}, wall)
     poses.print_table(metrics, generator)
     print(f"wall time: {wall:.1f} s")
@@ -268,6 +287,7 @@ def eval_pressing(
     outcome: OutcomeParams = OutcomeParams(),
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
+    rig: Path | None = None,
     json: Path | None = None,
     progress: bool = True,
 ) -> int:
@@ -290,15 +310,20 @@ def eval_pressing(
         outcome: how a trial's trace is classified.
         params: pipeline parameters file under the --pipeline flags; default: the paper's values.
         pipeline: the pipeline's parameters.
+        rig: the simulated site's rig file; default: the lab.
         json: write the report (with every trial) here too.
         progress: show a progress bar.
     """
     from workbench.eval import pressing
     from workbench.eval.report import write_report
-    from workbench.sim.pressing import CHISEL
 
+    site = resolve_rig(rig)
+    chisel = site.machine_description().chisel
+    if chisel is None:
+        raise ConfigError(f"{site.machine}: machine.chisel: the pressing trials need the chisel's shape")
+    make = partial(sim_pipeline, site)
     metrics = pressing.evaluate(
-        methods, rocks, configs, frames, seed_base, sim_pipeline, pipeline, press, reach, outcome, progress
+        methods, rocks, configs, frames, seed_base, make, pipeline, press, reach, outcome, progress, site
     )
     config = {
         "methods": list(methods),
@@ -307,7 +332,8 @@ def eval_pressing(
         "frames": frames,
         "seed_base": seed_base,
         "pressing": to_dict(press),
-        "chisel": CHISEL,
+        "rig": site.name,
+        "chisel": to_dict(chisel),
         "reaching": to_dict(reach),
         "outcome": to_dict(outcome),
         "params": to_dict(pipeline),

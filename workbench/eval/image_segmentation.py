@@ -35,6 +35,7 @@ from pycocotools.cocoeval import COCOeval
 
 from pipeline.config import PipelineParams
 from pipeline.image_segmentation import ImageSegmentationDetails
+from pipeline.rig import Rig
 from pipeline.runner import Pipeline
 from workbench.eval.report import fmt
 
@@ -135,14 +136,14 @@ def _no_results(truth: COCO) -> COCO:
 
 
 def evaluate_config(
-    n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: PipelineParams, ap: MaskAP
+    n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: PipelineParams, ap: MaskAP, rig: Rig | None = None
 ) -> tuple[list, list, list[float], list[int]]:
     """One config -> (per frame the image branch's point-instance match, the point-cloud branch's, per image the
     inference times [s], per unmatched true rock its visible area in the camera that sees most of it [px])."""
     from workbench.eval.segmentation import MIN_TRUE_POINTS, TruthLabeller, match_instances
     from workbench.sim.source import SimSource
 
-    source = SimSource(f"rocks-{n_rocks}", frames, seed)
+    source = SimSource(f"rocks-{n_rocks}", frames, seed, rig)
     labeller = None
     matches, pcl_matches, times, unmatched_px = [], [], [], []
     for index in range(frames):
@@ -192,6 +193,7 @@ def evaluate(
     params: PipelineParams,
     log: Callable[[str], None] | None = None,
     with_pcl: bool = False,
+    rig: Rig | None = None,
 ) -> dict:
     """metrics["img"]: rocks_<N> (the pcl table's entries), mask_ap50 per camera and pooled ("all"), inference_ms;
     with `with_pcl` also metrics["pcl"] from the same steps. `make_pipeline()` builds a fresh Pipeline (one per
@@ -207,7 +209,7 @@ def evaluate(
         for c in range(configs):
             t0 = time.perf_counter()
             pipeline = make_pipeline()
-            m, m_pcl, t, px = evaluate_config(n, seed_base + c, frames, pipeline, params, ap)
+            m, m_pcl, t, px = evaluate_config(n, seed_base + c, frames, pipeline, params, ap, rig)
             matches += m
             pcl_matches += m_pcl
             unmatched_px += px

@@ -39,6 +39,7 @@ def evaluate(frames: Iterable[Frame], pipeline: Pipeline, params: PipelineParams
     masked_all: dict[str, int] = defaultdict(int)
     covered_all: dict[str, int] = defaultdict(int)
     timings: list[dict[str, float]] = []
+    params = pipeline.effective_params(params)
     for frame in frames:
         result = pipeline.step_rocks(frame, params).result  # no stage 4: not scored
         timings.append(result.timings_s)

@@ -32,6 +32,7 @@ from pipeline.config import PipelineParams
 from pipeline.frames import Result, RockTruth
 from pipeline.geometry import transform_points
 from pipeline.prioritisation import PoseProcessor
+from pipeline.rig import Rig
 from pipeline.runner import Pipeline
 from workbench.eval.report import fmt
 
@@ -51,7 +52,7 @@ def feasible(result: Result, pipeline: Pipeline, params: PipelineParams) -> np.n
     pg, reach = params.pose_generation, params.reachability
     robot, dq = pipeline.robot, np.asarray(pipeline.calibration.joint_offsets, np.float64)
     ok = np.zeros(len(result.poses), bool)
-    hammer_link = robot.link_names[int(np.flatnonzero(robot.q_index == 3)[0])]
+    hammer_link = robot.link_names[robot.chisel_index]
     for i, scored in enumerate(result.poses):
         pose = scored.pose
         soft = np.arccos(np.clip(pose.proto.normal_base[2], -1, 1)) <= pg.theta_soft_rad + 1e-9
@@ -104,14 +105,14 @@ class FramePoses:
 
 
 def evaluate_config(
-    n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: dict[str, PipelineParams]
+    n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: dict[str, PipelineParams], rig: Rig | None = None
 ) -> dict[str, list[FramePoses]]:
     """One config: scene "rocks-N" of `seed`, `frames` frames, per label its `params[label]` (they differ in the
     pose sources only). Stages 1 to 3 run once a frame, under the first label's parameters; stage 4 runs once per
     label, each with its own PoseProcessor (its tracks), as if each label had its own pipeline."""
     from workbench.sim.source import SimSource
 
-    source = SimSource(f"rocks-{n_rocks}", frames, seed)
+    source = SimSource(f"rocks-{n_rocks}", frames, seed, rig)
     processors = {label: PoseProcessor() for label in params}
     out: dict[str, list[FramePoses]] = {label: [] for label in params}
     first = next(iter(params.values()))
@@ -163,6 +164,7 @@ def evaluate(
     params: PipelineParams,
     log: Callable[[str], None] | None = None,
     labels: Sequence[str] = tuple(SOURCES),
+    rig: Rig | None = None,
 ) -> dict:
     """metrics[source]["rocks_<N>"] for each source label and rock count; make_pipeline(image_branch), with the image
     branch only where a label's sources need it. The labels share each frame's render and stages 1 to 3."""
@@ -179,7 +181,7 @@ def evaluate(
         for c in range(configs):
             t0 = time.perf_counter()
             for label, frame_poses in evaluate_config(
-                n, seed_base + c, frames, make_pipeline(image_branch), label_params
+                n, seed_base + c, frames, make_pipeline(image_branch), label_params, rig
             ).items():
                 results[label] += frame_poses
             if log:

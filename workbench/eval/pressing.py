@@ -47,10 +47,12 @@ from scipy.spatial.transform import Rotation
 from pipeline.config import PipelineParams, PrioritisationParams
 from pipeline.frames import Result
 from pipeline.prioritisation import PoseProcessor, ScoredPose, normalise, score
+from pipeline.rig import Rig
 from pipeline.runner import Pipeline
 from workbench.eval.report import fmt
 from workbench.sim.pressing import PressingParams, PressingScene, PressTrace
 from workbench.sim.source import SimSource
+from workbench.sim.world import floor_z_base
 
 OUTCOMES = ("success", "post_contact_slip", "no_contact", "true_no_contact", "pre_contact_slip")
 
@@ -350,8 +352,10 @@ def evaluate(
     reaching: ReachingParams,
     outcome: OutcomeParams,
     progress: bool = True,
+    rig: Rig | None = None,
 ) -> dict:
-    """metrics[method] = summary (with per-trial records under "trials_detail"); unavailable methods listed apart."""
+    """metrics[method] = summary (with per-trial records under "trials_detail"); unavailable methods listed apart.
+    The scenes are `rig`'s (default: the lab), pressed with its machine's chisel."""
     from tqdm import tqdm
 
     probe = make_pipeline("img" in {s for m in methods for s in METHODS[m].sources})
@@ -374,10 +378,10 @@ def evaluate(
     t0 = time.perf_counter()
     for c in range(configs):
         seed = seed_base + c
-        source = SimSource(f"rocks-{n_rocks}", frames, seed)
+        source = SimSource(f"rocks-{n_rocks}", frames, seed, rig)
         rendered = [source.frame(i) for i in range(frames)]
         fixed = fixed_poses(rendered, make_pipeline("img" in needed), method_params) if available else {}
-        scene = PressingScene(source.rocks, pressing)
+        scene = PressingScene(source.rocks, source.rig.grate, source.machine.chisel, pressing, floor_z_base(source.rig))
         truth = TruthRocks(source.rocks)
         n_max = max((len(p) for p, _ in fixed.values()), default=0)
         errors = reaching_errors(seed, n_max, reaching)

@@ -10,6 +10,7 @@ import numpy as np
 
 from pipeline.frames import Frame
 from pipeline.geometry import invert
+from pipeline.robot import Role
 from pipeline.runner import Pipeline
 from workbench.files import write_bytes_atomic
 
@@ -30,7 +31,7 @@ def stage_times_ms(timings: Iterable[dict[str, float]]) -> dict[str, dict[str, f
 
 def T_swing_aux(pipeline: Pipeline, frame: Frame) -> np.ndarray:
     """(4, 4) the swing-axis frame (where the workspace filter is defined) from the aux frame, at the frame's q."""
-    T_base_swing = pipeline.robot.joint_frame(0, frame.q, np.asarray(pipeline.calibration.joint_offsets))
+    T_base_swing = pipeline.robot.joint_frame(Role.SWING, frame.q, np.asarray(pipeline.calibration.joint_offsets))
     return invert(T_base_swing) @ pipeline.calibration.T_base_aux
 
 

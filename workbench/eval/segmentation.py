@@ -27,6 +27,7 @@ from scipy.spatial import cKDTree
 from pipeline.config import PipelineParams
 from pipeline.frames import RockTruth
 from pipeline.geometry import transform_points
+from pipeline.rig import Rig
 from pipeline.runner import Pipeline
 from workbench.eval.report import fmt
 
@@ -163,13 +164,13 @@ def match_instances(
 
 
 def evaluate_config(
-    n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: PipelineParams
+    n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: PipelineParams, rig: Rig | None = None
 ) -> list[FrameMatch]:
     """One config: scene "rocks-N" of `seed`, one renderer, one truth KD-tree, `frames` pipeline steps up to the rocks
     (`Pipeline.step_rocks`: segmentation is scored before stage 4, whose poses would cost time for nothing)."""
     from workbench.sim.source import SimSource
 
-    source = SimSource(f"rocks-{n_rocks}", frames, seed)
+    source = SimSource(f"rocks-{n_rocks}", frames, seed, rig)
     labeller: TruthLabeller | None = None
     matches = []
     for index in range(frames):
@@ -221,14 +222,16 @@ def evaluate(
     make_pipeline: Callable[[], Pipeline],
     params: PipelineParams,
     log: Callable[[str], None] | None = None,
+    rig: Rig | None = None,
 ) -> dict:
-    """metrics["pcl"]["rocks_<N>"] for each rock count; `make_pipeline()` builds a fresh Pipeline (one per config)."""
+    """metrics["pcl"]["rocks_<N>"] for each rock count on `rig` (default: the lab); `make_pipeline()` builds a fresh
+    Pipeline (one per config)."""
     out: dict[str, dict] = {}
     for n in rock_counts:
         matches: list[FrameMatch] = []
         for c in range(configs):
             t0 = time.perf_counter()
-            matches += evaluate_config(n, seed_base + c, frames, make_pipeline(), params)
+            matches += evaluate_config(n, seed_base + c, frames, make_pipeline(), params, rig)
             if log:
                 log(f"rocks-{n} config {c} (seed {seed_base + c}): {frames} frames in {time.perf_counter() - t0:.1f} s")
         out[f"rocks_{n}"] = summarise(n, matches)

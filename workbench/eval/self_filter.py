@@ -74,6 +74,8 @@ def evaluate(
     """Metrics per padding (masks) and at `params`' padding (3D filter); `make_pipeline()` builds a fresh Pipeline."""
     camera_names = [c.name for c in frames[0].cameras]
     pipelines = {p: make_pipeline() for p in paddings}
+    default = make_pipeline()
+    params = default.effective_params(params)
     padded = {
         p: dataclasses.replace(
             params, self_filter=dataclasses.replace(params.self_filter, link_padding_m=p, cylinder_padding_m=p)
@@ -81,7 +83,6 @@ def evaluate(
         for p in paddings
     }
     counts = {p: {name: _Counts() for name in camera_names} for p in paddings}
-    default = make_pipeline()
     default_results = []
     robot_total = robot_left = other_total = other_removed = surface_total = surface_left = 0
     per_camera_3d = {name: [0, 0, 0, 0] for name in camera_names}

@@ -6,7 +6,8 @@ from __future__ import annotations
 import signal
 from pathlib import Path
 
-from pipeline.config import PipelineParams, load_machine, load_robot_calibration
+from pipeline.config import PipelineParams, load_robot_calibration
+from pipeline.rig import Rig
 from workbench.files import write_yaml_atomic
 from workbench.live.loop import run_loop
 from workbench.live.segmenters import run_segmenters_asynchronously
@@ -20,7 +21,7 @@ def run_live(
     source_args: SourceArgs,
     pipeline_params: PipelineParams,
     rrd: Path,
-    machine: Path,
+    rig: Rig,
     calibration: Path | None = None,
     cameras: Path | None = None,
     params_file: Path | None = None,
@@ -31,19 +32,20 @@ def run_live(
     overlap: bool = True,
 ) -> int:
     """Run the live loop (see `workbench run --help` for the arguments); 0 when at least one frame went through."""
-    from workbench.sim.source import nominal_calibration
     from workbench.sinks.observer_process import ObserverProcess
     from workbench.sinks.rerun.payload import SinkFeed
     from workbench.sinks.rerun.sink import RerunSink
 
-    desc = load_machine(machine)
-    robot_calibration = load_robot_calibration(calibration) if calibration else nominal_calibration()
-    frame_source = source_args.open(machine, cameras)
+    desc = rig.machine_description()
+    robot_calibration = load_robot_calibration(calibration) if calibration else rig.robot_calibration()
+    frame_source = source_args.open(rig, cameras)
     # Made first, so that an output bag that exists already stops the run before anything is written.
     out_sink = BagSink(out_bag, desc.base_frame, output_stamps(frame_source)) if out_bag else None
+    pipeline = make_pipeline(rig, robot_calibration, image_branch=image_branch)
+    # The parameters the run steps with: the given ones, the rig's workspace and ROIs where they leave them out.
+    pipeline_params = pipeline.effective_params(pipeline_params)
     # Every run writes the parameters it resolved next to its outputs, so a recording can be reproduced.
     write_yaml_atomic(rrd.with_suffix(".params.yaml"), pipeline_params)
-    pipeline = make_pipeline(desc, robot_calibration, image_branch=image_branch)
     stop_segmenters = run_segmenters_asynchronously(pipeline)
     # The sink runs in a process of its own (workbench/sinks/observer_process.py): on a thread here its Python side
     # would hold the GIL the pipeline's step needs.
@@ -54,7 +56,7 @@ def run_live(
         serve=serve,
         urdf_path=desc.urdf,
         joint_names=desc.joint_names,
-        camera_names=[c for c in getattr(frame_source, "camera_names", ("left", "right"))],
+        camera_names=list(getattr(frame_source, "camera_names", rig.camera_names)),
         T_base_aux=robot_calibration.T_base_aux,
         t_max=pipeline_params.prioritisation.t_max,
         focus_base=pipeline.grizzly.T_base_grizzly[:3, 3] if pipeline.grizzly is not None else None,

@@ -1,9 +1,9 @@
-"""Which ROS topic and tf frame is which: the topic map of a machine's cameras and joints, shared by bags and live
-ROS 2 (the ZED ROS 2 wrapper's names by default).
+"""Which ROS topic and tf frame is which: the topic map of a rig's cameras and joints, shared by bags and live
+ROS 2 (`rig_topic_map`: the rig's topics, the ZED ROS 2 wrapper's names where it gives none).
 
-The topic map file (YAML or TOML); keys left out keep the defaults:
+A topic map file (YAML or TOML) overrides some of them; keys left out keep the rig's:
 
-    cameras:                # in the pipeline's order (the paper's left camera first)
+    cameras:                # the rig's cameras (names as in the rig)
       left:
         colour: /left/zed_node/rgb/image_rect_color        # Image or CompressedImage; <topic>/compressed is tried
         depth: /left/zed_node/depth/depth_registered       # Image (32FC1 m, 16UC1 mm) or CompressedImage
@@ -19,36 +19,28 @@ The topic map file (YAML or TOML); keys left out keep the defaults:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from pipeline.config import ConfigError, read_mapping
+from pipeline.rig import CameraTopics, Rig
 from workbench.ros.bagfile import BagError
 
 
-@dataclass(frozen=True)
-class CameraTopics:
-    colour: str
-    depth: str
-    camera_info: str
-
-    @staticmethod
-    def zed(camera: str) -> CameraTopics:
-        """The ZED ROS 2 wrapper's topics for a camera launched with camera_name `camera`."""
-        node = f"/{camera}/zed_node"
-        return CameraTopics(f"{node}/rgb/image_rect_color", f"{node}/depth/depth_registered", f"{node}/rgb/camera_info")
+def zed_topics(camera: str) -> CameraTopics:
+    """The ZED ROS 2 wrapper's topics for a camera launched with camera_name `camera`."""
+    node = f"/{camera}/zed_node"
+    return CameraTopics(f"{node}/rgb/image_rect_color", f"{node}/depth/depth_registered", f"{node}/rgb/camera_info")
 
 
 @dataclass(frozen=True)
 class TopicMap:
-    """Which bag topic is which (see the module doc for the file format)."""
+    """Which bag topic is which (see the module doc for the file format); `rig_topic_map` gives a rig's."""
 
-    cameras: dict[str, CameraTopics] = field(
-        default_factory=lambda: {name: CameraTopics.zed(name) for name in ("left", "right")}
-    )
+    cameras: dict[str, CameraTopics]
     joint_states: str = "/joint_states"
     joint_names: tuple[str, ...] | None = None  # None: the machine description's
     tf_static: str = "/tf_static"
@@ -62,19 +54,30 @@ _TOPIC_MAP_KEYS |= {"camera_tolerance_s", "joint_max_gap_s"}
 _CAMERA_KEYS = {"colour", "depth", "camera_info"}
 
 
-def load_topic_map(path: Path) -> TopicMap:
-    """A topic map file (YAML or TOML); keys left out keep the ZED defaults. Raises BagError naming the key."""
+def rig_topic_map(rig: Rig) -> TopicMap:
+    """The rig's topics: each camera's (the ZED ROS 2 wrapper's where the rig names none), its joint states and
+    static transforms."""
+    return TopicMap(
+        cameras={c.name: c.topics or zed_topics(c.name) for c in rig.cameras},
+        joint_states=rig.joint_states_topic,
+        tf_static=rig.tf_static_topic,
+    )
+
+
+def load_topic_map(path: Path, base: TopicMap) -> TopicMap:
+    """A topic map file (YAML or TOML) over `base` (the rig's): keys left out keep its topics. Raises BagError
+    naming the key."""
     try:
         data = read_mapping(Path(path))
     except ConfigError as e:
         raise BagError(f"topic map {e}") from None
-    return topic_map_from_dict(data, str(path))
+    return topic_map_from_dict(data, base, str(path))
 
 
-def topic_map_from_dict(data: dict[str, Any], where: str = "topic map") -> TopicMap:
+def topic_map_from_dict(data: dict[str, Any], base: TopicMap, where: str = "topic map") -> TopicMap:
     if unknown := set(data) - _TOPIC_MAP_KEYS:
         raise BagError(f"{where}: unknown keys {sorted(unknown)} (known: {sorted(_TOPIC_MAP_KEYS)})")
-    kwargs: dict[str, Any] = {}
+    kwargs: dict[str, Any] = {"cameras": base.cameras, "joint_states": base.joint_states, "tf_static": base.tf_static}
     if "cameras" in data:
         cameras = data["cameras"]
         if not isinstance(cameras, dict) or not cameras:
@@ -84,7 +87,7 @@ def topic_map_from_dict(data: dict[str, Any], where: str = "topic map") -> Topic
             topics = topics or {}
             if not isinstance(topics, dict) or (unknown := set(topics) - _CAMERA_KEYS):
                 raise BagError(f"{where}: cameras.{name}: expected keys among {sorted(_CAMERA_KEYS)}")
-            default = CameraTopics.zed(str(name))
+            default = base.cameras.get(str(name)) or zed_topics(str(name))
             kwargs["cameras"][str(name)] = CameraTopics(
                 **{k: str(topics.get(k, getattr(default, k))) for k in ("colour", "depth", "camera_info")}
             )

@@ -33,6 +33,18 @@ BOOM_PIN = np.array([0.30, 0.0, 0.42])  # in the turret frame
 BOOM_LENGTH_M = 1.60  # boom pin to arm pin
 ARM_LENGTH_M = 1.05  # arm pin to hammer pin
 TIP_DEPTH_M = 0.85  # hammer pin to chisel tip, along the hammer's -z
+# What of `hammer_mesh` touches a rock, in the tip frame (tip at 0, z up the chisel): the point, the chisel's shank
+# and the bottom of the body (the pressing trials' chisel).
+CHISEL_SHAPE = {
+    "point_length_m": 0.05,
+    "point_tip_radius_m": 0.006,
+    "shank_radius_m": 0.035,
+    "shank_top_m": 0.22,
+    "body_bottom_m": 0.23,
+    "body_top_m": 0.75,
+    "body_radius_m": 0.16,
+    "mass_kg": 40.0,  # the moving mass a rock feels: the chisel and a share of the hammer
+}
 
 # Angles of the pin-to-pin lines [deg]: the boom's elevation above horizontal, the arm's relative to the boom, the
 # hammer's relative to the arm. Each joint angle is q = parked - angle (a right-hand turn about y lowers a line).
@@ -128,9 +140,9 @@ def _bezier(p0, p1, p2, n: int) -> np.ndarray:
     return (1 - t) ** 2 * np.asarray(p0) + 2 * (1 - t) * t * np.asarray(p1) + t**2 * np.asarray(p2)
 
 
-def _pin(link: str, end: str) -> np.ndarray:
+def _pin(link: str, end: str, cylinders: tuple[dict, ...] = CYLINDERS) -> np.ndarray:
     """A cylinder pin point on `link` (end "parent" or "child"), in that link's frame."""
-    for c in CYLINDERS:
+    for c in cylinders:
         if c[f"{end}_link"] == link:
             return np.array(c[f"{end}_point"])
     raise KeyError(link)
@@ -252,7 +264,7 @@ def _inertial(mesh: trimesh.Trimesh, mass: float) -> str:
     )
 
 
-def _link(name: str, mesh: trimesh.Trimesh | None) -> str:
+def _link(name: str, mesh: trimesh.Trimesh | None, masses_kg: dict[str, float] = MASS_KG) -> str:
     if mesh is None:
         return f'  <link name="{name}"/>\n'
     geometry = f'<geometry><mesh filename="meshes/{name}.stl"/></geometry>'
@@ -260,21 +272,32 @@ def _link(name: str, mesh: trimesh.Trimesh | None) -> str:
         f'  <link name="{name}">\n'
         f'    <visual>\n      <origin xyz="0 0 0" rpy="0 0 0"/>\n      {geometry}\n    </visual>\n'
         f'    <collision>\n      <origin xyz="0 0 0" rpy="0 0 0"/>\n      {geometry}\n    </collision>\n'
-        f"{_inertial(mesh, MASS_KG[name])}  </link>\n"
+        f"{_inertial(mesh, masses_kg[name])}  </link>\n"
     )
 
 
-def _joint(name: str, parent: str, child: str, xyz, pitch_deg: float = 0.0, axis: str | None = None) -> str:
+def _joint(
+    name: str,
+    parent: str,
+    child: str,
+    xyz,
+    pitch_deg: float = 0.0,
+    axis: str | None = None,
+    limits_rad: dict[str, tuple[float, float]] = LIMITS_RAD,
+    efforts_nm: dict[str, float] = EFFORT_NM,
+    velocities_rad_s: dict[str, float] = VELOCITY_RAD_S,
+) -> str:
+    """A joint's URDF text; a revolute one (an axis given) takes its limit, effort and velocity from the tables."""
     kind = "fixed" if axis is None else "revolute"
     text = (
         f'  <joint name="{name}" type="{kind}">\n    <parent link="{parent}"/>\n    <child link="{child}"/>\n'
         f'    <origin xyz="{_fmt(xyz)}" rpy="0 {float(np.deg2rad(pitch_deg)):.12g} 0"/>\n'
     )
     if axis is not None:
-        lo, hi = LIMITS_RAD[name]
+        lo, hi = limits_rad[name]
         text += (
             f'    <axis xyz="{axis}"/>\n    <limit lower="{lo:.12g}" upper="{hi:.12g}" '
-            f'effort="{EFFORT_NM[name]:.6g}" velocity="{VELOCITY_RAD_S[name]:.6g}"/>\n'
+            f'effort="{efforts_nm[name]:.6g}" velocity="{velocities_rad_s[name]:.6g}"/>\n'
         )
     return text + "  </joint>\n"
 
@@ -312,8 +335,10 @@ def machine_text() -> str:
     desc = {
         "urdf": "excavator.urdf",
         "cylinders": "cylinders.yaml",
-        "joint_names": ["swing", "boom", "arm", "hammer"],
+        "joints": {"swing": "swing", "boom": "boom", "arm": "arm", "hammer": "hammer"},
         "tip_frame": "chisel_tip",
+        "chisel_link": "hammer",
+        "chisel": dict(CHISEL_SHAPE),
         "base_frame": "base",
         "home_q": HOME_Q.tolist(),
     }

@@ -15,9 +15,9 @@ FRAME_PERIOD_S = 0.1  # sources deliver 10 Hz, the paper's target rate
 
 
 def chisel_axis_world(T_links: dict[str, np.ndarray], robot: Robot) -> np.ndarray:
-    """(3,) unit vector from the hammer joint to the chisel tip: the direction the chisel strikes."""
-    hammer_link = robot.link_names[int(np.flatnonzero(robot.q_index == 3)[0])]
-    d = T_links[robot.link_names[robot.tip_index]][:3, 3] - T_links[hammer_link][:3, 3]
+    """(3,) unit vector from the chisel link's origin (the hammer joint) to the chisel tip: the direction the chisel
+    strikes."""
+    d = T_links[robot.link_names[robot.tip_index]][:3, 3] - T_links[robot.link_names[robot.chisel_index]][:3, 3]
     return d / np.linalg.norm(d)
 
 

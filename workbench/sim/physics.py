@@ -1,7 +1,8 @@
 """Rocks dropped on the grate with MuJoCo until they rest, touching and leaning on each other as on a real grizzly.
 
 Each rock is a free body colliding with the convex hull of its render mesh (see `workbench.sim.rocks`); the grate
-collides as exactly the boxes it is rendered from (`world.grate_boxes`). Deterministic for a given (n_rocks, seed).
+collides as exactly the boxes it is rendered from (`world.grate_boxes`). Deterministic for a given (n_rocks, seed,
+grate).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import numpy as np
 from pipeline.frames import RockTruth
 from pipeline.geometry import make_T, transform_points
 from pipeline.o3d import o3d
-from workbench.sim.layout import GRATE_BAR_HEIGHT_M, GRATE_CENTRE_TOP, GRATE_SIZE_M
+from pipeline.rig import GrateSpec
 from workbench.sim.rocks import collision_hull, make_rock, rock_appearance
 from workbench.sim.scene import SceneMesh, SurfaceKind
 from workbench.sim.world import box_sdf, grate_boxes
@@ -87,17 +88,26 @@ def mjcf_floats(a: np.ndarray) -> str:
     return " ".join(f"{x:.9g}" for x in np.asarray(a).ravel())
 
 
-def rocks_and_grate_mjcf(hulls: list[tuple[np.ndarray, np.ndarray]]) -> tuple[str, str, str]:
+def _quat_wxyz(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation about z -> (4,) MuJoCo quaternion (w, x, y, z)."""
+    yaw = np.arctan2(R[1, 0], R[0, 0])
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+def rocks_and_grate_mjcf(
+    hulls: list[tuple[np.ndarray, np.ndarray]], grate: GrateSpec, floor_z_base: float = 0.0
+) -> tuple[str, str, str]:
     """MJCF fragments (mesh assets, grate box geoms, rock bodies) of the rocks as free bodies colliding as their hulls
     (body, joint and geom "rock<i>") and the grate as its boxes: shared by the settling and the pressing scenes."""
-    centres, halves = grate_boxes()
+    centres, halves, R = grate_boxes(grate, floor_z_base)
     steel = mjcf_floats(STEEL_FRICTION)
+    turned = "" if np.array_equal(R, np.eye(3)) else f' quat="{mjcf_floats(_quat_wxyz(R))}"'
     assets = "\n".join(
         f'    <mesh name="rock{i}" vertex="{mjcf_floats(v)}" face="{mjcf_floats(f)}" inertia="exact"/>'
         for i, (v, f) in enumerate(hulls)
     )
     boxes = "\n".join(
-        f'    <geom type="box" pos="{mjcf_floats(c)}" size="{mjcf_floats(h)}" friction="{steel}"/>'
+        f'    <geom type="box" pos="{mjcf_floats(c)}"{turned} size="{mjcf_floats(h)}" friction="{steel}"/>'
         for c, h in zip(centres, halves, strict=True)
     )
     bodies = "\n".join(
@@ -109,8 +119,14 @@ def rocks_and_grate_mjcf(hulls: list[tuple[np.ndarray, np.ndarray]]) -> tuple[st
     return assets, boxes, bodies
 
 
-def _mjcf(hulls: list[tuple[np.ndarray, np.ndarray]]) -> str:
-    assets, boxes, bodies = rocks_and_grate_mjcf(hulls)
+def floor_geom(floor_z_base: float) -> str:
+    """The floor plane's MJCF geom (at the base frame's z = 0 unless the machine stands above or below it)."""
+    pos = "" if floor_z_base == 0.0 else f' pos="0 0 {floor_z_base:.9g}"'
+    return f'<geom type="plane"{pos} size="10 10 0.1"/>'
+
+
+def _mjcf(hulls: list[tuple[np.ndarray, np.ndarray]], grate: GrateSpec, floor_z_base: float) -> str:
+    assets, boxes, bodies = rocks_and_grate_mjcf(hulls, grate, floor_z_base)
     return f"""<mujoco model="grizzly_rocks">
   <option timestep="{TIMESTEP_S}" integrator="implicitfast"/>
   <default><geom condim="6"/></default>
@@ -118,7 +134,7 @@ def _mjcf(hulls: list[tuple[np.ndarray, np.ndarray]]) -> str:
 {assets}
   </asset>
   <worldbody>
-    <geom type="plane" size="10 10 0.1"/>
+    {floor_geom(floor_z_base)}
 {boxes}
 {bodies}
   </worldbody>
@@ -131,30 +147,49 @@ def _random_quat(rng: np.random.Generator) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
-def _drop_spot(rng: np.random.Generator, positions: np.ndarray, radii: np.ndarray, r: float) -> np.ndarray:
+def _grate_centre_and_axes(grate: GrateSpec) -> tuple[np.ndarray, np.ndarray]:
+    """((3,) the grate's top centre, (2, 2) its x and y axes as columns) in the base frame."""
+    T = np.asarray(grate.T_base_grizzly, np.float64)
+    return T[:3, 3], T[:2, :2]
+
+
+def _drop_spot(
+    rng: np.random.Generator, positions: np.ndarray, radii: np.ndarray, r: float, grate: GrateSpec
+) -> np.ndarray:
     """(3,) where a rock of bounding radius r is released, given the (K, 3) centres of the K rocks released before.
 
     The first lands near a dump centre; each later one is aimed beside a random earlier rock, close enough that their
     bounding spheres overlap sideways, so it lands on that rock's flank and comes to rest against or on it.
     """
-    reach = max(GRATE_SIZE_M / 2 - r - FOOTPRINT_MARGIN_M, 0.05)
+    centre, axes = _grate_centre_and_axes(grate)
+    reach = max(grate.size_m / 2 - r - FOOTPRINT_MARGIN_M, 0.05)
     if len(positions) == 0:
-        xy = GRATE_CENTRE_TOP[:2] + rng.uniform(-DUMP_REACH_M, DUMP_REACH_M, 2)
+        xy = centre[:2] + rng.uniform(-DUMP_REACH_M, DUMP_REACH_M, 2)
     else:
         j = rng.integers(len(positions))
-        inward = GRATE_CENTRE_TOP[:2] - positions[j, :2]
+        inward = centre[:2] - positions[j, :2]
         angle = np.arctan2(inward[1], inward[0]) + rng.uniform(-LEAN_HALF_ANGLE_RAD, LEAN_HALF_ANGLE_RAD)
         xy = positions[j, :2] + rng.uniform(*LEAN_SPACING) * (radii[j] + r) * np.array([np.cos(angle), np.sin(angle)])
-    xy = GRATE_CENTRE_TOP[:2] + np.clip(xy - GRATE_CENTRE_TOP[:2], -reach, reach)
+    # Inside the footprint, along the grate's own axes (for a grate along the base's: exactly the base-frame clip).
+    xy = centre[:2] + axes @ np.clip(axes.T @ (xy - centre[:2]), -reach, reach)
     # Just clear of every bounding sphere below: a rock dropped from higher hits the flank hard and bounces away.
     touching = radii[: len(positions)] + r
     d = np.linalg.norm(positions[:, :2] - xy, axis=1)
     lift = np.sqrt(np.maximum(touching**2 - d**2, 0.0))
-    z = np.max([GRATE_CENTRE_TOP[2] + r, *(positions[:, 2] + lift)]) + DROP_CLEARANCE_M
+    z = np.max([centre[2] + r, *(positions[:, 2] + lift)]) + DROP_CLEARANCE_M
     return np.array([*xy, z])
 
 
-def _simulate(model: mujoco.MjModel, rng: np.random.Generator, radii: np.ndarray) -> tuple[np.ndarray, bool]:
+def _grate_local(points_base: np.ndarray, grate: GrateSpec) -> np.ndarray:
+    """(N, 3) base-frame points relative to the grate's top centre, in its axes (z up)."""
+    centre, axes = _grate_centre_and_axes(grate)
+    d = points_base - centre
+    return np.column_stack([d[:, :2] @ axes, d[:, 2]])
+
+
+def _simulate(
+    model: mujoco.MjModel, rng: np.random.Generator, radii: np.ndarray, grate: GrateSpec
+) -> tuple[np.ndarray, bool]:
     """Dump the rocks one by one -> ((R, 4, 4) final poses T_base_rock, whether every rock came to rest).
 
     A rock is released once those before it have landed, at a spot chosen from where they lie, so it is aimed at the
@@ -172,7 +207,7 @@ def _simulate(model: mujoco.MjModel, rng: np.random.Generator, radii: np.ndarray
     while data.time < MAX_SIM_S and still_s < REST_HOLD_S:
         speed = np.linalg.norm(qvel[:released, :3], axis=1).max(initial=0.0)
         if released < n and speed < RELEASE_SPEED_M_S and data.time >= released_at + RELEASE_MIN_GAP_S:
-            spot = _drop_spot(rng, qpos[:released, :3], radii, radii[released])
+            spot = _drop_spot(rng, qpos[:released, :3], radii, radii[released], grate)
             qpos[released] = np.concatenate([spot, _random_quat(rng)])
             released += 1
             released_at = data.time
@@ -180,8 +215,8 @@ def _simulate(model: mujoco.MjModel, rng: np.random.Generator, radii: np.ndarray
         qpos[released:] = parked[released:]
         qvel[released:] = 0.0
         mujoco.mj_step(model, data, nstep=steps)
-        centres = qpos[:released, :3] - GRATE_CENTRE_TOP
-        if np.any(np.abs(centres[:, :2]).max(axis=1) > GRATE_SIZE_M / 2) or np.any(centres[:, 2] < -GRATE_BAR_HEIGHT_M):
+        centres = _grate_local(qpos[:released, :3], grate)
+        if np.any(np.abs(centres[:, :2]).max(axis=1) > grate.size_m / 2) or np.any(centres[:, 2] < -grate.bar_height_m):
             break  # a rock whose centre left the grate is off it: no need to wait for the rest
         slow = np.linalg.norm(qvel[:released, :3], axis=1).max() < REST_SPEED_M_S
         slow &= np.linalg.norm(qvel[:released, 3:], axis=1).max() < REST_SPIN_RAD_S
@@ -191,14 +226,16 @@ def _simulate(model: mujoco.MjModel, rng: np.random.Generator, radii: np.ndarray
     return poses, still_s >= REST_HOLD_S
 
 
-def _on_grate(vertices_base: np.ndarray) -> bool:
+def _on_grate(vertices_base: np.ndarray, grate: GrateSpec) -> bool:
     """Inside the footprint, and no deeper in an opening than the bars are tall: corners sink in, rocks do not pass."""
-    inside = np.abs(vertices_base[:, :2] - GRATE_CENTRE_TOP[:2]).max() <= GRATE_SIZE_M / 2
-    return bool(inside and vertices_base[:, 2].min() > GRATE_CENTRE_TOP[2] - GRATE_BAR_HEIGHT_M)
+    local = _grate_local(vertices_base, grate)
+    inside = np.abs(local[:, :2]).max() <= grate.size_m / 2
+    return bool(inside and local[:, 2].min() > -grate.bar_height_m)
 
 
-def settle_rocks(n_rocks: int, seed: int) -> list[SettledRock]:
-    """`n_rocks` random rocks dropped on the grate and simulated until they rest; rock ids 1..n_rocks.
+def settle_rocks(n_rocks: int, seed: int, grate: GrateSpec, floor_z_base: float = 0.0) -> list[SettledRock]:
+    """`n_rocks` random rocks dropped on `grate` (the floor at `floor_z_base`) and simulated until they rest; rock ids
+    1..n_rocks.
 
     A layout where a rock rolls off, falls into an opening or does not come to rest is dropped again from new random
     poses (same rocks), drawn from the same seeded generator, so the result stays deterministic.
@@ -208,13 +245,13 @@ def settle_rocks(n_rocks: int, seed: int) -> list[SettledRock]:
     if n_rocks == 0:
         return []
     rng = np.random.default_rng(seed)
-    meshes = [make_rock(rng, float(rng.uniform(*DROP_SIZE_RANGE_M))) for _ in range(n_rocks)]
+    meshes = [make_rock(rng, float(rng.uniform(*DROP_SIZE_RANGE_M)), grate.opening_m) for _ in range(n_rocks)]
     looks = [rock_appearance(rng) for _ in range(n_rocks)]
-    model = mujoco.MjModel.from_xml_string(_mjcf([collision_hull(v) for v, _ in meshes]))
+    model = mujoco.MjModel.from_xml_string(_mjcf([collision_hull(v) for v, _ in meshes], grate, floor_z_base))
     radii = np.array([np.linalg.norm(v, axis=1).max() for v, _ in meshes])
     for _ in range(MAX_ATTEMPTS):
-        poses, at_rest = _simulate(model, rng, radii)
-        if at_rest and all(_on_grate(transform_points(T, v)) for T, (v, _) in zip(poses, meshes, strict=True)):
+        poses, at_rest = _simulate(model, rng, radii, grate)
+        if at_rest and all(_on_grate(transform_points(T, v), grate) for T, (v, _) in zip(poses, meshes, strict=True)):
             return [
                 SettledRock(i + 1, v, f, T, look.albedo, look.texture_scale_m, look.texture_strength)
                 for i, ((v, f), T, look) in enumerate(zip(meshes, poses, looks, strict=True))
@@ -224,7 +261,7 @@ def settle_rocks(n_rocks: int, seed: int) -> list[SettledRock]:
     )
 
 
-def settle_report(rocks: list[SettledRock], contact_m: float = 0.005) -> dict:
+def settle_report(rocks: list[SettledRock], grate: GrateSpec, contact_m: float = 0.005) -> dict:
     """Checks of a settled layout, measured on the render meshes (vertices against the other surfaces).
 
     Per rock: the deepest penetration into the grate or another rock, the gap to the nearest support (grate or
@@ -232,7 +269,7 @@ def settle_report(rocks: list[SettledRock], contact_m: float = 0.005) -> dict:
     it lies inside the footprint. A rock-rock pair closer than
     `contact_m` counts as touching.
     """
-    centres, halves = grate_boxes()
+    centres, halves, R = grate_boxes(grate)
     verts = [r.vertices_base() for r in rocks]
     scenes = []
     for r, v in zip(rocks, verts, strict=True):
@@ -252,15 +289,15 @@ def settle_report(rocks: list[SettledRock], contact_m: float = 0.005) -> dict:
     pair = np.minimum(signed, signed.T)
     per_rock = []
     for i, v in enumerate(verts):
-        grate = box_sdf(v, centres, halves).min()
+        to_grate = box_sdf(v @ R, centres @ R, halves).min()  # in the boxes' axes
         others = pair[i].min()
         per_rock.append(
             {
                 "rock_id": rocks[i].rock_id,
-                "penetration_mm": float(1e3 * max(0.0, -grate, -others)),
-                "support_gap_mm": float(1e3 * max(0.0, min(grate, others))),
-                "lowest_above_top_mm": float(1e3 * (v[:, 2].min() - GRATE_CENTRE_TOP[2])),
-                "inside_footprint": bool(np.abs(v[:, :2] - GRATE_CENTRE_TOP[:2]).max() <= GRATE_SIZE_M / 2),
+                "penetration_mm": float(1e3 * max(0.0, -to_grate, -others)),
+                "support_gap_mm": float(1e3 * max(0.0, min(to_grate, others))),
+                "lowest_above_top_mm": float(1e3 * _grate_local(v, grate)[:, 2].min()),
+                "inside_footprint": bool(np.abs(_grate_local(v, grate)[:, :2]).max() <= grate.size_m / 2),
             }
         )
     return {

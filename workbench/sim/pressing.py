@@ -2,9 +2,8 @@
 
 The scene is the one `workbench.sim.physics` settled: the rocks as free bodies colliding as the convex hulls of
 their meshes (same density and friction), the grate as its boxes, the floor. The hammer is reduced to what touches
-the rocks: the chisel's point (a cone, 6 mm to 35 mm radius over 5 cm), its shank (35 mm radius, up to 22 cm above
-the tip) and the bottom of the hammer body (16 cm radius, from 23 cm above the tip), the sizes of the simulated
-excavator's hammer (`workbench.sim.excavator.hammer_mesh`).
+the rocks: the chisel's point (a cone), its shank and the bottom of the hammer body, the sizes the machine
+description gives (`ChiselShape`; the excavator's are its hammer mesh's).
 
 The chisel keeps the orientation the reaching controller gave it (the 4-DOF arm holds its pitch) and translates on
 three slide joints in its own frame: one along its axis, two across it. Along the axis the boom's actuator pushes
@@ -14,7 +13,7 @@ speed until it stalls, then pushes with its full force). Across the axis a stiff
 start line (`lateral_stiffness_n_m`, default 1e6 N/m: 2 mm under the full force): only the boom is driven, the
 arm's other joints hold their positions, so the tip cannot wander across its axis; what moves is the rock. At 0 the
 chisel is free across its axis and slides off any face inclined to it by more than the friction angle (the upper
-bound on slip; `workbench eval pressing --lateral-stiffness-n-m 0`). Gravity on the chisel is compensated: the
+bound on slip; `workbench eval pressing --press.lateral-stiffness-n-m 0`). Gravity on the chisel is compensated: the
 force is the net push.
 
 Contact friction between the chisel and anything is `friction` (the chisel's geoms have priority, so MuJoCo uses
@@ -34,28 +33,10 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from workbench.sim.physics import SettledRock, mjcf_floats, rocks_and_grate_mjcf
+from pipeline.config import ChiselShape
+from pipeline.rig import GrateSpec
+from workbench.sim.physics import SettledRock, floor_geom, mjcf_floats, rocks_and_grate_mjcf
 from workbench.sim.rocks import collision_hull
-
-# The chisel's collision shape, from the excavator's hammer mesh (tip at z = 0, z up the chisel).
-POINT_LENGTH_M = 0.05
-POINT_TIP_RADIUS_M = 0.006
-SHANK_RADIUS_M = 0.035
-SHANK_TOP_M = 0.22
-BODY_BOTTOM_M = 0.23
-BODY_TOP_M = 0.75
-BODY_RADIUS_M = 0.16
-CHISEL_MASS_KG = 40.0  # the moving mass the rock feels (chisel and a share of the hammer)
-CHISEL = {  # recorded with the results
-    "point_length_m": POINT_LENGTH_M,
-    "point_tip_radius_m": POINT_TIP_RADIUS_M,
-    "shank_radius_m": SHANK_RADIUS_M,
-    "shank_top_m": SHANK_TOP_M,
-    "body_bottom_m": BODY_BOTTOM_M,
-    "body_top_m": BODY_TOP_M,
-    "body_radius_m": BODY_RADIUS_M,
-    "mass_kg": CHISEL_MASS_KG,
-}
 
 
 @dataclass(frozen=True)
@@ -118,18 +99,21 @@ class PressTrace:
     start_penetration_m: float  # deepest chisel overlap with anything at the start (0: clear)
 
 
-def _point_mesh(segments: int = 16) -> np.ndarray:
-    """(2 * segments, 3) the chisel point: two rings, the tip's and the shank's, 5 cm apart."""
+def _point_mesh(chisel: ChiselShape, segments: int = 16) -> np.ndarray:
+    """(2 * segments, 3) the chisel point: two rings, the tip's and the shank's, the point's length apart."""
     a = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
     ring = np.stack([np.cos(a), np.sin(a)], axis=1)
-    low = np.c_[POINT_TIP_RADIUS_M * ring, np.zeros(segments)]
-    high = np.c_[SHANK_RADIUS_M * ring, np.full(segments, POINT_LENGTH_M)]
+    low = np.c_[chisel.point_tip_radius_m * ring, np.zeros(segments)]
+    high = np.c_[chisel.shank_radius_m * ring, np.full(segments, chisel.point_length_m)]
     return np.concatenate([low, high])
 
 
-def pressing_mjcf(rocks: list[SettledRock], params: PressingParams) -> str:
-    """The MJCF of the scene: floor, grate boxes, the rocks as free bodies and the chisel on its slide joints."""
-    assets, boxes, bodies = rocks_and_grate_mjcf([collision_hull(r.vertices_rock) for r in rocks])
+def pressing_mjcf(
+    rocks: list[SettledRock], params: PressingParams, grate: GrateSpec, chisel: ChiselShape, floor_z_base: float = 0.0
+) -> str:
+    """The MJCF of the scene: floor, grate boxes, the rocks as free bodies and the machine's chisel on its slide
+    joints."""
+    assets, boxes, bodies = rocks_and_grate_mjcf([collision_hull(r.vertices_rock) for r in rocks], grate, floor_z_base)
     damping = params.force_n / params.free_speed_m_s
     chisel_friction = f"{params.friction} 0.005 0.0001"
     slide = f'type="slide" damping="{damping:.9g}"'
@@ -140,22 +124,22 @@ def pressing_mjcf(rocks: list[SettledRock], params: PressingParams) -> str:
   <default><geom condim="6" solref="{params.contact_timeconst_s} 1"/></default>
   <asset>
 {assets}
-    <mesh name="point" vertex="{mjcf_floats(_point_mesh())}"/>
+    <mesh name="point" vertex="{mjcf_floats(_point_mesh(chisel))}"/>
   </asset>
   <worldbody>
-    <geom type="plane" size="10 10 0.1"/>
+    {floor_geom(floor_z_base)}
 {boxes}
 {bodies}
     <body name="chisel" gravcomp="1">
-      <inertial pos="0 0 0" mass="{CHISEL_MASS_KG}" diaginertia="1 1 1"/>
+      <inertial pos="0 0 0" mass="{chisel.mass_kg}" diaginertia="1 1 1"/>
       <joint name="chisel_x" axis="1 0 0" {lateral}/>
       <joint name="chisel_y" axis="0 1 0" {lateral}/>
       <joint name="chisel_axial" axis="0 0 1" {slide}/>
       <geom name="chisel_point" type="mesh" mesh="point" condim="3" priority="1" friction="{chisel_friction}"/>
-      <geom name="chisel_shank" type="cylinder" fromto="0 0 {POINT_LENGTH_M} 0 0 {SHANK_TOP_M}"
-            size="{SHANK_RADIUS_M}" condim="3" priority="1" friction="{chisel_friction}"/>
-      <geom name="chisel_body" type="cylinder" fromto="0 0 {BODY_BOTTOM_M} 0 0 {BODY_TOP_M}"
-            size="{BODY_RADIUS_M}" condim="3" priority="1" friction="{chisel_friction}"/>
+      <geom name="chisel_shank" type="cylinder" fromto="0 0 {chisel.point_length_m} 0 0 {chisel.shank_top_m}"
+            size="{chisel.shank_radius_m}" condim="3" priority="1" friction="{chisel_friction}"/>
+      <geom name="chisel_body" type="cylinder" fromto="0 0 {chisel.body_bottom_m} 0 0 {chisel.body_top_m}"
+            size="{chisel.body_radius_m}" condim="3" priority="1" friction="{chisel_friction}"/>
     </body>
   </worldbody>
 </mujoco>"""
@@ -171,12 +155,21 @@ def chisel_frame(strike_axis_base: np.ndarray) -> np.ndarray:
 
 
 class PressingScene:
-    """One rock layout, built once; `press` runs a trial from the settled layout (the rocks reset every time)."""
+    """One rock layout on a grate, built once; `press` runs a trial of `chisel` from the settled layout (the rocks
+    reset every time)."""
 
-    def __init__(self, rocks: list[SettledRock], params: PressingParams | None = None) -> None:
+    def __init__(
+        self,
+        rocks: list[SettledRock],
+        grate: GrateSpec,
+        chisel: ChiselShape,
+        params: PressingParams | None = None,
+        floor_z_base: float = 0.0,
+    ) -> None:
         self.params = params or PressingParams()
         self.rocks = list(rocks)
-        self.model = mujoco.MjModel.from_xml_string(pressing_mjcf(self.rocks, self.params))
+        mjcf = pressing_mjcf(self.rocks, self.params, grate, chisel, floor_z_base)
+        self.model = mujoco.MjModel.from_xml_string(mjcf)
         self.data = mujoco.MjData(self.model)
         self._chisel = self.model.body("chisel").id
         self._axial_dof = int(self.model.jnt_dofadr[self.model.joint("chisel_axial").id])

@@ -21,6 +21,7 @@ import numpy as np
 
 from pipeline.geometry import pixel_rays
 from pipeline.o3d import o3d
+from pipeline.rig import GrateSpec, Rig
 from workbench.sim.culling import (
     CellBuckets,
     LightGrid,
@@ -378,27 +379,26 @@ def _legacy_to_scene_mesh(
     )
 
 
-def bench_scene(rng: np.random.Generator) -> tuple[list[SceneMesh], list[list[SceneMesh]]]:
-    """A static scene of ~50k triangles (floor, grate bars, 25 rocks) and 50 frames of 12 robot-like meshes of ~2k
-    triangles (a swinging chain of cylinders over the grate)."""
-    from workbench.sim.layout import GRATE_CENTRE_TOP, GRATE_SIZE_M
-
+def bench_scene(rng: np.random.Generator, grate: GrateSpec) -> tuple[list[SceneMesh], list[list[SceneMesh]]]:
+    """A static scene of ~50k triangles (floor, `grate`'s bars, 25 rocks) and 50 frames of 12 robot-like meshes of
+    ~2k triangles (a swinging chain of cylinders over the grate)."""
     geo = o3d.geometry.TriangleMesh
     floor = geo.create_box(12.0, 12.0, 0.01).translate((-4.0, -6.0, -0.01))
     static = [_legacy_to_scene_mesh(floor, "floor", SurfaceKind.FLOOR, (0.35, 0.33, 0.30))]
-    half = GRATE_SIZE_M / 2
+    size, T = grate.size_m, grate.T_base_grizzly
+    half = size / 2
     for i, c in enumerate(np.linspace(-half, half, 11)):
         for axis in range(2):
-            size = [GRATE_SIZE_M, GRATE_SIZE_M, 0.08]
-            size[axis] = 0.03
-            bar = geo.create_box(*size)
-            corner = GRATE_CENTRE_TOP + np.array([-half, -half, -0.08])
-            corner[axis] = GRATE_CENTRE_TOP[axis] + c - 0.015
-            static.append(_legacy_to_scene_mesh(bar.translate(corner), f"bar{axis}_{i}", SurfaceKind.GRATE, (0.3,) * 3))
+            extent = [size, size, 0.08]
+            extent[axis] = 0.03
+            corner = np.array([-half, -half, -0.08])
+            corner[axis] = c - 0.015
+            bar = geo.create_box(*extent).translate(corner).transform(T)
+            static.append(_legacy_to_scene_mesh(bar, f"bar{axis}_{i}", SurfaceKind.GRATE, (0.3,) * 3))
     for r in range(25):
         rock = geo.create_sphere(rng.uniform(0.08, 0.2), resolution=32)
         v = np.asarray(rock.vertices) * rng.uniform(0.8, 1.2, size=(1, 3))
-        centre = GRATE_CENTRE_TOP + np.array([*rng.uniform(-half + 0.2, half - 0.2, size=2), 0.1])
+        centre = T[:3, :3] @ np.array([*rng.uniform(-half + 0.2, half - 0.2, size=2), 0.1]) + T[:3, 3]
         rock.vertices = o3d.utility.Vector3dVector(v + centre)
         albedo = tuple(rng.uniform(0.25, 0.45) * np.array([1.0, 0.95, 0.9]))
         static.append(_legacy_to_scene_mesh(rock, f"rock{r}", SurfaceKind.ROCK, albedo, instance_id=r + 1))
@@ -429,15 +429,17 @@ def _time_frames(renderer: Renderer, frames: Sequence[Sequence[SceneMesh]], n_fr
     return float(np.median(times)), float(np.percentile(times, 95))
 
 
-def bench_render(n_frames: int = 50) -> tuple[float, float]:
-    """Median and p95 ms to render both layout cameras at 960x600 over `n_frames` frames of the synthetic scene."""
-    from workbench.sim.layout import CAMERA_NAMES, IMAGE_HEIGHT, IMAGE_WIDTH, K_CAMERA, STEREO_BASELINE_M, T_BASE_CAMS
+def bench_render(n_frames: int = 50, rig: Rig | None = None) -> tuple[float, float]:
+    """Median and p95 ms to render `rig`'s cameras (default: the simulated lab's) over `n_frames` frames of the
+    synthetic scene on its grate."""
+    from workbench.sim.source import default_rig
 
+    rig = rig or default_rig()
     rng = np.random.default_rng(0)
-    static, frames = bench_scene(rng)
+    static, frames = bench_scene(rng, rig.grate)
     cameras = [
-        SimCamera(name, K_CAMERA, IMAGE_WIDTH, IMAGE_HEIGHT, T_BASE_CAMS[name], STEREO_BASELINE_M)
-        for name in CAMERA_NAMES
+        SimCamera(c.name, c.K, c.width_px, c.height_px, rig.T_base_aux @ c.T_aux_cam, c.stereo_baseline_m)
+        for c in rig.cameras
     ]
     return _time_frames(Renderer(cameras, static, Lighting.random(rng)), frames, n_frames)
 

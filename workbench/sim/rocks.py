@@ -16,12 +16,10 @@ import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull
 
-from workbench.sim.layout import GRATE_OPENING_M
-
 ROCK_SIZE_RANGE_M = (0.15, 0.5)  # longest extent
-# The two largest extents stay this far above the opening, and the smallest is not a slab, so that a rock lying on
-# the grate in any orientation cannot pass an opening.
-MIN_MIDDLE_EXTENT_M = GRATE_OPENING_M + 0.02
+# The two largest extents stay this far above the grate's opening, and the smallest is not a slab, so that a rock
+# lying on the grate in any orientation cannot pass an opening.
+MIDDLE_EXTENT_OVER_OPENING_M = 0.02
 MIN_SMALLEST_EXTENT_M = 0.09
 ICOSPHERE_SUBDIVISIONS = 4  # 2562 vertices: ~1 cm spacing on a 0.3 m rock, fine for 960x600 at 3 m
 DENT_DEPTH = 0.08  # deepest smooth dent, as a fraction of the radius
@@ -54,16 +52,18 @@ def _smooth_noise(rng: np.random.Generator, directions: np.ndarray, n_waves: int
     return np.cos(directions @ waves.T + phases).sum(axis=1) / np.sqrt(n_waves / 2)
 
 
-def make_rock(rng: np.random.Generator, size_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """A random rock of longest extent `size_m` -> ((V, 3) float64 vertices, (F, 3) int32 triangles).
+def make_rock(rng: np.random.Generator, size_m: float, opening_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """A random rock of longest extent `size_m` that stays on a grate of openings `opening_m` -> ((V, 3) float64
+    vertices, (F, 3) int32 triangles).
 
     The rock frame has its origin at the centre of mass (uniform density) and its axes along the rock's extents,
-    longest first: x >= y >= z, with y >= MIN_MIDDLE_EXTENT_M. The mesh is watertight and outward-oriented.
+    longest first: x >= y >= z, with y >= opening_m + MIDDLE_EXTENT_OVER_OPENING_M. The mesh is watertight and
+    outward-oriented.
     """
     lo, hi = ROCK_SIZE_RANGE_M
     if not lo <= size_m <= hi:
         raise ValueError(f"make_rock: size_m must be in [{lo}, {hi}] m, got {size_m}")
-    middle = np.clip(size_m * rng.uniform(0.7, 0.95), MIN_MIDDLE_EXTENT_M, size_m)
+    middle = np.clip(size_m * rng.uniform(0.7, 0.95), opening_m + MIDDLE_EXTENT_OVER_OPENING_M, size_m)
     extents = np.array([size_m, middle, np.clip(middle * rng.uniform(0.55, 0.9), MIN_SMALLEST_EXTENT_M, middle)])
 
     # Few hull points make large fracture facets; their radial jitter makes the facets uneven.

@@ -4,24 +4,25 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.config import MachineDescription, RobotCalibration, load_machine
+from pipeline.config import MachineDescription
 from pipeline.frames import CameraFrame, CameraTruth, Frame, FrameTruth
 from pipeline.geometry import invert, make_T, transform_points
+from pipeline.rig import Rig, load_rig
 from pipeline.robot import Robot
-from workbench.sim import layout
 from workbench.sim.motion import FRAME_PERIOD_S, parked, strike_cycle, sweep
 from workbench.sim.physics import settle_rocks
 from workbench.sim.render import Lighting, Renderer, SimCamera
 from workbench.sim.scenarios import Scenario, parse_scenario
 from workbench.sim.scene import SceneMesh, SurfaceKind
-from workbench.sim.world import floor_mesh, grate_meshes
+from workbench.sim.world import floor_mesh, floor_z_base, grate_meshes
 
-DEFAULT_MACHINE = Path(__file__).parent / "assets" / "excavator" / "machine.yaml"
+DEFAULT_RIG = Path(__file__).parent / "assets" / "rigs" / "lab.yaml"
 ENCODER_NOISE_RAD = 0.001  # ~0.06 deg, a 12-bit absolute encoder
 ROBOT_ALBEDO = (0.85, 0.55, 0.08)  # the machine's yellow paint
 CYLINDER_ALBEDO = (0.55, 0.55, 0.58)
@@ -30,9 +31,10 @@ HOSE_RADIUS_M = 0.012
 HOSE_GAP_M = 0.005
 
 
-def nominal_calibration() -> RobotCalibration:
-    """The robot calibration an engineer would start from: aux at the grate centre, no joint offsets."""
-    return RobotCalibration(T_base_aux=layout.T_BASE_AUX.copy())
+@cache
+def default_rig() -> Rig:
+    """The simulated lab's rig (workbench/sim/assets/rigs/lab.yaml): what every command defaults to."""
+    return load_rig(DEFAULT_RIG)
 
 
 @dataclass(frozen=True, eq=False)
@@ -45,21 +47,23 @@ class RigTruth:
     T_aux_cams_reported: dict[str, np.ndarray]
 
 
-def make_rig(perturbed: bool, rng: np.random.Generator) -> RigTruth:
-    """Camera poses are fixed by the lab layout; with `perturbed` the reported values carry realistic errors.
+def make_rig_truth(rig: Rig, perturbed: bool, rng: np.random.Generator) -> RigTruth:
+    """Camera poses are the rig's (`T_base_aux @ T_aux_cam`); with `perturbed` the reported values carry realistic
+    errors.
 
     The aux frame is anchored to the fixed (first) camera: its reported pose in aux is set "by inspection", so an
     error in it moves the true aux frame (translation only, the paper assumes the inspected rotation is right).
     """
-    names = layout.CAMERA_NAMES
-    T_aux_fixed_reported = invert(layout.T_BASE_AUX) @ layout.T_BASE_CAMS[names[0]]
+    names = rig.camera_names
+    T_base_cams = {c.name: rig.T_base_aux @ c.T_aux_cam for c in rig.cameras}
+    T_aux_fixed_reported = invert(rig.T_base_aux) @ T_base_cams[names[0]]
     dq = np.zeros(4)
     if perturbed:
         T_aux_fixed_reported = T_aux_fixed_reported.copy()
         T_aux_fixed_reported[:3, 3] += rng.uniform(-0.04, 0.04, 3)
         dq = np.concatenate([rng.uniform(-0.005, 0.005, 1), rng.uniform(-0.05, 0.05, 3)])
-    T_base_aux = layout.T_BASE_CAMS[names[0]] @ invert(T_aux_fixed_reported)
-    true = {n: invert(T_base_aux) @ layout.T_BASE_CAMS[n] for n in names}
+    T_base_aux = T_base_cams[names[0]] @ invert(T_aux_fixed_reported)
+    true = {n: invert(T_base_aux) @ T_base_cams[n] for n in names}
     reported = {names[0]: T_aux_fixed_reported}
     for n in names[1:]:
         T_err = np.eye(4)
@@ -136,31 +140,30 @@ class RobotPoser:
 
 
 class SimSource:
-    """Frames of a named scenario, deterministic for (scenario, seed, machine); each frame is rendered on demand."""
+    """Frames of a named scenario on a rig (default: the lab), deterministic for (scenario, seed, rig); each frame is
+    rendered on demand."""
 
-    def __init__(
-        self, scenario: str | Scenario, n_frames: int, seed: int = 0, machine_path: Path = DEFAULT_MACHINE
-    ) -> None:
+    def __init__(self, scenario: str | Scenario, n_frames: int, seed: int = 0, rig: Rig | None = None) -> None:
         self.scenario = parse_scenario(scenario) if isinstance(scenario, str) else scenario
         self.n_frames = n_frames
         self.seed = seed
-        self.name = f"sim:{self.scenario.name}:seed{seed}"
-        self.machine: MachineDescription = load_machine(machine_path)
+        self.rig = rig or default_rig()
+        if incomplete := [c.name for c in self.rig.cameras if not c.complete]:
+            raise ValueError(
+                f"rig {self.rig.name}: the simulator needs each camera's size, K and T_aux_cam: {incomplete}"
+            )
+        prefix = "" if self.rig.path == DEFAULT_RIG.resolve() else f"{self.rig.name}:"
+        self.name = f"sim:{prefix}{self.scenario.name}:seed{seed}"
+        self.machine: MachineDescription = self.rig.machine_description()
         self.robot = Robot.from_machine(self.machine)
         rng = np.random.default_rng(seed)
-        self.rig = make_rig(self.scenario.perturbed, rng)
-        self.rocks = settle_rocks(self.scenario.n_rocks, seed)
-        static = [floor_mesh(), *grate_meshes(), *(rock.scene_mesh() for rock in self.rocks)]
+        self.rig_truth = make_rig_truth(self.rig, self.scenario.perturbed, rng)
+        floor_z = floor_z_base(self.rig)
+        self.rocks = settle_rocks(self.scenario.n_rocks, seed, self.rig.grate, floor_z)
+        static = [floor_mesh(self.rig), *grate_meshes(self.rig.grate, floor_z), *(r.scene_mesh() for r in self.rocks)]
         self.cameras = [
-            SimCamera(
-                n,
-                layout.K_CAMERA,
-                layout.IMAGE_WIDTH,
-                layout.IMAGE_HEIGHT,
-                layout.T_BASE_CAMS[n],
-                layout.STEREO_BASELINE_M,
-            )
-            for n in layout.CAMERA_NAMES
+            SimCamera(c.name, c.K, c.width_px, c.height_px, self.rig.T_base_aux @ c.T_aux_cam, c.stereo_baseline_m)
+            for c in self.rig.cameras
         ]
         self.renderer = Renderer(self.cameras, static, Lighting.random(rng))
         self.poser = RobotPoser(self.robot)
@@ -172,7 +175,8 @@ class SimSource:
     def _trajectory(self) -> np.ndarray:
         home_q = np.asarray(self.machine.home_q, dtype=np.float64)
         if self.scenario.motion == "sweep":
-            return sweep(self.robot, home_q, layout.GRATE_CENTRE_TOP, layout.GRATE_SIZE_M, self.n_frames)
+            centre_top = np.asarray(self.rig.grate.T_base_grizzly, np.float64)[:3, 3]
+            return sweep(self.robot, home_q, centre_top, self.rig.grate.size_m, self.n_frames)
         if self.scenario.motion == "strike-cycle":
             tops = np.array([v[np.argmax(v[:, 2])] for v in (r.vertices_base() for r in self.rocks)]).reshape(-1, 3)
             return strike_cycle(self.robot, home_q, tops, self.n_frames)
@@ -194,20 +198,26 @@ class SimSource:
         cameras, truths = [], []
         for cam, r in zip(self.cameras, renders, strict=True):
             cameras.append(
-                CameraFrame(cam.name, r.rgb, r.depth_m, cam.K.copy(), self.rig.T_aux_cams_reported[cam.name], stamp)
+                CameraFrame(
+                    cam.name, r.rgb, r.depth_m, cam.K.copy(), self.rig_truth.T_aux_cams_reported[cam.name], stamp
+                )
             )
             truths.append(
                 CameraTruth(
-                    r.robot_mask, r.rock_ids, r.depth_ideal_m, r.depth_robot_free_m, self.rig.T_aux_cams_true[cam.name]
+                    r.robot_mask,
+                    r.rock_ids,
+                    r.depth_ideal_m,
+                    r.depth_robot_free_m,
+                    self.rig_truth.T_aux_cams_true[cam.name],
                 )
             )
         truth = FrameTruth(
             cameras=tuple(truths),
             q_true=q_true.copy(),
-            dq_true=self.rig.dq.copy(),
-            T_base_aux=self.rig.T_base_aux.copy(),
-            T_base_grizzly=layout.T_BASE_GRIZZLY.copy(),
+            dq_true=self.rig_truth.dq.copy(),
+            T_base_aux=self.rig_truth.T_base_aux.copy(),
+            T_base_grizzly=np.array(self.rig.grate.T_base_grizzly, np.float64),
             rocks=self._rock_truth,
         )
-        q_measured = q_true - self.rig.dq + self._encoder_noise[index]
+        q_measured = q_true - self.rig_truth.dq + self._encoder_noise[index]
         return Frame(index=index, stamp=stamp, cameras=tuple(cameras), q=q_measured, truth=truth)

@@ -1,84 +1,87 @@
-"""The static world: the floor and the steel grate ("grizzly"), as render meshes and as the boxes physics collides with.
+"""The static world of a rig: the floor and the steel grate ("grizzly"), as render meshes and as the boxes physics
+collides with.
 
-The grate is a union of axis-aligned boxes (bars, perimeter frame, legs). `grate_boxes` is the single description:
-the render mesh is their exact boolean union and MuJoCo gets the same boxes as collision geoms, so what the cameras see
-and what the rocks rest on cannot drift apart.
+The grate is a union of boxes (bars, perimeter frame, legs) laid out from the rig's grate (size, bar width and height,
+opening). `grate_boxes` is the single description: the render mesh is their exact boolean union and MuJoCo gets the
+same boxes as collision geoms, so what the cameras see and what the rocks rest on cannot drift apart.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import manifold3d
 import numpy as np
-import yaml
 
-from pipeline.geometry import make_T
-from workbench.files import write_bytes_atomic
-from workbench.sim.layout import (
-    GRATE_BAR_HEIGHT_M,
-    GRATE_BAR_WIDTH_M,
-    GRATE_CENTRE_TOP,
-    GRATE_OPENING_M,
-    GRATE_SIZE_M,
-    T_BASE_GRIZZLY,
-)
+from pipeline.geometry import transform_points
+from pipeline.rig import GrateSpec, Rig
 from workbench.sim.scene import SceneMesh, SurfaceKind
 
-GRIZZLY_FILE = Path(__file__).parent / "assets" / "grizzly.yaml"
-
-# 1.5 m does not split into whole 0.15 m bar pitches inside a frame of bar width, so the perimeter frame takes the
-# rest: 9 openings and 8 bars per direction fit exactly inside a 0.09 m frame (2 * 0.09 + 9 * 0.12 + 8 * 0.03 = 1.5).
-N_OPENINGS = 9
-FRAME_WIDTH_M = (GRATE_SIZE_M - N_OPENINGS * GRATE_OPENING_M - (N_OPENINGS - 1) * GRATE_BAR_WIDTH_M) / 2
+MIN_FRAME_WIDTH_BARS = 2  # the perimeter frame is at least this many bar widths wide
 FRAME_HEIGHT_M = 0.12  # deeper than the bars, as a perimeter beam carrying them
 LEG_WIDTH_M = 0.10
 
-# The pipeline's box filter keeps the grate's footprint from just below its top (so the bar tops stay in, for the
-# grizzly filter to remove) up to the tallest rock pile expected on it.
-BOX_FILTER_BELOW_TOP_M = 0.03
-BOX_FILTER_ABOVE_TOP_M = 1.0
-
-FLOOR_SIZE_M = 8.0
-FLOOR_CENTRE_XY = np.array([1.5, 0.0])  # covers the machine at the origin, the grate and what the cameras see
+FLOOR_SIZE_M = 8.0  # covers the machine, the grate and what the cameras see of the floor
+FLOOR_CENTRE_TOWARDS_GRATE = 0.75
 FLOOR_THICKNESS_M = 0.1
 
 GRATE_ALBEDO = (0.33, 0.32, 0.31)  # worn steel, slightly warm from rust and rock dust
 FLOOR_ALBEDO = (0.52, 0.51, 0.48)  # concrete
 
 
-def bar_centres_m() -> np.ndarray:
-    """(N_OPENINGS - 1,) centre offsets of the inner bars from the grate centre, the same along x and y."""
-    inner_half = GRATE_SIZE_M / 2 - FRAME_WIDTH_M
-    pitch = GRATE_OPENING_M + GRATE_BAR_WIDTH_M
-    return -inner_half + GRATE_OPENING_M + GRATE_BAR_WIDTH_M / 2 + pitch * np.arange(N_OPENINGS - 1)
+def grate_layout(grate: GrateSpec) -> tuple[int, float]:
+    """(openings per direction, perimeter frame width [m]): as many openings of the rig's size, bars between them,
+    as fit inside a frame at least MIN_FRAME_WIDTH_BARS bars wide; the frame takes the rest of the side."""
+    pitch = grate.opening_m + grate.bar_width_m
+    n = int((grate.size_m - 2 * MIN_FRAME_WIDTH_BARS * grate.bar_width_m + grate.bar_width_m) // pitch)
+    return n, (grate.size_m - n * grate.opening_m - (n - 1) * grate.bar_width_m) / 2
 
 
-def grate_boxes() -> tuple[np.ndarray, np.ndarray]:
-    """((B, 3) centres, (B, 3) half-sizes) of the grate's axis-aligned boxes in the base frame: bars, frame, legs."""
-    cx, cy, top = GRATE_CENTRE_TOP
-    half = GRATE_SIZE_M / 2
-    bar_z = top - GRATE_BAR_HEIGHT_M / 2
-    bar_len_half = half - FRAME_WIDTH_M / 2  # bars end inside the frame so the union has no seams
-    centres, halves = [], []
-    for offset in bar_centres_m():
-        centres += [(cx, cy + offset, bar_z), (cx + offset, cy, bar_z)]
+def bar_centres_m(grate: GrateSpec) -> np.ndarray:
+    """(openings - 1,) centre offsets of the inner bars from the grate centre, the same along x and y."""
+    n, frame_width = grate_layout(grate)
+    inner_half = grate.size_m / 2 - frame_width
+    pitch = grate.opening_m + grate.bar_width_m
+    return -inner_half + grate.opening_m + grate.bar_width_m / 2 + pitch * np.arange(n - 1)
+
+
+def grate_boxes(grate: GrateSpec, floor_z_base: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """((B, 3) centres in the base frame, (B, 3) half-sizes, (3, 3) R_base_box of every box) of the grate's boxes:
+    bars, frame, and legs down to the floor at height `floor_z_base`. Level grates only (z up, turned about z)."""
+    T = np.asarray(grate.T_base_grizzly, np.float64)
+    R = T[:3, :3]
+    if not np.allclose(R[:, 2], [0.0, 0.0, 1.0], atol=1e-9):
+        raise ValueError("the simulator builds level grates only: T_base_grizzly's z axis must be the base's")
+    cx, cy, top = T[:3, 3]
+    axis_aligned = np.array_equal(R, np.eye(3))
+    _, frame_width = grate_layout(grate)
+    half = grate.size_m / 2
+    bar_z = top - grate.bar_height_m / 2
+    bar_len_half = half - frame_width / 2  # bars end inside the frame so the union has no seams
+    offsets, zs, halves = [], [], []  # box centres as (dx, dy) in the grate's axes and z in the base frame
+    for offset in bar_centres_m(grate):
+        offsets += [(0.0, offset), (offset, 0.0)]
+        zs += [bar_z, bar_z]
         halves += [
-            (bar_len_half, GRATE_BAR_WIDTH_M / 2, GRATE_BAR_HEIGHT_M / 2),
-            (GRATE_BAR_WIDTH_M / 2, bar_len_half, GRATE_BAR_HEIGHT_M / 2),
+            (bar_len_half, grate.bar_width_m / 2, grate.bar_height_m / 2),
+            (grate.bar_width_m / 2, bar_len_half, grate.bar_height_m / 2),
         ]
     frame_z = top - FRAME_HEIGHT_M / 2
-    side = half - FRAME_WIDTH_M / 2
+    side = half - frame_width / 2
     for sign in (-1.0, 1.0):
-        centres += [(cx, cy + sign * side, frame_z), (cx + sign * side, cy, frame_z)]
-        halves += [(half, FRAME_WIDTH_M / 2, FRAME_HEIGHT_M / 2), (FRAME_WIDTH_M / 2, half, FRAME_HEIGHT_M / 2)]
+        offsets += [(0.0, sign * side), (sign * side, 0.0)]
+        zs += [frame_z, frame_z]
+        halves += [(half, frame_width / 2, FRAME_HEIGHT_M / 2), (frame_width / 2, half, FRAME_HEIGHT_M / 2)]
     leg_top = top - FRAME_HEIGHT_M
     leg_offset = half - LEG_WIDTH_M / 2
     for sx in (-1.0, 1.0):
         for sy in (-1.0, 1.0):
-            centres.append((cx + sx * leg_offset, cy + sy * leg_offset, leg_top / 2))
-            halves.append((LEG_WIDTH_M / 2, LEG_WIDTH_M / 2, leg_top / 2))
-    return np.array(centres, dtype=np.float64), np.array(halves, dtype=np.float64)
+            offsets.append((sx * leg_offset, sy * leg_offset))
+            zs.append((leg_top + floor_z_base) / 2)
+            halves.append((LEG_WIDTH_M / 2, LEG_WIDTH_M / 2, (leg_top - floor_z_base) / 2))
+    d = np.array(offsets, dtype=np.float64)
+    # Axis-aligned, the centres are c + d exactly (the settled layouts depend on the boxes to the last bit).
+    xy = np.array([cx, cy]) + (d if axis_aligned else d @ R[:2, :2].T)
+    centres = np.column_stack([xy, np.array(zs, dtype=np.float64)])
+    return centres, np.array(halves, dtype=np.float64), R.copy()
 
 
 def box_sdf(points: np.ndarray, centres: np.ndarray, halves: np.ndarray) -> np.ndarray:
@@ -89,8 +92,14 @@ def box_sdf(points: np.ndarray, centres: np.ndarray, halves: np.ndarray) -> np.n
     return outside + inside
 
 
-def _union_of_boxes(centres: np.ndarray, halves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact boolean union of boxes -> ((V, 3) float64 vertices, (F, 3) int32 triangles), watertight."""
+def _union_of_boxes(
+    centres: np.ndarray, halves: np.ndarray, R: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact boolean union of boxes (their axes R's columns; default the frame's) -> ((V, 3) float64 vertices,
+    (F, 3) int32 triangles), watertight."""
+    if R is not None and not np.array_equal(R, np.eye(3)):
+        local = _union_of_boxes(centres @ R, halves)  # built in the boxes' axes, then turned
+        return local[0] @ R.T, local[1]
     parts = [
         manifold3d.Manifold.cube(tuple(2 * h), center=True).translate(tuple(c))
         for c, h in zip(centres, halves, strict=True)
@@ -99,9 +108,9 @@ def _union_of_boxes(centres: np.ndarray, halves: np.ndarray) -> tuple[np.ndarray
     return np.asarray(mesh.vert_properties[:, :3], dtype=np.float64), np.asarray(mesh.tri_verts, dtype=np.int32)
 
 
-def grate_meshes() -> list[SceneMesh]:
+def grate_meshes(grate: GrateSpec, floor_z_base: float = 0.0) -> list[SceneMesh]:
     """The steel grate (bars, frame and legs as one watertight union), kind GRATE, in the base frame."""
-    vertices, triangles = _union_of_boxes(*grate_boxes())
+    vertices, triangles = _union_of_boxes(*grate_boxes(grate, floor_z_base))
     return [
         SceneMesh(
             name="grate",
@@ -115,10 +124,21 @@ def grate_meshes() -> list[SceneMesh]:
     ]
 
 
-def floor_mesh() -> SceneMesh:
-    """A concrete slab whose top face is the plane z = 0, kind FLOOR."""
+def floor_z_base(rig: Rig) -> float:
+    """The floor's height in the base frame, under the grate (the floor is the site's z = 0 plane)."""
+    T_base_world = rig.T_base_world
+    if not np.allclose(T_base_world[:3, 2], [0.0, 0.0, 1.0], atol=1e-9):
+        raise ValueError("the simulator needs a machine standing level: T_world_base's z axis must be the site's")
+    return float(T_base_world[2, 3])
+
+
+def floor_mesh(rig: Rig) -> SceneMesh:
+    """A concrete slab whose top face is the site's floor, kind FLOOR, centred `FLOOR_CENTRE_TOWARDS_GRATE` of the
+    way from the machine to the grate (it covers both and what the cameras see around the grate)."""
+    grate_xy = np.asarray(rig.grate.T_base_grizzly, np.float64)[:2, 3]
+    z = floor_z_base(rig)
     half = np.array([FLOOR_SIZE_M / 2, FLOOR_SIZE_M / 2, FLOOR_THICKNESS_M / 2])
-    centre = np.array([*FLOOR_CENTRE_XY, -FLOOR_THICKNESS_M / 2])
+    centre = np.array([*(FLOOR_CENTRE_TOWARDS_GRATE * grate_xy), z - FLOOR_THICKNESS_M / 2])
     vertices, triangles = _union_of_boxes(centre[None], half[None])
     return SceneMesh(
         name="floor",
@@ -131,38 +151,6 @@ def floor_mesh() -> SceneMesh:
     )
 
 
-def grizzly_description() -> dict:
-    """The grate as the pipeline knows it (plain lists and floats, ready for YAML)."""
-    z_lo, z_hi = -BOX_FILTER_BELOW_TOP_M, BOX_FILTER_ABOVE_TOP_M
-    T_base_box = T_BASE_GRIZZLY @ make_T(np.eye(3), np.array([0.0, 0.0, (z_lo + z_hi) / 2]))
-    half_extents = [GRATE_SIZE_M / 2, GRATE_SIZE_M / 2, (z_hi - z_lo) / 2]
-
-    def clean(a: np.ndarray | list[float]) -> list:
-        # Rounding keeps the file free of float noise such as 0.30000000000000004.
-        return np.round(np.asarray(a, dtype=np.float64), 9).tolist()
-
-    return {
-        "T_base_grizzly": clean(T_BASE_GRIZZLY),  # grate top-centre, z up
-        "size_m": float(GRATE_SIZE_M),
-        "bar_width_m": float(GRATE_BAR_WIDTH_M),
-        "bar_height_m": float(GRATE_BAR_HEIGHT_M),
-        "opening_m": float(GRATE_OPENING_M),
-        "frame_width_m": round(float(FRAME_WIDTH_M), 9),
-        "box_filter": {"T_base_box": clean(T_base_box), "half_extents_m": clean(half_extents)},
-    }
-
-
-def grizzly_yaml_text() -> str:
-    header = "# Generated by workbench.sim.world.write_grizzly_file from workbench/sim/layout.py; do not edit.\n"
-    return header + yaml.safe_dump(grizzly_description(), sort_keys=False, default_flow_style=None)
-
-
-def write_grizzly_file(path: Path | str = GRIZZLY_FILE) -> Path:
-    """Write the grizzly description; a reader never sees a half-written file (tmp file + os.replace)."""
-    path = Path(path)
-    write_bytes_atomic(path, grizzly_yaml_text().encode())
-    return path
-
-
-if __name__ == "__main__":
-    print(write_grizzly_file())
+def grate_frame_points(grate: GrateSpec, points_base: np.ndarray) -> np.ndarray:
+    """(N, 3) base-frame points in the grizzly frame (the grate's top centre, z up)."""
+    return transform_points(np.linalg.inv(np.asarray(grate.T_base_grizzly, np.float64)), points_base)

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Protocol
 
 from pipeline.frames import Frame
+from pipeline.rig import Rig
 
 
 class Source(Protocol):
@@ -63,22 +64,22 @@ class SourceArgs:
 
     def open(
         self,
-        machine: Path,
+        rig: Rig,
         cameras: Path | None = None,
         frames: int | None = None,
         truth_depth_maps: bool = False,
     ) -> Source:
-        """The source: the bag (its topics mapped, extrinsics from `cameras` or its /tf_static), else the recording
-        (its truth's depth maps only with `truth_depth_maps`), else the simulator (`frames` in place of the
-        argument's, e.g. with warm-up frames added)."""
+        """The source: the bag of the rig (its topics mapped, extrinsics from `cameras`, else the bag's /tf_static,
+        else the rig's), else the recording (its truth's depth maps only with `truth_depth_maps`), else the simulator
+        on the rig (`frames` in place of the argument's, e.g. with warm-up frames added)."""
         if self.bag is not None:
             from workbench.sources.bag import open_bag_source
 
-            return open_bag_source(self.bag, self.topics, machine, cameras)
+            return open_bag_source(self.bag, rig, self.topics, cameras)
         if self.replay is not None:
             from workbench.sources.recording import RecordingSource
 
             return RecordingSource(self.replay, truth_depth_maps=truth_depth_maps)
         from workbench.sim.source import SimSource
 
-        return SimSource(self.scenario, self.frames if frames is None else frames, self.seed, machine)
+        return SimSource(self.scenario, self.frames if frames is None else frames, self.seed, rig)

@@ -30,14 +30,17 @@ from rosbags.highlevel import AnyReader
 from pipeline.config import ConfigError
 from pipeline.frames import CameraFrame, Frame
 from pipeline.geometry import invert
+from pipeline.rig import Rig
 from workbench.ros import messages as m
 from workbench.ros.bagfile import BagError, open_reader
-from workbench.ros.topics import TopicMap, load_topic_map
+from workbench.ros.topics import TopicMap, load_topic_map, rig_topic_map
 from workbench.sources.bag_sync import BagStats, Capture, Message, Synchroniser
 
 log = logging.getLogger("workbench.sources.bag")
 
 MAX_WARNINGS_PER_REASON = 10  # further warnings of the same kind are counted, not logged
+RIG_POSE_TOLERANCE_M = 0.01  # the bag's camera poses and the rig's agree within a survey's error
+RIG_ANGLE_TOLERANCE_DEG = 0.5
 
 
 def _first_message(reader: AnyReader, path: Path, topic: str, conns: list) -> Message:
@@ -140,8 +143,11 @@ class BagSource:
         joint_names: tuple[str, ...],
         camera_calibration: Path | None = None,
         max_frames: int | None = None,
+        rig: Rig | None = None,
     ) -> None:
         self.path = Path(path)
+        self.rig = rig
+        self.disagreements: list[str] = []  # where the bag and the rig disagree (reported, the bag's used)
         self.topic_map = topic_map
         self.joint_names = tuple(topic_map.joint_names or joint_names)
         self.camera_names = list(topic_map.cameras)
@@ -156,6 +162,7 @@ class BagSource:
             self._find_topics(reader)
             optical_frames = self._check_first_messages(reader)
             self.T_aux_cams = self._extrinsics(reader, optical_frames, camera_calibration)
+            self._compare_with_rig(reader)
         finally:
             reader.close()
 
@@ -222,11 +229,16 @@ class BagSource:
     def _extrinsics(
         self, reader: AnyReader, optical_frames: dict[str, str], camera_calibration: Path | None
     ) -> dict[str, np.ndarray]:
-        """camera -> T_aux_cam, from the calibration file if given, else chained through the static transforms."""
+        """camera -> T_aux_cam, from the calibration file if given, else chained through the static transforms, else
+        the rig's."""
         tm = self.topic_map
         if camera_calibration is not None:
             return _camera_calibration(camera_calibration, self.camera_names)
         if tm.tf_static not in reader.topics:
+            rig_poses = self._rig_extrinsics()
+            if rig_poses is not None:
+                log.info("%s: no %s in the bag: the rig's camera extrinsics are used", self.path, tm.tf_static)
+                return rig_poses
             raise BagError(
                 f"{self.path}: no {tm.tf_static} in the bag for the camera extrinsics; give a camera calibration file"
             )
@@ -243,6 +255,52 @@ class BagSource:
             T_aux_cams[camera] = T
         return T_aux_cams
 
+    def _rig_extrinsics(self) -> dict[str, np.ndarray] | None:
+        """The rig's T_aux_cam of every camera, None where it lacks a camera or its pose."""
+        if self.rig is None:
+            return None
+        try:
+            specs = [self.rig.camera(name) for name in self.camera_names]
+        except KeyError:
+            return None
+        if any(s.T_aux_cam is None for s in specs):
+            return None
+        return {s.name: np.asarray(s.T_aux_cam, np.float64) for s in specs}
+
+    def _compare_with_rig(self, reader: AnyReader) -> None:
+        """Report (log and `disagreements`) where the bag's extrinsics or CameraInfo differ from the rig's by more
+        than a survey's error; the bag's are used."""
+        if self.rig is None:
+            return
+        for name in self.camera_names:
+            try:
+                spec = self.rig.camera(name)
+            except KeyError:
+                self._disagree(f"camera {name} is not in rig {self.rig.name} (cameras: {self.rig.camera_names})")
+                continue
+            if spec.T_aux_cam is not None:
+                moved_m, turned_deg = _pose_difference(np.asarray(spec.T_aux_cam, np.float64), self.T_aux_cams[name])
+                if moved_m > RIG_POSE_TOLERANCE_M or turned_deg > RIG_ANGLE_TOLERANCE_DEG:
+                    self._disagree(
+                        f"camera {name}: the bag's pose is {moved_m * 100:.1f} cm / {turned_deg:.2f} deg from the rig's"
+                    )
+            info_topic = self.camera_topics[name][2]
+            first = _first_message(
+                reader, self.path, info_topic, [c for c in reader.connections if c.topic == info_topic]
+            )
+            intrinsics = m.decode_camera_info(first.msg)
+            if spec.K is not None and not np.allclose(intrinsics.K, spec.K, rtol=0.01, atol=1.0):
+                self._disagree(f"camera {name}: the bag's CameraInfo K differs from the rig's by more than 1 %")
+            if (spec.width_px, spec.height_px) != (intrinsics.width, intrinsics.height):
+                self._disagree(
+                    f"camera {name}: the bag's images are {intrinsics.width}x{intrinsics.height}, the rig says "
+                    f"{spec.width_px}x{spec.height_px}"
+                )
+
+    def _disagree(self, message: str) -> None:
+        self.disagreements.append(message)
+        log.warning("%s: %s (the bag's is used)", self.path, message)
+
     # -- reading
 
     def stamp_ns(self, frame_index: int) -> int:
@@ -250,7 +308,7 @@ class BagSource:
         return self._stamps[frame_index]
 
     def summary_lines(self) -> list[str]:
-        return self.stats.lines()
+        return self.stats.lines() + [f"the bag and the rig disagree: {d}" for d in self.disagreements]
 
     def _skip(self, reason: str, detail: str) -> None:
         """Count a skipped message or frame under `reason`; the first few of each reason are logged."""
@@ -357,27 +415,33 @@ class BagSource:
 
 def open_bag_source(
     path: Path,
+    rig: Rig,
     topic_map: Path | TopicMap | None = None,
-    machine: Path | None = None,
     camera_calibration: Path | None = None,
     max_frames: int | None = None,
 ) -> BagSource:
-    """The bag at `path` as a frame source, checked (BagError if it cannot be used).
+    """The bag at `path`, recorded on `rig`, as a frame source, checked (BagError if it cannot be used).
 
     Args:
         path: ROS 2 bag folder, .mcap or .db3 file, or ROS 1 .bag file.
-        topic_map: topic map file (or object); default: the ZED ROS 2 wrapper's topics for cameras left and right.
-        machine: machine description whose joint names the JointState must carry; default: the simulated excavator.
+        rig: the rig the bag was recorded on: its cameras, topics, machine (whose joint names the JointState must
+            carry) and the extrinsics and intrinsics it gives, which the bag's are checked against.
+        topic_map: topic map file (or object) over the rig's topics.
         camera_calibration: camera calibration file (T_aux_cams) to use instead of the bag's /tf_static.
         max_frames: stop after this many frames (default: all).
     """
-    from pipeline.config import load_machine
-    from workbench.sim.source import DEFAULT_MACHINE
-
     if not isinstance(topic_map, TopicMap):
-        topic_map = load_topic_map(topic_map) if topic_map is not None else TopicMap()
+        base = rig_topic_map(rig)
+        topic_map = load_topic_map(topic_map, base) if topic_map is not None else base
     try:
-        joint_names = load_machine(machine or DEFAULT_MACHINE).joint_names
+        joint_names = rig.machine_description().joint_names
     except ConfigError as e:
         raise BagError(str(e)) from None
-    return BagSource(Path(path), topic_map, tuple(joint_names), camera_calibration, max_frames)
+    return BagSource(Path(path), topic_map, tuple(joint_names), camera_calibration, max_frames, rig)
+
+
+def _pose_difference(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(translation [m], rotation angle [deg]) between two poses."""
+    D = invert(T_a) @ T_b
+    angle = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+    return float(np.linalg.norm(D[:3, 3])), float(angle)

@@ -32,6 +32,7 @@ def train_segmenter(
     sim_configs: int = TRAIN_SEEDS[1] - TRAIN_SEEDS[0],
     sim_val_configs: int = VAL_SEEDS[1] - VAL_SEEDS[0],
     data_dir: Path = DEFAULT_DATA_DIR,
+    rig: Path | None = None,
     params: Annotated[TrainParams, tyro.conf.arg(name="")] = TrainParams(),
     init: Path | None = None,
     widths: tuple[int, int, int, int, int] | None = None,
@@ -54,6 +55,7 @@ def train_segmenter(
         sim_configs: simulator training configs (seeds from 100; 0 = train on `data` only).
         sim_val_configs: simulator validation configs (seeds from 900); evaluation uses seeds >= 1000.
         data_dir: where the simulator datasets are cached.
+        rig: the site whose simulator renders the configs (its grate, cameras and ROIs); default: the simulated lab.
         params: the training's hyperparameters.
         init: weights to start from (fine-tuning, e.g. the shipped ones on a user's dataset); default: from scratch.
         widths: channels at strides 2-32 (default: `init`'s, else RockNetConfig's); wider than `init`'s, its weights
@@ -70,9 +72,9 @@ def train_segmenter(
     """
     import torch
 
-    from pipeline.config import ImageSegmentationParams
     from pipeline.image_segmentation import DEFAULT_WEIGHTS
     from pipeline.rock_model import RockNetConfig, at_least_as_wide, load_model
+    from workbench.pipelines import resolve_rig
 
     torch.set_num_threads(threads)
     config = None
@@ -92,18 +94,20 @@ def train_segmenter(
             )
             return 2
     t_start = time.perf_counter()
-    rois = {r[0]: tuple(r[1:]) for r in ImageSegmentationParams().rois}
+    site = resolve_rig(rig)
+    # A rig given by file has datasets of its own; the lab's keep their names.
+    prefix = f"{site.name}-" if rig is not None else ""
 
     def sim_split(name: str, first_seed: int, n: int) -> list[CocoImage]:
         if n <= 0:
             return []
-        folder = Path(data_dir) / f"{name}-{first_seed}-{n}"
+        folder = Path(data_dir) / f"{prefix}{name}-{first_seed}-{n}"
         path = folder / "annotations.json"
         images = load_coco(path) if path.exists() else []
         # Datasets cached before the depth was written with each image are rendered again.
         if not images or any(image.depth_path is None for image in images):
             print(f"rendering {n} simulator configs (seeds {first_seed}-{first_seed + n - 1}) into {folder}")
-            generate_sim_dataset(folder, range(first_seed, first_seed + n), rois, log=lambda s: print(s, flush=True))
+            generate_sim_dataset(folder, range(first_seed, first_seed + n), site, log=lambda s: print(s, flush=True))
             images = load_coco(path)
         return images
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pipeline.rig import Rig
 from workbench.files import write_bytes_atomic
 from workbench.ros.messages import metres_to_millimetres
 from workbench.train.coco import ROCK_CATEGORY, coco_annotation
@@ -38,18 +39,20 @@ SIM_FRAMES = 84  # one full sweep (7 legs of 12 frames)
 def generate_sim_dataset(
     out: Path,
     seeds: Sequence[int],
-    rois: dict[str, tuple[int, int, int, int]],
+    rig: Rig | None = None,
     log: Callable[[str], None] = print,
     min_area_px: int = 1,
 ) -> Path:
-    """Render the configs `seeds` (see `sim_config`) into a COCO dataset at `out` (images/, the sensor depth of each
-    in depth/ and annotations.json, written last, so a complete file means a complete dataset). Returns the
-    annotations path. A config whose rocks never come to rest (e.g. seed 418: 10 rocks) has no scene: it is logged,
-    listed under the dataset's "info" as skipped_seeds and left out, instead of losing the configs rendered before
-    it."""
+    """Render the configs `seeds` (see `sim_config`) on `rig` (default: the simulated lab; its cameras' ROIs go with
+    each image) into a COCO dataset at `out` (images/, the sensor depth of each in depth/ and annotations.json,
+    written last, so a complete file means a complete dataset). Returns the annotations path. A config whose rocks
+    never come to rest (e.g. seed 418: 10 rocks) has no scene: it is logged, listed under the dataset's "info" as
+    skipped_seeds and left out, instead of losing the configs rendered before it."""
     from workbench.sim.physics import UnsettledLayoutError
-    from workbench.sim.source import SimSource
+    from workbench.sim.source import SimSource, default_rig
 
+    rig = rig or default_rig()
+    rois = {r[0]: tuple(r[1:]) for r in rig.rois()}
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "depth").mkdir(exist_ok=True)
@@ -58,7 +61,7 @@ def generate_sim_dataset(
     for i, seed in enumerate(seeds):
         scenario, frame_indices = sim_config(seed)
         try:
-            source = SimSource(scenario, SIM_FRAMES, seed)
+            source = SimSource(scenario, SIM_FRAMES, seed, rig)
         except UnsettledLayoutError as e:
             skipped.append(seed)
             log(f"config {i + 1}/{len(seeds)} seed {seed} {scenario}: skipped, {e}")

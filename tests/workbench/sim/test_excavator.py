@@ -10,7 +10,8 @@ import trimesh
 from scipy.optimize import least_squares
 
 from pipeline.robot import Robot
-from workbench.sim import excavator, layout
+from workbench.sim import excavator
+from workbench.sim.source import default_rig
 
 MAX_TILT_RAD = np.deg2rad(25.0)
 
@@ -40,9 +41,10 @@ def test_home_parks_the_hammer_raised_clear_of_the_grate(robot: Robot) -> None:
     poses = robot.link_poses(excavator.HOME_Q)
     vertices, _ = robot.link_meshes()["hammer"]
     hammer = vertices @ poses["hammer"][:3, :3].T + poses["hammer"][:3, 3]
-    grate_near_edge = layout.GRATE_CENTRE_TOP[0] - layout.GRATE_SIZE_M / 2
+    grate = default_rig().grate
+    grate_near_edge = grate.T_base_grizzly[0, 3] - grate.size_m / 2
     assert hammer[:, 0].max() < grate_near_edge
-    assert poses["chisel_tip"][2, 3] > layout.GRATE_CENTRE_TOP[2] + 0.2
+    assert poses["chisel_tip"][2, 3] > grate.T_base_grizzly[2, 3] + 0.2
     lo, hi = robot.joint_limits.T
     assert np.all((lo <= excavator.HOME_Q) & (excavator.HOME_Q <= hi))
 
@@ -73,8 +75,9 @@ def _solve_tip(robot: Robot, target: np.ndarray) -> tuple[float, float, np.ndarr
 
 @pytest.mark.parametrize("height_above_grate", [0.0, 0.5])
 def test_chisel_reaches_the_whole_grate_near_vertical(robot: Robot, height_above_grate: float) -> None:
-    half = layout.GRATE_SIZE_M / 2
-    cx, cy, cz = layout.GRATE_CENTRE_TOP
+    grate = default_rig().grate
+    half = grate.size_m / 2
+    cx, cy, cz = grate.T_base_grizzly[:3, 3]
     failures = []
     for x in np.linspace(cx - half, cx + half, 7):
         for y in np.linspace(cy - half, cy + half, 7):

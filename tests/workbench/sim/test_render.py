@@ -208,16 +208,17 @@ def test_box_casts_a_shadow_where_the_sun_predicts(dynamic):
     assert luma[vs - 1 : vs + 2, us - 1 : us + 2].mean() < 0.6 * luma[vl - 1 : vl + 2, ul - 1 : ul + 2].mean()
 
 
-def test_full_resolution_render_of_the_layout_is_consistent():
-    from workbench.sim.layout import CAMERA_NAMES, IMAGE_HEIGHT, IMAGE_WIDTH, K_CAMERA, T_BASE_CAMS
+def test_full_resolution_render_of_the_lab_cameras_is_consistent():
+    from workbench.sim.source import default_rig
 
-    cams = [SimCamera(n, K_CAMERA, IMAGE_WIDTH, IMAGE_HEIGHT, T_BASE_CAMS[n]) for n in CAMERA_NAMES]
+    rig = default_rig()
+    cams = [SimCamera(c.name, c.K, c.width_px, c.height_px, rig.T_base_aux @ c.T_aux_cam) for c in rig.cameras]
     static = [box((-2.0, -3.0, -0.01), (6.0, 3.0, 0.0), SurfaceKind.FLOOR), sphere((2.0, 0.0, 0.5), 0.2, 1)]
     robot = [box((1.0, -0.1, 1.0), (2.0, 0.1, 1.2), SurfaceKind.ROBOT)]
     renders = Renderer(cams, static, Lighting.random(np.random.default_rng(0))).render(robot, np.random.default_rng(1))
     assert len(renders) == 2
     for r in renders:
-        assert r.rgb.shape == (IMAGE_HEIGHT, IMAGE_WIDTH, 3)
+        assert r.rgb.shape == (rig.cameras[0].height_px, rig.cameras[0].width_px, 3)
         assert r.robot_mask.any() and (r.rock_ids == 1).any()
         assert np.nanmean(np.abs(r.depth_m - r.depth_ideal_m)) < 0.05
 

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from pipeline.geometry import invert, project
-from workbench.sim import layout
 from workbench.sim.source import SimSource
 
 
@@ -75,14 +74,15 @@ def test_calibration_scene_records_the_truth():
     t = f.truth
     assert np.abs(t.dq_true).max() > 1e-3
     for cam, cam_truth in zip(f.cameras, t.cameras, strict=True):
-        # the true rig puts each camera where the lab layout has it
-        np.testing.assert_allclose(t.T_base_aux @ cam_truth.T_aux_cam, layout.T_BASE_CAMS[cam.name], atol=1e-9)
+        # the true rig puts each camera where the lab's rig file has it
+        nominal = source.rig.T_base_aux @ source.rig.camera(cam.name).T_aux_cam
+        np.testing.assert_allclose(t.T_base_aux @ cam_truth.T_aux_cam, nominal, atol=1e-9)
     # The aux frame is anchored to the fixed camera, whose pose in it was set by inspection: an inspection error
     # moves the true aux frame away from the nominal one (in translation only); the other camera's reported pose is off.
     left, right = f.cameras[0], f.cameras[1]
     np.testing.assert_allclose(left.T_aux_cam, t.cameras[0].T_aux_cam, atol=1e-12)
-    np.testing.assert_allclose(t.T_base_aux[:3, :3], layout.T_BASE_AUX[:3, :3], atol=1e-12)
-    assert 0.005 < np.linalg.norm(t.T_base_aux[:3, 3] - layout.T_BASE_AUX[:3, 3]) < 0.1
+    np.testing.assert_allclose(t.T_base_aux[:3, :3], source.rig.T_base_aux[:3, :3], atol=1e-12)
+    assert 0.005 < np.linalg.norm(t.T_base_aux[:3, 3] - source.rig.T_base_aux[:3, 3]) < 0.1
     assert not np.allclose(right.T_aux_cam[:3, :3], t.cameras[1].T_aux_cam[:3, :3])
     # the encoders read q_true - dq_true (plus noise): the model posed at q + dq_true is the real machine
     robot = source.robot

@@ -55,7 +55,7 @@ def test_output_stamps_are_the_bags_exact_input_stamps_or_the_simulators_time(tm
     events.restamp(bags.LEFT.colour, 1, bags.T0 + bags.PERIOD + 123)  # nanoseconds a float of 1.7e9 s cannot hold
     events.restamp(bags.LEFT.depth, 1, bags.T0 + bags.PERIOD + 123)
     events.restamp(bags.LEFT.camera_info, 1, bags.T0 + bags.PERIOD + 123)
-    source = open_bag_source(bags.write(events, tmp_path, "ros2.mcap"))
+    source = open_bag_source(bags.write(events, tmp_path, "ros2.mcap"), bags.RIG)
     stamps = output_stamps(source)
     assert [stamps(f) for f in source] == [bags.T0, bags.T0 + bags.PERIOD + 123, bags.T0 + 2 * bags.PERIOD]
     assert output_stamps([])(bags.make_frame(2)) == SIM_STAMP_ORIGIN_NS + 2 * bags.PERIOD

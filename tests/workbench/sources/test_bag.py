@@ -17,7 +17,7 @@ from workbench.sources.bag import open_bag_source
 
 
 def test_lossless_round_trip_of_every_camera_field(tmp_path, bag_format, bags):
-    source = open_bag_source(bags.write(bags.synthetic(bag_format), tmp_path, bag_format))
+    source = open_bag_source(bags.write(bags.synthetic(bag_format), tmp_path, bag_format), bags.RIG)
     frames = list(source)
     assert [f.index for f in frames] == list(range(5))
     assert source.camera_names == ["left", "right"]
@@ -40,7 +40,8 @@ def test_lossless_round_trip_of_every_camera_field(tmp_path, bag_format, bags):
 @pytest.mark.parametrize("bag_format", ["ros1.bag", "ros2.mcap"])
 def test_sample_encodings_jpeg_colour_and_millimetre_depth(tmp_path, bag_format, bags):
     source = open_bag_source(
-        bags.write(bags.synthetic(bag_format, 2, colour="jpeg", depth="16UC1", smooth=True), tmp_path, bag_format)
+        bags.write(bags.synthetic(bag_format, 2, colour="jpeg", depth="16UC1", smooth=True), tmp_path, bag_format),
+        bags.RIG,
     )
     got = list(source)[1].cameras[0]
     want = bags.make_frame(1, smooth=True).cameras[0]
@@ -51,12 +52,12 @@ def test_sample_encodings_jpeg_colour_and_millimetre_depth(tmp_path, bag_format,
 
 def test_max_frames_stops_early(tmp_path, bags):
     path = bags.write(bags.synthetic("ros2.mcap", 5), tmp_path, "ros2.mcap")
-    assert [f.index for f in open_bag_source(path, max_frames=2)] == [0, 1]
-    assert list(open_bag_source(path, max_frames=0)) == []
+    assert [f.index for f in open_bag_source(path, bags.RIG, max_frames=2)] == [0, 1]
+    assert list(open_bag_source(path, bags.RIG, max_frames=0)) == []
 
 
-def test_sample_recording_plays(sample_bag):
-    source = open_bag_source(sample_bag)
+def test_sample_recording_plays(sample_bag, rig):
+    source = open_bag_source(sample_bag, rig)
     frames = list(source)
     assert len(frames) >= 3 and not source.stats.skipped
     assert [c.rgb.shape for c in frames[0].cameras] == [(600, 960, 3)] * 2
@@ -66,7 +67,7 @@ def test_missing_topic(tmp_path, bag_format, bags):
     events = bags.synthetic(bag_format, 2)
     events.drop(bags.RIGHT.depth)
     with pytest.raises(BagError, match=r"topic /right/zed_node/depth/depth_registered \(right depth\) is not in"):
-        open_bag_source(bags.write(events, tmp_path, bag_format))
+        open_bag_source(bags.write(events, tmp_path, bag_format), bags.RIG)
 
 
 def test_corrupt_bag_mid_stream_stops_with_the_last_message_read(tmp_path, bag_format, bags):
@@ -79,7 +80,7 @@ def test_corrupt_bag_mid_stream_stops_with_the_last_message_read(tmp_path, bag_f
     k = len(data) * 3 // 10
     data[k : k + 65536] = np.random.default_rng(0).bytes(65536)
     target.write_bytes(bytes(data))
-    source = open_bag_source(path)
+    source = open_bag_source(path, bags.RIG)
     frames = []
     with pytest.raises(BagError, match=r"unreadable after \d+ messages \(the last read: /\S+ message \d+\)") as e:
         for frame in source:
@@ -91,13 +92,13 @@ def test_unknown_encoding_on_the_first_message_stops_the_run(tmp_path, bag_forma
     events = bags.synthetic(bag_format, 3)
     events.edit(bags.LEFT.colour, 0, encoding="yuv422")
     with pytest.raises(BagError, match=r"image_rect_color message 0 .*unknown colour encoding 'yuv422'"):
-        open_bag_source(bags.write(events, tmp_path, bag_format))
+        open_bag_source(bags.write(events, tmp_path, bag_format), bags.RIG)
 
 
 def test_unknown_encoding_later_skips_that_frame_with_a_warning(tmp_path, bag_format, caplog, bags):
     events = bags.synthetic(bag_format, 4)
     events.edit(bags.RIGHT.depth, 2, encoding="yuv422")
-    source = open_bag_source(bags.write(events, tmp_path, bag_format))
+    source = open_bag_source(bags.write(events, tmp_path, bag_format), bags.RIG)
     with caplog.at_level(logging.WARNING, "workbench.sources.bag"):
         stamps = [round((source.stamp_ns(f.index) - bags.T0) / bags.PERIOD) for f in source]
     assert stamps == [0, 1, 3]
@@ -110,7 +111,7 @@ def test_depth_size_not_matching_camera_info(tmp_path, bag_format, caplog, bags)
     events = bags.synthetic(bag_format, 4)
     bad = events.factory.image(bags.T0 + 2 * bags.PERIOD, "x", small, "32FC1")
     events.edit(bags.LEFT.depth, 2, height=bad.height, width=bad.width, step=bad.step, data=bad.data)
-    source = open_bag_source(bags.write(events, tmp_path, bag_format))
+    source = open_bag_source(bags.write(events, tmp_path, bag_format), bags.RIG)
     assert len(list(source)) == 3
     assert (
         f"{bags.LEFT.depth} message 2" in caplog.text and "image is 16x10 but its CameraInfo says 32x20" in caplog.text
@@ -118,13 +119,13 @@ def test_depth_size_not_matching_camera_info(tmp_path, bag_format, caplog, bags)
     events = bags.synthetic(bag_format, 2)
     events.edit(bags.LEFT.depth, 0, height=bad.height, width=bad.width, step=bad.step, data=bad.data)
     with pytest.raises(BagError, match=r"depth_registered message 0 .*image is 16x10 but its CameraInfo says 32x20"):
-        open_bag_source(bags.write(events, tmp_path / "first", bag_format))
+        open_bag_source(bags.write(events, tmp_path / "first", bag_format), bags.RIG)
 
 
 def test_non_monotonic_stamps_drop_the_message_and_its_frame(tmp_path, bag_format, caplog, bags):
     events = bags.synthetic(bag_format, 5)
     events.restamp(bags.RIGHT.colour, 3, bags.T0 + 1 * bags.PERIOD)  # message 3 stamped as message 1 was
-    source = open_bag_source(bags.write(events, tmp_path, bag_format))
+    source = open_bag_source(bags.write(events, tmp_path, bag_format), bags.RIG)
     with caplog.at_level(logging.WARNING, "workbench.sources.bag"):
         stamps = [round((source.stamp_ns(f.index) - bags.T0) / bags.PERIOD) for f in source]
     assert stamps == [0, 1, 2, 4]
@@ -138,7 +139,7 @@ def test_joint_names_missing_from_the_joint_state(tmp_path, bag_format, bags):
     events = bags.synthetic(bag_format, 2)
     events.edit(bags.TM.joint_states, 0, name=["a", "b", "c", "d"])
     with pytest.raises(BagError, match=r"/joint_states message 0 .*joints \['swing', 'boom', 'arm', 'hammer'\]"):
-        open_bag_source(bags.write(events, tmp_path, bag_format))
+        open_bag_source(bags.write(events, tmp_path, bag_format), bags.RIG)
 
 
 def test_extrinsics_missing_from_tf_static_or_taken_from_a_calibration_file(tmp_path, bags):
@@ -146,13 +147,13 @@ def test_extrinsics_missing_from_tf_static_or_taken_from_a_calibration_file(tmp_
     events.drop(bags.TM.tf_static)
     path = bags.write(events, tmp_path, "ros2.mcap")
     with pytest.raises(BagError, match="no /tf_static in the bag"):
-        open_bag_source(path)
+        open_bag_source(path, bags.RIG)
     calibration = tmp_path / "cameras.yaml"
     T = {c.name: c.T_aux_cam.tolist() for c in bags.make_frame(0).cameras}
     calibration.write_text(f"fixed: left\nT_aux_cams: {T}\n")
-    frame = next(iter(open_bag_source(path, camera_calibration=calibration)))
+    frame = next(iter(open_bag_source(path, bags.RIG, camera_calibration=calibration)))
     np.testing.assert_array_equal(frame.cameras[1].T_aux_cam, bags.make_frame(0).cameras[1].T_aux_cam)
     wrong_aux = dataclasses.replace(bags.TM, aux_frame="world")
     path2 = bags.write(bags.synthetic("ros2.mcap", 2), tmp_path / "b", "ros2.mcap")
     with pytest.raises(BagError, match="does not connect the aux frame 'world' to left's frame"):
-        open_bag_source(path2, wrong_aux)
+        open_bag_source(path2, bags.RIG, wrong_aux)

@@ -38,7 +38,7 @@ def test_joint_state_interpolated_to_the_image_stamp_not_the_last_sample(tmp_pat
         t = bags.T0 + k * 20_000_000 + 7_000_000
         q = 0.1 + velocity * (t - bags.T0) / 1e9
         events.write(bags.TM.joint_states, m.JOINT_STATE, t, events.factory.joint_state(t, bags.JOINTS, q))
-    frames = list(open_bag_source(bags.write(events, tmp_path, bag_format)))
+    frames = list(open_bag_source(bags.write(events, tmp_path, bag_format), bags.RIG))
     assert len(frames) == 4
     for frame in frames:
         np.testing.assert_allclose(frame.q, 0.1 + velocity * frame.index * bags.PERIOD / 1e9, atol=1e-12)
@@ -48,7 +48,7 @@ def test_frames_outside_the_joint_states_are_skipped_and_counted(tmp_path, caplo
     events = bags.synthetic("ros2.mcap", 5)
     events.drop(bags.TM.joint_states, 4)  # the last frame's joint state
     events.drop(bags.TM.joint_states, 0)  # the first frame's
-    source = open_bag_source(bags.write(events, tmp_path, "ros2.mcap"))
+    source = open_bag_source(bags.write(events, tmp_path, "ros2.mcap"), bags.RIG)
     assert [round(f.stamp - 1.7e9, 1) for f in source] == [0.1, 0.2, 0.3]
     assert source.stats.skipped == {"frame before the first joint state": 1, "frame after the last joint state": 1}
     assert "left/zed_node/rgb/image_rect_color message 0" in caplog.text
@@ -58,7 +58,7 @@ def test_joint_gap_larger_than_the_map_allows_skips_the_frame(tmp_path, bags):
     events = bags.synthetic("ros2.mcap", 5)
     events.drop(bags.TM.joint_states, 2)
     tm = dataclasses.replace(bags.TM, joint_max_gap_s=0.15)  # samples 0.2 s apart around frame 2
-    source = open_bag_source(bags.write(events, tmp_path, "ros2.mcap"), tm)
+    source = open_bag_source(bags.write(events, tmp_path, "ros2.mcap"), bags.RIG, tm)
     assert len(list(source)) == 4
     assert source.stats.skipped == {"frame between joint states further apart than joint_max_gap_s": 1}
 
@@ -71,7 +71,7 @@ def test_cameras_paired_within_the_tolerance_and_unpaired_ones_counted(tmp_path,
             events.restamp(topic, i, bags.T0 + i * bags.PERIOD + 8_000_000)
     for topic in (bags.RIGHT.colour, bags.RIGHT.depth):  # frame 3's right capture is lost
         events.drop(topic, 3)
-    source = open_bag_source(bags.write(events, tmp_path, bag_format))
+    source = open_bag_source(bags.write(events, tmp_path, bag_format), bags.RIG)
     frames = list(source)
     assert [round((source.stamp_ns(f.index) - bags.T0) / bags.PERIOD) for f in frames] == [0, 1, 2, 4, 5]
     assert frames[3].cameras[1].stamp - frames[3].cameras[0].stamp == pytest.approx(0.008, abs=1e-6)
@@ -84,7 +84,7 @@ def test_cameras_further_apart_than_the_tolerance_are_never_mixed(tmp_path, bags
     for i in range(4):
         for topic in (bags.RIGHT.colour, bags.RIGHT.depth, bags.RIGHT.camera_info):
             events.restamp(topic, i, bags.T0 + i * bags.PERIOD + 50_000_000)
-    source = open_bag_source(bags.write(events, tmp_path, "ros2.mcap"))
+    source = open_bag_source(bags.write(events, tmp_path, "ros2.mcap"), bags.RIG)
     assert list(source) == []
     assert sum(source.stats.skipped.values()) == 8  # every capture of both cameras
 
@@ -92,7 +92,7 @@ def test_cameras_further_apart_than_the_tolerance_are_never_mixed(tmp_path, bags
 def test_colour_without_its_depth_is_skipped(tmp_path, bags):
     events = bags.synthetic("ros2.mcap", 4)
     events.drop(bags.LEFT.depth, 1)
-    source = open_bag_source(bags.write(events, tmp_path, "ros2.mcap"))
+    source = open_bag_source(bags.write(events, tmp_path, "ros2.mcap"), bags.RIG)
     assert len(list(source)) == 3
     assert source.stats.skipped == {
         "left colour without depth": 1,

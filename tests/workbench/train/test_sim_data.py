@@ -16,7 +16,7 @@ from workbench.train.sim_data import generate_sim_dataset
 def test_the_simulator_dataset_holds_each_image_s_sensor_depth(tmp_path: Path) -> None:
     from workbench.sim.source import SimSource
 
-    path = generate_sim_dataset(tmp_path / "sim", [100], {}, log=lambda s: None)  # config 100: rocks-7, 2 frames
+    path = generate_sim_dataset(tmp_path / "sim", [100], log=lambda s: None)  # config 100: rocks-7, 2 frames
     images = load_coco(path)
     assert len(images) == 4 and all(image.depth_path is not None for image in images)
     frame = SimSource("rocks-7", 84, 100).frame(0)
@@ -30,14 +30,14 @@ def test_a_config_without_a_resting_layout_is_skipped_not_the_dataset(tmp_path: 
 
     real = sim_source.SimSource
 
-    def source(scenario: str, frames: int, seed: int):
+    def source(scenario: str, frames: int, seed: int, rig=None):
         if seed == 101:
             raise UnsettledLayoutError(f"settle_rocks: no resting layout (seed {seed})")
-        return real(scenario, frames, seed)
+        return real(scenario, frames, seed, rig)
 
     monkeypatch.setattr(sim_source, "SimSource", source)
     lines: list[str] = []
-    path = generate_sim_dataset(tmp_path / "sim", [101, 100], {}, log=lines.append)
+    path = generate_sim_dataset(tmp_path / "sim", [101, 100], log=lines.append)
     images = load_coco(path)
     assert len(images) == 4 and all(image.path.name.startswith("00100_") for image in images)
     assert json.loads(path.read_text())["info"] == {"skipped_seeds": [101]}

@@ -115,14 +115,15 @@ class RerunSink:
         web_port: int = 0,
         urdf_path: Path | None = None,
         joint_names: Sequence[str] = (),
-        camera_names: Sequence[str] = ("left", "right"),
+        camera_names: Sequence[str] = (),
         T_base_aux: np.ndarray | None = None,
         t_max: int = PrioritisationParams().t_max,
         focus_base: np.ndarray | None = None,
     ) -> None:
-        """`grpc_port`/`web_port` 0 pick free ports. `joint_names` give the order of `Frame.q` (URDF joint names).
-        `t_max` is the temporal-consistency bound the poses' opacity is scaled by; the 3D views look at
-        `focus_base` (3,), e.g. the grate's centre, when given.
+        """`grpc_port`/`web_port` 0 pick free ports. `joint_names` give the order of `Frame.q` (URDF joint names);
+        `camera_names` (the rig's) get an image view each in the default layout and a colour each. `t_max` is the
+        temporal-consistency bound the poses' opacity is scaled by; the 3D views look at `focus_base` (3,), e.g. the
+        grate's centre, when given.
 
         `T_base_aux` (4, 4), when given, is the aux pose for the whole run, logged once; otherwise each Result's
         calibrated `T_base_aux` is logged on the frames where it changes.
