@@ -80,6 +80,25 @@ LAB = SiteLayout(
 )
 
 
+# A second site, unlike the lab in every number: the pedestal breaker on its 1.4 m column beside a smaller, raised
+# 1.2 m grate with heavier bars, watched by two cameras on posts beyond the grate's far corners, at another
+# resolution and field of view. Its ROIs and workspace are derived (`_roi`, `pipeline.rig.derived_workspace`).
+PEDESTAL = SiteLayout(
+    name="pedestal",
+    machine="../pedestal/machine.yaml",
+    grate_centre_top_base=(2.4, 0.0, 0.50),
+    grate_size_m=1.2,
+    grate_bar_width_m=0.04,
+    grate_bar_height_m=0.10,
+    grate_opening_m=0.11,
+    cameras=(
+        SiteCamera("cam_a", (3.5, 1.3, 3.1), (2.4, 0.0, 0.50), width_px=1024, height_px=576, hfov_deg=84.0),
+        SiteCamera("cam_b", (3.5, -1.3, 3.1), (2.4, 0.0, 0.50), width_px=1024, height_px=576, hfov_deg=84.0),
+    ),
+    grizzly_model="../pedestal_grizzly_model.npz",
+)
+
+
 def _clean(a) -> list:
     """Rounded so that the file carries no float noise such as 0.30000000000000004."""
     return np.round(np.asarray(a, dtype=np.float64), 9).tolist()
@@ -152,7 +171,7 @@ def rig_text(site: SiteLayout) -> str:
     return header + yaml.safe_dump(rig_dict(site), sort_keys=False, default_flow_style=None)
 
 
-SITES = (LAB,)
+SITES = (LAB, PEDESTAL)
 
 
 def generate(out_dir: Path = RIGS_DIR) -> list[Path]:
