@@ -169,6 +169,9 @@ class Result:
     # Output name ("cloud": cloud_scene_aux, "poses": the ranked poses) -> time from the step's start until it was
     # ready [s]: the in-process latency, the paper's critical-path sum of its nodes' processing times.
     output_latency_s: dict[str, float] = field(default_factory=dict)
+    # What the pipeline's guards found at this step (pipeline/guards.py): a site that leaves an output empty, an
+    # output empty for several frames. Said once, at the step where it arose.
+    warnings: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)

@@ -19,6 +19,7 @@ from pipeline.config import PipelineParams, RobotCalibration, WorkspaceParams
 from pipeline.frames import CameraFrame, CameraResult, Frame, Result, RockSegmenter, SourceRocks
 from pipeline.geometry import invert, transform_points
 from pipeline.grizzly_model import GrizzlyDescription, GrizzlyFilter, GrizzlyModel, box_filter
+from pipeline.guards import EmptyOutputWatch, site_warnings
 from pipeline.kinematics import HammerIK
 from pipeline.prioritisation import PoseProcessor, remove_redundant
 from pipeline.robot import Robot, Role
@@ -117,6 +118,9 @@ class Pipeline:
         self.processor = PoseProcessor()
         self._ik = HammerIK(robot, self._dq)
         self.swing_axis = self._swing_axis()
+        self._empty_outputs = EmptyOutputWatch()
+        self._site_checked: tuple | None = None  # what the site's warnings were last worked out from
+        self._site_warnings: list[str] = []
 
     @checked
     def effective_params(self, params: PipelineParams) -> PipelineParams:
@@ -272,6 +276,8 @@ class Pipeline:
                     frame, tuple(cameras), self.calibration.T_base_aux, params, keep_rock_points
                 )
             rock_clouds[segmenter.name] = sources[segmenter.name].rocks
+        sizes = {"robot-free cloud": len(cloud_scene)} | ({"rocks cloud": len(cloud_rocks)} if self.grizzly else {})
+        warnings = self._check_site(frame, params, T_swing_aux) + self._empty_outputs.update(frame.index, sizes)
         result = Result(
             frame_index=frame.index,
             stamp=frame.stamp,
@@ -291,6 +297,7 @@ class Pipeline:
             segmentation_details={name: s.details for name, s in sources.items()},
             timings_s=timings,
             output_latency_s=latency,
+            warnings=tuple(warnings),
         )
         return RocksStep(result, frame.q.copy(), t_start, sources)
 
@@ -346,6 +353,30 @@ class Pipeline:
             timings_s=timings,
             output_latency_s=latency,
         )
+
+    def _check_site(self, frame: Frame, params: PipelineParams, T_swing_aux: np.ndarray) -> list[str]:
+        """The site's warnings (`guards.site_warnings`) where they differ from those last said: at the first step,
+        and after a change of the workspace or of a camera's intrinsics, extrinsics or image size."""
+        if self.grizzly is None:
+            return []
+        cameras = tuple((c.name, c.shape, c.K.tobytes(), c.T_aux_cam.tobytes()) for c in frame.cameras)
+        key = (params.workspace, params.reachability, cameras)
+        if key == self._site_checked:
+            return []
+        self._site_checked = key
+        down_base = -self.grizzly.T_base_grizzly[:3, 2]
+
+        def reaches(points_base: np.ndarray) -> np.ndarray:
+            axes = np.broadcast_to(down_base, points_base.shape)
+            return self._ik.solve(points_base, axes, frame.q, params.reachability).reachable
+
+        found = site_warnings(
+            self.grizzly, params.workspace, self.calibration.T_base_aux, T_swing_aux, frame.cameras, reaches
+        )
+        said, self._site_warnings = self._site_warnings, found
+        if found == said:
+            return []
+        return found if found else ["the site's checks pass again: the workspace, the cameras and the reach"]
 
     @checked
     def grate_keep(self, points_aux: Float[np.ndarray, "N 3"], params: PipelineParams) -> Bool[np.ndarray, " N"]:

@@ -145,6 +145,7 @@ class RunSummary:
     wall_s: float = 0.0  # from the first frame asked for until the last one observed
     done_at_s: list[float] = field(default_factory=list)  # per frame, when its step ended (from the loop's start)
     errors: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)  # the steps' `Result.warnings`, each with its frame
     cpu_s: float = 0.0  # CPU time of this process (pipeline, source and observer threads) over `wall_s`
     helper_cpu_s: dict[str, float] = field(default_factory=dict)  # other processes' CPU time over it, by name
     steal_pct: float | None = None  # the share of the cores' time the hypervisor took over it (`cpu_ticks`)
@@ -186,6 +187,9 @@ class RunSummary:
         if self.wall_s > 0:
             out.append(self.cpu_line(os.cpu_count() or 1))
         out += [f"error: {e}" for e in self.errors[:5]]
+        out += [f"warning: {w}" for w in self.warnings[:10]]
+        if len(self.warnings) > 10:
+            out.append(f"warning: ... and {len(self.warnings) - 10} more (the Rerun log has them all)")
         return out
 
     def cpu_line(self, cores: int) -> str:
@@ -253,6 +257,9 @@ def run_loop(
         summary.done_at_s.append(t_done - t_start)
         summary.step_s.append(t_done - t_started)
         summary.frames_ok += 1
+        for warning in done.warnings:
+            summary.warnings.append(f"frame {frame.index}: {warning}")
+            log.warning("frame %d: %s", frame.index, warning)
         if summary.frames_ok == 1:
             freeze_long_lived_objects()
         for worker in workers:

@@ -19,6 +19,12 @@ def frames(n):
         yield Frame(i, 0.1 * i, (cam,), np.zeros(4))
 
 
+class Stepped(int):
+    """A step's stand-in Result: the frame's index, with the warnings the pipeline's guards gave at it."""
+
+    warnings: tuple[str, ...] = ()
+
+
 class FailsOnFrame:
     """Stands in for the Pipeline: stages 1-3 give the frame index and stage 4 passes it on; stages 1-3 raise on one
     frame as a corrupt input would, stage 4 on another."""
@@ -32,7 +38,7 @@ class FailsOnFrame:
         self.params_seen.append(params)
         if frame.index == self.bad_index:
             raise ValueError("depth map is all NaN")
-        return frame.index
+        return Stepped(frame.index)
 
     def step_poses(self, rocks, params):
         self.stage4_params_seen.append(params)
@@ -53,6 +59,19 @@ def test_loop_survives_a_bad_frame_and_says_so(caplog, overlap):
     assert "frame 2: ValueError: depth map is all NaN" in summary.errors[0]
     assert "frame 2" in caplog.text
     assert any("1 failed" in line for line in summary.lines())
+
+
+def test_the_guards_warnings_reach_the_summary_with_their_frame(caplog):
+    class Warns(FailsOnFrame):
+        def step_rocks(self, frame, params):
+            stepped = Stepped(frame.index)
+            stepped.warnings = ("the rocks cloud has been empty for 5 frames (since frame 0)",) * (frame.index == 2)
+            return stepped
+
+    summary = run_loop(frames(4), Warns(-1), PipelineParams)
+    assert summary.warnings == ["frame 2: the rocks cloud has been empty for 5 frames (since frame 0)"]
+    assert "warning: frame 2: the rocks cloud has been empty for 5 frames (since frame 0)" in summary.lines()
+    assert "frame 2: the rocks cloud" in caplog.text
 
 
 @pytest.mark.parametrize("overlap", [True, False])

@@ -29,7 +29,8 @@ Entity layout (the robot base frame is the world frame):
                                             input, age of the masks in use (image_branch.py)
     poses/<count>                           stage 4's per-frame pose counts
     timings/<stage>                         stage wall time [ms]
-    log                                     warnings about frames that could not be logged in full
+    log                                     warnings: the pipeline's guards (Result.warnings), frames that could not
+                                            be logged in full
 """
 
 from __future__ import annotations
@@ -225,6 +226,8 @@ class RerunSink:
         self._log_stacks(result)
         log_poses(rec, result, self._t_max, self._pose_series)
         self._image_branch.log(rec, result)
+        for warning in result.warnings:
+            self._warn(f"frame {frame.index}: {warning}")
         if result.pose_counts.get("unreachable"):
             message = f"frame {frame.index}: {result.pose_counts['unreachable']} candidate pose(s) unreachable, dropped"
             rec.log("log", rr.TextLog(message, level=rr.TextLogLevel.INFO))

@@ -234,6 +234,19 @@ def test_a_bad_frame_is_a_warning_not_an_exception(tmp_path: Path, urdf_path: Pa
     assert temporal_rows(rrd)["/log"] == 2
 
 
+def test_the_guards_warnings_are_logged_at_their_frame(tmp_path: Path, urdf_path: Path) -> None:
+    import dataclasses
+
+    rrd = tmp_path / "run.rrd"
+    sink = RerunSink("test_guards", rrd, urdf_path=urdf_path, joint_names=["shoulder"])
+    for i in range(3):
+        frame, result = make_step(i, truth=False)
+        warnings = ("the robot-free cloud has been empty for 5 frames (since frame 0)",) if i == 1 else ()
+        sink.log_frame(frame, dataclasses.replace(result, warnings=warnings))
+    sink.close()
+    assert temporal_rows(rrd)["/log"] == 1
+
+
 def test_unknown_joint_is_rejected_at_construction(tmp_path: Path, urdf_path: Path) -> None:
     with pytest.raises(ValueError, match="elbow"):
         RerunSink("test_joint", tmp_path / "run.rrd", urdf_path=urdf_path, joint_names=["shoulder", "elbow"])
