@@ -25,7 +25,7 @@ import csv
 import io
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import jax
 import jax.numpy as jnp
@@ -53,12 +53,18 @@ class IcpParams:
     """Depths above this are invalid (far, noisy stereo)."""
     flying_pixel_threshold_m: float = 0.10
     """Stereo flying pixels at depth edges are dropped (see AcquisitionParams); 0 disables."""
-    crop_min_aux: tuple[float, float, float] = (-1.2, -1.2, -0.3)
+    crop_min_aux: tuple[float, float, float] | None = None
     """Lower corner of the aux-frame box kept for registration: the grate, the rocks and what stands on it. The
-    floor must be left out (its plane lets point-to-point ICP slide); the default is the simulated lab's (aux at the
-    grate's top centre, floor 0.40 m below it)."""
-    crop_max_aux: tuple[float, float, float] = (1.2, 1.2, 1.5)
-    """Upper corner of the box kept."""
+    floor must be left out (its plane lets point-to-point ICP slide). None: the box around the site's grate
+    (`around_grate`)."""
+    crop_max_aux: tuple[float, float, float] | None = None
+    """Upper corner of the box kept; None: the box around the site's grate."""
+    crop_around_grate_m: float = 0.45
+    """The box around the grate reaches this far beyond its sides ..."""
+    crop_below_grate_m: float = 0.3
+    """... from this far below its top (above the floor it stands on) ..."""
+    crop_above_grate_m: float = 1.5
+    """... to this far above it."""
     crop_margin_m: float = 0.2
     """The moving camera's cloud is cropped at its initial guess with the box grown by this, to allow for its error."""
     voxels_m: tuple[float, ...] = (0.08, 0.04, 0.02, 0.01, 0.005)
@@ -71,6 +77,20 @@ class IcpParams:
     def __post_init__(self) -> None:
         if len(self.voxels_m) != len(self.max_correspondence_m) or not self.voxels_m:
             raise ConfigError("icp: voxels_m and max_correspondence_m need the same, non-zero, number of levels")
+        if (self.crop_min_aux is None) != (self.crop_max_aux is None):
+            raise ConfigError("icp: give both crop_min_aux and crop_max_aux, or neither")
+
+    def around_grate(self, T_aux_grizzly: np.ndarray, size_m: float) -> IcpParams:
+        """These parameters with the crop box, where they give none, around a grate of side `size_m` whose top's
+        centre is at `T_aux_grizzly` (the aux-frame box that holds the grate's box grown by the margins)."""
+        if self.crop_min_aux is not None:
+            return self
+        h = size_m / 2 + self.crop_around_grate_m
+        heights = (-self.crop_below_grate_m, self.crop_above_grate_m)
+        corners = np.array([(x, y, z) for x in (-h, h) for y in (-h, h) for z in heights])
+        corners_aux = transform_points(np.asarray(T_aux_grizzly, np.float64), corners)
+        lo, hi = (tuple(float(v) for v in np.round(f(corners_aux, axis=0), 9)) for f in (np.min, np.max))
+        return replace(self, crop_min_aux=lo, crop_max_aux=hi)
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,6 +141,8 @@ def icp_extrinsics(
     """Register the moving camera's cloud (its own frame) to the fixed camera's (aux frame) from an initial guess."""
     t0 = time.perf_counter()
     check_transform("icp", "T_aux_moving_init", T_aux_moving_init)
+    if params.crop_min_aux is None or params.crop_max_aux is None:
+        raise ValueError("icp: no crop box: give crop_min_aux and crop_max_aux, or the grate (IcpParams.around_grate)")
     target = _cloud(points_fixed_aux[_in_box(points_fixed_aux, params.crop_min_aux, params.crop_max_aux)])
     reg = o3d.pipelines.registration
     T = np.asarray(T_aux_moving_init, np.float64).copy()

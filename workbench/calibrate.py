@@ -39,6 +39,7 @@ from pipeline.calibration import (
 from pipeline.config import ConfigError, RobotCalibration, load_robot_calibration
 from pipeline.frames import Frame
 from pipeline.geometry import invert, project
+from pipeline.rig import Rig
 from pipeline.robot import Robot
 from workbench.files import write_bytes_atomic, write_yaml_atomic
 from workbench.pipelines import resolve_rig
@@ -54,7 +55,8 @@ def static_scenario(name: str = "calibration"):
     """The scenario `name` with the hammer parked (a static scene for ICP); same seed, same rig and rocks."""
     from workbench.sim.scenarios import parse_scenario
 
-    return dataclasses.replace(parse_scenario(name), name=f"{name}-static", motion="parked")
+    scenario = parse_scenario(name)
+    return dataclasses.replace(scenario, name=f"{scenario.name}-static", motion="parked")
 
 
 def select_keypoint_frames(source, model: KeypointModel, n: int, cycle: int = 84) -> np.ndarray:
@@ -157,6 +159,12 @@ def cameras_from_frame(frame: Frame) -> CameraCalibration:
     )
 
 
+def rig_icp_params(rig: Rig, params: IcpParams | None = None) -> IcpParams:
+    """`params` (default: the defaults) with their crop box, where they give none, around the rig's grate."""
+    T_aux_grizzly = invert(np.asarray(rig.T_base_aux, np.float64)) @ rig.grate.T_base_grizzly
+    return (params or IcpParams()).around_grate(T_aux_grizzly, rig.grate.size_m)
+
+
 def icp_from_frames(
     frames: Iterable[Frame], initial: CameraCalibration, params: IcpParams
 ) -> tuple[CameraCalibration, dict]:
@@ -242,10 +250,11 @@ def calibrate_icp(
     frames = source.frames
     if source.replay is None and source.bag is None:
         source = dataclasses.replace(source, scenario=static_scenario(source.scenario))
-    source = source.open(resolve_rig(rig))
+    site = resolve_rig(rig)
+    source = source.open(site)
     loaded = list(islice(iter(source), frames))
     start = load_camera_calibration(initial) if initial else cameras_from_frame(loaded[0])
-    cameras, results = icp_from_frames(loaded, start, IcpParams())
+    cameras, results = icp_from_frames(loaded, start, rig_icp_params(site))
     print(f"source: {source.name}, {len(loaded)} frames (median depth), fixed camera {start.fixed!r}")
     for name, r in results.items():
         moved = np.linalg.norm(r.T_aux_cam[:3, 3] - start.T_aux_cams[name][:3, 3])

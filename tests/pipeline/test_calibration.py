@@ -101,10 +101,23 @@ def test_icp_recovers_a_pose_from_10cm_and_5deg_off():
     assert worst[0] < 0.005 and worst[1] < 0.2
 
 
-def test_icp_refuses_an_empty_crop():
+def test_icp_refuses_an_empty_crop_and_no_crop():
     pts = np.random.default_rng(1).uniform(-1, 1, (500, 3))
+    box = IcpParams(crop_min_aux=(-1.2, -1.2, -0.3), crop_max_aux=(1.2, 1.2, 1.5))
     with pytest.raises(ValueError, match="too few points"):
-        icp_extrinsics(pts + 10.0, pts, np.eye(4), IcpParams())
+        icp_extrinsics(pts + 10.0, pts, np.eye(4), box)
+    with pytest.raises(ValueError, match="no crop box"):
+        icp_extrinsics(pts, pts, np.eye(4), IcpParams())
+
+
+def test_the_crop_box_around_a_grate_holds_it_and_leaves_out_the_floor():
+    T_aux_grizzly = make_T(rot_z(np.pi / 2), [1.0, 0.0, -0.4])
+    params = IcpParams().around_grate(T_aux_grizzly, 1.2)
+    h = 0.6 + params.crop_around_grate_m
+    np.testing.assert_allclose(params.crop_min_aux, (1.0 - h, -h, -0.4 - params.crop_below_grate_m), atol=1e-9)
+    np.testing.assert_allclose(params.crop_max_aux, (1.0 + h, h, -0.4 + params.crop_above_grate_m), atol=1e-9)
+    given = IcpParams(crop_min_aux=(0.0, 0.0, 0.0), crop_max_aux=(1.0, 1.0, 1.0))
+    assert given.around_grate(T_aux_grizzly, 1.2) is given
 
 
 def test_camera_calibration_round_trip_and_apply():

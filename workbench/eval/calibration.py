@@ -15,12 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.calibration import CameraCalibration, IcpParams, KeypointModel, perturb, pose_error
+from pipeline.calibration import CameraCalibration, KeypointModel, perturb, pose_error
+from pipeline.config import to_dict
 from pipeline.rig import Rig
 from workbench.calibrate import (
     cameras_from_frame,
     icp_from_frames,
     keypoints_from_frames,
+    rig_icp_params,
     select_keypoint_frames,
     solve_keypoints,
     static_scenario,
@@ -46,7 +48,7 @@ def evaluate(
     rig = rig or default_rig()
 
     rng = np.random.default_rng(seed)
-    params = IcpParams()
+    params = rig_icp_params(rig)
     t0 = time.perf_counter()
     static = SimSource(static_scenario("calibration"), icp_frames, seed, rig)
     frames = list(static)
@@ -196,7 +198,7 @@ def eval_calibration(
         "keypoint_frames": keypoint_frames,
         "noise_px": noise_px,
         "noise_draws": noise_draws,
-        "icp_params": _icp_params_dict(),
+        "icp_params": to_dict(rig_icp_params(site)),
     }
     wall = time.perf_counter() - t0
     write_report(json, "calibration", metrics, config, wall)
@@ -205,9 +207,3 @@ def eval_calibration(
     print_metrics(summary)
     print(f"wall time: {wall:.1f} s")
     return 0
-
-
-def _icp_params_dict() -> dict:
-    from pipeline.config import to_dict
-
-    return to_dict(IcpParams())
