@@ -1,6 +1,7 @@
 """The site as an input: one rig file names the machine, where it stands, the grate, the aux frame, the cameras, the
 calibration, the image ROIs and the workspace. The simulated lab is one rig among others
-(workbench/sim/assets/rigs/); the pipeline and the simulator are built from whichever rig is given.
+(workbench/sim/assets/rigs/); the pipeline and the simulator are built from whichever rig is given. `workbench rig new`
+writes a starting one for a new site.
 
 The file is YAML or TOML; relative paths in it are relative to its folder; a missing, unknown or malformed entry is a
 `ConfigError` naming its dotted path. Frames (DESIGN.md section 3): the site's `world` frame has the floor at z = 0,
@@ -24,7 +25,7 @@ z up; the machine's `base`; the grate's `grizzly` frame at its top's centre; the
         height_px: 600
         K: 3x3                             # rectified intrinsics
         T_aux_cam: 4x4                     # initial extrinsics (calibrated by `calibrate icp`)
-        roi: [250, 96, 680, 520]           # optional image ROI of the grate for the image branch
+        roi: [250, 96, 680, 520]           # optional image ROI of the grate for the image branch (`grate_roi`)
         topics: {colour: ..., depth: ..., camera_info: ...}   # optional; default: the ZED ROS 2 wrapper's
     workspace: {...}                       # optional WorkspaceParams; default: derived (`derived_workspace`)
 """
@@ -49,12 +50,14 @@ from pipeline.config import (
     read_mapping,
 )
 from pipeline.frames import check_transform
-from pipeline.geometry import invert, make_T, transform_points
+from pipeline.geometry import invert, make_T, project, transform_points
 from pipeline.grizzly_model import GrizzlyDescription
 from pipeline.robot import Robot, Role
 
 WORKSPACE_MARGIN_M = 0.3  # derived workspace: what lies beyond the reach and beside the grate by this much stays
 ROOF_BELOW_CAMERAS_M = 0.15  # derived roof: this far below the lowest camera (the cameras' own mounts are above)
+ROI_ABOVE_GRATE_M = 0.5  # a derived ROI holds the grate and what is piled on it up to this height ...
+ROI_MARGIN_PX = 24  # ... plus this margin
 
 
 def _rigid(path: str, T: np.ndarray) -> np.ndarray:
@@ -278,11 +281,7 @@ def rig_workspace(rig: Rig, robot: Robot, dq: np.ndarray | None = None, samples_
     if rig.workspace is not None:
         return rig.workspace
     dq = np.zeros(len(robot.joint_names)) if dq is None else np.asarray(dq, np.float64)
-    limits = np.where(np.isfinite(robot.joint_limits), robot.joint_limits, [[-np.pi, np.pi]])
-    grids = [np.linspace(lo, hi, samples_per_joint) for lo, hi in limits[1:]]
-    q = np.stack(np.meshgrid(*grids, indexing="ij"), axis=-1).reshape(-1, len(grids))
-    q = np.column_stack([np.zeros(len(q)), q])
-    tips = robot.fk(q, dq)[:, robot.tip_index, :3, 3]
+    tips = sampled_tips_base(robot, dq, samples_per_joint)
     home = np.zeros(len(robot.joint_names))
     T_base_links = robot.link_poses(home, dq)
     boom_link = int(np.flatnonzero(robot.q_index == Role.BOOM)[0])
@@ -298,6 +297,16 @@ def rig_workspace(rig: Rig, robot: Robot, dq: np.ndarray | None = None, samples_
     ]
     body_radius = max((float(np.hypot(v[:, 0], v[:, 1]).max()) for v in body if len(v)), default=0.0)
     return derived_workspace(rig, tips, invert(T_swing_base), body_radius)
+
+
+def sampled_tips_base(robot: Robot, dq: np.ndarray, samples_per_joint: int = 9) -> np.ndarray:
+    """(N, 3) the chisel tip in the base frame over a grid of the boom, arm and hammer ranges, the swing at zero: the
+    machine's reach, sampled (an unbounded joint over one turn)."""
+    limits = np.where(np.isfinite(robot.joint_limits), robot.joint_limits, [[-np.pi, np.pi]])
+    grids = [np.linspace(lo, hi, samples_per_joint) for lo, hi in limits[1:]]
+    q = np.stack(np.meshgrid(*grids, indexing="ij"), axis=-1).reshape(-1, len(grids))
+    q = np.column_stack([np.zeros(len(q)), q])
+    return robot.fk(q, dq)[:, robot.tip_index, :3, 3]
 
 
 def derived_workspace(
@@ -339,3 +348,28 @@ def derived_workspace(
         floor_normal=normal,  # type: ignore[arg-type]
         roof_normal=normal,  # type: ignore[arg-type]
     )
+
+
+def grate_roi(
+    grate: GrateSpec,
+    K: np.ndarray,
+    T_cam_base: np.ndarray,
+    width_px: int,
+    height_px: int,
+    above_m: float = ROI_ABOVE_GRATE_M,
+    margin_px: int = ROI_MARGIN_PX,
+) -> tuple[int, int, int, int]:
+    """A camera's ROI for the image branch, (x0, y0, x1, y1) [px, end exclusive]: the image box of the grate's top and
+    of the same square `above_m` above it (the rocks piled on it), plus `margin_px`, clipped to the image. ConfigError
+    where part of that is behind the camera or all of it outside the image."""
+    h = grate.size_m / 2
+    local = np.array([(sx * h, sy * h, dz) for sx in (-1, 1) for sy in (-1, 1) for dz in (0.0, above_m)])
+    uv, z = project(K, T_cam_base, transform_points(np.asarray(grate.T_base_grizzly, np.float64), local))
+    if not np.all(z > 0):
+        raise ConfigError("the grate is not wholly in front of the camera")
+    x0, y0 = np.floor(uv.min(axis=0)) - margin_px
+    x1, y1 = np.ceil(uv.max(axis=0)) + margin_px + 1
+    roi = int(max(0, x0)), int(max(0, y0)), int(min(width_px, x1)), int(min(height_px, y1))
+    if roi[0] >= roi[2] or roi[1] >= roi[3]:
+        raise ConfigError("the grate lies outside the camera's image")
+    return roi

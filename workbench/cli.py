@@ -26,6 +26,7 @@ from workbench.eval.commands import (
     eval_self_filter,
 )
 from workbench.pipelines import resolve_rig
+from workbench.rig_new import rig_new
 from workbench.ros.bagfile import BagError
 from workbench.sources import SourceArgs, SourceError
 from workbench.sources.recording import RecordingError
@@ -176,6 +177,9 @@ def grizzly_build(
     return build_from_source(source, pipeline, out, site, robot_calibration)
 
 
+# A field whose default is None and whose type is a dataclass (the pipeline's workspace, None: the rig's) stays out
+# of the flags rather than becoming a choice of subcommands; a parameters file gives it.
+CLI_CONFIG = (tyro.conf.AvoidSubcommands,)
 COMMANDS = {"run": run, "record": record, "bench": bench, "gui": gui, "train-segmenter": train_segmenter}
 GROUPS = {
     "eval": {
@@ -194,6 +198,7 @@ GROUPS = {
         "keypoints": calibrate_keypoints,
     },
     "grizzly": {"build": grizzly_build},
+    "rig": {"new": rig_new},
 }
 
 
@@ -253,10 +258,14 @@ def main(argv: list[str] | None = None) -> None:
         if argv and argv[0] in GROUPS:
             group = argv[0]
             commands = with_pipeline_defaults(GROUPS[group], params)
-            sys.exit(tyro.extras.subcommand_cli_from_dict(commands, prog=f"workbench {group}", args=argv[1:]))
+            sys.exit(
+                tyro.extras.subcommand_cli_from_dict(
+                    commands, prog=f"workbench {group}", args=argv[1:], config=CLI_CONFIG
+                )
+            )
         commands = {**COMMANDS, **{f"{g} {c}": f for g, cmds in GROUPS.items() for c, f in cmds.items()}}
         commands = with_pipeline_defaults(commands, params)
-        sys.exit(tyro.extras.subcommand_cli_from_dict(commands, prog="workbench", args=argv))
+        sys.exit(tyro.extras.subcommand_cli_from_dict(commands, prog="workbench", args=argv, config=CLI_CONFIG))
     except (BagError, ConfigError, RecordingError, SourceError) as e:
         # A file or source the user gave that cannot be used (a bag, a parameters or calibration file, a recording):
         # its error names the file and what is wrong, so no traceback.

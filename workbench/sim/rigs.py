@@ -2,8 +2,8 @@
 `python -m workbench.sim.rigs` into workbench/sim/assets/rigs/ (the files the workbench reads; do not edit them).
 
 A site is laid out as an engineer would survey it: the grate's top centre in the machine's base frame, each camera's
-eye and the point it looks at. The aux frame is set at the grate's top centre, as the paper's is "by inspection"; each
-camera's ROI is the image of the grate and of `ROI_ABOVE_GRATE_M` above it, plus `ROI_MARGIN_PX`.
+eye and the point it looks at. The aux frame is set at the grate's top centre, as the paper's is "by inspection"; a
+camera given no ROI gets the image of the grate and of what is piled on it (`pipeline.rig.grate_roi`).
 """
 
 from __future__ import annotations
@@ -15,12 +15,11 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from pipeline.geometry import intrinsics_from_fov, invert, look_at, make_T, project
+from pipeline.geometry import intrinsics_from_fov, invert, look_at, make_T
+from pipeline.rig import GrateSpec, grate_roi
 from workbench.files import write_bytes_atomic
 
 RIGS_DIR = Path(__file__).parent / "assets" / "rigs"
-ROI_ABOVE_GRATE_M = 0.5
-ROI_MARGIN_PX = 24
 
 
 @dataclass(frozen=True)
@@ -82,7 +81,9 @@ LAB = SiteLayout(
 
 # A second site, unlike the lab in every number: the pedestal breaker on its 1.4 m column beside a smaller, raised
 # 1.2 m grate with heavier bars, watched by two cameras on posts beyond the grate's far corners, at another
-# resolution and field of view. Its ROIs and workspace are derived (`_roi`, `pipeline.rig.derived_workspace`).
+# resolution and field of view, aimed between the grate and the machine so that they see the boom's foot pin too
+# (the keypoint calibration's first step clicks it). Its ROIs and workspace are derived (`pipeline.rig.grate_roi`,
+# `derived_workspace`).
 PEDESTAL = SiteLayout(
     name="pedestal",
     machine="../pedestal/machine.yaml",
@@ -92,8 +93,8 @@ PEDESTAL = SiteLayout(
     grate_bar_height_m=0.10,
     grate_opening_m=0.11,
     cameras=(
-        SiteCamera("cam_a", (3.5, 1.3, 3.1), (2.4, 0.0, 0.50), width_px=1024, height_px=576, hfov_deg=84.0),
-        SiteCamera("cam_b", (3.5, -1.3, 3.1), (2.4, 0.0, 0.50), width_px=1024, height_px=576, hfov_deg=84.0),
+        SiteCamera("cam_a", (3.8, 1.8, 3.6), (1.8, 0.0, 0.80), width_px=1024, height_px=576, hfov_deg=84.0),
+        SiteCamera("cam_b", (3.8, -1.8, 3.6), (1.8, 0.0, 0.80), width_px=1024, height_px=576, hfov_deg=84.0),
     ),
     grizzly_model="../pedestal_grizzly_model.npz",
 )
@@ -110,27 +111,18 @@ def _exact(a) -> list:
     return np.asarray(a, dtype=np.float64).tolist()
 
 
-def _roi(K: np.ndarray, T_cam_base: np.ndarray, site: SiteLayout, width: int, height: int) -> list[int]:
-    """The image box of the grate's top and of the same square `ROI_ABOVE_GRATE_M` above it, plus the margin."""
-    h = site.grate_size_m / 2
-    c = np.asarray(site.grate_centre_top_base, np.float64)
-    offsets = [(sx * h, sy * h, dz) for sx in (-1, 1) for sy in (-1, 1) for dz in (0.0, ROI_ABOVE_GRATE_M)]
-    corners = c + np.array(offsets)
-    uv, _ = project(K, T_cam_base, corners)
-    x0, y0 = np.floor(uv.min(axis=0)) - ROI_MARGIN_PX
-    x1, y1 = np.ceil(uv.max(axis=0)) + ROI_MARGIN_PX + 1
-    return [int(max(0, x0)), int(max(0, y0)), int(min(width, x1)), int(min(height, y1))]
-
-
 def rig_dict(site: SiteLayout) -> dict:
     """The site as a rig file's content."""
     T_base_grizzly = make_T(np.eye(3), np.asarray(site.grate_centre_top_base, np.float64))
     T_base_aux = T_base_grizzly.copy()
+    grate_spec = GrateSpec(
+        T_base_grizzly, site.grate_size_m, site.grate_bar_width_m, site.grate_bar_height_m, site.grate_opening_m
+    )
     cameras = []
     for cam in site.cameras:
         K = intrinsics_from_fov(cam.width_px, cam.height_px, np.deg2rad(cam.hfov_deg))
         T_base_cam = look_at(np.asarray(cam.eye_base, float), np.asarray(cam.target_base, float))
-        roi = list(cam.roi) if cam.roi is not None else _roi(K, invert(T_base_cam), site, cam.width_px, cam.height_px)
+        roi = list(cam.roi or grate_roi(grate_spec, K, invert(T_base_cam), cam.width_px, cam.height_px))
         cameras.append(
             {
                 "name": cam.name,
