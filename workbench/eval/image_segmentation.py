@@ -27,6 +27,7 @@ import contextlib
 import io
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 from pycocotools import mask as mask_utils
@@ -136,14 +137,23 @@ def _no_results(truth: COCO) -> COCO:
 
 
 def evaluate_config(
-    n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: PipelineParams, ap: MaskAP, rig: Rig | None = None
+    n_rocks: int,
+    seed: int,
+    frames: int,
+    pipeline: Pipeline,
+    params: PipelineParams,
+    ap: MaskAP,
+    rig: Rig | None = None,
+    rock_family: str = "rounded",
+    rock_meshes: Path | None = None,
 ) -> tuple[list, list, list[float], list[int]]:
-    """One config -> (per frame the image branch's point-instance match, the point-cloud branch's, per image the
-    inference times [s], per unmatched true rock its visible area in the camera that sees most of it [px])."""
+    """One config (its rocks of `rock_family`, or from the files of `rock_meshes`) -> (per frame the image branch's
+    point-instance match, the point-cloud branch's, per image the inference times [s], per unmatched true rock its
+    visible area in the camera that sees most of it [px])."""
     from workbench.eval.segmentation import MIN_TRUE_POINTS, TruthLabeller, match_instances
     from workbench.sim.source import SimSource
 
-    source = SimSource(f"rocks-{n_rocks}", frames, seed, rig)
+    source = SimSource(f"rocks-{n_rocks}", frames, seed, rig, rock_family, rock_meshes)
     labeller = None
     matches, pcl_matches, times, unmatched_px = [], [], [], []
     for index in range(frames):
@@ -194,10 +204,13 @@ def evaluate(
     log: Callable[[str], None] | None = None,
     with_pcl: bool = False,
     rig: Rig | None = None,
+    rock_family: str = "rounded",
+    rock_meshes: Path | None = None,
 ) -> dict:
     """metrics["img"]: rocks_<N> (the pcl table's entries), mask_ap50 per camera and pooled ("all"), inference_ms;
     with `with_pcl` also metrics["pcl"] from the same steps. `make_pipeline()` builds a fresh Pipeline (one per
-    config) with an ImageSegmenter among its segmenters."""
+    config) with an ImageSegmenter among its segmenters; the scenes' rocks are of `rock_family`, or from the files
+    of `rock_meshes`."""
     from workbench.eval.segmentation import summarise
 
     ap = MaskAP()
@@ -209,7 +222,9 @@ def evaluate(
         for c in range(configs):
             t0 = time.perf_counter()
             pipeline = make_pipeline()
-            m, m_pcl, t, px = evaluate_config(n, seed_base + c, frames, pipeline, params, ap, rig)
+            m, m_pcl, t, px = evaluate_config(
+                n, seed_base + c, frames, pipeline, params, ap, rig, rock_family, rock_meshes
+            )
             matches += m
             pcl_matches += m_pcl
             unmatched_px += px

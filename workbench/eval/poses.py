@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -105,14 +106,22 @@ class FramePoses:
 
 
 def evaluate_config(
-    n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: dict[str, PipelineParams], rig: Rig | None = None
+    n_rocks: int,
+    seed: int,
+    frames: int,
+    pipeline: Pipeline,
+    params: dict[str, PipelineParams],
+    rig: Rig | None = None,
+    rock_family: str = "rounded",
+    rock_meshes: Path | None = None,
 ) -> dict[str, list[FramePoses]]:
-    """One config: scene "rocks-N" of `seed`, `frames` frames, per label its `params[label]` (they differ in the
-    pose sources only). Stages 1 to 3 run once a frame, under the first label's parameters; stage 4 runs once per
-    label, each with its own PoseProcessor (its tracks), as if each label had its own pipeline."""
+    """One config: scene "rocks-N" of `seed` (its rocks of `rock_family`, or from the files of `rock_meshes`),
+    `frames` frames, per label its `params[label]` (they differ in the pose sources only). Stages 1 to 3 run once a
+    frame, under the first label's parameters; stage 4 runs once per label, each with its own PoseProcessor (its
+    tracks), as if each label had its own pipeline."""
     from workbench.sim.source import SimSource
 
-    source = SimSource(f"rocks-{n_rocks}", frames, seed, rig)
+    source = SimSource(f"rocks-{n_rocks}", frames, seed, rig, rock_family, rock_meshes)
     processors = {label: PoseProcessor() for label in params}
     out: dict[str, list[FramePoses]] = {label: [] for label in params}
     first = next(iter(params.values()))
@@ -165,9 +174,12 @@ def evaluate(
     log: Callable[[str], None] | None = None,
     labels: Sequence[str] = tuple(SOURCES),
     rig: Rig | None = None,
+    rock_family: str = "rounded",
+    rock_meshes: Path | None = None,
 ) -> dict:
     """metrics[source]["rocks_<N>"] for each source label and rock count; make_pipeline(image_branch), with the image
-    branch only where a label's sources need it. The labels share each frame's render and stages 1 to 3."""
+    branch only where a label's sources need it. The labels share each frame's render and stages 1 to 3. The
+    scenes' rocks are of `rock_family`, or from the files of `rock_meshes`."""
     label_params = {
         label: dataclasses.replace(
             params, pose_generation=dataclasses.replace(params.pose_generation, sources=SOURCES[label])
@@ -180,9 +192,9 @@ def evaluate(
         results: dict[str, list[FramePoses]] = {label: [] for label in labels}
         for c in range(configs):
             t0 = time.perf_counter()
-            for label, frame_poses in evaluate_config(
-                n, seed_base + c, frames, make_pipeline(image_branch), label_params, rig
-            ).items():
+            pipeline = make_pipeline(image_branch)
+            per_label = evaluate_config(n, seed_base + c, frames, pipeline, label_params, rig, rock_family, rock_meshes)
+            for label, frame_poses in per_label.items():
                 results[label] += frame_poses
             if log:
                 log(f"rocks-{n} config {c} (seed {seed_base + c}): {frames} frames in {time.perf_counter() - t0:.1f} s")

@@ -38,6 +38,7 @@ import time
 import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -353,9 +354,12 @@ def evaluate(
     outcome: OutcomeParams,
     progress: bool = True,
     rig: Rig | None = None,
+    rock_family: str = "rounded",
+    rock_meshes: Path | None = None,
 ) -> dict:
     """metrics[method] = summary (with per-trial records under "trials_detail"); unavailable methods listed apart.
-    The scenes are `rig`'s (default: the lab), pressed with its machine's chisel."""
+    The scenes are `rig`'s (default: the lab), their rocks of `rock_family` (or from the files of `rock_meshes`),
+    pressed with its machine's chisel."""
     from tqdm import tqdm
 
     probe = make_pipeline("img" in {s for m in methods for s in METHODS[m].sources})
@@ -378,7 +382,7 @@ def evaluate(
     t0 = time.perf_counter()
     for c in range(configs):
         seed = seed_base + c
-        source = SimSource(f"rocks-{n_rocks}", frames, seed, rig)
+        source = SimSource(f"rocks-{n_rocks}", frames, seed, rig, rock_family, rock_meshes)
         rendered = [source.frame(i) for i in range(frames)]
         fixed = fixed_poses(rendered, make_pipeline("img" in needed), method_params) if available else {}
         scene = PressingScene(source.rocks, source.rig.grate, source.machine.chisel, pressing, floor_z_base(source.rig))

@@ -20,6 +20,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -164,13 +165,21 @@ def match_instances(
 
 
 def evaluate_config(
-    n_rocks: int, seed: int, frames: int, pipeline: Pipeline, params: PipelineParams, rig: Rig | None = None
+    n_rocks: int,
+    seed: int,
+    frames: int,
+    pipeline: Pipeline,
+    params: PipelineParams,
+    rig: Rig | None = None,
+    rock_family: str = "rounded",
+    rock_meshes: Path | None = None,
 ) -> list[FrameMatch]:
-    """One config: scene "rocks-N" of `seed`, one renderer, one truth KD-tree, `frames` pipeline steps up to the rocks
-    (`Pipeline.step_rocks`: segmentation is scored before stage 4, whose poses would cost time for nothing)."""
+    """One config: scene "rocks-N" of `seed` (its rocks of `rock_family`, or from the files of `rock_meshes`), one
+    renderer, one truth KD-tree, `frames` pipeline steps up to the rocks (`Pipeline.step_rocks`: segmentation is
+    scored before stage 4, whose poses would cost time for nothing)."""
     from workbench.sim.source import SimSource
 
-    source = SimSource(f"rocks-{n_rocks}", frames, seed, rig)
+    source = SimSource(f"rocks-{n_rocks}", frames, seed, rig, rock_family, rock_meshes)
     labeller: TruthLabeller | None = None
     matches = []
     for index in range(frames):
@@ -223,15 +232,18 @@ def evaluate(
     params: PipelineParams,
     log: Callable[[str], None] | None = None,
     rig: Rig | None = None,
+    rock_family: str = "rounded",
+    rock_meshes: Path | None = None,
 ) -> dict:
-    """metrics["pcl"]["rocks_<N>"] for each rock count on `rig` (default: the lab); `make_pipeline()` builds a fresh
-    Pipeline (one per config)."""
+    """metrics["pcl"]["rocks_<N>"] for each rock count on `rig` (default: the lab), its rocks of `rock_family` (or
+    from the files of `rock_meshes`); `make_pipeline()` builds a fresh Pipeline (one per config)."""
     out: dict[str, dict] = {}
     for n in rock_counts:
         matches: list[FrameMatch] = []
         for c in range(configs):
             t0 = time.perf_counter()
-            matches += evaluate_config(n, seed_base + c, frames, make_pipeline(), params, rig)
+            pipeline = make_pipeline()
+            matches += evaluate_config(n, seed_base + c, frames, pipeline, params, rig, rock_family, rock_meshes)
             if log:
                 log(f"rocks-{n} config {c} (seed {seed_base + c}): {frames} frames in {time.perf_counter() - t0:.1f} s")
         out[f"rocks_{n}"] = summarise(n, matches)

@@ -2,7 +2,7 @@
 
 Each rock is a free body colliding with the convex hull of its render mesh (see `workbench.sim.rocks`); the grate
 collides as exactly the boxes it is rendered from (`world.grate_boxes`). Deterministic for a given (n_rocks, seed,
-grate).
+grate, rock maker).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pipeline.frames import RockTruth
 from pipeline.geometry import make_T, transform_points
 from pipeline.o3d import o3d
 from pipeline.rig import GrateSpec
-from workbench.sim.rocks import collision_hull, make_rock, rock_appearance
+from workbench.sim.rocks import RockMaker, collision_hull, make_rock, rock_appearance
 from workbench.sim.scene import SceneMesh, SurfaceKind
 from workbench.sim.world import box_sdf, grate_boxes
 
@@ -233,9 +233,11 @@ def _on_grate(vertices_base: np.ndarray, grate: GrateSpec) -> bool:
     return bool(inside and local[:, 2].min() > -grate.bar_height_m)
 
 
-def settle_rocks(n_rocks: int, seed: int, grate: GrateSpec, floor_z_base: float = 0.0) -> list[SettledRock]:
-    """`n_rocks` random rocks dropped on `grate` (the floor at `floor_z_base`) and simulated until they rest; rock ids
-    1..n_rocks.
+def settle_rocks(
+    n_rocks: int, seed: int, grate: GrateSpec, floor_z_base: float = 0.0, make: RockMaker = make_rock
+) -> list[SettledRock]:
+    """`n_rocks` random rocks made by `make` (default: the rounded family; see `workbench.sim.rocks.rock_maker`)
+    dropped on `grate` (the floor at `floor_z_base`) and simulated until they rest; rock ids 1..n_rocks.
 
     A layout where a rock rolls off, falls into an opening or does not come to rest is dropped again from new random
     poses (same rocks), drawn from the same seeded generator, so the result stays deterministic.
@@ -245,7 +247,7 @@ def settle_rocks(n_rocks: int, seed: int, grate: GrateSpec, floor_z_base: float 
     if n_rocks == 0:
         return []
     rng = np.random.default_rng(seed)
-    meshes = [make_rock(rng, float(rng.uniform(*DROP_SIZE_RANGE_M)), grate.opening_m) for _ in range(n_rocks)]
+    meshes = [make(rng, float(rng.uniform(*DROP_SIZE_RANGE_M)), grate.opening_m) for _ in range(n_rocks)]
     looks = [rock_appearance(rng) for _ in range(n_rocks)]
     model = mujoco.MjModel.from_xml_string(_mjcf([collision_hull(v) for v, _ in meshes], grate, floor_z_base))
     radii = np.array([np.linalg.norm(v, axis=1).max() for v, _ in meshes])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import cache
@@ -18,6 +19,7 @@ from pipeline.robot import Robot
 from workbench.sim.motion import FRAME_PERIOD_S, parked, strike_cycle, sweep
 from workbench.sim.physics import settle_rocks
 from workbench.sim.render import Lighting, Renderer, SimCamera
+from workbench.sim.rocks import check_rock_family, rock_maker
 from workbench.sim.scenarios import Scenario, parse_scenario
 from workbench.sim.scene import SceneMesh, SurfaceKind
 from workbench.sim.world import floor_mesh, floor_z_base, grate_meshes
@@ -140,11 +142,25 @@ class RobotPoser:
 
 
 class SimSource:
-    """Frames of a named scenario on a rig (default: the lab), deterministic for (scenario, seed, rig); each frame is
-    rendered on demand."""
+    """Frames of a named scenario on a rig (default: the lab), deterministic for (scenario, seed, rig, rocks); each
+    frame is rendered on demand.
 
-    def __init__(self, scenario: str | Scenario, n_frames: int, seed: int = 0, rig: Rig | None = None) -> None:
+    `rock_family` overrides the scenario's (its `:FAMILY` suffix); `rock_meshes`, a folder of STL/OBJ/PLY files,
+    replaces the procedural rocks with those meshes (`workbench.sim.rocks.MeshRocks`).
+    """
+
+    def __init__(
+        self,
+        scenario: str | Scenario,
+        n_frames: int,
+        seed: int = 0,
+        rig: Rig | None = None,
+        rock_family: str | None = None,
+        rock_meshes: Path | None = None,
+    ) -> None:
         self.scenario = parse_scenario(scenario) if isinstance(scenario, str) else scenario
+        if rock_family is not None:
+            self.scenario = dataclasses.replace(self.scenario, rock_family=check_rock_family(rock_family))
         self.n_frames = n_frames
         self.seed = seed
         self.rig = rig or default_rig()
@@ -153,13 +169,15 @@ class SimSource:
                 f"rig {self.rig.name}: the simulator needs each camera's size, K and T_aux_cam: {incomplete}"
             )
         prefix = "" if self.rig.path == DEFAULT_RIG.resolve() else f"{self.rig.name}:"
-        self.name = f"sim:{prefix}{self.scenario.name}:seed{seed}"
+        rocks = self.scenario.label if rock_meshes is None else f"{self.scenario.name}:meshes={Path(rock_meshes).name}"
+        self.name = f"sim:{prefix}{rocks}:seed{seed}"
         self.machine: MachineDescription = self.rig.machine_description()
         self.robot = Robot.from_machine(self.machine)
         rng = np.random.default_rng(seed)
         self.rig_truth = make_rig_truth(self.rig, self.scenario.perturbed, rng)
         floor_z = floor_z_base(self.rig)
-        self.rocks = settle_rocks(self.scenario.n_rocks, seed, self.rig.grate, floor_z)
+        make = rock_maker(self.scenario.rock_family, rock_meshes)
+        self.rocks = settle_rocks(self.scenario.n_rocks, seed, self.rig.grate, floor_z, make)
         static = [floor_mesh(self.rig), *grate_meshes(self.rig.grate, floor_z), *(r.scene_mesh() for r in self.rocks)]
         self.cameras = [
             SimCamera(c.name, c.K, c.width_px, c.height_px, self.rig.T_base_aux @ c.T_aux_cam, c.stereo_baseline_m)

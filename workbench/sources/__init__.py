@@ -33,11 +33,17 @@ class SourceArgs:
     """Where the frames come from: the simulator by default, else a recording folder or a ROS bag."""
 
     scenario: str = "rocks-7"
-    """Simulator scenario: empty | rocks-N (hammer parked) | sweep[-N] | strike-cycle[-N] | calibration."""
+    """Simulator scenario: empty | rocks-N (hammer parked) | sweep[-N] | strike-cycle[-N] | calibration, with an
+    optional rock family suffix :rounded | :blocky | :slab (e.g. rocks-7:blocky; default rounded)."""
     frames: int = 20
     """Frames to simulate (a recording or a bag plays in full)."""
     seed: int = 0
     """Simulator seed (same seed, same frames)."""
+    rock_family: str | None = None
+    """Simulated rocks' shape family (rounded | blocky | slab); overrides the scenario's."""
+    rock_meshes: Path | None = None
+    """A folder of STL/OBJ/PLY rock meshes the simulator drops instead of procedural rocks (each drawn per seed,
+    scaled to the drawn rock size, larger where the grate's openings need it)."""
     replay: Path | None = None
     """A recording folder written by `workbench record`, played instead of the simulator."""
     source: str | None = None
@@ -57,10 +63,13 @@ class SourceArgs:
 
     @property
     def label(self) -> str:
-        """A short name for the run's outputs: the bag's or recording's name, else scenario-seed<seed>."""
+        """A short name for the run's outputs: the bag's or recording's name, else scenario[:rocks]-seed<seed>."""
         if self.bag is not None:
             return self.bag.stem
-        return f"{self.replay.name if self.replay else self.scenario}-seed{self.seed}"
+        if self.replay is not None:
+            return f"{self.replay.name}-seed{self.seed}"
+        rocks = self.rock_meshes.name if self.rock_meshes else self.rock_family
+        return f"{self.scenario}{f':{rocks}' if rocks else ''}-seed{self.seed}"
 
     def open(
         self,
@@ -82,4 +91,5 @@ class SourceArgs:
             return RecordingSource(self.replay, truth_depth_maps=truth_depth_maps)
         from workbench.sim.source import SimSource
 
-        return SimSource(self.scenario, self.frames if frames is None else frames, self.seed, rig)
+        n_frames = self.frames if frames is None else frames
+        return SimSource(self.scenario, n_frames, self.seed, rig, self.rock_family, self.rock_meshes)

@@ -33,6 +33,8 @@ def train_segmenter(
     sim_val_configs: int = VAL_SEEDS[1] - VAL_SEEDS[0],
     data_dir: Path = DEFAULT_DATA_DIR,
     rig: Path | None = None,
+    rock_families: tuple[str, ...] = ("rounded",),
+    rock_meshes: Path | None = None,
     params: Annotated[TrainParams, tyro.conf.arg(name="")] = TrainParams(),
     init: Path | None = None,
     widths: tuple[int, int, int, int, int] | None = None,
@@ -56,6 +58,10 @@ def train_segmenter(
         sim_val_configs: simulator validation configs (seeds from 900); evaluation uses seeds >= 1000.
         data_dir: where the simulator datasets are cached.
         rig: the site whose simulator renders the configs (its grate, cameras and ROIs); default: the simulated lab.
+        rock_families: the simulated rocks' shape families (rounded, blocky, slab), cycled over the configs' seeds
+            (seed s gets rock_families[s % len]), so that a dataset holds each of them.
+        rock_meshes: a folder of STL/OBJ/PLY rock meshes the simulator drops instead of procedural rocks (then
+            `rock_families` is unused).
         params: the training's hyperparameters.
         init: weights to start from (fine-tuning, e.g. the shipped ones on a user's dataset); default: from scratch.
         widths: channels at strides 2-32 (default: `init`'s, else RockNetConfig's); wider than `init`'s, its weights
@@ -75,6 +81,7 @@ def train_segmenter(
     from pipeline.image_segmentation import DEFAULT_WEIGHTS
     from pipeline.rock_model import RockNetConfig, at_least_as_wide, load_model
     from workbench.pipelines import resolve_rig
+    from workbench.sim.rocks import check_rock_family
 
     torch.set_num_threads(threads)
     config = None
@@ -93,10 +100,19 @@ def train_segmenter(
                 f"with --init, at least {base.widths} / {base.decoder_width} (its weights are widened, not cut)"
             )
             return 2
+    if not rock_families:
+        print("train-segmenter: --rock-families needs at least one family")
+        return 2
+    for family in rock_families:
+        check_rock_family(family)
     t_start = time.perf_counter()
     site = resolve_rig(rig)
-    # A rig given by file has datasets of its own; the lab's keep their names.
+    # A rig given by file, or rocks other than the rounded ones, have datasets of their own; the lab's keep their names.
     prefix = f"{site.name}-" if rig is not None else ""
+    if rock_meshes is not None:
+        prefix += f"meshes-{rock_meshes.name}-"
+    elif rock_families != ("rounded",):
+        prefix += f"{'+'.join(rock_families)}-"
 
     def sim_split(name: str, first_seed: int, n: int) -> list[CocoImage]:
         if n <= 0:
@@ -107,7 +123,14 @@ def train_segmenter(
         # Datasets cached before the depth was written with each image are rendered again.
         if not images or any(image.depth_path is None for image in images):
             print(f"rendering {n} simulator configs (seeds {first_seed}-{first_seed + n - 1}) into {folder}")
-            generate_sim_dataset(folder, range(first_seed, first_seed + n), site, log=lambda s: print(s, flush=True))
+            generate_sim_dataset(
+                folder,
+                range(first_seed, first_seed + n),
+                site,
+                log=lambda s: print(s, flush=True),
+                rock_families=rock_families,
+                rock_meshes=rock_meshes,
+            )
             images = load_coco(path)
         return images
 

@@ -1,6 +1,6 @@
 """The simulator as a COCO dataset: seeded configs of 0-10 rocks (hammer parked, sweeping or striking; both cameras;
-lighting varying with the seed) rendered into PNG images, their sensor depth as 16-bit PNG in mm, and RLE masks
-from the simulator's per-pixel rock ids."""
+lighting varying with the seed; rock shape families cycling with the seed) rendered into PNG images, their sensor
+depth as 16-bit PNG in mm, and RLE masks from the simulator's per-pixel rock ids."""
 
 from __future__ import annotations
 
@@ -42,15 +42,23 @@ def generate_sim_dataset(
     rig: Rig | None = None,
     log: Callable[[str], None] = print,
     min_area_px: int = 1,
+    rock_families: Sequence[str] = ("rounded",),
+    rock_meshes: Path | None = None,
 ) -> Path:
     """Render the configs `seeds` (see `sim_config`) on `rig` (default: the simulated lab; its cameras' ROIs go with
     each image) into a COCO dataset at `out` (images/, the sensor depth of each in depth/ and annotations.json,
     written last, so a complete file means a complete dataset). Returns the annotations path. A config whose rocks
     never come to rest (e.g. seed 418: 10 rocks) has no scene: it is logged, listed under the dataset's "info" as
-    skipped_seeds and left out, instead of losing the configs rendered before it."""
+    skipped_seeds and left out, instead of losing the configs rendered before it.
+
+    Seed s has rocks of the family rock_families[s % len(rock_families)], so that one dataset holds every family
+    listed (each image records its "rock_family"); `rock_meshes`, a folder of mesh files, replaces the families.
+    """
     from workbench.sim.physics import UnsettledLayoutError
     from workbench.sim.source import SimSource, default_rig
 
+    if not rock_families:
+        raise ValueError("generate_sim_dataset: rock_families is empty")
     rig = rig or default_rig()
     rois = {r[0]: tuple(r[1:]) for r in rig.rois()}
     out = Path(out)
@@ -60,8 +68,10 @@ def generate_sim_dataset(
     t0 = time.perf_counter()
     for i, seed in enumerate(seeds):
         scenario, frame_indices = sim_config(seed)
+        family = rock_families[seed % len(rock_families)]
+        rocks = {"rock_family": family} if rock_meshes is None else {"rock_meshes": str(rock_meshes)}
         try:
-            source = SimSource(scenario, SIM_FRAMES, seed, rig)
+            source = SimSource(scenario, SIM_FRAMES, seed, rig, family, rock_meshes)
         except UnsettledLayoutError as e:
             skipped.append(seed)
             log(f"config {i + 1}/{len(seeds)} seed {seed} {scenario}: skipped, {e}")
@@ -77,6 +87,7 @@ def generate_sim_dataset(
                 roi = rois.get(camera.name, (0, 0, w, h))
                 entry = {"id": image_id, "file_name": name, "width": w, "height": h, "depth_file": f"depth/{name}"}
                 entry |= {"camera": camera.name, "roi": list(roi), "seed": seed, "scenario": scenario, "frame": index}
+                entry |= rocks
                 images.append(entry)
                 for rock_id in np.unique(truth.rock_ids):
                     mask = truth.rock_ids == rock_id

@@ -30,10 +30,10 @@ def test_a_config_without_a_resting_layout_is_skipped_not_the_dataset(tmp_path: 
 
     real = sim_source.SimSource
 
-    def source(scenario: str, frames: int, seed: int, rig=None):
+    def source(scenario: str, frames: int, seed: int, rig=None, *rocks):
         if seed == 101:
             raise UnsettledLayoutError(f"settle_rocks: no resting layout (seed {seed})")
-        return real(scenario, frames, seed, rig)
+        return real(scenario, frames, seed, rig, *rocks)
 
     monkeypatch.setattr(sim_source, "SimSource", source)
     lines: list[str] = []
