@@ -48,7 +48,13 @@ def _source_config(source: SourceArgs, rig: Rig) -> dict:
     """What a suite's JSON records of its source."""
     if source.replay is not None:
         return {"replay": str(source.replay), "rig": rig.name}
-    return {"scenario": source.scenario, "frames": source.frames, "seed": source.seed, "rig": rig.name}
+    rocks = {"rock_family": source.rock_family, "rock_meshes": _path_or_none(source.rock_meshes)}
+    return {"scenario": source.scenario, "frames": source.frames, "seed": source.seed, "rig": rig.name, **rocks}
+
+
+def _path_or_none(path: Path | None) -> str | None:
+    """A path as a report's JSON holds it."""
+    return None if path is None else str(path)
 
 
 @contextmanager
@@ -180,6 +186,8 @@ def eval_segmentation(
     configs: int = 30,
     frames: int = 200,
     seed_base: int = 1000,
+    rock_family: str = "rounded",
+    rock_meshes: Path | None = None,
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
     rig: Path | None = None,
@@ -197,6 +205,9 @@ def eval_segmentation(
             from the image segmenter's training seeds, which are all below 1000).
         frames: frames per config (same layout, different sensor noise).
         seed_base: seed of config 0.
+        rock_family: the simulated rocks' shape family: rounded, blocky (angular, flat-faced) or slab (flat plates).
+        rock_meshes: a folder of STL/OBJ/PLY rock meshes dropped instead of procedural rocks (then `rock_family` is
+            unused); each is scaled to the drawn rock size, larger where the grate's openings need it.
         params: pipeline parameters file under the --pipeline flags; default: the paper's values.
         pipeline: the pipeline's parameters.
         rig: the simulated site's rig file; default: the lab.
@@ -213,10 +224,11 @@ def eval_segmentation(
     site = resolve_rig(rig)
     with _config_bar("segmentation", len(rocks) * configs, progress) as log:
         make = partial(sim_pipeline, site, image)
-        metrics = evaluate(rocks, configs, frames, seed_base, make, pipeline, log, rig=site, **kwargs)
+        scene = {"rig": site, "rock_family": rock_family, "rock_meshes": rock_meshes}
+        metrics = evaluate(rocks, configs, frames, seed_base, make, pipeline, log, **scene, **kwargs)
     wall = time.perf_counter() - t0
     config = {"branch": branch, "rocks": list(rocks), "configs": configs, "frames": frames, "seed_base": seed_base}
-    config["rig"] = site.name
+    config |= {"rig": site.name, "rock_family": rock_family, "rock_meshes": _path_or_none(rock_meshes)}
     write_report(json, "segmentation", metrics, {**config, "params": to_dict(pipeline)}, wall)
     if "pcl" in metrics:
         segmentation.print_table(metrics)
@@ -233,6 +245,8 @@ def eval_poses(
     seed_base: int = 1000,
     generator: Literal["surface", "centroid"] = "surface",
     sources: tuple[Literal["pcl", "img", "pcl+img"], ...] = ("pcl", "img", "pcl+img"),
+    rock_family: str = "rounded",
+    rock_meshes: Path | None = None,
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
     rig: Path | None = None,
@@ -249,6 +263,9 @@ def eval_poses(
         generator: "surface" (the paper's generator) or "centroid" (the Centroid baseline); overrides
             --pipeline.pose-generation.generator.
         sources: segmentation sources to evaluate, each a column of the paper's table: pcl, img, pcl+img.
+        rock_family: the simulated rocks' shape family: rounded, blocky (angular, flat-faced) or slab (flat plates).
+        rock_meshes: a folder of STL/OBJ/PLY rock meshes dropped instead of procedural rocks (then `rock_family` is
+            unused); each is scaled to the drawn rock size, larger where the grate's openings need it.
         params: pipeline parameters file under the --pipeline flags; default: the paper's values.
         pipeline: the pipeline's parameters.
         rig: the simulated site's rig file; default: the lab.
@@ -267,9 +284,11 @@ def eval_poses(
     site = resolve_rig(rig)
     with _config_bar("poses", len(rocks) * configs, progress) as log:
         make = partial(sim_pipeline, site)
-        metrics = poses.evaluate(rocks, configs, frames, seed_base, make, pipeline, log=log, labels=sources, rig=site)
+        scene = {"rig": site, "rock_family": rock_family, "rock_meshes": rock_meshes}
+        metrics = poses.evaluate(rocks, configs, frames, seed_base, make, pipeline, log=log, labels=sources, **scene)
     wall = time.perf_counter() - t0
     config = {"rocks": list(rocks), "configs": configs, "frames": frames, "seed_base": seed_base, "rig": site.name}
+    config |= {"rock_family": rock_family, "rock_meshes": _path_or_none(rock_meshes)}
     write_report(json, "poses", metrics, {**config, "generator": generator, "params": to_dict(pipeline)}, wall)
     poses.print_table(metrics, generator)
     print(f"wall time: {wall:.1f} s")
@@ -282,6 +301,8 @@ def eval_pressing(
     configs: int = 11,
     frames: int = 20,
     seed_base: int = 1000,
+    rock_family: str = "rounded",
+    rock_meshes: Path | None = None,
     press: PressingParams = PressingParams(),
     reach: ReachingParams = ReachingParams(),
     outcome: OutcomeParams = OutcomeParams(),
@@ -305,6 +326,9 @@ def eval_pressing(
         configs: scenes; config c uses seed seed_base + c (held out from the tuning seeds).
         frames: pipeline frames from home before the pose set is fixed.
         seed_base: seed of config 0.
+        rock_family: the simulated rocks' shape family: rounded, blocky (angular, flat-faced) or slab (flat plates).
+        rock_meshes: a folder of STL/OBJ/PLY rock meshes dropped instead of procedural rocks (then `rock_family` is
+            unused); each is scaled to the drawn rock size, larger where the grate's openings need it.
         press: the trial's physics.
         reach: the reaching controller's error.
         outcome: how a trial's trace is classified.
@@ -322,8 +346,9 @@ def eval_pressing(
     if chisel is None:
         raise ConfigError(f"{site.machine}: machine.chisel: the pressing trials need the chisel's shape")
     make = partial(sim_pipeline, site)
+    scene = {"rig": site, "rock_family": rock_family, "rock_meshes": rock_meshes}
     metrics = pressing.evaluate(
-        methods, rocks, configs, frames, seed_base, make, pipeline, press, reach, outcome, progress, site
+        methods, rocks, configs, frames, seed_base, make, pipeline, press, reach, outcome, progress, **scene
     )
     config = {
         "methods": list(methods),
@@ -331,6 +356,8 @@ def eval_pressing(
         "configs": configs,
         "frames": frames,
         "seed_base": seed_base,
+        "rock_family": rock_family,
+        "rock_meshes": _path_or_none(rock_meshes),
         "pressing": to_dict(press),
         "rig": site.name,
         "chisel": to_dict(chisel),
@@ -350,6 +377,7 @@ def eval_report(
     preset: Literal["quick", "standard", "full"] = "full",
     render_only: bool = False,
     suites: tuple[SuiteName, ...] = (),
+    rig: Path | None = None,
 ) -> int:
     """Run every suite (self-filter, occlusion, filters, segmentation, poses and the Centroid's, pressing,
     calibration, bench) and write a Markdown review of their JSON reports: the paper's tables with its figures beside
@@ -368,6 +396,7 @@ def eval_report(
         render_only: run nothing: rebuild report.md and the plots from the JSON files already in --out.
         suites: run only these (self-filter, occlusion, filters, segmentation, poses, poses-centroid, pressing,
             calibration, bench); the report still shows every JSON in --out.
+        rig: the simulated site's rig file every suite runs on; default: the lab.
     """
     from workbench.eval import review
 
@@ -376,7 +405,10 @@ def eval_report(
     if not render_only:
         sizes = {"quick": review.QUICK_SIZES, "standard": review.STANDARD_SIZES, "full": review.FULL_SIZES}[preset]
         t0 = time.perf_counter()
-        runs = review.run_suites(out, sizes, suites or review.SUITE_NAMES, preset, log=lambda s: print(s, flush=True))
+        common = {"rig": rig} if rig is not None else {}
+        runs = review.run_suites(
+            out, sizes, suites or review.SUITE_NAMES, preset, log=lambda s: print(s, flush=True), common=common
+        )
         failed = [name for name, run in runs.items() if run["rc"] != 0 or run["error"]]
         print(f"suites: {len(runs) - len(failed)} of {len(runs)} ok in {time.perf_counter() - t0:.1f} s")
     path = review.render(out)

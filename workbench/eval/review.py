@@ -231,8 +231,10 @@ def run_suites(
     suites: Sequence[str] = SUITE_NAMES,
     preset: str = "custom",
     log: Callable[[str], None] = print,
+    common: dict | None = None,
 ) -> dict[str, dict]:
-    """Run each of `suites` (in SUITES order) with its `sizes[name]` arguments, writing `<out_dir>/<name>.json`.
+    """Run each of `suites` (in SUITES order) with its `sizes[name]` arguments and the `common` ones (e.g. the
+    rig), writing `<out_dir>/<name>.json`.
 
     A suite that raises or returns non-zero is recorded as failed and the next one runs; its JSON from an earlier
     run is removed first, so the report never shows stale figures for it. `<out_dir>/runs.json` gets, per suite
@@ -251,7 +253,7 @@ def run_suites(
     for suite in (s for s in SUITES if s.name in suites):
         path = out_dir / f"{suite.name}.json"
         path.unlink(missing_ok=True)
-        arguments = {**suite.fixed, **sizes.get(suite.name, {})}
+        arguments = {**suite.fixed, **sizes.get(suite.name, {}), **(common or {})}
         entry = {
             "command": command_line(suite, arguments, path),
             "sizes": {k: list(v) if isinstance(v, tuple) else v for k, v in arguments.items()},
@@ -386,6 +388,9 @@ def render(out_dir: Path) -> Path:
         "this page with `--render-only`.",
         "",
     ]
+    rigs = sorted({str(r["config"]["rig"]) for r, _ in loaded.values() if r and r.get("config", {}).get("rig")})
+    if rigs:
+        lines += [f"Site (rig): {', '.join(rigs)} (each suite's command names its rig file with `--rig`).", ""]
     hosts = {json.dumps(r["host"], sort_keys=True): r["host"] for r in runs["suites"].values() if r.get("host")}
     for host in hosts.values():
         lines += [
