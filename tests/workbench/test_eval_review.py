@@ -272,6 +272,20 @@ def test_run_suites_records_each_and_keeps_going_after_a_failure(tmp_path, monke
         review.run_suites(tmp_path, {}, ("segmentaton",))
 
 
+def test_run_suites_passes_the_rig_to_every_suite_and_the_report_names_it(tmp_path, monkeypatch):
+    def fake(suite, arguments, json):
+        metrics, config = REPORTS.get(suite.name, ({}, {}))
+        write_report(json, suite.kind, metrics, {**config, "rig": Path(arguments["rig"]).stem})
+        return 0
+
+    monkeypatch.setattr(review, "run_command", fake)
+    rig = Path("sites/quarry.yaml")
+    runs = review.run_suites(tmp_path, {}, ("self-filter", "bench"), log=lambda s: None, common={"rig": rig})
+    assert all(r["command"].endswith(f"--rig {rig} --json {tmp_path}/{name}.json") for name, r in runs.items())
+    assert json.loads((tmp_path / "runs.json").read_text())["suites"]["bench"]["sizes"]["rig"] == str(rig)
+    assert "Site (rig): quarry" in review.render(tmp_path).read_text()
+
+
 def test_quick_and_full_sizes_are_command_arguments():
     for sizes in (review.QUICK_SIZES, review.FULL_SIZES):
         for name, arguments in sizes.items():

@@ -182,6 +182,13 @@ def _flag(name: str, value: object) -> str:
     return f"{flag} {shlex.quote(str(value))}"
 
 
+def _json_value(value: object) -> object:
+    """An argument as runs.json holds it: tuples as lists, paths as strings."""
+    if isinstance(value, tuple):
+        return list(value)
+    return str(value) if isinstance(value, Path) else value
+
+
 def command_line(suite: Suite, arguments: dict, json_path: Path | None = None) -> str:
     """`./wb ...` with `arguments` as flags (and `--json json_path`)."""
     parts = ["./wb", suite.command] + [_flag(k, v) for k, v in arguments.items()]
@@ -256,7 +263,7 @@ def run_suites(
         arguments = {**suite.fixed, **sizes.get(suite.name, {}), **(common or {})}
         entry = {
             "command": command_line(suite, arguments, path),
-            "sizes": {k: list(v) if isinstance(v, tuple) else v for k, v in arguments.items()},
+            "sizes": {k: _json_value(v) for k, v in arguments.items()},
             "preset": preset,
             "host": host,
             "rc": None,
