@@ -1,1 +1,2 @@
-"""Simulator of the paper's scaled setup (mini-excavator with hammer, 1.5 x 1.5 m grate, rocks, two RGB-D cameras)."""
+"""The simulator: any rig's machine, grate and cameras with rocks settled on the grate, rendered as RGB-D with exact
+ground truth. Its sites (assets/rigs/): the paper's scaled lab and a pedestal breaker over a raised grate."""
