@@ -283,7 +283,17 @@ def test_run_suites_passes_the_rig_to_every_suite_and_the_report_names_it(tmp_pa
     runs = review.run_suites(tmp_path, {}, ("self-filter", "bench"), log=lambda s: None, common={"rig": rig})
     assert all(r["command"].endswith(f"--rig {rig} --json {tmp_path}/{name}.json") for name, r in runs.items())
     assert json.loads((tmp_path / "runs.json").read_text())["suites"]["bench"]["sizes"]["rig"] == str(rig)
-    assert "Site (rig): quarry" in review.render(tmp_path).read_text()
+    md = review.render(tmp_path).read_text()
+    assert "Site (rig): quarry" in md
+    # the sections name the command that ran, rig file included, and so does the line that regenerates them all
+    assert f"`./wb eval self-filter --rig {rig} --json {tmp_path}/self-filter.json`" in md
+    assert f"--preset custom --rig {rig}`" in md
+
+
+def test_the_reproducing_command_names_the_rocks_of_a_suite_run_by_hand():
+    report = {"config": {"branch": "all", "configs": 2, "frames": 3, "rock_family": "blocky", "rock_meshes": None}}
+    command = review.reproducing_command(review._BY_NAME["segmentation"], report, Path("s.json"))
+    assert command == "./wb eval segmentation --branch all --configs 2 --frames 3 --rock-family blocky --json s.json"
 
 
 def test_quick_and_full_sizes_are_command_arguments():

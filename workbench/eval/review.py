@@ -293,6 +293,9 @@ def run_suites(
 # The command and size of each JSON, for its section
 
 
+ROCK_KEYS = ("rock_family", "rock_meshes")  # the simulated rocks, in every suite's config that has them
+
+
 def _config_value(config: dict, key: str) -> object:
     """`config[key]`, else the first nested dict's (pressing's physics settings sit in sub-dicts)."""
     if key in config:
@@ -305,7 +308,7 @@ def _config_value(config: dict, key: str) -> object:
 
 def _size_values(suite: Suite, report: dict) -> dict:
     config = report.get("config", {})
-    values = {k: _config_value(config, k) for k in suite.size_keys}
+    values = {k: _config_value(config, k) for k in (*suite.size_keys, *ROCK_KEYS)}
     if "sources" in suite.size_keys:  # eval poses keeps its sources as the metrics' keys
         values["sources"] = list(report["metrics"])
     return {k: v for k, v in values.items() if v is not None}
@@ -386,13 +389,15 @@ def render(out_dir: Path) -> Path:
     status = {s.name: _status(s.name, *loaded[s.name], runs["suites"].get(s.name)) for s in SUITES}
     presets = {r.get("preset") for r in runs["suites"].values()} - {None}
     preset = presets.pop() if len(presets) == 1 else "standard"
+    rig_files = {r.get("sizes", {}).get("rig") for r in runs["suites"].values()}
+    rig_flag = f" --rig {rig_files.pop()}" if len(rig_files) == 1 and None not in rig_files else ""
     lines = [
         "# Perception workbench: evaluation report",
         "",
         f"Generated {datetime.now().isoformat(timespec='seconds')} from the JSON files in `{out_dir}`. Each section "
         "names the command that reproduces its JSON and its size; regenerate everything with `./wb eval report "
-        f"--out {out_dir} --preset {preset}` (`quick`: the smoke-test sizes, `full`: the paper's protocol), or only "
-        "this page with `--render-only`.",
+        f"--out {out_dir} --preset {preset}{rig_flag}` (`quick`: the smoke-test sizes, `full`: the paper's "
+        "protocol), or only this page with `--render-only`.",
         "",
     ]
     rigs = sorted({str(r["config"]["rig"]) for r, _ in loaded.values() if r and r.get("config", {}).get("rig")})
@@ -429,7 +434,13 @@ def render(out_dir: Path) -> Path:
             reports[name] = report
             suite = _BY_NAME[name]
             wall = walls[name]
-            command = reproducing_command(suite, report, out_dir / f"{name}.json")
+            ran = runs["suites"].get(name, {})
+            # The command that ran (with its rig file, which the JSON names only), else one rebuilt from the JSON.
+            command = (
+                ran["command"]
+                if ran.get("rc") == 0 and ran.get("command")
+                else reproducing_command(suite, report, out_dir / f"{name}.json")
+            )
             size = _size_line(suite, report) + (f"; wall time {wall:.1f} s" if wall is not None else "")
             lines += [f"- `{name}.json`: `{command}`", f"  (size: {size})"]
         if not reports:
