@@ -27,7 +27,6 @@ import trimesh
 import yaml
 from manifold3d import Manifold
 
-from workbench.files import write_bytes_atomic
 from workbench.sim.excavator import (
     _SEGMENTS,
     _bezier,
@@ -39,9 +38,9 @@ from workbench.sim.excavator import (
     _pin_boss,
     _rounded_block,
     _sweep,
-    _to_trimesh,
     _union,
     cylinders_text,
+    write_machine,
 )
 
 ASSET_DIR = Path(__file__).parent / "assets" / "pedestal"
@@ -234,14 +233,8 @@ def machine_text() -> str:
 
 def generate(out_dir: Path = ASSET_DIR) -> None:
     """Write the URDF, link meshes, cylinder pins and machine description into `out_dir`."""
-    out_dir = Path(out_dir)
-    (out_dir / "meshes").mkdir(parents=True, exist_ok=True)
-    meshes = {name: _to_trimesh(build()) for name, build in LINK_MESHES.items()}
-    for name, mesh in meshes.items():
-        write_bytes_atomic(out_dir / "meshes" / f"{name}.stl", mesh.export(file_type="stl"))
-    write_bytes_atomic(out_dir / "pedestal.urdf", urdf_text(meshes).encode())
-    write_bytes_atomic(out_dir / "cylinders.yaml", cylinders_text(CYLINDERS, "workbench/sim/pedestal.py").encode())
-    write_bytes_atomic(out_dir / "machine.yaml", machine_text().encode())
+    cylinders = cylinders_text(CYLINDERS, "workbench/sim/pedestal.py")
+    write_machine(out_dir, LINK_MESHES, "pedestal.urdf", urdf_text, cylinders, machine_text())
 
 
 if __name__ == "__main__":
