@@ -27,6 +27,7 @@ from workbench.eval.commands import (
 )
 from workbench.pipelines import resolve_rig
 from workbench.rig_new import rig_new
+from workbench.ros import DdsError
 from workbench.ros.bagfile import BagError
 from workbench.sources import SourceArgs, SourceError
 from workbench.sources.recording import RecordingError
@@ -53,8 +54,10 @@ def run(
     out_bag: Path | None = None,
     image_branch: bool = False,
     overlap: bool = True,
+    out: str | None = None,
 ) -> int:
-    """Run the pipeline on the simulator (or a saved recording, or a ROS bag) and log every intermediate to Rerun.
+    """Run the pipeline on the simulator (or a saved recording, a ROS bag, or live ROS 2 topics) and log every
+    intermediate to Rerun.
 
     Args:
         source: where the frames come from.
@@ -75,14 +78,47 @@ def run(
             bench --image-branch` measures by how much).
         overlap: run stage 4 of each frame on a thread beside stages 1-3 of the next (workbench/live/loop.py); with
             --no-overlap each frame's whole step runs before the next one's starts.
+        out: ros2 or ros2:DOMAIN also publishes the outputs live (workbench/sinks/ros2.py): the ranked poses, their
+            scores and criteria, the robot-free cloud and the status, with the input stamps, in the base frame.
     """
     from workbench.live.run import run_live
 
     rrd = rrd or RECORDINGS / f"{source.label}.rrd"
     return run_live(
         source, pipeline, rrd, resolve_rig(rig), calibration, cameras, params, serve, gui_port, out_bag,
-        image_branch, overlap,
+        image_branch, overlap, out,
     )  # fmt: skip
+
+
+def play(
+    bag: tyro.conf.Positional[Path],
+    loop: bool = False,
+    rate: float = 1.0,
+    domain: int | None = None,
+    localhost: bool = False,
+    wait_s: float = 2.0,
+) -> int:
+    """Publish a recorded ROS 2 bag on its live topics at its own pace, without ROS (workbench/play.py), for a live
+    run to read (`workbench run --source ros2`): a rehearsal of the machine's streams.
+
+    Args:
+        bag: ROS 2 bag folder, .mcap or .db3 file.
+        loop: play it again and again (its header stamps moved on each time) until Ctrl-C.
+        rate: pace relative to the recording's (2 plays twice as fast).
+        domain: DDS domain; default: ROS_DOMAIN_ID, else 0.
+        localhost: reach nodes on this machine only, by unicast over 127.0.0.1 (as ROS_LOCALHOST_ONLY=1).
+        wait_s: wait this long at most for every topic to have a subscriber before the first message.
+    """
+    from workbench.play import play as play_bag
+    from workbench.ros.dds import participant
+
+    try:
+        published = play_bag(bag, participant(domain, localhost), loop=loop, rate=rate, wait_s=wait_s)
+    except KeyboardInterrupt:
+        return 0
+    for topic, n in sorted(published.items()):
+        print(f"{topic}: {n} messages")
+    return 0
 
 
 def record(
@@ -180,7 +216,7 @@ def grizzly_build(
 # A field whose default is None and whose type is a dataclass (the pipeline's workspace, None: the rig's) stays out
 # of the flags rather than becoming a choice of subcommands; a parameters file gives it.
 CLI_CONFIG = (tyro.conf.AvoidSubcommands,)
-COMMANDS = {"run": run, "record": record, "bench": bench, "gui": gui, "train-segmenter": train_segmenter}
+COMMANDS = {"run": run, "play": play, "record": record, "bench": bench, "gui": gui, "train-segmenter": train_segmenter}
 GROUPS = {
     "eval": {
         "self-filter": eval_self_filter,
@@ -266,7 +302,7 @@ def main(argv: list[str] | None = None) -> None:
         commands = {**COMMANDS, **{f"{g} {c}": f for g, cmds in GROUPS.items() for c, f in cmds.items()}}
         commands = with_pipeline_defaults(commands, params)
         sys.exit(tyro.extras.subcommand_cli_from_dict(commands, prog="workbench", args=argv, config=CLI_CONFIG))
-    except (BagError, ConfigError, RecordingError, SourceError) as e:
+    except (BagError, ConfigError, DdsError, RecordingError, SourceError) as e:
         # A file or source the user gave that cannot be used (a bag, a parameters or calibration file, a recording):
         # its error names the file and what is wrong, so no traceback.
         print(f"workbench: error: {e}", file=sys.stderr)

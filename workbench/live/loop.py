@@ -210,12 +210,16 @@ def run_loop(
     observers: Iterable[Observer] = (),
     max_pending: int = 2,
     overlap: bool = True,
+    before_poses: Callable[[], None] | None = None,
 ) -> RunSummary:
     """Step the pipeline on every frame; `params()` is read each frame so a GUI can swap parameters live.
 
-    The source is read ahead (`read_ahead`) and each observer runs on its own `ThreadedObserver`, with at most
-    `max_pending` frames queued on either side; the loop returns once every frame has been observed. A frame the
-    pipeline or an observer cannot handle is reported, counted as failed and skipped: the loop keeps going.
+    The source is read ahead (`read_ahead`), unless it is live (`latest_only`: it hands over its newest frame when
+    asked, and reading ahead would only queue older ones), and each observer runs on its own `ThreadedObserver`,
+    with at most `max_pending` frames queued on either side; the loop returns once every frame has been observed.
+    A frame the pipeline or an observer cannot handle is reported, counted as failed and skipped: the loop keeps
+    going. `before_poses()` is called before each frame's stage 4, when no other stage 4 runs: where state that
+    stage reads (a visited pose) may change.
 
     With `overlap`, stage 4 of each frame runs on a thread of its own beside stages 1-3 of the next. Frames still
     leave in order, each with the Result `Pipeline.step` gives it: stage 4 of frame t needs nothing of stages 1-3 of
@@ -273,7 +277,7 @@ def run_loop(
     # The frame whose stage 4 runs on its thread: the frame, a call that waits for its Result, when it started.
     in_stage4: tuple[Frame, Callable[[], Result], float] | None = None
     try:
-        frames = read_ahead(source, max_pending)
+        frames = iter(source) if getattr(source, "latest_only", False) else read_ahead(source, max_pending)
         while True:
             t0 = time.perf_counter()
             try:
@@ -284,6 +288,8 @@ def run_loop(
             summary.source_s.append(t1 - t0)
             frame_params = params()
             if stage4 is None:
+                if before_poses is not None:
+                    before_poses()
                 finish(frame, partial(pipeline.step, frame, frame_params), t1)
                 continue
             rocks: RocksStep | Exception
@@ -298,6 +304,8 @@ def run_loop(
             if isinstance(rocks, Exception):
                 failed(frame, rocks)
                 continue
+            if before_poses is not None:
+                before_poses()
             in_stage4 = (frame, stage4.submit(pipeline.step_poses, rocks, frame_params).result, t1)
     finally:
         # Also when the source fails part way (a truncated recording): the frame in stage 4 is still observed.

@@ -3,7 +3,10 @@ web viewer and the calibration and tuning app beside it."""
 
 from __future__ import annotations
 
+import contextlib
 import signal
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 from pipeline.config import PipelineParams, load_robot_calibration
@@ -13,8 +16,7 @@ from workbench.live.loop import run_loop
 from workbench.live.segmenters import run_segmenters_asynchronously
 from workbench.pipelines import make_pipeline
 from workbench.sinks.bag import BagSink, output_stamps
-from workbench.sources import SourceArgs
-from workbench.sources.bag import BagSource
+from workbench.sources import SourceArgs, SourceError, ros2_domain
 
 
 def run_live(
@@ -30,6 +32,7 @@ def run_live(
     out_bag: Path | None = None,
     image_branch: bool = False,
     overlap: bool = True,
+    out: str | None = None,
 ) -> int:
     """Run the live loop (see `workbench run --help` for the arguments); 0 when at least one frame went through."""
     from workbench.sinks.observer_process import ObserverProcess
@@ -41,6 +44,16 @@ def run_live(
     frame_source = source_args.open(rig, cameras)
     # Made first, so that an output bag that exists already stops the run before anything is written.
     out_sink = BagSink(out_bag, desc.base_frame, output_stamps(frame_source)) if out_bag else None
+    ros2_sink = None
+    if out is not None:
+        from workbench.ros.dds import participant
+        from workbench.sinks.ros2 import Ros2Sink
+
+        domain = ros2_domain(out) if out != "ros2" else source_args.ros2_domain
+        if out != "ros2" and not out.startswith("ros2:"):
+            raise SourceError(f"--out {out!r}: expected ros2 or ros2:DOMAIN")
+        network = participant(domain, source_args.ros_localhost)
+        ros2_sink = Ros2Sink(network, desc.base_frame, output_stamps(frame_source), frame_source)
     pipeline = make_pipeline(rig, robot_calibration, image_branch=image_branch)
     # The parameters the run steps with: the given ones, the rig's workspace and ROIs where they leave them out.
     pipeline_params = pipeline.effective_params(pipeline_params)
@@ -73,7 +86,7 @@ def run_live(
         if viewer_url:
             print(f"Rerun web viewer: {viewer_url}", flush=True)
         frames_in = frame_source
-        if cameras is not None and source_args.bag is None:  # a bag applies the cameras file itself
+        if cameras is not None and source_args.bag is None and not source_args.ros2:  # those apply it themselves
             from pipeline.calibration import load_camera_calibration
             from workbench.calibrate import calibrated_frames
 
@@ -82,6 +95,8 @@ def run_live(
         observers, current_params = [SinkFeed(sink.method("log_frame"))], (lambda: pipeline_params)
         if out_sink is not None:
             observers.append(out_sink.log_frame)
+        if ros2_sink is not None:
+            observers.append(ros2_sink.log_frame)
         if serve:
             # The app's Tuning and ROI tabs change the parameters the loop reads at the next frame.
             from calibration_gui import ParamStore
@@ -106,16 +121,30 @@ def run_live(
         # Each observer runs on a thread beside the pipeline (run_loop), the sink's work in its process: the loop's
         # rate is that of the slowest.
         sink_cpu_start = sink.cpu_s()
+        before_poses = None
+        if (take_visited := getattr(frame_source, "take_visited", None)) is not None:
+
+            def before_poses() -> None:  # the controller's visited poses, from the live source
+                for position_base in take_visited():
+                    pipeline.pose_visited(position_base)
+
         try:
-            summary = run_loop(frames_in, pipeline, current_params, observers, overlap=overlap)
+            with stop_on_interrupt(frame_source):
+                summary = run_loop(
+                    frames_in, pipeline, current_params, observers, overlap=overlap, before_poses=before_poses
+                )
         finally:
             if out_sink is not None:  # also when a bag became unreadable part way: the outputs so far are kept
                 out_sink.close()
+            if ros2_sink is not None:
+                ros2_sink.close()
         sink_cpu_end = sink.cpu_s()
         if sink_cpu_start is not None and sink_cpu_end is not None:
             summary.helper_cpu_s["the Rerun sink"] = sink_cpu_end - sink_cpu_start
         print(f"source: {frame_source.name}")
-        for line in summary.lines() + (frame_source.summary_lines() if isinstance(frame_source, BagSource) else []):
+        source_lines = getattr(frame_source, "summary_lines", list)()
+        sink_lines = ros2_sink.summary_lines() if ros2_sink is not None else []
+        for line in summary.lines() + source_lines + sink_lines:
             print(line)
         if out_sink is not None:
             print(f"output bag: {out_sink.path} ({out_sink.frames} frames)")
@@ -132,3 +161,18 @@ def run_live(
             app.server.stop()
     print(f"recording: {rrd}")
     return 0 if summary.frames_ok else 1
+
+
+@contextlib.contextmanager
+def stop_on_interrupt(source: object) -> Iterator[None]:
+    """While in the block, Ctrl-C (SIGINT) ends a live source's stream (its `stop()`), so that the run finishes
+    its last frames and prints its summary; other sources keep Python's KeyboardInterrupt."""
+    stop = getattr(source, "stop", None)
+    if stop is None or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: stop())
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -32,12 +32,14 @@ JOINT_STATE = "sensor_msgs/msg/JointState"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 POSE_ARRAY = "geometry_msgs/msg/PoseArray"
 POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
+DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 IMAGE_TYPES = (IMAGE, COMPRESSED_IMAGE)
 
 JPEG_MAGIC = b"\xff\xd8"
 PNG_MAGIC = b"\x89PNG"
 COMPRESSED_DEPTH_HEADER = struct.Struct("<iff")  # compressed_depth_image_transport's ConfigHeader: format, A, B
 POINT_FIELD_FLOAT32 = 7
+POINT_FIELD_FLOAT64 = 8
 TF_MESSAGE_ROS1 = "geometry_msgs/TransformStamped[] transforms\n"
 
 
@@ -262,6 +264,18 @@ def decode_point_cloud(msg: object) -> np.ndarray:
     return np.stack([data[:, o : o + 4].copy().view(dtype)[:, 0] for o in offsets], axis=1).astype(np.float32)
 
 
+def decode_point_table(msg: object) -> dict[str, np.ndarray]:
+    """field -> (N,) float64 of a `sensor_msgs/PointCloud2` whose fields are all float64 (`point_table`'s)."""
+    fields = list(msg.fields)  # type: ignore[attr-defined]
+    if any(int(f.datatype) != POINT_FIELD_FLOAT64 for f in fields):
+        raise MessageError("PointCloud2 table with fields other than float64")
+    n, step = int(msg.width) * int(msg.height), int(msg.point_step)  # type: ignore[attr-defined]
+    data = np.asarray(msg.data, np.uint8)[: n * step].reshape(n, step)  # type: ignore[attr-defined]
+    dtype = np.dtype(">f8" if msg.is_bigendian else "<f8")  # type: ignore[attr-defined]
+    offsets = {str(f.name): int(f.offset) for f in fields}
+    return {name: data[:, o : o + 8].copy().view(dtype)[:, 0].astype(np.float64) for name, o in offsets.items()}
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Encoding
 
@@ -388,3 +402,41 @@ class MessageFactory:
             data=points.view(np.uint8).reshape(-1),
             is_dense=bool(np.all(np.isfinite(points))),
         )
+
+    def point_table(self, stamp: int, frame: str, columns: dict[str, np.ndarray]) -> object:
+        """A `sensor_msgs/PointCloud2` used as a table: one point per row, one float64 field per column (named by
+        the keys, in their order), little-endian."""
+        names = list(columns)
+        n = len(next(iter(columns.values()))) if columns else 0
+        table = np.zeros((n, len(names)), "<f8")
+        for j, name in enumerate(names):
+            table[:, j] = np.asarray(columns[name], np.float64)
+        PointField = self.types["sensor_msgs/msg/PointField"]
+        fields = [PointField(name=c, offset=8 * j, datatype=POINT_FIELD_FLOAT64, count=1) for j, c in enumerate(names)]
+        return self.types[POINT_CLOUD2](
+            header=self.header(stamp, frame),
+            height=1,
+            width=n,
+            fields=fields,
+            is_bigendian=False,
+            point_step=8 * len(names),
+            row_step=8 * len(names) * n,
+            data=table.view(np.uint8).reshape(-1),
+            is_dense=True,
+        )
+
+    def diagnostics(self, stamp: int, statuses: list[tuple[int, str, str, dict[str, str]]]) -> object:
+        """A `diagnostic_msgs/DiagnosticArray` of (level: 0 OK, 1 WARN, 2 ERROR, 3 STALE, name, message, values)."""
+        KeyValue = self.types["diagnostic_msgs/msg/KeyValue"]
+        Status = self.types["diagnostic_msgs/msg/DiagnosticStatus"]
+        status = [
+            Status(
+                level=level,
+                name=name,
+                message=message,
+                hardware_id="",
+                values=[KeyValue(key=k, value=str(v)) for k, v in values.items()],
+            )
+            for level, name, message, values in statuses
+        ]
+        return self.types[DIAGNOSTIC_ARRAY](header=self.header(stamp, ""), status=status)

@@ -13,7 +13,6 @@ from pipeline.frames import Frame, Result
 from pipeline.geometry import transform_points
 from workbench.ros import messages as m
 from workbench.ros.bagfile import SIM_STAMP_ORIGIN_NS, BagWriter, open_reader
-from workbench.sources.bag import BagSource
 
 POSES_TOPIC = "/workbench/poses"
 CLOUD_TOPIC = "/workbench/cloud_robot_free"
@@ -68,11 +67,12 @@ class BagSink:
 
 
 def output_stamps(source: object) -> Callable[[Frame], int]:
-    """The stamps a `BagSink` writes for `source`'s frames: a bag's exact input stamps; for any other source (the
-    simulator, a recording of it) the simulator's time from `SIM_STAMP_ORIGIN_NS`, as `record_bag` stamps it, so
-    that a run on the simulator and a run on its recorded bag write the same stamps."""
-    if isinstance(source, BagSource):
-        return lambda frame: source.stamp_ns(frame.index)
+    """The stamps the output sinks write for `source`'s frames: a bag's or a live source's exact input stamps
+    (their `stamp_ns(index)`); for any other source (the simulator, a recording of it) the simulator's time from
+    `SIM_STAMP_ORIGIN_NS`, as `record_bag` stamps it, so that a run on the simulator and a run on its recorded bag
+    write the same stamps."""
+    if (stamp_ns := getattr(source, "stamp_ns", None)) is not None:
+        return lambda frame: stamp_ns(frame.index)
     return lambda frame: SIM_STAMP_ORIGIN_NS + round(frame.stamp * 1e9)
 
 

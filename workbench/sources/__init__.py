@@ -1,8 +1,8 @@
 """Where frames come from: any iterable of `Frame` with a name (the simulator, a saved recording, a ROS bag).
 
 `SourceArgs` is the one source argument of the commands that read frames (run, bench, record, grizzly build and the
-eval suites that replay a sequence): a simulator scenario, a recording folder (`--replay`) or a bag (`--source
-bag:PATH`).
+eval suites that replay a sequence): a simulator scenario, a recording folder (`--replay`), a bag (`--source
+bag:PATH`) or live ROS 2 topics (`--source ros2[:DOMAIN]`).
 """
 
 from __future__ import annotations
@@ -47,23 +47,48 @@ class SourceArgs:
     replay: Path | None = None
     """A recording folder written by `workbench record`, played instead of the simulator."""
     source: str | None = None
-    """bag:PATH plays a ROS 1 (.bag) or ROS 2 (folder, .mcap, .db3) bag instead of the simulator."""
+    """bag:PATH plays a ROS 1 (.bag) or ROS 2 (folder, .mcap, .db3) bag instead of the simulator; ros2[:DOMAIN]
+    reads the rig's topics live over DDS (domain default: ROS_DOMAIN_ID, else 0), no ROS installation needed."""
     topics: Path | None = None
-    """With a bag, the topic map file (YAML or TOML; workbench/ros/topics.py); default: the ZED ROS 2 wrapper's
-    topics for cameras left and right."""
+    """With a bag or ROS 2, the topic map file (YAML or TOML; workbench/ros/topics.py); default: the rig's topics
+    (the ZED ROS 2 wrapper's names where it gives none)."""
+    ros_localhost: bool = False
+    """With ROS 2 (--source ros2, run --out ros2): find other nodes on this machine only, by unicast over
+    127.0.0.1 (as ROS_LOCALHOST_ONLY=1 does); no multicast-capable interface needed."""
+    ros_stale_s: float = 1.0
+    """With --source ros2: an input topic silent this long [s] is reported stopped."""
+    ros_stop_after_s: float = 0.0
+    """With --source ros2: end the run once no frame has completed for this long [s]; 0 runs until Ctrl-C."""
 
     @property
     def bag(self) -> Path | None:
-        """The bag of `--source bag:PATH`; None for the simulator (`--source sim` or none)."""
-        if self.source in (None, "sim"):
+        """The bag of `--source bag:PATH`; None for the simulator (`--source sim` or none) and for ROS 2."""
+        if self.source in (None, "sim") or self.ros2:
             return None
         if not self.source.startswith("bag:") or self.source == "bag:":
-            raise SourceError(f"--source {self.source!r}: expected bag:PATH (a ROS 1 or ROS 2 bag) or sim")
+            raise SourceError(
+                f"--source {self.source!r}: expected bag:PATH (a ROS 1 or ROS 2 bag), ros2[:DOMAIN] or sim"
+            )
         return Path(self.source.removeprefix("bag:"))
 
     @property
+    def ros2(self) -> bool:
+        """Whether the frames come from live ROS 2 topics (`--source ros2[:DOMAIN]`)."""
+        return self.source is not None and (self.source == "ros2" or self.source.startswith("ros2:"))
+
+    @property
+    def ros2_domain(self) -> int | None:
+        """The DDS domain of `--source ros2:DOMAIN`; None for `ros2` (ROS_DOMAIN_ID's)."""
+        return ros2_domain(self.source or "")
+
+    @property
     def label(self) -> str:
-        """A short name for the run's outputs: the bag's or recording's name, else scenario[:rocks]-seed<seed>."""
+        """A short name for the run's outputs: the bag's or recording's name, ros2-<domain>, else
+        scenario[:rocks]-seed<seed>."""
+        if self.ros2:
+            from workbench.ros.dds import domain_id
+
+            return f"ros2-{domain_id(self.ros2_domain)}"
         if self.bag is not None:
             return self.bag.stem
         if self.replay is not None:
@@ -81,6 +106,10 @@ class SourceArgs:
         """The source: the bag of the rig (its topics mapped, extrinsics from `cameras`, else the bag's /tf_static,
         else the rig's), else the recording (its truth's depth maps only with `truth_depth_maps`), else the simulator
         on the rig (`frames` in place of the argument's, e.g. with warm-up frames added)."""
+        if self.ros2:
+            from workbench.sources.ros2 import open_ros2_source
+
+            return open_ros2_source(self, rig, cameras)
         if self.bag is not None:
             from workbench.sources.bag import open_bag_source
 
@@ -93,3 +122,13 @@ class SourceArgs:
 
         n_frames = self.frames if frames is None else frames
         return SimSource(self.scenario, n_frames, self.seed, rig, self.rock_family, self.rock_meshes)
+
+
+def ros2_domain(spec: str) -> int | None:
+    """The domain of a `ros2[:DOMAIN]` argument (None for plain `ros2`); SourceError if DOMAIN is not a number."""
+    _, _, domain = spec.partition(":")
+    if not domain:
+        return None
+    if not domain.isdigit() or int(domain) > 232:
+        raise SourceError(f"{spec!r}: the DDS domain must be a number from 0 to 232")
+    return int(domain)

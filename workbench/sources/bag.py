@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import itertools
 import logging
-from collections import Counter, deque
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -28,19 +27,27 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 
 from pipeline.config import ConfigError
-from pipeline.frames import CameraFrame, Frame
-from pipeline.geometry import invert
+from pipeline.frames import Frame
 from pipeline.rig import Rig
 from workbench.ros import messages as m
 from workbench.ros.bagfile import BagError, open_reader
 from workbench.ros.topics import TopicMap, load_topic_map, rig_topic_map
-from workbench.sources.bag_sync import BagStats, Capture, Message, Synchroniser
+from workbench.sources.bag_sync import (
+    BagStats,
+    Capture,
+    Message,
+    SkipLog,
+    Synchroniser,
+    Unusable,
+    add_tf_edges,
+    camera_frames,
+    chain_transforms,
+    decode_capture,
+    feed,
+    rig_disagreements,
+)
 
 log = logging.getLogger("workbench.sources.bag")
-
-MAX_WARNINGS_PER_REASON = 10  # further warnings of the same kind are counted, not logged
-RIG_POSE_TOLERANCE_M = 0.01  # the bag's camera poses and the rig's agree within a survey's error
-RIG_ANGLE_TOLERANCE_DEG = 0.5
 
 
 def _first_message(reader: AnyReader, path: Path, topic: str, conns: list) -> Message:
@@ -63,32 +70,13 @@ def _tf_tree(reader: AnyReader, path: Path, topic: str, conns: list) -> dict[str
         raise BagError(f"{path}: {topic} cannot be read: {e}") from None
     for i, (conn, _, raw) in enumerate(messages):
         try:
-            edges = m.decode_tf(reader.deserialize(raw, conn.msgtype))
+            add_tf_edges(tree, m.decode_tf(reader.deserialize(raw, conn.msgtype)))
         except Exception as e:
             raise BagError(f"{path}: {topic} message {i}: {e}") from None
-        for parent, child, T in edges:
-            tree.setdefault(parent, {})[child] = T
-            tree.setdefault(child, {})[parent] = invert(T)
     return tree
 
 
-def _chain(tree: dict[str, dict[str, np.ndarray]], root: str, target: str) -> np.ndarray | None:
-    """T_root_target through the tree (breadth first), None when they are not connected."""
-    if root == target:
-        return np.eye(4)
-    seen, frontier = {root: np.eye(4)}, deque([root])
-    while frontier:
-        frame = frontier.popleft()
-        for neighbour, T in tree.get(frame, {}).items():
-            if neighbour not in seen:
-                seen[neighbour] = seen[frame] @ T
-                if neighbour == target:
-                    return seen[neighbour]
-                frontier.append(neighbour)
-    return None
-
-
-def _camera_calibration(path: Path, cameras: list[str]) -> dict[str, np.ndarray]:
+def load_camera_extrinsics(path: Path, cameras: list[str]) -> dict[str, np.ndarray]:
     """camera -> T_aux_cam from a camera calibration file (as `workbench calibrate icp` writes), for every camera."""
     from pipeline.calibration import load_camera_calibration
 
@@ -99,34 +87,6 @@ def _camera_calibration(path: Path, cameras: list[str]) -> dict[str, np.ndarray]
     if missing := [c for c in cameras if c not in T_aux_cams]:
         raise BagError(f"{path}: T_aux_cams has no camera {missing} (it has {sorted(T_aux_cams)})")
     return {c: T_aux_cams[c] for c in cameras}
-
-
-class _Unusable(Exception):
-    """A message the frame cannot be made from: `reason` counts it, `detail` names the topic and message index."""
-
-    def __init__(self, reason: str, detail: str) -> None:
-        super().__init__(detail)
-        self.reason, self.detail = reason, detail
-
-
-def _decode_capture(capture: Capture) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(rgb, depth_m, K) of one camera's capture, checked against its CameraInfo; _Unusable otherwise."""
-    try:
-        intrinsics = m.decode_camera_info(capture.info.msg)
-    except m.MessageError as e:
-        raise _Unusable(f"{capture.info.topic}: camera info unusable", f"{capture.info.where}: {e}") from None
-    images = []
-    for message, decode in ((capture.colour, m.decode_colour), (capture.depth, m.decode_depth)):
-        try:
-            image = decode(message.msg, message.msgtype)
-        except m.MessageError as e:
-            raise _Unusable(f"{message.topic}: image undecodable", f"{message.where}: {e}") from None
-        if image.shape[:2] != (intrinsics.height, intrinsics.width):
-            h, w = image.shape[:2]
-            size = f"image is {w}x{h} but its CameraInfo says {intrinsics.width}x{intrinsics.height}"
-            raise _Unusable(f"{message.topic}: image size does not match the camera info", f"{message.where}: {size}")
-        images.append(image)
-    return images[0], images[1], intrinsics.K
 
 
 class BagSource:
@@ -155,7 +115,6 @@ class BagSource:
         self.name = f"bag {self.path}"
         self.stats = BagStats()
         self._stamps: dict[int, int] = {}
-        self._warned: Counter[str] = Counter()
         reader = open_reader(self.path)
         try:
             self.is_ros1 = not reader.is2
@@ -210,8 +169,8 @@ class BagSource:
         frames = {}
         for camera, (colour, depth, info) in self.camera_topics.items():
             try:
-                _decode_capture(Capture(camera, first[colour], first[depth], first[info]))
-            except _Unusable as e:
+                decode_capture(Capture(camera, first[colour], first[depth], first[info]))
+            except Unusable as e:
                 raise BagError(f"{self.path}: {e.detail}") from None
             frames[camera] = m.frame_id(first[colour].msg)
             if (depth_frame := m.frame_id(first[depth].msg)) != frames[camera]:
@@ -233,7 +192,7 @@ class BagSource:
         the rig's."""
         tm = self.topic_map
         if camera_calibration is not None:
-            return _camera_calibration(camera_calibration, self.camera_names)
+            return load_camera_extrinsics(camera_calibration, self.camera_names)
         if tm.tf_static not in reader.topics:
             rig_poses = self._rig_extrinsics()
             if rig_poses is not None:
@@ -245,7 +204,7 @@ class BagSource:
         tree = _tf_tree(reader, self.path, tm.tf_static, [c for c in reader.connections if c.topic == tm.tf_static])
         T_aux_cams = {}
         for camera, frame in optical_frames.items():
-            T = _chain(tree, tm.aux_frame, frame)
+            T = chain_transforms(tree, tm.aux_frame, frame)
             if T is None:
                 raise BagError(
                     f"{self.path}: {tm.tf_static} does not connect the aux frame {tm.aux_frame!r} to {camera}'s "
@@ -273,29 +232,13 @@ class BagSource:
         if self.rig is None:
             return
         for name in self.camera_names:
-            try:
-                spec = self.rig.camera(name)
-            except KeyError:
-                self._disagree(f"camera {name} is not in rig {self.rig.name} (cameras: {self.rig.camera_names})")
-                continue
-            if spec.T_aux_cam is not None:
-                moved_m, turned_deg = _pose_difference(np.asarray(spec.T_aux_cam, np.float64), self.T_aux_cams[name])
-                if moved_m > RIG_POSE_TOLERANCE_M or turned_deg > RIG_ANGLE_TOLERANCE_DEG:
-                    self._disagree(
-                        f"camera {name}: the bag's pose is {moved_m * 100:.1f} cm / {turned_deg:.2f} deg from the rig's"
-                    )
             info_topic = self.camera_topics[name][2]
             first = _first_message(
                 reader, self.path, info_topic, [c for c in reader.connections if c.topic == info_topic]
             )
             intrinsics = m.decode_camera_info(first.msg)
-            if spec.K is not None and not np.allclose(intrinsics.K, spec.K, rtol=0.01, atol=1.0):
-                self._disagree(f"camera {name}: the bag's CameraInfo K differs from the rig's by more than 1 %")
-            if (spec.width_px, spec.height_px) != (intrinsics.width, intrinsics.height):
-                self._disagree(
-                    f"camera {name}: the bag's images are {intrinsics.width}x{intrinsics.height}, the rig says "
-                    f"{spec.width_px}x{spec.height_px}"
-                )
+            for message in rig_disagreements(self.rig, name, self.T_aux_cams[name], intrinsics, "bag"):
+                self._disagree(message)
 
     def _disagree(self, message: str) -> None:
         self.disagreements.append(message)
@@ -310,15 +253,6 @@ class BagSource:
     def summary_lines(self) -> list[str]:
         return self.stats.lines() + [f"the bag and the rig disagree: {d}" for d in self.disagreements]
 
-    def _skip(self, reason: str, detail: str) -> None:
-        """Count a skipped message or frame under `reason`; the first few of each reason are logged."""
-        self.stats.skipped[reason] += 1
-        self._warned[reason] += 1
-        if self._warned[reason] <= MAX_WARNINGS_PER_REASON:
-            log.warning("%s: skipped %s: %s", self.path, reason, detail)
-        if self._warned[reason] == MAX_WARNINGS_PER_REASON:
-            log.warning("%s: further '%s' are counted, not logged", self.path, reason)
-
     def __iter__(self) -> Iterator[Frame]:
         frames = self._frames()
         try:
@@ -329,7 +263,7 @@ class BagSource:
     def _frames(self) -> Iterator[Frame]:
         """One pass over the bag: messages in, synchronised frames out; the statistics start afresh."""
         self.stats = BagStats()
-        self._warned.clear()
+        self._skip = SkipLog(self.stats, str(self.path), log)
         tm = self.topic_map
         sync = Synchroniser(
             self.camera_names, round(tm.camera_tolerance_s * 1e9), round(tm.joint_max_gap_s * 1e9), self._skip
@@ -378,39 +312,20 @@ class BagSource:
         except Exception as e:
             self._skip(f"{topic}: message undecodable", f"{topic} message {index}: {e}")
             return
-        if topic in last_stamp and message.stamp <= last_stamp[topic]:
-            previous = f"the previous message's stamp is {last_stamp[topic] / 1e9:.6f} s"
-            self._skip(
-                f"{topic}: stamp not after the previous message's (non-monotonic)", f"{message.where}: {previous}"
-            )
-            return
-        last_stamp[topic] = message.stamp
         camera, kind = self.roles[topic]
-        if kind == "joints":
-            try:
-                sync.add_joints(message.stamp, m.decode_joint_positions(msg, self.joint_names))
-            except m.MessageError as e:
-                self._skip(f"{topic}: joint state unusable", f"{message.where}: {e}")
-        elif kind == "info":
-            sync.add_info(camera, message)
-        else:
-            sync.add_image(camera, kind, message)
+        feed(sync, message, camera, kind, self.joint_names, last_stamp, self._skip)
 
     def _frame(self, captures: tuple[Capture, ...], q: np.ndarray) -> Frame | None:
         """The synchronised set decoded into the next Frame; None (warned, counted) where a message is unusable."""
-        cameras = []
-        for capture in captures:
-            try:
-                rgb, depth, K = _decode_capture(capture)
-            except _Unusable as e:
-                self._skip(e.reason, e.detail)
-                return None
-            T = self.T_aux_cams[capture.camera]
-            cameras.append(CameraFrame(capture.camera, rgb, depth, K, T, capture.stamp / 1e9))
+        try:
+            cameras = camera_frames(captures, self.T_aux_cams)
+        except Unusable as e:
+            self._skip(e.reason, e.detail)
+            return None
         index = self.stats.frames
         self.stats.frames += 1
         self._stamps[index] = captures[0].stamp
-        return Frame(index=index, stamp=captures[0].stamp / 1e9, cameras=tuple(cameras), q=q)
+        return Frame(index=index, stamp=captures[0].stamp / 1e9, cameras=cameras, q=q)
 
 
 def open_bag_source(
@@ -438,10 +353,3 @@ def open_bag_source(
     except ConfigError as e:
         raise BagError(str(e)) from None
     return BagSource(Path(path), topic_map, tuple(joint_names), camera_calibration, max_frames, rig)
-
-
-def _pose_difference(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
-    """(translation [m], rotation angle [deg]) between two poses."""
-    D = invert(T_a) @ T_b
-    angle = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
-    return float(np.linalg.norm(D[:3, 3])), float(angle)
