@@ -227,3 +227,14 @@ def test_gui_serves_the_captures_until_stopped(keypoint_dataset, tmp_path: Path,
     assert app.store.get().background.d_th_m == pytest.approx(0.2)
     with pytest.raises(urllib.error.URLError):
         urllib.request.urlopen(served[0], timeout=2)
+
+
+def test_icp_figures_without_perturbed_guesses_come_from_the_reported_extrinsics():
+    """`eval calibration --icp-trials 0` once crashed on an empty list of trials."""
+    from workbench.eval.calibration import icp_summary
+
+    camera = {"trans_err_m": 0.004, "rot_err_deg": 0.1, "time_s": 0.5}
+    summary = icp_summary([], {"right": camera})
+    assert summary["trans_err_m"] == 0.004 and summary["rot_err_deg_mean"] == 0.1 and summary["trials"] == []
+    worse = dict(camera, trans_err_m=0.02)
+    assert icp_summary([{"right": worse}], {"right": camera})["trans_err_m"] == 0.02

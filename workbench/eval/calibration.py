@@ -79,18 +79,10 @@ def evaluate(
         _, per_camera = icp_errors(CameraCalibration(fixed, guesses, reported.K))
         trials.append(per_camera)
     cameras, from_reported = icp_errors(reported)
-    flat = [c for t in trials for c in t.values()]
-    icp = {
-        "trans_err_m": max(c["trans_err_m"] for c in flat),
-        "rot_err_deg": max(c["rot_err_deg"] for c in flat),
-        "trans_err_m_mean": float(np.mean([c["trans_err_m"] for c in flat])),
-        "rot_err_deg_mean": float(np.mean([c["rot_err_deg"] for c in flat])),
-        "time_s_max": max(c["time_s"] for c in flat),
-        "trials": trials,
-        "from_reported": from_reported,
-    }
+    icp = icp_summary(trials, from_reported)
+    started_from = f"{icp_trials} guesses off by {icp_offset_m * 100:.0f} cm / {icp_offset_deg:.0f} deg"
     log(
-        f"ICP: {icp_trials} guesses off by {icp_offset_m * 100:.0f} cm / {icp_offset_deg:.0f} deg -> worst "
+        f"ICP: {started_from if icp_trials else 'from the reported extrinsics'} -> worst "
         f"{icp['trans_err_m'] * 1e3:.1f} mm / {icp['rot_err_deg']:.3f} deg, {icp['time_s_max']:.2f} s max"
     )
 
@@ -149,6 +141,21 @@ def evaluate(
         "keypoints": keypoint_metrics,
         "reprojection_rms_px": report["reprojection_rms_px"],
         "render_s": render_s,
+    }
+
+
+def icp_summary(trials: list[dict], from_reported: dict) -> dict:
+    """The ICP figures: the worst and mean errors over every perturbed guess's cameras (`trials`), or over the run
+    from the reported extrinsics where there were no guesses (`--icp-trials 0`)."""
+    flat = [c for t in trials for c in t.values()] or list(from_reported.values())
+    return {
+        "trans_err_m": max(c["trans_err_m"] for c in flat),
+        "rot_err_deg": max(c["rot_err_deg"] for c in flat),
+        "trans_err_m_mean": float(np.mean([c["trans_err_m"] for c in flat])),
+        "rot_err_deg_mean": float(np.mean([c["rot_err_deg"] for c in flat])),
+        "time_s_max": max(c["time_s"] for c in flat),
+        "trials": trials,
+        "from_reported": from_reported,
     }
 
 

@@ -27,6 +27,7 @@ import numpy as np
 from pipeline.frames import Frame, Result
 from pipeline.geometry import transform_points
 from pipeline.prioritisation import CRITERIA
+from workbench.live.loop import STEADY_WARMUP
 from workbench.ros import messages as m
 from workbench.ros.dds import Participant, QosProfile
 from workbench.sinks.bag import CLOUD_TOPIC, POSES_TOPIC
@@ -137,11 +138,13 @@ class Ros2Sink:
 
     def summary_lines(self) -> list[str]:
         out = [f"ROS 2 outputs: {self.frames} frames published on {POSES_TOPIC}, {SCORES_TOPIC}, {CLOUD_TOPIC}"]
-        if self.latency_s:
-            ms = np.asarray(self.latency_s) * 1e3
+        # Left out like the loop's steady rate leaves them out: the first steps compile the kernels.
+        if len(self.latency_s) > STEADY_WARMUP:
+            ms = np.asarray(self.latency_s[STEADY_WARMUP:]) * 1e3
             out.append(
-                "latency from a frame's last input message to its outputs' publication: "
-                f"median {np.median(ms):.1f} ms, p95 {np.percentile(ms, 95):.1f} ms ({len(ms)} frames)"
+                "latency from a frame's last input message to its outputs' publication, after the first "
+                f"{STEADY_WARMUP} frames: median {np.median(ms):.1f} ms, p95 {np.percentile(ms, 95):.1f} ms "
+                f"({len(ms)} frames)"
             )
         return out
 

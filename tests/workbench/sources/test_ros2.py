@@ -100,25 +100,32 @@ def test_a_consumer_that_is_behind_gets_the_newest_frame_and_the_others_count_as
     assert "4 dropped" in source.summary_lines()[0]
 
 
-def test_a_stream_that_stops_is_reported_and_the_run_resumes_when_it_returns(live, bags):
+@pytest.mark.parametrize("stopping", ["right camera", "joints"])
+def test_a_stream_that_stops_is_reported_and_the_run_resumes_when_it_returns(live, bags, stopping):
     source, publisher, publish = live
+    topics, stream = {
+        "right camera": ({bags.RIGHT.colour, bags.RIGHT.depth, bags.RIGHT.camera_info}, ("right", "colour")),
+        "joints": ({bags.TM.joint_states}, ("", "joints")),
+    }[stopping]
+    name = source.streams[stream].name
     collector = Collector(source)
     publish(0)
     collector.get()
-    publisher.skip = {bags.RIGHT.colour, bags.RIGHT.depth, bags.RIGHT.camera_info}
-    for i in range(1, 10):  # 0.9 s without the right camera
+    publisher.skip = topics
+    for i in range(1, 10):  # 0.9 s without them
         publish(i)
         time.sleep(0.1)
-    stopped = [e for e in source.stats.events if "right colour" in e and "stopped" in e]
-    assert stopped, source.stats.events
-    assert source.streams[("right", "colour")].state == "stopped"
+    assert any(name in e and "stopped" in e for e in source.stats.events), source.stats.events
+    assert source.streams[stream].state == "stopped"
     publisher.skip = set()
-    publish(10)
+    for i in range(10, 13):
+        publish(i)
+        time.sleep(0.1)
     frame = collector.get()
-    assert source.stamp_ns(frame.index) == bags.T0 + 10 * bags.PERIOD
-    time.sleep(0.3)
-    assert any("right colour" in e and "resumed" in e for e in source.stats.events), source.stats.events
-    assert source.streams[("right", "colour")].state == "ok"
+    assert source.stamp_ns(frame.index) >= bags.T0 + 10 * bags.PERIOD
+    time.sleep(0.2)
+    assert any(name in e and "resumed" in e for e in source.stats.events), source.stats.events
+    assert source.streams[stream].state == "ok"
 
 
 def test_visited_poses_in_the_base_frame_are_handed_over_and_others_skipped(live, bags):
@@ -140,3 +147,15 @@ def test_visited_poses_in_the_base_frame_are_handed_over_and_others_skipped(live
     assert len(visited) == 1
     np.testing.assert_allclose(visited[0], [1.5, 0.2, 0.3])
     assert any("not in the base frame" in r for r in source.stats.bag.skipped)
+
+
+def test_a_stream_whose_stamps_fall_behind_the_others_is_reported_lagging(live, bags):
+    source, _, _ = live
+    now = time.monotonic()
+    for health in source.streams.values():
+        health.last_arrival_s, health.newest_stamp_ns, health.state = now, bags.T0 + 10**9, "ok"
+    source.streams[("", "joints")].newest_stamp_ns = bags.T0  # 1 s behind the cameras (lag_after_s is 0.5)
+    source._check_health(now)
+    assert source.streams[("", "joints")].state == "lagging"
+    assert source.streams[("left", "colour")].state == "ok"
+    assert any("joint states" in e and "lagging" in e and "1.00 s behind" in e for e in source.stats.events)
