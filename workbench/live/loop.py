@@ -16,7 +16,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
 
@@ -251,7 +251,8 @@ def run_loop(
         report(frame.index, "", e)
 
     def finish(frame: Frame, result: Callable[[], Result], t_started: float) -> None:
-        """Wait for the frame's Result and hand it to the observers; a pipeline error fails the frame."""
+        """Get the frame's Result (on stage 4's thread, computing it) and hand it to the observers; a pipeline error
+        fails the frame."""
         try:
             done = result()
         except Exception as e:  # the live loop must survive a bad frame and say so
@@ -274,8 +275,9 @@ def run_loop(
     t_start, cpu_start, ticks_start = time.perf_counter(), time.process_time(), cpu_ticks()
     workers = [ThreadedObserver(o, max_pending, f"observer-{i}") for i, o in enumerate(observers)]
     stage4 = ThreadPoolExecutor(1, thread_name_prefix="stage4") if overlap else None
-    # The frame whose stage 4 runs on its thread: the frame, a call that waits for its Result, when it started.
-    in_stage4: tuple[Frame, Callable[[], Result], float] | None = None
+    # The frame in stage 4: its step_poses and then its hand-over to the observers (`finish`) run on stage 4's
+    # thread, so its outputs leave as soon as they are ready, even while the loop waits for the next frame.
+    in_stage4: Future | None = None
     try:
         frames = iter(source) if getattr(source, "latest_only", False) else read_ahead(source, max_pending)
         while True:
@@ -298,19 +300,19 @@ def run_loop(
             except Exception as e:  # reported once the frame before it has left, so that frames leave in order
                 rocks = e
             if in_stage4 is not None:
-                # Cleared first: an interrupt while it finishes must not have the `finally` finish it again.
+                # Cleared first: an interrupt while it finishes must not have the `finally` wait for it again.
                 previous, in_stage4 = in_stage4, None
-                finish(*previous)
+                previous.result()  # `finish` reports a failure itself: this only waits (and holds the loop back)
             if isinstance(rocks, Exception):
                 failed(frame, rocks)
                 continue
             if before_poses is not None:
                 before_poses()
-            in_stage4 = (frame, stage4.submit(pipeline.step_poses, rocks, frame_params).result, t1)
+            in_stage4 = stage4.submit(finish, frame, partial(pipeline.step_poses, rocks, frame_params), t1)
     finally:
         # Also when the source fails part way (a truncated recording): the frame in stage 4 is still observed.
         if in_stage4 is not None:
-            finish(*in_stage4)
+            in_stage4.result()
         if stage4 is not None:
             stage4.shutdown(wait=True)
         for worker in workers:

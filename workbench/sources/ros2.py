@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.frames import Frame
+from pipeline.frames import CameraFrame, Frame
 from pipeline.rig import Rig
 from workbench.ros import messages as m
 from workbench.ros.dds import LATCHED, SENSOR_DATA, Participant, QosProfile, RawReader, Waiter
@@ -106,6 +106,7 @@ class Ros2Source:
         self.name = f"ROS 2 domain {participant.domain} ({where})"
         self.stats = LiveStats()
         self.disagreements: list[str] = []
+        self._compared = False  # whether the network's cameras were compared with the rig's
         self._skip = SkipLog(self.stats.bag, self.name, log)
         self._T_aux_cams: dict[str, np.ndarray] | None = None
         if camera_calibration is not None:
@@ -116,19 +117,23 @@ class Ros2Source:
         self._stamps: dict[int, int] = {}
         self._arrivals: dict[int, float] = {}
         self._visited: deque[np.ndarray] = deque()
+        # The newest complete frame not yet taken: its captures (decoded when taken), joints and arrival time.
         self._latest: tuple[tuple[Capture, ...], np.ndarray, float] | None = None
+        self._started = 0.0
         self._ready = threading.Condition()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._make_readers()
+        self._readers: list[tuple[RawReader, str, str]] = []
+        self.streams: dict[tuple[str, str], StreamHealth] = {}
 
     # -- subscriptions
 
-    def _make_readers(self) -> None:
-        """`_readers`: (reader, camera, kind) for every subscription; `streams`: the health of each input stream."""
+    def subscribe(self) -> None:
+        """Subscribe to every input (done when iteration starts, not before: what arrives while the run still sets
+        up would only wait in the readers' short histories, and a player waits for these subscriptions)."""
+        if self._readers:
+            return
         p = self.participant
-        self._readers: list[tuple[RawReader, str, str]] = []
-        self.streams: dict[tuple[str, str], StreamHealth] = {}
 
         def subscribe(topic: str, msgtype: str, camera: str, kind: str, qos: QosProfile = SENSOR_DATA) -> None:
             self._readers.append((p.reader(topic, msgtype, qos), camera, kind))
@@ -233,10 +238,11 @@ class Ros2Source:
     # -- the consumer's side
 
     def __iter__(self) -> Iterator[Frame]:
+        self.subscribe()
         self._stop.clear()
+        self._started = last_frame = time.monotonic()
         self._thread = threading.Thread(target=self._receive, name="ros2-source", daemon=True)
         self._thread.start()
-        started = last_frame = time.monotonic()
         try:
             while not self._stop.is_set():
                 with self._ready:
@@ -248,10 +254,16 @@ class Ros2Source:
                         log.info("%s: no frame for %.1f s: the run ends", self.name, idle_s)
                         return
                     continue
+                # Decoded when taken, not as received: a frame dropped later would have cost the cores its decoding.
                 captures, q, arrived = item
-                if (frame := self._frame(captures, q, arrived, started)) is not None:
-                    last_frame = time.monotonic()
-                    yield frame
+                if (cameras := self._decode(captures)) is None:
+                    continue
+                stamp = captures[0].stamp
+                index = self.stats.frames
+                self.stats.frames += 1
+                self._stamps[index], self._arrivals[index] = stamp, arrived
+                last_frame = time.monotonic()
+                yield Frame(index=index, stamp=stamp / 1e9, cameras=cameras, q=q)
         finally:
             self.stop()
 
@@ -263,9 +275,10 @@ class Ros2Source:
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
 
-    def _frame(self, captures: tuple[Capture, ...], q: np.ndarray, arrived: float, started: float) -> Frame | None:
-        """The synchronised set decoded into the next Frame; None (warned, counted) where it cannot be used."""
-        T_aux_cams = self._extrinsics(captures, started)
+    def _decode(self, captures: tuple[Capture, ...]) -> tuple[CameraFrame, ...] | None:
+        """The synchronised captures decoded into a frame's cameras; None (warned, counted) where they cannot be
+        used. At the first frame, where the network and the rig disagree is reported."""
+        T_aux_cams = self._extrinsics(captures)
         if T_aux_cams is None:
             return None
         try:
@@ -273,19 +286,16 @@ class Ros2Source:
         except Unusable as e:
             self._skip(e.reason, e.detail)
             return None
-        index = self.stats.frames
-        if index == 0:
+        if not self._compared:
+            self._compared = True
             for capture in captures:
                 info = m.decode_camera_info(capture.info.msg)
                 for message in rig_disagreements(self.rig, capture.camera, T_aux_cams[capture.camera], info, "network"):
                     self.disagreements.append(message)
                     log.warning("%s: %s (the network's is used)", self.name, message)
-        self.stats.frames += 1
-        self._stamps[index] = captures[0].stamp
-        self._arrivals[index] = arrived
-        return Frame(index=index, stamp=captures[0].stamp / 1e9, cameras=cameras, q=q)
+        return cameras
 
-    def _extrinsics(self, captures: tuple[Capture, ...], started: float) -> dict[str, np.ndarray] | None:
+    def _extrinsics(self, captures: tuple[Capture, ...]) -> dict[str, np.ndarray] | None:
         """camera -> T_aux_cam, decided at the first frame (see the module doc); None while /tf_static is waited
         for, or where no source gives a camera's pose (skipped, counted)."""
         if self._T_aux_cams is not None:
@@ -295,7 +305,7 @@ class Ros2Source:
         if all(T is not None for T in from_tf.values()):
             self._T_aux_cams = {c: T for c, T in from_tf.items() if T is not None}
             return self._T_aux_cams
-        if time.monotonic() - started < TF_WAIT_S:
+        if time.monotonic() - self._started < TF_WAIT_S:
             self._skip(f"frame before {self.topic_map.tf_static} arrived", captures[0].colour.where)
             return None
         specs = {c: self.rig.camera(c) if c in self.rig.camera_names else None for c in frames}
@@ -330,6 +340,8 @@ class Ros2Source:
     def summary_lines(self) -> list[str]:
         s = self.stats
         out = [f"live: {s.frames} frames to the pipeline, {s.dropped} dropped (a newer frame was complete first)"]
+        received = ", ".join(f"{n} {t}" for t, n in sorted(s.bag.messages.items()))
+        out.append(f"live: messages received: {received or 'none'}")
         out += s.bag.lines()[1:]  # the skips by reason (the frame count is the line above)
         out += [f"live: {e}" for e in s.events[-10:]]
         out += [f"the network and the rig disagree: {d}" for d in self.disagreements]

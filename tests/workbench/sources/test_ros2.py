@@ -56,6 +56,7 @@ def live(bags):
     """(source, publisher, publish(i)) on a fresh domain; publish(i) sends synthetic frame i (raw colour, 32FC1)."""
     network = participant(next(_domains), localhost=True)
     source = Ros2Source(network, bags.TM, bags.JOINTS, bags.RIG, stale_after_s=0.5, stop_after_s=4.0)
+    source.subscribe()  # before the first message (iterating would subscribe too late for it)
     publisher = DdsPublisher(network)
 
     def publish(i: int) -> None:
