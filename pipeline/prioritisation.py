@@ -26,6 +26,7 @@ from pipeline.config import PrioritisationParams
 from pipeline.shapes import Float, Float64, Int64, Real, checked
 
 CRITERIA = ("distance", "temporal", "volume", "last_visited")
+RAW_CRITERIA = ("distance_m", "temporal_frames", "volume_m3", "last_visited_m")  # what each is normalised from
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,6 +38,9 @@ class ScoredPose:
     track_id: int
     temporal: int  # t_c in [0, t_max]
     criteria: np.ndarray  # (4,) normalised criteria, in CRITERIA order
+    # (4,) what they were normalised from (RAW_CRITERIA): the distance to the chisel [m], t_c, the rock's volume
+    # [m^3], the distance to the last visited pose [m] (0 before the first visit).
+    raw_criteria: np.ndarray
     score: float
     rank: int  # 0 is the pose to visit first
 
@@ -160,6 +164,7 @@ class PoseProcessor:
             d_last = np.zeros(len(poses))
         else:
             d_last = np.linalg.norm(positions - self.last_visited_base, axis=1)
+        raw = np.stack([d_eef, temporal.astype(np.float64), volume, d_last], axis=1).reshape(-1, 4)
         criteria = np.stack(
             [normalise(1.0 / (d_eef + params.distance_epsilon_m)), normalise(temporal), normalise(volume),
              normalise(d_last)],
@@ -170,6 +175,8 @@ class PoseProcessor:
         rank = np.empty(len(poses), np.int64)
         rank[order] = np.arange(len(poses))
         return tuple(
-            ScoredPose(poses[i], q[i], int(track_ids[i]), int(temporal[i]), criteria[i], float(scores[i]), int(rank[i]))
+            ScoredPose(
+                poses[i], q[i], int(track_ids[i]), int(temporal[i]), criteria[i], raw[i], float(scores[i]), int(rank[i])
+            )
             for i in order
         )

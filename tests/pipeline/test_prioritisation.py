@@ -94,6 +94,17 @@ def test_volume_and_last_visited_change_the_ranking():
         processor.visited(np.array([np.nan, 0.0, 0.0]))
 
 
+def test_raw_criteria_are_what_the_normalised_ones_come_from():
+    poses = [pose(2.0, volume=0.001), pose(2.5, volume=0.05)]
+    eef = np.array([2.0, 0.0, 1.5])
+    processor = PoseProcessor()
+    processor.visited(np.array([2.5, 0.0, 0.5]))
+    ranked = sorted(processor.process(poses, np.zeros((2, 4)), eef, PARAMS), key=lambda p: p.pose.proto.rock_volume_m3)
+    np.testing.assert_allclose(ranked[0].raw_criteria, [1.0, 0, 0.001, 0.5])
+    np.testing.assert_allclose(ranked[1].raw_criteria, [np.hypot(0.5, 1.0), 0, 0.05, 0.0])
+    assert ranked[0].criteria[0] == 1.0 and ranked[1].criteria[0] == 0.0  # nearer, higher
+
+
 def test_temporal_criterion_prefers_the_stable_pose():
     only_temporal = PrioritisationParams(lambda_distance=0, lambda_volume=0, lambda_last_visited=0)
     processor = PoseProcessor()

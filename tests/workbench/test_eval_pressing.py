@@ -110,7 +110,7 @@ def test_reached_pose_turns_the_axis_in_the_arm_plane():
 
 def test_visit_order_best_first_then_away_from_the_last_visit():
     def scored(position, volume, rank):
-        return ScoredPose(_pose(position, volume=volume), np.zeros(4), rank, 5, np.zeros(4), 0.0, rank)
+        return ScoredPose(_pose(position, volume=volume), np.zeros(4), rank, 5, np.zeros(4), np.zeros(4), 0.0, rank)
 
     big = scored([2.0, 0.0, 0.6], 0.05, 0)
     near_big = scored([2.05, 0.0, 0.6], 0.01, 1)

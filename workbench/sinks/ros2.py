@@ -3,8 +3,9 @@ collision avoidance, each with the input frame's stamp and in the machine's base
 
 - `POSES_TOPIC` (geometry_msgs/PoseArray): the ranked poses, best first; each pose's z axis is the strike direction.
 - `SCORES_TOPIC` (sensor_msgs/PointCloud2 used as a table, one float64 point per pose in the PoseArray's order):
-  fields `SCORE_FIELDS`: the position, the rank, the score, the four normalised criteria (`CRITERIA` of
-  pipeline/prioritisation.py), the track, the rock and `from_image` (1 for a pose of the image branch's rocks).
+  fields `SCORE_FIELDS`: the position, the rank, the score, the four criteria normalised (`CRITERIA` of
+  pipeline/prioritisation.py) and raw (`RAW_CRITERIA`: metres, frames, cubic metres, metres), the track, the rock
+  and `from_image` (1 for a pose of the image branch's rocks).
 - `CLOUD_TOPIC` (sensor_msgs/PointCloud2, float32 x y z): the robot-free cloud.
 - `STATUS_TOPIC` (diagnostic_msgs/DiagnosticArray), every frame and at least once a second: the pipeline's status
   (frames, rate, drops, latency, the last frame's warnings) and, with a live source, one status per input stream
@@ -26,7 +27,7 @@ import numpy as np
 
 from pipeline.frames import Frame, Result
 from pipeline.geometry import transform_points
-from pipeline.prioritisation import CRITERIA
+from pipeline.prioritisation import CRITERIA, RAW_CRITERIA
 from workbench.live.loop import STEADY_WARMUP
 from workbench.ros import messages as m
 from workbench.ros.dds import Participant, QosProfile
@@ -34,7 +35,7 @@ from workbench.sinks.bag import CLOUD_TOPIC, POSES_TOPIC
 
 SCORES_TOPIC = "/workbench/pose_scores"
 STATUS_TOPIC = "/workbench/status"
-SCORE_FIELDS = ("x", "y", "z", "rank", "score", *CRITERIA, "track_id", "rock_id", "from_image")
+SCORE_FIELDS = ("x", "y", "z", "rank", "score", *CRITERIA, *RAW_CRITERIA, "track_id", "rock_id", "from_image")
 POSES_QOS = QosProfile(reliable=True, depth=10)
 CLOUD_QOS = QosProfile(reliable=True, depth=2)
 STATUS_QOS = QosProfile(reliable=True, depth=1, transient_local=True)
@@ -83,7 +84,9 @@ class Ros2Sink:
         columns = {"x": positions[:, 0], "y": positions[:, 1], "z": positions[:, 2]}
         columns |= {"rank": [p.rank for p in poses], "score": [p.score for p in poses]}
         criteria = np.array([p.criteria for p in poses], np.float64).reshape(-1, len(CRITERIA))
+        raw = np.array([p.raw_criteria for p in poses], np.float64).reshape(-1, len(RAW_CRITERIA))
         columns |= {name: criteria[:, j] for j, name in enumerate(CRITERIA)}
+        columns |= {name: raw[:, j] for j, name in enumerate(RAW_CRITERIA)}
         columns |= {"track_id": [p.track_id for p in poses], "rock_id": [p.pose.proto.rock_id for p in poses]}
         columns["from_image"] = [float(p.pose.proto.source == "img") for p in poses]
         cloud_base = transform_points(result.T_base_aux, result.cloud_scene_aux).astype(np.float32)

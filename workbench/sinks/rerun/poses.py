@@ -3,12 +3,17 @@
 Entity layout (base frame = world):
     world/poses/clusters/<source>   Points3D of the source's rock points coloured by normal cluster (noise grey)
     world/poses/proto               Arrows3D along each proto pose's mean normal (grey)
-    world/poses/candidates          Arrows3D of the poses that passed both angle filters, before merging (white)
+    world/poses/candidates          Arrows3D of the poses that passed both angle filters, before merging (white),
+                                    with per pose its source, rock and roll / pitch / yaw [deg] (CandidatePose)
     world/poses/ranked              Arrows3D of the output poses along their strike axes, ending at the pose: colour
                                     by score (blue low -> yellow high, over the frame's poses), opacity by temporal
                                     consistency (faint when new, opaque at t_max, the paper's shading), label
-                                    "#rank score"
+                                    "#rank score"; with per pose (RankedPose, in the selection panel on hover) its
+                                    rank, score, track, source, rock and each criterion normalised (CRITERIA)
+                                    and raw (RAW_CRITERIA: distance_m, temporal_frames, volume_m3,
+                                    last_visited_m)
     world/poses/best                the top-ranked pose, drawn larger
+    poses/best/<criterion>          the best pose's score and normalised criteria over time (one series each)
     poses/<count>                   per-frame counts: output, proto, soft/hard rejected, redundant, unreachable
 """
 
@@ -17,9 +22,11 @@ from __future__ import annotations
 import colorsys
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 
 from pipeline.frames import Result
+from pipeline.prioritisation import CRITERIA, RAW_CRITERIA
 
 ARROW_LENGTH_M = 0.25
 MAX_CLUSTER_POINTS = 20_000
@@ -77,6 +84,17 @@ def log_poses(rec: rr.RecordingStream, result: Result, t_max: int, known_series:
             colors=CANDIDATE_COLOUR,
             radii=0.004,
         ),
+        rr.DynamicArchetype(
+            "CandidatePose",
+            components={
+                "source": pa.array([p.proto.source for p in candidates], pa.string()),
+                "rock_id": pa.array([p.proto.rock_id for p in candidates], pa.int64()),
+                **{
+                    f"{angle}_deg": pa.array([np.degrees(getattr(p, angle)) for p in candidates], pa.float64())
+                    for angle in ("roll", "pitch", "yaw")
+                },
+            },
+        ),
     )
     ranked = result.poses
     colours = score_colours(np.array([p.score for p in ranked]), np.array([p.temporal for p in ranked]), t_max)
@@ -89,6 +107,7 @@ def log_poses(rec: rr.RecordingStream, result: Result, t_max: int, known_series:
             radii=0.008,
             labels=[f"#{p.rank} {p.score:.2f}" for p in ranked],
         ),
+        rr.DynamicArchetype("RankedPose", components=pose_details(ranked)),
     )
     best = ranked[:1]
     rec.log(
@@ -100,8 +119,31 @@ def log_poses(rec: rr.RecordingStream, result: Result, t_max: int, known_series:
             radii=0.016,
         ),
     )
+    if best:
+        for name, value in zip(("score", *CRITERIA), (best[0].score, *best[0].criteria), strict=True):
+            series = f"best/{name}"
+            if series not in known_series:
+                rec.log(f"poses/{series}", rr.SeriesLines(names=f"best pose: {name}"), static=True)
+                known_series.add(series)
+            rec.log(f"poses/{series}", rr.Scalars(float(value)))
     for name, count in result.pose_counts.items():
         if name not in known_series:
             rec.log(f"poses/{name}", rr.SeriesLines(names=name), static=True)
             known_series.add(name)
         rec.log(f"poses/{name}", rr.Scalars(float(count)))
+
+
+def pose_details(ranked: tuple) -> dict[str, pa.Array]:
+    """Per ranked pose what decided its rank: rank, score, track, source, rock, and each criterion normalised and
+    raw (RAW_CRITERIA), as the RankedPose components (typed, so that a frame without poses clears them too)."""
+    details = {
+        "rank": pa.array([p.rank for p in ranked], pa.int64()),
+        "score": pa.array([p.score for p in ranked], pa.float64()),
+        "track_id": pa.array([p.track_id for p in ranked], pa.int64()),
+        "source": pa.array([p.pose.proto.source for p in ranked], pa.string()),
+        "rock_id": pa.array([p.pose.proto.rock_id for p in ranked], pa.int64()),
+    }
+    for j, (name, raw) in enumerate(zip(CRITERIA, RAW_CRITERIA, strict=True)):
+        details[name] = pa.array([float(p.criteria[j]) for p in ranked], pa.float64())
+        details[raw] = pa.array([float(p.raw_criteria[j]) for p in ranked], pa.float64())
+    return details

@@ -40,8 +40,8 @@ def stage4_result(n_cluster_points: int = 4) -> Result:
     clusters = NormalClusters("pcl", points, np.tile([0.0, 0.0, 1.0], (n_cluster_points, 1)), labels)
     generated = GeneratedPoses(clusters, (high.proto, low.proto), (high, low), soft_rejected=1, hard_rejected=0)
     ranked = (
-        ScoredPose(high, np.zeros(4), 0, T_MAX, np.zeros(4), 0.9, 0),
-        ScoredPose(low, np.zeros(4), 1, 0, np.zeros(4), 0.2, 1),
+        ScoredPose(high, np.zeros(4), 0, T_MAX, np.array([1.0, 1, 0, 0]), np.array([1.2, T_MAX, 0.01, 0]), 0.9, 0),
+        ScoredPose(low, np.zeros(4), 1, 0, np.array([0.0, 0, 1, 0]), np.array([2.5, 0, 0.04, 0]), 0.2, 1),
     )
     return result_without_clouds(
         generated_poses={"pcl": generated},
@@ -86,6 +86,21 @@ def test_ranked_poses_end_at_the_pose_coloured_by_score_and_faded_when_new(
     # Highest score: hue 0.16 (yellow), opaque at t_max; lowest: hue 0.66 (blue), alpha 0.25 when new. By hand, with
     # saturation 0.85 and value 1: hsv(0.16) = (1, 1 - 0.85 * 0.04, 0.15), hsv(0.66) = (0.15, 1 - 0.85 * 0.96, 1).
     assert ranked["Arrows3D:colors"] == [rgba(255, 246, 38, 255), rgba(38, 47, 255, 64)]
+
+
+def test_each_ranked_pose_carries_its_rank_score_source_rock_and_criteria_raw_and_normalised(
+    tmp_path: Path, logged_values: Callable[..., dict[str, list]]
+) -> None:
+    values = logged_values(log_frames([stage4_result(), stage4_result()], tmp_path / "criteria.rrd"))
+    ranked = the_only({"x": values["/world/poses/ranked"][:1]}, "x")
+    details = {name.split(":")[-1]: v for name, v in ranked.items() if not name.startswith("Arrows3D")}
+    assert details["rank"] == [0, 1] and details["score"] == [0.9, 0.2] and details["rock_id"] == [1, 2]
+    assert details["source"] == ["pcl", "pcl"] and details["track_id"] == [0, 1]
+    assert details["distance"] == [1.0, 0.0] and details["volume"] == [0.0, 1.0]
+    assert details["distance_m"] == [1.2, 2.5] and details["temporal_frames"] == [T_MAX, 0]
+    # The best pose's score and criteria as time series: one value per frame.
+    assert [row["Scalars:scalars"][0] for row in values["/poses/best/score"]] == [[0.9], [0.9]]
+    assert [row["Scalars:scalars"][0] for row in values["/poses/best/distance"]] == [[1.0], [1.0]]
 
 
 def test_best_pose_is_the_top_ranked_drawn_larger_in_red(
@@ -145,9 +160,11 @@ def test_counts_are_logged_every_frame_and_their_series_declared_once(
     values = logged_values(rrd)
     assert [row["Scalars:scalars"] for row in values["/poses/output"]] == [[[2.0]], [[0.0]]]
     assert [row["Scalars:scalars"] for row in values["/poses/soft_rejected"]] == [[[1.0]]]
-    assert known == {"output", "proto", "soft_rejected"}
+    best = {f"best/{name}" for name in ("score", "distance", "temporal", "volume", "last_visited")}
+    assert known == {"output", "proto", "soft_rejected"} | best
     static = [c.entity_path for c in RrdReader(rrd).store().stream().to_chunks() if c.is_static]
-    assert sorted(p for p in static if p.startswith("/poses/")) == ["/poses/proto", "/poses/soft_rejected"]
+    declared = ["/poses/proto", "/poses/soft_rejected", *(f"/poses/{b}" for b in best)]
+    assert sorted(p for p in static if p.startswith("/poses/")) == sorted(declared)
 
 
 def test_a_frame_without_poses_clears_the_arrows(tmp_path: Path, logged_values: Callable[..., dict[str, list]]) -> None:
@@ -156,6 +173,8 @@ def test_a_frame_without_poses_clears_the_arrows(tmp_path: Path, logged_values: 
     for path in ("/world/poses/ranked", "/world/poses/best", "/world/poses/proto", "/world/poses/candidates"):
         first, second = values[path]
         assert len(first["Arrows3D:vectors"][0]) > 0 and second["Arrows3D:vectors"] == [[]], path
+    first, second = values["/world/poses/ranked"]
+    assert first["RankedPose:rank"] == [[0, 1]] and second["RankedPose:rank"] == [[]]  # no stale details
 
 
 @pytest.mark.parametrize(("temporal", "alpha"), [(0, 64), (T_MAX // 2, 153), (T_MAX, 255), (2 * T_MAX, 255)])
