@@ -117,6 +117,8 @@ class CalibrationApp:
         self._loss_lines: list[str] = []
         self.camera_names = tuple(session.cameras.T_aux_cams)
         self._live_images: dict[str, np.ndarray] = {}
+        self._best_pose_base: np.ndarray | None = None  # the newest frame's best pose, for "mark visited"
+        self._visited: list[np.ndarray] = []
         self._build_gui()
         self._urdf = self._load_urdf(urdf_path)
         self._cloud = None
@@ -166,6 +168,9 @@ class CalibrationApp:
                 self.gui_tunables[t.path] = handle
                 handle.on_update(lambda ev, path=t.path: self.set_tunable(path, ev.target.value))
             self.gui_tuning_status = gui.add_markdown("")
+            self.gui_mark_visited = gui.add_button(
+                "Mark the best pose visited", hint="as a controller reports a strike: lambda_4 then favours others"
+            )
             self.gui_params_save = gui.add_button("Save parameters file")
             self.gui_params_load = gui.add_button("Load parameters file")
             self.gui_params_reset = gui.add_button("Reset to defaults")
@@ -187,6 +192,7 @@ class CalibrationApp:
         self.gui_roi_y.on_update(lambda _: self.roi_from_sliders())
         self.gui_roi_pick.on_click(lambda _: self.start_roi_pick())
         self.gui_roi_save.on_click(lambda _: self.save_params(self.gui_roi_status))
+        self.gui_mark_visited.on_click(lambda _: self.mark_best_visited())
         self.gui_params_save.on_click(lambda _: self.save_params(self.gui_tuning_status))
         self.gui_params_load.on_click(lambda _: self.load_params())
         self.gui_params_reset.on_click(lambda _: self.reset_params())
@@ -495,8 +501,26 @@ class CalibrationApp:
             q = np.asarray(q, float) + np.asarray(self.session.calibration.joint_offsets)
             self._urdf.update_cfg(q[self._urdf_order])
 
+    def mark_best_visited(self) -> None:
+        """Queue the best pose of the newest frame as visited (`take_visited` hands it to the pipeline)."""
+        with self._lock:
+            best = self._best_pose_base
+            if best is not None:
+                self._visited.append(best.copy())
+        where = "" if best is None else ", ".join(f"{v:.2f}" for v in best)
+        self.gui_tuning_status.content = "no pose to mark yet" if best is None else f"marked visited: ({where}) m"
+
+    def take_visited(self, frame=None) -> list[np.ndarray]:
+        """The poses marked visited since the last call (base frame), oldest first."""
+        with self._lock:
+            out, self._visited = self._visited, []
+        return out
+
     def observe(self, frame, result) -> None:
         """Live-loop observer: the robot at the frame's q, the fused cloud, the newest images (rate limited)."""
+        best = next((p.pose.position_base for p in result.poses if p.rank == 0), None)
+        with self._lock:
+            self._best_pose_base = None if best is None else np.asarray(best, np.float64)
         now = time.monotonic()
         if now - self._last_scene_update < SCENE_UPDATE_PERIOD_S:
             return

@@ -162,6 +162,7 @@ class Result:
     segmentation_details: dict = field(default_factory=dict)  # plug-in source -> its SourceRocks.details
     generated_poses: dict = field(default_factory=dict)  # source -> GeneratedPoses: normal clusters, proto, candidates
     poses: tuple = ()  # tuple[ScoredPose, ...]: the output, reachable, best first
+    last_visited_base: np.ndarray | None = None  # (3,) the last pose a controller reported visited, None before
     pose_counts: dict[str, int] = field(
         default_factory=dict
     )  # proto, soft/hard_rejected, redundant, unreachable, output

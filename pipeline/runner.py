@@ -349,6 +349,7 @@ class Pipeline:
             rocks_result,
             generated_poses=generated,
             poses=poses,
+            last_visited_base=None if processor.last_visited_base is None else processor.last_visited_base.copy(),
             pose_counts=pose_counts,
             timings_s=timings,
             output_latency_s=latency,

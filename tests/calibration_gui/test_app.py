@@ -213,7 +213,8 @@ def test_live_scene_shows_robot_and_cloud(robot, tmp_path):
     application = start(session, ParamStore(), AppFiles(), urdf_path=robot.urdf_path, port=0)
     try:
         frame = SimpleNamespace(q=np.array([0.1, 0.2, -0.3, 0.1]), cameras=[])
-        result = SimpleNamespace(cloud_aux=np.random.default_rng(0).normal(size=(100_000, 3)).astype(np.float32))
+        cloud = np.random.default_rng(0).normal(size=(100_000, 3)).astype(np.float32)
+        result = SimpleNamespace(cloud_aux=cloud, poses=())
         application.observe(frame, result)
         assert len(application._cloud.points) <= 60_000
         nodes = application.server.scene._handle_from_node_name
@@ -222,5 +223,27 @@ def test_live_scene_shows_robot_and_cloud(robot, tmp_path):
         assert not nodes["/cloud"].visible and not any(h.visible for n, h in nodes.items() if n.startswith("/robot/"))
         application.on_image_click(3.0, 4.0)  # no captures: nothing to click on, said so
         assert "No stored captures" in application.gui_kp_status.content
+    finally:
+        application.server.stop()
+
+
+def test_mark_visited_hands_the_newest_best_pose_over_once(robot):
+    T_base_aux, _, cams = _rig()
+    session = KeypointSession(robot, KeypointModel.from_robot(robot), cams, RobotCalibration(T_base_aux), [])
+    application = start(session, ParamStore(), AppFiles(), port=0)
+    try:
+        application.mark_best_visited()
+        assert application.take_visited() == [] and "no pose" in application.gui_tuning_status.content
+
+        def ranked(rank, x):
+            return SimpleNamespace(rank=rank, pose=SimpleNamespace(position_base=np.array([x, 0.2, 0.3])))
+
+        frame = SimpleNamespace(q=np.zeros(4), cameras=[])
+        result = SimpleNamespace(cloud_aux=np.zeros((0, 3), np.float32), poses=(ranked(1, 9.0), ranked(0, 1.5)))
+        application.observe(frame, result)
+        application.mark_best_visited()
+        (visited,) = application.take_visited()
+        np.testing.assert_allclose(visited, [1.5, 0.2, 0.3])
+        assert application.take_visited() == [] and "1.50, 0.20, 0.30" in application.gui_tuning_status.content
     finally:
         application.server.stop()

@@ -7,6 +7,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from rerun.chunk import RrdReader
@@ -89,3 +90,19 @@ def test_image_branch_is_logged_with_each_mask_set(tmp_path):
 def test_resolved_parameters_are_written_next_to_the_recording(rocks7_rrd):
     params = yaml.safe_load(rocks7_rrd.with_suffix(".params.yaml").read_text())
     assert params["acquisition"]["stride"] == 2
+
+
+def test_the_strike_cycles_strikes_reach_the_pipeline_as_visited_poses(tmp_path, logged_values):
+    """The simulated controller's strike (frame 18 of strike-cycle-1) reaches `Pipeline.pose_visited` through the
+    run, and the recording shows the visited pose from that frame on."""
+    from workbench.sim.source import SimSource
+
+    ((strike_frame, struck),) = SimSource("strike-cycle-1", 21).strikes.items()
+    rrd = tmp_path / "strike.rrd"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert run(SourceArgs(scenario="strike-cycle-1", frames=21), rrd=rrd) == 0
+    rows = logged_values(rrd)["/world/poses/last_visited"]
+    points = [row["Points3D:positions"][0] for row in rows]
+    assert all(p == [] for p in points[:strike_frame]) and len(points) == 21
+    for p in points[strike_frame:]:
+        np.testing.assert_allclose(p, [struck], atol=1e-6)

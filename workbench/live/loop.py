@@ -210,7 +210,7 @@ def run_loop(
     observers: Iterable[Observer] = (),
     max_pending: int = 2,
     overlap: bool = True,
-    before_poses: Callable[[], None] | None = None,
+    before_poses: Callable[[Frame], None] | None = None,
 ) -> RunSummary:
     """Step the pipeline on every frame; `params()` is read each frame so a GUI can swap parameters live.
 
@@ -218,8 +218,8 @@ def run_loop(
     asked, and reading ahead would only queue older ones), and each observer runs on its own `ThreadedObserver`,
     with at most `max_pending` frames queued on either side; the loop returns once every frame has been observed.
     A frame the pipeline or an observer cannot handle is reported, counted as failed and skipped: the loop keeps
-    going. `before_poses()` is called before each frame's stage 4, when no other stage 4 runs: where state that
-    stage reads (a visited pose) may change.
+    going. `before_poses(frame)` is called before each frame's stage 4, when no other stage 4 runs: where state
+    that stage reads (a visited pose) may change.
 
     With `overlap`, stage 4 of each frame runs on a thread of its own beside stages 1-3 of the next. Frames still
     leave in order, each with the Result `Pipeline.step` gives it: stage 4 of frame t needs nothing of stages 1-3 of
@@ -291,7 +291,7 @@ def run_loop(
             frame_params = params()
             if stage4 is None:
                 if before_poses is not None:
-                    before_poses()
+                    before_poses(frame)
                 finish(frame, partial(pipeline.step, frame, frame_params), t1)
                 continue
             rocks: RocksStep | Exception
@@ -307,7 +307,7 @@ def run_loop(
                 failed(frame, rocks)
                 continue
             if before_poses is not None:
-                before_poses()
+                before_poses(frame)
             in_stage4 = stage4.submit(finish, frame, partial(pipeline.step_poses, rocks, frame_params), t1)
     finally:
         # Also when the source fails part way (a truncated recording): the frame in stage 4 is still observed.

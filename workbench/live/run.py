@@ -10,6 +10,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from pipeline.config import PipelineParams, load_robot_calibration
+from pipeline.frames import Frame
 from pipeline.rig import Rig
 from workbench.files import write_yaml_atomic
 from workbench.live.loop import run_loop
@@ -121,11 +122,13 @@ def run_live(
         # Each observer runs on a thread beside the pipeline (run_loop), the sink's work in its process: the loop's
         # rate is that of the slowest.
         sink_cpu_start = sink.cpu_s()
-        before_poses = None
-        if (take_visited := getattr(frame_source, "take_visited", None)) is not None:
+        # Who reports visited poses: the source (a machine's controller on ROS 2 or in a bag, the simulator's
+        # strike cycle) and the app's "mark visited".
+        reporters = [r for r in (getattr(frame_source, "take_visited", None), app and app.take_visited) if r]
 
-            def before_poses() -> None:  # the controller's visited poses, from the live source
-                for position_base in take_visited():
+        def before_poses(frame: Frame) -> None:
+            for take_visited in reporters:
+                for position_base in take_visited(frame):
                     pipeline.pose_visited(position_base)
 
         try:

@@ -31,6 +31,7 @@ CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 JOINT_STATE = "sensor_msgs/msg/JointState"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 POSE_ARRAY = "geometry_msgs/msg/PoseArray"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
 DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 IMAGE_TYPES = (IMAGE, COMPRESSED_IMAGE)
@@ -249,6 +250,15 @@ def decode_pose_array(msg: object) -> tuple[np.ndarray, np.ndarray]:
     quats = np.array([[p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w] for p in poses])
     rotations = Rotation.from_quat(quats).as_matrix() if len(poses) else np.zeros((0, 3, 3))
     return positions, rotations
+
+
+def decode_position(msg: object) -> np.ndarray:
+    """(3,) float64 position of a `geometry_msgs/PoseStamped`, checked finite."""
+    p = msg.pose.position  # type: ignore[attr-defined]
+    position = np.array([p.x, p.y, p.z], np.float64)
+    if not np.all(np.isfinite(position)):
+        raise MessageError(f"non-finite position {position}")
+    return position
 
 
 def decode_point_cloud(msg: object) -> np.ndarray:

@@ -11,6 +11,7 @@ A topic map file (YAML or TOML) overrides some of them; keys left out keep the r
       right: {...}          # a camera given without topics gets the wrapper's names under /<name>/zed_node/
     joint_states: /joint_states
     joint_names: [...]      # default: the machine description's four joints
+    pose_visited: /workbench/pose_visited   # PoseStamped in the base frame: where the controller struck (optional)
     tf_static: /tf_static
     aux_frame: aux          # the frame the cameras' extrinsics are expressed in
     camera_tolerance_s: 0.02    # the cameras' captures are paired when their stamps are this close
@@ -43,13 +44,14 @@ class TopicMap:
     cameras: dict[str, CameraTopics]
     joint_states: str = "/joint_states"
     joint_names: tuple[str, ...] | None = None  # None: the machine description's
+    pose_visited: str = "/workbench/pose_visited"
     tf_static: str = "/tf_static"
     aux_frame: str = "aux"
     camera_tolerance_s: float = 0.02
     joint_max_gap_s: float = 0.25
 
 
-_TOPIC_MAP_KEYS = {"cameras", "joint_states", "joint_names", "tf_static", "aux_frame"}
+_TOPIC_MAP_KEYS = {"cameras", "joint_states", "joint_names", "tf_static", "aux_frame", "pose_visited"}
 _TOPIC_MAP_KEYS |= {"camera_tolerance_s", "joint_max_gap_s"}
 _CAMERA_KEYS = {"colour", "depth", "camera_info"}
 
@@ -78,6 +80,7 @@ def topic_map_from_dict(data: dict[str, Any], base: TopicMap, where: str = "topi
     if unknown := set(data) - _TOPIC_MAP_KEYS:
         raise BagError(f"{where}: unknown keys {sorted(unknown)} (known: {sorted(_TOPIC_MAP_KEYS)})")
     kwargs: dict[str, Any] = {"cameras": base.cameras, "joint_states": base.joint_states, "tf_static": base.tf_static}
+    kwargs["pose_visited"] = base.pose_visited
     if "cameras" in data:
         cameras = data["cameras"]
         if not isinstance(cameras, dict) or not cameras:
@@ -91,7 +94,7 @@ def topic_map_from_dict(data: dict[str, Any], base: TopicMap, where: str = "topi
             kwargs["cameras"][str(name)] = CameraTopics(
                 **{k: str(topics.get(k, getattr(default, k))) for k in ("colour", "depth", "camera_info")}
             )
-    for key in ("joint_states", "tf_static", "aux_frame"):
+    for key in ("joint_states", "tf_static", "aux_frame", "pose_visited"):
         if key in data:
             kwargs[key] = str(data[key])
     if "joint_names" in data:

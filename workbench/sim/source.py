@@ -141,12 +141,17 @@ class RobotPoser:
         return out
 
 
+STRIKE_TOLERANCE_M = 0.005  # the chisel tip this close to a rock's top has struck it
+
+
 class SimSource:
     """Frames of a named scenario on a rig (default: the lab), deterministic for (scenario, seed, rig, rocks); each
     frame is rendered on demand.
 
     `rock_family` overrides the scenario's (its `:FAMILY` suffix); `rock_meshes`, a folder of STL/OBJ/PLY files,
-    replaces the procedural rocks with those meshes (`workbench.sim.rocks.MeshRocks`).
+    replaces the procedural rocks with those meshes (`workbench.sim.rocks.MeshRocks`). In `strike-cycle`, the
+    simulated controller reports each rock top it strikes (`strikes`, `take_visited`), as a machine's controller
+    reports the poses it visited.
     """
 
     def __init__(
@@ -186,6 +191,9 @@ class SimSource:
         self.renderer = Renderer(self.cameras, static, Lighting.random(rng))
         self.poser = RobotPoser(self.robot)
         self.q_true = self._trajectory()
+        # frame index -> the point the chisel tip reached at that frame (base frame), at the first frame on it.
+        self.strikes: dict[int, np.ndarray] = self._strikes() if self.scenario.motion == "strike-cycle" else {}
+        self._visited_upto = -1
         self._encoder_noise = rng.normal(0.0, ENCODER_NOISE_RAD, self.q_true.shape)
         self._render_seed = int(rng.integers(2**31))
         self._rock_truth = tuple(r.truth() for r in self.rocks)
@@ -196,9 +204,32 @@ class SimSource:
             centre_top = np.asarray(self.rig.grate.T_base_grizzly, np.float64)[:3, 3]
             return sweep(self.robot, home_q, centre_top, self.rig.grate.size_m, self.n_frames)
         if self.scenario.motion == "strike-cycle":
-            tops = np.array([v[np.argmax(v[:, 2])] for v in (r.vertices_base() for r in self.rocks)]).reshape(-1, 3)
-            return strike_cycle(self.robot, home_q, tops, self.n_frames)
+            return strike_cycle(self.robot, home_q, self._rock_tops(), self.n_frames)
         return parked(home_q, self.n_frames)
+
+    def _rock_tops(self) -> np.ndarray:
+        """(K, 3) each rock's highest vertex in the base frame: what the strike cycle aims at."""
+        return np.array([v[np.argmax(v[:, 2])] for v in (r.vertices_base() for r in self.rocks)]).reshape(-1, 3)
+
+    def _strikes(self) -> dict[int, np.ndarray]:
+        tops, tip = self._rock_tops(), self.robot.link_names[self.robot.tip_index]
+        strikes, touching = {}, False
+        for index, q in enumerate(self.q_true):
+            distances = np.linalg.norm(tops - self.robot.link_poses(q)[tip][:3, 3], axis=1)
+            on_a_rock = len(tops) > 0 and distances.min() < STRIKE_TOLERANCE_M
+            if on_a_rock and not touching:
+                strikes[index] = tops[int(np.argmin(distances))].copy()
+            touching = on_a_rock
+        return strikes
+
+    def take_visited(self, frame: Frame) -> list[np.ndarray]:
+        """The points struck at frames up to `frame` not handed over yet (base frame), oldest first; a frame seen
+        again (the source iterated anew) hands its strikes over again."""
+        if frame.index <= self._visited_upto:
+            self._visited_upto = frame.index - 1
+        out = [p for i, p in sorted(self.strikes.items()) if self._visited_upto < i <= frame.index]
+        self._visited_upto = frame.index
+        return out
 
     def __len__(self) -> int:
         return self.n_frames

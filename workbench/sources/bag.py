@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -158,6 +159,9 @@ class BagSource:
                 self.roles[topic] = (camera, kind)
         joints = self._resolve(reader, self.topic_map.joint_states, "joint states", (m.JOINT_STATE,))
         self.roles[joints] = ("", "joints")
+        visited = reader.topics.get(self.topic_map.pose_visited)
+        if visited is not None and visited.msgtype == m.POSE_STAMPED and visited.msgcount > 0:
+            self.roles[self.topic_map.pose_visited] = ("", "visited")  # optional: the controller's reports
 
     def _check_first_messages(self, reader: AnyReader) -> dict[str, str]:
         """Decode every topic's first message: a problem there is a problem with every message, and the run stops.
@@ -263,6 +267,7 @@ class BagSource:
     def _frames(self) -> Iterator[Frame]:
         """One pass over the bag: messages in, synchronised frames out; the statistics start afresh."""
         self.stats = BagStats()
+        self._visited: deque[tuple[int, np.ndarray]] = deque()  # (stamp, position) read, not handed over yet
         self._skip = SkipLog(self.stats, str(self.path), log)
         tm = self.topic_map
         sync = Synchroniser(
@@ -313,7 +318,25 @@ class BagSource:
             self._skip(f"{topic}: message undecodable", f"{topic} message {index}: {e}")
             return
         camera, kind = self.roles[topic]
+        if kind == "visited":
+            base = self.rig.machine_description().base_frame if self.rig is not None else m.frame_id(msg)
+            try:
+                if m.frame_id(msg) != base:
+                    raise m.MessageError(f"frame {m.frame_id(msg)!r}, expected the base frame {base!r}")
+                self._visited.append((message.stamp, m.decode_position(msg)))
+            except m.MessageError as e:
+                self._skip(f"{topic}: visited pose unusable", f"{message.where}: {e}")
+            return
         feed(sync, message, camera, kind, self.joint_names, last_stamp, self._skip)
+
+    def take_visited(self, frame: Frame) -> list[np.ndarray]:
+        """The controller's visited poses (the topic map's `pose_visited`, base frame) stamped up to `frame`'s stamp
+        and not handed over yet, oldest first."""
+        stamp = self.stamp_ns(frame.index)
+        out = []
+        while self._visited and self._visited[0][0] <= stamp:
+            out.append(self._visited.popleft()[1])
+        return out
 
     def _frame(self, captures: tuple[Capture, ...], q: np.ndarray) -> Frame | None:
         """The synchronised set decoded into the next Frame; None (warned, counted) where a message is unusable."""

@@ -3,8 +3,9 @@ ROS 2 wrapper's names by default) read over DDS (`workbench.ros.dds`), decoded a
 
 - Subscriptions: per camera its colour image (raw, and `<topic>/compressed`), its registered depth (raw, and
   `<topic>/compressedDepth`) and its CameraInfo, best effort (SensorDataQoS); the JointState, best effort;
-  `/tf_static` transient local (what tf2's static listener uses); the visited poses (`VISITED_TOPIC`,
-  geometry_msgs/PoseStamped in the base frame, reliable), which the run hands to `Pipeline.pose_visited`.
+  `/tf_static` transient local (what tf2's static listener uses); the visited poses (the topic map's
+  `pose_visited`, geometry_msgs/PoseStamped in the base frame, reliable), which the run hands to
+  `Pipeline.pose_visited`.
 - Synchronisation (`bag_sync.Synchroniser`): colour with depth by stamp, the cameras within the topic map's
   tolerance, the joints interpolated to the first camera's stamp.
 - Newest frame only: a frame completed while the pipeline still works on an earlier one replaces the one waiting,
@@ -49,8 +50,6 @@ from workbench.sources.bag_sync import (
 
 log = logging.getLogger("workbench.sources.ros2")
 
-VISITED_TOPIC = "/workbench/pose_visited"
-POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 TF_WAIT_S = 2.0  # how long the first frame waits for /tf_static before the rig's extrinsics are used
 RECEIVE_WAKE_S = 0.1  # the receiving thread checks the streams' health at least this often
 
@@ -152,7 +151,7 @@ class Ros2Source:
         subscribe(self.topic_map.joint_states, m.JOINT_STATE, "", "joints")
         self.streams[("", "joints")] = StreamHealth("joint states", self.topic_map.joint_states)
         subscribe(self.topic_map.tf_static, m.TF_MESSAGE, "", "tf", LATCHED)
-        subscribe(VISITED_TOPIC, POSE_STAMPED, "", "visited", QosProfile(reliable=True, depth=10))
+        subscribe(self.topic_map.pose_visited, m.POSE_STAMPED, "", "visited", QosProfile(reliable=True, depth=10))
         self._waiter = Waiter(p, [r for r, _, _ in self._readers])
 
     # -- the receiving thread
@@ -203,14 +202,14 @@ class Ros2Source:
         feed(sync, message, camera, kind, self.joint_names, last_stamp, self._skip)
 
     def _take_visited(self, msg: object, index: int) -> None:
+        topic = self.topic_map.pose_visited
         if (frame := m.frame_id(msg)) != self.base_frame:
             self._skip(
-                f"{VISITED_TOPIC}: pose not in the base frame",
-                f"{VISITED_TOPIC} message {index}: frame {frame!r}, expected {self.base_frame!r}",
+                f"{topic}: pose not in the base frame",
+                f"{topic} message {index}: frame {frame!r}, expected {self.base_frame!r}",
             )
             return
-        p = msg.pose.position  # type: ignore[attr-defined]
-        self._visited.append(np.array([p.x, p.y, p.z], np.float64))
+        self._visited.append(m.decode_position(msg))
 
     def _check_health(self, now: float) -> None:
         """Move each stream between ok, stopped and lagging, reporting every change."""
@@ -330,8 +329,9 @@ class Ros2Source:
         """When an emitted frame became complete (its last message received), on time.monotonic()."""
         return self._arrivals[frame_index]
 
-    def take_visited(self) -> list[np.ndarray]:
-        """The visited poses (positions in the base frame) received since the last call, oldest first."""
+    def take_visited(self, frame: Frame | None = None) -> list[np.ndarray]:
+        """The visited poses (positions in the base frame) received since the last call, oldest first (all of
+        them, whatever `frame`: the controller reports as it goes)."""
         out = []
         while self._visited:
             out.append(self._visited.popleft())

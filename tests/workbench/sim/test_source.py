@@ -1,5 +1,7 @@
 """The simulator as a whole: determinism, ground truth against the render, and the calibration scene's truth."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -90,3 +92,20 @@ def test_calibration_scene_records_the_truth():
     tip_model = robot.tip_pose(f.q, t.dq_true)[:3, 3]
     tip_real = robot.tip_pose(t.q_true)[:3, 3]
     assert np.linalg.norm(tip_model - tip_real) < 0.01
+
+
+def test_the_strike_cycle_reports_each_rock_top_it_strikes_once_at_its_frame():
+    source = SimSource("strike-cycle-2", 85, seed=0)
+    tops = source._rock_tops()
+    assert len(source.strikes) == 2  # one strike per rock, 40 frames each
+    tip = source.robot.link_names[source.robot.tip_index]
+    for index, point in source.strikes.items():
+        np.testing.assert_allclose(source.robot.link_poses(source.q_true[index])[tip][:3, 3], point, atol=0.005)
+        assert min(np.linalg.norm(tops - point, axis=1)) == 0.0
+    first, second = sorted(source.strikes)
+    frame = SimpleNamespace(index=first - 1)
+    assert source.take_visited(frame) == []
+    (struck,) = source.take_visited(SimpleNamespace(index=second - 1))
+    np.testing.assert_array_equal(struck, source.strikes[first])
+    assert len(source.take_visited(SimpleNamespace(index=84))) == 1
+    assert source.take_visited(SimpleNamespace(index=84)) == []

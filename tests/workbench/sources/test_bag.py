@@ -12,6 +12,7 @@ import logging
 import numpy as np
 import pytest
 
+from workbench.ros import messages as m
 from workbench.ros.bagfile import BagError
 from workbench.sources.bag import open_bag_source
 
@@ -157,3 +158,19 @@ def test_extrinsics_missing_from_tf_static_or_taken_from_a_calibration_file(tmp_
     path2 = bags.write(bags.synthetic("ros2.mcap", 2), tmp_path / "b", "ros2.mcap")
     with pytest.raises(BagError, match="does not connect the aux frame 'world' to left's frame"):
         open_bag_source(path2, bags.RIG, wrong_aux)
+
+
+def test_the_controllers_visited_poses_are_handed_over_at_the_frame_they_precede(tmp_path, bags):
+    events = bags.synthetic("ros2.mcap", n=3)
+    f = events.factory
+    Pose, Point, Quaternion = (f.types[f"geometry_msgs/msg/{n}"] for n in ("Pose", "Point", "Quaternion"))
+    base = bags.RIG.machine_description().base_frame
+    for t, frame_id, x in ((bags.T0 + 15 * bags.PERIOD // 10, base, 1.5), (bags.T0 + bags.PERIOD // 2, "camera", 9.0)):
+        pose = Pose(position=Point(x=x, y=0.2, z=0.3), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+        msg = f.types[m.POSE_STAMPED](header=f.header(t, frame_id), pose=pose)
+        events.write(bags.TM.pose_visited, m.POSE_STAMPED, t, msg)
+    source = open_bag_source(bags.write(events, tmp_path, "ros2.mcap"), bags.RIG)
+    handed = [source.take_visited(frame) for frame in source]
+    assert [len(h) for h in handed] == [0, 0, 1]  # stamped between frames 1 and 2
+    np.testing.assert_allclose(handed[2][0], [1.5, 0.2, 0.3])
+    assert any("visited pose unusable" in reason for reason in source.stats.skipped)  # the one in the camera frame

@@ -15,7 +15,7 @@ import pytest
 from workbench.record import write_frame_messages, write_tf_static
 from workbench.ros import messages as m
 from workbench.ros.dds import LATCHED, QosProfile, participant
-from workbench.sources.ros2 import VISITED_TOPIC, Ros2Source
+from workbench.sources.ros2 import Ros2Source
 
 # A domain of its own per test (and per pytest process), so that tests never hear each other.
 _domains = itertools.count(100 + (os.getpid() % 40) * 3)
@@ -137,7 +137,7 @@ def test_visited_poses_in_the_base_frame_are_handed_over_and_others_skipped(live
     for frame_id, x in ((source.base_frame, 1.5), ("camera", 9.0)):
         pose = Pose(position=Point(x=x, y=0.2, z=0.3), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
         msg = f.types["geometry_msgs/msg/PoseStamped"](header=f.header(bags.T0, frame_id), pose=pose)
-        publisher.write(VISITED_TOPIC, "geometry_msgs/msg/PoseStamped", 0, msg)
+        publisher.write(bags.TM.pose_visited, m.POSE_STAMPED, 0, msg)
     deadline = time.monotonic() + 3
     visited = []
     while len(visited) < 1 and time.monotonic() < deadline:

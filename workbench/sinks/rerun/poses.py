@@ -13,6 +13,7 @@ Entity layout (base frame = world):
                                     and raw (RAW_CRITERIA: distance_m, temporal_frames, volume_m3,
                                     last_visited_m)
     world/poses/best                the top-ranked pose, drawn larger
+    world/poses/last_visited        the last pose a controller reported visited (lambda_4 favours poses away from it)
     poses/best/<criterion>          the best pose's score and normalised criteria over time (one series each)
     poses/<count>                   per-frame counts: output, proto, soft/hard rejected, redundant, unreachable
 """
@@ -33,6 +34,7 @@ MAX_CLUSTER_POINTS = 20_000
 PROTO_COLOUR = (150, 150, 150)
 CANDIDATE_COLOUR = (235, 235, 235)
 BEST_COLOUR = (255, 60, 60)
+VISITED_COLOUR = (60, 220, 90)
 
 
 def score_colours(scores: np.ndarray, temporal: np.ndarray, t_max: int) -> np.ndarray:
@@ -119,6 +121,8 @@ def log_poses(rec: rr.RecordingStream, result: Result, t_max: int, known_series:
             radii=0.016,
         ),
     )
+    visited = [] if result.last_visited_base is None else [result.last_visited_base]
+    rec.log("world/poses/last_visited", rr.Points3D(visited, colors=VISITED_COLOUR, radii=0.04, labels="visited"))
     if best:
         for name, value in zip(("score", *CRITERIA), (best[0].score, *best[0].criteria), strict=True):
             series = f"best/{name}"
