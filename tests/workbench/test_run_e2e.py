@@ -106,3 +106,41 @@ def test_the_strike_cycles_strikes_reach_the_pipeline_as_visited_poses(tmp_path,
     assert all(p == [] for p in points[:strike_frame]) and len(points) == 21
     for p in points[strike_frame:]:
         np.testing.assert_allclose(p, [struck], atol=1e-6)
+
+
+def test_sigterm_ends_a_served_run_with_its_summary_a_valid_recording_no_child_left_and_its_ports_free(tmp_path):
+    import os
+    import re
+    import signal
+    import socket
+    import time
+
+    rrd = tmp_path / "term.rrd"
+    log = tmp_path / "term.log"
+    command = [sys.executable, "-c", "from workbench.cli import main; main()", "run", "--scenario", "rocks-1"]
+    command += ["--frames", "2000", "--serve", "--gui-port", "0", "--rrd", str(rrd)]
+    with open(log, "w") as out:
+        env = os.environ | {"PYTHONUNBUFFERED": "1"}
+        runner = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env)
+    deadline = time.monotonic() + 240
+    while "Hz over the last" not in log.read_text() and time.monotonic() < deadline and runner.poll() is None:
+        time.sleep(0.5)
+    children = [int(p) for p in Path(f"/proc/{runner.pid}/task/{runner.pid}/children").read_text().split()]
+    runner.send_signal(signal.SIGTERM)
+    assert runner.wait(timeout=60) == 0, log.read_text()
+    printed = log.read_text()
+    assert "SIGTERM: stopping after the frames in hand" in printed and "frames:" in printed
+    assert "serving" not in printed.split("SIGTERM")[1]  # no serving after a stop
+    RrdReader(rrd).store()  # a valid recording
+    time.sleep(1.0)
+
+    def alive(pid: int) -> bool:  # a zombie has ended: only its exit status waits for a parent to read it
+        status = Path(f"/proc/{pid}/status")
+        return status.exists() and "State:\tZ" not in status.read_text()
+
+    assert children and not [c for c in children if alive(c)]
+    ports = [int(p) for p in re.findall(r"http://127\.0\.0\.1:(\d+)", printed)]
+    assert ports
+    for port in ports:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", port))  # free again

@@ -211,6 +211,7 @@ def run_loop(
     max_pending: int = 2,
     overlap: bool = True,
     before_poses: Callable[[Frame], None] | None = None,
+    progress_every_s: float = 0.0,
 ) -> RunSummary:
     """Step the pipeline on every frame; `params()` is read each frame so a GUI can swap parameters live.
 
@@ -219,7 +220,8 @@ def run_loop(
     with at most `max_pending` frames queued on either side; the loop returns once every frame has been observed.
     A frame the pipeline or an observer cannot handle is reported, counted as failed and skipped: the loop keeps
     going. `before_poses(frame)` is called before each frame's stage 4, when no other stage 4 runs: where state
-    that stage reads (a visited pose) may change.
+    that stage reads (a visited pose) may change. With `progress_every_s`, a line of progress (frames, failures, the
+    rate over the last interval) is logged at most that often.
 
     With `overlap`, stage 4 of each frame runs on a thread of its own beside stages 1-3 of the next. Frames still
     leave in order, each with the Result `Pipeline.step` gives it: stage 4 of frame t needs nothing of stages 1-3 of
@@ -267,12 +269,19 @@ def run_loop(
             log.warning("frame %d: %s", frame.index, warning)
         if summary.frames_ok == 1:
             freeze_long_lived_objects()
+        if progress_every_s > 0 and t_done - progress[0] >= progress_every_s:
+            n_done = summary.frames_ok + summary.frames_failed
+            rate = (n_done - progress[1]) / (t_done - progress[0])
+            log.info("frame %d: %d ok, %d failed, %.1f Hz over the last %.0f s", frame.index, summary.frames_ok,
+                     summary.frames_failed, rate, t_done - progress[0])  # fmt: skip
+            progress[:] = [t_done, n_done]
         for worker in workers:
             worker(frame, done)
         summary.observer_wait_s.append(time.perf_counter() - t_done)
         collect(workers)
 
     t_start, cpu_start, ticks_start = time.perf_counter(), time.process_time(), cpu_ticks()
+    progress = [t_start, 0]  # when progress was last logged, and the frames done then
     workers = [ThreadedObserver(o, max_pending, f"observer-{i}") for i, o in enumerate(observers)]
     stage4 = ThreadPoolExecutor(1, thread_name_prefix="stage4") if overlap else None
     # The frame in stage 4: its step_poses and then its hand-over to the observers (`finish`) run on stage 4's

@@ -3,10 +3,9 @@ web viewer and the calibration and tuning app beside it."""
 
 from __future__ import annotations
 
-import contextlib
 import signal
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from pipeline.config import PipelineParams, load_robot_calibration
@@ -18,6 +17,8 @@ from workbench.live.segmenters import run_segmenters_asynchronously
 from workbench.pipelines import make_pipeline
 from workbench.sinks.bag import BagSink, output_stamps
 from workbench.sources import SourceArgs, SourceError, ros2_domain
+
+PROGRESS_EVERY_S = 5.0  # a long run says how it goes at least this often
 
 
 def run_live(
@@ -132,9 +133,15 @@ def run_live(
                     pipeline.pose_visited(position_base)
 
         try:
-            with stop_on_interrupt(frame_source):
+            with StopOnSignal(frame_source) as stopper:
                 summary = run_loop(
-                    frames_in, pipeline, current_params, observers, overlap=overlap, before_poses=before_poses
+                    stopper.frames(frames_in),
+                    pipeline,
+                    current_params,
+                    observers,
+                    overlap=overlap,
+                    before_poses=before_poses,
+                    progress_every_s=PROGRESS_EVERY_S,
                 )
         finally:
             if out_sink is not None:  # also when a bag became unreadable part way: the outputs so far are kept
@@ -151,12 +158,11 @@ def run_live(
             print(line)
         if out_sink is not None:
             print(f"output bag: {out_sink.path} ({out_sink.frames} frames)")
-        if serve:
+        if serve and not stopper.requested.is_set():
             print("serving; press Ctrl-C to stop", flush=True)
-            try:
-                signal.pause()
-            except KeyboardInterrupt:
-                pass
+            with StopOnSignal(None, "stopping") as waiting:
+                while not waiting.requested.wait(0.5):
+                    pass
     finally:
         stop_segmenters()
         sink.close()
@@ -166,16 +172,38 @@ def run_live(
     return 0 if summary.frames_ok else 1
 
 
-@contextlib.contextmanager
-def stop_on_interrupt(source: object) -> Iterator[None]:
-    """While in the block, Ctrl-C (SIGINT) ends a live source's stream (its `stop()`), so that the run finishes
-    its last frames and prints its summary; other sources keep Python's KeyboardInterrupt."""
-    stop = getattr(source, "stop", None)
-    if stop is None or threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: stop())
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
+class StopOnSignal:
+    """While in the block, Ctrl-C (SIGINT) or SIGTERM ends the run after the frames in hand, so that it finishes
+    its recording and prints its summary: the frames stop coming (`frames`), and a live source stops receiving (its
+    `stop()`). A second Ctrl-C interrupts at once. Only on the main thread (where Python delivers signals)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, source: object, stopping: str = "stopping after the frames in hand") -> None:
+        self.requested = threading.Event()
+        self.stopping = stopping
+        self._stop_source = getattr(source, "stop", None)
+        self._previous: dict[int, object] = {}
+
+    def frames(self, frames: Iterable[Frame]) -> Iterator[Frame]:
+        for frame in frames:
+            if self.requested.is_set():
+                return
+            yield frame
+
+    def _handle(self, signum: int, _frame: object) -> None:
+        if self.requested.is_set() and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.requested.set()
+        print(f"{signal.Signals(signum).name}: {self.stopping}", flush=True)
+        if self._stop_source is not None:
+            self._stop_source()
+
+    def __enter__(self) -> StopOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)

@@ -336,3 +336,34 @@ def test_the_loop_counts_its_process_cpu_time():
 
     summary = run_loop(frames(10), Busy(-1), PipelineParams)
     assert summary.cpu_s >= 0.2 and summary.cpu_s <= summary.wall_s * 3
+
+
+@pytest.mark.parametrize("overlap", [True, False])
+def test_before_poses_gets_each_frame_before_its_stage4_and_never_beside_one(overlap):
+    calls = []
+
+    class Recording(FailsOnFrame):
+        def step_poses(self, rocks, params):
+            calls.append(("stage4", int(rocks)))
+            return super().step_poses(rocks, params)
+
+    def before(frame):
+        calls.append(("before", frame.index))
+
+    run_loop(frames(4), Recording(-1), PipelineParams, overlap=overlap, before_poses=before)
+    assert calls == [(kind, i) for i in range(4) for kind in ("before", "stage4")]
+
+
+def test_progress_is_logged_at_most_as_often_as_asked(caplog):
+    class Slow(FailsOnFrame):
+        def step_rocks(self, frame, params):
+            time.sleep(0.05)
+            return super().step_rocks(frame, params)
+
+    caplog.set_level("INFO", logger="workbench")
+    run_loop(frames(10), Slow(-1), PipelineParams, progress_every_s=0.2)
+    lines = [r.getMessage() for r in caplog.records if "Hz over the last" in r.getMessage()]
+    assert 1 <= len(lines) <= 3 and all(" ok, 0 failed" in line for line in lines)
+    caplog.clear()
+    run_loop(frames(3), Slow(-1), PipelineParams)
+    assert not [r for r in caplog.records if "Hz over the last" in r.getMessage()]
