@@ -158,7 +158,7 @@ class CalibrationApp:
             self.gui_roi_status = gui.add_markdown("")
         with tabs.add_tab("Tuning", icon=viser.Icon.ADJUSTMENTS):
             self.gui_tunables = {}
-            params = self.store.get()
+            params = self.store.latest()
             for t in TUNABLES:
                 value = get_path(params, t.path)
                 if t.integer:
@@ -326,7 +326,7 @@ class CalibrationApp:
         )
 
     def _draw_roi(self, plane: ImagePlane, camera: str) -> None:
-        roi = get_roi(self.store.get(), camera)
+        roi = get_roi(self.store.latest(), camera)
         if roi is None:
             self.server.scene.add_line_segments("/image/roi", np.zeros((0, 2, 3)), colors=ROI_COLOUR)
             return
@@ -394,7 +394,7 @@ class CalibrationApp:
     # ------------------------------------------------------------------ ROI
     def set_roi(self, camera: str, roi: tuple[float, float, float, float]) -> str | None:
         roi = tuple(round(v) for v in roi)
-        error = self._set_param("image_segmentation.rois", rois_with(self.store.get(), camera, roi))
+        error = self._set_param("image_segmentation.rois", rois_with(self.store.latest(), camera, roi))
         self.gui_roi_status.content = error or f"{camera} ROI: {roi}"
         self.redraw(roi_sliders=True)
         return error
@@ -413,7 +413,7 @@ class CalibrationApp:
 
     def _roi_to_sliders(self, camera: str, shape: tuple[int, ...]) -> None:
         h, w = shape[:2]
-        x0, y0, x1, y1 = get_roi(self.store.get(), camera) or (0, 0, w, h)
+        x0, y0, x1, y1 = get_roi(self.store.latest(), camera) or (0, 0, w, h)
         self._syncing_roi = True
         try:
             self.gui_roi_x.max, self.gui_roi_y.max = w, h
@@ -427,21 +427,21 @@ class CalibrationApp:
 
     def set_tunable(self, path: str, value) -> str | None:
         """Apply a tuning value from the next frame on, or refuse it with the reason (the handle goes back)."""
-        if get_path(self.store.get(), path) == value:
+        if get_path(self.store.latest(), path) == value:
             return None  # e.g. the handle echoing a value just loaded: nothing changes
         error = self._set_param(path, value)
         if error is None:
-            self.gui_tuning_status.content = f"applied {path} = {value}"
+            self.gui_tuning_status.content = f"{path} = {value}: applied from the next frame"
             return None
         self.gui_tuning_status.content = f"**refused**: {error}"
         handle = self.gui_tunables[path]
-        current = get_path(self.store.get(), path)
+        current = get_path(self.store.latest(), path)
         if handle.value != current:
             handle.value = current
         return error
 
     def _sync_tunables(self) -> None:
-        params = self.store.get()
+        params = self.store.latest()
         for path, handle in self.gui_tunables.items():
             value = get_path(params, path)
             if handle.value != value:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import queue
 import threading
 import typing
 from collections.abc import Callable, Sequence
@@ -72,26 +73,49 @@ def get_path(params: PipelineParams, path: str):
 class ParamStore:
     """The parameters the running pipeline reads each frame (`get`, the `params` callable of the live loop).
 
-    `set_value` validates a change as a parameters file would (`from_dict`: types, the stages' own checks) and
-    against the tunable's range; a refused change leaves the parameters as they were and returns the message.
-    `on_change(params)` callbacks run after each accepted change (e.g. to log it)."""
+    `set_value` validates a change at once as a parameters file would (`from_dict`: types, the stages' own checks)
+    and against the tunable's range; a refused change leaves the parameters as they are and returns the message.
+    Accepted changes wait for the next frame boundary, the next `get()`: a slider dragged through many values
+    between two frames applies only the value it ended at. `on_change(params)` callbacks run after each applied
+    change, on a thread of their own (logging a change must not hold the frame that applies it)."""
 
     def __init__(self, params: PipelineParams | None = None) -> None:
         self._lock = threading.Lock()
         self._params = params or PipelineParams()
+        self._next: PipelineParams | None = None  # accepted, applied at the next get()
         self.on_change: list[Callable[[PipelineParams], None]] = []
+        self._changes: queue.Queue[PipelineParams] = queue.Queue()
+        threading.Thread(target=self._notify, name="param-changes", daemon=True).start()
 
     def get(self) -> PipelineParams:
         with self._lock:
+            if self._next is not None:
+                self._params, self._next = self._next, None
+                self._changes.put(self._params)
             return self._params
 
     __call__ = get
 
+    def _notify(self) -> None:
+        while True:
+            params = self._changes.get()
+            for callback in self.on_change:
+                callback(params)
+            self._changes.task_done()
+
+    def settle(self) -> None:
+        """Wait until every applied change's callbacks have run."""
+        self._changes.join()
+
     def replace(self, params: PipelineParams) -> None:
+        """Use `params` from the next frame boundary on (a loaded file, the defaults)."""
         with self._lock:
-            self._params = params
-        for callback in self.on_change:
-            callback(params)
+            self._next = params
+
+    def latest(self) -> PipelineParams:
+        """The parameters as they will be from the next frame boundary on (what the app shows and edits)."""
+        with self._lock:
+            return self._next if self._next is not None else self._params
 
     def with_value(self, path: str, value) -> PipelineParams:
         """A new PipelineParams with `path` set to `value`; raises ConfigError with the reason when invalid."""
@@ -107,7 +131,7 @@ class ParamStore:
                 value = int(value)
             else:
                 value = float(value)
-        data = to_dict(self.get())
+        data = to_dict(self.latest())
         node = data
         *parents, leaf = path.split(".")
         for name in parents:
@@ -120,7 +144,7 @@ class ParamStore:
         return from_dict(PipelineParams, data)
 
     def set_value(self, path: str, value) -> str | None:
-        """Apply a change; None when accepted, else the reason it was refused."""
+        """Accept a change for the next frame boundary; None when accepted, else the reason it was refused."""
         try:
             params = self.with_value(path, value)
         except ConfigError as e:
@@ -129,7 +153,8 @@ class ParamStore:
         return None
 
     def to_yaml(self) -> bytes:
-        return yaml.safe_dump(to_dict(self.get()), sort_keys=False).encode()
+        """The parameters as they will be from the next frame on (those shown), as a file `--params` reads."""
+        return yaml.safe_dump(to_dict(self.latest()), sort_keys=False).encode()
 
 
 @dataclass(frozen=True, eq=False)

@@ -414,6 +414,21 @@ class PipelineParams:
     prioritisation: PrioritisationParams = field(default_factory=PrioritisationParams)
 
 
+def parameter_changes(old: Any, new: Any) -> list[tuple[str, Any, Any]]:
+    """(dotted path, old value, new value) of every leaf of two parameter sets (or their dicts) that differs."""
+
+    def leaves(tree: Any, prefix: str = "") -> dict[str, Any]:
+        if not isinstance(tree, dict):
+            return {prefix.rstrip("."): tree}
+        out: dict[str, Any] = {}
+        for key, value in tree.items():
+            out |= leaves(value, f"{prefix}{key}.")
+        return out
+
+    before, after = leaves(to_dict(old)), leaves(to_dict(new))
+    return [(path, before.get(path), value) for path, value in after.items() if before.get(path) != value]
+
+
 def to_dict(obj: Any) -> Any:
     """A dataclass tree as plain dicts, lists and scalars (tuples become lists, arrays nested lists)."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):

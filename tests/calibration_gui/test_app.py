@@ -172,10 +172,26 @@ def test_tuning_applies_valid_values_and_refuses_invalid_ones(app):
     assert "integer" in app.set_tunable("prioritisation.t_max", 2.5)
     assert app.set_tunable("prioritisation.t_max", 20) is None and store.get().prioritisation.t_max == 20
     seen = []
+    store.settle()  # the changes above have been reported
     store.on_change.append(seen.append)
     app.reset_params()
-    assert store.get() == PipelineParams() and seen == [PipelineParams()]
+    assert store.get() == PipelineParams()
+    store.settle()
+    assert seen == [PipelineParams()]
     assert app.gui_tunables["prioritisation.t_max"].value == 15
+
+
+def test_a_dragged_slider_applies_the_value_it_ended_at_at_the_next_frame_once(app):
+    store, seen = app.store, []
+    store.on_change.append(seen.append)
+    applied = store.get()
+    for value in np.linspace(3.1, 4.0, 10):  # a drag between two frames
+        app.set_tunable("prioritisation.lambda_volume", float(value))
+    assert applied.prioritisation.lambda_volume == 3.0 and store.latest().prioritisation.lambda_volume == 4.0
+    assert store.get().prioritisation.lambda_volume == 4.0  # the frame boundary
+    store.get()
+    store.settle()
+    assert [p.prioritisation.lambda_volume for p in seen] == [4.0]  # one change, logged once
 
 
 def test_params_file_save_load(app):

@@ -202,7 +202,7 @@ def test_tuning_slider_changes_the_running_pipelines_next_result(browser):
         after = next(r for r in results if r[0] >= first_after)
         assert before[1] == pytest.approx(0.05) and after[1] == pytest.approx(0.10)
         assert after[2] > before[2]  # a wider padding masks more of the robot's surroundings
-        assert "applied self_filter.link_padding_m" in app.gui_tuning_status.content
+        assert "self_filter.link_padding_m = 0.1: applied from the next frame" in app.gui_tuning_status.content
     finally:
         stop.set()
         loop.join(timeout=60)

@@ -3,12 +3,14 @@ web viewer and the calibration and tuning app beside it."""
 
 from __future__ import annotations
 
+import datetime
+import json
 import signal
 import threading
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-from pipeline.config import PipelineParams, load_robot_calibration
+from pipeline.config import PipelineParams, load_robot_calibration, parameter_changes
 from pipeline.frames import Frame
 from pipeline.rig import Rig
 from workbench.files import write_yaml_atomic
@@ -107,6 +109,7 @@ def run_live(
             store = ParamStore(pipeline_params)
             sink.call("log_params", pipeline_params)
             store.on_change.append(sink.method("log_params"))
+            store.on_change.append(ParamsHistory(rrd.with_suffix(".params-history.jsonl"), pipeline_params))
             app = start_gui_for_run(
                 frame_source,
                 pipeline.robot,
@@ -170,6 +173,27 @@ def run_live(
             app.server.stop()
     print(f"recording: {rrd}")
     return 0 if summary.frames_ok else 1
+
+
+class ParamsHistory:
+    """A ParamStore callback that appends each applied change to the run's parameters history, one JSON line per
+    change beside the recording: {"time": ISO 8601, "changes": [{"path", "old", "new"}, ...]} (the run's
+    `.params.yaml` holds the parameters it started with)."""
+
+    def __init__(self, path: Path, start: PipelineParams) -> None:
+        self.path, self._previous = Path(path), start
+
+    def __call__(self, params: PipelineParams) -> None:
+        changes = parameter_changes(self._previous, params)
+        self._previous = params
+        if not changes:
+            return
+        line = {
+            "time": datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds"),
+            "changes": [{"path": path, "old": old, "new": new} for path, old, new in changes],
+        }
+        with open(self.path, "a", encoding="utf-8") as f:  # one line per change: an append that stops leaves the rest
+            f.write(json.dumps(line) + "\n")
 
 
 class StopOnSignal:

@@ -47,7 +47,7 @@ import numpy as np
 import rerun as rr
 from rerun.urdf import UrdfJoint, UrdfTree
 
-from pipeline.config import PipelineParams, PrioritisationParams, to_dict
+from pipeline.config import PipelineParams, PrioritisationParams, parameter_changes, to_dict
 from pipeline.frames import CameraFrame, CameraResult, CameraTruth, Frame, Result
 from workbench.sinks.rerun import image_branch as rerun_image
 from workbench.sinks.rerun.blueprint import blueprint
@@ -353,8 +353,10 @@ class RerunSink:
     def log_params(self, params: PipelineParams) -> None:
         """The parameters in use, then each change made while running (the GUI's Tuning tab): the changed values,
         logged at the current time, so the recording shows from which frame on they apply."""
-        before = dict(_flatten(to_dict(self._params))) if self._params is not None else {}
-        changed = [f"{path} = {value}" for path, value in _flatten(to_dict(params)) if before.get(path) != value]
+        if self._params is None:
+            changed = [f"{path} = {value}" for path, value in _flatten(to_dict(params))]
+        else:
+            changed = [f"{path}: {old} -> {new}" for path, old, new in parameter_changes(self._params, params)]
         title = "parameters changed" if self._params is not None else "parameters in use"
         self._params = params
         message = f"{title}: " + (", ".join(changed) if changed else "none")

@@ -267,7 +267,7 @@ def test_serve_binds_localhost_and_answers_http() -> None:
         urllib.request.urlopen(sink.viewer_url, timeout=2)
 
 
-def test_parameter_changes_are_logged_as_the_changed_values(tmp_path, monkeypatch):
+def test_parameter_changes_are_logged_as_the_changed_values_old_and_new(tmp_path, monkeypatch):
     import dataclasses
 
     from pipeline.config import PipelineParams
@@ -285,7 +285,7 @@ def test_parameter_changes_are_logged_as_the_changed_values(tmp_path, monkeypatc
     sink.log_params(changed)
     texts = [str(item.text.as_arrow_array()[0]) for path, item in messages if path == "log"]
     assert texts[0].startswith("parameters in use: acquisition.")
-    assert texts[1] == "parameters changed: pose_generation.theta_hard_rad = 0.3"
+    assert texts[1] == "parameters changed: pose_generation.theta_hard_rad: 0.3618 -> 0.3"
     assert texts[2] == "parameters changed: none"
     monkeypatch.undo()
     sink.close()
