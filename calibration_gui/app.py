@@ -1,4 +1,6 @@
-"""The viser app: tabs Keypoints, ROI and Tuning, with the robot at the current q and the fused cloud in the scene.
+"""The viser app: tabs Keypoints, ROI, Tuning and Poses; in the scene the robot at the current q, the robot-free cloud,
+the rocks' boxes and the ranked poses (arrows ending at the pose, by score from blue to yellow, the best in red; click
+one for what ranked it there). The Poses tab tables the ranking, so a weight changed in Tuning shows its effect.
 
 The 3D scene is the aux frame. The selected camera's image is drawn as a plane in front of that camera, where its
 pixels lie on their rays, so a click on it is a click on the image (`pixel_from_ray`) and "View from camera" puts the
@@ -26,6 +28,9 @@ CLICKED, MODEL, ROI_COLOUR = (230, 30, 30), (40, 200, 60), (255, 220, 0)
 MAX_CLOUD_POINTS = 60_000
 SCENE_UPDATE_PERIOD_S = 0.2  # the robot and the cloud follow the live frames at most this often
 LIVE_IMAGE_PERIOD_S = 1.0  # without stored captures the image plane shows the newest live image this often
+POSE_ARROW_M = 0.25  # the drawn length of a pose's strike axis
+POSES_LISTED = 8  # the ranking table's rows
+BEST, ROCK_BOX = (255, 60, 60), (255, 150, 40)
 
 
 def get_roi(params: PipelineParams, camera: str) -> tuple[int, int, int, int] | None:
@@ -119,6 +124,7 @@ class CalibrationApp:
         self._live_images: dict[str, np.ndarray] = {}
         self._best_pose_base: np.ndarray | None = None  # the newest frame's best pose, for "mark visited"
         self._visited: list[np.ndarray] = []
+        self._scene_nodes: set[str] = set()  # the rocks and poses drawn for the last frame
         self._build_gui()
         self._urdf = self._load_urdf(urdf_path)
         self._cloud = None
@@ -156,6 +162,9 @@ class CalibrationApp:
             self.gui_roi_pick = gui.add_button("Pick two corners on the image")
             self.gui_roi_save = gui.add_button("Save parameters file")
             self.gui_roi_status = gui.add_markdown("")
+        with tabs.add_tab("Poses", icon=viser.Icon.TARGET):
+            self.gui_ranking = gui.add_markdown("no poses yet")
+            self.gui_pose_details = gui.add_markdown("click a pose in the scene for what ranked it there")
         with tabs.add_tab("Tuning", icon=viser.Icon.ADJUSTMENTS):
             self.gui_tunables = {}
             params = self.store.latest()
@@ -517,7 +526,8 @@ class CalibrationApp:
         return out
 
     def observe(self, frame, result) -> None:
-        """Live-loop observer: the robot at the frame's q, the fused cloud, the newest images (rate limited)."""
+        """Live-loop observer: the robot at the frame's q, the robot-free cloud, the rocks, the ranked poses and their
+        table, the newest images (at most every SCENE_UPDATE_PERIOD_S, so that the app leaves the loop its frames)."""
         best = next((p.pose.position_base for p in result.poses if p.rank == 0), None)
         with self._lock:
             self._best_pose_base = None if best is None else np.asarray(best, np.float64)
@@ -526,7 +536,8 @@ class CalibrationApp:
             return
         self._last_scene_update = now
         self._live_images = {c.name: c.rgb for c in frame.cameras}
-        points = np.asarray(result.cloud_aux, np.float32)
+        self.gui_ranking.content = ranking_table(result.poses)
+        points = np.asarray(result.cloud_scene_aux, np.float32)
         if len(points) > MAX_CLOUD_POINTS:
             points = points[:: int(np.ceil(len(points) / MAX_CLOUD_POINTS))]
         z = points[:, 2] if len(points) else np.zeros(0)
@@ -537,6 +548,67 @@ class CalibrationApp:
             self._cloud = self.server.scene.add_point_cloud(
                 "/cloud", points, colors=colors, point_size=0.01, precision="float32", visible=self.gui_show_scene.value
             )
+            self._show_rocks_and_poses(result)
         if not self.session.captures and now - self._last_image_update >= LIVE_IMAGE_PERIOD_S:
             self._last_image_update = now
             self.redraw()
+
+    def _show_rocks_and_poses(self, result) -> None:
+        """The rocks' boxes and the ranked poses in the scene (aux frame); nodes of the last frame not drawn again
+        are removed."""
+        scene, drawn = self.server.scene, set()
+        for rock in result.rocks:
+            name = f"/rocks/{rock.rock_id}"
+            scene.add_box(
+                name, ROCK_BOX, 2 * np.asarray(rock.half_extents), wireframe=True,
+                wxyz=vtf.SO3.from_matrix(rock.rotation).wxyz, position=rock.centre,
+            )  # fmt: skip
+            drawn.add(name)
+        T_aux_base = np.linalg.inv(result.T_base_aux)
+        poses = sorted(result.poses, key=lambda p: p.rank)
+        scores = np.array([p.score for p in poses])
+        span = np.ptp(scores) if len(scores) else 0.0
+        for p in poses:
+            tip = T_aux_base[:3, :3] @ p.pose.position_base + T_aux_base[:3, 3]
+            axis = T_aux_base[:3, :3] @ p.pose.strike_axis_base
+            s = (p.score - scores.min()) / span if span > 0 else 1.0
+            colour = BEST if p.rank == 0 else (int(40 + 215 * s), int(60 + 180 * s), int(255 - 215 * s))
+            name = f"/poses/{p.rank}"
+            segment = np.array([[tip - POSE_ARROW_M * axis, tip]])
+            scene.add_line_segments(f"{name}/axis", segment, colour, thickness=6 if p.rank == 0 else 3,
+                                    thickness_units="screen")  # fmt: skip
+            handle = scene.add_icosphere(f"{name}/tip", 0.03, colour, position=tip)
+            handle.on_click(lambda _, pose=p: self._show_pose_details(pose))
+            drawn.add(name)
+        for name in set(self._scene_nodes) - drawn:
+            scene.remove_by_name(name)
+        self._scene_nodes = drawn
+
+    def _show_pose_details(self, pose) -> None:
+        self.gui_pose_details.content = pose_details(pose)
+
+
+def pose_details(pose) -> str:
+    """What ranked a pose where it is: rank, score, each criterion raw and normalised, source, rock, age."""
+    from pipeline.prioritisation import CRITERIA, RAW_CRITERIA
+
+    rows = [f"| {n} | {pose.raw_criteria[j]:.3f} ({r}) | {pose.criteria[j]:.2f} |"
+            for j, (n, r) in enumerate(zip(CRITERIA, RAW_CRITERIA, strict=True))]  # fmt: skip
+    head = f"**pose #{pose.rank}**: score {pose.score:.3f}, {pose.pose.proto.source} rock {pose.pose.proto.rock_id}"
+    head += f", seen {pose.temporal} frames (track {pose.track_id})"
+    return "\n".join([head, "", "| criterion | raw | normalised |", "|:--|--:|--:|", *rows])
+
+
+def ranking_table(poses) -> str:
+    """The best POSES_LISTED poses as a Markdown table: rank, score, the four normalised criteria, source, rock."""
+    from pipeline.prioritisation import CRITERIA
+
+    if not poses:
+        return "no poses this frame"
+    ranked = sorted(poses, key=lambda p: p.rank)[:POSES_LISTED]
+    lines = ["| # | score | " + " | ".join(CRITERIA) + " | source | rock |", "|--:" * (len(CRITERIA) + 4) + "|"]
+    for p in ranked:
+        criteria = " | ".join(f"{c:.2f}" for c in p.criteria)
+        lines.append(f"| {p.rank} | {p.score:.2f} | {criteria} | {p.pose.proto.source} | {p.pose.proto.rock_id} |")
+    more = len(poses) - len(ranked)
+    return "\n".join(lines + ([f"... and {more} more"] if more > 0 else []))

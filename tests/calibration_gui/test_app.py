@@ -3,6 +3,7 @@ two calibration steps, tuning validation and apply, ROI editing and the files it
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -230,7 +231,7 @@ def test_live_scene_shows_robot_and_cloud(robot, tmp_path):
     try:
         frame = SimpleNamespace(q=np.array([0.1, 0.2, -0.3, 0.1]), cameras=[])
         cloud = np.random.default_rng(0).normal(size=(100_000, 3)).astype(np.float32)
-        result = SimpleNamespace(cloud_aux=cloud, poses=())
+        result = SimpleNamespace(cloud_scene_aux=cloud, poses=(), rocks=(), T_base_aux=T_base_aux)
         application.observe(frame, result)
         assert len(application._cloud.points) <= 60_000
         nodes = application.server.scene._handle_from_node_name
@@ -255,11 +256,54 @@ def test_mark_visited_hands_the_newest_best_pose_over_once(robot):
             return SimpleNamespace(rank=rank, pose=SimpleNamespace(position_base=np.array([x, 0.2, 0.3])))
 
         frame = SimpleNamespace(q=np.zeros(4), cameras=[])
-        result = SimpleNamespace(cloud_aux=np.zeros((0, 3), np.float32), poses=(ranked(1, 9.0), ranked(0, 1.5)))
+        result = SimpleNamespace(poses=(ranked(1, 9.0), ranked(0, 1.5)))
+        application._last_scene_update = time.monotonic()  # the scene's own update is not what is tested here
         application.observe(frame, result)
         application.mark_best_visited()
         (visited,) = application.take_visited()
         np.testing.assert_allclose(visited, [1.5, 0.2, 0.3])
         assert application.take_visited() == [] and "1.50, 0.20, 0.30" in application.gui_tuning_status.content
+    finally:
+        application.server.stop()
+
+
+def test_the_operator_sees_the_rocks_the_ranked_poses_and_what_ranked_each(robot):
+    from pipeline.breaking_poses import BreakingPose, ProtoPose
+    from pipeline.prioritisation import ScoredPose
+    from pipeline.rock_segmentation import RockSegment
+
+    T_base_aux, _, cams = _rig()
+    session = KeypointSession(robot, KeypointModel.from_robot(robot), cams, RobotCalibration(T_base_aux), [])
+    application = start(session, ParamStore(), AppFiles(), port=0)
+
+    def scored(rank, x, score, source="pcl"):
+        proto = ProtoPose(source, rank + 1, 30, 0.01 * (rank + 1), np.array([x, 0.0, 0.5]), np.array([0.0, 0, 1]))
+        pose = BreakingPose(proto, np.array([0.0, 0.0, 1.0]), 0.0, 0.0, 0.0)
+        criteria, raw = np.array([1.0 - rank, 0.5, rank, 0.0]), np.array([1.0 + rank, 3, 0.01 * (rank + 1), 0])
+        return ScoredPose(pose, np.zeros(4), 7 + rank, 3, criteria, raw, score, rank)
+
+    rock = RockSegment(1, np.arange(3), np.array([0.1, 0.2, 0.3]), np.eye(3), np.array([0.1, 0.2, 0.05]), 0.008)
+    result = SimpleNamespace(
+        cloud_scene_aux=np.zeros((10, 3), np.float32), rocks=(rock,), T_base_aux=T_base_aux,
+        poses=(scored(0, 2.0, 0.9), scored(1, 2.5, 0.4, "img")),
+    )  # fmt: skip
+    try:
+        application.observe(SimpleNamespace(q=np.zeros(4), cameras=[]), result)
+        table = application.gui_ranking.content
+        assert table.splitlines()[2].startswith("| 0 | 0.90 | 1.00 | 0.50 | 0.00 | 0.00 | pcl | 1 |")
+        assert table.splitlines()[3].startswith("| 1 | 0.40 |") and "img" in table.splitlines()[3]
+        nodes = application.server.scene._handle_from_node_name
+        assert {"/rocks/1", "/poses/0/axis", "/poses/0/tip", "/poses/1/tip"} <= set(nodes)
+        tip = nodes["/poses/0/tip"]
+        np.testing.assert_allclose(tip.position, (np.linalg.inv(T_base_aux) @ [2.0, 0.0, 0.5, 1.0])[:3], atol=1e-6)
+        application._show_pose_details(result.poses[1])
+        details = application.gui_pose_details.content
+        assert "pose #1" in details and "img rock 2" in details
+        assert "| distance | 2.000 (distance_m) | 0.00 |" in details
+        application._last_scene_update = 0.0
+        empty = SimpleNamespace(**{**result.__dict__, "rocks": (), "poses": ()})
+        application.observe(SimpleNamespace(q=np.zeros(4), cameras=[]), empty)
+        assert not [n for n in nodes if n.startswith(("/rocks/", "/poses/"))]  # the last frame's are gone
+        assert application.gui_ranking.content == "no poses this frame"
     finally:
         application.server.stop()
