@@ -28,6 +28,7 @@ PLAY_QOS = QosProfile(reliable=True, depth=10)
 
 
 def _latched(connection: object, tf_static: str) -> bool:
+    """Whether a bag connection was offered transient-local (a latched topic), or is the static transforms'."""
     profiles = getattr(getattr(connection, "ext", None), "offered_qos_profiles", None) or []
     if isinstance(profiles, str):  # older bags keep the profiles as YAML text
         return "transient_local" in profiles.lower() or "durability: 1" in profiles

@@ -207,3 +207,69 @@ def test_tuning_slider_changes_the_running_pipelines_next_result(browser):
         stop.set()
         loop.join(timeout=60)
         app.server.stop()
+
+
+def test_a_weight_moved_in_the_page_reranks_the_poses_shown_and_is_recorded(browser, tmp_path):
+    """`workbench run --serve` as a user starts it: with lambda_3 (volume) at 0 the best pose is the nearest one; the
+    slider moved to 10 in the page puts a pose of the largest rock first in the Poses tab within a few frames, and
+    the change is in the recording's log and in the run's parameters history."""
+    import json
+    import signal
+    import socket
+    import subprocess
+    import sys
+
+    from rerun.chunk import RrdReader
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rrd, log = tmp_path / "tune.rrd", tmp_path / "tune.log"
+    command = [sys.executable, "-c", "from workbench.cli import main; main()", "run", "--scenario", "rocks-7"]
+    command += ["--frames", "3000", "--serve", "--gui-port", str(port), "--rrd", str(rrd)]
+    command += ["--pipeline.prioritisation.lambda-volume", "0", "--pipeline.prioritisation.lambda-temporal", "0"]
+    with open(log, "w") as out:
+        env = os.environ | {"PYTHONUNBUFFERED": "1"}
+        runner = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env)
+
+    def ranking(page) -> list[dict[str, float]]:
+        """The Poses tab's table: per row its cells by column name."""
+        rows = page.locator("table").last.locator("tr").all_inner_texts()
+        cells = [[c.strip() for c in r.split("\t")] for r in rows]
+        if len(cells) < 2:
+            return []
+        return [dict(zip(cells[0], map(float, r[:6]), strict=False)) for r in cells[1:] if len(r) >= 6]
+
+    try:
+        wait_for(lambda: "calibration and tuning app" in log.read_text() or runner.poll() is not None, 240, "the app")
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        page.goto(f"http://127.0.0.1:{port}/")
+        page.get_by_role("tab", name="Poses").click()
+        wait_for(lambda: len(ranking(page)) >= 2, 240, "the first ranked poses (the first frame compiles)")
+        top = ranking(page)[0]
+        assert top["distance"] == 1.0 and top["volume"] < 1.0, top  # nearest first: volume does not count yet
+        page.get_by_role("tab", name="Tuning").click()
+        index = [t.path for t in TUNABLES if not t.integer].index("prioritisation.lambda_volume")
+        slider = page.get_by_role("slider").nth(index)
+        slider.focus()
+        page.keyboard.press("End")  # lambda_3 = 10: the largest rock's poses outscore any nearer one
+        page.get_by_role("tab", name="Poses").click()
+
+        def largest_first() -> bool:
+            rows = ranking(page)
+            return bool(rows) and rows[0]["volume"] >= max(r["volume"] for r in rows) - 0.1 and rows[0]["volume"] > 0.5
+
+        wait_for(largest_first, 60, "the poses reranked by volume")
+    finally:
+        runner.send_signal(signal.SIGTERM)
+        runner.wait(timeout=120)
+    history = [json.loads(line) for line in rrd.with_suffix(".params-history.jsonl").read_text().splitlines()]
+    changes = [c for h in history for c in h["changes"]]
+    assert {"path": "prioritisation.lambda_volume", "old": 0.0, "new": 10.0} in changes
+    texts = []
+    for chunk in RrdReader(rrd).store().stream().to_chunks():
+        if chunk.entity_path == "/log":
+            batch = chunk.to_record_batch()
+            for name in (n for n in batch.schema.names if n.endswith(":text")):
+                texts += [str(t) for t in batch.column(name).to_pylist()]
+    assert any("prioritisation.lambda_volume: 0.0 -> 10.0" in t for t in texts), texts[-3:]

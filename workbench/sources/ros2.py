@@ -52,6 +52,7 @@ log = logging.getLogger("workbench.sources.ros2")
 
 TF_WAIT_S = 2.0  # how long the first frame waits for /tf_static before the rig's extrinsics are used
 RECEIVE_WAKE_S = 0.1  # the receiving thread checks the streams' health at least this often
+KEPT_FRAMES = 256  # stamps and arrival times kept per emitted frame, back from the newest
 
 
 @dataclass
@@ -261,6 +262,9 @@ class Ros2Source:
                 index = self.stats.frames
                 self.stats.frames += 1
                 self._stamps[index], self._arrivals[index] = stamp, arrived
+                # Kept for the frames the sinks may still ask about (those in flight), not for the run's lifetime.
+                self._stamps.pop(index - KEPT_FRAMES, None)
+                self._arrivals.pop(index - KEPT_FRAMES, None)
                 last_frame = time.monotonic()
                 yield Frame(index=index, stamp=stamp / 1e9, cameras=cameras, q=q)
         finally:
