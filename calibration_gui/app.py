@@ -611,4 +611,4 @@ def ranking_table(poses) -> str:
         criteria = " | ".join(f"{c:.2f}" for c in p.criteria)
         lines.append(f"| {p.rank} | {p.score:.2f} | {criteria} | {p.pose.proto.source} | {p.pose.proto.rock_id} |")
     more = len(poses) - len(ranked)
-    return "\n".join(lines + ([f"... and {more} more"] if more > 0 else []))
+    return "\n".join(lines + (["", f"... and {more} more"] if more > 0 else []))

@@ -238,7 +238,8 @@ def test_a_weight_moved_in_the_page_reranks_the_poses_shown_and_is_recorded(brow
         cells = [[c.strip() for c in r.split("\t")] for r in rows]
         if len(cells) < 2:
             return []
-        return [dict(zip(cells[0], map(float, r[:6]), strict=False)) for r in cells[1:] if len(r) >= 6]
+        numeric = [r for r in cells[1:] if len(r) >= 6 and r[0].isdigit()]
+        return [dict(zip(cells[0], map(float, r[:6]), strict=False)) for r in numeric]
 
     try:
         wait_for(lambda: "calibration and tuning app" in log.read_text() or runner.poll() is not None, 240, "the app")
