@@ -224,10 +224,16 @@ def test_roi_drawn_by_two_corners_and_saved(app):
     assert get_roi(load_params(app.files.params), "right") == (12, 5, 60, 41)
 
 
-def test_live_scene_shows_robot_and_cloud(robot, tmp_path):
+def live_app(robot, urdf: bool = False):
+    """An app without stored captures, as a live run starts it: (app, T_base_aux); stop its server when done."""
     T_base_aux, _, cams = _rig()
     session = KeypointSession(robot, KeypointModel.from_robot(robot), cams, RobotCalibration(T_base_aux), [])
-    application = start(session, ParamStore(), AppFiles(), urdf_path=robot.urdf_path, port=0)
+    urdf_path = robot.urdf_path if urdf else None
+    return start(session, ParamStore(), AppFiles(), urdf_path=urdf_path, port=0), T_base_aux
+
+
+def test_live_scene_shows_robot_and_cloud(robot, tmp_path):
+    application, T_base_aux = live_app(robot, urdf=True)
     try:
         frame = SimpleNamespace(q=np.array([0.1, 0.2, -0.3, 0.1]), cameras=[])
         cloud = np.random.default_rng(0).normal(size=(100_000, 3)).astype(np.float32)
@@ -245,9 +251,7 @@ def test_live_scene_shows_robot_and_cloud(robot, tmp_path):
 
 
 def test_mark_visited_hands_the_newest_best_pose_over_once(robot):
-    T_base_aux, _, cams = _rig()
-    session = KeypointSession(robot, KeypointModel.from_robot(robot), cams, RobotCalibration(T_base_aux), [])
-    application = start(session, ParamStore(), AppFiles(), port=0)
+    application, _ = live_app(robot)
     try:
         application.mark_best_visited()
         assert application.take_visited() == [] and "no pose" in application.gui_tuning_status.content
@@ -272,9 +276,7 @@ def test_the_operator_sees_the_rocks_the_ranked_poses_and_what_ranked_each(robot
     from pipeline.prioritisation import ScoredPose
     from pipeline.rock_segmentation import RockSegment
 
-    T_base_aux, _, cams = _rig()
-    session = KeypointSession(robot, KeypointModel.from_robot(robot), cams, RobotCalibration(T_base_aux), [])
-    application = start(session, ParamStore(), AppFiles(), port=0)
+    application, T_base_aux = live_app(robot)
 
     def scored(rank, x, score, source="pcl"):
         proto = ProtoPose(source, rank + 1, 30, 0.01 * (rank + 1), np.array([x, 0.0, 0.5]), np.array([0.0, 0, 1]))
