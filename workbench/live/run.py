@@ -196,6 +196,21 @@ class ParamsHistory:
             f.write(json.dumps(line) + "\n")
 
 
+class StoppableFrames:
+    """`frames` until `requested` is set; a live source's `latest_only` is kept, so that the loop still takes its
+    frames as they come instead of reading ahead."""
+
+    def __init__(self, frames: Iterable[Frame], requested: threading.Event) -> None:
+        self._frames, self._requested = frames, requested
+        self.latest_only = getattr(frames, "latest_only", False)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for frame in self._frames:
+            if self._requested.is_set():
+                return
+            yield frame
+
+
 class StopOnSignal:
     """While in the block, Ctrl-C (SIGINT) or SIGTERM ends the run after the frames in hand, so that it finishes
     its recording and prints its summary: the frames stop coming (`frames`), and a live source stops receiving (its
@@ -209,11 +224,8 @@ class StopOnSignal:
         self._stop_source = getattr(source, "stop", None)
         self._previous: dict[int, object] = {}
 
-    def frames(self, frames: Iterable[Frame]) -> Iterator[Frame]:
-        for frame in frames:
-            if self.requested.is_set():
-                return
-            yield frame
+    def frames(self, frames: Iterable[Frame]) -> StoppableFrames:
+        return StoppableFrames(frames, self.requested)
 
     def _handle(self, signum: int, _frame: object) -> None:
         if self.requested.is_set() and signum == signal.SIGINT:

@@ -22,3 +22,22 @@ def test_each_applied_change_is_appended_to_the_history_with_its_old_and_new_val
         [{"path": "prioritisation.lambda_volume", "old": 4.5, "new": 3.0}],
     ]
     assert all(line["time"].endswith("+00:00") for line in lines)
+
+
+def test_frames_stop_once_asked_and_a_live_source_stays_latest_only():
+    import threading
+
+    from workbench.live.run import StoppableFrames
+
+    class Live(list):
+        latest_only = True
+
+    requested = threading.Event()
+    frames = StoppableFrames(Live([0, 1, 2, 3]), requested)
+    assert frames.latest_only and not StoppableFrames([0], requested).latest_only
+    out = []
+    for f in frames:
+        out.append(f)
+        if f == 1:
+            requested.set()
+    assert out == [0, 1]
