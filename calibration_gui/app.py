@@ -1,6 +1,7 @@
 """The viser app: tabs Keypoints, ROI, Tuning and Poses; in the scene the robot at the current q, the robot-free cloud,
 the rocks' boxes and the ranked poses (arrows ending at the pose, by score from blue to yellow, the best in red; click
-one for what ranked it there). The Poses tab tables the ranking, so a weight changed in Tuning shows its effect.
+the tip of one of the best eight for what ranked it there). The Poses tab tables the ranking, so a weight changed in
+Tuning shows its effect.
 
 The 3D scene is the aux frame. The selected camera's image is drawn as a plane in front of that camera, where its
 pixels lie on their rays, so a click on it is a click on the image (`pixel_from_ray`) and "View from camera" puts the
@@ -30,7 +31,7 @@ SCENE_UPDATE_PERIOD_S = 0.2  # the robot and the cloud follow the live frames at
 LIVE_IMAGE_PERIOD_S = 1.0  # without stored captures the image plane shows the newest live image this often
 POSE_ARROW_M = 0.25  # the drawn length of a pose's strike axis
 POSES_LISTED = 8  # the ranking table's rows
-BEST, ROCK_BOX = (255, 60, 60), (255, 150, 40)
+BEST, ROCK_BOX, TIP = (255, 60, 60), (255, 150, 40), (230, 230, 230)
 
 
 def get_roi(params: PipelineParams, camera: str) -> tuple[int, int, int, int] | None:
@@ -124,7 +125,9 @@ class CalibrationApp:
         self._live_images: dict[str, np.ndarray] = {}
         self._best_pose_base: np.ndarray | None = None  # the newest frame's best pose, for "mark visited"
         self._visited: list[np.ndarray] = []
-        self._scene_nodes: set[str] = set()  # the rocks and poses drawn for the last frame
+        self._scene_nodes: set[str] = set()  # the rocks drawn for the last frame
+        self._tips: dict[int, object] = {}  # rank -> the clickable tip of the pose at that rank
+        self._ranked: list = []  # the last frame's poses, best first
         self._build_gui()
         self._urdf = self._load_urdf(urdf_path)
         self._cloud = None
@@ -554,8 +557,9 @@ class CalibrationApp:
             self.redraw()
 
     def _show_rocks_and_poses(self, result) -> None:
-        """The rocks' boxes and the ranked poses in the scene (aux frame); nodes of the last frame not drawn again
-        are removed."""
+        """The rocks' boxes and the ranked poses in the scene (aux frame): every pose's strike axis in one node,
+        coloured by score, and a clickable tip for each of the best POSES_LISTED. The tips are made once and moved,
+        since a node made anew with a click callback each frame slowed the app (and the loop) as a run went on."""
         scene, drawn = self.server.scene, set()
         for rock in result.rocks:
             name = f"/rocks/{rock.rock_id}"
@@ -564,25 +568,30 @@ class CalibrationApp:
                 wxyz=vtf.SO3.from_matrix(rock.rotation).wxyz, position=rock.centre,
             )  # fmt: skip
             drawn.add(name)
-        T_aux_base = np.linalg.inv(result.T_base_aux)
-        poses = sorted(result.poses, key=lambda p: p.rank)
-        scores = np.array([p.score for p in poses])
-        span = np.ptp(scores) if len(scores) else 0.0
-        for p in poses:
-            tip = T_aux_base[:3, :3] @ p.pose.position_base + T_aux_base[:3, 3]
-            axis = T_aux_base[:3, :3] @ p.pose.strike_axis_base
-            s = (p.score - scores.min()) / span if span > 0 else 1.0
-            colour = BEST if p.rank == 0 else (int(40 + 215 * s), int(60 + 180 * s), int(255 - 215 * s))
-            name = f"/poses/{p.rank}"
-            segment = np.array([[tip - POSE_ARROW_M * axis, tip]])
-            scene.add_line_segments(f"{name}/axis", segment, colour, thickness=6 if p.rank == 0 else 3,
-                                    thickness_units="screen")  # fmt: skip
-            handle = scene.add_icosphere(f"{name}/tip", 0.03, colour, position=tip)
-            handle.on_click(lambda _, pose=p: self._show_pose_details(pose))
-            drawn.add(name)
-        for name in set(self._scene_nodes) - drawn:
+        for name in self._scene_nodes - drawn:
             scene.remove_by_name(name)
         self._scene_nodes = drawn
+        T_aux_base = np.linalg.inv(result.T_base_aux)
+        poses = sorted(result.poses, key=lambda p: p.rank)
+        self._ranked = poses
+        tips = np.array([T_aux_base[:3, :3] @ p.pose.position_base + T_aux_base[:3, 3] for p in poses]).reshape(-1, 3)
+        axes = np.array([T_aux_base[:3, :3] @ p.pose.strike_axis_base for p in poses]).reshape(-1, 3)
+        scores = np.array([p.score for p in poses])
+        s = (scores - scores.min()) / np.ptp(scores) if len(scores) and np.ptp(scores) > 0 else np.ones(len(scores))
+        colours = np.stack([40 + 215 * s, 60 + 180 * s, 255 - 215 * s], axis=1).astype(np.uint8).reshape(-1, 3)
+        colours[:1] = BEST
+        segments = np.stack([tips - POSE_ARROW_M * axes, tips], axis=1)
+        scene.add_line_segments(
+            "/poses/axes", segments, np.repeat(colours[:, None], 2, axis=1), thickness=4, thickness_units="screen"
+        )
+        for rank in range(POSES_LISTED):
+            if rank not in self._tips:
+                self._tips[rank] = scene.add_icosphere(f"/poses/tip_{rank}", 0.03, BEST if rank == 0 else TIP)
+                self._tips[rank].on_click(lambda _, rank=rank: self._show_pose_details(self._ranked[rank]))
+            handle = self._tips[rank]
+            handle.visible = rank < len(poses)
+            if rank < len(poses):
+                handle.position = tips[rank]
 
     def _show_pose_details(self, pose) -> None:
         self.gui_pose_details.content = pose_details(pose)

@@ -295,17 +295,19 @@ def test_the_operator_sees_the_rocks_the_ranked_poses_and_what_ranked_each(robot
         assert table.splitlines()[2].startswith("| 0 | 0.90 | 1.00 | 0.50 | 0.00 | 0.00 | pcl | 1 |")
         assert table.splitlines()[3].startswith("| 1 | 0.40 |") and "img" in table.splitlines()[3]
         nodes = application.server.scene._handle_from_node_name
-        assert {"/rocks/1", "/poses/0/axis", "/poses/0/tip", "/poses/1/tip"} <= set(nodes)
-        tip = nodes["/poses/0/tip"]
+        assert {"/rocks/1", "/poses/axes", "/poses/tip_0", "/poses/tip_1"} <= set(nodes)
+        tip = nodes["/poses/tip_0"]
         np.testing.assert_allclose(tip.position, (np.linalg.inv(T_base_aux) @ [2.0, 0.0, 0.5, 1.0])[:3], atol=1e-6)
-        application._show_pose_details(result.poses[1])
+        assert tip.visible and nodes["/poses/tip_1"].visible and not nodes["/poses/tip_2"].visible
+        application._show_pose_details(application._ranked[1])
         details = application.gui_pose_details.content
         assert "pose #1" in details and "img rock 2" in details
         assert "| distance | 2.000 (distance_m) | 0.00 |" in details
         application._last_scene_update = 0.0
         empty = SimpleNamespace(**{**result.__dict__, "rocks": (), "poses": ()})
         application.observe(SimpleNamespace(q=np.zeros(4), cameras=[]), empty)
-        assert not [n for n in nodes if n.startswith(("/rocks/", "/poses/"))]  # the last frame's are gone
+        assert not [n for n in nodes if n.startswith("/rocks/")]  # the last frame's are gone
+        assert not any(nodes[f"/poses/tip_{r}"].visible for r in range(2))
         assert application.gui_ranking.content == "no poses this frame"
     finally:
         application.server.stop()
