@@ -48,10 +48,7 @@ class BagSink:
 
     def log_frame(self, frame: Frame, result: Result) -> None:
         stamp = int(self.stamp_ns(frame))
-        poses = sorted(result.poses, key=lambda p: p.rank)
-        positions = np.array([p.pose.position_base for p in poses], np.float64).reshape(-1, 3)
-        rotations = np.array([p.pose.R_base_pose for p in poses], np.float64).reshape(-1, 3, 3)
-        cloud_base = transform_points(result.T_base_aux, result.cloud_scene_aux).astype(np.float32)
+        _, positions, rotations, cloud_base = output_arrays(result)
         f = self.writer.factory
         self.writer.write(
             self.poses_topic, m.POSE_ARRAY, stamp, f.pose_array(stamp, self.base_frame, positions, rotations)
@@ -64,6 +61,16 @@ class BagSink:
         if not self._closed:
             self._closed = True
             self.writer.close()
+
+
+def output_arrays(result: Result) -> tuple[list, np.ndarray, np.ndarray, np.ndarray]:
+    """What the output sinks publish of a step: its poses best first, their (N, 3) positions and (N, 3, 3)
+    rotations, and the (M, 3) float32 robot-free cloud, all in the base frame."""
+    poses = sorted(result.poses, key=lambda p: p.rank)
+    positions = np.array([p.pose.position_base for p in poses], np.float64).reshape(-1, 3)
+    rotations = np.array([p.pose.R_base_pose for p in poses], np.float64).reshape(-1, 3, 3)
+    cloud_base = transform_points(result.T_base_aux, result.cloud_scene_aux).astype(np.float32)
+    return poses, positions, rotations, cloud_base
 
 
 def output_stamps(source: object) -> Callable[[Frame], int]:

@@ -26,12 +26,11 @@ from collections.abc import Callable
 import numpy as np
 
 from pipeline.frames import Frame, Result
-from pipeline.geometry import transform_points
 from pipeline.prioritisation import CRITERIA, RAW_CRITERIA
 from workbench.live.loop import STEADY_WARMUP
 from workbench.ros import messages as m
 from workbench.ros.dds import Participant, QosProfile
-from workbench.sinks.bag import CLOUD_TOPIC, POSES_TOPIC
+from workbench.sinks.bag import CLOUD_TOPIC, POSES_TOPIC, output_arrays
 
 SCORES_TOPIC = "/workbench/pose_scores"
 STATUS_TOPIC = "/workbench/status"
@@ -78,9 +77,7 @@ class Ros2Sink:
     def log_frame(self, frame: Frame, result: Result) -> None:
         stamp = int(self.stamp_ns(frame))
         f = self.factory
-        poses = sorted(result.poses, key=lambda p: p.rank)
-        positions = np.array([p.pose.position_base for p in poses], np.float64).reshape(-1, 3)
-        rotations = np.array([p.pose.R_base_pose for p in poses], np.float64).reshape(-1, 3, 3)
+        poses, positions, rotations, cloud_base = output_arrays(result)
         columns = {"x": positions[:, 0], "y": positions[:, 1], "z": positions[:, 2]}
         columns |= {"rank": [p.rank for p in poses], "score": [p.score for p in poses]}
         criteria = np.array([p.criteria for p in poses], np.float64).reshape(-1, len(CRITERIA))
@@ -89,7 +86,6 @@ class Ros2Sink:
         columns |= {name: raw[:, j] for j, name in enumerate(RAW_CRITERIA)}
         columns |= {"track_id": [p.track_id for p in poses], "rock_id": [p.pose.proto.rock_id for p in poses]}
         columns["from_image"] = [float(p.pose.proto.source == "img") for p in poses]
-        cloud_base = transform_points(result.T_base_aux, result.cloud_scene_aux).astype(np.float32)
         self.poses.publish(f.pose_array(stamp, self.base_frame, positions, rotations))
         self.scores.publish(f.point_table(stamp, self.base_frame, columns))
         self.cloud.publish(f.point_cloud(stamp, self.base_frame, cloud_base))
