@@ -21,10 +21,13 @@ import viser
 import viser.transforms as vtf
 
 from calibration_gui.state import TUNABLES, KeypointSession, ParamStore, get_path
+from pipeline.calibration import CameraCalibration, rms, standard_errors_text, worst_keypoints
 from pipeline.config import ConfigError, PipelineParams, load_params, load_robot_calibration
 from pipeline.geometry import make_T
 
 IMAGE_DISTANCE_M = 1.0  # the image plane's distance in front of its camera
+PANEL_WIDTH_PX = 340  # about the width viser's control panel takes on the right of the view
+CLICK_VIEW_FOV_DEG = 30.0
 CLICKED, MODEL, ROI_COLOUR = (230, 30, 30), (40, 200, 60), (255, 220, 0)
 MAX_CLOUD_POINTS = 60_000
 SCENE_UPDATE_PERIOD_S = 0.2  # the robot and the cloud follow the live frames at most this often
@@ -101,6 +104,7 @@ class AppFiles:
     results: Path | None = None
     params: Path | None = None
     write: Callable[[Path, bytes], None] | None = None
+    run_icp: Callable[[], CameraCalibration] | None = None  # runs ICP, writes the cameras file, returns it
 
 
 class CalibrationApp:
@@ -117,6 +121,7 @@ class CalibrationApp:
         self.server, self.session, self.store = server, session, store
         self.files = files or AppFiles()
         self._lock = threading.RLock()
+        self._draw_lock = threading.Lock()
         self._roi_corners: list[tuple[float, float]] | None = None  # corners clicked while picking a ROI
         self._last_scene_update = 0.0
         self._last_image_update = 0.0
@@ -128,10 +133,12 @@ class CalibrationApp:
         self._scene_nodes: set[str] = set()  # the rocks drawn for the last frame
         self._tips: dict[int, object] = {}  # rank -> the clickable tip of the pose at that rank
         self._ranked: list = []  # the last frame's poses, best first
+        self._click_view_clients: set[int] = set()
+        self.rerun_url: str | None = None  # the Rerun web viewer of the same run, set by the workbench
         self._build_gui()
         self._urdf = self._load_urdf(urdf_path)
         self._cloud = None
-        self.redraw()
+        self.redraw(roi_sliders=True)
 
     # ------------------------------------------------------------------ GUI
     def _build_gui(self) -> None:
@@ -140,14 +147,23 @@ class CalibrationApp:
         self.gui_camera = gui.add_dropdown("Camera", self.camera_names)
         self.gui_view = gui.add_button("View from camera")
         self.gui_show_scene = gui.add_checkbox("Show robot and cloud", True, hint="hide them to click behind them")
+        self.gui_frame_status = gui.add_markdown("")
         tabs = gui.add_tab_group()
         with tabs.add_tab("Keypoints", icon=viser.Icon.CAMERA):
             n = max(len(self.session.captures), 1)
             self.gui_capture = gui.add_slider("Capture", 0, n - 1, 1, 0, disabled=n == 1)
             self.gui_frame = gui.add_dropdown("Frame", names)
+            self.gui_click_view = gui.add_button(
+                "Click view", hint="the image face-on, the 3D scene hidden; scroll to zoom, right-drag to pan"
+            )
+            self.gui_overlay = gui.add_checkbox("Robot overlay", False, hint="the model under the current calibration")
             self.gui_delete = gui.add_button("Delete keypoint")
             self.gui_kp_status = gui.add_markdown("Click on the image to place the selected frame's keypoint.")
             with gui.add_folder("Calibrate"):
+                self.gui_guide = gui.add_markdown("")
+                self.gui_run_icp = gui.add_button(
+                    "Run ICP (cameras)", disabled=self.files.run_icp is None, hint="as `./wb calibrate icp` does"
+                )
                 self.gui_step1 = gui.add_button("Run step 1 (p_aux)")
                 self.gui_step2 = gui.add_button("Run step 2 (joint offsets)")
                 self.gui_step3 = gui.add_button("Run step 3 (both, refined together)")
@@ -187,10 +203,13 @@ class CalibrationApp:
             self.gui_params_load = gui.add_button("Load parameters file")
             self.gui_params_reset = gui.add_button("Reset to defaults")
 
-        self.gui_camera.on_update(lambda _: self.redraw(roi_sliders=True))
+        self.gui_camera.on_update(lambda _: self._camera_changed())
         self.gui_capture.on_update(lambda _: self.redraw())
         self.gui_frame.on_update(lambda _: self.redraw())
         self.gui_view.on_click(lambda ev: self.view_from_camera(ev.client))
+        self.gui_click_view.on_click(lambda ev: self.click_view(ev.client))
+        self.gui_overlay.on_update(lambda _: self.redraw())
+        self.gui_run_icp.on_click(lambda _: self.run_icp())
         self.gui_show_scene.on_update(lambda _: self._show_scene(self.gui_show_scene.value))
         self.gui_delete.on_click(lambda _: self.delete_selected())
         self.gui_step1.on_click(lambda _: self.run_step(1))
@@ -271,6 +290,7 @@ class CalibrationApp:
         """Put a browser's view at the selected camera, looking at its image."""
         if client is None:
             return
+        self._click_view_clients.discard(client.client_id)
         T = self.session.cameras.T_aux_cams[self.camera]
         plane = self.plane()
         with client.atomic():
@@ -279,14 +299,54 @@ class CalibrationApp:
             client.camera.up_direction = -T[:3, 1]
             client.camera.fov = 2 * np.arctan(0.5 * plane.height_m / IMAGE_DISTANCE_M) * 1.15
 
+    def _camera_changed(self) -> None:
+        self.redraw(roi_sliders=True)
+        clients = self.server.get_clients()
+        for client_id in list(self._click_view_clients):
+            self.click_view(clients.get(client_id))  # the view follows to the new camera's image
+
+    def click_view(self, client: viser.ClientHandle | None) -> None:
+        """Show a browser the selected image face-on, filling the part of its view the panel leaves free, with the
+        3D scene hidden: a 2D view of the image at its own resolution (PNG), zoomed by scrolling. It follows a
+        change of camera until "View from camera" is pressed."""
+        if client is None:
+            return
+        self._click_view_clients.add(client.client_id)
+        self.gui_show_scene.value = False
+        plane = self.plane()
+        R, centre = plane.T_aux_plane[:3, :3], plane.T_aux_plane[:3, 3]
+        width_px = max(client.camera.image_width, 1) - PANEL_WIDTH_PX
+        height_px = max(client.camera.image_height, 1)
+        px_per_m = 0.95 * min(height_px / plane.height_m, max(width_px, 1) / plane.width_m)
+        fov = np.deg2rad(CLICK_VIEW_FOV_DEG)
+        distance = client.camera.image_height / px_per_m / (2 * np.tan(fov / 2))
+        look_at = centre + R[:, 0] * (PANEL_WIDTH_PX / 2 / px_per_m)  # the image left of centre, clear of the panel
+        with client.atomic():
+            client.camera.fov = fov
+            client.camera.position = look_at - R[:, 2] * distance
+            client.camera.look_at = look_at
+            client.camera.up_direction = -R[:, 1]
+
     # ------------------------------------------------------------------ drawing
     def redraw(self, roi_sliders: bool = False) -> None:
+        # Callbacks and the live loop redraw from their own threads: a node made anew by one while another makes it
+        # is removed under it (viser then refuses to set it up).
+        with self._draw_lock:
+            self._redraw(roi_sliders)
+
+    def _redraw(self, roi_sliders: bool) -> None:
         camera, plane = self.camera, self.plane()
         image = self.image(camera)
+        if self.session.captures and self.gui_overlay.value:
+            mask = self.session.robot_overlay(camera, self.sample)
+            image = image.copy()
+            image[mask] = (0.55 * image[mask] + 0.45 * np.array(MODEL)).astype(np.uint8)
         wxyz = vtf.SO3.from_matrix(plane.T_aux_plane[:3, :3]).wxyz
+        # Stored captures go lossless, so that a click lands on the pixel seen; live images as JPEG, for speed.
+        fmt = "png" if self.session.captures else "jpeg"
         with self.server.atomic():
             node = self.server.scene.add_image(
-                "/image", image, plane.width_m, plane.height_m, wxyz=wxyz, position=plane.T_aux_plane[:3, 3]
+                "/image", image, plane.width_m, plane.height_m, format=fmt, wxyz=wxyz, position=plane.T_aux_plane[:3, 3]
             )
             node.on_click(lambda ev: self.on_image_ray(np.asarray(ev.ray_origin), np.asarray(ev.ray_direction)))
             self.image_node = node
@@ -314,6 +374,9 @@ class CalibrationApp:
             text.append(f"| {name} | {k.u:.1f}, {k.v:.1f} | {m[0]:.1f}, {m[1]:.1f} | {residual:.1f} |")
         model_pts = np.array([plane.local(*m, -1e-3) for m in model_uv.values() if np.all(np.isfinite(m))])
         prefix = "/image"
+        for name, m in model_uv.items():
+            if np.all(np.isfinite(m)):
+                scene.add_label(f"{prefix}/labels/{name}", name, position=plane.local(*m, -1e-3), anchor="bottom-left")
         scene.add_point_cloud(
             f"{prefix}/model", model_pts.reshape(-1, 3), colors=MODEL, point_size=0.008, point_shape="circle"
         )
@@ -328,11 +391,18 @@ class CalibrationApp:
         scene.add_line_segments(
             f"{prefix}/residuals", segments, colors=(255, 255, 255), thickness=2.0, thickness_units="screen"
         )
-        rms_px = self.session.rms_px()
+        keypoints, _, errors = self.session.residuals()
+        worst = [
+            f"| {k.camera} | {k.sample} | {k.frame} | {e:.1f}{' (check this click)' if suspect else ''} |"
+            for k, e, suspect in worst_keypoints(keypoints, errors, 5)
+        ]
+        self._update_guide()
         self.gui_result.content = (
-            "| frame | clicked | model | residual [px] |\n|---|---|---|---|\n"
+            "This capture:\n\n| frame | clicked | model | residual [px] |\n|---|---|---|---|\n"
             + "\n".join(text)
-            + f"\n\nAll keypoints: {len(self.session.keypoints())}, reprojection RMS {rms_px:.2f} px"
+            + "\n\nLargest residuals:\n\n| camera | capture | frame | residual [px] |\n|---|--:|---|--:|\n"
+            + "\n".join(worst)
+            + f"\n\nAll keypoints: {len(keypoints)}, reprojection RMS {rms(errors):.2f} px"
             + f"\n\np_aux = {np.round(self.session.calibration.T_base_aux[:3, 3], 4).tolist()} m, "
             + f"dq = {np.round(np.rad2deg(self.session.calibration.joint_offsets), 3).tolist()} deg"
         )
@@ -358,16 +428,50 @@ class CalibrationApp:
             self.gui_loss.content = f"**Step {step}**\n\n| iteration | loss [px^2] |\n|---|---|\n" + "\n".join(losses)
 
         try:
-            run = {1: self.session.run_step1, 2: self.session.run_step2, 3: self.session.run_step3}[step]
-            solve = run(on_iteration)
+            solve = self.session.run_step(step, on_iteration)
         except (ValueError, ConfigError) as e:
-            self.gui_loss.content = f"Step {step} not run: {e}"
+            self.gui_loss.content = f"**Step {step} not run**: {e}"
             return
+        seen = solve.observability
         self.gui_loss.content += (
             f"\n\n{'converged' if solve.converged else 'not converged'} in {solve.iterations} iterations, "
-            f"{solve.time_s:.2f} s"
+            f"{solve.time_s:.2f} s; {seen.equations} equations for {len(seen.unknowns)} unknowns, condition number "
+            f"{seen.condition:.1f}; residual sigma {solve.residual_sigma:.2f} px\n\n{standard_errors_text(solve)}"
         )
         self.redraw()
+
+    def run_icp(self) -> None:
+        """Register the cameras (the workbench's ICP, which writes the cameras file) and use them for the steps."""
+        if self.files.run_icp is None:
+            return
+        self.gui_guide.content = "running ICP on the static scene ..."
+        try:
+            cameras = self.files.run_icp()
+        except (ValueError, ConfigError, RuntimeError) as e:
+            self.gui_guide.content = f"**ICP failed**: {e}"
+            return
+        self.session.set_cameras(cameras)
+        self.redraw()
+
+    def _update_guide(self) -> None:
+        """What each step needs and what is clicked, and where the cameras come from."""
+        lines = []
+        if self.session.cameras_missing:
+            lines.append(f"**Cameras**: {self.session.cameras_missing}")
+        else:
+            lines.append("**Cameras**: from ICP")
+        for step, what in ((1, "p_aux"), (2, "joint offsets"), (3, "both")):
+            needs = self.session.requirements(step)
+            mark = "ready" if all(r.met for r in needs) else "needs more"
+            lines.append(f"- step {step} ({what}), {mark}: " + "; ".join(map(str, needs)))
+        per_capture = self.session.clicked_per_capture()
+        n = len(self.session.captures)
+        here = per_capture.get(self.sample, 0)
+        lines.append(
+            f"\nClicked on {len(per_capture)} of {n} captures; this capture: {here} of "
+            f"{len(self.camera_names) * len(self.session.model.names)} keypoints (every frame in each camera)"
+        )
+        self.gui_guide.content = "\n".join(lines)
 
     def _write(self, path: Path | None, data: bytes, what: str) -> None:
         if path is None or self.files.write is None:
@@ -505,7 +609,7 @@ class CalibrationApp:
     def _show_scene(self, visible: bool) -> None:
         with self.server.atomic():
             for name, handle in list(self.server.scene._handle_from_node_name.items()):
-                if name == "/cloud" or name.startswith("/robot/"):
+                if name == "/cloud" or name.startswith(("/robot/", "/rocks/", "/poses/")):
                     handle.visible = visible
 
     def show_robot(self, q: np.ndarray) -> None:
@@ -538,7 +642,6 @@ class CalibrationApp:
         if now - self._last_scene_update < SCENE_UPDATE_PERIOD_S:
             return
         self._last_scene_update = now
-        self._live_images = {c.name: c.rgb for c in frame.cameras}
         self.gui_ranking.content = ranking_table(result.poses)
         points = np.asarray(result.cloud_scene_aux, np.float32)
         if len(points) > MAX_CLOUD_POINTS:
@@ -554,7 +657,25 @@ class CalibrationApp:
             self._show_rocks_and_poses(result)
         if not self.session.captures and now - self._last_image_update >= LIVE_IMAGE_PERIOD_S:
             self._last_image_update = now
-            self.redraw()
+            self._show_live_image(frame, result)
+
+    def _show_live_image(self, frame, result) -> None:
+        """The selected camera's newest image with the rocks the pipeline found tinted on it, one colour per rock,
+        and the frame it shows with a link to the same run in the Rerun viewer."""
+        shown = next((c for c in frame.cameras if c.name == self.camera), None)
+        if shown is None:
+            return
+        labels = rock_labels_in_image(result, shown.name, shown.K, shown.T_aux_cam, shown.rgb.shape[:2])
+        self._live_images = {c.name: c.rgb for c in frame.cameras}
+        self._live_images[shown.name] = tint_labels(shown.rgb, labels)
+        rocks = len(np.unique(labels[labels > 0]))
+        text = f"frame {frame.index}: {rocks} rocks in {shown.name}'s view"
+        if self.rerun_url:
+            # Rerun 0.41's web viewer ignores a `#when=` time fragment on a live stream's URL (tried in Chromium):
+            # the link opens the same run, following its newest frame; the frame number finds this one there.
+            text += f" ([the run in the Rerun viewer]({self.rerun_url}), frame {frame.index} on its timeline)"
+        self.gui_frame_status.content = text
+        self.redraw()
 
     def _show_rocks_and_poses(self, result) -> None:
         """The rocks' boxes and the ranked poses in the scene (aux frame): every pose's strike axis in one node,
@@ -621,3 +742,41 @@ def ranking_table(poses) -> str:
         lines.append(f"| {p.rank} | {p.score:.2f} | {criteria} | {p.pose.proto.source} | {p.pose.proto.rock_id} |")
     more = len(poses) - len(ranked)
     return "\n".join(lines + (["", f"... and {more} more"] if more > 0 else []))
+
+
+def rock_labels_in_image(result, camera: str, K: np.ndarray, T_aux_cam: np.ndarray, shape: tuple[int, int]):
+    """(H, W) int32 rock id per pixel of a camera image (0: none): the image branch's instances where it ran on this
+    camera, else the point-cloud branch's rock points projected, each grown to a few pixels."""
+    import cv2
+
+    from pipeline.image_segmentation import ImageSegmentationDetails
+
+    details = result.segmentation_details.get("img")
+    if isinstance(details, ImageSegmentationDetails) and details.masks is not None:
+        for masks in details.masks.cameras:
+            if masks.name == camera and masks.instances.labels.shape == tuple(shape):
+                return masks.instances.labels.astype(np.int32)
+    labels = np.zeros(shape, np.int32)
+    points = np.asarray(result.cloud_rocks_aux, np.float64)
+    if not len(points):
+        return labels
+    T = np.linalg.inv(np.asarray(T_aux_cam, np.float64))
+    p_cam = points @ T[:3, :3].T + T[:3, 3]
+    front = p_cam[:, 2] > 0.05
+    uvw = p_cam[front] @ np.asarray(K, np.float64).T
+    u, v = np.rint(uvw[:, 0] / uvw[:, 2]).astype(int), np.rint(uvw[:, 1] / uvw[:, 2]).astype(int)
+    inside = (u >= 0) & (u < shape[1]) & (v >= 0) & (v < shape[0])
+    labels[v[inside], u[inside]] = np.asarray(result.rock_labels)[front][inside]
+    return cv2.dilate(labels.astype(np.float32), np.ones((5, 5), np.uint8)).astype(np.int32)
+
+
+def tint_labels(image: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """The image with each labelled pixel blended half-way to its label's colour (golden-angle hues)."""
+    import colorsys
+
+    out = image.copy()
+    for label in np.unique(labels[labels > 0]):
+        colour = np.array(colorsys.hsv_to_rgb((0.618 * int(label)) % 1.0, 0.8, 1.0)) * 255
+        mask = labels == label
+        out[mask] = (0.5 * out[mask] + 0.5 * colour).astype(np.uint8)
+    return out

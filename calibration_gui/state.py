@@ -21,6 +21,7 @@ from pipeline.calibration import (
     CameraCalibration,
     Keypoint,
     KeypointModel,
+    Requirement,
     Solve,
     calibrate_joint_offsets,
     calibrate_p_aux,
@@ -30,6 +31,8 @@ from pipeline.calibration import (
     refine_jointly,
     reprojection_errors,
     rms,
+    robot_silhouette,
+    step_requirements,
 )
 from pipeline.config import ConfigError, PipelineParams, RobotCalibration, from_dict, to_dict
 from pipeline.robot import Robot
@@ -166,7 +169,10 @@ class Capture:
 
 
 class KeypointSession:
-    """The clicked keypoints (one per camera, capture and fixed frame), the calibration they give, and the steps."""
+    """The clicked keypoints (one per camera, capture and fixed frame), the calibration they give, and the steps.
+
+    The steps take the cameras from ICP, as `calibrate keypoints` does; a session started without them (`cameras_
+    missing` says what to run) draws with the extrinsics the frames report and refuses to run a step."""
 
     def __init__(
         self,
@@ -177,8 +183,10 @@ class KeypointSession:
         captures: Sequence[Capture],
         keypoints: Sequence[Keypoint] = (),
         lam: float = 0.2,
+        cameras_missing: str | None = None,
     ) -> None:
         self.robot, self.model, self.cameras, self.captures, self.lam = robot, model, cameras, list(captures), lam
+        self.cameras_missing = cameras_missing
         self._lock = threading.RLock()
         self.calibration = calibration
         self.initial_calibration = calibration
@@ -258,36 +266,52 @@ class KeypointSession:
     def rms_px(self) -> float:
         return rms(self.residuals()[2])
 
+    def set_cameras(self, cameras: CameraCalibration) -> None:
+        """Use the cameras from ICP (a file just written or loaded) for the steps from now on."""
+        with self._lock:
+            self.cameras, self.cameras_missing = cameras, None
+
     # -- the paper's two steps and the joint refinement
-    def run_step1(self, on_iteration: Callable[[int, float], None] | None = None) -> Solve:
+    def requirements(self, step: int) -> list[Requirement]:
+        """What step 1, 2 or 3 needs of the keypoints clicked so far (counts had and needed)."""
+        return step_requirements(
+            step, self.robot, self.model, keypoint_arrays(self.keypoints(), self.model, self.cameras)
+        )
+
+    def clicked_per_capture(self) -> dict[int, int]:
+        """Capture index -> keypoints clicked on it (both cameras)."""
+        counts: dict[int, int] = {}
+        for k in self.keypoints():
+            counts[k.sample] = counts.get(k.sample, 0) + 1
+        return counts
+
+    def run_step(self, step: int, on_iteration: Callable[[int, float], None] | None = None) -> Solve:
+        """Run step 1, 2 or 3 from the current calibration; raises ValueError (Underdetermined) with what is
+        missing when it cannot run."""
+        if self.cameras_missing:
+            raise ConfigError(self.cameras_missing)
         data = keypoint_arrays(self.keypoints(), self.model, self.cameras)
         with self._lock:
             start = self.calibration
-        calibration, solve = calibrate_p_aux(self.robot, self.model, data, start, on_iteration)
+        if step == 1:
+            calibration, solve = calibrate_p_aux(self.robot, self.model, data, start, on_iteration)
+        elif step == 2:
+            calibration, solve = calibrate_joint_offsets(self.robot, self.model, data, start, self.lam, on_iteration)
+        else:
+            calibration, solve = refine_jointly(self.robot, self.model, data, start, on_iteration)
         with self._lock:
             self.calibration = calibration
-            self.last_solve["step1"] = solve
+            self.last_solve[f"step{step}"] = solve
         return solve
 
-    def run_step2(self, on_iteration: Callable[[int, float], None] | None = None) -> Solve:
-        data = keypoint_arrays(self.keypoints(), self.model, self.cameras)
+    def robot_overlay(self, camera: str, sample: int) -> np.ndarray:
+        """(H, W) bool: the robot model under the current calibration as the camera sees it on a capture."""
+        capture = self.captures[sample]
         with self._lock:
-            start = self.calibration
-        calibration, solve = calibrate_joint_offsets(self.robot, self.model, data, start, self.lam, on_iteration)
-        with self._lock:
-            self.calibration = calibration
-            self.last_solve["step2"] = solve
-        return solve
-
-    def run_step3(self, on_iteration: Callable[[int, float], None] | None = None) -> Solve:
-        data = keypoint_arrays(self.keypoints(), self.model, self.cameras)
-        with self._lock:
-            start = self.calibration
-        calibration, solve = refine_jointly(self.robot, self.model, data, start, on_iteration)
-        with self._lock:
-            self.calibration = calibration
-            self.last_solve["step3"] = solve
-        return solve
+            calibration = self.calibration
+        shape = capture.images[camera].shape[:2]
+        K, T = self.cameras.K[camera], self.cameras.T_aux_cams[camera]
+        return robot_silhouette(self.robot, calibration, capture.q, K, T, shape)
 
     # -- files (text; the caller writes it)
     def dataset_text(self) -> str:

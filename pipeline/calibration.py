@@ -35,6 +35,7 @@ from pipeline.clouds import flying_pixels
 from pipeline.config import ConfigError, RobotCalibration, from_dict, read_mapping, to_dict
 from pipeline.frames import CameraFrame, Frame, check_transform
 from pipeline.geometry import invert, make_T, transform_points, unproject
+from pipeline.least_squares import Observability, Solve, Underdetermined, levenberg_marquardt
 from pipeline.o3d import o3d
 from pipeline.robot import Robot, Role
 
@@ -453,66 +454,6 @@ def project_keypoints_np(robot: Robot, data: KeypointArrays, calibration: RobotC
     return np.asarray(fn(data.q, data.link, data.offset_link, data.K, data.T_cam_aux, T[:3, :3], T[:3, 3], dq))
 
 
-@dataclass(frozen=True, eq=False)
-class Solve:
-    """One minimisation: the estimate and how it got there."""
-
-    x: np.ndarray
-    loss_history: list[float]  # the loss [px^2] after each accepted iteration, the initial one first
-    iterations: int
-    converged: bool
-    time_s: float
-    gradient_norm: float  # |grad loss| at the estimate
-
-
-def levenberg_marquardt(
-    residuals: Callable[[jnp.ndarray], jnp.ndarray],
-    x0: np.ndarray,
-    max_iterations: int = 100,
-    tolerance: float = 1e-12,
-    on_iteration: Callable[[int, float], None] | None = None,
-) -> Solve:
-    """Minimise sum(residuals(x)^2) with Marquardt-scaled damping; the Jacobian is JAX's (forward mode). A host
-    loop, so that each accepted iteration's loss reaches `on_iteration` (the GUI's progress) and the history.
-
-    Converged when an accepted step lowers the loss by less than `tolerance` relative, or the step is below 1e-12.
-    """
-    t0 = time.perf_counter()
-    f = jax.jit(residuals)
-    jac = jax.jit(jax.jacfwd(residuals))
-    x = jnp.asarray(x0, jnp.float64)
-    r = f(x)
-    loss = float(r @ r)
-    history, mu, converged, it = [loss], 1e-3, False, 0
-    if on_iteration:
-        on_iteration(0, loss)
-    for it in range(1, max_iterations + 1):
-        J = jac(x)
-        A, g = J.T @ J, J.T @ r
-        while True:
-            step = jnp.linalg.solve(A + mu * jnp.diag(jnp.maximum(jnp.diag(A), 1e-12)), -g)
-            r_new = f(x + step)
-            loss_new = float(r_new @ r_new)
-            if np.isfinite(loss_new) and loss_new <= loss:
-                break
-            mu *= 10.0
-            if mu > 1e12:
-                converged = True  # no step lowers the loss: at a minimum to machine precision
-                break
-        if mu > 1e12:
-            break
-        x, r, decrease, loss = x + step, r_new, loss - loss_new, loss_new
-        mu = max(mu / 10.0, 1e-12)
-        history.append(loss)
-        if on_iteration:
-            on_iteration(it, loss)
-        if decrease <= tolerance * max(loss, 1e-30) or float(jnp.linalg.norm(step)) < 1e-12:
-            converged = True
-            break
-    grad = 2.0 * jac(x).T @ f(x)
-    return Solve(np.asarray(x), history, it, converged, time.perf_counter() - t0, float(jnp.linalg.norm(grad)))
-
-
 def reprojection_residuals(
     robot: Robot, data: KeypointArrays, R_base_aux: np.ndarray, weights: np.ndarray | None = None
 ) -> Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray]:
@@ -527,6 +468,79 @@ def reprojection_residuals(
     return residuals
 
 
+P_AUX_UNKNOWNS = ("p_aux.x", "p_aux.y", "p_aux.z")
+
+
+def dq_unknowns(robot: Robot) -> tuple[str, ...]:
+    return tuple(f"dq.{name}" for name in robot.joint_names)
+
+
+@dataclass(frozen=True)
+class Requirement:
+    """What a step needs of the dataset: `need` of `what`, of which the dataset has `have`."""
+
+    what: str
+    have: int
+    need: int
+
+    @property
+    def met(self) -> bool:
+        return self.have >= self.need
+
+    def __str__(self) -> str:
+        return f"{self.what}: {self.have} of {self.need} needed"
+
+
+def step_requirements(step: int, robot: Robot, model: KeypointModel, data: KeypointArrays) -> list[Requirement]:
+    """The counts step 1, 2 or 3 needs before it can run: the frames it reads, and at least as many equations (two
+    per keypoint) as unknowns. Meeting them is necessary, not sufficient: the solve also checks observability."""
+    tip = len(model.names) - 1
+    boom = Requirement(f"{model.names[0]} keypoints", int(np.sum(data.frame == 0)), 1)
+    tips = Requirement(f"{model.names[tip]} keypoints", int(np.sum(data.frame == tip)), 1)
+    n_dq = len(robot.joint_names)
+    if step == 1:
+        return [Requirement(boom.what, boom.have, -(-len(P_AUX_UNKNOWNS) // 2))]
+    if step == 2:
+        return [tips, Requirement("keypoints", len(data.q), -(-n_dq // 2))]
+    if step == 3:
+        return [boom, tips, Requirement("keypoints", len(data.q), -(-(len(P_AUX_UNKNOWNS) + n_dq) // 2))]
+    raise ValueError(f"no step {step}: the steps are 1, 2 and 3")
+
+
+def _solve_step(
+    step: int,
+    robot: Robot,
+    model: KeypointModel,
+    data: KeypointArrays,
+    residuals: Callable[[jnp.ndarray], jnp.ndarray],
+    x0: np.ndarray,
+    unknowns: tuple[str, ...],
+    on_iteration: Callable[[int, float], None] | None,
+) -> Solve:
+    """Run a step's solve after its requirements and observability; Underdetermined says what to add."""
+    missing = [r for r in step_requirements(step, robot, model, data) if not r.met]
+    if missing:
+        raise Underdetermined(
+            f"step {step} refused: {'; '.join(map(str, missing))}. Click more keypoints (each gives 2 equations), "
+            "on captures where the arm is posed differently"
+        )
+    try:
+        return levenberg_marquardt(residuals, x0, on_iteration=on_iteration, unknowns=unknowns)
+    except Underdetermined as e:
+        raise Underdetermined(f"step {step} refused: {e}. {_advice(e.observability)}", e.observability) from None
+
+
+def _advice(seen: Observability | None) -> str:
+    """What to click to determine the weakest unknowns."""
+    joints = [u.removeprefix("dq.") for u in (seen.weakest if seen else ()) if u.startswith("dq.")]
+    if joints:
+        return (
+            f"Add keypoints of the frames beyond the {', '.join(joints)} joint{'s' if len(joints) > 1 else ''}, "
+            "on captures where it stands at other angles than in those clicked"
+        )
+    return "Add keypoints on more captures, with the arm in other poses, seen by both cameras"
+
+
 def calibrate_p_aux(
     robot: Robot,
     model: KeypointModel,
@@ -536,11 +550,10 @@ def calibrate_p_aux(
 ) -> tuple[RobotCalibration, Solve]:
     """Step 1: p_aux from the keypoints of the first fixed frame (the boom's) alone, at dq = 0 (L_aux)."""
     boom = data.subset(data.frame == 0)
-    if len(boom.q) < 2:
-        raise ValueError(f"step 1 needs at least 2 keypoints of {model.names[0]!r}, got {len(boom.q)}")
     res = reprojection_residuals(robot, boom, initial.T_base_aux[:3, :3])
-    solve = levenberg_marquardt(
-        lambda p: res(p, jnp.zeros(len(robot.joint_names))), initial.T_base_aux[:3, 3], on_iteration=on_iteration
+    zero = jnp.zeros(len(robot.joint_names))
+    solve = _solve_step(
+        1, robot, model, data, lambda p: res(p, zero), initial.T_base_aux[:3, 3], P_AUX_UNKNOWNS, on_iteration
     )
     T = make_T(initial.T_base_aux[:3, :3], solve.x)
     return RobotCalibration(T_base_aux=T, joint_offsets=initial.joint_offsets), solve
@@ -556,14 +569,11 @@ def calibrate_joint_offsets(
 ) -> tuple[RobotCalibration, Solve]:
     """Step 2: dq with p_aux fixed (L_offsets): the joint frames weighted by `lam`, the tip (last frame) by 1."""
     tip = len(model.names) - 1
-    if not np.any(data.frame == tip):
-        raise ValueError(f"step 2 needs keypoints of the tip frame {model.names[tip]!r}")
     weights = np.where(data.frame == tip, 1.0, lam)
     res = reprojection_residuals(robot, data, calibration.T_base_aux[:3, :3], weights)
     p_aux = jnp.asarray(calibration.T_base_aux[:3, 3])
-    solve = levenberg_marquardt(
-        lambda dq: res(p_aux, dq), np.asarray(calibration.joint_offsets, np.float64), on_iteration=on_iteration
-    )
+    x0 = np.asarray(calibration.joint_offsets, np.float64)
+    solve = _solve_step(2, robot, model, data, lambda dq: res(p_aux, dq), x0, dq_unknowns(robot), on_iteration)
     offsets = tuple(float(v) for v in solve.x)
     return RobotCalibration(T_base_aux=calibration.T_base_aux, joint_offsets=offsets), solve  # type: ignore[arg-type]
 
@@ -576,15 +586,38 @@ def refine_jointly(
     on_iteration: Callable[[int, float], None] | None = None,
 ) -> tuple[RobotCalibration, Solve]:
     """Step 3: p_aux and dq together from `calibration` (steps 1 and 2), every keypoint weighted 1."""
-    tip = len(model.names) - 1
-    if not np.any(data.frame == 0) or not np.any(data.frame == tip):
-        raise ValueError(f"step 3 needs keypoints of {model.names[0]!r} and of the tip frame {model.names[tip]!r}")
     res = reprojection_residuals(robot, data, calibration.T_base_aux[:3, :3])
     x0 = np.r_[calibration.T_base_aux[:3, 3], np.asarray(calibration.joint_offsets, np.float64)]
-    solve = levenberg_marquardt(lambda x: res(x[:3], x[3:]), x0, on_iteration=on_iteration)
+    unknowns = P_AUX_UNKNOWNS + dq_unknowns(robot)
+    solve = _solve_step(3, robot, model, data, lambda x: res(x[:3], x[3:]), x0, unknowns, on_iteration)
     T = make_T(calibration.T_base_aux[:3, :3], solve.x[:3])
     offsets = tuple(float(v) for v in solve.x[3:])
     return RobotCalibration(T_base_aux=T, joint_offsets=offsets), solve  # type: ignore[arg-type]
+
+
+def robot_silhouette(
+    robot: Robot,
+    calibration: RobotCalibration,
+    q: np.ndarray,
+    K: np.ndarray,
+    T_aux_cam: np.ndarray,
+    shape: tuple[int, int],
+) -> np.ndarray:
+    """(H, W) bool: where the robot's link meshes, posed at q + dq under `calibration`, project in a camera; drawn
+    over a capture it shows at a glance whether the calibration puts the model on the arm."""
+    import cv2
+
+    T_cam_base = invert(np.asarray(T_aux_cam, np.float64)) @ invert(calibration.T_base_aux)
+    T_links = robot.fk(np.asarray(q, np.float64), np.asarray(calibration.joint_offsets, np.float64))
+    mask = np.zeros(shape, np.uint8)
+    for name, (vertices, triangles) in robot.link_meshes().items():
+        T = T_cam_base @ T_links[robot.link_names.index(name)]
+        p_cam = vertices @ T[:3, :3].T + T[:3, 3]
+        front = np.all(p_cam[triangles][..., 2] > 0.05, axis=1)  # triangles behind the camera are left out
+        uv = (p_cam @ np.asarray(K, np.float64).T)[:, :2] / np.maximum(p_cam[:, 2:3], 1e-6)
+        polygons = np.rint(np.clip(uv, -1e5, 1e5) * 16).astype(np.int32)[triangles[front]]
+        cv2.fillPoly(mask, list(polygons), 1, lineType=cv2.LINE_8, shift=4)
+    return mask.astype(bool)
 
 
 def reprojection_errors(
@@ -595,6 +628,30 @@ def reprojection_errors(
         return np.zeros((0, 2)), np.zeros(0)
     uv = project_keypoints_np(robot, data, calibration)
     return uv, np.linalg.norm(uv - data.uv, axis=1)
+
+
+def standard_errors_text(solve: Solve) -> str:
+    """A solve's standard errors in the units an engineer checks: millimetres for p_aux, degrees for dq."""
+    if solve.observability is None or solve.standard_errors is None:
+        return "standard errors: none (as many equations as unknowns)"
+    parts = [
+        f"{name} {se * 1e3:.2f} mm" if name.startswith("p_aux") else f"{name} {np.rad2deg(se):.3f} deg"
+        for name, se in zip(solve.observability.unknowns, solve.standard_errors, strict=True)
+    ]
+    return "standard errors: " + ", ".join(parts)
+
+
+SUSPECT_SIGMAS = 3.0
+"""A keypoint whose residual exceeds this many times the residuals' RMS is flagged as a likely mis-click."""
+
+
+def worst_keypoints(
+    keypoints: Sequence[Keypoint], errors_px: np.ndarray, n: int = 8
+) -> list[tuple[Keypoint, float, bool]]:
+    """The `n` keypoints with the largest residuals, largest first: (keypoint, residual [px], suspect)."""
+    limit = SUSPECT_SIGMAS * rms(np.asarray(errors_px))
+    order = np.argsort(-np.asarray(errors_px))[:n]
+    return [(keypoints[i], float(errors_px[i]), bool(errors_px[i] > limit)) for i in order]
 
 
 def rms(errors_px: np.ndarray) -> float:

@@ -60,3 +60,18 @@ def new_pipeline(rig: Rig) -> Callable[..., Pipeline]:
         return make_pipeline(rig, image_branch=image_branch)
 
     return build
+
+
+def _run_cli(argv: list[str]) -> int:
+    from workbench.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    return exit_info.value.code
+
+
+@pytest.fixture(scope="session")
+def run_cli() -> Callable[[list[str]], int]:
+    """`run_cli(argv)`: `workbench ARGV` run in this process (as the console script runs it), its exit status; what
+    it printed is capsys's."""
+    return _run_cli

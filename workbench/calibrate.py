@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from itertools import islice
 from pathlib import Path
 from typing import Annotated
@@ -35,6 +35,8 @@ from pipeline.calibration import (
     refine_jointly,
     reprojection_errors,
     rms,
+    standard_errors_text,
+    worst_keypoints,
 )
 from pipeline.config import ConfigError, RobotCalibration, load_robot_calibration
 from pipeline.frames import Frame
@@ -148,6 +150,16 @@ def write_keypoints(path: Path, keypoints: Sequence[Keypoint]) -> None:
     write_bytes_atomic(path, keypoints_to_csv(keypoints).encode())
 
 
+def read_cameras_file(path: Path) -> CameraCalibration:
+    """The cameras file `calibrate icp` writes; a missing one names the command that makes it."""
+    if not Path(path).exists():
+        raise ConfigError(
+            f"{path}: no cameras file; make it with `./wb calibrate icp --out {path}` (ICP on a static scene; "
+            "the app's Run ICP does the same), or give the one you have"
+        )
+    return load_camera_calibration(path)
+
+
 def write_camera_calibration(path: Path, calibration: CameraCalibration) -> None:
     write_yaml_atomic(path, calibration)
 
@@ -185,32 +197,29 @@ def solve_keypoints(
     lam: float = 0.2,
     log=print,
 ) -> tuple[RobotCalibration, dict]:
-    """Steps 1, 2 and 3 from `initial`; (the calibration, a report of each step's convergence and the residuals)."""
+    """Steps 1, 2 and 3 from `initial`; (the calibration, a report of each step's convergence, observability and
+    standard errors, and the final per-keypoint residuals). A step that cannot run raises Underdetermined."""
     data = keypoint_arrays(keypoints, model, cameras)
     _, err0 = reprojection_errors(robot, data, initial)
     step1_cal, s1 = calibrate_p_aux(robot, model, data, initial)
-    log(
-        f"step 1 (p_aux from {int((data.frame == 0).sum())} {model.names[0]} keypoints, dq = 0): loss "
-        f"{s1.loss_history[0]:.1f} -> {s1.loss_history[-1]:.1f} px^2 in {s1.iterations} iterations, "
-        f"{s1.time_s:.2f} s, converged {s1.converged}"
-    )
+    log(f"step 1 (p_aux from {int((data.frame == 0).sum())} {model.names[0]} keypoints, dq = 0): {_solve_line(s1)}")
     step2_cal, s2 = calibrate_joint_offsets(robot, model, data, step1_cal, lam)
-    log(
-        f"step 2 (dq from {len(data.q)} keypoints, lambda {lam}): loss {s2.loss_history[0]:.1f} -> "
-        f"{s2.loss_history[-1]:.1f} px^2 in {s2.iterations} iterations, {s2.time_s:.2f} s, converged {s2.converged}"
-    )
+    log(f"step 2 (dq from {len(data.q)} keypoints, lambda {lam}): {_solve_line(s2)}")
     final, s3 = refine_jointly(robot, model, data, step2_cal)
-    log(
-        f"step 3 (p_aux and dq together, every keypoint weighted 1): loss {s3.loss_history[0]:.1f} -> "
-        f"{s3.loss_history[-1]:.1f} px^2 in {s3.iterations} iterations, {s3.time_s:.2f} s, converged {s3.converged}"
-    )
+    log(f"step 3 (p_aux and dq together, every keypoint weighted 1): {_solve_line(s3)}")
+    log(f"  {standard_errors_text(s3)}")
     _, err = reprojection_errors(robot, data, final)
     report = {
         "keypoints": len(data.q),
         "reprojection_rms_px_initial": rms(err0),
         "reprojection_rms_px": rms(err),
+        "residuals_px": [
+            {"camera": k.camera, "sample": k.sample, "frame": k.frame, "residual_px": float(e)}
+            for k, e in zip(keypoints, err, strict=True)
+        ],
     }
     for name, s in (("step1", s1), ("step2", s2), ("step3", s3)):
+        seen = s.observability
         report[name] = {
             "time_s": s.time_s,
             "iterations": s.iterations,
@@ -219,8 +228,24 @@ def solve_keypoints(
             "loss_final": s.loss_history[-1],
             "loss_history": s.loss_history,
             "gradient_norm": s.gradient_norm,
+            "equations": seen.equations,
+            "rank": seen.rank,
+            "condition": seen.condition,
+            "residual_sigma_px": s.residual_sigma,
+            "standard_errors_m_rad": dict(zip(seen.unknowns, np.asarray(s.standard_errors).tolist(), strict=True))
+            if s.standard_errors is not None
+            else None,
         }
     return final, report
+
+
+def _solve_line(s) -> str:
+    seen = s.observability
+    return (
+        f"loss {s.loss_history[0]:.1f} -> {s.loss_history[-1]:.1f} px^2 in {s.iterations} iterations, "
+        f"{s.time_s:.2f} s, converged {s.converged}; {seen.equations} equations, {len(seen.unknowns)} unknowns, "
+        f"condition number {seen.condition:.1f}"
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -247,24 +272,30 @@ def calibrate_icp(
             initial guesses; default: what the frames report, the first camera fixed.
         out: cameras file to write (load it in runs with the cameras calibration option).
     """
+    run_icp(source, resolve_rig(rig), initial, out)
+    return 0
+
+
+def run_icp(source: SourceArgs, site: Rig, initial: Path | None, out: Path, log=print) -> CameraCalibration:
+    """`calibrate icp`'s work: ICP on the source's first frames (a simulator scenario parked), the cameras file
+    written to `out`; the app's Run ICP calls it too."""
     frames = source.frames
     if source.replay is None and source.bag is None:
         source = dataclasses.replace(source, scenario=static_scenario(source.scenario))
-    site = resolve_rig(rig)
-    source = source.open(site)
-    loaded = list(islice(iter(source), frames))
+    opened = source.open(site)
+    loaded = list(islice(iter(opened), frames))
     start = load_camera_calibration(initial) if initial else cameras_from_frame(loaded[0])
     cameras, results = icp_from_frames(loaded, start, rig_icp_params(site))
-    print(f"source: {source.name}, {len(loaded)} frames (median depth), fixed camera {start.fixed!r}")
+    log(f"source: {opened.name}, {len(loaded)} frames (median depth), fixed camera {start.fixed!r}")
     for name, r in results.items():
         moved = np.linalg.norm(r.T_aux_cam[:3, 3] - start.T_aux_cams[name][:3, 3])
-        print(
+        log(
             f"{name}: fitness {r.fitness:.3f}, inlier RMS {r.inlier_rmse_m * 1e3:.1f} mm, moved {moved * 1e3:.1f} mm "
             f"from the initial guess, {r.time_s:.2f} s"
         )
     write_camera_calibration(out, cameras)
-    print(f"wrote {out}")
-    return 0
+    log(f"wrote {out}")
+    return cameras
 
 
 def calibrate_keypoint_dataset(
@@ -331,7 +362,7 @@ def calibrate_keypoints(
         site = resolve_rig(rig)
         robot = Robot.from_machine(site.machine_description())
         keypoints = read_keypoints(dataset)
-        camera_calibration = load_camera_calibration(cameras)
+        camera_calibration = read_cameras_file(cameras)
         initial = load_robot_calibration(calibration) if calibration else site.robot_calibration()
         model = KeypointModel.from_robot(robot)
         final, report = solve_keypoints(robot, model, keypoints, camera_calibration, initial, lam)
@@ -341,6 +372,10 @@ def calibrate_keypoints(
     print(f"reprojection RMS: {report['reprojection_rms_px_initial']:.2f} px -> {report['reprojection_rms_px']:.2f} px")
     print(f"p_aux: {np.round(final.T_base_aux[:3, 3], 4).tolist()} m")
     print(f"joint offsets: {np.round(np.rad2deg(final.joint_offsets), 3).tolist()} deg")
+    _, err = reprojection_errors(robot, keypoint_arrays(keypoints, model, camera_calibration), final)
+    print("largest residuals (camera, capture, frame):")
+    for k, e, suspect in worst_keypoints(keypoints, err, 5):
+        print(f"  {k.camera} {k.sample} {k.frame}: {e:.2f} px" + ("  <- check this click" if suspect else ""))
     write_yaml_atomic(out, final)
     print(f"wrote {out}")
     return 0
@@ -370,17 +405,22 @@ def start_gui(
     params: Path | None = None,
     host: str = "127.0.0.1",
     port: int = 8080,
+    cameras_missing: str | None = None,
+    run_icp: Callable[[], CameraCalibration] | None = None,
 ):
     """Start the viser app on host:port with what it drives; saves go through the workbench's atomic writer.
+    `cameras_missing` says why `cameras` are only those the frames report (the steps then refuse to run) and
+    `run_icp` makes the cameras file (the Run ICP button).
 
     `store` is a `calibration_gui.ParamStore`: pass `store.get` to `run_loop` as its params and `app.observe` as
     an observer, and the Tuning and ROI tabs change the running pipeline from its next frame on."""
     import calibration_gui
 
     session = calibration_gui.KeypointSession(
-        robot, KeypointModel.from_robot(robot), cameras, calibration, list(captures), keypoints
-    )
-    files = calibration_gui.AppFiles(dataset=dataset, results=results, params=params, write=write_bytes_atomic)
+        robot, KeypointModel.from_robot(robot), cameras, calibration, list(captures), keypoints,
+        cameras_missing=cameras_missing,
+    )  # fmt: skip
+    files = calibration_gui.AppFiles(dataset, results, params, write_bytes_atomic, run_icp)
     return calibration_gui.start(session, store, files, urdf_path, host, port)
 
 
@@ -412,7 +452,7 @@ def start_gui_for_run(
 def gui(
     captures: Path | None = None,
     dataset: Path = CALIBRATION_DIR / "keypoints.csv",
-    cameras: Path | None = None,
+    cameras: Path = CALIBRATION_DIR / "cameras.yaml",
     calibration: Path | None = None,
     results: Path = CALIBRATION_DIR / "robot.yaml",
     params: Path = CALIBRATION_DIR / "params.yaml",
@@ -430,8 +470,9 @@ def gui(
         captures: a recording folder of stored captures to click keypoints on (`workbench calibrate
             keypoint-dataset --captures DIR` writes one); default: the calibration scenario's 30 stored frames.
         dataset: keypoint dataset file: loaded if it exists, written by "Save dataset".
-        cameras: cameras file (from `workbench calibrate icp`); default: what the frames report.
-        calibration: robot calibration to start from; default: the simulator's nominal one.
+        cameras: cameras file (from `workbench calibrate icp`, or the app's Run ICP, which writes it), as
+            `calibrate keypoints` reads it; until it exists the app draws with the extrinsics the frames report.
+        calibration: robot calibration to start from; default: the rig's.
         results: robot calibration file "Save results" writes and "Load results" reads.
         params: pipeline parameters file: loaded if it exists, written by "Save parameters file".
         rig: the site's rig file (its machine, cameras and calibration); default: the simulated lab.
@@ -461,7 +502,14 @@ def gui(
         source = SimSource("calibration", 84, seed, site)
         picks = select_keypoint_frames(source, KeypointModel.from_robot(robot), 30)
         stored = [source.frame(int(i)) for i in picks]
-    camera_calibration = load_camera_calibration(cameras) if cameras else cameras_from_frame(stored[0])
+    try:
+        camera_calibration, cameras_missing = read_cameras_file(cameras), None
+    except ConfigError as e:
+        camera_calibration, cameras_missing = cameras_from_frame(stored[0]), str(e)
+
+    def icp() -> CameraCalibration:
+        return run_icp(SourceArgs(scenario="calibration", frames=8, seed=seed), site, None, cameras)
+
     robot_calibration = load_robot_calibration(calibration) if calibration else site.robot_calibration()
     keypoints = read_keypoints(dataset) if Path(dataset).exists() else []
     from workbench.pipelines import make_pipeline
@@ -482,6 +530,8 @@ def gui(
         params,
         host,
         port,
+        cameras_missing,
+        icp if captures is None else None,
     )
     print(f"calibration app: http://{host}:{app.server.get_port()}", flush=True)
     try:

@@ -311,3 +311,76 @@ def test_the_operator_sees_the_rocks_the_ranked_poses_and_what_ranked_each(robot
         assert application.gui_ranking.content == "no poses this frame"
     finally:
         application.server.stop()
+
+
+def test_the_live_image_shows_the_rocks_found_and_links_to_the_run_in_rerun(robot):
+    """Without the image branch the point-cloud branch's rock points are drawn on the image at their pixels, one
+    colour per rock; the status names the frame and links to the same run in the Rerun viewer."""
+    application, T_base_aux = live_app(robot)
+    application.rerun_url = "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy"
+    cams = application.session.cameras
+    T_aux_cam = cams.T_aux_cams["left"]
+    pixels = np.array([[20.0, 30.0], [70.0, 12.0]])
+    rays = np.c_[(pixels - K[:2, 2]) / np.diag(K)[:2], np.ones(2)] * 2.5  # 2.5 m in front of the camera
+    points_aux = rays @ T_aux_cam[:3, :3].T + T_aux_cam[:3, 3]
+    image = np.full((H, W, 3), 100, np.uint8)
+    camera = SimpleNamespace(name="left", K=K, T_aux_cam=T_aux_cam, rgb=image)
+    result = SimpleNamespace(
+        cloud_scene_aux=np.zeros((0, 3), np.float32), rocks=(), poses=(), T_base_aux=T_base_aux,
+        cloud_rocks_aux=points_aux.astype(np.float32), rock_labels=np.array([3, 5]), segmentation_details={},
+    )  # fmt: skip
+    try:
+        application.observe(SimpleNamespace(index=42, q=np.zeros(4), cameras=[camera]), result)
+        shown = application.image("left")
+        for (u, v), other in zip(pixels.astype(int), pixels[::-1].astype(int), strict=True):
+            assert not np.array_equal(shown[v, u], image[v, u])  # tinted
+            assert not np.array_equal(shown[v, u], shown[other[1], other[0]])  # each rock its own colour
+        assert np.array_equal(shown[50, 5], image[50, 5])  # where no rock is, the image as it was
+        status = application.gui_frame_status.content
+        assert status.startswith("frame 42: 2 rocks in left's view")
+        assert f"([the run in the Rerun viewer]({application.rerun_url}), frame 42 on its timeline)" in status
+    finally:
+        application.server.stop()
+
+
+def test_the_guide_says_what_each_step_needs_and_refuses_steps_without_the_icp_cameras(robot, tmp_path):
+    T_base_aux, _, cams = _rig()
+    captures = [Capture(np.zeros(4), {n: np.zeros((H, W, 3), np.uint8) for n in cams.K})]
+    missing = "cameras.yaml: no cameras file; make it with `./wb calibrate icp --out cameras.yaml`"
+    session = KeypointSession(
+        robot, KeypointModel.from_robot(robot), cams, RobotCalibration(T_base_aux), captures, cameras_missing=missing
+    )
+    application = start(session, ParamStore(), AppFiles(), port=0)
+    try:
+        guide = application.gui_guide.content
+        assert f"**Cameras**: {missing}" in guide
+        assert "step 1 (p_aux), needs more: boom keypoints: 0 of 2 needed" in guide
+        assert "step 3 (both), needs more: boom keypoints: 0 of 1 needed; chisel_tip keypoints: 0 of 1 needed" in guide
+        application.on_image_click(10.0, 20.0)
+        assert "this capture: 1 of 8 keypoints" in application.gui_guide.content
+        application.run_step(1)
+        assert application.gui_loss.content == f"**Step 1 not run**: {missing}"
+        session.set_cameras(cams)
+        application.redraw()
+        assert "**Cameras**: from ICP" in application.gui_guide.content
+    finally:
+        application.server.stop()
+
+
+def test_the_robot_overlay_covers_the_arm_where_the_model_projects(robot):
+    """The overlay is the model's silhouette under the session's calibration: the middle of the boom, between its
+    joint and the arm's, projects inside it, and it leaves most of the image free."""
+    T_base_aux, _, cams = _rig()
+    q = np.array([0.0, 0.2, -0.4, 0.1])
+    session = KeypointSession(
+        robot, KeypointModel.from_robot(robot), cams, RobotCalibration(T_base_aux),
+        [Capture(q, {n: np.zeros((H, W, 3), np.uint8) for n in cams.K})],
+    )  # fmt: skip
+    mask = session.robot_overlay("left", 0)
+    model = session.model
+    T_links = robot.fk(q)
+    middle_base = 0.5 * (T_links[model.link_index[0]][:3, 3] + T_links[model.link_index[1]][:3, 3])
+    T_cam_base = invert(cams.T_aux_cams["left"]) @ invert(T_base_aux)
+    uv, _ = project(K, T_cam_base, middle_base[None])
+    u, v = uv[0]
+    assert mask.shape == (H, W) and mask[round(v), round(u)] and 0 < mask.mean() < 0.9

@@ -56,6 +56,44 @@ def wait_for(predicate, timeout_s: float = 20.0, what: str = "condition") -> Non
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
+def view_settled(reports, canvas, client, position: np.ndarray, forward: np.ndarray) -> bool:
+    """Whether the page has reported a view at `position` looking along `forward` and held it for 0.5 s, with its
+    canvas's shape: the server's copy of the view changes the moment it is set, the page applies it over a few
+    frames, and a fixed wait once let CI click a view that was not yet the one set (20 image pixels off)."""
+    if not reports:
+        return False
+    t, seen_position, seen_forward = reports[-1]
+    if time.monotonic() - t < 0.5 or not np.allclose(seen_position, position, atol=1e-3):
+        return False
+    if seen_forward @ forward < 0.9999:
+        return False
+    box, cam = canvas.bounding_box(), client.camera
+    return abs(box["width"] / box["height"] - cam.image_width / cam.image_height) < 1e-2
+
+
+def screen_point(canvas, camera, p_world: np.ndarray) -> tuple[float, float]:
+    """Where the page draws a scene point (aux frame), in page coordinates, for the view `camera` reports."""
+    import viser.transforms as vtf
+
+    T_world_view = vtf.SE3.from_rotation_and_translation(vtf.SO3(np.asarray(camera.wxyz)), np.asarray(camera.position))
+    p = T_world_view.inverse().apply(p_world)  # OpenCV view frame: x right, y down, z forward
+    f = 0.5 * camera.image_height / np.tan(camera.fov / 2)
+    box = canvas.bounding_box()
+    scale = box["height"] / camera.image_height
+    return box["x"] + box["width"] / 2 + f * p[0] / p[2] * scale, box["y"] + box["height"] / 2 + f * p[1] / p[2] * scale
+
+
+def report_views(client) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """A list the page's view reports are appended to: (when, position, forward axis)."""
+    import viser.transforms as vtf
+
+    reports: list[tuple[float, np.ndarray, np.ndarray]] = []
+    client.camera.on_update(
+        lambda cam: reports.append((time.monotonic(), np.array(cam.position), vtf.SO3(cam.wxyz).as_matrix()[:, 2]))
+    )
+    return reports
+
+
 @pytest.fixture
 def browser():
     from playwright.sync_api import sync_playwright
@@ -84,8 +122,6 @@ def _session(robot: Robot, captures, T_base_aux, K, W, H) -> KeypointSession:
 
 
 def test_click_on_the_image_stores_the_keypoint_at_that_pixel(browser, robot):
-    import viser.transforms as vtf
-
     W, H = 96, 60
     K = np.array([[46.0, 0.0, 47.0], [0.0, 45.0, 29.0], [0.0, 0.0, 1.0]])
     image = np.zeros((H, W, 3), np.uint8)
@@ -95,46 +131,21 @@ def test_click_on_the_image_stores_the_keypoint_at_that_pixel(browser, robot):
     try:
         page, client = _open(browser, app)
         app.gui_frame.value = "hammer"
-        reports: list[tuple[float, np.ndarray, np.ndarray]] = []  # when the page reported its view: position, forward
-        client.camera.on_update(
-            lambda cam: reports.append((time.monotonic(), np.array(cam.position), vtf.SO3(cam.wxyz).as_matrix()[:, 2]))
-        )
+        reports = report_views(client)
         app.view_from_camera(client)
         eye = app.session.cameras.T_aux_cams["left"][:3, 3]
         towards_image = app.plane().T_aux_plane[:3, 3] - eye
         towards_image /= np.linalg.norm(towards_image)
         canvas = page.query_selector("canvas")
 
-        def view_settled() -> bool:
-            # The server's copy of the view changes the moment it is set; the page applies it over a few frames, and
-            # a fixed wait once let CI click a view that was not yet the one set (20 image pixels off).
-            if not reports:
-                return False
-            t, position, forward = reports[-1]
-            if (
-                time.monotonic() - t < 0.5
-                or not np.allclose(position, eye, atol=1e-3)
-                or forward @ towards_image < 0.9999
-            ):
-                return False
-            box, cam = canvas.bounding_box(), client.camera
-            return abs(box["width"] / box["height"] - cam.image_width / cam.image_height) < 1e-2
-
-        wait_for(view_settled, what="the page to report the new view and hold it")
+        wait_for(lambda: view_settled(reports, canvas, client, eye, towards_image), what="the page to hold the view")
         u, v = 30.0, 17.0
-        cam = client.camera
-        T_world_view = vtf.SE3.from_rotation_and_translation(vtf.SO3(np.asarray(cam.wxyz)), np.asarray(cam.position))
-        p = T_world_view.inverse().apply(app.plane().world(u, v))  # OpenCV view frame: x right, y down, z forward
-        f = 0.5 * cam.image_height / np.tan(cam.fov / 2)
-        box = canvas.bounding_box()
-        scale = box["height"] / cam.image_height
-        x = box["x"] + box["width"] / 2 + f * p[0] / p[2] * scale
-        y = box["y"] + box["height"] / 2 + f * p[1] / p[2] * scale
+        x, y = screen_point(canvas, client.camera, app.plane().world(u, v))
         page.mouse.click(x, y)
         wait_for(lambda: app.session.get("left", 0, "hammer") is not None, what="the keypoint")
         k = app.session.get("left", 0, "hammer")
         # One image pixel spans ~10 screen pixels here; a click lands within a fraction of one.
-        assert abs(k.u - u) < 0.5 and abs(k.v - v) < 0.5, (k.u, k.v, len(reports), cam.position, cam.wxyz, cam.fov, box)
+        assert abs(k.u - u) < 0.5 and abs(k.v - v) < 0.5, (k.u, k.v, len(reports), client.camera.position)
         page.wait_for_function("() => document.body.innerText.includes('hammer')")
     finally:
         app.server.stop()
@@ -274,3 +285,76 @@ def test_a_weight_moved_in_the_page_reranks_the_poses_shown_and_is_recorded(brow
             for name in (n for n in batch.schema.names if n.endswith(":text")):
                 texts += [str(t) for t in batch.column(name).to_pylist()]
     assert any("prioritisation.lambda_volume: 0.0 -> 10.0" in t for t in texts), texts[-3:]
+
+
+def test_calibration_clicked_in_the_page_reaches_the_accuracy_of_the_issue(browser, tmp_path, monkeypatch, run_cli):
+    """The whole workflow as an engineer runs it: `calibrate icp`, then `workbench gui` on 10 stored captures of the
+    `calibration` scenario. In the page: Run step 3 on three clicks is refused with what to add; every keypoint is
+    clicked in the Click view at its true pixel (the simulator's); the three steps run and the dataset is saved.
+    `calibrate keypoints` and `eval calibration --dataset` on the saved file reach p_aux <= 1 cm and dq <= 0.3 deg."""
+    import json
+    import re
+    import signal
+
+    import workbench.calibrate as calibrate
+    from workbench.calibrate import read_keypoints
+
+    truth_csv, captures, cameras = tmp_path / "truth.csv", tmp_path / "captures", tmp_path / "cameras.yaml"
+    argv = ["calibrate", "keypoint-dataset", "--frames", "10", "--noise-px", "0", "--out", str(truth_csv)]
+    assert run_cli([*argv, "--captures", str(captures)]) == 0
+    assert run_cli(["calibrate", "icp", "--frames", "8", "--out", str(cameras)]) == 0
+    truth = sorted(read_keypoints(truth_csv), key=lambda k: (k.camera, k.sample))
+    clicked_csv = tmp_path / "clicked.csv"
+    apps = []
+    start_gui = calibrate.start_gui
+    monkeypatch.setattr(calibrate, "start_gui", lambda *a, **kw: apps.append(start_gui(*a, **kw)) or apps[0])
+
+    def in_the_page() -> None:
+        (app,) = apps
+        page = browser.new_page(viewport={"width": 1920, "height": 1080})
+        page.goto(f"http://127.0.0.1:{app.server.get_port()}/")
+        page.wait_for_selector("canvas", timeout=30_000)
+        wait_for(lambda: app.server.get_clients(), what="the page to connect")
+        client = next(iter(app.server.get_clients().values()))
+        reports = report_views(client)
+        canvas = page.query_selector("canvas")
+        wait_for(lambda: client.camera.image_height > 0, what="the page's view size")
+        # The page warns that WebGL runs in software (SwiftShader); its notice lies over the image's top-left.
+        page.locator(".mantine-Notification-root button").first.click(timeout=30_000)
+        page.get_by_role("button", name="Click view").click()
+        refused_once = False
+        for n, k in enumerate(truth):
+            app.gui_camera.value, app.gui_capture.value, app.gui_frame.value = k.camera, k.sample, k.frame
+            position, forward = np.asarray(client.camera.position), app.plane().T_aux_plane[:3, 2]
+            wait_for(lambda p=position, f=forward: view_settled(reports, canvas, client, p, f), what="the view")
+            page.mouse.click(*screen_point(canvas, client.camera, app.plane().world(k.u, k.v)))
+            wait_for(lambda k=k: app.session.get(k.camera, k.sample, k.frame) is not None, what=f"keypoint {n}: {k}")
+            if n == 2 and not refused_once:  # 3 keypoints, 6 equations: step 3's 7 unknowns are not determined
+                page.get_by_role("button", name="Run step 3 (both, refined together)").click()
+                page.wait_for_function("() => document.body.innerText.includes('Step 3 not run')")
+                assert "step 3 refused: " in app.gui_loss.content and "keypoints: 3 of 4 needed" in app.gui_loss.content
+                refused_once = True
+        for k in truth:
+            placed = app.session.get(k.camera, k.sample, k.frame)
+            assert abs(placed.u - k.u) < 0.75 and abs(placed.v - k.v) < 0.75, (k, placed)
+        for step, label in ((1, "p_aux"), (2, "joint offsets"), (3, "both, refined together")):
+            page.get_by_role("button", name=f"Run step {step} ({label})").click()
+            wait_for(lambda step=step: f"step{step}" in app.session.last_solve, 120, f"step {step}")
+            page.wait_for_function("() => document.body.innerText.includes('standard errors: ')")
+        page.get_by_role("button", name="Save dataset").click()
+        wait_for(clicked_csv.exists, what="the saved dataset")
+        raise KeyboardInterrupt  # as Ctrl-C ends `workbench gui`
+
+    monkeypatch.setattr(signal, "pause", in_the_page)
+    argv = ["gui", "--captures", str(captures), "--cameras", str(cameras), "--dataset", str(clicked_csv)]
+    assert run_cli([*argv, "--results", str(tmp_path / "app-robot.yaml"), "--port", "0", "--no-live"]) == 0
+    assert len(read_keypoints(clicked_csv)) == len(truth)
+    robot_yaml, report = tmp_path / "robot.yaml", tmp_path / "eval.json"
+    assert (
+        run_cli(["calibrate", "keypoints", str(clicked_csv), "--cameras", str(cameras), "--out", str(robot_yaml)]) == 0
+    )
+    argv = ["eval", "calibration", "--dataset", str(clicked_csv), "--cameras", str(cameras), "--json", str(report)]
+    assert run_cli(argv) == 0
+    m = json.loads(report.read_text())["metrics"]["keypoints"]
+    assert m["p_aux_err_m"] <= 0.01 and m["dq_err_deg_max"] <= 0.3, (m["p_aux_err_m"], m["dq_err_deg"])
+    assert re.fullmatch(r"[\d.]+", str(m["reprojection_rms_px"])) and m["reprojection_rms_px"] < 2.0

@@ -21,7 +21,6 @@ from pipeline.calibration import (
     keypoint_arrays,
     keypoints_from_csv,
     keypoints_to_csv,
-    levenberg_marquardt,
     median_depth,
     perturb,
     pose_error,
@@ -32,6 +31,7 @@ from pipeline.calibration import (
 from pipeline.config import ConfigError, RobotCalibration, from_dict, load_machine, to_dict
 from pipeline.frames import CameraFrame, Frame
 from pipeline.geometry import invert, look_at, make_T, project, rot_z
+from pipeline.least_squares import Underdetermined
 from pipeline.robot import Robot
 
 MACHINE = Path(__file__).parents[2] / "workbench" / "sim" / "assets" / "excavator" / "machine.yaml"
@@ -233,19 +233,6 @@ def test_projection_matches_the_pinhole_model(robot):
         keypoint_arrays([Keypoint("top", 0, "boom", 0, 0, 0, (0, 0, 0, 0))], model, cams)
 
 
-def test_levenberg_marquardt_converges_on_a_curved_problem():
-    target = jnp.array([1.0, -2.0])
-
-    def residuals(x):
-        return jnp.array([10 * (x[1] - x[0] ** 2), 1 - x[0], x[0] + x[1] - target.sum() + 2.0])
-
-    losses = []
-    solve = levenberg_marquardt(residuals, np.array([-1.2, 1.0]), on_iteration=lambda i, loss: losses.append(loss))
-    assert solve.converged and solve.loss_history[-1] < solve.loss_history[0]
-    assert all(b <= a for a, b in zip(solve.loss_history, solve.loss_history[1:], strict=False))
-    assert losses == solve.loss_history and solve.gradient_norm < 1e-3
-
-
 def test_two_steps_recover_p_aux_and_dq_from_exact_keypoints(robot):
     model = KeypointModel.from_robot(robot)
     T_base_aux, T_base_cams, cams = _rig()
@@ -306,3 +293,38 @@ def test_steps_need_their_frames(robot):
         calibrate_joint_offsets(robot, model, no_tip, RobotCalibration(T_base_aux))
     with pytest.raises(ValueError, match="step 3"):
         refine_jointly(robot, model, no_tip, RobotCalibration(T_base_aux))
+
+
+def test_an_underdetermined_step_is_refused_with_what_to_add(robot):
+    """The case that once reported "converged": 3 keypoints on one capture (6 equations) for step 3's 7 unknowns;
+    and a step 2 whose 4 equations come from one tip seen twice, which cannot tell three in-plane joints apart."""
+    model = KeypointModel.from_robot(robot)
+    T_base_aux, T_base_cams, cams = _rig()
+    kps = _synthetic_keypoints(robot, model, T_base_aux, T_base_cams, np.zeros(4), n=1)
+    start = RobotCalibration(T_base_aux)
+    three = [k for k in kps if k.camera == "left" and k.frame in ("boom", "arm", "chisel_tip")]
+    with pytest.raises(Underdetermined, match=r"step 3 refused: keypoints: 3 of 4 needed\. Click more keypoints"):
+        refine_jointly(robot, model, keypoint_arrays(three, model, cams), start)
+    tips = keypoint_arrays([k for k in kps if k.frame == "chisel_tip"], model, cams)
+    with pytest.raises(Underdetermined, match=r"step 2 refused: 4 equations determine only 3 of 4 unknowns") as info:
+        calibrate_joint_offsets(robot, model, tips, start)
+    assert "Add keypoints of the frames beyond the" in str(info.value)
+    assert {"dq.boom", "dq.arm", "dq.hammer"} & set(info.value.observability.weakest)
+
+
+@pytest.mark.slow
+def test_the_steps_report_standard_errors_that_match_the_scatter_over_click_noise(robot):
+    """Step 3's standard errors, from one dataset each, agree with the spread of its estimates over noise draws."""
+    model = KeypointModel.from_robot(robot)
+    T_base_aux, T_base_cams, cams = _rig()
+    dq = np.array([0.004, 0.01, -0.02, 0.03])
+    start = RobotCalibration(make_T(T_base_aux[:3, :3], T_base_aux[:3, 3]), tuple(dq))
+    estimates, errors = [], []
+    for seed in range(12):
+        kps = _synthetic_keypoints(robot, model, T_base_aux, T_base_cams, dq, n=3, noise=1.0, seed=seed)
+        _, solve = refine_jointly(robot, model, keypoint_arrays(kps, model, cams), start)
+        assert solve.observability.determined and solve.residual_sigma == pytest.approx(1.0, abs=0.35)
+        estimates.append(solve.x)
+        errors.append(solve.standard_errors)
+    spread, predicted = np.std(estimates, axis=0, ddof=1), np.median(errors, axis=0)
+    assert np.all((spread > predicted / 2.5) & (spread < predicted * 2.5)), (spread, predicted)

@@ -44,21 +44,6 @@ def logged_values() -> Callable[..., dict[str, list]]:
     return _logged_values
 
 
-def _run_cli(argv: list[str]) -> int:
-    from workbench.cli import main
-
-    with pytest.raises(SystemExit) as exit_info:
-        main(argv)
-    return exit_info.value.code
-
-
-@pytest.fixture(scope="session")
-def run_cli() -> Callable[[list[str]], int]:
-    """`run_cli(argv)`: `workbench ARGV` run in this process (as the console script runs it), its exit status; what
-    it printed is capsys's."""
-    return _run_cli
-
-
 @pytest.fixture(scope="session")
 def sample_bag() -> Path:
     """The committed sample recording: a ROS 2 bag of the simulator's sweep-7 (JPEG colour, millimetre depth)."""

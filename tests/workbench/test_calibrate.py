@@ -98,6 +98,10 @@ def test_calibrate_keypoints_writes_the_robot_calibration(robot, tmp_path: Path,
     np.testing.assert_allclose(cal.joint_offsets, dq, atol=1e-6)
     printed = capsys.readouterr().out
     assert "step 1" in printed and "step 2" in printed and "converged True" in printed
+    assert "standard errors: p_aux.x" in printed and "largest residuals" in printed
+    # Without the cameras file the command says which command makes it.
+    assert calibrate_keypoints(tmp_path / "kp.csv", tmp_path / "none.yaml", out=tmp_path / "x.yaml") == 2
+    assert f"`./wb calibrate icp --out {tmp_path / 'none.yaml'}`" in capsys.readouterr().err
     # A dataset naming a camera the cameras file lacks: refused with the reason, nothing written.
     write_keypoints(tmp_path / "bad.csv", [Keypoint("top", 0, "boom", 0, 1.0, 2.0, (0.0, 0.0, 0.0, 0.0))])
     assert calibrate_keypoints(tmp_path / "bad.csv", tmp_path / "cams.yaml", out=tmp_path / "x.yaml") == 2
@@ -238,3 +242,34 @@ def test_icp_figures_without_perturbed_guesses_come_from_the_reported_extrinsics
     assert summary["trans_err_m"] == 0.004 and summary["rot_err_deg_mean"] == 0.1 and summary["trials"] == []
     worse = dict(camera, trans_err_m=0.02)
     assert icp_summary([{"right": worse}], {"right": camera})["trans_err_m"] == 0.02
+
+
+@pytest.mark.slow
+def test_eval_calibration_scores_a_given_dataset_and_cameras_file(keypoint_dataset, tmp_path: Path, capsys, run_cli):
+    """`eval calibration --dataset --cameras` solves the file as it is and scores it against the scenario's truth:
+    the same estimate `calibrate keypoints` writes for it, and the cameras file's own extrinsic errors."""
+    from workbench.sim.source import SimSource
+
+    dataset, _, _ = keypoint_dataset
+    cameras = tmp_path / "cameras.yaml"
+    assert run_cli(["calibrate", "icp", "--frames", "2", "--out", str(cameras)]) == 0
+    assert (
+        run_cli(["calibrate", "keypoints", str(dataset), "--cameras", str(cameras), "--out", str(tmp_path / "r.yaml")])
+        == 0
+    )
+    solved = load_robot_calibration(tmp_path / "r.yaml")
+    out = tmp_path / "cal.json"
+    argv = ["eval", "calibration", "--dataset", str(dataset), "--cameras", str(cameras), "--json", str(out)]
+    assert run_cli(argv) == 0
+    assert f"keypoints of {dataset}" in capsys.readouterr().out
+    m = json.loads(out.read_text())["metrics"]
+    truth = SimSource("calibration", 1, 0).rig_truth
+    assert m["keypoints"]["p_aux_err_m"] == pytest.approx(
+        np.linalg.norm(solved.T_base_aux[:3, 3] - truth.T_base_aux[:3, 3]), abs=1e-9
+    )
+    dq_err = np.rad2deg(np.abs(np.asarray(solved.joint_offsets) - truth.dq)).max()
+    assert m["keypoints"]["dq_err_deg_max"] == pytest.approx(dq_err, abs=1e-9)
+    assert m["keypoints"]["keypoints"] == len(read_keypoints(dataset)) and m["keypoints"]["noise_draws"] is None
+    right = load_camera_calibration(cameras).T_aux_cams["right"]
+    expected = np.linalg.norm(right[:3, 3] - truth.T_aux_cams_true["right"][:3, 3])
+    assert m["icp"]["from_reported"]["right"]["trans_err_m"] == pytest.approx(expected, abs=1e-9)

@@ -6,6 +6,8 @@ On the simulator's `calibration` scenario (perturbed rig):
 - Keypoints: a dataset with Gaussian click noise on stored frames spread over the arm's motion, solved in the
   paper's two steps and the joint refinement (pipeline/calibration.py) from the nominal calibration, with the
   cameras as ICP (from the reported guess) left them.
+- Or a given dataset (`--dataset`, e.g. one clicked in the app on the scenario's captures) and cameras file
+  (`--cameras`), scored as they are against the same truth.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from workbench.calibrate import (
     cameras_from_frame,
     icp_from_frames,
     keypoints_from_frames,
+    read_cameras_file,
+    read_keypoints,
     rig_icp_params,
     select_keypoint_frames,
     solve_keypoints,
@@ -42,6 +46,8 @@ def evaluate(
     noise_draws: int = 1,
     log=print,
     rig: Rig | None = None,
+    dataset: Path | None = None,
+    cameras_file: Path | None = None,
 ) -> dict:
     from workbench.sim.source import SimSource, default_rig
 
@@ -50,7 +56,7 @@ def evaluate(
     rng = np.random.default_rng(seed)
     params = rig_icp_params(rig)
     t0 = time.perf_counter()
-    static = SimSource(static_scenario("calibration"), icp_frames, seed, rig)
+    static = SimSource(static_scenario("calibration"), icp_frames if cameras_file is None else 1, seed, rig)
     frames = list(static)
     render_s = time.perf_counter() - t0
     reported = cameras_from_frame(frames[0])
@@ -74,15 +80,25 @@ def evaluate(
         return cameras, per_camera
 
     trials = []
-    for _ in range(icp_trials):
+    for _ in range(icp_trials if cameras_file is None else 0):
         guesses = {n: (truth[n] if n == fixed else perturb(truth[n], icp_offset_m, icp_offset_deg, rng)) for n in truth}
         _, per_camera = icp_errors(CameraCalibration(fixed, guesses, reported.K))
         trials.append(per_camera)
-    cameras, from_reported = icp_errors(reported)
+    if cameras_file is None:
+        cameras, from_reported = icp_errors(reported)
+        started_from = f"{icp_trials} guesses off by {icp_offset_m * 100:.0f} cm / {icp_offset_deg:.0f} deg"
+        started_from = started_from if icp_trials else "from the reported extrinsics"
+    else:
+        cameras = read_cameras_file(cameras_file)
+        from_reported = {
+            name: dict(zip(("trans_err_m", "rot_err_deg"), pose_error(T, truth[name]), strict=True), time_s=0.0)
+            for name, T in cameras.T_aux_cams.items()
+            if name != fixed
+        }
+        started_from = f"the cameras file {cameras_file}"
     icp = icp_summary(trials, from_reported)
-    started_from = f"{icp_trials} guesses off by {icp_offset_m * 100:.0f} cm / {icp_offset_deg:.0f} deg"
     log(
-        f"ICP: {started_from if icp_trials else 'from the reported extrinsics'} -> worst "
+        f"ICP: {started_from} -> worst "
         f"{icp['trans_err_m'] * 1e3:.1f} mm / {icp['rot_err_deg']:.3f} deg, {icp['time_s_max']:.2f} s max"
     )
 
@@ -90,13 +106,20 @@ def evaluate(
     source = SimSource("calibration", max(keypoint_frames, 84), seed, rig)
     robot = source.robot
     model = KeypointModel.from_robot(robot)
-    stored = [source.frame(int(i)) for i in select_keypoint_frames(source, model, keypoint_frames)]
+    if dataset is None:
+        stored = [source.frame(int(i)) for i in select_keypoint_frames(source, model, keypoint_frames)]
+    else:
+        stored, given = [], read_keypoints(dataset)
+        noise_draws = 1
     render_s += time.perf_counter() - t0
     actual = source.rig_truth
     nominal = rig.robot_calibration()
 
     def solve(draw: int) -> tuple[dict, dict]:
-        keypoints = keypoints_from_frames(stored, robot, model, noise_px, np.random.default_rng([seed, draw]))
+        if dataset is None:
+            keypoints = keypoints_from_frames(stored, robot, model, noise_px, np.random.default_rng([seed, draw]))
+        else:
+            keypoints = given
         quiet = log if draw == 0 else (lambda line: None)
         final, report = solve_keypoints(robot, model, keypoints, cameras, nominal, lam, log=quiet)
         dq_err = np.rad2deg(np.abs(np.asarray(final.joint_offsets) - actual.dq))
@@ -111,9 +134,11 @@ def evaluate(
         "dq_err_deg_max": first["dq_err_deg_max"],
         "dq_err_deg": dict(zip(robot.joint_names, first["dq_err_deg"], strict=True)),
         "dq_true_deg": dict(zip(robot.joint_names, np.rad2deg(actual.dq).tolist(), strict=True)),
-        "stored_frames": len(stored),
+        "within_1cm_0.3deg": first["p_aux_err_m"] <= 0.01 and first["dq_err_deg_max"] <= 0.3,
+        "dataset": None if dataset is None else str(dataset),
+        "stored_frames": len(stored) if dataset is None else len({k.sample for k in given}),
         "stored_frame_indices": [f.index for f in stored],
-        "noise_px": noise_px,
+        "noise_px": noise_px if dataset is None else None,
         "lambda": lam,
         **report,
     }
@@ -121,7 +146,7 @@ def evaluate(
         keypoint_metrics[step].pop("loss_history")
     # The click noise decides how close a single dataset comes: the same frames clicked again with fresh noise.
     within = [d["p_aux_err_m"] <= 0.01 and d["dq_err_deg_max"] <= 0.3 for d, _ in draws]
-    keypoint_metrics["noise_draws"] = {
+    keypoint_metrics["noise_draws"] = None if dataset is not None else {
         "draws": noise_draws,
         "within_1cm_0.3deg_pct": 100.0 * float(np.mean(within)),
         "p_aux_err_m_max": max(d["p_aux_err_m"] for d, _ in draws),
@@ -130,11 +155,20 @@ def evaluate(
         "dq_err_deg_max_median": float(np.median([d["dq_err_deg_max"] for d, _ in draws])),
         "reprojection_rms_px_median": float(np.median([r["reprojection_rms_px"] for _, r in draws])),
     }
+    over = (
+        f"{report['keypoints']} keypoints of {dataset}"
+        if dataset is not None
+        else f"{report['keypoints']} keypoints on {len(stored)} frames"
+    )
     log(
-        f"keypoints: {report['keypoints']} on {len(stored)} frames: p_aux error "
-        f"{keypoint_metrics['p_aux_err_m'] * 1e3:.1f} mm, worst dq error {keypoint_metrics['dq_err_deg_max']:.3f} deg, "
-        f"reprojection RMS {report['reprojection_rms_px']:.2f} px; over {noise_draws} noise draws "
-        f"{keypoint_metrics['noise_draws']['within_1cm_0.3deg_pct']:.0f} % within 1 cm and 0.3 deg"
+        f"keypoints: {over}: p_aux error {keypoint_metrics['p_aux_err_m'] * 1e3:.1f} mm, worst dq error "
+        f"{keypoint_metrics['dq_err_deg_max']:.3f} deg, reprojection RMS {report['reprojection_rms_px']:.2f} px"
+        + (
+            ""
+            if dataset is not None
+            else f"; over {noise_draws} noise draws "
+            f"{keypoint_metrics['noise_draws']['within_1cm_0.3deg_pct']:.0f} % within 1 cm and 0.3 deg"
+        )
     )
     return {
         "icp": icp,
@@ -167,6 +201,8 @@ def eval_calibration(
     noise_px: float = 2.0,
     noise_draws: int = 10,
     rig: Path | None = None,
+    dataset: Path | None = None,
+    cameras: Path | None = None,
     json: Path | None = None,
 ) -> int:
     """Calibration on the simulator's perturbed rig: ICP extrinsics, aux position and joint offsets vs. the truth.
@@ -180,6 +216,10 @@ def eval_calibration(
         noise_draws: datasets clicked on the same frames with fresh noise; the first gives the headline figures,
             all of them the share within 1 cm and 0.3 deg.
         rig: the simulated site's rig file; default: the lab.
+        dataset: score this keypoint dataset (clicked in the app on the scenario's captures with this seed, or
+            made by `calibrate keypoint-dataset`) instead of generated ones; --keypoint-frames, --noise-px and
+            --noise-draws then do not apply.
+        cameras: solve with this cameras file (from `calibrate icp`), scored as it is, instead of running ICP.
         json: write the report here too.
     """
     from workbench.eval.report import print_metrics, write_report
@@ -194,6 +234,8 @@ def eval_calibration(
         noise_px=noise_px,
         noise_draws=noise_draws,
         rig=site,
+        dataset=dataset,
+        cameras_file=cameras,
     )
     config = {
         "scenario": "calibration",
@@ -205,11 +247,14 @@ def eval_calibration(
         "keypoint_frames": keypoint_frames,
         "noise_px": noise_px,
         "noise_draws": noise_draws,
+        "dataset": None if dataset is None else str(dataset),
+        "cameras": None if cameras is None else str(cameras),
         "icp_params": to_dict(rig_icp_params(site)),
     }
     wall = time.perf_counter() - t0
     write_report(json, "calibration", metrics, config, wall)
     summary = {k: v for k, v in metrics.items() if k != "icp"}
+    summary["keypoints"] = {k: v for k, v in metrics["keypoints"].items() if k != "residuals_px"}
     summary["icp"] = {k: v for k, v in metrics["icp"].items() if k not in ("trials",)}
     print_metrics(summary)
     print(f"wall time: {wall:.1f} s")
