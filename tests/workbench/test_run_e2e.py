@@ -2,8 +2,14 @@
 
 import contextlib
 import io
+import os
+import re
+import signal
+import socket
 import subprocess
 import sys
+import time
+import urllib.parse
 from collections import Counter
 from pathlib import Path
 
@@ -11,6 +17,7 @@ import numpy as np
 import pytest
 import yaml
 from rerun.chunk import RrdReader
+from support.processes import can_leave_sched_idle, descendants, wait_until_ended
 
 from workbench.cli import run
 from workbench.sources import SourceArgs
@@ -108,39 +115,59 @@ def test_the_strike_cycles_strikes_reach_the_pipeline_as_visited_poses(tmp_path,
         np.testing.assert_allclose(p, [struck], atol=1e-6)
 
 
-def test_sigterm_ends_a_served_run_with_its_summary_a_valid_recording_no_child_left_and_its_ports_free(tmp_path):
-    import os
-    import re
-    import signal
-    import socket
-    import time
-
-    rrd = tmp_path / "term.rrd"
-    log = tmp_path / "term.log"
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="the run's processes are found in /proc")
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
+def test_a_signal_to_a_loaded_served_run_ends_every_process_of_it_frees_its_ports_and_leaves_a_valid_recording(
+    tmp_path, signum
+):
+    """SIGTERM stops the run in order, with its summary; SIGKILL skips all that, and its children end with it (the
+    parent-death signal, workbench/processes.py), the sink once it has finished the recording. Both while two
+    processes keep the cores busy, so that the sink, which runs on the time the pipeline leaves, is behind. Not loaded
+    where this user may not take the sink out of SCHED_IDLE (`can_leave_sched_idle`): there a busy machine holds the
+    end of the recording up until the load drops."""
+    rrd = tmp_path / "signalled.rrd"
+    log = tmp_path / "signalled.log"
     command = [sys.executable, "-c", "from workbench.cli import main; main()", "run", "--scenario", "rocks-1"]
     command += ["--frames", "2000", "--serve", "--gui-port", "0", "--rrd", str(rrd)]
     with open(log, "w") as out:
         env = os.environ | {"PYTHONUNBUFFERED": "1"}
         runner = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=env)
-    deadline = time.monotonic() + 240
-    while "Hz over the last" not in log.read_text() and time.monotonic() < deadline and runner.poll() is None:
-        time.sleep(0.5)
-    children = [int(p) for p in Path(f"/proc/{runner.pid}/task/{runner.pid}/children").read_text().split()]
-    runner.send_signal(signal.SIGTERM)
-    assert runner.wait(timeout=60) == 0, log.read_text()
+
+    def wait_for(text: str, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while text not in log.read_text() and time.monotonic() < deadline and runner.poll() is None:
+            time.sleep(0.2)
+        assert text in log.read_text(), log.read_text()
+
+    burners: list[subprocess.Popen] = []
+    try:
+        wait_for("Hz over the last", 240)  # every process of the run has started, and a frame went through
+        if can_leave_sched_idle():
+            burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+        time.sleep(2.0)  # the loop goes on, and the sink, which now gets no time, falls behind
+        started = descendants(runner.pid)
+        commands = [Path(f"/proc/{pid}/cmdline").read_bytes() for pid in started]
+        assert any(b"spawn_main" in c for c in commands) and any(b"--serve-web" in c for c in commands), commands
+        signalled = time.monotonic()
+        runner.send_signal(signum)
+        assert runner.wait(timeout=60) == (0 if signum == signal.SIGTERM else -signal.SIGKILL), log.read_text()
+        left = wait_until_ended(started, timeout_s=30)
+        assert not left, f"{left} still running {time.monotonic() - signalled:.0f} s after {signum.name}"
+    finally:
+        for process in [runner, *burners]:
+            process.kill()
+            process.wait()
     printed = log.read_text()
-    assert "SIGTERM: stopping after the frames in hand" in printed and "frames:" in printed
-    assert "serving" not in printed.split("SIGTERM")[1]  # no serving after a stop
-    RrdReader(rrd).store()  # a valid recording
-    time.sleep(1.0)
-
-    def alive(pid: int) -> bool:  # a zombie has ended: only its exit status waits for a parent to read it
-        status = Path(f"/proc/{pid}/status")
-        return status.exists() and "State:\tZ" not in status.read_text()
-
-    assert children and not [c for c in children if alive(c)]
-    ports = [int(p) for p in re.findall(r"http://127\.0\.0\.1:(\d+)", printed)]
-    assert ports
+    if signum == signal.SIGTERM:
+        assert "SIGTERM: stopping after the frames in hand" in printed and "frames:" in printed
+        assert "serving" not in printed.split("SIGTERM")[1]  # no serving after a stop
+    rerun_cli = Path(sys.executable).parent / "rerun"
+    verified = subprocess.run([str(rerun_cli), "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    assert verified.returncode == 0, verified.stderr
+    assert not list(tmp_path.glob("*.partial"))
+    # The web viewer's, the Rerun gRPC server's (quoted in the viewer's URL) and the app's.
+    ports = {int(p) for p in re.findall(r"http://127\.0\.0\.1:(\d+)", urllib.parse.unquote(printed))}
+    assert len(ports) == 3, printed
     for port in ports:
         with socket.socket() as s:
             s.bind(("127.0.0.1", port))  # free again

@@ -7,7 +7,7 @@ import datetime
 import json
 import signal
 import threading
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 from pipeline.config import PipelineParams, load_robot_calibration, parameter_changes
@@ -120,6 +120,7 @@ def run_live(
                 cameras=cameras,
                 port=gui_port,
             )
+            app.rerun_url = viewer_url
             print(f"calibration and tuning app: http://127.0.0.1:{app.server.get_port()}", flush=True)
             observers.append(app.observe)
             current_params = store.get
@@ -136,7 +137,8 @@ def run_live(
                     pipeline.pose_visited(position_base)
 
         try:
-            with StopOnSignal(frame_source) as stopper:
+            # Once stopped, the loop waits for the sink's frames in hand: no pipeline is left to leave time to.
+            with StopOnSignal(frame_source, on_stop=sink.stop_idling) as stopper:
                 summary = run_loop(
                     stopper.frames(frames_in),
                     pipeline,
@@ -213,15 +215,21 @@ class StoppableFrames:
 
 class StopOnSignal:
     """While in the block, Ctrl-C (SIGINT) or SIGTERM ends the run after the frames in hand, so that it finishes
-    its recording and prints its summary: the frames stop coming (`frames`), and a live source stops receiving (its
-    `stop()`). A second Ctrl-C interrupts at once. Only on the main thread (where Python delivers signals)."""
+    its recording and prints its summary: the frames stop coming (`frames`), a live source stops receiving (its
+    `stop()`), and `on_stop()` is called. A second Ctrl-C interrupts at once. Only on the main thread (where Python
+    delivers signals)."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self, source: object, stopping: str = "stopping after the frames in hand") -> None:
+    def __init__(
+        self,
+        source: object,
+        stopping: str = "stopping after the frames in hand",
+        on_stop: Callable[[], object] | None = None,
+    ) -> None:
         self.requested = threading.Event()
         self.stopping = stopping
-        self._stop_source = getattr(source, "stop", None)
+        self._on_stop = [f for f in (getattr(source, "stop", None), on_stop) if f is not None]
         self._previous: dict[int, object] = {}
 
     def frames(self, frames: Iterable[Frame]) -> StoppableFrames:
@@ -232,8 +240,8 @@ class StopOnSignal:
             raise KeyboardInterrupt
         self.requested.set()
         print(f"{signal.Signals(signum).name}: {self.stopping}", flush=True)
-        if self._stop_source is not None:
-            self._stop_source()
+        for stop in self._on_stop:
+            stop()
 
     def __enter__(self) -> StopOnSignal:
         if threading.current_thread() is threading.main_thread():

@@ -17,7 +17,9 @@ serves every call; it grows (a new file) when a call needs more. The child remov
 mapped it (the first one as it starts), so none is left behind however either process ends.
 
 The child ignores Ctrl-C (the parent decides when it closes) and closes its object when the parent goes away
-without calling `close()`, so a recording is finished whenever the parent stops, normally or not.
+without calling `close()`, so a recording is finished whenever the parent stops, normally or not: it sees the pipe
+close, or gets the parent-death signal (SIGTERM; workbench/processes.py) where a process that inherited the parent's
+end of the pipe keeps it open. A SIGTERM while the parent lives is ignored like Ctrl-C.
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from workbench.processes import die_with_parent
 
 
 class ObserverProcessError(RuntimeError):
@@ -152,6 +156,52 @@ def run_when_idle() -> None:
         os.nice(19)
 
 
+def run_normally(pid: int) -> None:
+    """Undo `run_when_idle` for every thread of process `pid`, once nothing is left to leave time to (the pipeline
+    has stopped or is gone), so that a loaded machine does not hold up the end of a recording. Only where the OS lets
+    a thread leave SCHED_IDLE: with CAP_SYS_NICE (root), or a RLIMIT_NICE of 20; elsewhere it stays idle."""
+    if not hasattr(os, "SCHED_IDLE"):
+        return  # nice 19 cannot be undone either
+    try:
+        threads = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return
+    for tid in threads:
+        try:
+            os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
+        except ProcessLookupError:  # a thread that has just ended
+            continue
+        except PermissionError:
+            return
+
+
+class _ParentGone(BaseException):
+    """Ends the child's wait for the next call once the parent-death signal came (not an Exception: no method's
+    error handling catches it)."""
+
+
+class _Parent:
+    """The child's side of the parent-death signal: SIGTERM when the parent ends (`die_with_parent`), set up first
+    thing, as the parent may already be gone. While the child waits for a call (`waiting`), the signal ends the wait;
+    otherwise the child sees `gone` once its call returns."""
+
+    def __init__(self) -> None:
+        parent = mp.parent_process()
+        self.pid = parent.pid if parent is not None else os.getppid()
+        self.waiting = False
+        # The handler first: the signal's default action would end the child before it closes its object.
+        signal.signal(signal.SIGTERM, self._on_sigterm)
+        self.gone = not die_with_parent(signal.SIGTERM, self.pid)
+
+    def _on_sigterm(self, _signum: int, _frame: object) -> None:
+        if os.getppid() == self.pid:  # sent by another process, or the parent's starting thread ended: it lives
+            return
+        self.gone = True
+        if self.waiting:
+            self.waiting = False
+            raise _ParentGone
+
+
 def _serve(
     conn: Connection,
     region: tuple[str, int, int],
@@ -164,38 +214,57 @@ def _serve(
     """The child: map the region (`(path, generation, size)`), build the object, then run the calls the parent sends
     until told to stop or the parent is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if idle:
-        run_when_idle()
+    parent = _Parent()
     reader = _RegionReader()
-    reader.map(*region)
+    reader.map(*region)  # also when the parent is gone already: that removes the file's name
     try:
+        if parent.gone:
+            return
+        if idle:
+            run_when_idle()
         try:
             obj = make(*args, **kwargs)
         except Exception as e:
             _reply(conn, ("failed", _remote_error(e)))
             return
-        closed = False
-        if _reply(conn, ("ready", {name: getattr(obj, name, None) for name in share})):
-            while True:
-                try:
-                    method, call_args = _receive(conn, reader)
-                except (EOFError, OSError):
-                    break
-                if method is None:
-                    _reply(conn, ("ok", None))
-                    return
-                try:
-                    answer = ("ok", getattr(obj, method)(*call_args))
-                except Exception as e:
-                    answer = ("error", _remote_error(e))
-                closed = closed or (method == "close" and answer[0] == "ok")
-                if not _reply(conn, answer):
-                    break
+        ready = _reply(conn, ("ready", {name: getattr(obj, name, None) for name in share}))
         # The parent went away without close(), at any point after the object was built: finish what it holds.
-        if not closed and hasattr(obj, "close"):
+        if (not ready or _run_calls(conn, reader, obj, parent)) and hasattr(obj, "close"):
+            if idle:
+                run_normally(os.getpid())
             obj.close()
     finally:
         reader.close()
+
+
+def _run_calls(conn: Connection, reader: _RegionReader, obj: Any, parent: _Parent) -> bool:
+    """Run the calls the parent sends on `obj` until it says stop or is gone; whether `obj` is left to close (the
+    parent went away without calling its close())."""
+    closed = False
+    try:
+        while True:
+            parent.waiting = True
+            try:
+                if parent.gone:
+                    break
+                method, call_args = _receive(conn, reader)
+            except (EOFError, OSError):
+                break
+            finally:
+                parent.waiting = False
+            if method is None:
+                _reply(conn, ("ok", None))
+                return False
+            try:
+                answer = ("ok", getattr(obj, method)(*call_args))
+            except Exception as e:
+                answer = ("error", _remote_error(e))
+            closed = closed or (method == "close" and answer[0] == "ok")
+            if not _reply(conn, answer):
+                break
+    except _ParentGone:
+        pass
+    return not closed
 
 
 def _reply(conn: Connection, message: tuple) -> bool:
@@ -212,7 +281,7 @@ class ObserverProcess:
 
     `share` names attributes of the object that are read once it is built (e.g. the sink's `viewer_url`) and are
     then available in `attributes`. With `idle` the child runs on the time the pipeline leaves (`run_when_idle`):
-    for an observer that must not take the cores from the pipeline, the sink.
+    for an observer that must not take the cores from the pipeline, the sink; until `stop_idling()` or `close()`.
     """
 
     def __init__(
@@ -228,6 +297,7 @@ class ObserverProcess:
     ) -> None:
         context = mp.get_context("spawn")
         self.name = name
+        self._idle = idle
         self._conn, child_conn = context.Pipe()
         self._region = _Region()
         region = (self._region.path, self._region.generation, self._region.size)
@@ -297,12 +367,20 @@ class ObserverProcess:
         # After the ")" that ends the command's name: state is field 3 of proc(5), utime and stime fields 14 and 15.
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
+    def stop_idling(self) -> None:
+        """Have the child run like any process from now on (`run_normally`), e.g. once the pipeline stops: what the
+        child has still to do is then what the caller waits for."""
+        # While the child has not exited, its process id is still its own (cpu_s).
+        if self._idle and self._process.pid is not None and self._process.exitcode is None:
+            run_normally(self._process.pid)
+
     def method(self, name: str) -> Callable[..., Any]:
         """`call(name, ...)` as a function, e.g. an observer for the live loop or a GUI callback."""
         return lambda *args: self.call(name, *args)
 
     def close(self, method: str | None = "close", timeout_s: float = 60.0) -> None:
         """Call `method` on the child's object (when given), stop the child and wait for it. Safe to call twice."""
+        self.stop_idling()
         try:
             if self._gone is None and method is not None:
                 self.call(method)

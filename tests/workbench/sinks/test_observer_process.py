@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from support.processes import can_leave_sched_idle, start_time, wait_until_ended
 
 from workbench.sinks.observer_process import ObserverProcess, ObserverProcessError, _Region, _serve
 
@@ -75,6 +79,16 @@ def test_an_idle_child_and_its_threads_run_under_sched_idle(tmp_path: Path) -> N
         normal.close()
 
 
+@pytest.mark.skipif(not can_leave_sched_idle(), reason="only a privileged user may leave SCHED_IDLE")
+def test_an_idle_child_runs_normally_once_asked_to_stop_idling(tmp_path: Path) -> None:
+    idle = ObserverProcess(Keeper, tmp_path / "closed.txt", idle=True)
+    try:
+        idle.stop_idling()
+        assert idle.call("policies") == (os.SCHED_OTHER, os.SCHED_OTHER)
+    finally:
+        idle.close()
+
+
 def test_calls_run_in_the_child_with_arrays_intact(keeper) -> None:
     assert keeper.attributes["greeting"] != f"pid {os.getpid()}"
     assert keeper.attributes["missing"] is None
@@ -112,6 +126,52 @@ def test_the_object_is_closed_when_the_parent_goes_away(tmp_path: Path) -> None:
     proc._conn.close()  # what the child sees when the parent dies
     proc._process.join(30)
     assert (tmp_path / "closed.txt").read_text() == "2.0"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+def test_the_object_is_closed_when_the_parent_is_killed_while_another_process_holds_its_pipe_open(
+    tmp_path: Path,
+) -> None:
+    """No end of the pipe for the child to see: the parent-death signal tells it."""
+    parent_code = (
+        "import subprocess, sys, time\n"
+        "from pathlib import Path\n"
+        "import numpy as np\n"
+        "from workbench.sinks.observer_process import ObserverProcess\n"
+        "from tests.workbench.sinks.test_observer_process import Keeper\n"
+        "proc = ObserverProcess(Keeper, Path(sys.argv[1]))\n"
+        "proc.call('add', np.ones(2), 1.0)\n"
+        "sleep = [sys.executable, '-c', 'import time; time.sleep(60)']\n"
+        "holder = subprocess.Popen(sleep, pass_fds=[proc._conn.fileno()])\n"
+        "print(proc._process.pid, holder.pid, flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    closed = tmp_path / "closed.txt"
+    root = Path(__file__).parents[3]
+    env = os.environ | {"PYTHONPATH": os.pathsep.join([str(root), str(root / "tests")])}  # the tests' import path
+    parent = subprocess.Popen([sys.executable, "-c", parent_code, str(closed)], stdout=subprocess.PIPE, env=env)
+    holder = None
+    try:
+        child, holder = (int(pid) for pid in parent.stdout.readline().split())
+        started = start_time(child)
+        assert started is not None
+        parent.kill()
+        parent.wait()
+        assert wait_until_ended({child: started}, timeout_s=30) == []
+        assert closed.read_text() == "2.0"
+    finally:
+        parent.kill()
+        parent.wait()
+        if holder is not None:
+            os.kill(holder, signal.SIGKILL)
+
+
+def test_a_sigterm_while_the_parent_lives_is_ignored(keeper, tmp_path: Path) -> None:
+    """The parent decides when the child closes, as for Ctrl-C (e.g. a SIGTERM to the whole process group)."""
+    os.kill(keeper._process.pid, signal.SIGTERM)
+    time.sleep(0.5)
+    assert keeper.call("add", np.ones(2), 1.0) == 2.0
+    assert not (tmp_path / "closed.txt").exists()
 
 
 def test_a_child_that_exits_fails_this_call_and_every_later_one(tmp_path: Path) -> None:

@@ -368,16 +368,21 @@ class RerunSink:
     def _stop_web_viewer(self) -> None:
         if self._web is not None and self._web.poll() is None:
             self._web.terminate()
-            self._web.wait(5)
+            try:
+                self._web.wait(5)
+            except subprocess.TimeoutExpired:  # e.g. on a loaded machine: it has the SCHED_IDLE of the sink's process
+                self._web.kill()
+                self._web.wait()
 
     def close(self) -> None:
-        """Flush and disconnect, stop the web viewer, then move the .rrd to its final name. Safe to call twice."""
+        """Flush and disconnect, move the .rrd to its final name, then stop the web viewer: the recording is finished
+        whatever stopping the viewer takes. Safe to call twice."""
         if self._closed:
             return
         self._closed = True
         self._rec.flush()
         self._rec.disconnect()
-        self._stop_web_viewer()
-        atexit.unregister(self._stop_web_viewer)
         if self._tmp_path is not None and self._rrd_path is not None:
             os.replace(self._tmp_path, self._rrd_path)
+        self._stop_web_viewer()
+        atexit.unregister(self._stop_web_viewer)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import socket
 import subprocess
 import time
@@ -10,6 +11,8 @@ import urllib.request
 from pathlib import Path
 
 import rerun_cli
+
+from workbench.processes import child_dies_with_this_process
 
 
 def free_port(bind_ip: str) -> int:
@@ -22,10 +25,13 @@ def start_web_viewer(bind_ip: str, web_port: int, grpc_url: str, timeout_s: floa
     """Host the web viewer with the Rerun CLI, which can bind `bind_ip`: `rr.serve_web_viewer` always binds 0.0.0.0.
 
     The binary is started directly, not through the `rerun` console script, so that terminating it stops the server.
+    Started from the main thread, as in the sink's process, it is also killed when this process ends without
+    terminating it (a SIGKILL; `child_dies_with_this_process`).
     """
     exe = Path(rerun_cli.__file__).parent / "rerun"
     cmd = [str(exe), "--serve-web", "--bind", bind_ip, "--web-viewer-port", str(web_port), grpc_url]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    preexec = child_dies_with_this_process(signal.SIGKILL)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=preexec)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
