@@ -307,3 +307,7 @@ def main(argv: list[str] | None = None) -> None:
         # its error names the file and what is wrong, so no traceback.
         print(f"workbench: error: {e}", file=sys.stderr)
         sys.exit(1)
+    except KeyboardInterrupt:
+        # Ctrl-C where a command has no handler of its own (those that do end with their summary): no traceback.
+        print("workbench: interrupted", file=sys.stderr)
+        sys.exit(130)

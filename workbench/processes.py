@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import signal
 import sys
 import threading
 from collections.abc import Callable
@@ -52,3 +53,24 @@ def child_dies_with_this_process(signum: int) -> Callable[[], None] | None:
             os._exit(1)
 
     return set_in_child
+
+
+class HandlesStopSignals:
+    """A context in which `_handle(signum, frame)` receives SIGINT and SIGTERM, the handlers before it restored at
+    its end. Only on the main thread, where Python delivers signals; elsewhere it installs nothing."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    _previous: dict[int, object]
+
+    def _handle(self, signum: int, frame: object) -> None:
+        raise NotImplementedError
+
+    def __enter__(self):
+        self._previous = {}
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)

@@ -1,10 +1,21 @@
 """`workbench record`: frames (a simulator scenario rendered once, or a recording or bag converted) saved as the
 workbench's own recording folder or as a ROS bag a driver would have written (per camera colour, depth and
-CameraInfo, the JointState and /tf_static)."""
+CameraInfo, the JointState and /tf_static).
+
+Ctrl-C (SIGINT) or SIGTERM stops a recording after the frame in hand (`StopRecording`) and keeps what it holds: a
+bag is closed (its index and summary written) and moved into place, a folder holds each frame written whole
+already, so either has every frame completed before the signal. The command then prints what it wrote, as at the
+end of its source, and exits with 128 + the signal's number (130 for SIGINT, 143 for SIGTERM), as a shell reports a
+command a signal ended: a script can tell a recording cut short from a complete one. A second signal while the
+source makes a frame gives that frame up at once; one while a frame is written waits for it (half a frame in a bag
+would leave it unreadable).
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import signal
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +23,7 @@ import numpy as np
 from pipeline.frames import Frame
 from pipeline.geometry import invert
 from pipeline.rig import Rig
+from workbench.processes import HandlesStopSignals
 from workbench.ros import messages as m
 from workbench.ros.bagfile import BagWriter, is_bag_path
 from workbench.ros.topics import R_LINK_OPTICAL, TopicMap, rig_topic_map, zed_frames, zed_topics
@@ -74,6 +86,47 @@ def write_tf_static(writer: BagWriter, frame: Frame, topic_map: TopicMap, stamp_
     writer.write(topic_map.tf_static, m.TF_MESSAGE, stamp_ns, writer.factory.tf_message(stamp_ns, edges), latched=True)
 
 
+class StopRecording(HandlesStopSignals):
+    """While in the block, the first SIGINT or SIGTERM (`signum`) asks for the recording to stop after the frame in
+    hand (`frames`) and a live source to stop receiving (its `stop()`); a later one raises KeyboardInterrupt, unless
+    a frame is being written. Only on the main thread (where Python delivers signals)."""
+
+    def __init__(self, source: object) -> None:
+        self.signum: int | None = None
+        self._writing = False
+        self._stop_source = getattr(source, "stop", None)
+
+    def frames(self, source: Iterable[Frame]) -> Iterator[Frame]:
+        """The frames of `source` until it ends or a signal asks to stop. The consumer writes each before it asks
+        for the next: a second signal meanwhile is ignored (the recording stops after that frame anyway), one while
+        the source makes a frame ends them there."""
+        frames = iter(source)
+        while True:
+            try:
+                self._writing = False
+                if self.signum is not None:
+                    return
+                frame = next(frames)
+                self._writing = True
+            except StopIteration:
+                return
+            except KeyboardInterrupt:
+                if self.signum is None:  # not ours: no handler was installed (off the main thread)
+                    raise
+                return
+            yield frame
+
+    def _handle(self, signum: int, _frame: object) -> None:
+        if self.signum is not None:
+            if not self._writing:
+                raise KeyboardInterrupt
+            return
+        self.signum = signum
+        print(f"{signal.Signals(signum).name}: stopping after the frame in hand", flush=True)
+        if self._stop_source is not None:
+            self._stop_source()
+
+
 def record_bag(
     source: Source,
     out: Path,
@@ -82,13 +135,15 @@ def record_bag(
     depth: str = "16UC1",
     jpeg_quality: int = 90,
     storage: str = "mcap",
+    stop: StopRecording | None = None,
 ) -> tuple[Path, int]:
     """Write a source's frames as a bag with the rig's topics (`rig_topic_map`), the JointState named by its machine.
 
     `out`: NAME.bag (ROS 1), NAME.mcap (one-file ROS 2) or a folder (ROS 2). Stamps are those a `BagSink` writes
     for the source (a bag's own; the simulator's t = 0 at `SIM_STAMP_ORIGIN_NS`); /tf_static carries the first
-    frame's extrinsics. The bag is written under a temporary name and appears at `out` only when complete. Returns
-    the bag and the number of frames written."""
+    frame's extrinsics. The bag is written under a temporary name and appears at `out` only when complete, or when
+    `stop` ends it early (the frames written till then); an error removes it. Returns the bag and the number of
+    frames written."""
     from workbench.sinks.bag import output_stamps
 
     writer = BagWriter(out, storage)  # first: an existing `out` fails before any frame is made
@@ -97,7 +152,7 @@ def record_bag(
     joint_names = tuple(rig.machine_description().joint_names)
     written = 0
     try:
-        for frame in source:
+        for frame in source if stop is None else stop.frames(source):
             stamp = stamps(frame)
             if written == 0:
                 cameras = {c.name: rig_topics.cameras.get(c.name) or zed_topics(c.name) for c in frame.cameras}
@@ -111,26 +166,45 @@ def record_bag(
     return writer.close(), written
 
 
-def record_folder(source: Source, out: Path) -> int:
+def record_folder(source: Source, out: Path, stop: StopRecording | None = None) -> int:
     """Write a source's frames into the workbench's own recording folder (every field of each frame, the simulator's
-    ground truth included; `workbench.sources.recording`). Returns the number of frames written."""
+    ground truth included; `workbench.sources.recording`), until `stop` ends it if given. Returns the number of
+    frames written."""
     from workbench.sources.recording import RecordingWriter
 
     writer = RecordingWriter(out, {"source": source.name})
     written = 0
-    for frame in source:
+    for frame in source if stop is None else stop.frames(source):
         writer.write(frame)
         written += 1
     return written
 
 
-def record(source_args: SourceArgs, out: Path, rig: Rig, bag: bool, colour: str, depth: str) -> int:
-    """`workbench record` (see its --help): the source's frames to a bag or a recording folder."""
-    source = source_args.open(rig, truth_depth_maps=True)
-    if bag or is_bag_path(out):
-        path, written = record_bag(source, out, rig, colour, depth)
-        print(f"wrote {written} frames of {source.name} to the bag {path}")
+def record_source(source: Source, out: Path, rig: Rig, bag: bool, colour: str, depth: str) -> int:
+    """The source's frames to a bag (`bag`, or `out` named as one) or a recording folder, and what was written
+    printed; 0, or 128 + the number of the signal that stopped it (the module's docstring)."""
+    with StopRecording(source) as stop:
+        print(f"writing the frames of {source.name} to {out} (Ctrl-C stops after the frame in hand)", flush=True)
+        if bag or is_bag_path(out):
+            path, written = record_bag(source, out, rig, colour, depth, stop=stop)
+            where = f"the bag {path}"
+        else:
+            written = record_folder(source, out, stop)
+            where = str(out)
+    for line in getattr(source, "summary_lines", list)():  # what a source skipped (a damaged recording, a bag's)
+        print(line)
+    print(f"wrote {written} frames of {source.name} to {where}")
+    if stop.signum is None:
         return 0
-    written = record_folder(source, out)
-    print(f"wrote {written} frames of {source.name} to {out}")
-    return 0
+    print(f"{signal.Signals(stop.signum).name}: stopped early; it holds every frame completed before the signal")
+    return 128 + stop.signum
+
+
+def record(source_args: SourceArgs, out: Path, rig: Rig, bag: bool, colour: str, depth: str) -> int:
+    """`workbench record` (see its --help): the source's frames to a bag or a recording folder (`record_source`)."""
+    try:
+        source = source_args.open(rig, truth_depth_maps=True)
+    except KeyboardInterrupt:  # before anything was written: nothing to keep
+        print("SIGINT: stopped before the first frame, nothing written")
+        return 128 + signal.SIGINT
+    return record_source(source, out, rig, bag, colour, depth)

@@ -113,3 +113,14 @@ def test_run_plays_the_sample_and_writes_its_outputs_with_the_input_stamps(tmp_p
     assert {p.frame_id for p in poses + clouds} == {"base"}
     assert all(len(c.cloud) > 1000 for c in clouds)
     assert (tmp_path / "sample.params.yaml").exists()
+
+
+def test_ctrl_c_in_a_command_without_its_own_handler_ends_without_a_traceback(monkeypatch, capsys, run_cli):
+    import workbench.cli as cli
+
+    def interrupted(**_) -> int:
+        raise KeyboardInterrupt
+
+    monkeypatch.setitem(cli.GROUPS["rig"], "new", interrupted)
+    assert run_cli(["rig", "new"]) == 130
+    assert capsys.readouterr().err == "workbench: interrupted\n"

@@ -17,6 +17,7 @@ from workbench.files import write_yaml_atomic
 from workbench.live.loop import run_loop
 from workbench.live.segmenters import run_segmenters_asynchronously
 from workbench.pipelines import make_pipeline
+from workbench.processes import HandlesStopSignals
 from workbench.sinks.bag import BagSink, output_stamps
 from workbench.sources import SourceArgs, SourceError, ros2_domain
 
@@ -213,13 +214,11 @@ class StoppableFrames:
             yield frame
 
 
-class StopOnSignal:
+class StopOnSignal(HandlesStopSignals):
     """While in the block, Ctrl-C (SIGINT) or SIGTERM ends the run after the frames in hand, so that it finishes
     its recording and prints its summary: the frames stop coming (`frames`), a live source stops receiving (its
     `stop()`), and `on_stop()` is called. A second Ctrl-C interrupts at once. Only on the main thread (where Python
     delivers signals)."""
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(
         self,
@@ -230,7 +229,6 @@ class StopOnSignal:
         self.requested = threading.Event()
         self.stopping = stopping
         self._on_stop = [f for f in (getattr(source, "stop", None), on_stop) if f is not None]
-        self._previous: dict[int, object] = {}
 
     def frames(self, frames: Iterable[Frame]) -> StoppableFrames:
         return StoppableFrames(frames, self.requested)
@@ -242,12 +240,3 @@ class StopOnSignal:
         print(f"{signal.Signals(signum).name}: {self.stopping}", flush=True)
         for stop in self._on_stop:
             stop()
-
-    def __enter__(self) -> StopOnSignal:
-        if threading.current_thread() is threading.main_thread():
-            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for s, handler in self._previous.items():
-            signal.signal(s, handler)

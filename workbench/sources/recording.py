@@ -1,26 +1,47 @@
 """Save a rendered sequence of frames and replay it, so that timing the pipeline never includes rendering.
 
 A recording is a folder:
-    meta.json            {"format": "hammer-workbench-recording", "version": 1, "source": {...}, "camera_names": [...]}
+    meta.json            {"format": "hammer-workbench-recording", "version": 1, "source": {...}, "camera_names": [...],
+                         "index": "index.jsonl"}
+    index.jsonl          one line per frame written, in order: {"index": 3, "crc32": {"cam0.rgb": "89abcdef", ...}},
+                         the CRC-32 of each of the frame's members
     frame_000000.npz     everything in one `Frame`, truth included (npz, no pickles): the sensor arrays stored
     frame_000001.npz ... uncompressed, the truth deflated (float depth maps hardly compress and inflate slowly, so
                          a fully compressed frame reads several times slower)
 
-A replay reads the large uncompressed members (the images and depth maps, ~8 MB a frame) straight from the file
-into their arrays, one copy and no CRC-32, where `zipfile` copies them into a bytes object, checks the CRC and numpy
-copies them out again: a saving that counts on a machine whose live loop is bound by its CPU (timings:
-docs/experiments/performance.md). Their sizes and headers are still checked, so a truncated or damaged frame is
-still an error naming the file; a flipped bit inside an image is not (every other member is checked against its
-CRC as before).
+Checksums are CRC-32, the zip format's own: the writer has them from `zipfile` for nothing, the members read through
+`zipfile` are checked against them as they are read, and only the large members read in place (below) cost a pass
+of zlib's crc32, quicker than SHA-256. CRC-32 catches the damage a recording meets (a failing disk or copy, a block
+of stray bytes: every burst up to 32 bits, anything else but once in 4 billion); it does not resist forgery (only a
+keyed hash would), which a recording need not. The index lives outside the frame files so that a frame file deleted
+or replaced is noticed. It is appended to, a line after its frame's file is in place and flushed to disk, rather
+than rewritten whole for every frame, which would cost more with each frame: every line names a complete frame, and
+a line a crash cut short is reported and ignored (its frame then reads as one the index does not list).
 
-Every file is written to a temporary name in the same folder and moved into place with `os.replace`, so a reader
-(or a crash) never sees a half-written file under its final name.
+A replay checks each member it reads against the index and reports what it cannot use rather than stopping (logged
+as it happens, and in `RecordingSource.summary_lines`): a damaged frame (a member whose bytes or size do not match, a
+truncated or garbled file) is an error naming the file, the frame and the member to blame where there is one, and
+the frame is skipped; a frame the index lists whose file is gone is a gap, reported by name when the recording is
+opened. A recording written before the index existed (no "index" in meta.json) still reads: its members are checked
+against the CRC-32s in their own files, and a frame missing from it goes unnoticed (said once, when opened). A small
+member reused from the previous frame (below) is not read again, so damage to it is not seen: the frame gets the
+copy that was checked.
+
+A replay reads the large uncompressed members (the images and depth maps, ~8 MB a frame) straight from the file
+into their arrays, one copy, where `zipfile` copies them into a bytes object, checks the CRC and numpy copies them
+out again: a saving that counts on a machine whose live loop is bound by its CPU (timings:
+docs/experiments/performance.md).
+
+Every frame file is written to a temporary name in the same folder and moved into place with `os.replace`, so a
+reader (or a crash) never sees a half-written file under its final name.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import logging
+import os
 import re
 import struct
 import zipfile
@@ -37,7 +58,11 @@ from workbench.files import open_atomic, write_bytes_atomic
 FORMAT = "hammer-workbench-recording"
 VERSION = 1
 META_FILE = "meta.json"
+INDEX_FILE = "index.jsonl"
 FRAME_FILE = re.compile(r"frame_(\d+)\.npz")
+MAX_LISTED = 10  # a summary names this many frames of each kind at most
+
+log = logging.getLogger("workbench.sources.recording")
 
 
 class RecordingError(Exception):
@@ -91,7 +116,7 @@ def _frame_arrays(frame: Frame) -> dict[str, np.ndarray]:
 
 
 def _frame_from_arrays(a: Any) -> Frame:
-    """Inverse of `_frame_arrays` (`a` maps keys to arrays); KeyError or ValueError when something is missing."""
+    """Inverse of `_frame_arrays` (`a` maps keys to arrays; what it raises for a missing key passes through)."""
     cameras = tuple(
         CameraFrame(
             name=str(a[f"cam{i}.name"]),
@@ -139,8 +164,8 @@ def frame_file_name(index: int) -> str:
     return f"frame_{index:06d}.npz"
 
 
-def write_frame(folder: Path, frame: Frame) -> Path:
-    """Write `frame` atomically to `folder/frame_<index>.npz` and return that path."""
+def write_frame(folder: Path, frame: Frame) -> tuple[Path, dict[str, int]]:
+    """Write `frame` atomically to `folder/frame_<index>.npz`; that path and the CRC-32 of each member (by key)."""
     path = Path(folder) / frame_file_name(frame.index)
     with open_atomic(path) as f, zipfile.ZipFile(f, "w") as archive:
         for key, array in _frame_arrays(frame).items():
@@ -150,18 +175,23 @@ def write_frame(folder: Path, frame: Frame) -> Path:
             np.lib.format.write_array(buffer, np.asanyarray(array), allow_pickle=False)
             compression = zipfile.ZIP_DEFLATED if key.startswith("truth.") else zipfile.ZIP_STORED
             archive.writestr(f"{key}.npy", buffer.getvalue(), compress_type=compression, compresslevel=1)
-    return path
+        checksums = {info.filename.removesuffix(".npy"): info.CRC for info in archive.infolist()}
+    return path, checksums
 
 
 class RecordingWriter:
-    """Writes frames into a new recording folder. `meta` describes the source (JSON-serialisable)."""
+    """Writes frames into a new recording folder, each listed in its index with its members' CRC-32s. `meta`
+    describes the source (JSON-serialisable)."""
 
     def __init__(self, path: Path, meta: dict[str, Any]) -> None:
         self.path = Path(path)
         if (self.path / META_FILE).exists():
             raise FileExistsError(f"{self.path / META_FILE}: a recording already exists here")
         self.path.mkdir(parents=True, exist_ok=True)
-        self._meta: dict[str, Any] = {"format": FORMAT, "version": VERSION, "source": meta, "camera_names": None}
+        self._meta: dict[str, Any] = {
+            "format": FORMAT, "version": VERSION, "source": meta, "camera_names": None, "index": INDEX_FILE,
+        }  # fmt: skip
+        write_bytes_atomic(self.path / INDEX_FILE, b"")
         self._write_meta()
 
     def _write_meta(self) -> None:
@@ -175,7 +205,14 @@ class RecordingWriter:
             self._write_meta()
         elif names != self._meta["camera_names"]:
             raise ValueError(f"Frame[{frame.index}]: cameras {names}, the recording has {self._meta['camera_names']}")
-        return write_frame(self.path, frame)
+        path, checksums = write_frame(self.path, frame)
+        line = {"index": frame.index, "crc32": {key: f"{crc:08x}" for key, crc in checksums.items()}}
+        # Appended once the frame's file is in place (see the module's docstring), and on disk before the next frame.
+        with open(self.path / INDEX_FILE, "a", encoding="utf-8") as index:
+            index.write(json.dumps(line, separators=(",", ":")) + "\n")
+            index.flush()
+            os.fsync(index.fileno())
+        return path
 
 
 # Larger members (images, depth maps) change from frame to frame; stored uncompressed, they are read in place.
@@ -190,9 +227,10 @@ _NO_MAP = np.zeros((0, 0), np.float32)
 _LOCAL_HEADER = struct.Struct("<4s22xHH")  # a zip member's local header: signature, ..., name and extra lengths
 
 
-def read_stored_member(file: Any, info: zipfile.ZipInfo) -> np.ndarray:
-    """The array of an uncompressed .npy member, read from the open zip `file` into it directly (no CRC-32 check;
-    see the module's docstring). Raises zipfile.BadZipFile, ValueError or EOFError for a damaged member."""
+def read_stored_member(file: Any, info: zipfile.ZipInfo) -> tuple[np.ndarray, int]:
+    """The array of an uncompressed .npy member, read from the open zip `file` into it directly, and the CRC-32 of
+    the member's bytes (see the module's docstring). Raises zipfile.BadZipFile, ValueError or EOFError for a member
+    whose headers or size are damaged."""
     file.seek(info.header_offset)
     signature, name_len, extra_len = _LOCAL_HEADER.unpack(file.read(_LOCAL_HEADER.size))
     if signature != b"PK\x03\x04":
@@ -207,44 +245,75 @@ def read_stored_member(file: Any, info: zipfile.ZipInfo) -> np.ndarray:
     if dtype.hasobject:
         raise ValueError(f"member {info.filename}: object arrays need pickles, which a recording never holds")
     array = np.empty(shape, dtype, order="F" if fortran_order else "C")
-    if file.tell() - data_offset + array.nbytes != info.file_size:
+    header_size = file.tell() - data_offset
+    if header_size + array.nbytes != info.file_size:
         raise ValueError(f"member {info.filename}: a {shape} {dtype} array in {info.file_size} bytes")
-    got = file.readinto(memoryview(array.reshape(-1, order="A")).cast("B"))
+    file.seek(data_offset)
+    crc = zlib.crc32(file.read(header_size))
+    data = memoryview(array.reshape(-1, order="A")).cast("B")
+    got = file.readinto(data)
     if got != array.nbytes:
         raise EOFError(f"member {info.filename}: {got} of its {array.nbytes} bytes")
-    return array
+    return array, zlib.crc32(data, crc)
+
+
+class MemberError(Exception):
+    """One member of a frame file that cannot be used: `member` names it (its key), the message says why."""
+
+    def __init__(self, member: str, reason: str) -> None:
+        super().__init__(reason)
+        self.member = member
 
 
 class _FrameMembers:
-    """One frame's members, as `_frame_from_arrays` reads them (`members[key]`). A small member is decoded only when
-    it differs from the previous frame's member of that name (by the zip's CRC-32 and size): a sequence's rock
-    meshes, intrinsics and extrinsics are the same in every frame, and decoding their ~50 small members again was a
-    good part of a frame's read (docs/experiments/performance.md). A reused array is a copy of the one kept in
-    `last`, so no two frames share memory. Without `truth_depth_maps` the truth's depth maps are not inflated (the
-    larger part of a frame's read) and read as (0, 0). Large uncompressed members are read from `file` (the zip's) by
-    `read_stored_member`."""
+    """One frame's members, as `_frame_from_arrays` reads them (`members[key]`), each checked against `checksums`
+    (its CRC-32 by key, from the index; None: against the file's own) as it is read: MemberError where it does not
+    match or cannot be read. A small member is decoded only when it differs from the previous frame's member of
+    that name (by the zip's CRC-32 and size): a sequence's rock meshes, intrinsics and extrinsics are the same in
+    every frame, and decoding their ~50 small members again was a good part of a frame's read
+    (docs/experiments/performance.md). A reused array is a copy of the one kept in `last`, so no two frames share
+    memory. Without `truth_depth_maps` the truth's depth maps are not inflated (the larger part of a frame's read)
+    and read as (0, 0). Large uncompressed members are read from `file` (the zip's) by `read_stored_member`."""
 
-    def __init__(self, npz: Any, file: Any, last: Decoded, truth_depth_maps: bool = True) -> None:
-        self._npz, self._file, self._last, self._truth_depth_maps = npz, file, last, truth_depth_maps
+    def __init__(
+        self, npz: Any, file: Any, last: Decoded, checksums: dict[str, int] | None, truth_depth_maps: bool = True
+    ) -> None:
+        self._npz, self._file, self._last = npz, file, last
+        self._checksums, self._truth_depth_maps = checksums, truth_depth_maps
 
     def __getitem__(self, key: str) -> np.ndarray:
-        info = self._npz.zip.getinfo(f"{key}.npy")
+        try:
+            info = self._npz.zip.getinfo(f"{key}.npy")
+        except KeyError:
+            raise MemberError(key, "missing from the file") from None
         if not self._truth_depth_maps and key.startswith("truth.cam") and key.endswith(_TRUTH_DEPTH_MAPS):
             return _NO_MAP.copy()
-        if info.file_size > _REUSE_MAX_BYTES:
-            if info.compress_type == zipfile.ZIP_STORED:
-                return read_stored_member(self._file, info)
-            return self._npz[key]
-        signature = (info.CRC, info.file_size)
-        cached = self._last.get(key)
-        if cached is None or cached[0] != signature:
-            cached = (signature, self._npz[key])
-            self._last[key] = cached
-        return cached[1].copy()
+        expected = info.CRC if self._checksums is None else self._checksums.get(key)
+        if expected is None:
+            raise MemberError(key, f"not in {INDEX_FILE}'s checksums of this frame")
+        if expected != info.CRC:
+            raise MemberError(key, f"checksum mismatch: CRC-32 {info.CRC:08x} in the file, {expected:08x} in the index")
+        try:
+            if info.file_size > _REUSE_MAX_BYTES:
+                if info.compress_type != zipfile.ZIP_STORED:
+                    return self._npz[key]  # zipfile checks its CRC-32 (`info.CRC`, the index's) as it reads it
+                array, crc = read_stored_member(self._file, info)
+                if crc != expected:
+                    raise MemberError(key, f"checksum mismatch: CRC-32 {crc:08x} read, {expected:08x} written")
+                return array
+            signature = (info.CRC, info.file_size)
+            cached = self._last.get(key)
+            if cached is None or cached[0] != signature:
+                cached = (signature, self._npz[key])
+                self._last[key] = cached
+            return cached[1].copy()
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+            raise MemberError(key, f"damaged ({type(e).__name__}: {e})") from e
 
 
 class RecordingSource:
-    """Replays a recording folder as a `Source`: frames in index order, loaded one at a time.
+    """Replays a recording folder as a `Source`: frames in index order, loaded one at a time, a damaged one skipped
+    and reported (the module's docstring; `summary_lines`).
 
     `truth_depth_maps=False` leaves the truth's noise-free depth maps unread (CameraTruth.depth_ideal_m and
     depth_robot_free_m are (0, 0) arrays), for consumers that never read them: the live loop, the bench."""
@@ -268,23 +337,91 @@ class RecordingSource:
         source = meta.get("source")
         described = source.get("name") if isinstance(source, dict) else None
         self.name = f"recording {self.path}" + (f" of {described}" if described else "")
-        numbered = [(int(m.group(1)), p) for p in self.path.iterdir() if (m := FRAME_FILE.fullmatch(p.name))]
-        self._files = [p for _, p in sorted(numbered)]
+        self.notes: list[str] = []  # what opening it found: gaps, an old or damaged index
+        self.damaged: list[str] = []  # the frames the last pass skipped, each with the reason
+        on_disk = {int(m.group(1)): p for p in self.path.iterdir() if (m := FRAME_FILE.fullmatch(p.name))}
+        self._checksums = self._read_index(meta.get("index"))
+        if self._checksums is not None:
+            self._note("frame", "missing (listed in the index, no file)", set(self._checksums) - set(on_disk))
+            self._note(
+                "frame file",
+                f"not in {INDEX_FILE} (checked against its own CRC-32s only)",
+                set(on_disk) - set(self._checksums),
+            )
+        self._files = sorted(on_disk.items())
+
+    def _note(self, noun: str, what: str, indices: set[int]) -> None:
+        """A note, logged, of the frames `indices` (by file name), if any."""
+        if indices:
+            names = ", ".join(frame_file_name(i) for i in sorted(indices)[:MAX_LISTED])
+            more = f" and {len(indices) - MAX_LISTED} more" if len(indices) > MAX_LISTED else ""
+            self.notes.append(f"{_count(len(indices), noun)} {what}: {names}{more}")
+            log.warning("%s: %s", self.path, self.notes[-1])
+
+    def _read_index(self, name: object) -> dict[int, dict[str, int]] | None:
+        """Each listed frame's members' CRC-32s (a later line for a frame replaces an earlier one); None without an
+        index, with a note saying what that leaves unchecked."""
+        if name is None:
+            self.notes.append(
+                f"written before recordings had {INDEX_FILE}: members are checked against the CRC-32s in their own "
+                "files only, and a missing frame goes unnoticed"
+            )
+            log.info("%s: %s", self.path, self.notes[-1])
+            return None
+        path = self.path / str(name)
+        try:
+            lines = path.read_text(encoding="utf-8").splitlines()
+        except (OSError, UnicodeDecodeError) as e:
+            self.notes.append(
+                f"{path.name} unreadable ({e}): members are checked against their files' own CRC-32s only, and a "
+                "missing frame goes unnoticed"
+            )
+            log.warning("%s: %s", self.path, self.notes[-1])
+            return None
+        checksums: dict[int, dict[str, int]] = {}
+        for number, line in enumerate(lines, 1):
+            try:
+                entry = json.loads(line)
+                index = entry["index"]
+                if not isinstance(index, int):
+                    raise ValueError(f"index {index!r}")
+                checksums[index] = {str(key): int(crc, 16) for key, crc in entry["crc32"].items()}
+            except (ValueError, KeyError, TypeError, AttributeError) as e:  # one cut short by a crash, most likely
+                self.notes.append(f"{path.name} line {number} unreadable ({type(e).__name__}: {e}), ignored")
+                log.warning("%s: %s", self.path, self.notes[-1])
+        return checksums
 
     def __len__(self) -> int:
         return len(self._files)
 
     def __iter__(self) -> Iterator[Frame]:
+        self.damaged = []
         decoded: Decoded = {}
-        for path in self._files:
-            yield self._load(path, decoded)
+        for index, path in self._files:
+            try:
+                frame = self._load(index, path, decoded)
+            except RecordingError as e:  # a replay keeps going: the frame is reported and skipped
+                self.damaged.append(str(e))
+                log.error("skipped %s", e)
+                continue
+            yield frame
 
-    def _load(self, path: Path, decoded: Decoded) -> Frame:
+    def summary_lines(self) -> list[str]:
+        """What opening the recording and the last pass over it found wrong, for a run's summary."""
+        lines = [f"replay: {note}" for note in self.notes]
+        if self.damaged:
+            lines.append(f"replay: {_count(len(self.damaged), 'damaged frame')} skipped")
+            lines += [f"replay: skipped {reason}" for reason in self.damaged[:MAX_LISTED]]
+        return lines
+
+    def _load(self, index: int, path: Path, decoded: Decoded) -> Frame:
+        checksums = None if self._checksums is None else self._checksums.get(index)
         try:
             with open(path, "rb") as file, np.load(file, allow_pickle=False) as npz:
-                frame = _frame_from_arrays(_FrameMembers(npz, file, decoded, self.truth_depth_maps))
-        except KeyError as e:
-            raise RecordingError(f"{path}: missing key {e}") from e
+                members = _FrameMembers(npz, file, decoded, checksums, self.truth_depth_maps)
+                frame = _frame_from_arrays(members)
+        except MemberError as e:
+            raise RecordingError(f"{path}: frame {index}, member {e.member}: {e}") from e
         except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
             raise RecordingError(f"{path}: corrupt or truncated ({type(e).__name__}: {e})") from e
         names = [cam.name for cam in frame.cameras]
@@ -293,3 +430,7 @@ class RecordingSource:
         if path.name != frame_file_name(frame.index):
             raise RecordingError(f"{path}: holds frame {frame.index}")
         return frame
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
