@@ -103,6 +103,11 @@ class BackgroundModel:
     def shape(self) -> tuple[int, int] | None:
         return None if self._background_m is None else self._background_m.shape
 
+    @property
+    def last_depth_m(self) -> np.ndarray | None:
+        """(H, W) float32 the newest observation it was updated with (NaN where invalid or robot), None before."""
+        return np.asarray(self._seen[-1]) if self._seen else None
+
     @checked
     def update(
         self, depth_m: Float32[np.ndarray, "H W"], robot_mask: Bool[np.ndarray, "H W"], params: BackgroundParams

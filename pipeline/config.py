@@ -13,6 +13,7 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Hashable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -49,7 +50,10 @@ def field_range(owner: type, name: str) -> Range | None:
 
 def _section(params: object) -> str:
     """The dotted path of a parameters section in PipelineParams (e.g. "self_filter"), for error messages."""
-    names = {tp: name for name, tp in typing.get_type_hints(PipelineParams).items()}
+    # An optional section (the workspace) is hinted `WorkspaceParams | None`: its class is one of the union's args.
+    names = {
+        t: name for name, tp in typing.get_type_hints(PipelineParams).items() for t in typing.get_args(tp) or (tp,)
+    }
     return names.get(type(params), type(params).__name__)
 
 
@@ -66,11 +70,48 @@ def _check_choices(params: object) -> None:
             raise ConfigError(f"{_section(params)}.{name}: expected {expected}; got {value!r}")
 
 
+def _check_finite(params: object) -> None:
+    """ConfigError naming the field when a float (or an entry of a tuple of them) is NaN or infinite: a file's
+    numbers are checked as they are read, the CLI's and the code's are not."""
+    for f in dataclasses.fields(params):  # type: ignore[arg-type]
+        value = getattr(params, f.name)
+        if any(isinstance(v, float) and not math.isfinite(v) for v in (value if isinstance(value, tuple) else [value])):
+            raise ConfigError(f"{_section(params)}.{f.name}: expected a finite number, got {value!r}")
+
+
+def _expect(params: object, name: str, ok: bool, expected: str) -> None:
+    """ConfigError "section.name: expected ..., got value" unless `ok`: the one form of the range rules."""
+    if not ok:
+        raise ConfigError(f"{_section(params)}.{name}: expected {expected}, got {getattr(params, name)!r}")
+
+
+def _at_least(params: object, low: int, *names: str, note: str = "") -> None:
+    """Each field in `names` must be >= low; `note` says what the bound itself means (e.g. "0 disables it")."""
+    for name in names:
+        _expect(params, name, getattr(params, name) >= low, f">= {low}" + (f" ({note})" if note else ""))
+
+
+def _positive(params: object, *names: str) -> None:
+    """Each field in `names` must be > 0 (a size, radius or tolerance that 0 would make empty or undefined)."""
+    for name in names:
+        _expect(params, name, getattr(params, name) > 0, "> 0")
+
+
+def _below(params: object, low: str, high: str) -> None:
+    """Field `low` must be below field `high`: the two ends of a range, which would otherwise hold nothing."""
+    lo, hi = getattr(params, low), getattr(params, high)
+    if not lo < hi:
+        section = _section(params)
+        raise ConfigError(f"{section}.{low} ({lo}) must be below {section}.{high} ({hi})")
+
+
 class _Section:
-    """A parameters section: its choices are checked when it is made, then its own rules (`_check`)."""
+    """A parameters section: its choices and finite numbers are checked when it is made, then its own rules
+    (`_check`), so that a bad value is refused where it is given rather than failing or emptying every frame."""
 
     def __post_init__(self) -> None:
         _check_choices(self)
+        _check_finite(self)
         self._check()
 
     def _check(self) -> None:
@@ -90,6 +131,12 @@ class AcquisitionParams(_Section):
     two surfaces (a stereo "flying pixel" at a depth edge) and is dropped; 0 disables. 0.10 m is ~4 sigma of the
     stereo noise at 3 m and far above the depth change between neighbours on surfaces seen obliquely (~2 cm)."""
 
+    def _check(self) -> None:
+        _at_least(self, 1, "stride")
+        _at_least(self, 0, "min_depth_m")
+        _below(self, "min_depth_m", "max_depth_m")
+        _at_least(self, 0, "flying_pixel_threshold_m", note="0 disables it")
+
 
 @dataclass(frozen=True)
 class BilateralParams(_Section):
@@ -105,6 +152,11 @@ class BilateralParams(_Section):
     of radius kernel_size // 2 inside the square (29 of the 49 taps for 7, like the paper's Open3D filter), made
     NaN- and range-aware by a sentinel depth. "jax": the square-window JAX filter (the paper's other filter) evaluated
     at the stride grid only. Both use the same sigmas; pipeline/bilateral.py says how they agree."""
+
+    def _check(self) -> None:
+        # An even side has no centre pixel: neither window is defined for it.
+        _expect(self, "kernel_size", self.kernel_size >= 1 and self.kernel_size % 2 == 1, "an odd size >= 1")
+        _positive(self, "sigma_space_px", "sigma_range_mm")
 
 
 @dataclass(frozen=True)
@@ -127,8 +179,9 @@ class SelfFilterParams(_Section):
     between a camera and the robot may be dropped)."""
 
     def _check(self) -> None:
-        if self.n_slices < 1:
-            raise ConfigError(f"self_filter.n_slices: expected >= 1, got {self.n_slices}")
+        _at_least(self, 1, "n_slices")
+        _at_least(self, 0, "link_padding_m", "cylinder_padding_m")
+        _positive(self, "near_clip_m")  # projection divides by the depth: the clip plane must lie in front
 
 
 @dataclass(frozen=True)
@@ -141,7 +194,7 @@ class BackgroundParams(_Section):
     """Depth change [m] above which a pixel counts as changed. Stereo noise at the working range (~3 m) is
     sigma_z = z^2 * 0.15 px / (f b) ~ 2.4 cm, so the difference of two frames has sigma ~ 3.4 cm; 0.10 m is ~3 sigma,
     where ~0.3 % of static pixels flicker, and still below the smallest rock (0.15 m) moving or breaking."""
-    lambda_frames: int = tunable(10, 0, 100, 1, "background lambda [frames]")
+    lambda_frames: int = tunable(10, 1, 100, 1, "background lambda [frames]")
     """Frames a changed pixel must stay unchanged (D(t) counting down to 0) before it can update the background:
     10 frames = 1 s at 10 Hz, long enough for the hammer to pass and for a struck or dumped rock to come to rest."""
     v_th: float = tunable(0.05, 0.0, 1.0, 0.01, "background v_th")
@@ -149,6 +202,14 @@ class BackgroundParams(_Section):
     unmasked valid pixel updates the background. 5 % sits above stereo noise at d_th (~0.3 %) plus a struck rock (a
     0.3 m rock at 3 m is ~46 px across, ~0.3 % of 960x600) and the flicker at the hammer's edges, and well below a
     dump of rocks or a bumped camera (tens of %)."""
+
+    def _check(self) -> None:
+        if not (self.k >= 1 and self.lambda_frames >= 1):  # both counted in frames, as BackgroundModel requires
+            raise ConfigError(
+                f"background.k and background.lambda_frames: expected >= 1, got {self.k} and {self.lambda_frames}"
+            )
+        _positive(self, "d_th_m")
+        _expect(self, "v_th", 0 <= self.v_th <= 1, "a share in [0, 1] (0: no frame is globally static)")
 
 
 @dataclass(frozen=True)
@@ -182,6 +243,16 @@ class WorkspaceParams(_Section):
             raise ConfigError(
                 f"workspace: expected theta_min_rad < theta_max_rad, got {self.theta_min_rad} and {self.theta_max_rad}"
             )
+        # The plane tests compare n . p with offsets in metres, which holds for unit normals only.
+        for name in ("floor_normal", "roof_normal"):
+            _expect(self, name, abs(math.hypot(*getattr(self, name)) - 1) <= 1e-3, "a unit vector")
+        if self.floor_normal == self.roof_normal:  # parallel planes: the slab between them must not be empty
+            floor = self.floor_offset_m + self.z_min_m
+            if not floor < self.roof_offset_m:
+                raise ConfigError(
+                    f"workspace.floor_offset_m + workspace.z_min_m ({floor}) must be below "
+                    f"workspace.roof_offset_m ({self.roof_offset_m})"
+                )
 
 
 @dataclass(frozen=True)
@@ -195,6 +266,10 @@ class GrizzlyFilterParams(_Section):
     """k of the k-means box approximation (used by the "boxes" method)."""
     voxel_m: float = 0.01
     """Voxel size used when the model is built from the fused snapshots."""
+
+    def _check(self) -> None:
+        _positive(self, "sphere_radius_m", "voxel_m")
+        _at_least(self, 1, "n_boxes")
 
 
 @dataclass(frozen=True)
@@ -247,6 +322,15 @@ class RockSegmentationParams(_Section):
     DBSCAN merges touching rocks into one cluster and the crease split misses some contacts, so a pile of them may
     span more than 1 m: the bound is the grate's side, as a cluster longer than the grate is not rock material lying
     on it."""
+
+    def _check(self) -> None:
+        _positive(self, "voxel_m", "eps_m", "split_scale_m")
+        _at_least(self, 1, "min_points")
+        _at_least(self, 0, "split_crease_m", note="0 disables the split")
+        _at_least(self, 0, "split_cell_m", note="0: voxel_m")
+        _at_least(self, 0, "split_smoothing_m", note="0: no smoothing")
+        _at_least(self, 0, "split_min_part_m2", "min_cluster_points", "min_extent_m")
+        _below(self, "min_extent_m", "max_extent_m")
 
 
 @dataclass(frozen=True)
@@ -320,6 +404,17 @@ class ImageSegmentationParams(_Section):
         names = [r[0] for r in self.rois]
         if len(set(names)) != len(names):
             raise ConfigError(f"image_segmentation.rois: one ROI per camera, got {names}")
+        for name, x0, y0, x1, y1 in self.rois:
+            if not (x0 < x1 and y0 < y1):
+                raise ConfigError(
+                    f"image_segmentation.rois ({name}): expected x0 < x1 and y0 < y1, got {x0, y0, x1, y1}"
+                )
+        if self.confidence_threshold is not None:
+            _expect(self, "confidence_threshold", 0 <= self.confidence_threshold <= 1, "a score in [0, 1] or null")
+        _expect(self, "mask_threshold", 0 < self.mask_threshold <= 1, "a probability in (0, 1]")
+        _at_least(self, 0, "min_mask_area_px", "mask_erosion_px")
+        _at_least(self, 0, "fusion_distance_m", note="0 fuses no detections")
+        _at_least(self, 1, "min_rock_points")
 
     def roi(self, camera: str) -> tuple[int, int, int, int] | None:
         """(x0, y0, x1, y1) of `camera`'s ROI, None if it has none."""
@@ -356,6 +451,14 @@ class PoseGenerationParams(_Section):
     """Centroid baseline: the search rectangle about the centroid spans this fraction of the rock's box extents."""
 
     def _check(self) -> None:
+        _positive(self, "normal_radius_m", "cluster_eps")
+        # Open3D gives a point with fewer than three neighbours its default normal (0, 0, 1), not a fitted one.
+        _at_least(self, 3, "normal_max_neighbours", note="a plane's fit needs three points")
+        _at_least(self, 0, "normal_weight_m", note="0: the points' positions only")
+        _at_least(self, 1, "cluster_min_points")
+        _at_least(self, 0, "min_cluster_points")
+        fraction = self.centroid_region_fraction
+        _expect(self, "centroid_region_fraction", 0 < fraction <= 1, "a fraction in (0, 1]")
         if not 0 < self.theta_hard_rad <= self.theta_soft_rad < math.pi / 2:
             raise ConfigError(
                 "pose_generation: expected 0 < theta_hard_rad <= theta_soft_rad < pi/2, "
@@ -369,6 +472,10 @@ class ReachabilityParams(_Section):
     """A pose is reachable when the IK puts the chisel tip within this distance of it ..."""
     axis_tolerance_rad: float = 0.02
     """... with the chisel axis within this angle of the pose's strike axis, all joints within their limits."""
+
+    def _check(self) -> None:
+        # The IK weighs the axis error by position_tolerance_m / axis_tolerance_rad; at 0 no pose is within either.
+        _positive(self, "position_tolerance_m", "axis_tolerance_rad")
 
 
 @dataclass(frozen=True)
@@ -391,11 +498,39 @@ class PrioritisationParams(_Section):
     """A pose is the same as last frame's nearest tracked pose when within this distance (temporal consistency)."""
 
     def _check(self) -> None:
-        for name in ("lambda_distance", "lambda_temporal", "lambda_volume", "lambda_last_visited"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"prioritisation.{name}: expected >= 0 (0 disables it), got {getattr(self, name)}")
-        if self.t_max < 1:
-            raise ConfigError(f"prioritisation.t_max: expected >= 1, got {self.t_max}")
+        lambdas = ("lambda_distance", "lambda_temporal", "lambda_volume", "lambda_last_visited")
+        _at_least(self, 0, *lambdas, note="0 disables it")
+        _at_least(self, 1, "t_max")
+        _positive(self, "distance_epsilon_m")  # the distance to the end-effector is inverted: 0 may divide by 0
+        _at_least(self, 0, "redundancy_distance_m", "track_distance_m")
+
+
+@dataclass(frozen=True)
+class PlausibilityParams(_Section):
+    """The guards at the pipeline's entry (pipeline/plausibility.py): what well-formed input may not be."""
+
+    enabled: bool = True
+    """Check each frame before it reaches any state; off: every frame is used as it comes."""
+    joint_limit_margin_rad: float = 0.1
+    """A joint (q + dq) this far beyond its URDF limits is a glitching reading and the frame is refused; the margin
+    allows for the zero offsets' calibration error and encoder noise."""
+    joint_speed_factor: float = 1.5
+    """A joint that moved faster than this times its URDF velocity limit since the last frame used is a glitching
+    reading and the frame is refused."""
+    principal_point_tolerance: float = 0.25
+    """A camera whose principal point lies farther than this share of the image's size from its centre has a K for
+    another image size and is left out of the frame."""
+    min_valid_depth_share: float = 0.01
+    """A camera with less than this share of its depth in the acquisition range is left out (a stopped camera, or
+    depth in another unit)."""
+    depth_scale_tolerance: float = 0.25
+    """A camera whose depth is, in the median, more than this factor off its last depth used is left out (a wrong
+    scale); frame to frame a scene changes far less."""
+
+    def _check(self) -> None:
+        _at_least(self, 0, "joint_limit_margin_rad", "principal_point_tolerance", "depth_scale_tolerance")
+        _positive(self, "joint_speed_factor")
+        _expect(self, "min_valid_depth_share", 0 <= self.min_valid_depth_share <= 1, "a share in [0, 1]")
 
 
 @dataclass(frozen=True)
@@ -412,6 +547,7 @@ class PipelineParams:
     pose_generation: PoseGenerationParams = field(default_factory=PoseGenerationParams)
     reachability: ReachabilityParams = field(default_factory=ReachabilityParams)
     prioritisation: PrioritisationParams = field(default_factory=PrioritisationParams)
+    plausibility: PlausibilityParams = field(default_factory=PlausibilityParams)
 
 
 def parameter_changes(old: Any, new: Any) -> list[tuple[str, Any, Any]]:
@@ -533,18 +669,40 @@ def from_dict(cls: type[T], data: Any, path: str = "params") -> T:
         raise ConfigError(f"{path}: {e}") from e
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, but a key given twice in one mapping is an error: PyYAML keeps the last silently."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        lines: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue  # `<<: *anchor` merges a mapping whose keys the ones given here may override
+            key, line = self.construct_object(key_node, deep=True), key_node.start_mark.line + 1
+            if not isinstance(key, Hashable):
+                continue  # the safe loader's own error names it
+            if key in lines:
+                raise yaml.constructor.ConstructorError(
+                    problem=f"duplicate key {key!r} on line {line} (first on line {lines[key]})"
+                )
+            lines[key] = line
+        return super().construct_mapping(node, deep)
+
+
 def read_mapping(path: Path) -> dict[str, Any]:
-    """Read a YAML (.yaml/.yml) or TOML (.toml) file into a dict, with errors that name the file."""
+    """Read a YAML (.yaml/.yml) or TOML (.toml) file into a dict, with errors that name the file (a duplicate key
+    and text that is not UTF-8 among them)."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8")
     except OSError as e:
         raise ConfigError(f"{path}: cannot read ({e.strerror})") from e
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {e.object[e.start]:#04x} at offset {e.start})") from None
     try:
         if path.suffix == ".toml":
             data = tomllib.loads(text)
         elif path.suffix in (".yaml", ".yml"):
-            data = yaml.safe_load(text)
+            data = yaml.load(text, Loader=_UniqueKeyLoader)
         else:
             raise ConfigError(f"{path}: unknown format (use .yaml, .yml or .toml)")
     except (yaml.YAMLError, tomllib.TOMLDecodeError) as e:

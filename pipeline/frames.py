@@ -173,6 +173,8 @@ class Result:
     # What the pipeline's guards found at this step (pipeline/guards.py): a site that leaves an output empty, an
     # output empty for several frames. Said once, at the step where it arose.
     warnings: tuple[str, ...] = ()
+    # The entry guards' findings of the cameras left out of this step (pipeline.plausibility.Finding).
+    guards: tuple = ()
 
 
 @dataclass(frozen=True, eq=False)

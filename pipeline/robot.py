@@ -118,6 +118,7 @@ class Robot:
     kind: np.ndarray  # (L,) int: fixed, revolute or prismatic
     q_index: np.ndarray  # (L,) int, which entry of q drives the link's joint (-1 for fixed)
     joint_limits: np.ndarray  # (4, 2) lower, upper
+    joint_speed_limits: np.ndarray  # (4,) the URDF's velocity limits [rad/s] (inf where it gives none)
     base_index: int
     tip_index: int
     chisel_index: int  # the link that carries the chisel: it and the tip give the strike axis
@@ -164,6 +165,7 @@ class Robot:
 
         names, parent, origins, axes, kinds, q_index = [], [], [], [], [], []
         limits = np.full((len(joint_names), 2), [-np.inf, np.inf])
+        speeds = np.full(len(joint_names), np.inf)
         stack = [roots[0]]
         while stack:  # depth-first, so every parent precedes its children
             link = stack.pop()
@@ -195,6 +197,8 @@ class Robot:
             q_index.append(joint_names.index(joint.name) if driven else -1)
             if driven and joint.type != "continuous" and joint.limit is not None:
                 limits[q_index[-1]] = joint.limit.lower, joint.limit.upper
+            if driven and joint.limit is not None and joint.limit.velocity:
+                speeds[q_index[-1]] = joint.limit.velocity
         if chisel_link is None:
             chisel_link = names[q_index.index(len(joint_names) - 1)]
         for frame, what in ((base_frame, "base_frame"), (tip_frame, "tip_frame"), (chisel_link, "chisel_link")):
@@ -214,6 +218,7 @@ class Robot:
             kind=np.array(kinds),
             q_index=np.array(q_index),
             joint_limits=limits,
+            joint_speed_limits=speeds,
             base_index=names.index(base_frame),
             tip_index=names.index(tip_frame),
             chisel_index=names.index(chisel_link),

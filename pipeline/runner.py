@@ -21,6 +21,7 @@ from pipeline.geometry import invert, transform_points
 from pipeline.grizzly_model import GrizzlyDescription, GrizzlyFilter, GrizzlyModel, box_filter
 from pipeline.guards import EmptyOutputWatch, site_warnings
 from pipeline.kinematics import HammerIK
+from pipeline.plausibility import EntryGuard
 from pipeline.prioritisation import PoseProcessor, remove_redundant
 from pipeline.robot import Robot, Role
 from pipeline.robot_slices import RobotSlices, compute_slices
@@ -119,6 +120,7 @@ class Pipeline:
         self._ik = HammerIK(robot, self._dq)
         self.swing_axis = self._swing_axis()
         self._empty_outputs = EmptyOutputWatch()
+        self.entry_guard = EntryGuard(robot.joint_names, robot.joint_limits, robot.joint_speed_limits, self._dq)
         self._site_checked: tuple | None = None  # what the site's warnings were last worked out from
         self._site_warnings: list[str] = []
 
@@ -180,6 +182,8 @@ class Pipeline:
         t_start = time.perf_counter()
         timed = partial(_timed, timings)
         params = self.effective_params(params)
+        # Before any state: a frame the guards refuse raises here; a camera they leave out is not in `frame` below.
+        frame, left_out = self.entry_guard.check(frame, params.acquisition, params.plausibility, self._last_depth)
 
         stride = params.acquisition.stride
         # Stage 1: the machine posed at the corrected configuration q + dq.
@@ -278,6 +282,8 @@ class Pipeline:
             rock_clouds[segmenter.name] = sources[segmenter.name].rocks
         sizes = {"robot-free cloud": len(cloud_scene)} | ({"rocks cloud": len(cloud_rocks)} if self.grizzly else {})
         warnings = self._check_site(frame, params, T_swing_aux) + self._empty_outputs.update(frame.index, sizes)
+        warnings = [f"{f.camera} left out: {f}" for f in left_out] + warnings
+        self.entry_guard.accept(frame)
         result = Result(
             frame_index=frame.index,
             stamp=frame.stamp,
@@ -298,6 +304,7 @@ class Pipeline:
             timings_s=timings,
             output_latency_s=latency,
             warnings=tuple(warnings),
+            guards=tuple(left_out),
         )
         return RocksStep(result, frame.q.copy(), t_start, sources)
 
@@ -354,6 +361,10 @@ class Pipeline:
             timings_s=timings,
             output_latency_s=latency,
         )
+
+    def _last_depth(self, camera: str) -> np.ndarray | None:
+        model = self.backgrounds.get(camera)
+        return None if model is None else model.last_depth_m
 
     def _check_site(self, frame: Frame, params: PipelineParams, T_swing_aux: np.ndarray) -> list[str]:
         """The site's warnings (`guards.site_warnings`) where they differ from those last said: at the first step,

@@ -25,6 +25,7 @@ from workbench.eval.commands import (
     eval_segmentation,
     eval_self_filter,
 )
+from workbench.eval.faults import eval_faults
 from workbench.pipelines import resolve_rig
 from workbench.rig_new import rig_new
 from workbench.ros import DdsError
@@ -226,6 +227,7 @@ GROUPS = {
         "poses": eval_poses,
         "pressing": eval_pressing,
         "calibration": eval_calibration,
+        "faults": eval_faults,
         "report": eval_report,
     },
     "calibrate": {

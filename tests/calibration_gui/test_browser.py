@@ -325,10 +325,21 @@ def test_calibration_clicked_in_the_page_reaches_the_accuracy_of_the_issue(brows
         refused_once = False
         for n, k in enumerate(truth):
             app.gui_camera.value, app.gui_capture.value, app.gui_frame.value = k.camera, k.sample, k.frame
-            position, forward = np.asarray(client.camera.position), app.plane().T_aux_plane[:3, 2]
-            wait_for(lambda p=position, f=forward: view_settled(reports, canvas, client, p, f), what="the view")
-            page.mouse.click(*screen_point(canvas, client.camera, app.plane().world(k.u, k.v)))
-            wait_for(lambda k=k: app.session.get(k.camera, k.sample, k.frame) is not None, what=f"keypoint {n}: {k}")
+            forward = app.plane().T_aux_plane[:3, 2]
+
+            def view_of_this_camera(f=forward) -> bool:
+                # The view follows a change of camera: wait until the page holds the new camera's image face-on.
+                return view_settled(reports, canvas, client, np.asarray(client.camera.position), f)
+
+            for attempt in range(2):  # a click the page swallowed (e.g. while it redrew) is clicked again
+                wait_for(view_of_this_camera, 60, "the view of this camera's image")
+                page.mouse.click(*screen_point(canvas, client.camera, app.plane().world(k.u, k.v)))
+                try:
+                    wait_for(lambda k=k: app.session.get(k.camera, k.sample, k.frame) is not None, 30, "keypoint")
+                    break
+                except AssertionError:
+                    page.screenshot(path=str(tmp_path / f"keypoint-{n}-{attempt}.png"))
+            assert app.session.get(k.camera, k.sample, k.frame) is not None, (n, k, tmp_path)
             if n == 2 and not refused_once:  # 3 keypoints, 6 equations: step 3's 7 unknowns are not determined
                 page.get_by_role("button", name="Run step 3 (both, refined together)").click()
                 page.wait_for_function("() => document.body.innerText.includes('Step 3 not run')")

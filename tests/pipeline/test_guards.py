@@ -101,5 +101,6 @@ def test_the_step_says_what_the_guards_found(new_pipeline, rig, robot, frames):
     assert "the workspace excludes the whole grate: the robot-free cloud holds none of it" in warnings[0]
     assert all("workspace" not in w for later in warnings[1:] for w in later)  # said once, not every frame
     assert "the robot-free cloud has been empty for 5 frames (since frame 0)" in warnings[4]
-    fixed = pipeline.step(frames[-1], PipelineParams()).warnings
+    later = dataclasses.replace(frames[-1], stamp=frames[-1].stamp + 0.1)  # the same scene, a frame later
+    fixed = pipeline.step(later, PipelineParams()).warnings
     assert fixed[0] == "the site's checks pass again: the workspace, the cameras and the reach"

@@ -63,7 +63,8 @@ def test_visited_pose_moves_the_best_pose_away(run):
     pipeline, frames, results = run
     best = results[-1].poses[0].pose.position_base
     pipeline.pose_visited(best)
-    result = pipeline.step(frames[-1], PipelineParams())
+    later = dataclasses.replace(frames[-1], stamp=frames[-1].stamp + 0.1)  # the parked scene, a frame later
+    result = pipeline.step(later, PipelineParams())
     assert np.linalg.norm(result.poses[0].pose.position_base - best) > 0.05
 
 

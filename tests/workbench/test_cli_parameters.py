@@ -105,3 +105,20 @@ def test_only_commands_that_run_the_pipeline_read_their_params_file_first(tmp_pa
     tests/workbench/test_cli.py)."""
     text = _help(["gui", "--params", str(tmp_path / "new.yaml")], capsys)
     assert "--params" in text
+
+
+def test_a_params_file_a_section_refuses_is_one_line_not_a_traceback(tmp_path, capsys) -> None:
+    path = tmp_path / "bad.yaml"
+    path.write_text("acquisition:\n  min_depth_m: 0.9\n  max_depth_m: 0.5\n")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", "--params", str(path)])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 1 and "Traceback" not in err
+    assert err.strip() == (
+        f"workbench: error: {path}: acquisition.min_depth_m (0.9) must be below acquisition.max_depth_m (0.5)"
+    )
+    # A flag is checked by the same section: tyro shows the rule in its (wrapped, boxed) error panel and exits.
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", "--pipeline.acquisition.stride", "0"])
+    err = " ".join(capsys.readouterr().err.replace("\u2502", " ").split())
+    assert exit_info.value.code != 0 and "acquisition.stride: expected >= 1, got 0" in err

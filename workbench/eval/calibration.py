@@ -146,15 +146,19 @@ def evaluate(
         keypoint_metrics[step].pop("loss_history")
     # The click noise decides how close a single dataset comes: the same frames clicked again with fresh noise.
     within = [d["p_aux_err_m"] <= 0.01 and d["dq_err_deg_max"] <= 0.3 for d, _ in draws]
-    keypoint_metrics["noise_draws"] = None if dataset is not None else {
-        "draws": noise_draws,
-        "within_1cm_0.3deg_pct": 100.0 * float(np.mean(within)),
-        "p_aux_err_m_max": max(d["p_aux_err_m"] for d, _ in draws),
-        "p_aux_err_m_median": float(np.median([d["p_aux_err_m"] for d, _ in draws])),
-        "dq_err_deg_max_max": max(d["dq_err_deg_max"] for d, _ in draws),
-        "dq_err_deg_max_median": float(np.median([d["dq_err_deg_max"] for d, _ in draws])),
-        "reprojection_rms_px_median": float(np.median([r["reprojection_rms_px"] for _, r in draws])),
-    }
+    keypoint_metrics["noise_draws"] = (
+        None
+        if dataset is not None
+        else {
+            "draws": noise_draws,
+            "within_1cm_0.3deg_pct": 100.0 * float(np.mean(within)),
+            "p_aux_err_m_max": max(d["p_aux_err_m"] for d, _ in draws),
+            "p_aux_err_m_median": float(np.median([d["p_aux_err_m"] for d, _ in draws])),
+            "dq_err_deg_max_max": max(d["dq_err_deg_max"] for d, _ in draws),
+            "dq_err_deg_max_median": float(np.median([d["dq_err_deg_max"] for d, _ in draws])),
+            "reprojection_rms_px_median": float(np.median([r["reprojection_rms_px"] for _, r in draws])),
+        }
+    )
     over = (
         f"{report['keypoints']} keypoints of {dataset}"
         if dataset is not None

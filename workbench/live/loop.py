@@ -15,6 +15,7 @@ import os
 import queue
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -24,6 +25,7 @@ import numpy as np
 
 from pipeline.config import PipelineParams
 from pipeline.frames import Frame, Result
+from pipeline.plausibility import ImplausibleFrame
 from pipeline.runner import Pipeline, RocksStep
 from workbench.live.host import cpu_ticks, steal_pct, steal_phrase
 
@@ -146,6 +148,8 @@ class RunSummary:
     done_at_s: list[float] = field(default_factory=list)  # per frame, when its step ended (from the loop's start)
     errors: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)  # the steps' `Result.warnings`, each with its frame
+    # Entry guard -> how often it fired: frames it refused and cameras it left out (pipeline/plausibility.py).
+    guards: Counter[str] = field(default_factory=Counter)
     cpu_s: float = 0.0  # CPU time of this process (pipeline, source and observer threads) over `wall_s`
     helper_cpu_s: dict[str, float] = field(default_factory=dict)  # other processes' CPU time over it, by name
     steal_pct: float | None = None  # the share of the cores' time the hypervisor took over it (`cpu_ticks`)
@@ -186,6 +190,9 @@ class RunSummary:
         ]
         if self.wall_s > 0:
             out.append(self.cpu_line(os.cpu_count() or 1))
+        if self.guards:
+            fired = ", ".join(f"{name} {n}" for name, n in self.guards.most_common())
+            out.append(f"entry guards (frames refused or cameras left out): {fired}")
         out += [f"error: {e}" for e in self.errors[:5]]
         out += [f"warning: {w}" for w in self.warnings[:10]]
         if len(self.warnings) > 10:
@@ -249,6 +256,8 @@ def run_loop(
 
     def failed(frame: Frame, e: Exception) -> None:
         summary.frames_failed += 1
+        if isinstance(e, ImplausibleFrame):
+            summary.guards.update(f.guard for f in e.findings)
         summary.done_at_s.append(time.perf_counter() - t_start)
         report(frame.index, "", e)
 
@@ -264,6 +273,7 @@ def run_loop(
         summary.done_at_s.append(t_done - t_start)
         summary.step_s.append(t_done - t_started)
         summary.frames_ok += 1
+        summary.guards.update(f.guard for f in done.guards)
         for warning in done.warnings:
             summary.warnings.append(f"frame {frame.index}: {warning}")
             log.warning("frame %d: %s", frame.index, warning)

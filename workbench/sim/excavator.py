@@ -56,7 +56,8 @@ LIMITS_RAD = {
     **{name: tuple(np.deg2rad(PARKED_DEG[name] - np.array(RANGE_DEG[name][::-1]))) for name in RANGE_DEG},
 }
 EFFORT_NM = {"swing": 3000.0, "boom": 20000.0, "arm": 12000.0, "hammer": 6000.0}
-VELOCITY_RAD_S = {"swing": 1.0, "boom": 0.8, "arm": 1.0, "hammer": 1.2}
+# The scripted motions (workbench/sim/motion.py) move the arm up to 2.4 rad/s: the lab machine is specified for them.
+VELOCITY_RAD_S = {"swing": 1.2, "boom": 1.0, "arm": 2.5, "hammer": 1.2}
 MASS_KG = {"base": 450.0, "turret": 420.0, "boom": 60.0, "arm": 35.0, "hammer": 90.0}
 
 # Pin points (link frame) and radii of the hydraulic cylinders; the bosses on the meshes sit on these pins.

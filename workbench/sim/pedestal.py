@@ -76,7 +76,8 @@ LIMITS_RAD = {
     **{name: tuple(np.deg2rad(-np.array(RANGE_DEG[name][::-1]))) for name in RANGE_DEG},
 }
 EFFORT_NM = {"slew": 15000.0, "boom_pivot": 80000.0, "stick_pivot": 45000.0, "breaker_pivot": 20000.0}
-VELOCITY_RAD_S = {"slew": 0.6, "boom_pivot": 0.5, "stick_pivot": 0.7, "breaker_pivot": 0.9}
+# The scripted motions (workbench/sim/motion.py) slew at up to 2.3 rad/s: the simulated machine is specified for them.
+VELOCITY_RAD_S = {"slew": 2.5, "boom_pivot": 0.8, "stick_pivot": 1.0, "breaker_pivot": 1.2}
 MASS_KG = {"pedestal": 1600.0, "turret": 550.0, "boom": 380.0, "stick": 210.0, "breaker": 650.0}
 
 # Pin points (link frame) and radii of the hydraulic cylinders; the bosses on the meshes sit on these pins.

@@ -23,6 +23,7 @@ class Stepped(int):
     """A step's stand-in Result: the frame's index, with the warnings the pipeline's guards gave at it."""
 
     warnings: tuple[str, ...] = ()
+    guards: tuple = ()
 
 
 class FailsOnFrame:

@@ -82,21 +82,21 @@
     <child link="turret"/>
     <origin xyz="0 0 0.36" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-3.14159265359" upper="3.14159265359" effort="3000" velocity="1"/>
+    <limit lower="-3.14159265359" upper="3.14159265359" effort="3000" velocity="1.2"/>
   </joint>
   <joint name="boom" type="revolute">
     <parent link="turret"/>
     <child link="boom"/>
     <origin xyz="0.3 0 0.42" rpy="0 -1.308996939 0"/>
     <axis xyz="0 1 0"/>
-    <limit lower="-0.0872664625997" upper="1.74532925199" effort="20000" velocity="0.8"/>
+    <limit lower="-0.0872664625997" upper="1.74532925199" effort="20000" velocity="1"/>
   </joint>
   <joint name="arm" type="revolute">
     <parent link="boom"/>
     <child link="arm"/>
     <origin xyz="1.6 0 0" rpy="0 2.53072741539 0"/>
     <axis xyz="0 1 0"/>
-    <limit lower="-1.91986217719" upper="0.174532925199" effort="12000" velocity="1"/>
+    <limit lower="-1.91986217719" upper="0.174532925199" effort="12000" velocity="2.5"/>
   </joint>
   <joint name="hammer" type="revolute">
     <parent link="arm"/>

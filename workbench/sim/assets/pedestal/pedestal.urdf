@@ -82,28 +82,28 @@
     <child link="turret"/>
     <origin xyz="0 0 1.4" rpy="0 0 0"/>
     <axis xyz="0 0 1"/>
-    <limit lower="-1.74532925199" upper="1.74532925199" effort="15000" velocity="0.6"/>
+    <limit lower="-1.74532925199" upper="1.74532925199" effort="15000" velocity="2.5"/>
   </joint>
   <joint name="boom_pivot" type="revolute">
     <parent link="turret"/>
     <child link="boom"/>
     <origin xyz="0.3 0 0.25" rpy="0 0 0"/>
     <axis xyz="0 1 0"/>
-    <limit lower="-1.0471975512" upper="0.261799387799" effort="80000" velocity="0.5"/>
+    <limit lower="-1.0471975512" upper="0.261799387799" effort="80000" velocity="0.8"/>
   </joint>
   <joint name="stick_pivot" type="revolute">
     <parent link="boom"/>
     <child link="stick"/>
     <origin xyz="2 0 0" rpy="0 0 0"/>
     <axis xyz="0 1 0"/>
-    <limit lower="0.698131700798" upper="2.61799387799" effort="45000" velocity="0.7"/>
+    <limit lower="0.698131700798" upper="2.61799387799" effort="45000" velocity="1"/>
   </joint>
   <joint name="breaker_pivot" type="revolute">
     <parent link="stick"/>
     <child link="breaker"/>
     <origin xyz="1.4 0 0" rpy="0 -1.57079632679 0"/>
     <axis xyz="0 1 0"/>
-    <limit lower="-0.785398163397" upper="1.308996939" effort="20000" velocity="0.9"/>
+    <limit lower="-0.785398163397" upper="1.308996939" effort="20000" velocity="1.2"/>
   </joint>
   <joint name="chisel_point_joint" type="fixed">
     <parent link="breaker"/>

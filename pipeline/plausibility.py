@@ -1,0 +1,207 @@
+"""Plausibility guards at the pipeline's entry: input that is well-formed but wrong (a glitching joint, intrinsics
+for another image size, depth in millimetres, a stamp out of order) is caught before it reaches any state.
+
+Each guard is a named condition with a rule for what happens to the frame:
+- the whole frame is refused (`ImplausibleFrame`) when what is wrong is the machine's pose or the frame's time: a
+  joint beyond its limits or faster than the machine moves, a stamp not after the last frame used. The robot's
+  masks would be drawn in the wrong place, so nothing of the frame is used.
+- a camera is left out of the frame (its background model not updated) when what is wrong is that camera's: its
+  intrinsics, an image size its K does not fit, depth that is all invalid or off in scale.
+The references the guards compare with (the last stamp and joint angles, each camera's last depth) are those of
+frames used, so the frames after a refused one are checked as if it never came.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from pipeline.config import AcquisitionParams, PlausibilityParams
+from pipeline.frames import CameraFrame, Frame
+
+MIN_SCALE_SAMPLES = 200  # pixels valid in both depth maps below which the depth scale is not judged
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One guard that a frame or a camera failed: its name, the camera (None: the whole frame) and why."""
+
+    guard: str
+    camera: str | None
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.guard}: {self.message}"
+
+
+class ImplausibleFrame(ValueError):
+    """A frame the guards refused; nothing of it was used. `findings` names the guards."""
+
+    def __init__(self, frame_index: int, findings: list[Finding]) -> None:
+        super().__init__(f"frame {frame_index} refused: " + "; ".join(map(str, findings)))
+        self.findings = findings
+
+
+def intrinsics_findings(camera: CameraFrame, params: PlausibilityParams) -> list[Finding]:
+    """K not finite, focal lengths not positive, or a principal point far from the image's centre (the K of
+    another image size: a half-size image with full-size K puts it at the image's corner)."""
+    K, (h, w) = np.asarray(camera.K, np.float64), camera.shape
+    if not np.all(np.isfinite(K)):
+        return [Finding("intrinsics", camera.name, f"{camera.name}: K is not finite ({K.tolist()})")]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if fx <= 0 or fy <= 0:
+        return [Finding("intrinsics", camera.name, f"{camera.name}: focal lengths must be positive, got {fx}, {fy}")]
+    tolerance = params.principal_point_tolerance
+    if abs(cx - (w - 1) / 2) > tolerance * w or abs(cy - (h - 1) / 2) > tolerance * h:
+        return [
+            Finding(
+                "image_size",
+                camera.name,
+                f"{camera.name}: the principal point ({cx:.0f}, {cy:.0f}) px is far from the centre of its "
+                f"{w}x{h} image: K is for another image size",
+            )
+        ]
+    return []
+
+
+def depth_scale(depth_m: np.ndarray, reference_m: np.ndarray, valid_range: tuple[float, float]) -> float | None:
+    """The median ratio of `depth_m` to `reference_m` over the pixels valid in both (None: too few to judge)."""
+    lo, hi = valid_range
+    both = np.isfinite(depth_m) & np.isfinite(reference_m) & (reference_m >= lo) & (reference_m <= hi) & (depth_m > 0)
+    if int(both.sum()) < MIN_SCALE_SAMPLES:
+        return None
+    return float(np.median(depth_m[both] / reference_m[both]))
+
+
+def depth_findings(
+    camera: CameraFrame,
+    acquisition: AcquisitionParams,
+    params: PlausibilityParams,
+    reference_m: np.ndarray | None,
+) -> list[Finding]:
+    """Depth all invalid (a stopped camera, or a wrong unit that puts it out of range), or, against `reference_m`
+    (the camera's last depth used, on the stride grid), off in scale by more than the tolerance."""
+    stride = acquisition.stride
+    depth_m = np.asarray(camera.depth_m[::stride, ::stride], np.float32)
+    lo, hi = acquisition.min_depth_m, acquisition.max_depth_m
+    finite = np.isfinite(depth_m)
+    in_range = finite & (depth_m >= lo) & (depth_m <= hi)
+    share = float(in_range.mean())
+    if share < params.min_valid_depth_share:
+        median = float(np.median(depth_m[finite])) if finite.any() else float("nan")
+        hint = ""
+        if np.isfinite(median) and median > 100 * hi:
+            hint = ": the values look like millimetres"
+        elif np.isfinite(median) and median > hi:
+            hint = f": the values lie beyond the range (median {median:.3g}), a wrong unit or scale?"
+        return [
+            Finding(
+                "depth_invalid",
+                camera.name,
+                f"{camera.name}: {100 * share:.2f} % of the depth lies in [{lo}, {hi}] m (median {median:.3g}){hint}",
+            )
+        ]
+    if reference_m is None or reference_m.shape != depth_m.shape:
+        return []
+    ratio = depth_scale(np.where(in_range, depth_m, np.nan), reference_m, (lo, hi))
+    if ratio is not None and abs(math.log(ratio)) > math.log1p(params.depth_scale_tolerance):
+        return [
+            Finding(
+                "depth_scale",
+                camera.name,
+                f"{camera.name}: the depth is {ratio:.2f} times the last depth used (the scene cannot have moved "
+                "that much between frames): a wrong scale or unit",
+            )
+        ]
+    return []
+
+
+class EntryGuard:
+    """The guards of one pipeline: the references they compare with, updated only by the frames used.
+
+    `joint_limits` (J, 2) and `joint_speed_limits` (J,) are the machine's (its URDF's), `dq` the calibrated zero
+    offsets (the limits hold for the corrected angle q + dq)."""
+
+    def __init__(self, joint_names, joint_limits: np.ndarray, joint_speed_limits: np.ndarray, dq: np.ndarray) -> None:
+        self.joint_names = tuple(joint_names)
+        self.joint_limits = np.asarray(joint_limits, np.float64)
+        self.joint_speed_limits = np.asarray(joint_speed_limits, np.float64)
+        self.dq = np.asarray(dq, np.float64)
+        self._last_stamp: float | None = None
+        self._last_q: np.ndarray | None = None
+
+    def frame_findings(self, frame: Frame, params: PlausibilityParams) -> list[Finding]:
+        """What refuses the whole frame: its stamp, its joints."""
+        out = []
+        if not math.isfinite(frame.stamp):
+            out.append(Finding("stamp_order", None, f"the stamp is {frame.stamp}"))
+        elif self._last_stamp is not None and frame.stamp <= self._last_stamp:
+            how = "repeats" if frame.stamp == self._last_stamp else "is before"
+            out.append(Finding("stamp_order", None, f"its stamp {frame.stamp:.3f} s {how} the last one used"))
+        q = np.asarray(frame.q, np.float64) + self.dq
+        margin = params.joint_limit_margin_rad
+        for j, name in enumerate(self.joint_names):
+            lo, hi = self.joint_limits[j]
+            if not lo - margin <= q[j] <= hi + margin:
+                out.append(
+                    Finding(
+                        "joint_limits",
+                        None,
+                        f"joint {name} at {q[j]:.3f} rad, outside its limits [{lo:.3f}, {hi:.3f}] by more than "
+                        f"{margin} rad",
+                    )
+                )
+        if self._last_q is not None and self._last_stamp is not None and math.isfinite(frame.stamp):
+            dt = frame.stamp - self._last_stamp
+            if dt > 0:
+                speed = np.abs(np.asarray(frame.q, np.float64) - self._last_q) / dt
+                limit = params.joint_speed_factor * self.joint_speed_limits
+                for j in np.flatnonzero(speed > limit):
+                    moved = abs(frame.q[j] - self._last_q[j])
+                    out.append(
+                        Finding(
+                            "joint_speed",
+                            None,
+                            f"joint {self.joint_names[j]} moved {moved:.3f} rad in {dt:.3f} s ({speed[j]:.2f} rad/s; "
+                            f"the machine's limit is {self.joint_speed_limits[j]:.2f} rad/s)",
+                        )
+                    )
+        return out
+
+    def check(
+        self,
+        frame: Frame,
+        acquisition: AcquisitionParams,
+        params: PlausibilityParams,
+        reference_depth: Callable[[str], np.ndarray | None],
+    ) -> tuple[Frame, list[Finding]]:
+        """(the frame with the cameras that passed, the findings of those left out); raises ImplausibleFrame when
+        the frame is refused, or when no camera is left. `reference_depth(name)` is a camera's last depth used
+        (stride grid, None before its first)."""
+        if not params.enabled:
+            return frame, []
+        refused = self.frame_findings(frame, params)
+        if refused:
+            raise ImplausibleFrame(frame.index, refused)
+        kept, left_out = [], []
+        for camera in frame.cameras:
+            findings = intrinsics_findings(camera, params)
+            findings = findings or depth_findings(camera, acquisition, params, reference_depth(camera.name))
+            (left_out.extend(findings) if findings else kept.append(camera))
+        if not kept:
+            raise ImplausibleFrame(frame.index, left_out)
+        if left_out:
+            truth = frame.truth
+            if truth is not None:  # the truth's cameras follow the frame's
+                cameras = dict(zip((c.name for c in frame.cameras), truth.cameras, strict=True))
+                truth = replace(truth, cameras=tuple(cameras[c.name] for c in kept))
+            frame = Frame(frame.index, frame.stamp, tuple(kept), frame.q, truth)
+        return frame, left_out
+
+    def accept(self, frame: Frame) -> None:
+        """The frame was used: the next one is compared with it."""
+        self._last_stamp = float(frame.stamp)
+        self._last_q = np.asarray(frame.q, np.float64).copy()
