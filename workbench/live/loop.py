@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
+from pathlib import Path
 
 import numpy as np
 
@@ -137,6 +138,37 @@ def freeze_long_lived_objects() -> None:
     gc.freeze()
 
 
+RESOURCE_SAMPLE_FRAMES = 500  # the run's memory and open files are sampled this often (and at its first frame)
+
+
+def process_tree_resources() -> tuple[float, int] | None:
+    """(RSS [MB], open file descriptors) of this process and its descendants, read from /proc; None without it."""
+    try:
+        parents = {}
+        for entry in os.listdir("/proc"):
+            if entry.isdigit():
+                try:
+                    stat = Path(f"/proc/{entry}/stat").read_text()
+                except OSError:
+                    continue
+                parents[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
+    except OSError:
+        return None
+    tree, frontier = {os.getpid()}, [os.getpid()]
+    while frontier:
+        children = [p for p, parent in parents.items() if parent in frontier and p not in tree]
+        tree.update(children)
+        frontier = children
+    rss_pages, fds = 0, 0
+    for pid in tree:
+        try:
+            rss_pages += int(Path(f"/proc/{pid}/statm").read_text().split()[1])
+            fds += len(os.listdir(f"/proc/{pid}/fd"))
+        except OSError:
+            continue  # it ended meanwhile
+    return rss_pages * os.sysconf("SC_PAGE_SIZE") / 2**20, fds
+
+
 @dataclass
 class RunSummary:
     frames_ok: int = 0
@@ -153,6 +185,8 @@ class RunSummary:
     cpu_s: float = 0.0  # CPU time of this process (pipeline, source and observer threads) over `wall_s`
     helper_cpu_s: dict[str, float] = field(default_factory=dict)  # other processes' CPU time over it, by name
     steal_pct: float | None = None  # the share of the cores' time the hypervisor took over it (`cpu_ticks`)
+    # (frames done, RSS [MB] of this process and its children, their open files) every RESOURCE_SAMPLE_FRAMES frames.
+    resources: list[tuple[int, float, int]] = field(default_factory=list)
 
     @property
     def rate_hz(self) -> float:
@@ -190,6 +224,13 @@ class RunSummary:
         ]
         if self.wall_s > 0:
             out.append(self.cpu_line(os.cpu_count() or 1))
+        if len(self.resources) > 1:
+            (n0, rss0, fds0), (n1, rss1, fds1) = self.resources[0], self.resources[-1]
+            peak = max(r[1] for r in self.resources)
+            out.append(
+                f"memory: {rss0:.0f} MB at frame {n0}, {rss1:.0f} MB at frame {n1} (peak {peak:.0f} MB); "
+                f"open files {fds0} -> {fds1} (this process and its children)"
+            )
         if self.guards:
             fired = ", ".join(f"{name} {n}" for name, n in self.guards.most_common())
             out.append(f"entry guards (frames refused or cameras left out): {fired}")
@@ -279,6 +320,9 @@ def run_loop(
             log.warning("frame %d: %s", frame.index, warning)
         if summary.frames_ok == 1:
             freeze_long_lived_objects()
+        n_done = summary.frames_ok + summary.frames_failed
+        if n_done % RESOURCE_SAMPLE_FRAMES == 1 and (sample := process_tree_resources()) is not None:
+            summary.resources.append((n_done, *sample))
         if progress_every_s > 0 and t_done - progress[0] >= progress_every_s:
             n_done = summary.frames_ok + summary.frames_failed
             rate = (n_done - progress[1]) / (t_done - progress[0])

@@ -7,6 +7,7 @@ bag:PATH`) or live ROS 2 topics (`--source ros2[:DOMAIN]`).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,6 +60,9 @@ class SourceArgs:
     """With --source ros2: an input topic silent this long [s] is reported stopped."""
     ros_stop_after_s: float = 0.0
     """With --source ros2: end the run once no frame has completed for this long [s]; 0 runs until Ctrl-C."""
+    cycles: int = 1
+    """Play the recording, bag or scenario this many times in a row, as one run (a soak): each pass starts
+    `CYCLE_PAUSE_S` after the last one ended, its frames numbered on."""
 
     @property
     def bag(self) -> Path | None:
@@ -114,6 +118,10 @@ class SourceArgs:
             from workbench.sources.bag import open_bag_source
 
             return open_bag_source(self.bag, rig, self.topics, cameras)
+        if self.cycles < 1:
+            raise SourceError(f"--cycles {self.cycles}: expected 1 or more")
+        if self.cycles > 1:
+            return Cycled(dataclasses.replace(self, cycles=1).open(rig, cameras, frames, truth_depth_maps), self.cycles)
         if self.replay is not None:
             from workbench.sources.recording import RecordingSource
 
@@ -122,6 +130,43 @@ class SourceArgs:
 
         n_frames = self.frames if frames is None else frames
         return SimSource(self.scenario, n_frames, self.seed, rig, self.rock_family, self.rock_meshes)
+
+
+CYCLE_PAUSE_S = 60.0  # between two passes of a cycled source: long enough for any joint to get back to its start
+
+
+class Cycled:
+    """A finite source played `cycles` times as one sequence: each pass's frame indices continue the last pass's and
+    its stamps start `CYCLE_PAUSE_S` after the last pass ended, so time goes on as the entry guards expect (a
+    machine parked between passes). Anything else (its name, cameras, summary) is the source's."""
+
+    def __init__(self, source: Source, cycles: int) -> None:
+        self.source, self.cycles = source, cycles
+
+    def __getattr__(self, name: str):
+        return getattr(self.source, name)
+
+    def __len__(self) -> int:
+        return len(self.source) * self.cycles
+
+    def __iter__(self) -> Iterator[Frame]:
+        index_offset, stamp_offset = 0, 0.0
+        for _ in range(self.cycles):
+            first_index = last_index = None
+            first_stamp = last_stamp = 0.0
+            for frame in self.source:
+                if first_index is None:
+                    first_index, first_stamp = frame.index, frame.stamp
+                last_index, last_stamp = frame.index, frame.stamp
+                dt = stamp_offset - first_stamp
+                cameras = tuple(dataclasses.replace(c, stamp=c.stamp + dt) for c in frame.cameras)
+                yield dataclasses.replace(
+                    frame, index=frame.index - first_index + index_offset, stamp=frame.stamp + dt, cameras=cameras
+                )
+            if first_index is None:
+                return
+            index_offset += last_index - first_index + 1
+            stamp_offset += last_stamp - first_stamp + CYCLE_PAUSE_S
 
 
 def ros2_domain(spec: str) -> int | None:
