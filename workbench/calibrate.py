@@ -481,8 +481,9 @@ def gui(
         scenario: simulator scenario of the live pipeline.
         seed: simulator seed (of the live pipeline and of the default captures).
         frames: frames the live pipeline runs for.
-        host: address to bind (127.0.0.1: this machine only).
-        port: port to serve on.
+        host: address to bind: a loopback one (the app changes the running pipeline and has no access control;
+            reach it from another machine through an SSH tunnel).
+        port: port to serve on; taken: an error (0 picks a free one).
     """
     import signal
 

@@ -70,7 +70,7 @@ def run(
         calibration: robot calibration file (T_base_aux, joint offsets); default: the rig's.
         cameras: camera calibration file from `workbench calibrate icp`; default: the extrinsics the source gives
             (a bag's /tf_static).
-        gui_port: with --serve, the calibration and tuning app's port on 127.0.0.1.
+        gui_port: with --serve, the calibration and tuning app's port on 127.0.0.1 (taken: an error; 0: any free).
         out_bag: also write the outputs to this bag (NAME.bag ROS 1, NAME.mcap or NAME.db3 one-file ROS 2, else a
             ROS 2 folder): per frame the ranked poses (geometry_msgs/PoseArray, best first) and the robot-free cloud
             (sensor_msgs/PointCloud2), in the base frame, with the input stamps.

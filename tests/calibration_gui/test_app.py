@@ -384,3 +384,22 @@ def test_the_robot_overlay_covers_the_arm_where_the_model_projects(robot):
     uv, _ = project(K, T_cam_base, middle_base[None])
     u, v = uv[0]
     assert mask.shape == (H, W) and mask[round(v), round(u)] and 0 < mask.mean() < 0.9
+
+
+def test_the_app_refuses_a_taken_port_and_an_address_beyond_loopback(robot):
+    """A taken port is an error (viser would move to the next one, where a user typing the usual address would
+    reach another process's app); a non-loopback address is refused, since the app has no access control."""
+    import socket
+
+    from calibration_gui import AppStartError
+
+    T_base_aux, _, cams = _rig()
+    session = KeypointSession(robot, KeypointModel.from_robot(robot), cams, RobotCalibration(T_base_aux), [])
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(AppStartError, match=f"127.0.0.1:{port} is taken"):
+            start(session, ParamStore(), port=port)
+    with pytest.raises(AppStartError, match="SSH tunnel"):
+        start(session, ParamStore(), host="0.0.0.0", port=0)
