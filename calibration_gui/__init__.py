@@ -52,22 +52,28 @@ def start(
     host: str = "127.0.0.1",
     port: int = 8080,
 ) -> CalibrationApp:
-    """Serve the app on host:port (port 0 picks a free one). Stop it with `app.server.stop()`; the URL is
-    `http://{host}:{app.server.get_port()}`.
+    """Serve the app on host:port (port 0 picks a free one); open `app.url`, stop it with `app.stop()`.
 
     A taken port is an error, not the next free one (viser's own choice): a user typing the usual address would
-    reach another process's app. The app changes a running pipeline and has no access control, so it is served on
-    loopback only; from another machine, through an SSH tunnel."""
-    if not ipaddress.ip_address(socket.gethostbyname(host)).is_loopback:
-        raise AppStartError(
-            f"--host {host}: the app changes the running pipeline and has no access control, so it is served on "
-            f"127.0.0.1 only; from another machine use an SSH tunnel (ssh -L {port or 8080}:127.0.0.1:"
-            f"{port or 8080} THIS-HOST)"
-        )
+    reach another process's app. The app changes a running pipeline and has no access control of its own, so
+    beyond loopback it is served through a token proxy (calibration_gui/remote.py): `app.url` carries the token,
+    and a request without it is refused."""
     if port and _port_taken(host, port):
         raise AppStartError(f"{host}:{port} is taken (another app or run?): stop it, or give another port (0: any)")
-    server = viser.ViserServer(host=host, port=port, label="hammer calibration", verbose=False)
-    if port and server.get_port() != port:  # another process took it since the check
+    remote = not ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+    server = viser.ViserServer(host="127.0.0.1" if remote else host, port=0 if remote else port,
+                               label="hammer calibration", verbose=False)  # fmt: skip
+    if not remote and port and server.get_port() != port:  # another process took it since the check
         server.stop()
         raise AppStartError(f"{host}:{port} was taken while the app started: give another port (0: any)")
-    return CalibrationApp(server, session, store, files, urdf_path)
+    app = CalibrationApp(server, session, store, files, urdf_path)
+    if remote:
+        from calibration_gui.remote import TokenProxy, new_token
+
+        try:
+            app.proxy = TokenProxy(host, port, server.get_port(), new_token())
+        except OSError as e:
+            app.stop()
+            raise AppStartError(f"{host}:{port}: cannot serve the app there ({e.strerror})") from None
+        app.url = app.proxy.url
+    return app

@@ -135,10 +135,18 @@ class CalibrationApp:
         self._ranked: list = []  # the last frame's poses, best first
         self._click_view_clients: set[int] = set()
         self.rerun_url: str | None = None  # the Rerun web viewer of the same run, set by the workbench
+        self.url = f"http://{server.get_host()}:{server.get_port()}"  # what to open (start() may put a proxy first)
+        self.proxy = None
         self._build_gui()
         self._urdf = self._load_urdf(urdf_path)
         self._cloud = None
         self.redraw(roi_sliders=True)
+
+    def stop(self) -> None:
+        """Stop serving (the token proxy first, where there is one)."""
+        if self.proxy is not None:
+            self.proxy.stop()
+        self.server.stop()
 
     # ------------------------------------------------------------------ GUI
     def _build_gui(self) -> None:

@@ -481,8 +481,8 @@ def gui(
         scenario: simulator scenario of the live pipeline.
         seed: simulator seed (of the live pipeline and of the default captures).
         frames: frames the live pipeline runs for.
-        host: address to bind: a loopback one (the app changes the running pipeline and has no access control;
-            reach it from another machine through an SSH tunnel).
+        host: address to serve on (127.0.0.1: this machine only). Another one serves the app through a token
+            proxy: open the URL it prints, which carries the token; a request without it is refused.
         port: port to serve on; taken: an error (0 picks a free one).
     """
     import signal
@@ -534,7 +534,7 @@ def gui(
         cameras_missing,
         icp if captures is None else None,
     )
-    print(f"calibration app: http://{host}:{app.server.get_port()}", flush=True)
+    print(f"calibration app: {app.url}", flush=True)
     try:
         if live:
             from workbench.live.loop import run_loop
@@ -549,5 +549,5 @@ def gui(
     except KeyboardInterrupt:
         pass
     finally:
-        app.server.stop()
+        app.stop()
     return 0

@@ -386,10 +386,17 @@ def test_the_robot_overlay_covers_the_arm_where_the_model_projects(robot):
     assert mask.shape == (H, W) and mask[round(v), round(u)] and 0 < mask.mean() < 0.9
 
 
-def test_the_app_refuses_a_taken_port_and_an_address_beyond_loopback(robot):
+def test_the_app_refuses_a_taken_port_and_serves_beyond_loopback_only_with_its_token(robot):
     """A taken port is an error (viser would move to the next one, where a user typing the usual address would
-    reach another process's app); a non-loopback address is refused, since the app has no access control."""
+    reach another process's app). Beyond loopback the app is behind a token proxy: a request or a websocket without
+    the URL's token (or the cookie it sets) gets 403; with it, the page and the app's own websocket come through."""
+    import asyncio
     import socket
+    import urllib.error
+    import urllib.request
+
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import InvalidStatus
 
     from calibration_gui import AppStartError
 
@@ -401,5 +408,26 @@ def test_the_app_refuses_a_taken_port_and_an_address_beyond_loopback(robot):
         port = taken.getsockname()[1]
         with pytest.raises(AppStartError, match=f"127.0.0.1:{port} is taken"):
             start(session, ParamStore(), port=port)
-    with pytest.raises(AppStartError, match="SSH tunnel"):
-        start(session, ParamStore(), host="0.0.0.0", port=0)
+    application = start(session, ParamStore(), host="0.0.0.0", port=0)
+    try:
+        assert application.proxy is not None and "?token=" in application.url
+        local = f"127.0.0.1:{application.proxy.port}"
+        with pytest.raises(urllib.error.HTTPError) as refused:
+            urllib.request.urlopen(f"http://{local}/", timeout=10)
+        assert refused.value.code == 403
+        with pytest.raises(urllib.error.HTTPError):
+            urllib.request.urlopen(f"http://{local}/?token=not-it", timeout=10)
+        token = application.url.split("?token=")[1]
+        with urllib.request.urlopen(f"http://{local}/?token={token}", timeout=10) as page:
+            assert page.status == 200 and b"<html" in page.read().lower()
+            cookie = page.headers["Set-Cookie"].split(";")[0]
+
+        async def websocket(headers) -> str:
+            async with connect(f"ws://{local}/", subprotocols=["viser-v1.1.1"], additional_headers=headers) as ws:
+                return ws.subprotocol
+
+        with pytest.raises(InvalidStatus, match="403"):
+            asyncio.run(websocket({}))
+        assert asyncio.run(websocket({"Cookie": cookie})) == "viser-v1.1.1"
+    finally:
+        application.stop()

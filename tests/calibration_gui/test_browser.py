@@ -369,3 +369,26 @@ def test_calibration_clicked_in_the_page_reaches_the_accuracy_of_the_issue(brows
     m = json.loads(report.read_text())["metrics"]["keypoints"]
     assert m["p_aux_err_m"] <= 0.01 and m["dq_err_deg_max"] <= 0.3, (m["p_aux_err_m"], m["dq_err_deg"])
     assert re.fullmatch(r"[\d.]+", str(m["reprojection_rms_px"])) and m["reprojection_rms_px"] < 2.0
+
+
+def test_the_app_beyond_loopback_opens_with_its_token_and_not_without(browser, robot):
+    """Served on 0.0.0.0, the app is behind its token proxy: the printed URL opens it in a real browser (the page's
+    websocket gets through on the cookie the first answer set); the same address without the token is refused."""
+    W, H = 96, 60
+    K = np.array([[46.0, 0.0, 47.0], [0.0, 45.0, 29.0], [0.0, 0.0, 1.0]])
+    captures = [Capture(np.zeros(4), {"left": np.zeros((H, W, 3), np.uint8), "right": np.zeros((H, W, 3), np.uint8)})]
+    session = _session(robot, captures, make_T(np.eye(3), [2.0, 0.0, 0.4]), K, W, H)
+    app = start(session, ParamStore(), host="0.0.0.0", port=0)
+    try:
+        local = app.url.replace("0.0.0.0", "127.0.0.1")
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(local)
+        page.wait_for_selector("canvas", timeout=30_000)
+        wait_for(lambda: app.server.get_clients(), what="the page's websocket through the proxy")
+        page.get_by_role("tab", name="Tuning").click()
+        page.wait_for_function("() => document.body.innerText.includes('Save parameters file')")
+        stranger = browser.new_page()  # a new context: no cookie
+        answer = stranger.goto(local.split("?token=")[0])
+        assert answer.status == 403 and "token" in stranger.content()
+    finally:
+        app.stop()

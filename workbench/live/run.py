@@ -122,7 +122,7 @@ def run_live(
                 port=gui_port,
             )
             app.rerun_url = viewer_url
-            print(f"calibration and tuning app: http://127.0.0.1:{app.server.get_port()}", flush=True)
+            print(f"calibration and tuning app: {app.url}", flush=True)
             observers.append(app.observe)
             current_params = store.get
         # Each observer runs on a thread beside the pipeline (run_loop), the sink's work in its process: the loop's
@@ -173,7 +173,7 @@ def run_live(
         stop_segmenters()
         sink.close()
         if app is not None:
-            app.server.stop()
+            app.stop()
     print(f"recording: {rrd}")
     return 0 if summary.frames_ok else 1
 
