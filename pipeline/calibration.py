@@ -13,8 +13,10 @@ position and the joint zero offsets by reprojection-error minimisation over clic
    got wrong, so under click noise the two steps alone leave p_aux and dq further off than step 3 does
    (docs/experiments/solvers.md); step 3 starts from them, so it needs no good initial guess of its own.
    All steps are minimised with Levenberg-Marquardt on JAX Jacobians of the residuals (the paper used SGD on Brax
-   gradients), written here: optimistix's and jaxopt's LM reach the same minima but take longer per step as the
-   steps call them (docs/experiments/solvers.md).
+   gradients), written in pipeline/least_squares.py: optimistix's and jaxopt's LM reach the same minima but take
+   longer per step as the steps call them (docs/experiments/solvers.md). Each step first checks that its keypoints
+   determine its unknowns and refuses when they do not (`Underdetermined`, saying what to add); its Solve carries
+   the standard errors.
 
 Nothing here writes files: the `*_to_*` functions return text or dicts, which the workbench writes atomically.
 """

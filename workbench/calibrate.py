@@ -372,7 +372,7 @@ def calibrate_keypoints(
     print(f"reprojection RMS: {report['reprojection_rms_px_initial']:.2f} px -> {report['reprojection_rms_px']:.2f} px")
     print(f"p_aux: {np.round(final.T_base_aux[:3, 3], 4).tolist()} m")
     print(f"joint offsets: {np.round(np.rad2deg(final.joint_offsets), 3).tolist()} deg")
-    _, err = reprojection_errors(robot, keypoint_arrays(keypoints, model, camera_calibration), final)
+    err = np.array([r["residual_px"] for r in report["residuals_px"]])
     print("largest residuals (camera, capture, frame):")
     for k, e, suspect in worst_keypoints(keypoints, err, 5):
         print(f"  {k.camera} {k.sample} {k.frame}: {e:.2f} px" + ("  <- check this click" if suspect else ""))
