@@ -6,13 +6,14 @@ Each guard is a named condition with a rule for what happens to the frame:
   joint beyond its limits or faster than the machine moves, a stamp not after the last frame used. The robot's
   masks would be drawn in the wrong place, so nothing of the frame is used.
 - a camera is left out of the frame (its background model not updated) when what is wrong is that camera's: its
-  intrinsics, an image size its K does not fit, depth that is all invalid or off in scale.
+  intrinsics, an image size its K does not fit, depth that is all invalid, off in scale, or a repeat of its last.
 The references the guards compare with (the last stamp and joint angles, each camera's last depth) are those of
 frames used, so the frames after a refused one are checked as if it never came.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -119,6 +120,15 @@ def depth_findings(
     return []
 
 
+FROZEN_SAMPLE_STEP = 16  # the frozen-camera check compares every 16th row and column: a repeat repeats them all
+
+
+def _digest(depth_m: np.ndarray) -> bytes:
+    """A digest of a sparse grid of the depth's pixels (microseconds; stereo noise changes nearly all of them)."""
+    sample = np.ascontiguousarray(depth_m[::FROZEN_SAMPLE_STEP, ::FROZEN_SAMPLE_STEP])
+    return hashlib.blake2b(sample.tobytes(), digest_size=16).digest()
+
+
 class EntryGuard:
     """The guards of one pipeline: the references they compare with, updated only by the frames used.
 
@@ -132,6 +142,8 @@ class EntryGuard:
         self.dq = np.asarray(dq, np.float64)
         self._last_stamp: float | None = None
         self._last_q: np.ndarray | None = None
+        self._last_depth_digest: dict[str, bytes] = {}
+        self._checked_digest: dict[str, bytes] = {}  # the frame being checked's, for `accept`
 
     def frame_findings(self, frame: Frame, params: PlausibilityParams) -> list[Finding]:
         """What refuses the whole frame: its stamp, its joints."""
@@ -189,6 +201,7 @@ class EntryGuard:
         kept, left_out = [], []
         for camera in frame.cameras:
             findings = intrinsics_findings(camera, params)
+            findings = findings or self._frozen_findings(camera)
             findings = findings or depth_findings(camera, acquisition, params, reference_depth(camera.name))
             (left_out.extend(findings) if findings else kept.append(camera))
         if not kept:
@@ -201,7 +214,17 @@ class EntryGuard:
             frame = Frame(frame.index, frame.stamp, tuple(kept), frame.q, truth)
         return frame, left_out
 
+    def _frozen_findings(self, camera: CameraFrame) -> list[Finding]:
+        """A depth map equal, bit for bit, to the camera's last one used: a camera (or a driver) that repeats its
+        last frame. Stereo depth differs from frame to frame by its noise, so a repeat is never a still scene."""
+        digest = self._checked_digest[camera.name] = _digest(camera.depth_m)
+        if self._last_depth_digest.get(camera.name) != digest:
+            return []
+        return [Finding("camera_frozen", camera.name, f"{camera.name}: its depth repeats the last one used")]
+
     def accept(self, frame: Frame) -> None:
         """The frame was used: the next one is compared with it."""
         self._last_stamp = float(frame.stamp)
         self._last_q = np.asarray(frame.q, np.float64).copy()
+        for camera in frame.cameras:
+            self._last_depth_digest[camera.name] = self._checked_digest.get(camera.name) or _digest(camera.depth_m)

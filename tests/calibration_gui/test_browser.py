@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support.frames import a_frame_later
 
 from calibration_gui import TUNABLES, Capture, KeypointSession, ParamStore, start
 from pipeline.calibration import CameraCalibration, KeypointModel
 from pipeline.config import RobotCalibration
-from pipeline.frames import Frame
 from pipeline.geometry import invert, look_at, make_T
 from pipeline.robot import Robot
 
@@ -185,7 +185,7 @@ def test_tuning_slider_changes_the_running_pipelines_next_result(browser):
         for i in itertools.count():
             if stop.is_set():
                 return
-            yield Frame(i, i * 0.1, frame0.cameras, frame0.q, frame0.truth)
+            yield a_frame_later(frame0, i) if i else frame0
 
     def observe(frame, result):
         results.append((frame.index, spy.used[frame.index], int(sum(c.robot_mask.sum() for c in result.cameras))))

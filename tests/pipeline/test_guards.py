@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from support.frames import a_frame_later
 
 from pipeline.config import PipelineParams
 from pipeline.frames import CameraFrame
@@ -101,6 +102,6 @@ def test_the_step_says_what_the_guards_found(new_pipeline, rig, robot, frames):
     assert "the workspace excludes the whole grate: the robot-free cloud holds none of it" in warnings[0]
     assert all("workspace" not in w for later in warnings[1:] for w in later)  # said once, not every frame
     assert "the robot-free cloud has been empty for 5 frames (since frame 0)" in warnings[4]
-    later = dataclasses.replace(frames[-1], stamp=frames[-1].stamp + 0.1)  # the same scene, a frame later
+    later = a_frame_later(frames[-1])
     fixed = pipeline.step(later, PipelineParams()).warnings
     assert fixed[0] == "the site's checks pass again: the workspace, the cameras and the reach"

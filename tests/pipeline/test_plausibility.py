@@ -156,3 +156,19 @@ def test_the_simulated_motions_pass_the_guards(rig):
 def _camera() -> CameraFrame:
     K = np.array([[100.0, 0.0, 15.5], [0.0, 100.0, 11.5], [0.0, 0.0, 1.0]])
     return CameraFrame("c", np.zeros((24, 32, 3), np.uint8), np.full((24, 32), 2.0, np.float32), K, np.eye(4), 0.0)
+
+
+def test_a_camera_that_repeats_its_last_depth_is_left_out(sweep, clean_without_camera_1_at_frame_4):
+    """A frozen camera (or a depth stream at half the rate, each map sent twice) repeats the last depth used bit for
+    bit, which stereo noise never does: the repeat is left out and the run goes on as without it."""
+    source, frames = sweep
+    pipeline = _pipeline(source)
+    for frame in frames[:4]:
+        pipeline.step(frame, PARAMS)
+    repeat = _with_camera(frames[4], 1, depth_m=frames[3].cameras[1].depth_m)
+    result = pipeline.step(repeat, PARAMS)
+    (finding,) = result.guards
+    assert finding.guard == "camera_frozen" and finding.camera == frames[4].cameras[1].name
+    np.testing.assert_array_equal(result.cloud_scene_aux, clean_without_camera_1_at_frame_4[4])
+    for frame, expected in zip(frames[5:], clean_without_camera_1_at_frame_4[5:], strict=True):
+        np.testing.assert_array_equal(pipeline.step(frame, PARAMS).cloud_scene_aux, expected)

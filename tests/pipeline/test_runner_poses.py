@@ -4,6 +4,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from support.frames import a_frame_later
 
 from pipeline.breaking_poses import RockCloud
 from pipeline.config import PipelineParams
@@ -63,7 +64,7 @@ def test_visited_pose_moves_the_best_pose_away(run):
     pipeline, frames, results = run
     best = results[-1].poses[0].pose.position_base
     pipeline.pose_visited(best)
-    later = dataclasses.replace(frames[-1], stamp=frames[-1].stamp + 0.1)  # the parked scene, a frame later
+    later = a_frame_later(frames[-1])
     result = pipeline.step(later, PipelineParams())
     assert np.linalg.norm(result.poses[0].pose.position_base - best) > 0.05
 

@@ -133,6 +133,30 @@ def _nothing(frames: list[Frame], at: int) -> list[Frame]:
     return list(frames)
 
 
+def _half_rate(n: int) -> Callable[[list[Frame], int], list[Frame]]:
+    """The second camera's depth at half the rate for `n` frames: each odd frame repeats the depth before it."""
+
+    def apply(frames: list[Frame], at: int) -> list[Frame]:
+        out = list(frames)
+        for k in range(at + 1, min(at + n, len(frames)), 2):
+            out[k] = _camera(frames[k], 1, depth_m=frames[k - 1].cameras[1].depth_m)
+        return out
+
+    return apply
+
+
+def _drop_camera_every_other(n: int) -> Callable[[list[Frame], int], list[Frame]]:
+    """The second camera left out of the frames `_half_rate` repeats its depth in."""
+
+    def apply(frames: list[Frame], at: int) -> list[Frame]:
+        out = list(frames)
+        for k in range(at + 1, min(at + n, len(frames)), 2):
+            out[k] = dataclasses.replace(frames[k], cameras=frames[k].cameras[:1], truth=None)
+        return out
+
+    return apply
+
+
 def _repeated(frames: list[Frame], at: int) -> list[Frame]:
     return [*frames[: at + 1], frames[at], *frames[at + 1 :]]
 
@@ -162,6 +186,8 @@ FAULTS = (
     Fault("frames_swapped", "two frames out of order", 2, _swapped, _drop_frames(2)),
     Fault("camera_frozen", "the second camera repeats one image and depth for 10 frames", 10, _frozen(10),
           _drop_camera(10)),
+    Fault("depth_half_rate", "the second camera's depth map sent twice each, for 10 frames", 10, _half_rate(10),
+          _drop_camera_every_other(10)),
     Fault("camera_bumped", "the second camera moved 2 cm / 1 deg, its extrinsics not updated, from then on",
           FOREVER, _each(FOREVER, _bumped), _drop_camera(FOREVER)),
 )  # fmt: skip

@@ -185,7 +185,8 @@ class RunSummary:
     cpu_s: float = 0.0  # CPU time of this process (pipeline, source and observer threads) over `wall_s`
     helper_cpu_s: dict[str, float] = field(default_factory=dict)  # other processes' CPU time over it, by name
     steal_pct: float | None = None  # the share of the cores' time the hypervisor took over it (`cpu_ticks`)
-    # (frames done, RSS [MB] of this process and its children, their open files) every RESOURCE_SAMPLE_FRAMES frames.
+    # (frames done, RSS [MB] of this process and its children, their open files): at the first frame, every
+    # RESOURCE_SAMPLE_FRAMES frames and at the end.
     resources: list[tuple[int, float, int]] = field(default_factory=list)
 
     @property
@@ -384,4 +385,7 @@ def run_loop(
     summary.wall_s = time.perf_counter() - t_start
     summary.cpu_s = time.process_time() - cpu_start
     summary.steal_pct = steal_pct(ticks_start, cpu_ticks())
+    n_done = summary.frames_ok + summary.frames_failed
+    if summary.resources and summary.resources[-1][0] != n_done and (sample := process_tree_resources()) is not None:
+        summary.resources.append((n_done, *sample))  # and at the end
     return summary
