@@ -109,7 +109,7 @@ def _bumped(frame: Frame) -> Frame:
 
 
 def _frozen(n: int) -> Callable[[list[Frame], int], list[Frame]]:
-    """The second camera delivers the image and depth it had at `at` for `n` frames."""
+    """The second camera delivers the image and depth it had at `at` in the `n - 1` frames after it."""
 
     def apply(frames: list[Frame], at: int) -> list[Frame]:
         held: CameraFrame = frames[at].cameras[1]
@@ -124,9 +124,15 @@ def _drop_frames(n: int) -> Callable[[list[Frame], int], list[Frame]]:
     return lambda frames, at: [f for k, f in enumerate(frames) if not at <= k < at + n]
 
 
-def _drop_camera(n: int) -> Callable[[list[Frame], int], list[Frame]]:
-    """The second camera left out of frames `at` .. `at + n - 1` (their truth too, which follows the cameras)."""
-    return _each(n, lambda f: dataclasses.replace(f, cameras=f.cameras[:1], truth=None))
+def _drop_camera(n: int, first: int = 0) -> Callable[[list[Frame], int], list[Frame]]:
+    """The second camera left out of frames `at + first` .. `at + n - 1` (their truth too, which follows the
+    cameras)."""
+
+    def apply(frames: list[Frame], at: int) -> list[Frame]:
+        drop = _each(n - first, lambda f: dataclasses.replace(f, cameras=f.cameras[:1], truth=None))
+        return drop(frames, at + first)
+
+    return apply
 
 
 def _nothing(frames: list[Frame], at: int) -> list[Frame]:
@@ -185,7 +191,7 @@ FAULTS = (
     Fault("frame_repeated", "a frame delivered twice", 1, _repeated, _nothing),
     Fault("frames_swapped", "two frames out of order", 2, _swapped, _drop_frames(2)),
     Fault("camera_frozen", "the second camera repeats one image and depth for 10 frames", 10, _frozen(10),
-          _drop_camera(10)),
+          _drop_camera(10, first=1)),
     Fault("depth_half_rate", "the second camera's depth map sent twice each, for 10 frames", 10, _half_rate(10),
           _drop_camera_every_other(10)),
     Fault("camera_bumped", "the second camera moved 2 cm / 1 deg, its extrinsics not updated, from then on",
