@@ -4,8 +4,10 @@ the tip of one of the best eight for what ranked it there). The Poses tab tables
 Tuning shows its effect.
 
 The 3D scene is the aux frame. The selected camera's image is drawn as a plane in front of that camera, where its
-pixels lie on their rays, so a click on it is a click on the image (`pixel_from_ray`) and "View from camera" puts the
-browser's view where the camera is. Callbacks only change state (the session, the parameter store) and redraw.
+pixels lie on their rays, so a click on it is a click on the image (`pixel_from_ray`); "View from camera" puts the
+browser's view where the camera is, "Click view" in front of the image, face-on, the 3D scene hidden (the 2D view
+keypoints are clicked in). Live, the image shows the rocks found on it. Callbacks only change state (the session,
+the parameter store) and redraw.
 """
 
 from __future__ import annotations
