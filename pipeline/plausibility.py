@@ -24,6 +24,7 @@ from pipeline.config import AcquisitionParams, PlausibilityParams
 from pipeline.frames import CameraFrame, Frame
 
 MIN_SCALE_SAMPLES = 200  # pixels valid in both depth maps below which the depth scale is not judged
+DEPTH_SAMPLE_STEP = 4  # the depth checks judge every 4th row and column of the stride grid (~9k pixels of 960x600)
 
 
 @dataclass(frozen=True)
@@ -84,9 +85,11 @@ def depth_findings(
     reference_m: np.ndarray | None,
 ) -> list[Finding]:
     """Depth all invalid (a stopped camera, or a wrong unit that puts it out of range), or, against `reference_m`
-    (the camera's last depth used, on the stride grid), off in scale by more than the tolerance."""
-    stride = acquisition.stride
-    depth_m = np.asarray(camera.depth_m[::stride, ::stride], np.float32)
+    (the camera's last depth used, on the stride grid), off in scale by more than the tolerance. Both are shares and
+    medians over the whole image, so a sparse grid of its pixels judges them as well as all of them, in a fraction
+    of the time."""
+    step = acquisition.stride * DEPTH_SAMPLE_STEP
+    depth_m = np.asarray(camera.depth_m[::step, ::step], np.float32)
     lo, hi = acquisition.min_depth_m, acquisition.max_depth_m
     finite = np.isfinite(depth_m)
     in_range = finite & (depth_m >= lo) & (depth_m <= hi)
@@ -105,8 +108,9 @@ def depth_findings(
                 f"{camera.name}: {100 * share:.2f} % of the depth lies in [{lo}, {hi}] m (median {median:.3g}){hint}",
             )
         ]
-    if reference_m is None or reference_m.shape != depth_m.shape:
+    if reference_m is None or reference_m.shape != camera.depth_m[:: acquisition.stride, :: acquisition.stride].shape:
         return []
+    reference_m = reference_m[::DEPTH_SAMPLE_STEP, ::DEPTH_SAMPLE_STEP]
     ratio = depth_scale(np.where(in_range, depth_m, np.nan), reference_m, (lo, hi))
     if ratio is not None and abs(math.log(ratio)) > math.log1p(params.depth_scale_tolerance):
         return [
