@@ -11,6 +11,7 @@ import dataclasses
 import queue
 import threading
 import typing
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -280,10 +281,7 @@ class KeypointSession:
 
     def clicked_per_capture(self) -> dict[int, int]:
         """Capture index -> keypoints clicked on it (both cameras)."""
-        counts: dict[int, int] = {}
-        for k in self.keypoints():
-            counts[k.sample] = counts.get(k.sample, 0) + 1
-        return counts
+        return dict(Counter(k.sample for k in self.keypoints()))
 
     def run_step(self, step: int, on_iteration: Callable[[int, float], None] | None = None) -> Solve:
         """Run step 1, 2 or 3 from the current calibration; raises ValueError (Underdetermined) with what is

@@ -124,12 +124,17 @@ def _drop_frames(n: int) -> Callable[[list[Frame], int], list[Frame]]:
     return lambda frames, at: [f for k, f in enumerate(frames) if not at <= k < at + n]
 
 
+def _without_second_camera(frame: Frame) -> Frame:
+    """The frame with its first camera only (its truth too, which follows the cameras)."""
+    return dataclasses.replace(frame, cameras=frame.cameras[:1], truth=None)
+
+
 def _drop_camera(n: int, first: int = 0) -> Callable[[list[Frame], int], list[Frame]]:
     """The second camera left out of frames `at + first` .. `at + n - 1` (their truth too, which follows the
     cameras)."""
 
     def apply(frames: list[Frame], at: int) -> list[Frame]:
-        drop = _each(n - first, lambda f: dataclasses.replace(f, cameras=f.cameras[:1], truth=None))
+        drop = _each(n - first, _without_second_camera)
         return drop(frames, at + first)
 
     return apply
@@ -139,28 +144,26 @@ def _nothing(frames: list[Frame], at: int) -> list[Frame]:
     return list(frames)
 
 
-def _half_rate(n: int) -> Callable[[list[Frame], int], list[Frame]]:
-    """The second camera's depth at half the rate for `n` frames: each odd frame repeats the depth before it."""
+def _every_other(n: int, change: Callable[[list[Frame], int], Frame]) -> Callable[[list[Frame], int], list[Frame]]:
+    """Every other frame after `at`, up to `at + n - 1`, replaced by `change(frames, k)`."""
 
     def apply(frames: list[Frame], at: int) -> list[Frame]:
         out = list(frames)
         for k in range(at + 1, min(at + n, len(frames)), 2):
-            out[k] = _camera(frames[k], 1, depth_m=frames[k - 1].cameras[1].depth_m)
+            out[k] = change(frames, k)
         return out
 
     return apply
+
+
+def _half_rate(n: int) -> Callable[[list[Frame], int], list[Frame]]:
+    """The second camera's depth at half the rate for `n` frames: each odd frame repeats the depth before it."""
+    return _every_other(n, lambda frames, k: _camera(frames[k], 1, depth_m=frames[k - 1].cameras[1].depth_m))
 
 
 def _drop_camera_every_other(n: int) -> Callable[[list[Frame], int], list[Frame]]:
     """The second camera left out of the frames `_half_rate` repeats its depth in."""
-
-    def apply(frames: list[Frame], at: int) -> list[Frame]:
-        out = list(frames)
-        for k in range(at + 1, min(at + n, len(frames)), 2):
-            out[k] = dataclasses.replace(frames[k], cameras=frames[k].cameras[:1], truth=None)
-        return out
-
-    return apply
+    return _every_other(n, lambda frames, k: _without_second_camera(frames[k]))
 
 
 def _repeated(frames: list[Frame], at: int) -> list[Frame]:
