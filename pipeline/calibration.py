@@ -607,19 +607,9 @@ def robot_silhouette(
 ) -> np.ndarray:
     """(H, W) bool: where the robot's link meshes, posed at q + dq under `calibration`, project in a camera; drawn
     over a capture it shows at a glance whether the calibration puts the model on the arm."""
-    import cv2
-
     T_cam_base = invert(np.asarray(T_aux_cam, np.float64)) @ invert(calibration.T_base_aux)
-    T_links = robot.fk(np.asarray(q, np.float64), np.asarray(calibration.joint_offsets, np.float64))
-    mask = np.zeros(shape, np.uint8)
-    for name, (vertices, triangles) in robot.link_meshes().items():
-        T = T_cam_base @ T_links[robot.link_names.index(name)]
-        p_cam = vertices @ T[:3, :3].T + T[:3, 3]
-        front = np.all(p_cam[triangles][..., 2] > 0.05, axis=1)  # triangles behind the camera are left out
-        uv = (p_cam @ np.asarray(K, np.float64).T)[:, :2] / np.maximum(p_cam[:, 2:3], 1e-6)
-        polygons = np.rint(np.clip(uv, -1e5, 1e5) * 16).astype(np.int32)[triangles[front]]
-        cv2.fillPoly(mask, list(polygons), 1, lineType=cv2.LINE_8, shift=4)
-    return mask.astype(bool)
+    T_base_links = robot.link_poses(np.asarray(q, np.float64), np.asarray(calibration.joint_offsets, np.float64))
+    return robot.silhouette(T_base_links, K, T_cam_base, shape)
 
 
 def reprojection_errors(

@@ -527,10 +527,23 @@ class PlausibilityParams(_Section):
     """A camera whose depth is, in the median, more than this factor off its last depth used is left out (a wrong
     scale); frame to frame a scene changes far less."""
 
+    robot_model_miss_share: float = 0.03
+    """A camera in which more than this share of the robot model's pixels (its meshes at q, as the camera's
+    extrinsics put them) see the static scene instead is left out, and a frame all of whose cameras do is refused:
+    the robot is not where its joints and that camera say (a stuck encoder, a bumped camera). 1: not checked."""
+    robot_model_clear_frames: int = 3
+    """A camera left out by the robot model's check returns once its view fits the model this many frames in a
+    row."""
+    robot_model_margin_m: float = 0.03
+    """A robot-model pixel whose depth is no nearer than this to the camera's background model sees the static
+    scene (the chisel on a rock stays nearer than that over nearly all of its pixels)."""
+
     def _check(self) -> None:
         _at_least(self, 0, "joint_limit_margin_rad", "principal_point_tolerance", "depth_scale_tolerance")
-        _positive(self, "joint_speed_factor")
-        _expect(self, "min_valid_depth_share", 0 <= self.min_valid_depth_share <= 1, "a share in [0, 1]")
+        _positive(self, "joint_speed_factor", "robot_model_margin_m")
+        _at_least(self, 0, "robot_model_clear_frames")
+        for name in ("min_valid_depth_share", "robot_model_miss_share"):
+            _expect(self, name, 0 <= getattr(self, name) <= 1, "a share in [0, 1]")
 
 
 @dataclass(frozen=True)

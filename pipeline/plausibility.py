@@ -7,6 +7,10 @@ Each guard is a named condition with a rule for what happens to the frame:
   masks would be drawn in the wrong place, so nothing of the frame is used.
 - a camera is left out of the frame (its background model not updated) when what is wrong is that camera's: its
   intrinsics, an image size its K does not fit, depth that is all invalid, off in scale, or a repeat of its last.
+- the robot model's check (`robot_model_findings`) runs after the self-filter's masks, before the background model:
+  a camera that sees the static scene where the model puts the robot is left out, and a frame all of whose cameras
+  do is refused. It catches what the readings alone cannot tell from motion: an encoder stuck a few centimetres of
+  arm away from the truth, a camera bumped with its extrinsics unchanged.
 The references the guards compare with (the last stamp and joint angles, each camera's last depth) are those of
 frames used, so the frames after a refused one are checked as if it never came.
 """
@@ -18,6 +22,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 
 from pipeline.config import AcquisitionParams, PlausibilityParams
@@ -45,6 +50,16 @@ class ImplausibleFrame(ValueError):
     def __init__(self, frame_index: int, findings: list[Finding]) -> None:
         super().__init__(f"frame {frame_index} refused: " + "; ".join(map(str, findings)))
         self.findings = findings
+
+
+def without_cameras(frame: Frame, names: set[str | None]) -> Frame:
+    """The frame with the cameras `names` left out (its truth's too, which follow the frame's cameras)."""
+    kept = tuple(c for c in frame.cameras if c.name not in names)
+    truth = frame.truth
+    if truth is not None:
+        by_name = dict(zip((c.name for c in frame.cameras), truth.cameras, strict=True))
+        truth = replace(truth, cameras=tuple(by_name[c.name] for c in kept))
+    return Frame(frame.index, frame.stamp, kept, frame.q, truth)
 
 
 def intrinsics_findings(camera: CameraFrame, params: PlausibilityParams) -> list[Finding]:
@@ -122,6 +137,68 @@ def depth_findings(
             )
         ]
     return []
+
+
+MIN_MODEL_SAMPLES = 50  # robot-model pixels with a known background below which the model check does not judge
+# The silhouette is eroded by this many pixels (of the cloud's grid): at its edge stereo depth mixes arm and floor.
+SILHOUETTE_EROSION_PX = 2
+
+
+def robot_model_misses(
+    silhouette: np.ndarray, depth_m: np.ndarray, background_m: np.ndarray, params: PlausibilityParams
+) -> tuple[int, int] | None:
+    """(misses, judged): of the pixels of `silhouette` (H, W) (the model's robot in a camera, on the grid of
+    `depth_m`) with a depth and a background (`background_m`, the camera's background model before this frame), how
+    many have a depth no nearer than `robot_model_margin_m` to the background: they see the static scene where the
+    model puts the robot. Where the model is right those pixels see the arm, nearer than the ground behind it,
+    whatever the scene does (dust or a falling rock in front of the arm is nearer still). None: too few to judge."""
+    if background_m.shape != depth_m.shape:
+        return None
+    kernel = np.ones((2 * SILHOUETTE_EROSION_PX + 1,) * 2, np.uint8)
+    inner = cv2.erode(silhouette.view(np.uint8), kernel).view(bool)
+    judged = inner & np.isfinite(depth_m) & np.isfinite(background_m)
+    n = int(judged.sum())
+    if n < MIN_MODEL_SAMPLES:
+        return None
+    return int(np.count_nonzero(depth_m[judged] > background_m[judged] - params.robot_model_margin_m)), n
+
+
+class RobotModelGuard:
+    """The robot model's check with hysteresis: a camera that failed it stays out until its view fits the model
+    `robot_model_clear_frames` frames in a row, so that a camera bumped out of its extrinsics is not let back in
+    wherever the arm passes close to its optical axis (where a turn of the camera barely moves the arm's image)."""
+
+    def __init__(self) -> None:
+        self._to_clear: dict[str, int] = {}
+
+    def judge(self, name: str, misses: tuple[int, int] | None, params: PlausibilityParams) -> Finding | None:
+        """The camera's finding this frame (None: it is used), from its `robot_model_misses`."""
+        held = self._to_clear.get(name, 0)
+        if misses is None:
+            return self._held(name, held, "too few of its pixels to judge") if held else None
+        n_miss, n = misses
+        share = n_miss / n
+        if share > params.robot_model_miss_share:
+            self._to_clear[name] = params.robot_model_clear_frames
+            return Finding(
+                "robot_model",
+                name,
+                f"{name}: {100 * share:.1f} % of the robot model's pixels ({n_miss} of {n}) see the static scene: "
+                "the robot is not where its joints and this camera's extrinsics put it (a stuck or offset encoder, "
+                "a bumped camera)",
+            )
+        if held:
+            self._to_clear[name] = held - 1
+            return self._held(name, held, f"{100 * share:.1f} % misses")
+        return None
+
+    @staticmethod
+    def _held(name: str, held: int, now: str) -> Finding:
+        return Finding(
+            "robot_model",
+            name,
+            f"{name}: held out until its view fits the robot model {held} more frames in a row (this frame: {now})",
+        )
 
 
 FROZEN_SAMPLE_STEP = 16  # the frozen-camera check compares every 16th row and column: a repeat repeats them all
@@ -210,13 +287,7 @@ class EntryGuard:
             (left_out.extend(findings) if findings else kept.append(camera))
         if not kept:
             raise ImplausibleFrame(frame.index, left_out)
-        if left_out:
-            truth = frame.truth
-            if truth is not None:  # the truth's cameras follow the frame's
-                cameras = dict(zip((c.name for c in frame.cameras), truth.cameras, strict=True))
-                truth = replace(truth, cameras=tuple(cameras[c.name] for c in kept))
-            frame = Frame(frame.index, frame.stamp, tuple(kept), frame.q, truth)
-        return frame, left_out
+        return (without_cameras(frame, {f.camera for f in left_out}) if left_out else frame), left_out
 
     def _frozen_findings(self, camera: CameraFrame) -> list[Finding]:
         """A depth map equal, bit for bit, to the camera's last one used: a camera (or a driver) that repeats its

@@ -7,11 +7,13 @@ the corrected one, q + dq (paper, "Reprojection error"), where dq are the joint 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import IntEnum
 from functools import cached_property
 from pathlib import Path
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,12 +21,13 @@ import trimesh
 import yourdfpy
 
 from pipeline.config import ConfigError, MachineDescription, read_mapping
-from pipeline.shapes import Float, Float64, checked
+from pipeline.shapes import Bool, Float, Float64, checked
 
 # The 1e-5 m agreement with the URDF and gradient-based calibration both need float64.
 jax.config.update("jax_enable_x64", True)
 
 FIXED, REVOLUTE, PRISMATIC = 0, 1, 2  # Robot.kind values
+_SILHOUETTE_NEAR_M = 0.05  # triangles nearer the camera than this are left out of a silhouette (none are, in use)
 _KINDS = {"fixed": FIXED, "revolute": REVOLUTE, "continuous": REVOLUTE, "prismatic": PRISMATIC}
 
 
@@ -287,6 +290,27 @@ class Robot:
         link = int(np.flatnonzero(self.q_index == i)[0])
         T_base_parent = self.fk(np.asarray(q, np.float64), dq)[self.parent[link]]
         return T_base_parent @ self.T_parent_origin[link]
+
+    @checked
+    def silhouette(
+        self,
+        T_base_links: Mapping[str, Float[np.ndarray, "4 4"]],
+        K: Float[np.ndarray, "3 3"],
+        T_cam_base: Float[np.ndarray, "4 4"],
+        shape: tuple[int, int],
+    ) -> Bool[np.ndarray, "H W"]:
+        """Where the link meshes, at the poses `T_base_links`, cover an image of `shape` with intrinsics K: the
+        robot as the model says a camera sees it (triangles reaching behind the camera's near plane left out)."""
+        mask = np.zeros(shape, np.uint8)
+        K = np.asarray(K, np.float64)
+        for name, (vertices, triangles) in self.link_meshes().items():
+            T = np.asarray(T_cam_base, np.float64) @ np.asarray(T_base_links[name], np.float64)
+            p_cam = vertices @ T[:3, :3].T + T[:3, 3]
+            front = np.all(p_cam[triangles][..., 2] > _SILHOUETTE_NEAR_M, axis=1)
+            uv = (p_cam @ K.T)[:, :2] / np.maximum(p_cam[:, 2:3], 1e-6)
+            polygons = np.rint(np.clip(uv, -1e5, 1e5) * 16).astype(np.int32)[triangles[front]]
+            cv2.fillPoly(mask, list(polygons), 1, lineType=cv2.LINE_8, shift=4)
+        return mask.view(bool)
 
     def link_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """{link name: ((V, 3) float64 vertices in the link frame, (F, 3) int32 triangles)} of every visual mesh."""

@@ -15,13 +15,20 @@ from pipeline.baselines import centroid_poses
 from pipeline.bilateral import bilateral_depth
 from pipeline.breaking_poses import GeneratedPoses, RockCloud, SwingAxis, generate_poses
 from pipeline.clouds import depth_points_aux, flying_pixels, kept, workspace_filter
-from pipeline.config import PipelineParams, RobotCalibration, WorkspaceParams
+from pipeline.config import PipelineParams, PlausibilityParams, RobotCalibration, WorkspaceParams
 from pipeline.frames import CameraFrame, CameraResult, Frame, Result, RockSegmenter, SourceRocks
 from pipeline.geometry import invert, transform_points
 from pipeline.grizzly_model import GrizzlyDescription, GrizzlyFilter, GrizzlyModel, box_filter
 from pipeline.guards import EmptyOutputWatch, site_warnings
 from pipeline.kinematics import HammerIK
-from pipeline.plausibility import EntryGuard
+from pipeline.plausibility import (
+    EntryGuard,
+    Finding,
+    ImplausibleFrame,
+    RobotModelGuard,
+    robot_model_misses,
+    without_cameras,
+)
 from pipeline.prioritisation import PoseProcessor, remove_redundant
 from pipeline.robot import Robot, Role
 from pipeline.robot_slices import RobotSlices, compute_slices
@@ -121,6 +128,7 @@ class Pipeline:
         self.swing_axis = self._swing_axis()
         self._empty_outputs = EmptyOutputWatch()
         self.entry_guard = EntryGuard(robot.joint_names, robot.joint_limits, robot.joint_speed_limits, self._dq)
+        self.robot_model_guard = RobotModelGuard()
         self._site_checked: tuple | None = None  # what the site's warnings were last worked out from
         self._site_warnings: list[str] = []
 
@@ -214,6 +222,19 @@ class Pipeline:
                     T_base_links, cylinder_pins, params.self_filter, views
                 )
             filtered = [apply_mask(d, m) for d, m in zip(depths, masks, strict=True)]
+
+        # The robot model against what each camera sees, before any state takes the frame in.
+        if params.plausibility.enabled and params.plausibility.robot_model_miss_share < 1:
+            with timed("robot_model_check"):
+                findings = self._robot_model_findings(frame, views, depths, T_base_links, params.plausibility)
+            if len(findings) == len(frame.cameras):
+                raise ImplausibleFrame(frame.index, findings)
+            if findings:
+                names = {f.camera for f in findings}
+                keep = [i for i, c in enumerate(frame.cameras) if c.name not in names]
+                views, depths, masks, filtered = ([x[i] for i in keep] for x in (views, depths, masks, filtered))
+                frame = without_cameras(frame, names)
+                left_out = left_out + findings
 
         # Stage 2c: what the arm hides filled from each camera's background model.
         states = []
@@ -361,6 +382,32 @@ class Pipeline:
             timings_s=timings,
             output_latency_s=latency,
         )
+
+    def _robot_model_findings(
+        self,
+        frame: Frame,
+        views: Sequence[CameraView],
+        depths: Sequence[np.ndarray],
+        T_base_links: dict[str, np.ndarray],
+        params: PlausibilityParams,
+    ) -> list[Finding]:
+        """The robot model's check (`plausibility.RobotModelGuard`) of each camera, against its background model
+        before this frame."""
+        findings = []
+        for (
+            camera,
+            view,
+            depth_m,
+        ) in zip(frame.cameras, views, depths, strict=True):
+            model = self.backgrounds.get(camera.name)
+            background_m = None if model is None else model.background_m
+            misses = None
+            if background_m is not None:
+                silhouette = self.robot.silhouette(T_base_links, view.K, view.T_cam_base, (view.height, view.width))
+                misses = robot_model_misses(silhouette, depth_m, background_m, params)
+            finding = self.robot_model_guard.judge(camera.name, misses, params)
+            findings += [finding] if finding else []
+        return findings
 
     def _last_depth(self, camera: str) -> np.ndarray | None:
         model = self.backgrounds.get(camera)

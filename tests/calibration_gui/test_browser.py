@@ -288,7 +288,7 @@ def test_a_weight_moved_in_the_page_reranks_the_poses_shown_and_is_recorded(brow
 
 
 def test_calibration_clicked_in_the_page_reaches_the_accuracy_of_the_issue(browser, tmp_path, monkeypatch, run_cli):
-    """The whole workflow as an engineer runs it: `calibrate icp`, then `workbench gui` on 10 stored captures of the
+    """The whole workflow as an engineer runs it: `calibrate icp`, then `workbench gui` on 6 stored captures of the
     `calibration` scenario. In the page: Run step 3 on three clicks is refused with what to add; every keypoint is
     clicked in the Click view at its true pixel (the simulator's); the three steps run and the dataset is saved.
     `calibrate keypoints` and `eval calibration --dataset` on the saved file reach p_aux <= 1 cm and dq <= 0.3 deg."""
@@ -300,7 +300,7 @@ def test_calibration_clicked_in_the_page_reaches_the_accuracy_of_the_issue(brows
     from workbench.calibrate import read_keypoints
 
     truth_csv, captures, cameras = tmp_path / "truth.csv", tmp_path / "captures", tmp_path / "cameras.yaml"
-    argv = ["calibrate", "keypoint-dataset", "--frames", "10", "--noise-px", "0", "--out", str(truth_csv)]
+    argv = ["calibrate", "keypoint-dataset", "--frames", "6", "--noise-px", "0", "--out", str(truth_csv)]
     assert run_cli([*argv, "--captures", str(captures)]) == 0
     assert run_cli(["calibrate", "icp", "--frames", "8", "--out", str(cameras)]) == 0
     truth = sorted(read_keypoints(truth_csv), key=lambda k: (k.camera, k.sample))

@@ -172,3 +172,75 @@ def test_a_camera_that_repeats_its_last_depth_is_left_out(sweep, clean_without_c
     np.testing.assert_array_equal(result.cloud_scene_aux, clean_without_camera_1_at_frame_4[4])
     for frame, expected in zip(frames[5:], clean_without_camera_1_at_frame_4[5:], strict=True):
         np.testing.assert_array_equal(pipeline.step(frame, PARAMS).cloud_scene_aux, expected)
+
+
+def test_robot_model_misses_count_the_model_pixels_that_see_the_static_scene():
+    """Of the model's pixels (eroded at its edge) with a depth and a background, those no nearer than the margin to
+    the background see the scene through where the model puts the arm; too few judged pixels give no verdict."""
+    from pipeline.plausibility import SILHOUETTE_EROSION_PX, robot_model_misses
+
+    params = PlausibilityParams()
+    silhouette = np.zeros((40, 40), bool)
+    silhouette[5:25, 5:25] = True  # 20 x 20, 16 x 16 = 256 inside its eroded edge
+    background_m = np.full((40, 40), 2.0, np.float32)
+    depth_m = np.full((40, 40), 1.5, np.float32)  # the arm, 0.5 m above the ground
+    inner = slice(5 + SILHOUETTE_EROSION_PX, 25 - SILHOUETTE_EROSION_PX)
+    assert robot_model_misses(silhouette, depth_m, background_m, params) == (0, 256)
+    depth_m[inner, 7:11] = 2.0 - 0.5 * params.robot_model_margin_m  # ground seen where the model says arm
+    depth_m[inner, 11] = np.nan  # no depth: not judged
+    assert robot_model_misses(silhouette, depth_m, background_m, params) == (64, 240)
+    depth_m[:, :] = 2.0 - 2 * params.robot_model_margin_m  # nearer than the margin: still the arm
+    assert robot_model_misses(silhouette, depth_m, background_m, params) == (0, 256)
+    background_m[:, :] = np.nan  # the ground behind never seen
+    assert robot_model_misses(silhouette, depth_m, background_m, params) is None
+
+
+def test_a_camera_left_out_by_the_robot_model_returns_after_fitting_it_frames_in_a_row():
+    from pipeline.plausibility import RobotModelGuard
+
+    params = PlausibilityParams(robot_model_clear_frames=2)
+    guard = RobotModelGuard()
+    assert guard.judge("c", (0, 500), params) is None
+    assert "see the static scene" in guard.judge("c", (100, 500), params).message
+    held = [guard.judge("c", misses, params) for misses in ((0, 500), None, (0, 500))]
+    assert [f is not None for f in held] == [True, True, True]  # no verdict does not count as fitting
+    assert "held out" in held[0].message and "1 more frames" in held[2].message
+    assert guard.judge("c", (0, 500), params) is None
+    assert guard.judge("other", (100, 500), PlausibilityParams(robot_model_miss_share=1.0)) is None
+
+
+def test_a_camera_whose_extrinsics_moved_is_left_out_by_the_robot_model(sweep):
+    """The second camera turned by 4 deg with its extrinsics not updated (a bumped camera): the model's arm lands
+    beside the arm in its image, which it then sees through to the ground. It is left out, the other camera never."""
+    from pipeline.geometry import make_T, rot_x
+
+    source, frames = sweep
+    pipeline = _pipeline(source)
+    moved = make_T(rot_x(np.deg2rad(4.0)), [0.0, 0.0, 0.0])
+    left_out = []
+    for k, frame in enumerate(frames):
+        if k >= 3:
+            frame = _with_camera(frame, 1, T_aux_cam=frame.cameras[1].T_aux_cam @ moved)
+        result = pipeline.step(frame, PARAMS)
+        assert all(f.camera == frame.cameras[1].name for f in result.guards), result.guards
+        left_out += [k for f in result.guards if f.guard == "robot_model"]
+    assert left_out and min(left_out) >= 3 and max(left_out) == len(frames) - 1, left_out
+
+
+def test_a_joint_reading_off_within_the_padding_is_caught_by_the_robot_model(sweep):
+    """The arm's encoder 0.15 rad off its truth from frame 3 on: the padded masks still hide the arm, but a camera
+    that has seen the ground behind the arm sees it where the model's arm is, and is left out (a camera that has not
+    gives no verdict; one where every camera does so refuses the frame)."""
+    source, frames = sweep
+    pipeline = _pipeline(source)
+    caught = []
+    for k, frame in enumerate(frames):
+        try:
+            result = pipeline.step(_with_q(frame, 2, 0.15) if k >= 3 else frame, PARAMS)
+        except ImplausibleFrame as e:
+            assert {f.guard for f in e.findings} == {"robot_model"}, e
+            caught.append(k)
+            continue
+        assert {f.guard for f in result.guards} <= {"robot_model"}, result.guards
+        caught += [k] if result.guards else []
+    assert caught and min(caught) >= 3 and max(caught) == len(frames) - 1, caught
