@@ -45,6 +45,7 @@ Source = Annotated[SourceArgs, tyro.conf.OmitArgPrefixes]
 def run(
     source: Source = SourceArgs(),
     rrd: Path | None = None,
+    rrd_part_frames: int = 0,
     serve: bool = False,
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
@@ -63,6 +64,9 @@ def run(
     Args:
         source: where the frames come from.
         rrd: Rerun recording to write; default recordings/<scenario>-seed<seed>.rrd (a bag's or recording's name).
+        rrd_part_frames: write the recording in parts of this many frames, NAME-000.rrd, NAME-001.rrd, ... (`rerun
+            NAME-*.rrd` opens them as one); 0: one file. Over a long run it bounds the Rerun sink's memory, which
+            grows with what one stream has written. Not with --serve.
         serve: also serve the Rerun web viewer on 127.0.0.1 and keep serving after the run until Ctrl-C.
         params: pipeline parameters file (YAML or TOML) under the --pipeline flags; default: the paper's values.
         pipeline: the pipeline's parameters.
@@ -85,9 +89,11 @@ def run(
     from workbench.live.run import run_live
 
     rrd = rrd or RECORDINGS / f"{source.label}.rrd"
+    if rrd_part_frames < 0 or (rrd_part_frames and serve):
+        raise SystemExit(f"run: --rrd-part-frames {rrd_part_frames}: expected 0 or more frames, and not with --serve")
     return run_live(
         source, pipeline, rrd, resolve_rig(rig), calibration, cameras, params, serve, gui_port, out_bag,
-        image_branch, overlap, out,
+        image_branch, overlap, out, rrd_part_frames,
     )  # fmt: skip
 
 

@@ -23,6 +23,7 @@ def test_the_guards_catch_the_faults_that_poisoned_the_state_and_leave_no_ghosts
     unguarded = evaluate(frames, lambda: make_pipeline(rig), off, chosen, at=5, log=lambda line: None)
     jump, half = guarded["joint_jump"], guarded["depth_half"]
     assert jump["detected"] and jump["guard"] == ["joint_speed"] and jump["frames_failed"] == 1
+    assert jump["frames_to_detect"] == 0 and jump["ghost_points_once_detected"] == 0
     assert half["detected"] and half["guard"] == ["depth_scale"] and half["frames_failed"] == 0
     for row in (jump, half):  # the frames after the fault are those of a source that dropped the faulty input
         assert row["ghost_points_beyond_dropping"] == 0 and row["frames_to_recover"] == 0 and row["false_poses"] == 0
@@ -30,4 +31,6 @@ def test_the_guards_catch_the_faults_that_poisoned_the_state_and_leave_no_ghosts
     assert not unguarded["joint_jump"]["detected"] and unguarded["joint_jump"]["ghost_points_during"] > 100
     assert not unguarded["depth_half"]["detected"] and unguarded["depth_half"]["ghost_points_during"] > 100
     table = fault_table(guarded).splitlines()
-    assert table[2].startswith("| joint_jump | yes | joint_speed | 1 | 0 | ") and table[2].endswith("| 0 | 0 | 0 |")
+    assert table[2].startswith("| joint_jump | yes | joint_speed | 0 | 1 | 0 | 0 | ")
+    assert table[2].endswith("| 0 | 0 | 0 |")
+    assert unguarded["joint_jump"]["frames_to_detect"] is None

@@ -3,9 +3,11 @@ scored against the same frames without it: which guard caught it, and what it le
 
 A fault is input a site sends on a bad day, well-formed but wrong: a joint reading that jumps, intrinsics that are
 not finite, depth in millimetres, a stamp out of order, a frame repeated. Per fault:
-- detected: a guard (pipeline/plausibility.py) refused a faulty frame or left a camera out; which ones.
+- detected: a guard (pipeline/plausibility.py) refused a faulty frame or left a camera out; which ones, and at
+  which of the fault's frames first (`frames_to_detect`, 0: its first).
 - ghost points: points of the robot-free cloud farther than `GHOST_DISTANCE_M` from every point of the clean run's
-  cloud of the same frame, the most in one frame while the fault lasts (`during`) and after it (`after`).
+  cloud of the same frame, the most in one frame while the fault lasts (`during`), in those of its frames from
+  the first detected on (`once_detected`), and after it (`after`).
 - ghost points beyond dropping: after the fault, against a run whose source dropped the faulty input (the frames,
   or the camera in them): what the fault left in the state beyond the loss of that input. 0: the frames after it
   are as if it never came. (Dropping input alone leaves a few ghosts against the clean run: the background model's
@@ -249,10 +251,13 @@ def evaluate(
         dropped = _clouds_by_frame(_run(make_pipeline(), fault.drop(frames, at), params))
         dropped_trees = {i: cKDTree(points) for i, points in dropped.items()}
         guards: list[str] = []
-        failed, during, after, beyond, false_poses, last_off = 0, 0, 0, 0, 0, None
+        failed, during, once_detected, after, beyond, false_poses, last_off = 0, 0, 0, 0, 0, 0, None
+        first_detected = None
         end = at + min(fault.frames, len(frames))
         for k, (frame, result, fired) in enumerate(_run(make_pipeline(), fault.apply(frames, at), params)):
             guards += fired
+            if fired and first_detected is None and k >= at:
+                first_detected = k
             if result is None:
                 failed += 1
                 continue
@@ -263,6 +268,7 @@ def evaluate(
             false_poses += _ghosts(positions.reshape(-1, 3), clean[frame.index])
             if k < end:
                 during = max(during, ghosts)
+                once_detected = max(once_detected, ghosts) if first_detected is not None else once_detected
                 continue
             after = max(after, ghosts)
             reference = dropped.get(frame.index)
@@ -278,8 +284,10 @@ def evaluate(
             "what": fault.what,
             "detected": bool(guards),
             "guard": sorted(set(guards)),
+            "frames_to_detect": None if first_detected is None else first_detected - at,
             "frames_failed": failed,
             "ghost_points_during": during,
+            "ghost_points_once_detected": None if first_detected is None else once_detected,
             "ghost_points_after": None if lasts else after,
             "ghost_points_beyond_dropping": None if lasts else beyond,
             "frames_to_recover": None if lasts else (0 if last_off is None else last_off - end + 1),
@@ -287,7 +295,8 @@ def evaluate(
         }
         out[fault.name] = row
         log(
-            f"{fault.name}: detected {row['detected']} {row['guard']}, {failed} refused, ghost points {during} during,"
+            f"{fault.name}: detected {row['detected']} {row['guard']} at its frame {row['frames_to_detect']}, "
+            f"{failed} refused, ghost points {during} during ({row['ghost_points_once_detected']} once detected),"
             f" {row['ghost_points_after']} after ({row['ghost_points_beyond_dropping']} beyond dropping the input), "
             f"{row['frames_to_recover']} frames to recover, {false_poses} false poses"
         )
@@ -296,16 +305,23 @@ def evaluate(
 
 def fault_table(metrics: dict) -> str:
     """The report as a Markdown table, a row per fault."""
-    head = "| fault | detected | guard | refused | ghost points during | after | beyond dropping | frames to recover |"
-    rows = [head + " false poses |", "|:--|:--|:--|--:|--:|--:|--:|--:|--:|"]
+    head = "| fault | detected | guard | at frame | refused | ghost points during | once detected | after |"
+    rows = [head + " beyond dropping | frames to recover | false poses |", "|:--|:--|:--|" + "--:|" * 9]
     for name, m in metrics.items():
-        after, beyond, recover = (
+        at, detected, after, beyond, recover = (
             "-" if m[k] is None else m[k]
-            for k in ("ghost_points_after", "ghost_points_beyond_dropping", "frames_to_recover")
+            for k in (
+                "frames_to_detect",
+                "ghost_points_once_detected",
+                "ghost_points_after",
+                "ghost_points_beyond_dropping",
+                "frames_to_recover",
+            )
         )
         rows.append(
-            f"| {name} | {'yes' if m['detected'] else 'no'} | {', '.join(m['guard']) or '-'} | {m['frames_failed']} "
-            f"| {m['ghost_points_during']} | {after} | {beyond} | {recover} | {m['false_poses']} |"
+            f"| {name} | {'yes' if m['detected'] else 'no'} | {', '.join(m['guard']) or '-'} | {at} "
+            f"| {m['frames_failed']} | {m['ghost_points_during']} | {detected} | {after} | {beyond} | {recover} "
+            f"| {m['false_poses']} |"
         )
     return "\n".join(rows)
 

@@ -38,6 +38,7 @@ def run_live(
     image_branch: bool = False,
     overlap: bool = True,
     out: str | None = None,
+    rrd_part_frames: int = 0,
 ) -> int:
     """Run the live loop (see `workbench run --help` for the arguments); 0 when at least one frame went through."""
     from workbench.sinks.observer_process import ObserverProcess
@@ -78,6 +79,7 @@ def run_live(
         T_base_aux=robot_calibration.T_base_aux,
         t_max=pipeline_params.prioritisation.t_max,
         focus_base=pipeline.grizzly.T_base_grizzly[:3, 3] if pipeline.grizzly is not None else None,
+        rrd_part_frames=rrd_part_frames,
         name="rerun-sink",
         share=("viewer_url",),
         # The sink runs on the time the pipeline leaves; its queue still holds the loop to the sink's pace, so
@@ -174,7 +176,10 @@ def run_live(
         sink.close()
         if app is not None:
             app.stop()
-    print(f"recording: {rrd}")
+    if rrd_part_frames:
+        print(f"recording: {rrd.with_name(f'{rrd.stem}-*{rrd.suffix}')} (a part every {rrd_part_frames} frames)")
+    else:
+        print(f"recording: {rrd}")
     return 0 if summary.frames_ok else 1
 
 

@@ -40,6 +40,7 @@ import os
 import subprocess
 import urllib.parse
 import urllib.request
+import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -120,6 +121,7 @@ class RerunSink:
         T_base_aux: np.ndarray | None = None,
         t_max: int = PrioritisationParams().t_max,
         focus_base: np.ndarray | None = None,
+        rrd_part_frames: int = 0,
     ) -> None:
         """`grpc_port`/`web_port` 0 pick free ports. `joint_names` give the order of `Frame.q` (URDF joint names);
         `camera_names` (the rig's) get an image view each in the default layout and a colour each. `t_max` is the
@@ -128,40 +130,41 @@ class RerunSink:
 
         `T_base_aux` (4, 4), when given, is the aux pose for the whole run, logged once; otherwise each Result's
         calibrated `T_base_aux` is logged on the frames where it changes.
+
+        `rrd_part_frames` > 0 writes the recording in parts of that many frames, NAME-000.rrd, NAME-001.rrd, ...,
+        each complete in itself (its static data logged again) and all of one recording, which `rerun NAME-*.rrd`
+        opens as one. A new stream per part is what bounds the sink's memory over a long run: the Rerun SDK keeps
+        a share of what a stream has written to a file (docs/experiments/reliability.md).
         """
         if rrd_path is None and not serve:
             raise ValueError("RerunSink: nothing to log to: give rrd_path and/or serve=True")
+        if rrd_part_frames < 0 or (rrd_part_frames and (rrd_path is None or serve)):
+            raise ValueError(
+                "RerunSink: a recording in parts needs an rrd_path and no serving (a stream's gRPC server ends "
+                f"with the stream); got rrd_part_frames={rrd_part_frames}, rrd_path={rrd_path}, serve={serve}"
+            )
         self.viewer_url: str | None = None
-        self._rec = rr.RecordingStream(app_id)
+        self._app_id, self._recording_id = app_id, str(uuid.uuid4())
+        self._rec = rr.RecordingStream(app_id, recording_id=self._recording_id)
         self._rrd_path = Path(rrd_path) if rrd_path is not None else None
+        self._part_frames, self._part, self._frames_in_part = rrd_part_frames, 0, 0
         self._tmp_path: Path | None = None
         self._web: subprocess.Popen | None = None
         self._closed = False
-        self._last_T_base_aux: np.ndarray | None = None
-        self._last_T_aux_cam: dict[str, np.ndarray] = {}
-        self._last_pinhole: dict[str, tuple[np.ndarray, tuple[int, int]]] = {}
-        self._truth_contexts: set[str] = set()
-        self._grid_contexts: set[str] = set()
-        self._rocks_context = False
-        self._last_grid_pinhole: dict[str, tuple[np.ndarray, tuple[int, int]]] = {}
-        self._series: set[str] = set()
-        self._pose_series: set[str] = set()
-        self._image_branch = rerun_image.ImageBranchLogger()
         self._t_max = t_max
         self._params: PipelineParams | None = None
         self._camera_colour = {name: CAMERA_COLOURS[i % len(CAMERA_COLOURS)] for i, name in enumerate(camera_names)}
+        self._blueprint = blueprint(camera_names, focus_base)
+        self._forget_logged()
 
         sinks: list[rr.FileSink | rr.GrpcServerSink] = []
         if self._rrd_path is not None:
-            # Written under a temporary name in the same folder and renamed on close(), so a crash never leaves a
-            # half-written file under the final name (the rename is atomic on one file system).
             self._rrd_path.parent.mkdir(parents=True, exist_ok=True)
-            self._tmp_path = self._rrd_path.with_name(f".{self._rrd_path.name}.{os.getpid()}.partial")
-            sinks.append(rr.FileSink(str(self._tmp_path)))
+            sinks.append(self._file_sink())
         if serve:
             grpc_port = grpc_port or free_port(bind_ip)
             sinks.append(rr.GrpcServerSink(bind_ip=bind_ip, port=grpc_port))
-        self._rec.set_sinks(*sinks, default_blueprint=blueprint(camera_names, focus_base))
+        self._rec.set_sinks(*sinks, default_blueprint=self._blueprint)
         if serve:
             grpc_url = f"rerun+http://{bind_ip}:{grpc_port}/proxy"
             web_port = web_port or free_port(bind_ip)
@@ -176,11 +179,62 @@ class RerunSink:
             atexit.register(self._stop_web_viewer)
             self.viewer_url = f"http://{bind_ip}:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
 
-        self._rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._T_base_aux = T_base_aux
         self._fixed_aux = T_base_aux is not None
-        if T_base_aux is not None:
-            self._rec.log("world/aux", _transform(T_base_aux), static=True)
-        self._joints = self._log_robot(urdf_path, joint_names) if urdf_path is not None else []
+        self._urdf_path, self._joint_names = urdf_path, joint_names
+        self._joints = self._log_static()
+
+    def _part_path(self) -> Path:
+        """The final name of the file being written: NAME.rrd, or NAME-PART.rrd for a recording in parts."""
+        assert self._rrd_path is not None
+        if not self._part_frames:
+            return self._rrd_path
+        return self._rrd_path.with_name(f"{self._rrd_path.stem}-{self._part:03d}{self._rrd_path.suffix}")
+
+    def _file_sink(self) -> rr.FileSink:
+        # Written under a temporary name in the same folder and renamed once complete, so a crash never leaves a
+        # half-written file under the final name (the rename is atomic on one file system).
+        final = self._part_path()
+        self._tmp_path = final.with_name(f".{final.name}.{os.getpid()}.partial")
+        return rr.FileSink(str(self._tmp_path))
+
+    def _finish_file(self) -> None:
+        self._rec.flush()
+        self._rec.disconnect()
+        if self._tmp_path is not None and self._rrd_path is not None:
+            os.replace(self._tmp_path, self._part_path())
+
+    def _forget_logged(self) -> None:
+        """What was logged once per stream (contexts, pinholes, series styles), to be logged again in a new one."""
+        self._last_T_base_aux: np.ndarray | None = None
+        self._last_T_aux_cam: dict[str, np.ndarray] = {}
+        self._last_pinhole: dict[str, tuple[np.ndarray, tuple[int, int]]] = {}
+        self._truth_contexts: set[str] = set()
+        self._grid_contexts: set[str] = set()
+        self._rocks_context = False
+        self._last_grid_pinhole: dict[str, tuple[np.ndarray, tuple[int, int]]] = {}
+        self._series: set[str] = set()
+        self._pose_series: set[str] = set()
+        self._image_branch = rerun_image.ImageBranchLogger()
+
+    def _log_static(self) -> list[UrdfJoint]:
+        """The world's axes, the fixed aux pose, the robot; its joints in `Frame.q` order."""
+        self._rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        if self._T_base_aux is not None:
+            self._rec.log("world/aux", _transform(self._T_base_aux), static=True)
+        return self._log_robot(self._urdf_path, self._joint_names) if self._urdf_path is not None else []
+
+    def _next_part(self) -> None:
+        """Finish the current part and go on in a new stream of the same recording, writing the next."""
+        self._finish_file()
+        self._part, self._frames_in_part = self._part + 1, 0
+        self._rec = rr.RecordingStream(self._app_id, recording_id=self._recording_id)
+        self._rec.set_sinks(self._file_sink(), default_blueprint=self._blueprint)
+        self._forget_logged()
+        self._log_static()
+        params, self._params = self._params, None
+        if params is not None:
+            self.log_params(params)
 
     def _log_robot(self, urdf_path: Path, joint_names: Sequence[str]) -> list[UrdfJoint]:
         """Log the URDF under world/robot (static) and return its joints in `Frame.q` order."""
@@ -200,6 +254,9 @@ class RerunSink:
 
     def log_frame(self, frame: Frame, result: Result) -> None:
         """Log one step. Data problems are logged as warnings at `log`; only programming errors raise."""
+        if self._part_frames and self._frames_in_part == self._part_frames:
+            self._next_part()
+        self._frames_in_part += 1
         rec = self._rec
         rec.set_time("frame", sequence=frame.index)
         rec.set_time("capture_time", timestamp=frame.stamp)
@@ -380,9 +437,6 @@ class RerunSink:
         if self._closed:
             return
         self._closed = True
-        self._rec.flush()
-        self._rec.disconnect()
-        if self._tmp_path is not None and self._rrd_path is not None:
-            os.replace(self._tmp_path, self._rrd_path)
+        self._finish_file()
         self._stop_web_viewer()
         atexit.unregister(self._stop_web_viewer)

@@ -308,3 +308,33 @@ def test_the_logged_parts_write_the_same_recording(
     assert small_result.cloud_aux.size == 0 and small_frame.truth.cameras[0].depth_ideal_m.size == 0
     assert small_frame.truth.cameras[0].rock_ids.shape == small_result.cameras[0].filled_m.shape == (100, 160)
     assert len(small_result.cameras[0].points_aux) <= MAX_POINTS_PER_CAMERA
+
+
+def test_a_recording_in_parts_is_one_recording_each_part_complete_in_itself(tmp_path: Path, urdf_path: Path) -> None:
+    """Parts of 2 frames: 5 frames make NAME-000..002.rrd, each a valid file with the static layout and its own
+    frames, all of one recording id (so the viewer merges them)."""
+    rrd = tmp_path / "run.rrd"
+    sink = RerunSink(
+        "test_sink", rrd, urdf_path=urdf_path, joint_names=["shoulder"], camera_names=CAMERAS, rrd_part_frames=2
+    )
+    for i in range(5):
+        sink.log_frame(*make_step(i))
+    assert sorted(p.name for p in tmp_path.glob("run-*.rrd")) == ["run-000.rrd", "run-001.rrd"], "finished parts"
+    sink.close()
+    parts = sorted(tmp_path.glob("run-*.rrd"))
+    assert [p.name for p in parts] == ["run-000.rrd", "run-001.rrd", "run-002.rrd"] and not rrd.exists()
+    ids = set()
+    for part, frames in zip(parts, (2, 2, 1), strict=True):
+        verify = subprocess.run([str(RERUN_CLI), "rrd", "verify", str(part)], capture_output=True, text=True)
+        assert verify.returncode == 0, verify.stderr
+        reader = RrdReader(part)
+        ids |= {entry.recording_id for entry in reader.recordings()}
+        paths = set(reader.store().schema().entity_paths())
+        assert {"/world", "/world/robot/root", "/world/aux/left/grid/robot_mask"} <= paths, part
+        assert any(p.startswith("/world/robot/arm/visual_geometries/") for p in paths), part
+        rows = temporal_rows(part)
+        assert rows["/world/robot/joints/shoulder"] == rows["/world/aux/left/image/rgb"] == frames, part
+        assert rows["/world/aux/left"] == 1, "each part logs the extrinsics again"
+    assert len(ids) == 1, ids
+    with pytest.raises(ValueError, match="in parts needs an rrd_path and no serving"):
+        RerunSink("test_sink", rrd, serve=True, rrd_part_frames=2)
