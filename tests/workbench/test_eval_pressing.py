@@ -135,6 +135,23 @@ def _cube_rock(side: float) -> SettledRock:
     return SettledRock(1, v, faces, T, (0.5, 0.5, 0.5), 0.02, 0.3)
 
 
+def test_the_target_rock_and_the_distance_to_it_are_exact_on_a_coarse_mesh():
+    """A 30 cm cube of 12 facets: 1 cm above its top's middle lies 1 cm from its surface (the facets' centroids,
+    the old query, are 7 cm away), the normal there is up; beside a second cube the nearest rock is that one."""
+    first = _cube_rock(0.3)
+    second = _cube_rock(0.3)
+    second.T_base_rock[:3, 3] += [0.5, 0.0, 0.0]
+    truth = pressing.TruthRocks([first, second])
+    top = GRATE_CENTRE_TOP + np.array([0.0, 0.0, 0.31])
+    rock, distance, point = truth.closest(top)
+    assert rock == 0 and distance == pytest.approx(0.01, abs=1e-5)
+    np.testing.assert_allclose(point, top - [0.0, 0.0, 0.01], atol=1e-5)
+    np.testing.assert_allclose(truth.surface_normal(rock, point), [0.0, 0.0, 1.0], atol=1e-9)
+    rock, distance, _ = truth.closest(GRATE_CENTRE_TOP + np.array([0.5 + 0.17, 0.0, 0.1]))
+    assert rock == 1 and distance == pytest.approx(0.02, abs=1e-5)
+    assert pressing.TruthRocks([]).closest(top) == (-1, float("inf"), None)
+
+
 @pytest.fixture(scope="module")
 def cube_scene():
     return PressingScene([_cube_rock(0.3)], RIG.grate, CHISEL, PressingParams(duration_s=2.0))

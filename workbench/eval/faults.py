@@ -306,7 +306,7 @@ def evaluate(
 def fault_table(metrics: dict) -> str:
     """The report as a Markdown table, a row per fault."""
     head = "| fault | detected | guard | at frame | refused | ghost points during | once detected | after |"
-    rows = [head + " beyond dropping | frames to recover | false poses |", "|:--|:--|:--|" + "--:|" * 9]
+    rows = [head + " beyond dropping | frames to recover | false poses |", "|:--|:--|:--|" + "--:|" * 8]
     for name, m in metrics.items():
         at, detected, after, beyond, recover = (
             "-" if m[k] is None else m[k]

@@ -13,8 +13,8 @@ Protocol, per configuration c (scene "rocks-N", hammer parked at home, seed seed
 4. the rocks are reset to their settled poses, the chisel is placed `standoff_m` back along its (erroneous) axis
    from the (erroneous) reached position and pushed along that axis with a constant force for `duration_s`
    (`workbench.sim.pressing`);
-5. the trace is classified (`classify`). The target rock is the true rock whose mesh lies nearest the pose's
-   position; the sphere of the slip criterion is centred at the pose's position.
+5. the trace is classified (`classify`). The target rock is the true rock whose mesh surface (its exact closest
+   point) lies nearest the pose's position; the sphere of the slip criterion is centred at the pose's position.
 
 Outcomes, from a trace sampled every few ms (`classify`):
 - contact is *detected* at the first time t at which, over the window [t - detect_window_s, t], the chisel has
@@ -42,11 +42,11 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from pipeline.config import PipelineParams, PrioritisationParams
 from pipeline.frames import Result
+from pipeline.o3d import o3d
 from pipeline.prioritisation import PoseProcessor, ScoredPose, normalise, score
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
@@ -212,43 +212,46 @@ def visit_order(poses: Sequence[ScoredPose], eef_base: np.ndarray, params: Prior
 
 
 class TruthRocks:
-    """The settled rocks' meshes: which rock a pose lies on, and the true surface normal there."""
+    """The settled rocks' meshes: which rock a pose lies on, how far from its surface, and the true surface normal
+    there, all from the exact closest point on the meshes (Open3D's ray-casting scene), not from a sample of them:
+    a coarse mesh's facets are decimetres across."""
 
-    def __init__(self, rocks: Sequence, spacing_m: float = 0.01) -> None:
-        centroids, normals, areas, ids = [], [], [], []
+    def __init__(self, rocks: Sequence) -> None:
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._rock_of_geometry: dict[int, int] = {}
+        self._triangles: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # per rock: centroids, normals, areas
         for i, rock in enumerate(rocks):
-            v = rock.vertices_base()
-            a, b, c = (v[rock.triangles[:, k]] for k in range(3))
+            v = np.asarray(rock.vertices_base(), np.float64)
+            triangles = np.asarray(rock.triangles, np.int64)
+            a, b, c = (v[triangles[:, k]] for k in range(3))
             cross = np.cross(b - a, c - a)
             area = 0.5 * np.linalg.norm(cross, axis=1)
-            # Triangle centroids plus the vertices, so the nearest-surface query is fine on large triangles too.
-            centroids += [(a + b + c) / 3.0]
-            normals += [cross / np.maximum(2 * area[:, None], 1e-12)]
-            areas += [area]
-            ids += [np.full(len(area), i)]
-        self.points = np.concatenate(centroids) if centroids else np.zeros((0, 3))
-        self.normals = np.concatenate(normals) if normals else np.zeros((0, 3))
-        self.areas = np.concatenate(areas) if areas else np.zeros(0)
-        self.ids = np.concatenate(ids) if ids else np.zeros(0, np.int64)
-        self.tree = cKDTree(self.points) if len(self.points) else None
+            self._triangles.append(((a + b + c) / 3.0, cross / np.maximum(2 * area[:, None], 1e-12), area))
+            geometry = self._scene.add_triangles(
+                o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32))
+            )
+            self._rock_of_geometry[int(geometry)] = i
 
-    def nearest(self, position_base: np.ndarray) -> tuple[int, float]:
-        """(index of the rock whose surface is nearest, distance to it [m]); (-1, inf) without rocks."""
-        if self.tree is None:
-            return -1, float("inf")
-        d, k = self.tree.query(np.asarray(position_base, np.float64))
-        return int(self.ids[k]), float(d)
+    def closest(self, position_base: np.ndarray) -> tuple[int, float, np.ndarray | None]:
+        """(index of the rock whose surface is nearest, distance to it [m], the closest point (3,)); (-1, inf,
+        None) without rocks."""
+        if not self._rock_of_geometry:
+            return -1, float("inf"), None
+        query = o3d.core.Tensor(np.asarray(position_base, np.float32).reshape(1, 3))
+        answer = self._scene.compute_closest_points(query)
+        point = answer["points"].numpy()[0].astype(np.float64)
+        rock = self._rock_of_geometry[int(answer["geometry_ids"].numpy()[0])]
+        return rock, float(np.linalg.norm(point - np.asarray(position_base, np.float64))), point
 
-    def surface_normal(self, position_base: np.ndarray, rock: int, radius_m: float = 0.03) -> np.ndarray | None:
-        """(3,) area-weighted mean outward normal of `rock`'s surface within `radius_m` of its point nearest the
-        position: the face the chisel point meets, at about the point's size."""
-        if self.tree is None or rock < 0:
-            return None
-        mine = np.flatnonzero(self.ids == rock)
-        nearest = mine[np.argmin(np.linalg.norm(self.points[mine] - position_base, axis=1))]
-        near = mine[np.linalg.norm(self.points[mine] - self.points[nearest], axis=1) <= radius_m]
-        n = (self.normals[near] * self.areas[near, None]).sum(axis=0)
-        return n / np.linalg.norm(n) if np.linalg.norm(n) > 0 else None
+    def surface_normal(self, rock: int, point_base: np.ndarray, radius_m: float = 0.03) -> np.ndarray:
+        """(3,) area-weighted mean outward normal of `rock`'s facets whose centroids lie within `radius_m` of its
+        surface point `point_base` (and at least the facet nearest it): the face the chisel point meets, at about
+        the point's size."""
+        centroids, normals, areas = self._triangles[rock]
+        distance = np.linalg.norm(centroids - point_base, axis=1)
+        near = (distance <= radius_m) | (distance == distance.min())
+        n = (normals[near] * areas[near, None]).sum(axis=0)
+        return n / max(float(np.linalg.norm(n)), 1e-12)
 
 
 def fixed_poses(
@@ -282,12 +285,12 @@ def run_trials(
     records = []
     for k, scored in enumerate(ordered):
         pose = scored.pose
-        rock, distance = truth.nearest(pose.position_base)
+        rock, distance, point = truth.closest(pose.position_base)
         tip, axis = reached_pose(pose.position_base, pose.R_base_pose, dps[k], float(dpitches[k]))
         start = tip - scene.params.standoff_m * axis
         trace = scene.press(start, axis, rock)
         outcome = classify_trace(trace, pose.position_base, outcome_params)
-        normal = truth.surface_normal(pose.position_base, rock)
+        normal = None if point is None else truth.surface_normal(rock, point)
         incidence = None if normal is None else float(np.degrees(np.arccos(np.clip(-axis @ normal, -1.0, 1.0))))
         records.append(
             {
