@@ -199,7 +199,7 @@ def test_evaluate_both_generators_on_the_same_scene(new_pipeline):
     metrics = pressing.evaluate(
         ("ours:pcl", "centroid:pcl"),
         6,
-        1,
+        2,
         2,
         1000,
         new_pipeline,
@@ -216,7 +216,14 @@ def test_evaluate_both_generators_on_the_same_scene(new_pipeline):
         assert sum(m["counts"][o] for o in ("success", "post_contact_slip", "no_contact")) == m["trials"]
         assert sum(m["pct"][o] for o in ("success", "post_contact_slip", "no_contact")) == pytest.approx(100.0)
     assert centroid["mean_tilt_deg"] == pytest.approx(0.0, abs=1e-6)  # orthogonal to the grate
-    k = min(ours["trials"], centroid["trials"])  # the k-th visit of either method gets the same reaching error
-    for a, b in zip(ours["trials_detail"][:k], centroid["trials_detail"][:k], strict=True):
+    first = [[t for t in m["trials_detail"] if t["config"] == 0] for m in (ours, centroid)]
+    k = min(map(len, first))  # the k-th visit of either method in a scene gets the same reaching error
+    for a, b in zip(first[0][:k], first[1][:k], strict=True):
         assert a["reaching_error_m"] == b["reaching_error_m"] and a["pitch_error_rad"] == b["pitch_error_rad"]
     assert metrics["unavailable"] == {}
+    for m in (ours, centroid):
+        lo, hi = m["ci95_pct"]["success"]
+        assert lo <= m["pct"]["success"] <= hi
+    paired = metrics["paired"]["ours:pcl - centroid:pcl"]
+    assert paired["difference_pct"] == pytest.approx(ours["pct"]["success"] - centroid["pct"]["success"])
+    assert paired["scenes"] == 2 and paired["trials"] == [ours["trials"], centroid["trials"]]

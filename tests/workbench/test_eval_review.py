@@ -11,6 +11,7 @@ from PIL import Image
 from workbench import bench
 from workbench.eval import filters, image_segmentation, poses, pressing, review, segmentation
 from workbench.eval.report import write_report
+from workbench.eval.stats import wilson_pct
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -53,6 +54,7 @@ def pressing_method(success: float, trials: int) -> dict:
         "trials": trials,
         "counts": {k: round(v * trials / 100) for k, v in pct.items()},
         "pct": pct,
+        "ci95_pct": {k: wilson_pct(round(v * trials / 100), trials) for k, v in pct.items()},
         "poses_per_config": [trials],
         "mean_tilt_deg": 9.5,
         "mean_incidence_deg": 20.0,
@@ -100,6 +102,16 @@ REPORTS = {
     "pressing": (
         {
             "methods": {"ours:pcl+img": pressing_method(87.5, 8), "centroid:img": pressing_method(50.0, 6)},
+            "paired": {
+                "ours:pcl+img - centroid:img": {
+                    "difference_pct": 37.5,
+                    "ci95_pct": [-10.0, 80.0],
+                    "scenes": 2,
+                    "established": False,
+                    "trials_for_10_points": 361,
+                    "trials": [8, 6],
+                }
+            },
             "unavailable": {"centroid:pcl": ["pcl"]},
             "wall_s": 30.0,
         },
@@ -188,7 +200,9 @@ def test_render_tables_hold_ours_beside_the_papers(out_dir):
     assert "Generator **centroid**" in md and "| 1 | `pcl` | 1.00 ± 0.50 | – |" in md
     # Pressing: the paper's quantitative and qualitative columns, then each method.
     quant, qual = pressing.PAPER["success"]
-    assert f"| Success rate | {cell(quant)} | {cell(qual)} | 87.50 | 50.00 |" in md
+    assert f"| Success rate | {cell(quant)} | {cell(qual)} | 87.50 [53, 98] | 50.00 [19, 81] |" in md
+    assert "`ours:pcl+img - centroid:img`: success +37.5 points, 95 % [-10.0, +80.0] (bootstrap over 2 scenes), " in md
+    assert "not established; a 10-point difference at these rates needs ~361 trials per method" in md
     assert "`centroid:pcl`: not run, the pipeline has no pcl segmentation source" in md
     # Filters, bench: the paper's and the Orin's figures beside ours.
     assert f"| rocks | Box (b) | 11.25 ± 0.50 | {cell(filters.PAPER['b'][0])} | 22.50 ± 0.50 |" in md

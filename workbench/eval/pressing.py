@@ -36,7 +36,7 @@ from __future__ import annotations
 import dataclasses
 import time
 import typing
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -51,6 +51,7 @@ from pipeline.prioritisation import PoseProcessor, ScoredPose, normalise, score
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
 from workbench.eval.report import fmt
+from workbench.eval.stats import paired_difference_pct, trials_to_tell_apart, wilson_pct
 from workbench.sim.pressing import PressingParams, PressingScene, PressTrace
 from workbench.sim.source import SimSource
 from workbench.sim.world import floor_z_base
@@ -331,6 +332,7 @@ def summarise(trials: Sequence[dict], friction: float) -> dict:
         "trials": n,
         "counts": counts,
         "pct": pct,
+        "ci95_pct": {o: wilson_pct(counts[o], n) for o in OUTCOMES},
         "poses_per_config": None,
         "mean_tilt_deg": float(np.mean([t["tilt_deg"] for t in trials])) if n else None,
         "mean_incidence_deg": float(incidence.mean()) if len(incidence) else None,
@@ -411,7 +413,40 @@ def evaluate(
         summary["method"] = dataclasses.asdict(METHODS[m])
         summary["trials_detail"] = trials[m]
         out[m] = summary
-    return {"methods": out, "unavailable": unavailable, "wall_s": time.perf_counter() - t0}
+    return {
+        "methods": out,
+        "paired": paired_comparisons(trials),
+        "unavailable": unavailable,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def paired_comparisons(trials: Mapping[str, Sequence[dict]]) -> dict[str, dict]:
+    """Each of our methods against each Centroid variant on the same scenes: the success rates' difference in
+    points, its 95 % interval over scenes (`stats.paired_difference_pct`), and the trials per method a 10-point
+    difference at their rates would need to show."""
+    out = {}
+    ours = [m for m in trials if METHODS[m].generator == "surface"]
+    centroid = [m for m in trials if METHODS[m].generator == "centroid"]
+    for a in ours:
+        for b in centroid:
+            per_scene = [_successes_by_scene(trials[m]) for m in (a, b)]
+            comparison = paired_difference_pct(*per_scene)
+            if comparison is None:
+                continue
+            rates = [sum(k for k, _ in d.values()) / max(sum(n for _, n in d.values()), 1) for d in per_scene]
+            mean = sum(rates) / 2
+            comparison["trials_for_10_points"] = trials_to_tell_apart(min(mean + 0.05, 1.0), max(mean - 0.05, 0.0))
+            comparison["trials"] = [len(trials[a]), len(trials[b])]
+            out[f"{a} - {b}"] = comparison
+    return out
+
+
+def _successes_by_scene(trials: Sequence[dict]) -> dict[int, tuple[int, int]]:
+    by: dict[int, list[int]] = {}
+    for t in trials:
+        by.setdefault(t["config"], []).append(t["outcome"] == "success")
+    return {c: (sum(v), len(v)) for c, v in by.items()}
 
 
 LABELS = {
@@ -421,6 +456,10 @@ LABELS = {
     "true_no_contact": "  -> True no contact",
     "pre_contact_slip": "  -> Pre-contact slip",
 }
+
+
+def _interval(ci: tuple[float, float] | None) -> str:
+    return "-" if ci is None else f"[{ci[0]:.1f}, {ci[1]:.1f}]"
 
 
 def print_table(metrics: dict) -> None:
@@ -437,6 +476,8 @@ def print_table(metrics: dict) -> None:
         row = f"{LABELS[o]:24s}{fmt(quant, 10)}{fmt(qual, 10)}"
         row += "".join(f"{fmt(methods[n]['pct'][o], 18)}" for n in names)
         print(row)
+        ci = "".join(f"{_interval(methods[n]['ci95_pct'][o]):>18s}" for n in names)
+        print(f"{'    95 % (Wilson)':24s}{'':20s}{ci}")
     print("-" * len(header))
     extra = [
         ("trials (poses)", lambda m: f"{m['trials']:18d}"),
@@ -461,5 +502,13 @@ def print_table(metrics: dict) -> None:
         if methods
         else "no method ran"
     )
+    for pair, c in metrics.get("paired", {}).items():
+        lo, hi = c["ci95_pct"]
+        verdict = "established" if c["established"] else "not established"
+        print(
+            f"success {pair}: {c['difference_pct']:+.1f} points, 95 % [{lo:+.1f}, {hi:+.1f}] over {c['scenes']} "
+            f"scenes ({verdict}); a 10-point difference at these rates needs ~{c['trials_for_10_points']} trials "
+            f"per method, this run has {c['trials'][0]} and {c['trials'][1]}"
+        )
     for m, missing in metrics["unavailable"].items():
         print(f"{m}: not run, the pipeline has no {'/'.join(missing)} segmentation source")

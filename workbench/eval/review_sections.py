@@ -142,6 +142,13 @@ def _poses(reports: dict[str, dict], out_dir: Path) -> list[str]:
     return lines
 
 
+def _rate(method: dict, outcome: str) -> str:
+    """A rate and its 95 % interval, when the report has it (reports from before the intervals lack it)."""
+    ci = method.get("ci95_pct", {}).get(outcome)
+    rate = num(method["pct"].get(outcome))
+    return rate if ci is None else f"{rate} [{ci[0]:.0f}, {ci[1]:.0f}]"
+
+
 def _pressing(reports: dict[str, dict], out_dir: Path) -> list[str]:
     import numpy as np
 
@@ -160,7 +167,7 @@ def _pressing(reports: dict[str, dict], out_dir: Path) -> list[str]:
     for o in pressing.LABELS:  # the paper's rows: success, post-contact slip, no contact and its two kinds
         quant, qual = pressing.PAPER[o]
         label = pressing.LABELS[o].strip().replace("->", "↳")
-        rows.append([label, num(quant), num(qual), *[num(methods[n]["pct"].get(o)) for n in names]])
+        rows.append([label, num(quant), num(qual), *[_rate(methods[n], o) for n in names]])
     extra = (
         ("trials (poses)", lambda m: str(m["trials"])),
         ("poses per config", lambda m: num(float(np.mean(m["poses_per_config"] or [np.nan])))),
@@ -171,6 +178,16 @@ def _pressing(reports: dict[str, dict], out_dir: Path) -> list[str]:
     )
     rows += [[label, "", "", *[cell(methods[n]) for n in names]] for label, cell in extra]
     lines += table(["Performance metrics [%]", "paper qn.", "paper ql.", *[f"`{n}`" for n in names]], rows)
+    lines += ["Each rate with its 95 % Wilson interval. Our methods against the Centroid's on the same scenes:", ""]
+    for pair, c in metrics.get("paired", {}).items():
+        lo, hi = c["ci95_pct"]
+        lines.append(
+            f"- `{pair}`: success {c['difference_pct']:+.1f} points, 95 % [{lo:+.1f}, {hi:+.1f}] (bootstrap over "
+            f"{c['scenes']} scenes), {'established' if c['established'] else 'not established'}; a 10-point "
+            f"difference at these rates needs ~{c['trials_for_10_points']} trials per method, this run has "
+            f"{c['trials'][0]} and {c['trials'][1]}"
+        )
+    lines.append("")
     for method, missing in metrics.get("unavailable", {}).items():
         lines += [f"- `{method}`: not run, the pipeline has no {'/'.join(missing)} segmentation source", ""]
     if methods:
