@@ -104,11 +104,6 @@ class BackgroundModel:
         return None if self._background_m is None else self._background_m.shape
 
     @property
-    def background_m(self) -> np.ndarray | None:
-        """(H, W) float32 B of the last update (NaN where never observed), None before the first."""
-        return None if self._background_m is None else np.asarray(self._background_m)
-
-    @property
     def last_depth_m(self) -> np.ndarray | None:
         """(H, W) float32 the newest observation it was updated with (NaN where invalid or robot), None before."""
         return np.asarray(self._seen[-1]) if self._seen else None

@@ -527,20 +527,23 @@ class PlausibilityParams(_Section):
     """A camera whose depth is, in the median, more than this factor off its last depth used is left out (a wrong
     scale); frame to frame a scene changes far less."""
 
-    robot_model_miss_share: float = 0.03
+    robot_model_miss_share: float = 0.02
     """A camera in which more than this share of the robot model's pixels (its meshes at q, as the camera's
-    extrinsics put them) see the static scene instead is left out, and a frame all of whose cameras do is refused:
-    the robot is not where its joints and that camera say (a stuck encoder, a bumped camera). 1: not checked."""
+    extrinsics put them) see beyond the model's surface is left out, and a frame all of whose cameras do is refused:
+    the robot is not where its joints and that camera say (a stuck encoder, a bumped camera). The simulator's clean
+    runs stay under 1 % (both rigs, sweeps and strike cycles). 1: not checked."""
     robot_model_clear_frames: int = 3
     """A camera left out by the robot model's check returns once its view fits the model this many frames in a
     row."""
-    robot_model_margin_m: float = 0.03
-    """A robot-model pixel whose depth is no nearer than this to the camera's background model sees the static
-    scene (the chisel on a rock stays nearer than that over nearly all of its pixels)."""
+    robot_model_margin_at_1m_m: float = 0.02
+    """A robot-model pixel whose depth lies beyond the model's surface by more than this times the depth squared
+    [m per m^2] sees through where the model puts the arm. Stereo depth error grows with the square of the depth
+    (z^2 sigma_d / (f b)), and comes in correlated patches: 2 cm at 1 m is ~6 cm at the lab's 1.7 m, ~35 cm at the
+    pedestal's 4.2 m."""
 
     def _check(self) -> None:
         _at_least(self, 0, "joint_limit_margin_rad", "principal_point_tolerance", "depth_scale_tolerance")
-        _positive(self, "joint_speed_factor", "robot_model_margin_m")
+        _positive(self, "joint_speed_factor", "robot_model_margin_at_1m_m")
         _at_least(self, 0, "robot_model_clear_frames")
         for name in ("min_valid_depth_share", "robot_model_miss_share"):
             _expect(self, name, 0 <= getattr(self, name) <= 1, "a share in [0, 1]")

@@ -7,10 +7,10 @@ Each guard is a named condition with a rule for what happens to the frame:
   masks would be drawn in the wrong place, so nothing of the frame is used.
 - a camera is left out of the frame (its background model not updated) when what is wrong is that camera's: its
   intrinsics, an image size its K does not fit, depth that is all invalid, off in scale, or a repeat of its last.
-- the robot model's check (`robot_model_findings`) runs after the self-filter's masks, before the background model:
-  a camera that sees the static scene where the model puts the robot is left out, and a frame all of whose cameras
-  do is refused. It catches what the readings alone cannot tell from motion: an encoder stuck a few centimetres of
-  arm away from the truth, a camera bumped with its extrinsics unchanged.
+- the robot model's check (`robot_model_misses`, `RobotModelGuard`) runs after the self-filter's masks, before the
+  background model: a camera that sees through where the model puts the robot is left out, and a frame all of
+  whose cameras do is refused. It catches what the readings alone cannot tell from motion: an encoder stuck a few
+  centimetres of arm away from the truth, a camera bumped with its extrinsics unchanged.
 The references the guards compare with (the last stamp and joint angles, each camera's last depth) are those of
 frames used, so the frames after a refused one are checked as if it never came.
 """
@@ -22,11 +22,11 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
-import cv2
 import numpy as np
 
 from pipeline.config import AcquisitionParams, PlausibilityParams
 from pipeline.frames import CameraFrame, Frame
+from pipeline.o3d import o3d
 
 MIN_SCALE_SAMPLES = 200  # pixels valid in both depth maps below which the depth scale is not judged
 DEPTH_SAMPLE_STEP = 4  # the depth checks judge every 4th row and column of the stride grid (~9k pixels of 960x600)
@@ -139,28 +139,50 @@ def depth_findings(
     return []
 
 
-MIN_MODEL_SAMPLES = 50  # robot-model pixels with a known background below which the model check does not judge
-# The silhouette is eroded by this many pixels (of the cloud's grid): at its edge stereo depth mixes arm and floor.
-SILHOUETTE_EROSION_PX = 2
+MIN_MODEL_SAMPLES = 50  # robot-model pixels judged below which the model check gives no verdict
+MODEL_SAMPLE_STEP = 3  # the model check casts a ray through every 3rd row and column of the robot mask's pixels
+# A ray meeting the model's surface at more than ~70 deg from its normal grazes the arm's outline, where stereo
+# depth mixes arm and ground: such pixels are not judged.
+MIN_MODEL_INCIDENCE_COS = 0.34
 
 
 def robot_model_misses(
-    silhouette: np.ndarray, depth_m: np.ndarray, background_m: np.ndarray, params: PlausibilityParams
+    scene: o3d.t.geometry.RaycastingScene,
+    K: np.ndarray,
+    T_cam_base: np.ndarray,
+    depth_m: np.ndarray,
+    robot_mask: np.ndarray,
+    params: PlausibilityParams,
 ) -> tuple[int, int] | None:
-    """(misses, judged): of the pixels of `silhouette` (H, W) (the model's robot in a camera, on the grid of
-    `depth_m`) with a depth and a background (`background_m`, the camera's background model before this frame), how
-    many have a depth no nearer than `robot_model_margin_m` to the background: they see the static scene where the
-    model puts the robot. Where the model is right those pixels see the arm, nearer than the ground behind it,
-    whatever the scene does (dust or a falling rock in front of the arm is nearer still). None: too few to judge."""
-    if background_m.shape != depth_m.shape:
+    """(misses, judged): rays through a grid of the pixels of `robot_mask` (H, W) (the self-filter's padded mask,
+    on the grid of `depth_m` and K) are cast at the robot model's meshes (`scene`, base frame); of those that meet
+    it squarely where the camera has a depth, how many see farther than the model's surface by more than the margin
+    (`robot_model_margin_at_1m_m` times the depth squared): through where the model puts the arm. Where the model
+    is right the camera sees the arm itself, or something in front of it (dust, a falling rock). None: too few to
+    judge."""
+    rows, cols = np.nonzero(robot_mask[::MODEL_SAMPLE_STEP, ::MODEL_SAMPLE_STEP])
+    rows, cols = rows * MODEL_SAMPLE_STEP, cols * MODEL_SAMPLE_STEP
+    depth = depth_m[rows, cols]
+    seen = np.isfinite(depth)
+    rows, cols, depth = rows[seen], cols[seen], depth[seen]
+    if len(depth) < MIN_MODEL_SAMPLES:
         return None
-    kernel = np.ones((2 * SILHOUETTE_EROSION_PX + 1,) * 2, np.uint8)
-    inner = cv2.erode(silhouette.view(np.uint8), kernel).view(bool)
-    judged = inner & np.isfinite(depth_m) & np.isfinite(background_m)
+    T_base_cam = np.linalg.inv(np.asarray(T_cam_base, np.float64))
+    # Directions with a camera-frame z of 1, so that a hit's t is the model's depth along the optical axis.
+    pixels = np.stack([cols, rows, np.ones_like(cols)], axis=1).astype(np.float64)
+    directions = (pixels @ np.linalg.inv(np.asarray(K, np.float64)).T) @ T_base_cam[:3, :3].T
+    origins = np.broadcast_to(T_base_cam[:3, 3], directions.shape)
+    rays = o3d.core.Tensor(np.concatenate([origins, directions], axis=1).astype(np.float32))
+    hits = scene.cast_rays(rays)
+    model_depth = hits["t_hit"].numpy()
+    unit = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    square = np.abs(np.einsum("ij,ij->i", hits["primitive_normals"].numpy(), unit)) >= MIN_MODEL_INCIDENCE_COS
+    judged = np.isfinite(model_depth) & square
     n = int(judged.sum())
     if n < MIN_MODEL_SAMPLES:
         return None
-    return int(np.count_nonzero(depth_m[judged] > background_m[judged] - params.robot_model_margin_m)), n
+    margin_m = params.robot_model_margin_at_1m_m * model_depth[judged] ** 2
+    return int(np.count_nonzero(depth[judged] > model_depth[judged] + margin_m)), n
 
 
 class RobotModelGuard:
@@ -183,9 +205,9 @@ class RobotModelGuard:
             return Finding(
                 "robot_model",
                 name,
-                f"{name}: {100 * share:.1f} % of the robot model's pixels ({n_miss} of {n}) see the static scene: "
+                f"{name}: {100 * share:.1f} % of the robot model's pixels ({n_miss} of {n}) see beyond it: "
                 "the robot is not where its joints and this camera's extrinsics put it (a stuck or offset encoder, "
-                "a bumped camera)",
+                "a bumped camera, a calibration that is off)",
             )
         if held:
             self._to_clear[name] = held - 1

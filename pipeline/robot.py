@@ -21,6 +21,7 @@ import trimesh
 import yourdfpy
 
 from pipeline.config import ConfigError, MachineDescription, read_mapping
+from pipeline.o3d import o3d
 from pipeline.shapes import Bool, Float, Float64, checked
 
 # The 1e-5 m agreement with the URDF and gradient-based calibration both need float64.
@@ -300,7 +301,8 @@ class Robot:
         shape: tuple[int, int],
     ) -> Bool[np.ndarray, "H W"]:
         """Where the link meshes, at the poses `T_base_links`, cover an image of `shape` with intrinsics K: the
-        robot as the model says a camera sees it (triangles reaching behind the camera's near plane left out)."""
+        robot as the model says a camera sees it (triangles reaching behind the camera's near plane left out). Each
+        triangle is filled on its own: a fill of them all at once would take their overlaps for holes."""
         mask = np.zeros(shape, np.uint8)
         K = np.asarray(K, np.float64)
         for name, (vertices, triangles) in self.link_meshes().items():
@@ -308,9 +310,18 @@ class Robot:
             p_cam = vertices @ T[:3, :3].T + T[:3, 3]
             front = np.all(p_cam[triangles][..., 2] > _SILHOUETTE_NEAR_M, axis=1)
             uv = (p_cam @ K.T)[:, :2] / np.maximum(p_cam[:, 2:3], 1e-6)
-            polygons = np.rint(np.clip(uv, -1e5, 1e5) * 16).astype(np.int32)[triangles[front]]
-            cv2.fillPoly(mask, list(polygons), 1, lineType=cv2.LINE_8, shift=4)
+            for polygon in np.rint(np.clip(uv, -1e5, 1e5) * 16).astype(np.int32)[triangles[front]]:
+                cv2.fillConvexPoly(mask, polygon, 1, lineType=cv2.LINE_8, shift=4)
         return mask.view(bool)
+
+    def raycasting_scene(self, T_base_links: Mapping[str, np.ndarray]) -> o3d.t.geometry.RaycastingScene:
+        """The link meshes at the poses `T_base_links`, in the base frame, to cast camera rays at (Open3D)."""
+        scene = o3d.t.geometry.RaycastingScene()
+        for name, (vertices, triangles) in self.link_meshes().items():
+            T = np.asarray(T_base_links[name], np.float64)
+            vertices_base = (vertices @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+            scene.add_triangles(o3d.core.Tensor(vertices_base), o3d.core.Tensor(triangles.astype(np.uint32)))
+        return scene
 
     def link_meshes(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """{link name: ((V, 3) float64 vertices in the link frame, (F, 3) int32 triangles)} of every visual mesh."""

@@ -226,7 +226,7 @@ class Pipeline:
         # The robot model against what each camera sees, before any state takes the frame in.
         if params.plausibility.enabled and params.plausibility.robot_model_miss_share < 1:
             with timed("robot_model_check"):
-                findings = self._robot_model_findings(frame, views, depths, T_base_links, params.plausibility)
+                findings = self._robot_model_findings(frame, views, depths, masks, T_base_links, params.plausibility)
             if len(findings) == len(frame.cameras):
                 raise ImplausibleFrame(frame.index, findings)
             if findings:
@@ -388,23 +388,16 @@ class Pipeline:
         frame: Frame,
         views: Sequence[CameraView],
         depths: Sequence[np.ndarray],
+        masks: Sequence[np.ndarray],
         T_base_links: dict[str, np.ndarray],
         params: PlausibilityParams,
     ) -> list[Finding]:
-        """The robot model's check (`plausibility.RobotModelGuard`) of each camera, against its background model
-        before this frame."""
+        """The robot model's check (`plausibility.RobotModelGuard`) of each camera: its depth against the model's
+        meshes, inside its robot mask."""
+        scene = self.robot.raycasting_scene(T_base_links)
         findings = []
-        for (
-            camera,
-            view,
-            depth_m,
-        ) in zip(frame.cameras, views, depths, strict=True):
-            model = self.backgrounds.get(camera.name)
-            background_m = None if model is None else model.background_m
-            misses = None
-            if background_m is not None:
-                silhouette = self.robot.silhouette(T_base_links, view.K, view.T_cam_base, (view.height, view.width))
-                misses = robot_model_misses(silhouette, depth_m, background_m, params)
+        for camera, view, depth_m, mask in zip(frame.cameras, views, depths, masks, strict=True):
+            misses = robot_model_misses(scene, view.K, view.T_cam_base, depth_m, mask, params)
             finding = self.robot_model_guard.judge(camera.name, misses, params)
             findings += [finding] if finding else []
         return findings

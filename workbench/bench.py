@@ -55,7 +55,15 @@ PAPER_NODES = (
     PaperNode("pcl_initialize_zedx", (), (82.73, 89.55)),
     PaperNode(
         "pcl_preprocessing + pcl_processing",
-        ("forward_kinematics", "bilateral", "flying_pixels", "depth_self_filter", "background", "unproject"),
+        (
+            "forward_kinematics",
+            "bilateral",
+            "flying_pixels",
+            "depth_self_filter",
+            "robot_model_check",
+            "background",
+            "unproject",
+        ),
         (98.52 + 99.16, 98.27 + 98.28),
     ),
     PaperNode("pcl_collision_aware", ("workspace_filter", "sdf_self_filter_scene"), (99.32, 98.33)),

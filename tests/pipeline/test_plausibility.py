@@ -174,25 +174,33 @@ def test_a_camera_that_repeats_its_last_depth_is_left_out(sweep, clean_without_c
         np.testing.assert_array_equal(pipeline.step(frame, PARAMS).cloud_scene_aux, expected)
 
 
-def test_robot_model_misses_count_the_model_pixels_that_see_the_static_scene():
-    """Of the model's pixels (eroded at its edge) with a depth and a background, those no nearer than the margin to
-    the background see the scene through where the model puts the arm; too few judged pixels give no verdict."""
-    from pipeline.plausibility import SILHOUETTE_EROSION_PX, robot_model_misses
+def test_robot_model_misses_count_the_rays_that_see_beyond_the_model():
+    """A 1 m box's top 2 m below a camera looking down, seen through a grid of every 3rd pixel: a depth at the top
+    fits; farther than the margin (0.02 m x 2^2) misses; nearer (dust, a rock in front) fits; no depth is not
+    judged; too few judged pixels give no verdict."""
+    from pipeline.geometry import invert, make_T, rot_x
+    from pipeline.o3d import o3d
+    from pipeline.plausibility import robot_model_misses
 
+    box = o3d.geometry.TriangleMesh.create_box(1.0, 1.0, 0.2).translate([-0.5, -0.5, -0.2])  # its top at z = 0
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(box))
+    T_cam_base = invert(make_T(rot_x(np.pi), np.array([0.0, 0.0, 2.0])))
+    K = np.array([[100.0, 0.0, 31.5], [0.0, 100.0, 31.5], [0.0, 0.0, 1.0]])  # the top spans pixels 7..56
     params = PlausibilityParams()
-    silhouette = np.zeros((40, 40), bool)
-    silhouette[5:25, 5:25] = True  # 20 x 20, 16 x 16 = 256 inside its eroded edge
-    background_m = np.full((40, 40), 2.0, np.float32)
-    depth_m = np.full((40, 40), 1.5, np.float32)  # the arm, 0.5 m above the ground
-    inner = slice(5 + SILHOUETTE_EROSION_PX, 25 - SILHOUETTE_EROSION_PX)
-    assert robot_model_misses(silhouette, depth_m, background_m, params) == (0, 256)
-    depth_m[inner, 7:11] = 2.0 - 0.5 * params.robot_model_margin_m  # ground seen where the model says arm
-    depth_m[inner, 11] = np.nan  # no depth: not judged
-    assert robot_model_misses(silhouette, depth_m, background_m, params) == (64, 240)
-    depth_m[:, :] = 2.0 - 2 * params.robot_model_margin_m  # nearer than the margin: still the arm
-    assert robot_model_misses(silhouette, depth_m, background_m, params) == (0, 256)
-    background_m[:, :] = np.nan  # the ground behind never seen
-    assert robot_model_misses(silhouette, depth_m, background_m, params) is None
+    margin = params.robot_model_margin_at_1m_m * 2.0**2
+    mask = np.ones((64, 64), bool)
+    depth_m = np.full((64, 64), 2.0, np.float32)
+    assert robot_model_misses(scene, K, T_cam_base, depth_m, mask, params) == (0, 16 * 16)
+    depth_m[:, :20] = 2.0 + 1.5 * margin  # sample columns 9, 12, 15, 18 see beyond the top
+    depth_m[:, 20:24] = np.nan  # column 21 has no depth
+    depth_m[:, 40:] = 1.5  # something in front of the arm
+    assert robot_model_misses(scene, K, T_cam_base, depth_m, mask, params) == (4 * 16, 15 * 16)
+    depth_m[:, :20] = 2.0 + 0.5 * margin  # within the margin
+    assert robot_model_misses(scene, K, T_cam_base, depth_m, mask, params) == (0, 15 * 16)
+    mask[:, :] = False
+    mask[30:36, 30:36] = True  # 4 sample pixels
+    assert robot_model_misses(scene, K, T_cam_base, depth_m, mask, params) is None
 
 
 def test_a_camera_left_out_by_the_robot_model_returns_after_fitting_it_frames_in_a_row():
@@ -201,7 +209,7 @@ def test_a_camera_left_out_by_the_robot_model_returns_after_fitting_it_frames_in
     params = PlausibilityParams(robot_model_clear_frames=2)
     guard = RobotModelGuard()
     assert guard.judge("c", (0, 500), params) is None
-    assert "see the static scene" in guard.judge("c", (100, 500), params).message
+    assert "see beyond it" in guard.judge("c", (100, 500), params).message
     held = [guard.judge("c", misses, params) for misses in ((0, 500), None, (0, 500))]
     assert [f is not None for f in held] == [True, True, True]  # no verdict does not count as fitting
     assert "held out" in held[0].message and "1 more frames" in held[2].message
@@ -211,7 +219,7 @@ def test_a_camera_left_out_by_the_robot_model_returns_after_fitting_it_frames_in
 
 def test_a_camera_whose_extrinsics_moved_is_left_out_by_the_robot_model(sweep):
     """The second camera turned by 4 deg with its extrinsics not updated (a bumped camera): the model's arm lands
-    beside the arm in its image, which it then sees through to the ground. It is left out, the other camera never."""
+    beside the arm in its image, where it sees the ground beyond. It is left out, the other camera never."""
     from pipeline.geometry import make_T, rot_x
 
     source, frames = sweep
@@ -229,8 +237,7 @@ def test_a_camera_whose_extrinsics_moved_is_left_out_by_the_robot_model(sweep):
 
 def test_a_joint_reading_off_within_the_padding_is_caught_by_the_robot_model(sweep):
     """The arm's encoder 0.15 rad off its truth from frame 3 on: the padded masks still hide the arm, but a camera
-    that has seen the ground behind the arm sees it where the model's arm is, and is left out (a camera that has not
-    gives no verdict; one where every camera does so refuses the frame)."""
+    sees beyond where the model's arm is and is left out, and a frame every camera of which does so is refused."""
     source, frames = sweep
     pipeline = _pipeline(source)
     caught = []

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -173,3 +174,31 @@ def test_package_mesh_paths_resolve(tmp_path: Path) -> None:
     vertices, _ = robot.link_meshes()["root"]
     np.testing.assert_allclose(vertices.min(axis=0), [0.0, -1.0, -1.0], atol=1e-6)
     np.testing.assert_allclose(robot.joint_limits, [[-np.inf, np.inf]])
+
+
+def test_the_silhouette_is_where_camera_rays_meet_the_meshes(robot: Robot, rig) -> None:
+    """The meshes filled triangle by triangle cover the pixels whose rays meet them (Open3D ray casting), but for
+    the outline's pixels: no holes where triangles overlap (a fill of them all at once would make those holes)."""
+    from pipeline.geometry import invert
+    from pipeline.o3d import o3d
+
+    camera = rig.cameras[0]
+    K = np.asarray(camera.K, np.float64).copy()
+    K[:2] /= 4  # a quarter-size image: a few thousand pixels on the arm
+    h, w = camera.height_px // 4, camera.width_px // 4
+    T_base_links = robot.link_poses(np.array([0.3, 0.2, -0.6, 0.1]))
+    T_cam_base = invert(rig.T_base_aux @ camera.T_aux_cam)
+    silhouette = robot.silhouette(T_base_links, K, T_cam_base, (h, w))
+    v, u = np.mgrid[0:h, 0:w]
+    directions = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(K).T
+    T_base_cam = invert(T_cam_base)
+    rays = np.concatenate([np.broadcast_to(T_base_cam[:3, 3], directions.shape), directions @ T_base_cam[:3, :3].T], 1)
+    hit = np.isfinite(
+        robot.raycasting_scene(T_base_links).cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+    )
+    hit = hit.reshape(h, w)
+    assert hit.sum() > 1000
+    differ = silhouette != hit
+    outline = hit ^ cv2.erode(hit.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    outline |= cv2.dilate(hit.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~hit
+    assert not (differ & ~outline).any(), int((differ & ~outline).sum())
