@@ -324,6 +324,7 @@ def run_loop(
         n_done = summary.frames_ok + summary.frames_failed
         if n_done % RESOURCE_SAMPLE_FRAMES == 1 and (sample := process_tree_resources()) is not None:
             summary.resources.append((n_done, *sample))
+            log.info("frame %d: memory %.0f MB, %d open files (this process and its children)", frame.index, *sample)
         if progress_every_s > 0 and t_done - progress[0] >= progress_every_s:
             n_done = summary.frames_ok + summary.frames_failed
             rate = (n_done - progress[1]) / (t_done - progress[0])
