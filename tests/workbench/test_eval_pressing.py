@@ -135,6 +135,32 @@ def _cube_rock(side: float) -> SettledRock:
     return SettledRock(1, v, faces, T, (0.5, 0.5, 0.5), 0.02, 0.3)
 
 
+def test_each_failure_gets_the_first_cause_that_holds():
+    params, reaching = pressing.OutcomeParams(), pressing.ReachingParams()
+    base = {
+        "outcome": "post_contact_slip",
+        "pose_to_rock_m": 0.005,
+        "first_touch": "target",
+        "max_target_displacement_m": 0.001,
+        "incidence_deg": 10.0,
+        "reaching_error_m": 0.01,
+        "pitch_error_rad": 0.0,
+    }
+
+    def cause(**changes):
+        return pressing.failure_cause(base | changes, params, 26.6, reaching)
+
+    assert cause(outcome="success") is None
+    assert cause() == "unexplained"
+    assert cause(reaching_error_m=0.07) == "reach error"
+    assert cause(pitch_error_rad=-0.07) == "reach error"
+    assert cause(incidence_deg=40.0, reaching_error_m=0.07) == "slid off a steep face"
+    assert cause(max_target_displacement_m=0.05, incidence_deg=40.0) == "rock toppled or slid"
+    assert cause(first_touch="other", max_target_displacement_m=0.05) == "struck something else first"
+    assert cause(pose_to_rock_m=0.05, first_touch="other") == "pose not on any rock"
+    assert cause(outcome="true_no_contact", first_touch=None) == "unexplained"
+
+
 def test_the_target_rock_and_the_distance_to_it_are_exact_on_a_coarse_mesh():
     """A 30 cm cube of 12 facets: 1 cm above its top's middle lies 1 cm from its surface (the facets' centroids,
     the old query, are 7 cm away), the normal there is up; beside a second cube the nearest rock is that one."""
@@ -222,6 +248,10 @@ def test_evaluate_both_generators_on_the_same_scene(new_pipeline):
         assert a["reaching_error_m"] == b["reaching_error_m"] and a["pitch_error_rad"] == b["pitch_error_rad"]
     assert metrics["unavailable"] == {}
     for m in (ours, centroid):
+        failed = [t for t in m["trials_detail"] if t["outcome"] != "success"]
+        assert sum(m["failures_by_cause"].values()) == len(failed) and all(t["cause"] for t in failed)
+        touched = [t for t in m["trials_detail"] if t["first_touch"] is not None]
+        assert all(len(t["first_touch_base"]) == 3 for t in touched) and touched
         lo, hi = m["ci95_pct"]["success"]
         assert lo <= m["pct"]["success"] <= hi
     paired = metrics["paired"]["ours:pcl - centroid:pcl"]

@@ -28,8 +28,12 @@ def test_the_paired_difference_resamples_scenes_and_says_when_it_is_established(
     assert same["difference_pct"] == 0.0 and not same["established"]
     few = {0: (3, 6), 1: (6, 6)}
     assert paired_difference_pct(few, {0: (4, 6)}) is None  # one shared scene: no interval
-    noisy = paired_difference_pct(few, {0: (6, 6), 1: (3, 6)})
-    assert noisy["ci95_pct"][0] < 0 < noisy["ci95_pct"][1] and not noisy["established"]
+    two = paired_difference_pct(few, {0: (6, 6), 1: (6, 6)})
+    assert two["difference_pct"] == -25.0 and two["established"] is None  # 2 scenes: no verdict
+    mixed = {s: ((6, 6) if s % 2 else (3, 6)) for s in range(20)}
+    flipped = {s: ((3, 6) if s % 2 else (6, 6)) for s in range(20)}
+    noisy = paired_difference_pct(mixed, flipped)
+    assert noisy["ci95_pct"][0] < 0 < noisy["ci95_pct"][1] and noisy["established"] is False
 
 
 def test_trials_to_tell_ten_points_apart():

@@ -113,6 +113,41 @@ class OutcomeParams:
     """Contact is detected after the chisel has stalled on the target rock this long [s]."""
     still_speed_m_s: float = 0.02
     """Tip speed below which the chisel counts as stalled [m/s] (a tenth of the unloaded chisel's speed)."""
+    off_rock_m: float = 0.03
+    """A failed pose farther than this from every rock's surface was not on a rock (on the grate, on a ghost) [m]."""
+    rock_moved_m: float = 0.02
+    """A failed trial whose target rock's centre moved more than this toppled or slid the rock [m]."""
+
+
+FAILURE_CAUSES = (
+    "pose not on any rock",
+    "struck something else first",
+    "rock toppled or slid",
+    "slid off a steep face",
+    "reach error",
+    "unexplained",
+)
+
+
+def failure_cause(trial: dict, params: OutcomeParams, friction_deg: float, reaching: ReachingParams) -> str | None:
+    """Why a trial failed, the first cause that holds, in the order of `FAILURE_CAUSES`; None for a success.
+    `trial` is a record of `run_trials`."""
+    if trial["outcome"] == "success":
+        return None
+    if trial["pose_to_rock_m"] > params.off_rock_m:
+        return FAILURE_CAUSES[0]
+    if trial["first_touch"] not in (None, "target"):
+        return FAILURE_CAUSES[1]
+    if trial["max_target_displacement_m"] > params.rock_moved_m:
+        return FAILURE_CAUSES[2]
+    if trial["incidence_deg"] is not None and trial["incidence_deg"] > friction_deg:
+        return FAILURE_CAUSES[3]
+    near_limit = 0.75  # an error this close to the acceptance limit puts the chisel beside the pose's face
+    if trial["reaching_error_m"] > near_limit * reaching.position_max_m or abs(trial["pitch_error_rad"]) > (
+        near_limit * reaching.pitch_max_rad
+    ):
+        return FAILURE_CAUSES[4]
+    return FAILURE_CAUSES[5]
 
 
 @dataclass(frozen=True)
@@ -293,6 +328,9 @@ def run_trials(
         outcome = classify_trace(trace, pose.position_base, outcome_params)
         normal = None if point is None else truth.surface_normal(rock, point)
         incidence = None if normal is None else float(np.degrees(np.arccos(np.clip(-axis @ normal, -1.0, 1.0))))
+        touching = np.flatnonzero(trace.target_contact | trace.other_contact)
+        first = int(touching[0]) if len(touching) else None
+        first_touch = None if first is None else ("target" if trace.target_contact[first] else "other")
         records.append(
             {
                 "visit": k,
@@ -310,6 +348,8 @@ def run_trials(
                 "max_distance_after_detection_m": outcome.max_distance_after_detection_m,
                 "max_target_displacement_m": float(trace.target_displacement_m.max()),
                 "touched_other": bool(trace.other_contact.any()),
+                "first_touch": first_touch,
+                "first_touch_base": None if first is None else trace.tip_base[first].tolist(),
                 "start_penetration_m": trace.start_penetration_m,
             }
         )
@@ -342,6 +382,7 @@ def summarise(trials: Sequence[dict], friction: float) -> dict:
         "friction_angle_deg": friction_deg,
         "mean_incidence_deg_by_outcome": by_outcome,
         "mean_pose_to_rock_m": float(np.mean([t["pose_to_rock_m"] for t in trials])) if n else None,
+        "failures_by_cause": {c: sum(t.get("cause") == c for t in trials) for c in FAILURE_CAUSES},
         "started_penetrating": sum(t["start_penetration_m"] > 1e-3 for t in trials),
     }
 
@@ -381,6 +422,7 @@ def evaluate(
         )
         for m in available
     }
+    friction_deg = float(np.degrees(np.arctan(pressing.friction)))
     trials: dict[str, list[dict]] = {m: [] for m in available}
     poses_per_config: dict[str, list[int]] = {m: [] for m in available}
     bar = tqdm(total=configs, desc="pressing", unit="config", disable=not progress)
@@ -399,7 +441,7 @@ def evaluate(
             order = visit_order(poses, eef, params.prioritisation)
             records = run_trials(scene, truth, order, errors, outcome)
             for r in records:
-                r.update(config=c, seed=seed)
+                r.update(config=c, seed=seed, cause=failure_cause(r, outcome, friction_deg, reaching))
             trials[m] += records
             poses_per_config[m].append(len(poses))
         done = {m: sum(t["outcome"] == "success" for t in trials[m]) for m in available}
@@ -502,9 +544,14 @@ def print_table(metrics: dict) -> None:
         if methods
         else "no method ran"
     )
+    for name in names:
+        causes = {c: k for c, k in methods[name].get("failures_by_cause", {}).items() if k}
+        print(f"{name} failures by cause: " + (", ".join(f"{c} {k}" for c, k in causes.items()) or "none"))
     for pair, c in metrics.get("paired", {}).items():
         lo, hi = c["ci95_pct"]
-        verdict = "established" if c["established"] else "not established"
+        verdict = {True: "established", False: "not established", None: "too few scenes for a verdict"}[
+            c["established"]
+        ]
         print(
             f"success {pair}: {c['difference_pct']:+.1f} points, 95 % [{lo:+.1f}, {hi:+.1f}] over {c['scenes']} "
             f"scenes ({verdict}); a 10-point difference at these rates needs ~{c['trials_for_10_points']} trials "

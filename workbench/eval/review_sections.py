@@ -142,6 +142,9 @@ def _poses(reports: dict[str, dict], out_dir: Path) -> list[str]:
     return lines
 
 
+VERDICTS = {True: "established", False: "not established", None: "too few scenes for a verdict"}
+
+
 def _rate(method: dict, outcome: str) -> str:
     """A rate and its 95 % interval, when the report has it (reports from before the intervals lack it)."""
     ci = method.get("ci95_pct", {}).get(outcome)
@@ -183,7 +186,7 @@ def _pressing(reports: dict[str, dict], out_dir: Path) -> list[str]:
         lo, hi = c["ci95_pct"]
         lines.append(
             f"- `{pair}`: success {c['difference_pct']:+.1f} points, 95 % [{lo:+.1f}, {hi:+.1f}] (bootstrap over "
-            f"{c['scenes']} scenes), {'established' if c['established'] else 'not established'}; a 10-point "
+            f"{c['scenes']} scenes), {VERDICTS[c['established']]}; a 10-point "
             f"difference at these rates needs ~{c['trials_for_10_points']} trials per method, this run has "
             f"{c['trials'][0]} and {c['trials'][1]}"
         )

@@ -10,6 +10,9 @@ import numpy as np
 from scipy import stats
 
 CONFIDENCE = 0.95
+# Below this many scenes a bootstrap over scenes has too few distinct resamples for its interval to be trusted
+# (2 scenes give 3): the difference is reported, its verdict is not.
+MIN_SCENES_FOR_VERDICT = 10
 
 
 def wilson_pct(successes: int, trials: int) -> tuple[float, float] | None:
@@ -27,7 +30,8 @@ def paired_difference_pct(
     """Method a's pooled rate minus method b's, both tried on the same scenes: `a[scene] = (successes, trials)`.
     The 95 % interval resamples whole scenes (a bootstrap over scenes, percentile), which keeps what a scene does to
     both methods together: the methods' trials differ in number and pose, so they cannot be paired one by one.
-    None with fewer than two shared scenes with trials."""
+    `established`: the interval excludes 0 (None below `MIN_SCENES_FOR_VERDICT` scenes). None with fewer than two
+    shared scenes with trials."""
     scenes = sorted(s for s in set(a) & set(b) if a[s][1] > 0 and b[s][1] > 0)
     if len(scenes) < 2:
         return None
@@ -44,7 +48,7 @@ def paired_difference_pct(
         "difference_pct": float(difference(counts)),
         "ci95_pct": [float(lo), float(hi)],
         "scenes": len(scenes),
-        "established": bool(lo > 0 or hi < 0),
+        "established": bool(lo > 0 or hi < 0) if len(scenes) >= MIN_SCENES_FOR_VERDICT else None,
     }
 
 
