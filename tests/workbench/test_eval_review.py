@@ -64,7 +64,11 @@ def pressing_method(success: float, trials: int) -> dict:
         "mean_pose_to_rock_m": 0.0123,
         "started_penetrating": 0,
         "method": {"generator": "surface", "sources": ["pcl", "img"]},
-        "trials_detail": [],
+        "trials_detail": [
+            {"outcome": "success", "incidence_deg": 12.0},
+            {"outcome": "post_contact_slip", "incidence_deg": 31.0},
+            {"outcome": "true_no_contact", "incidence_deg": None},
+        ],
     }
 
 
@@ -221,7 +225,13 @@ def test_render_tables_hold_ours_beside_the_papers(out_dir):
 
 def test_render_plots_are_linked_valid_pngs(out_dir):
     md = review.render(out_dir).read_text()
-    for name in ("segmentation_counts.png", "poses.png", "pressing_outcomes.png", "bench_stages.png"):
+    for name in (
+        "segmentation_counts.png",
+        "poses.png",
+        "pressing_outcomes.png",
+        "pressing_incidence.png",
+        "bench_stages.png",
+    ):
         assert f"]({name})" in md
         data = (out_dir / name).read_bytes()
         assert data.startswith(PNG_MAGIC)

@@ -7,6 +7,8 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
+import numpy as np
+
 from workbench.files import write_bytes_atomic
 
 
@@ -141,6 +143,29 @@ def plot_pressing(methods: dict, paper: dict, labels: dict[str, str], path: Path
             bottom += value
     ax.set_xticks(range(len(bars)), [b[0] for b in bars], fontsize=8)
     ax.set(ylabel="share of trials [%]", title="Pressing outcomes per method", ylim=(0, 100))
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    return _save(fig, path)
+
+
+def plot_incidence(methods: dict, friction_deg: float, labels: dict[str, str], path: Path) -> str:
+    """Each trial's incidence on the true surface against its outcome, a row per method, the friction angle drawn:
+    whether the failures are the steep faces, as the paper's argument for surface poses says."""
+    fig = _figure(8.0, 0.8 * len(methods) + 1.6)
+    ax = fig.add_subplot()
+    shown: set[str] = set()
+    for row, m in enumerate(methods.values()):
+        for outcome in SPLIT_OUTCOMES:
+            angles = [t["incidence_deg"] for t in m.get("trials_detail", []) if t["outcome"] == outcome]
+            angles = [a for a in angles if a is not None]
+            if not angles:
+                continue
+            jitter = 0.25 * (np.arange(len(angles)) % 5 - 2) / 2  # spread equal angles across the row
+            label = None if outcome in shown else labels[outcome].replace("->", "").replace(" rate", "").strip()
+            ax.scatter(angles, row + jitter, s=14, color=OUTCOME_COLOURS[outcome], label=label, alpha=0.8)
+            shown.add(outcome)
+    ax.axvline(friction_deg, color="black", linestyle="--", linewidth=1, label=f"friction angle {friction_deg:.1f} deg")
+    ax.set_yticks(range(len(methods)), list(methods), fontsize=8)
+    ax.set(xlabel="incidence on the true surface [deg]", title="Outcome against incidence, per trial")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     return _save(fig, path)
 

@@ -6,7 +6,14 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from workbench.eval.review_plots import plot_counts, plot_poses, plot_pressing, plot_stages, rock_counts
+from workbench.eval.review_plots import (
+    plot_counts,
+    plot_incidence,
+    plot_poses,
+    plot_pressing,
+    plot_stages,
+    rock_counts,
+)
 
 
 def num(value: float | None, digits: int = 2) -> str:
@@ -196,6 +203,9 @@ def _pressing(reports: dict[str, dict], out_dir: Path) -> list[str]:
     if methods:
         plot = plot_pressing(methods, pressing.PAPER, pressing.LABELS, out_dir / "pressing_outcomes.png")
         lines.append(f"![pressing outcomes per method]({plot})")
+        friction_deg = next(iter(methods.values()))["friction_angle_deg"]
+        plot = plot_incidence(methods, friction_deg, pressing.LABELS, out_dir / "pressing_incidence.png")
+        lines += ["", f"![outcome against incidence per trial]({plot})"]
     return lines
 
 
