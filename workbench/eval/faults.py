@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 from pipeline.config import PipelineParams, to_dict
 from pipeline.frames import CameraFrame, Frame, Result
 from pipeline.geometry import make_T, rot_z
-from pipeline.plausibility import ImplausibleFrame
+from pipeline.plausibility import ImplausibleFrame, without_cameras
 from pipeline.runner import Pipeline
 from workbench.pipelines import resolve_rig
 from workbench.sources import SourceArgs
@@ -127,8 +127,7 @@ def _drop_frames(n: int) -> Callable[[list[Frame], int], list[Frame]]:
 
 
 def _without_second_camera(frame: Frame) -> Frame:
-    """The frame with its first camera only (its truth too, which follows the cameras)."""
-    return dataclasses.replace(frame, cameras=frame.cameras[:1], truth=None)
+    return without_cameras(frame, {frame.cameras[1].name})
 
 
 def _drop_camera(n: int, first: int = 0) -> Callable[[list[Frame], int], list[Frame]]:
@@ -268,7 +267,8 @@ def evaluate(
             false_poses += _ghosts(positions.reshape(-1, 3), clean[frame.index])
             if k < end:
                 during = max(during, ghosts)
-                once_detected = max(once_detected, ghosts) if first_detected is not None else once_detected
+                if first_detected is not None:
+                    once_detected = max(once_detected, ghosts)
                 continue
             after = max(after, ghosts)
             reference = dropped.get(frame.index)

@@ -51,7 +51,7 @@ from pipeline.prioritisation import PoseProcessor, ScoredPose, normalise, score
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
 from workbench.eval.report import fmt
-from workbench.eval.stats import paired_difference_pct, trials_to_tell_apart, wilson_pct
+from workbench.eval.stats import VERDICTS, paired_difference_pct, trials_to_tell_apart, wilson_pct
 from workbench.sim.pressing import PressingParams, PressingScene, PressTrace
 from workbench.sim.source import SimSource
 from workbench.sim.world import floor_z_base
@@ -472,12 +472,10 @@ def paired_comparisons(trials: Mapping[str, Sequence[dict]]) -> dict[str, dict]:
     centroid = [m for m in trials if METHODS[m].generator == "centroid"]
     for a in ours:
         for b in centroid:
-            per_scene = [_successes_by_scene(trials[m]) for m in (a, b)]
-            comparison = paired_difference_pct(*per_scene)
+            comparison = paired_difference_pct(*(_successes_by_scene(trials[m]) for m in (a, b)))
             if comparison is None:
                 continue
-            rates = [sum(k for k, _ in d.values()) / max(sum(n for _, n in d.values()), 1) for d in per_scene]
-            mean = sum(rates) / 2
+            mean = sum(comparison["rates_pct"]) / 200.0
             comparison["trials_for_10_points"] = trials_to_tell_apart(min(mean + 0.05, 1.0), max(mean - 0.05, 0.0))
             comparison["trials"] = [len(trials[a]), len(trials[b])]
             out[f"{a} - {b}"] = comparison
@@ -549,9 +547,7 @@ def print_table(metrics: dict) -> None:
         print(f"{name} failures by cause: " + (", ".join(f"{c} {k}" for c, k in causes.items()) or "none"))
     for pair, c in metrics.get("paired", {}).items():
         lo, hi = c["ci95_pct"]
-        verdict = {True: "established", False: "not established", None: "too few scenes for a verdict"}[
-            c["established"]
-        ]
+        verdict = VERDICTS[c["established"]]
         print(
             f"success {pair}: {c['difference_pct']:+.1f} points, 95 % [{lo:+.1f}, {hi:+.1f}] over {c['scenes']} "
             f"scenes ({verdict}); a 10-point difference at these rates needs ~{c['trials_for_10_points']} trials "

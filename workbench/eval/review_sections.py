@@ -14,6 +14,7 @@ from workbench.eval.review_plots import (
     plot_stages,
     rock_counts,
 )
+from workbench.eval.stats import VERDICTS
 
 
 def num(value: float | None, digits: int = 2) -> str:
@@ -147,9 +148,6 @@ def _poses(reports: dict[str, dict], out_dir: Path) -> list[str]:
         lines += table([*header, "poses"], rows, left=2)
     lines.append(f"![pose count and pitch vs rocks]({plot_poses(by_generator, poses.PAPER, out_dir / 'poses.png')})")
     return lines
-
-
-VERDICTS = {True: "established", False: "not established", None: "too few scenes for a verdict"}
 
 
 def _rate(method: dict, outcome: str) -> str:

@@ -30,8 +30,8 @@ def paired_difference_pct(
     """Method a's pooled rate minus method b's, both tried on the same scenes: `a[scene] = (successes, trials)`.
     The 95 % interval resamples whole scenes (a bootstrap over scenes, percentile), which keeps what a scene does to
     both methods together: the methods' trials differ in number and pose, so they cannot be paired one by one.
-    `established`: the interval excludes 0 (None below `MIN_SCENES_FOR_VERDICT` scenes). None with fewer than two
-    shared scenes with trials."""
+    `rates_pct`: the two pooled rates over those scenes; `established`: the interval excludes 0 (None below
+    `MIN_SCENES_FOR_VERDICT` scenes). None with fewer than two shared scenes with trials."""
     scenes = sorted(s for s in set(a) & set(b) if a[s][1] > 0 and b[s][1] > 0)
     if len(scenes) < 2:
         return None
@@ -44,12 +44,18 @@ def paired_difference_pct(
     rng = np.random.default_rng(seed)
     draws = difference(counts[rng.integers(0, len(scenes), (resamples, len(scenes)))])
     lo, hi = np.percentile(draws, [50 * (1 - CONFIDENCE), 50 * (1 + CONFIDENCE)])
+    total = counts.sum(axis=0)
     return {
+        "rates_pct": [100.0 * total[0] / total[1], 100.0 * total[2] / total[3]],
         "difference_pct": float(difference(counts)),
         "ci95_pct": [float(lo), float(hi)],
         "scenes": len(scenes),
         "established": bool(lo > 0 or hi < 0) if len(scenes) >= MIN_SCENES_FOR_VERDICT else None,
     }
+
+
+VERDICTS = {True: "established", False: "not established", None: "too few scenes for a verdict"}
+"""How a comparison's `established` reads."""
 
 
 def trials_to_tell_apart(rate_a: float, rate_b: float, alpha: float = 0.05, power: float = 0.8) -> int | None:

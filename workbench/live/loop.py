@@ -326,7 +326,6 @@ def run_loop(
             summary.resources.append((n_done, *sample))
             log.info("frame %d: memory %.0f MB, %d open files (this process and its children)", frame.index, *sample)
         if progress_every_s > 0 and t_done - progress[0] >= progress_every_s:
-            n_done = summary.frames_ok + summary.frames_failed
             rate = (n_done - progress[1]) / (t_done - progress[0])
             log.info("frame %d: %d ok, %d failed, %.1f Hz over the last %.0f s", frame.index, summary.frames_ok,
                      summary.frames_failed, rate, t_done - progress[0])  # fmt: skip
