@@ -165,7 +165,7 @@ def load_instance_model(
     path: str | Path = "", num_threads: int | None = None, runtime: str = "onnxruntime"
 ) -> InstanceModel:
     """ "" = the shipped RockNet weights; a .onnx file = an RTMDet-Ins export (onnxruntime); else RockNet weights,
-    run by `runtime` ("onnxruntime" or "torch")."""
+    run by `runtime` ("onnxruntime", "onnxruntime-int8" or "torch")."""
     path = Path(path) if str(path) else DEFAULT_WEIGHTS
     if not path.exists():
         raise FileNotFoundError(f"image_segmentation.model: {path} does not exist")
@@ -223,16 +223,29 @@ def model_input_size(model: InstanceModel, params: ImageSegmentationParams) -> i
     return params.input_size or model.input_size or PAPER_INPUT_SIZE
 
 
-def infer_masks(frame: Frame, model: InstanceModel, params: ImageSegmentationParams) -> MaskSet:
-    """Steps 1-2 for every camera of `frame` in one batch (an RGB-D model also gets each camera's sensor depth, which
-    is registered to its RGB)."""
-    t0 = time.perf_counter()
+def model_inputs(
+    frame: Frame, model: InstanceModel, params: ImageSegmentationParams
+) -> tuple[list[Letterbox], np.ndarray, np.ndarray | None]:
+    """Step 1 for every camera of `frame`: each ROI's letterbox, the (B, S, S, 3) uint8 inputs and, for an RGB-D
+    model, the (B, S, S) sensor depth letterboxed like them (it is registered to the RGB), else None."""
     size = model_input_size(model, params)
     boxes = [Letterbox.fit(params.roi(c.name), c.rgb.shape, size) for c in frame.cameras]
     inputs = np.stack([b.crop(c.rgb) for b, c in zip(boxes, frame.cameras, strict=True)])
+    if not model.uses_depth:
+        return boxes, inputs, None
+    return (
+        boxes,
+        inputs,
+        np.stack([b.crop_nearest(c.depth_m, np.nan) for b, c in zip(boxes, frame.cameras, strict=True)]),
+    )
+
+
+def infer_masks(frame: Frame, model: InstanceModel, params: ImageSegmentationParams) -> MaskSet:
+    """Steps 1-2 for every camera of `frame` in one batch."""
+    t0 = time.perf_counter()
+    boxes, inputs, depth_m = model_inputs(frame, model, params)
     threshold = model.confidence_threshold if params.confidence_threshold is None else params.confidence_threshold
-    if model.uses_depth:
-        depth_m = np.stack([b.crop_nearest(c.depth_m, np.nan) for b, c in zip(boxes, frame.cameras, strict=True)])
+    if depth_m is not None:
         predicted = model.predict(inputs, threshold, params.mask_threshold, depth_m=depth_m)
     else:
         predicted = model.predict(inputs, threshold, params.mask_threshold)

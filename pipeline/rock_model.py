@@ -62,6 +62,8 @@ DEPTH_MEAN_M = 2.9
 DEPTH_STD_M = 0.5
 DEPTH_CLIP = 4.0  # normalised depth is clipped to +-this (flying pixels, far background)
 ONNX_CACHE_DIR = Path(__file__).resolve().parents[1] / ".cache" / "onnx"  # beside JAX's compiled kernels
+INT8_WEIGHTS_KEY = "weights_sha256"  # an int8 graph's metadata entry naming the weights it was quantised from
+Runtime = Literal["onnxruntime", "onnxruntime-int8", "torch"]
 
 
 @dataclass(frozen=True)
@@ -442,6 +444,37 @@ def onnx_graph(net: RockNet, in_channels: int) -> bytes:
     return buffer.getvalue()
 
 
+def weights_digest(path: Path) -> str:
+    """The SHA-256 of a weights file: what an int8 graph records as the weights it was quantised from."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def int8_graph_path(weights: Path) -> Path:
+    """Where the int8 graph of the weights at `weights` lives: beside them, as `<stem>.int8.onnx`."""
+    return Path(weights).with_name(Path(weights).stem + ".int8.onnx")
+
+
+def read_int8_graph(weights: Path) -> bytes:
+    """The int8 graph beside `weights` (`workbench quantise-segmenter` writes it), checked to be quantised from those
+    very weights: a graph of other weights would run silently with the wrong numbers."""
+    graph_path = int8_graph_path(weights)
+    if not graph_path.is_file():
+        raise FileNotFoundError(
+            f"image_segmentation.runtime onnxruntime-int8: {graph_path} does not exist; "
+            f"run `workbench quantise-segmenter --weights {weights}` to make it"
+        )
+    import onnxruntime as ort
+
+    graph = graph_path.read_bytes()
+    recorded = ort.InferenceSession(graph).get_modelmeta().custom_metadata_map.get(INT8_WEIGHTS_KEY)
+    if recorded != weights_digest(weights):
+        raise ValueError(
+            f"image_segmentation.runtime onnxruntime-int8: {graph_path} was quantised from other weights than "
+            f"{weights}; run `workbench quantise-segmenter --weights {weights}` again"
+        )
+    return graph
+
+
 def cached_onnx_graph(path: Path, net: RockNet, cache_dir: Path, refresh: bool = False) -> bytes:
     """`onnx_graph` of the weights at `path`, kept in `cache_dir` under the weights' and torch's digest: exporting
     takes seconds on a loaded machine, reading the kept graph milliseconds. Written atomically; `refresh` exports
@@ -462,14 +495,13 @@ class RockNetModel:
     """A RockNet as the image branch's InstanceModel: any input size that is a multiple of 32, by default the one its
     weights record (their meta's "input_size"; weights without one: the parameters', or the paper's). RGB-D
     weights (in_channels 4) take the depth too. `runtime` "onnxruntime" runs the network's forward pass as its ONNX
-    export with onnxruntime's graph optimisations (faster on a CPU, docs/experiments/performance.md); "torch" runs
-    it in torch."""
+    export with onnxruntime's graph optimisations (faster on a CPU, docs/experiments/performance.md);
+    "onnxruntime-int8" the int8 graph kept beside the weights (`read_int8_graph`), faster again; "torch" runs it in
+    torch."""
 
     fixed_input_size = False
 
-    def __init__(
-        self, path: Path, num_threads: int | None = None, runtime: Literal["onnxruntime", "torch"] = "onnxruntime"
-    ) -> None:
+    def __init__(self, path: Path, num_threads: int | None = None, runtime: Runtime = "onnxruntime") -> None:
         if num_threads is not None:
             torch.set_num_threads(num_threads)
         self.net, meta = load_model_with_meta(path)
@@ -478,7 +510,7 @@ class RockNetModel:
         self.uses_depth = self.net.config.uses_depth
         self.runtime = runtime
         self._session = None
-        if runtime == "onnxruntime":
+        if runtime in ("onnxruntime", "onnxruntime-int8"):
             import onnxruntime as ort
 
             options = ort.SessionOptions()
@@ -494,12 +526,17 @@ class RockNetModel:
                 graph = cached_onnx_graph(path, self.net, ONNX_CACHE_DIR, refresh)
                 return ort.InferenceSession(graph, options, providers=providers)
 
-            try:
-                self._session = session(refresh=False)
-            except Exception:  # a damaged kept graph (onnxruntime raises its own, unexported, error types)
-                self._session = session(refresh=True)
+            if runtime == "onnxruntime-int8":
+                self._session = ort.InferenceSession(read_int8_graph(path), options, providers=providers)
+            else:
+                try:
+                    self._session = session(refresh=False)
+                except Exception:  # a damaged kept graph (onnxruntime raises its own, unexported, error types)
+                    self._session = session(refresh=True)
         elif runtime != "torch":
-            raise ValueError(f"RockNetModel: runtime must be 'onnxruntime' or 'torch', got {runtime!r}")
+            raise ValueError(
+                f"RockNetModel: runtime must be 'onnxruntime', 'onnxruntime-int8' or 'torch', got {runtime!r}"
+            )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, C, S, S) normalised input -> the network's (B, output_channels, S/4, S/4) output."""

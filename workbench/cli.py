@@ -33,6 +33,7 @@ from workbench.ros.bagfile import BagError
 from workbench.sources import SourceArgs, SourceError
 from workbench.sources.recording import RecordingError
 from workbench.train.command import train_segmenter
+from workbench.train.quantise import quantise_segmenter
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 JAX_CACHE_DIR = REPO_ROOT / ".cache" / "jax"
@@ -228,7 +229,15 @@ def grizzly_build(
 # A field whose default is None and whose type is a dataclass (the pipeline's workspace, None: the rig's) stays out
 # of the flags rather than becoming a choice of subcommands; a parameters file gives it.
 CLI_CONFIG = (tyro.conf.AvoidSubcommands,)
-COMMANDS = {"run": run, "play": play, "record": record, "bench": bench, "gui": gui, "train-segmenter": train_segmenter}
+COMMANDS = {
+    "run": run,
+    "play": play,
+    "record": record,
+    "bench": bench,
+    "gui": gui,
+    "train-segmenter": train_segmenter,
+    "quantise-segmenter": quantise_segmenter,
+}
 GROUPS = {
     "eval": {
         "self-filter": eval_self_filter,
