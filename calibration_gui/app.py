@@ -192,6 +192,7 @@ class CalibrationApp:
             self.gui_roi_save = gui.add_button("Save parameters file")
             self.gui_roi_status = gui.add_markdown("")
         with tabs.add_tab("Poses", icon=viser.Icon.TARGET):
+            self.gui_site = gui.add_markdown("")
             self.gui_ranking = gui.add_markdown("no poses yet")
             self.gui_pose_details = gui.add_markdown("click a pose in the scene for what ranked it there")
         with tabs.add_tab("Tuning", icon=viser.Icon.ADJUSTMENTS):
@@ -653,6 +654,7 @@ class CalibrationApp:
             return
         self._last_scene_update = now
         self.gui_ranking.content = ranking_table(result.poses)
+        self.gui_site.content = site_panel(result.site)
         points = np.asarray(result.cloud_scene_aux, np.float32)
         if len(points) > MAX_CLOUD_POINTS:
             points = points[:: int(np.ceil(len(points) / MAX_CLOUD_POINTS))]
@@ -736,11 +738,28 @@ def pose_details(pose) -> str:
             for j, (n, r) in enumerate(zip(CRITERIA, RAW_CRITERIA, strict=True))]  # fmt: skip
     head = f"**pose #{pose.rank}**: score {pose.score:.3f}, {pose.pose.proto.source} rock {pose.pose.proto.rock_id}"
     head += f", seen {pose.temporal} frames (track {pose.track_id})"
+    if pose.ends_on:
+        ends_on = {"bar": "a bar", "opening": "an opening", "rock": "another rock"}[pose.ends_on]
+        head += f"; its strike line ends on {ends_on}"
     return "\n".join([head, "", "| criterion | raw | normalised |", "|:--|--:|--:|", *rows])
 
 
+def site_panel(site) -> str:
+    """The site's numbers (pipeline/site.py) in one line each, for the operator; "" before the first frame."""
+    if site is None:
+        return ""
+    since = "not seen clear yet" if site.since_clear_s is None else f"{site.since_clear_s:.0f} s ago"
+    lines = [f"**grate**: {site.rocks} rocks"]
+    if site.occupancy is not None:
+        lines[0] += f", {100 * site.occupancy:.0f} % covered"
+    if site.oversize is not None:
+        lines.append(f"too large to pass: {site.oversize}")
+    lines += [f"last clear: {since}", f"poses offered: {site.offered}, visited so far: {site.visited}"]
+    return "  \n".join(lines)
+
+
 def ranking_table(poses) -> str:
-    """The best POSES_LISTED poses as a Markdown table: rank, score, the four normalised criteria, source, rock."""
+    """The best POSES_LISTED poses as a Markdown table: rank, score, the normalised criteria, source, rock."""
     from pipeline.prioritisation import CRITERIA
 
     if not poses:

@@ -504,6 +504,15 @@ class PrioritisationParams(_Section):
     """lambda_3: weight of rock volume."""
     lambda_last_visited: float = tunable(5.0, 0.0, 10.0, 0.1, "lambda_4 last visited")
     """lambda_4: weight of the distance to the last visited pose."""
+    lambda_support: float = tunable(0.0, 0.0, 10.0, 0.1, "lambda_5 support")
+    """lambda_5 (not in the paper): weight of the rock's support under the strike (pipeline/support.py); 0 keeps
+    the paper's ranking."""
+    support_line_radius_m: float = 0.02
+    """A bar or another rock within this distance of a strike line is what the line ends on [m]."""
+    support_contact_m: float = 0.02
+    """A rock's points this close to another rock's, below its centre, are where it leans on that rock [m]."""
+    support_clip_m: float = 0.1
+    """Support margins are clipped to +-this, and a rock with no support seen gets -this [m]."""
     t_max: int = tunable(15, 1, 100, 1, "t_max [frames]")
     """Upper bound of the temporal-consistency counter [frames]."""
     distance_epsilon_m: float = 1e-3
@@ -514,11 +523,12 @@ class PrioritisationParams(_Section):
     """A pose is the same as last frame's nearest tracked pose when within this distance (temporal consistency)."""
 
     def _check(self) -> None:
-        lambdas = ("lambda_distance", "lambda_temporal", "lambda_volume", "lambda_last_visited")
+        lambdas = ("lambda_distance", "lambda_temporal", "lambda_volume", "lambda_last_visited", "lambda_support")
         _at_least(self, 0, *lambdas, note="0 disables it")
         _at_least(self, 1, "t_max")
         _positive(self, "distance_epsilon_m")  # the distance to the end-effector is inverted: 0 may divide by 0
         _at_least(self, 0, "redundancy_distance_m", "track_distance_m")
+        _positive(self, "support_line_radius_m", "support_contact_m", "support_clip_m")
 
 
 @dataclass(frozen=True)

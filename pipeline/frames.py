@@ -175,6 +175,7 @@ class Result:
     warnings: tuple[str, ...] = ()
     # The entry guards' findings of the cameras left out of this step (pipeline.plausibility.Finding).
     guards: tuple = ()
+    site: Any = None  # pipeline.site.SiteNumbers of this step: occupancy, oversize rocks, since clear, poses
 
 
 @dataclass(frozen=True, eq=False)

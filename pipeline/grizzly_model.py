@@ -48,6 +48,10 @@ class GrizzlyDescription:
     """(4, 4) the box filter's box: its centre and axes."""
     box_half_extents: np.ndarray
     """(3,) the box's half-extents s [m] along its axes."""
+    size_m: float | None = None
+    """Side of the square grate [m] (the site's numbers: its occupancy); None: not known."""
+    opening_m: float | None = None
+    """Clear opening between two bars [m] (the site's numbers: rocks too large to pass); None: not known."""
 
     @property
     def T_grizzly_box(self) -> np.ndarray:

@@ -6,9 +6,11 @@
     3. temporal consistency t_c: each pose is matched to the nearest tracked pose of the previous frames within
        `track_distance_m` (one to one, closest pairs first); a matched track counts up by one (at most t_max), a
        new pose starts a track at 0, a track not seen this frame counts down by one and is forgotten below 0;
-    4. score = lambda_1 d_eef^-1 + lambda_2 t_c + lambda_3 r_v + lambda_4 d_eef-, each criterion min-max normalised
-       over the current poses to [0, 1] (all equal: 0, the criterion cannot tell them apart), with d_eef^-1 =
-       1 / (d_eef + epsilon) and d_eef- the distance to the last visited pose (0 for all before any visit);
+    4. score = lambda_1 d_eef^-1 + lambda_2 t_c + lambda_3 r_v + lambda_4 d_eef- + lambda_5 s, each criterion
+       min-max normalised over the current poses to [0, 1] (all equal: 0, the criterion cannot tell them apart),
+       with d_eef^-1 = 1 / (d_eef + epsilon), d_eef- the distance to the last visited pose (0 for all before any
+       visit) and s, not in the paper, the rock's support margin under the strike (pipeline/support.py; 0 for all
+       without a grate model);
     5. rank by decreasing score.
 
 `PoseProcessor` holds the state that lives across frames: the tracks and the last visited pose, which a controller
@@ -24,9 +26,10 @@ import numpy as np
 from pipeline.breaking_poses import BreakingPose
 from pipeline.config import PrioritisationParams
 from pipeline.shapes import Float, Float64, Int64, Real, checked
+from pipeline.support import ENDS_ON, Support
 
-CRITERIA = ("distance", "temporal", "volume", "last_visited")
-RAW_CRITERIA = ("distance_m", "temporal_frames", "volume_m3", "last_visited_m")  # what each is normalised from
+CRITERIA = ("distance", "temporal", "volume", "last_visited", "support")
+RAW_CRITERIA = ("distance_m", "temporal_frames", "volume_m3", "last_visited_m", "support_m")  # normalised from
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,12 +40,13 @@ class ScoredPose:
     q: np.ndarray  # (4,) joint readings that put the chisel at the pose (from the IK)
     track_id: int
     temporal: int  # t_c in [0, t_max]
-    criteria: np.ndarray  # (4,) normalised criteria, in CRITERIA order
-    # (4,) what they were normalised from (RAW_CRITERIA): the distance to the chisel [m], t_c, the rock's volume
-    # [m^3], the distance to the last visited pose [m] (0 before the first visit).
+    criteria: np.ndarray  # (5,) normalised criteria, in CRITERIA order
+    # (5,) what they were normalised from (RAW_CRITERIA): the distance to the chisel [m], t_c, the rock's volume
+    # [m^3], the distance to the last visited pose [m] (0 before the first visit), the support margin [m].
     raw_criteria: np.ndarray
     score: float
     rank: int  # 0 is the pose to visit first
+    ends_on: str = ""  # what the strike line ends on below the rock (support.ENDS_ON), "" without a grate model
 
 
 @checked
@@ -124,12 +128,18 @@ class TemporalTracker:
 
 
 @checked
-def score(criteria: Float[np.ndarray, "N 4"], params: PrioritisationParams) -> Float64[np.ndarray, " N"]:
+def score(criteria: Float[np.ndarray, "N 5"], params: PrioritisationParams) -> Float64[np.ndarray, " N"]:
     """Normalised criteria, in CRITERIA order -> weighted scores."""
     weights = np.array(
-        [params.lambda_distance, params.lambda_temporal, params.lambda_volume, params.lambda_last_visited]
+        [
+            params.lambda_distance,
+            params.lambda_temporal,
+            params.lambda_volume,
+            params.lambda_last_visited,
+            params.lambda_support,
+        ]
     )
-    return np.asarray(criteria, np.float64).reshape(-1, 4) @ weights
+    return np.asarray(criteria, np.float64).reshape(-1, len(CRITERIA)) @ weights
 
 
 class PoseProcessor:
@@ -138,6 +148,7 @@ class PoseProcessor:
     def __init__(self) -> None:
         self.tracker = TemporalTracker()
         self.last_visited_base: np.ndarray | None = None
+        self.visits = 0  # poses reported visited
 
     @checked
     def visited(self, position_base: Float[np.ndarray, " 3"]) -> None:
@@ -146,6 +157,7 @@ class PoseProcessor:
         if position_base.shape != (3,) or not np.all(np.isfinite(position_base)):
             raise ValueError(f"visited: expected a finite (3,) base-frame position, got {position_base!r}")
         self.last_visited_base = position_base.copy()
+        self.visits += 1
 
     @checked
     def process(
@@ -154,8 +166,10 @@ class PoseProcessor:
         q: Float[np.ndarray, "N J"],
         eef_position_base: Float[np.ndarray, " 3"],
         params: PrioritisationParams,
+        support: Support | None = None,
     ) -> tuple[ScoredPose, ...]:
-        """The N poses with their IK solutions q -> the scored poses, best first."""
+        """The N poses with their IK solutions q (and their support; None: 0 for all) -> the scored poses, best
+        first."""
         positions = np.array([p.position_base for p in poses]).reshape(-1, 3)
         track_ids, temporal = self.tracker.update(positions, params)
         d_eef = np.linalg.norm(positions - eef_position_base, axis=1)
@@ -164,19 +178,29 @@ class PoseProcessor:
             d_last = np.zeros(len(poses))
         else:
             d_last = np.linalg.norm(positions - self.last_visited_base, axis=1)
-        raw = np.stack([d_eef, temporal.astype(np.float64), volume, d_last], axis=1).reshape(-1, 4)
+        margin = np.zeros(len(poses)) if support is None else support.margin_m
+        ends_on = [""] * len(poses) if support is None else [ENDS_ON[k] for k in support.ends_on]
+        raw = np.stack([d_eef, temporal.astype(np.float64), volume, d_last, margin], axis=1).reshape(-1, 5)
         criteria = np.stack(
             [normalise(1.0 / (d_eef + params.distance_epsilon_m)), normalise(temporal), normalise(volume),
-             normalise(d_last)],
+             normalise(d_last), normalise(margin)],
             axis=1,
-        ).reshape(-1, 4)  # fmt: skip
+        ).reshape(-1, 5)  # fmt: skip
         scores = score(criteria, params)
         order = np.argsort(-scores, kind="stable")
         rank = np.empty(len(poses), np.int64)
         rank[order] = np.arange(len(poses))
         return tuple(
             ScoredPose(
-                poses[i], q[i], int(track_ids[i]), int(temporal[i]), criteria[i], raw[i], float(scores[i]), int(rank[i])
+                poses[i],
+                q[i],
+                int(track_ids[i]),
+                int(temporal[i]),
+                criteria[i],
+                raw[i],
+                float(scores[i]),
+                int(rank[i]),
+                ends_on[i],
             )
             for i in order
         )

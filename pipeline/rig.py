@@ -159,11 +159,13 @@ class GrateSpec:
             raise ConfigError(f"{where}: an opening and two bars ({fit} m) do not fit in the grate's {self.size_m} m")
 
     def description(self) -> GrizzlyDescription:
-        """The grate as the pipeline's filters know it: its pose and the box filter's box."""
+        """The grate as the pipeline knows it: its pose, the box filter's box, its size and opening."""
         z_lo, z_hi = -self.box_below_top_m, self.box_above_top_m
         T_base_box = self.T_base_grizzly @ make_T(np.eye(3), np.array([0.0, 0.0, (z_lo + z_hi) / 2]))
         half_extents = np.array([self.size_m / 2, self.size_m / 2, (z_hi - z_lo) / 2])
-        return GrizzlyDescription(np.asarray(self.T_base_grizzly, np.float64), T_base_box, half_extents)
+        return GrizzlyDescription(
+            np.asarray(self.T_base_grizzly, np.float64), T_base_box, half_extents, self.size_m, self.opening_m
+        )
 
     def corners_base(self) -> np.ndarray:
         """(4, 3) the corners of the grate's top face in the base frame."""

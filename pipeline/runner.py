@@ -13,9 +13,22 @@ import numpy as np
 from pipeline.background import BackgroundModel
 from pipeline.baselines import centroid_poses
 from pipeline.bilateral import bilateral_depth
-from pipeline.breaking_poses import GeneratedPoses, RockCloud, SwingAxis, approach_obstructed, generate_poses
+from pipeline.breaking_poses import (
+    BreakingPose,
+    GeneratedPoses,
+    RockCloud,
+    SwingAxis,
+    approach_obstructed,
+    generate_poses,
+)
 from pipeline.clouds import depth_points_aux, flying_pixels, kept, workspace_filter
-from pipeline.config import PipelineParams, PlausibilityParams, RobotCalibration, WorkspaceParams
+from pipeline.config import (
+    PipelineParams,
+    PlausibilityParams,
+    PrioritisationParams,
+    RobotCalibration,
+    WorkspaceParams,
+)
 from pipeline.frames import CameraFrame, CameraResult, Frame, Result, RockSegmenter, SourceRocks
 from pipeline.geometry import invert, transform_points
 from pipeline.grizzly_model import GrizzlyDescription, GrizzlyFilter, GrizzlyModel, box_filter
@@ -36,6 +49,8 @@ from pipeline.rock_segmentation import RockSegment, segment_rocks
 from pipeline.sdf_filter import primitives_at, sdf_self_filter
 from pipeline.self_filter import CameraView, DepthSelfFilter, apply_mask
 from pipeline.shapes import Bool, Float, Float64, checked
+from pipeline.site import SiteWatch
+from pipeline.support import GrateTops, Support, pose_support
 
 
 @contextmanager
@@ -116,6 +131,11 @@ class Pipeline:
         if grizzly is not None and grizzly_model is not None:
             T_aux_grizzly = invert(calibration.T_base_aux) @ grizzly.T_base_grizzly
             self._grizzly_filter = GrizzlyFilter(grizzly_model, T_aux_grizzly)
+        # The bar tops (within a voxel of the grate's top) hold the rocks: the support criterion's grate.
+        self._grate_tops = None
+        if grizzly is not None and grizzly_model is not None:
+            points, band = grizzly_model.points_grizzly, grizzly_model.voxel_m
+            self._grate_tops = GrateTops.from_model(points, grizzly.T_base_grizzly, band)
         self._dq = np.asarray(calibration.joint_offsets, dtype=np.float64)
         self._slices_for = slices_for or (lambda n: compute_slices(robot, n))
         self._self_filter: DepthSelfFilter | None = None
@@ -124,6 +144,7 @@ class Pipeline:
         self.workspace = workspace
         self.rois = tuple(rois)
         self.processor = PoseProcessor()
+        self.site = SiteWatch()
         self._ik = HammerIK(robot, self._dq)
         self.swing_axis = self._swing_axis()
         self._empty_outputs = EmptyOutputWatch()
@@ -376,8 +397,21 @@ class Pipeline:
             )
             reachable = [p for p, ok in zip(clear, ik.reachable, strict=True) if ok]
             eef_base = rocks_result.T_base_links[self.robot.link_names[self.robot.tip_index]][:3, 3]
-            poses = processor.process(reachable, ik.q[ik.reachable], eef_base, pr)
+            support = self.support(reachable, rock_clouds, pr)
+            poses = processor.process(reachable, ik.q[ik.reachable], eef_base, pr, support)
         latency = {**rocks_result.output_latency_s, "poses": time.perf_counter() - rocks_step.started_s}
+        pcl_rocks = rock_clouds.get("pcl", ())
+        grate = self.grizzly
+        site = self.site.update(
+            rocks_result.stamp,
+            [r.points_base for r in pcl_rocks],
+            [r.half_extents for r in pcl_rocks],
+            len(poses),
+            processor.visits,
+            None if grate is None else grate.T_base_grizzly,
+            None if grate is None else grate.size_m,
+            None if grate is None else grate.opening_m,
+        )
         pose_counts = {
             "proto": sum(len(g.protos) for g in generated.values()),
             "soft_rejected": sum(g.soft_rejected for g in generated.values()),
@@ -395,7 +429,32 @@ class Pipeline:
             pose_counts=pose_counts,
             timings_s=timings,
             output_latency_s=latency,
+            site=site,
         )
+
+    def support(
+        self, poses: Sequence[BreakingPose], rock_clouds: dict[str, Sequence[RockCloud]], params: PrioritisationParams
+    ) -> Support | None:
+        """The support of each pose on its rock among the rocks of its own source (another source's rocks are the
+        same rocks, not neighbours); None without a grate model."""
+        if self._grate_tops is None:
+            return None
+        n = len(poses)
+        margin, ends_on, ground = np.zeros(n), np.zeros(n, np.int8), np.zeros((n, 2))
+        for source in {p.proto.source for p in poses}:
+            rocks = rock_clouds.get(source, ())
+            index = {r.rock_id: k for k, r in enumerate(rocks)}
+            mine = [i for i, p in enumerate(poses) if p.proto.source == source]
+            found = pose_support(
+                np.array([poses[i].position_base for i in mine]),
+                np.array([poses[i].strike_axis_base for i in mine]),
+                np.array([index[poses[i].proto.rock_id] for i in mine]),
+                [r.points_base for r in rocks],
+                self._grate_tops,
+                params,
+            )
+            margin[mine], ends_on[mine], ground[mine] = found.margin_m, found.ends_on, found.ground_grate
+        return Support(margin, ends_on, ground)
 
     def _robot_model_findings(
         self,

@@ -237,7 +237,7 @@ def test_live_scene_shows_robot_and_cloud(robot, tmp_path):
     try:
         frame = SimpleNamespace(q=np.array([0.1, 0.2, -0.3, 0.1]), cameras=[])
         cloud = np.random.default_rng(0).normal(size=(100_000, 3)).astype(np.float32)
-        result = SimpleNamespace(cloud_scene_aux=cloud, poses=(), rocks=(), T_base_aux=T_base_aux)
+        result = SimpleNamespace(cloud_scene_aux=cloud, poses=(), rocks=(), T_base_aux=T_base_aux, site=None)
         application.observe(frame, result)
         assert len(application._cloud.points) <= 60_000
         nodes = application.server.scene._handle_from_node_name
@@ -260,7 +260,7 @@ def test_mark_visited_hands_the_newest_best_pose_over_once(robot):
             return SimpleNamespace(rank=rank, pose=SimpleNamespace(position_base=np.array([x, 0.2, 0.3])))
 
         frame = SimpleNamespace(q=np.zeros(4), cameras=[])
-        result = SimpleNamespace(poses=(ranked(1, 9.0), ranked(0, 1.5)))
+        result = SimpleNamespace(poses=(ranked(1, 9.0), ranked(0, 1.5)), site=None)
         application._last_scene_update = time.monotonic()  # the scene's own update is not what is tested here
         application.observe(frame, result)
         application.mark_best_visited()
@@ -275,24 +275,29 @@ def test_the_operator_sees_the_rocks_the_ranked_poses_and_what_ranked_each(robot
     from pipeline.breaking_poses import BreakingPose, ProtoPose
     from pipeline.prioritisation import ScoredPose
     from pipeline.rock_segmentation import RockSegment
+    from pipeline.site import SiteNumbers
 
     application, T_base_aux = live_app(robot)
 
     def scored(rank, x, score, source="pcl"):
         proto = ProtoPose(source, rank + 1, 30, 0.01 * (rank + 1), np.array([x, 0.0, 0.5]), np.array([0.0, 0, 1]))
         pose = BreakingPose(proto, np.array([0.0, 0.0, 1.0]), 0.0, 0.0, 0.0)
-        criteria, raw = np.array([1.0 - rank, 0.5, rank, 0.0]), np.array([1.0 + rank, 3, 0.01 * (rank + 1), 0])
-        return ScoredPose(pose, np.zeros(4), 7 + rank, 3, criteria, raw, score, rank)
+        criteria = np.array([1.0 - rank, 0.5, rank, 0.0, 1.0 - rank])
+        raw = np.array([1.0 + rank, 3, 0.01 * (rank + 1), 0, 0.05 - 0.1 * rank])
+        return ScoredPose(pose, np.zeros(4), 7 + rank, 3, criteria, raw, score, rank, ("bar", "opening")[rank])
 
     rock = RockSegment(1, np.arange(3), np.array([0.1, 0.2, 0.3]), np.eye(3), np.array([0.1, 0.2, 0.05]), 0.008)
+    site = SiteNumbers(rocks=1, occupancy=0.123, oversize=0, since_clear_s=None, offered=2, visited=1)
     result = SimpleNamespace(
         cloud_scene_aux=np.zeros((10, 3), np.float32), rocks=(rock,), T_base_aux=T_base_aux,
-        poses=(scored(0, 2.0, 0.9), scored(1, 2.5, 0.4, "img")),
+        poses=(scored(0, 2.0, 0.9), scored(1, 2.5, 0.4, "img")), site=site,
     )  # fmt: skip
     try:
         application.observe(SimpleNamespace(q=np.zeros(4), cameras=[]), result)
         table = application.gui_ranking.content
-        assert table.splitlines()[2].startswith("| 0 | 0.90 | 1.00 | 0.50 | 0.00 | 0.00 | pcl | 1 |")
+        assert table.splitlines()[2].startswith("| 0 | 0.90 | 1.00 | 0.50 | 0.00 | 0.00 | 1.00 | pcl | 1 |")
+        panel = application.gui_site.content
+        assert "1 rocks, 12 % covered" in panel and "too large to pass: 0" in panel and "not seen clear" in panel
         assert table.splitlines()[3].startswith("| 1 | 0.40 |") and "img" in table.splitlines()[3]
         nodes = application.server.scene._handle_from_node_name
         assert {"/rocks/1", "/poses/axes", "/poses/tip_0", "/poses/tip_1"} <= set(nodes)
@@ -303,6 +308,7 @@ def test_the_operator_sees_the_rocks_the_ranked_poses_and_what_ranked_each(robot
         details = application.gui_pose_details.content
         assert "pose #1" in details and "img rock 2" in details
         assert "| distance | 2.000 (distance_m) | 0.00 |" in details
+        assert "| support | -0.050 (support_m) | 0.00 |" in details and "ends on an opening" in details
         application._last_scene_update = 0.0
         empty = SimpleNamespace(**{**result.__dict__, "rocks": (), "poses": ()})
         application.observe(SimpleNamespace(q=np.zeros(4), cameras=[]), empty)
@@ -327,7 +333,7 @@ def test_the_live_image_shows_the_rocks_found_and_links_to_the_run_in_rerun(robo
     camera = SimpleNamespace(name="left", K=K, T_aux_cam=T_aux_cam, rgb=image)
     result = SimpleNamespace(
         cloud_scene_aux=np.zeros((0, 3), np.float32), rocks=(), poses=(), T_base_aux=T_base_aux,
-        cloud_rocks_aux=points_aux.astype(np.float32), rock_labels=np.array([3, 5]), segmentation_details={},
+        cloud_rocks_aux=points_aux.astype(np.float32), rock_labels=np.array([3, 5]), segmentation_details={}, site=None,
     )  # fmt: skip
     try:
         application.observe(SimpleNamespace(index=42, q=np.zeros(4), cameras=[camera]), result)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -65,9 +66,10 @@ def test_redundancy_keeps_the_better_supported_pose():
 
 
 def test_score_is_the_weighted_sum():
-    criteria = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
-    np.testing.assert_allclose(score(criteria, PARAMS), [1.0, 2.0, 3.0, 5.0])
-    np.testing.assert_allclose(score(np.full((1, 4), 0.5), PARAMS), [5.5])
+    weighted = replace(PARAMS, lambda_support=4.0)
+    np.testing.assert_allclose(score(np.eye(5), weighted), [1.0, 2.0, 3.0, 5.0, 4.0])
+    np.testing.assert_allclose(score(np.full((1, 5), 0.5), weighted), [7.5])
+    assert score(np.eye(5), PARAMS)[4] == 0.0  # the support weighs nothing by default: the paper's ranking
 
 
 def test_distance_criterion_ranks_the_nearest_first():
@@ -100,8 +102,8 @@ def test_raw_criteria_are_what_the_normalised_ones_come_from():
     processor = PoseProcessor()
     processor.visited(np.array([2.5, 0.0, 0.5]))
     ranked = sorted(processor.process(poses, np.zeros((2, 4)), eef, PARAMS), key=lambda p: p.pose.proto.rock_volume_m3)
-    np.testing.assert_allclose(ranked[0].raw_criteria, [1.0, 0, 0.001, 0.5])
-    np.testing.assert_allclose(ranked[1].raw_criteria, [np.hypot(0.5, 1.0), 0, 0.05, 0.0])
+    np.testing.assert_allclose(ranked[0].raw_criteria, [1.0, 0, 0.001, 0.5, 0.0])
+    np.testing.assert_allclose(ranked[1].raw_criteria, [np.hypot(0.5, 1.0), 0, 0.05, 0.0, 0.0])
     assert ranked[0].criteria[0] == 1.0 and ranked[1].criteria[0] == 0.0  # nearer, higher
 
 

@@ -112,7 +112,7 @@ def test_reached_pose_turns_the_axis_in_the_arm_plane():
 
 def test_visit_order_best_first_then_away_from_the_last_visit():
     def scored(position, volume, rank):
-        return ScoredPose(_pose(position, volume=volume), np.zeros(4), rank, 5, np.zeros(4), np.zeros(4), 0.0, rank)
+        return ScoredPose(_pose(position, volume=volume), np.zeros(4), rank, 5, np.zeros(5), np.zeros(5), 0.0, rank)
 
     big = scored([2.0, 0.0, 0.6], 0.05, 0)
     near_big = scored([2.05, 0.0, 0.6], 0.01, 1)
@@ -310,3 +310,38 @@ def test_evaluate_both_generators_on_the_same_scene(new_pipeline):
         ]  # the same poses in the same order with the same errors
         assert all(t["blows"] == 0 for t in m["trials_detail"])
         assert any(t["blows"] > 0 for t in again)
+
+
+def _trial(config, visit, rock, outcome, support_m=0.0, ends_on="bar"):
+    return {"config": config, "visit": visit, "target_rock_id": rock, "outcome": outcome, "support_m": support_m,
+            "ends_on": ends_on}  # fmt: skip
+
+
+def test_the_first_strike_per_rock_is_its_first_visit_in_each_scene():
+    trials = [
+        _trial(0, 1, 1, "success"),
+        _trial(0, 0, 1, "post_contact_slip"),
+        _trial(0, 2, 2, "success"),
+        _trial(1, 0, 1, "success"),
+        _trial(1, 1, None, "true_no_contact"),  # no target rock: no rock's first strike
+    ]
+    first = pressing.first_per_rock(trials)
+    assert [(t["config"], t["visit"]) for t in first] == [(0, 0), (0, 2), (1, 0)]
+    assert pressing._success(first)["successes"] == 2
+
+
+def test_trials_are_grouped_by_their_support_margin_and_those_without_one_left_out():
+    trials = [_trial(0, k, 1, "success", m) for k, m in enumerate((-0.05, 0.0, 0.02, 0.03, 0.1))]
+    trials.append(_trial(0, 5, 1, "success", 0.0, ends_on=""))  # no grate model
+    groups = pressing.by_support(trials)
+    assert [len(g) for g in groups.values()] == [1, 2, 2]
+
+
+def test_the_support_method_is_compared_with_ours_on_all_trials_and_on_first_strikes():
+    def scenes(outcomes):
+        return [_trial(c, k, k, o) for c in range(3) for k, o in enumerate(outcomes)]
+
+    trials = {"ours:pcl+img": scenes(["post_contact_slip", "success"]), "ours+support": scenes(["success"] * 2)}
+    paired = pressing.paired_comparisons(trials)
+    assert set(paired) == {"ours+support - ours:pcl+img", "ours+support - ours:pcl+img, first strike per rock"}
+    assert paired["ours+support - ours:pcl+img"]["difference_pct"] == pytest.approx(50.0)

@@ -325,7 +325,8 @@ def eval_pressing(
 
     Args:
         methods: which to run: ours:pcl+img, centroid:img, centroid:img+pcl (the paper's), ours:pcl, centroid:pcl
-            (both generators on the same point-cloud segmentation). Those needing a missing source are skipped.
+            (both generators on the same point-cloud segmentation), ours+support (ours:pcl+img ranked with the
+            support criterion, beyond the paper). Those needing a missing source are skipped.
         rocks: rocks per scene (the paper: 6).
         configs: scenes; config c uses seed seed_base + c (held out from the tuning seeds).
         frames: pipeline frames from home before the pose set is fixed.

@@ -50,7 +50,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.config import PipelineParams, PrioritisationParams
 from pipeline.frames import Result
 from pipeline.o3d import o3d
-from pipeline.prioritisation import PoseProcessor, ScoredPose, normalise, score
+from pipeline.prioritisation import CRITERIA, PoseProcessor, ScoredPose, normalise, score
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
 from workbench.eval.report import fmt
@@ -64,21 +64,29 @@ OUTCOMES = ("success", "post_contact_slip", "no_contact", "true_no_contact", "pr
 
 @dataclass(frozen=True)
 class Method:
-    """A pose generator over segmentation sources: one column of the comparison."""
+    """A pose generator over segmentation sources, ranked with a support weight: one column of the comparison."""
 
     generator: str  # "surface" | "centroid"
     sources: tuple[str, ...]
+    lambda_support: float = 0.0  # the support criterion's weight (pipeline/support.py); 0: the paper's ranking
 
 
-MethodName = Literal["ours:pcl+img", "centroid:img", "centroid:img+pcl", "ours:pcl", "centroid:pcl"]
-# The paper's three (ours over both sources; Centroid img and img+pcl), then the same-segmentation controls.
+# The support-aware method's weight: as large as the paper's largest (lambda_4), so that support can outrank the
+# other criteria; not tuned.
+SUPPORT_WEIGHT = 5.0
+
+MethodName = Literal["ours:pcl+img", "centroid:img", "centroid:img+pcl", "ours:pcl", "centroid:pcl", "ours+support"]
+# The paper's three (ours over both sources; Centroid img and img+pcl), then the same-segmentation controls, then
+# ours ranked with the support criterion (beyond the paper).
 METHODS: dict[str, Method] = {
     "ours:pcl+img": Method("surface", ("pcl", "img")),
     "centroid:img": Method("centroid", ("img",)),
     "centroid:img+pcl": Method("centroid", ("img", "pcl")),
     "ours:pcl": Method("surface", ("pcl",)),
     "centroid:pcl": Method("centroid", ("pcl",)),
+    "ours+support": Method("surface", ("pcl", "img"), SUPPORT_WEIGHT),
 }
+SUPPORT_BINS_M = (0.0, 0.03)  # the support margins' bins of the success table: < 0, [0, 0.03), >= 0.03
 METHOD_NAMES: tuple[MethodName, ...] = typing.get_args(MethodName)
 
 # The paper's table "Quality assessment of rock-breaking poses" (real world, 111 poses of 11 configurations) [%]:
@@ -225,6 +233,9 @@ def reached_pose(
     return np.asarray(position_base, np.float64) + dp, turn @ R_base_pose[:, 2]
 
 
+SUPPORT = CRITERIA.index("support")
+
+
 def visit_order(poses: Sequence[ScoredPose], eef_base: np.ndarray, params: PrioritisationParams) -> list[ScoredPose]:
     """The fixed set in the order the paper's state machine visits it: the best-scored pose first, then the set
     re-scored without it, its distance-to-last-visited criterion now measured from the pose just visited."""
@@ -241,6 +252,7 @@ def visit_order(poses: Sequence[ScoredPose], eef_base: np.ndarray, params: Prior
                 normalise(np.array([p.temporal for p in remaining], np.float64)),
                 normalise(np.array([p.pose.proto.rock_volume_m3 for p in remaining])),
                 normalise(d_last),
+                normalise(np.array([p.raw_criteria[SUPPORT] for p in remaining], np.float64)),
             ],
             axis=1,
         )
@@ -340,6 +352,8 @@ def run_trials(
                 "rank": scored.rank,
                 "source": pose.proto.source,
                 "target_rock_id": scene.rocks[rock].rock_id if rock >= 0 else None,
+                "support_m": float(scored.raw_criteria[SUPPORT]),
+                "ends_on": scored.ends_on,
                 "pose_base": pose.position_base.tolist(),
                 "strike_axis_base": axis.tolist(),
                 "pose_to_rock_m": distance,
@@ -395,7 +409,39 @@ def summarise(trials: Sequence[dict], friction: float) -> dict:
         "mean_pose_to_rock_m": float(np.mean([t["pose_to_rock_m"] for t in trials])) if n else None,
         "failures_by_cause": {c: sum(t.get("cause") == c for t in trials) for c in FAILURE_CAUSES},
         "started_penetrating": sum(t["start_penetration_m"] > 1e-3 for t in trials),
+        "first_per_rock": _success(first_per_rock(trials)),
+        "success_by_support": {label: _success(group) for label, group in by_support(trials).items()},
     }
+
+
+def _success(trials: Sequence[dict]) -> dict:
+    n, k = len(trials), sum(t["outcome"] == "success" for t in trials)
+    return {"trials": n, "successes": k, "pct": 100.0 * k / n if n else None, "ci95_pct": wilson_pct(k, n)}
+
+
+def first_per_rock(trials: Sequence[dict]) -> list[dict]:
+    """The first visited trial of each target rock per scene: the strike a machine makes first on each rock, the
+    one its ranking chooses (the later ones it would make only if that one failed)."""
+    seen: set = set()
+    first = []
+    for t in sorted(trials, key=lambda t: (t["config"], t["visit"])):
+        key = (t["config"], t["target_rock_id"])
+        if t["target_rock_id"] is not None and key not in seen:
+            seen.add(key)
+            first.append(t)
+    return first
+
+
+def by_support(trials: Sequence[dict]) -> dict[str, list[dict]]:
+    """The trials grouped by their pose's support margin (`SUPPORT_BINS_M`); those without one (no grate model)
+    left out."""
+    low, high = SUPPORT_BINS_M
+    groups: dict[str, list[dict]] = {f"< {low:g} m": [], f"{low:g}-{high:g} m": [], f">= {high:g} m": []}
+    labels = list(groups)
+    for t in trials:
+        if t.get("ends_on"):
+            groups[labels[int(t["support_m"] >= low) + int(t["support_m"] >= high)]].append(t)
+    return groups
 
 
 def evaluate(
@@ -434,6 +480,7 @@ def evaluate(
             pose_generation=dataclasses.replace(
                 params.pose_generation, generator=METHODS[m].generator, sources=METHODS[m].sources
             ),
+            prioritisation=dataclasses.replace(params.prioritisation, lambda_support=METHODS[m].lambda_support),
         )
         for m in available
     }
@@ -498,17 +545,21 @@ def paired_comparisons(trials: Mapping[str, Sequence[dict]]) -> dict[str, dict]:
     points, its 95 % interval over scenes (`stats.paired_difference_pct`), and the trials per method a 10-point
     difference at their rates would need to show."""
     out = {}
-    ours = [m for m in trials if METHODS[m].generator == "surface"]
+    ours = [m for m in trials if METHODS[m].generator == "surface" and not METHODS[m].lambda_support]
     centroid = [m for m in trials if METHODS[m].generator == "centroid"]
-    for a in ours:
-        for b in centroid:
-            comparison = paired_difference_pct(*(_successes_by_scene(trials[m]) for m in (a, b)))
-            if comparison is None:
-                continue
-            mean = sum(comparison["rates_pct"]) / 200.0
-            comparison["trials_for_10_points"] = trials_to_tell_apart(min(mean + 0.05, 1.0), max(mean - 0.05, 0.0))
-            comparison["trials"] = [len(trials[a]), len(trials[b])]
-            out[f"{a} - {b}"] = comparison
+    supported = [m for m in trials if METHODS[m].lambda_support]
+    pairs = [(a, b, "") for a in ours for b in centroid]
+    # The support weight changes the order only, so its effect is on the strike each rock gets first.
+    pairs += [(a, b, suffix) for a in supported for b in ours for suffix in ("", ", first strike per rock")]
+    for a, b, suffix in pairs:
+        chosen = {m: first_per_rock(trials[m]) if suffix else trials[m] for m in (a, b)}
+        comparison = paired_difference_pct(*(_successes_by_scene(chosen[m]) for m in (a, b)))
+        if comparison is None:
+            continue
+        mean = sum(comparison["rates_pct"]) / 200.0
+        comparison["trials_for_10_points"] = trials_to_tell_apart(min(mean + 0.05, 1.0), max(mean - 0.05, 0.0))
+        comparison["trials"] = [len(chosen[a]), len(chosen[b])]
+        out[f"{a} - {b}{suffix}"] = comparison
     return out
 
 
@@ -561,6 +612,14 @@ def print_table(metrics: dict) -> None:
         (
             "pose to rock mm",
             lambda m: fmt(None if m["mean_pose_to_rock_m"] is None else 1e3 * m["mean_pose_to_rock_m"], 18),
+        ),
+    ]
+    extra += [
+        ("first strike per rock %", lambda m: fmt(m["first_per_rock"]["pct"], 18)),
+        ("    of trials", lambda m: f"{m['first_per_rock']['trials']:18d}"),
+        *(
+            (f"success, support {label} %", lambda m, label=label: fmt(m["success_by_support"][label]["pct"], 18))
+            for label in by_support([])
         ),
     ]
     for label, cell in extra:

@@ -3,9 +3,9 @@ collision avoidance, each with the input frame's stamp and in the machine's base
 
 - `POSES_TOPIC` (geometry_msgs/PoseArray): the ranked poses, best first; each pose's z axis is the strike direction.
 - `SCORES_TOPIC` (sensor_msgs/PointCloud2 used as a table, one float64 point per pose in the PoseArray's order):
-  fields `SCORE_FIELDS`: the position, the rank, the score, the four criteria normalised (`CRITERIA` of
-  pipeline/prioritisation.py) and raw (`RAW_CRITERIA`: metres, frames, cubic metres, metres), the track, the rock
-  and `from_image` (1 for a pose of the image branch's rocks).
+  fields `SCORE_FIELDS`: the position, the rank, the score, the five criteria normalised (`CRITERIA` of
+  pipeline/prioritisation.py) and raw (`RAW_CRITERIA`: metres, frames, cubic metres, metres, metres), the track,
+  the rock and `from_image` (1 for a pose of the image branch's rocks).
 - `CLOUD_TOPIC` (sensor_msgs/PointCloud2, float32 x y z): the robot-free cloud.
 - `STATUS_TOPIC` (diagnostic_msgs/DiagnosticArray), every frame and at least once a second: the pipeline's status
   (frames, rate, drops, latency, the last frame's warnings) and, with a live source, one status per input stream

@@ -9,18 +9,21 @@ Entity layout (base frame = world):
                                     by score (blue low -> yellow high, over the frame's poses), opacity by temporal
                                     consistency (faint when new, opaque at t_max, the paper's shading), label
                                     "#rank score"; with per pose (RankedPose, in the selection panel on hover) its
-                                    rank, score, track, source, rock and each criterion normalised (CRITERIA)
+                                    rank, score, track, source, rock, each criterion normalised (CRITERIA)
                                     and raw (RAW_CRITERIA: distance_m, temporal_frames, volume_m3,
-                                    last_visited_m)
+                                    last_visited_m, support_m) and what its strike line ends on (ends_on)
     world/poses/best                the top-ranked pose, drawn larger
     world/poses/last_visited        the last pose a controller reported visited (lambda_4 favours poses away from it)
     poses/best/<criterion>          the best pose's score and normalised criteria over time (one series each)
     poses/<count>                   per-frame counts: output, proto, soft/hard rejected, redundant, unreachable
+    site/<number>                   the site's numbers (pipeline/site.py): rocks, occupancy, oversize,
+                                    since_clear_s, offered, visited (a number the site cannot give is not logged)
 """
 
 from __future__ import annotations
 
 import colorsys
+import dataclasses
 
 import numpy as np
 import pyarrow as pa
@@ -135,11 +138,20 @@ def log_poses(rec: rr.RecordingStream, result: Result, t_max: int, known_series:
             rec.log(f"poses/{name}", rr.SeriesLines(names=name), static=True)
             known_series.add(name)
         rec.log(f"poses/{name}", rr.Scalars(float(count)))
+    site = {} if result.site is None else dataclasses.asdict(result.site)
+    for name, value in site.items():
+        if value is None:
+            continue
+        if f"site/{name}" not in known_series:
+            rec.log(f"site/{name}", rr.SeriesLines(names=name), static=True)
+            known_series.add(f"site/{name}")
+        rec.log(f"site/{name}", rr.Scalars(float(value)))
 
 
 def pose_details(ranked: tuple) -> dict[str, pa.Array]:
-    """Per ranked pose what decided its rank: rank, score, track, source, rock, and each criterion normalised and
-    raw (RAW_CRITERIA), as the RankedPose components (typed, so that a frame without poses clears them too)."""
+    """Per ranked pose what decided its rank: rank, score, track, source, rock, each criterion normalised and raw
+    (RAW_CRITERIA) and what its strike line ends on, as the RankedPose components (typed, so that a frame without
+    poses clears them too)."""
     details = {
         "rank": pa.array([p.rank for p in ranked], pa.int64()),
         "score": pa.array([p.score for p in ranked], pa.float64()),
@@ -150,4 +162,5 @@ def pose_details(ranked: tuple) -> dict[str, pa.Array]:
     for j, (name, raw) in enumerate(zip(CRITERIA, RAW_CRITERIA, strict=True)):
         details[name] = pa.array([float(p.criteria[j]) for p in ranked], pa.float64())
         details[raw] = pa.array([float(p.raw_criteria[j]) for p in ranked], pa.float64())
+    details["ends_on"] = pa.array([p.ends_on for p in ranked], pa.string())
     return details

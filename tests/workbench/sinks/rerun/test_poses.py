@@ -15,6 +15,7 @@ from support.results import result_without_clouds
 from pipeline.breaking_poses import BreakingPose, GeneratedPoses, NormalClusters, ProtoPose
 from pipeline.frames import Result
 from pipeline.prioritisation import ScoredPose
+from pipeline.site import SiteNumbers
 from workbench.sinks.rerun.poses import ARROW_LENGTH_M, MAX_CLUSTER_POINTS, log_poses
 
 T_MAX = 15
@@ -39,14 +40,17 @@ def stage4_result(n_cluster_points: int = 4) -> Result:
     labels = np.resize([0, 0, 1, -1], n_cluster_points)  # two clusters and a noise point
     clusters = NormalClusters("pcl", points, np.tile([0.0, 0.0, 1.0], (n_cluster_points, 1)), labels)
     generated = GeneratedPoses(clusters, (high.proto, low.proto), (high, low), soft_rejected=1, hard_rejected=0)
+    high_criteria, high_raw = np.array([1.0, 1, 0, 0, 1]), np.array([1.2, T_MAX, 0.01, 0, 0.04])
+    low_criteria, low_raw = np.array([0.0, 0, 1, 0, 0]), np.array([2.5, 0, 0.04, 0, -0.1])
     ranked = (
-        ScoredPose(high, np.zeros(4), 0, T_MAX, np.array([1.0, 1, 0, 0]), np.array([1.2, T_MAX, 0.01, 0]), 0.9, 0),
-        ScoredPose(low, np.zeros(4), 1, 0, np.array([0.0, 0, 1, 0]), np.array([2.5, 0, 0.04, 0]), 0.2, 1),
+        ScoredPose(high, np.zeros(4), 0, T_MAX, high_criteria, high_raw, 0.9, 0, "bar"),
+        ScoredPose(low, np.zeros(4), 1, 0, low_criteria, low_raw, 0.2, 1, "opening"),
     )
     return result_without_clouds(
         generated_poses={"pcl": generated},
         poses=ranked,
         pose_counts={"output": 2, "proto": 2, "soft_rejected": 1},
+        site=SiteNumbers(rocks=2, occupancy=0.25, oversize=None, since_clear_s=None, offered=2, visited=0),
     )
 
 
@@ -98,6 +102,8 @@ def test_each_ranked_pose_carries_its_rank_score_source_rock_and_criteria_raw_an
     assert details["source"] == ["pcl", "pcl"] and details["track_id"] == [0, 1]
     assert details["distance"] == [1.0, 0.0] and details["volume"] == [0.0, 1.0]
     assert details["distance_m"] == [1.2, 2.5] and details["temporal_frames"] == [T_MAX, 0]
+    assert details["support"] == [1.0, 0.0] and details["support_m"] == [0.04, -0.1]
+    assert details["ends_on"] == ["bar", "opening"]
     # The best pose's score and criteria as time series: one value per frame.
     assert [row["Scalars:scalars"][0] for row in values["/poses/best/score"]] == [[0.9], [0.9]]
     assert [row["Scalars:scalars"][0] for row in values["/poses/best/distance"]] == [[1.0], [1.0]]
@@ -160,11 +166,15 @@ def test_counts_are_logged_every_frame_and_their_series_declared_once(
     values = logged_values(rrd)
     assert [row["Scalars:scalars"] for row in values["/poses/output"]] == [[[2.0]], [[0.0]]]
     assert [row["Scalars:scalars"] for row in values["/poses/soft_rejected"]] == [[[1.0]]]
-    best = {f"best/{name}" for name in ("score", "distance", "temporal", "volume", "last_visited")}
-    assert known == {"output", "proto", "soft_rejected"} | best
+    best = {f"best/{name}" for name in ("score", "distance", "temporal", "volume", "last_visited", "support")}
+    site = {f"site/{name}" for name in ("rocks", "occupancy", "offered", "visited")}
+    assert known == {"output", "proto", "soft_rejected"} | best | site
     static = [c.entity_path for c in RrdReader(rrd).store().stream().to_chunks() if c.is_static]
     declared = ["/poses/proto", "/poses/soft_rejected", *(f"/poses/{b}" for b in best)]
     assert sorted(p for p in static if p.startswith("/poses/")) == sorted(declared)
+    # The site's numbers as series too; those the site cannot give (no opening: oversize) are left out.
+    assert [row["Scalars:scalars"] for row in values["/site/occupancy"]] == [[[0.25]], [[0.25]]]
+    assert "/site/rocks" in values and "/site/oversize" not in values and "/site/since_clear_s" not in values
 
 
 def test_a_frame_without_poses_clears_the_arrows(tmp_path: Path, logged_values: Callable[..., dict[str, list]]) -> None:
