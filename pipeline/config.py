@@ -354,9 +354,10 @@ class ImageSegmentationParams(_Section):
     """The segmentation model: "" = the shipped RockNet weights (pipeline/assets/rock_segmenter.pt); a path to other
     RockNet weights (.pt, from `workbench train-segmenter`) or to an ONNX export of an RTMDet-Ins model (.onnx,
     mmdeploy's output layout: dets, labels, masks), run with onnxruntime."""
-    runtime: Literal["onnxruntime", "onnxruntime-int8", "torch"] = "onnxruntime"
-    """What runs a RockNet's network: its ONNX export under onnxruntime (faster on a CPU), its int8 graph beside the
-    weights (`workbench quantise-segmenter` makes it) under onnxruntime, or torch (as trained)."""
+    runtime: Literal["onnxruntime", "onnxruntime-int8", "torch"] = "onnxruntime-int8"
+    """What runs a RockNet's network: its int8 graph beside the weights under onnxruntime (`workbench
+    quantise-segmenter` or `train-segmenter` makes it; the fastest on a CPU), its float ONNX export under
+    onnxruntime, or torch (as trained)."""
     mask_threshold: float = 0.5
     """A pixel belongs to an instance when its mask probability reaches this."""
     min_mask_area_px: int = 60

@@ -15,6 +15,7 @@ import tyro
 from workbench.train.coco import CocoImage, load_coco
 from workbench.train.loop import choose_threshold, train
 from workbench.train.params import TrainParams
+from workbench.train.quantise import quantise_segmenter
 from workbench.train.sim_data import DEFAULT_DATA_DIR, TRAIN_SEEDS, VAL_SEEDS, generate_sim_dataset
 
 
@@ -43,6 +44,7 @@ def train_segmenter(
     mask_head: bool = False,
     threads: int = 2,
     out: Path | None = None,
+    quantise: bool = True,
 ) -> int:
     """Train the image branch's rock segmenter (RockNet) on simulator images and/or COCO instance datasets.
 
@@ -75,6 +77,8 @@ def train_segmenter(
             weights without one get it, newly initialised.
         threads: torch CPU threads.
         out: weights file to write; default pipeline/assets/rock_segmenter.pt (the one the pipeline loads).
+        quantise: also write their int8 graph beside them (`workbench quantise-segmenter`, calibrated on the
+            simulator's frames of `rig`), which the image branch's default runtime runs.
     """
     import torch
 
@@ -162,4 +166,6 @@ def train_segmenter(
             )
         print(f"confidence threshold written with the weights: {chosen['confidence_threshold']:.2f}")
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
+    if quantise:
+        return quantise_segmenter(weights=out, rig=rig, rock_families=rock_families)
     return 0

@@ -1,9 +1,10 @@
 """`workbench quantise-segmenter`: the image branch's RockNet as an int8 ONNX graph, calibrated on simulator frames.
 
 onnxruntime's static quantisation (QDQ format, int8 weights per output channel, uint8 activations) with activation
-ranges from the calibration frames' own inputs; its integer convolutions run the network ~1.7x faster on a CPU than
-the float graph (docs/experiments/performance.md). The graph records the SHA-256 of the weights it came from, so
-that `image_segmentation.runtime onnxruntime-int8` refuses it beside other weights.
+ranges from the calibration frames' own inputs. The first convolution stays in float: its input is the normalised
+RGB-D image itself, and quantising it cost the masks 4 points of AP50 and miscounted rocks, where the rest in int8
+costs ~0.02 of AP50:95 (docs/experiments/performance.md). The graph records the SHA-256 of the weights it came from,
+so that `image_segmentation.runtime onnxruntime-int8` refuses it beside other weights.
 """
 
 from __future__ import annotations
@@ -65,6 +66,9 @@ def quantised_graph(float_graph: bytes, batches: list, weights_sha256: str) -> b
         float_path, prepared, out = Path(tmp, "float.onnx"), Path(tmp, "prepared.onnx"), Path(tmp, "int8.onnx")
         float_path.write_bytes(float_graph)
         quant_pre_process(str(float_path), str(prepared))
+        graph = onnx.load(str(prepared)).graph
+        inputs = {i.name for i in graph.input}
+        first_convs = [n.name for n in graph.node if n.op_type == "Conv" and n.input[0] in inputs]
         quantize_static(
             str(prepared),
             str(out),
@@ -73,6 +77,7 @@ def quantised_graph(float_graph: bytes, batches: list, weights_sha256: str) -> b
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
             per_channel=True,
+            nodes_to_exclude=first_convs,
         )
         model = onnx.load(str(out))
     entry = model.metadata_props.add()

@@ -48,7 +48,7 @@ def test_a_user_s_images_are_split_for_validation(coco_file: Path) -> None:
 
 
 def test_train_segmenter_trains_on_a_user_s_coco_file_with_the_params_given(
-    tmp_path: Path, tiny_dataset, capsys: pytest.CaptureFixture
+    tmp_path: Path, tiny_dataset, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     images = tiny_dataset()
     data = {
@@ -64,9 +64,12 @@ def test_train_segmenter_trains_on_a_user_s_coco_file_with_the_params_given(
     (tmp_path / "annotations.json").write_text(json.dumps(data))
     params = TrainParams(epochs=1, batch_size=2, input_size=64, crop=64, seed=3)
     out = tmp_path / "w.pt"
+    quantised = []  # the int8 graph of the new weights (tests/workbench/train/test_quantise.py tests making one)
+    monkeypatch.setattr("workbench.train.command.quantise_segmenter", lambda **kw: quantised.append(kw) or 0)
     code = train_segmenter(
         data=(tmp_path / "annotations.json",), sim_configs=0, sim_val_configs=0, params=params, threads=1, out=out
     )
     assert code == 0 and "3 training images, 1 validation images" in capsys.readouterr().out
+    assert [q["weights"] for q in quantised] == [out]
     meta = load_model_with_meta(out)[1]
     assert meta["train_params"] == dataclasses.asdict(params) and "confidence_threshold" in meta
