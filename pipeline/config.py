@@ -507,7 +507,7 @@ class PrioritisationParams(_Section):
     """lambda_4: weight of the distance to the last visited pose."""
     lambda_support: float = tunable(0.0, 0.0, 10.0, 0.1, "lambda_5 support")
     """lambda_5 (not in the paper): weight of the rock's support under the strike (pipeline/support.py); 0 keeps
-    the paper's ranking."""
+    the paper's ranking, and leaves the support uncomputed (0 for every pose)."""
     support_line_radius_m: float = 0.02
     """A bar or another rock within this distance of a strike line is what the line ends on [m]."""
     support_contact_m: float = 0.02

@@ -10,7 +10,7 @@
        min-max normalised over the current poses to [0, 1] (all equal: 0, the criterion cannot tell them apart),
        with d_eef^-1 = 1 / (d_eef + epsilon), d_eef- the distance to the last visited pose (0 for all before any
        visit) and s, not in the paper, the rock's support margin under the strike (pipeline/support.py; 0 for all
-       without a grate model);
+       without a grate model or with lambda_5 0);
     5. rank by decreasing score.
 
 `PoseProcessor` holds the state that lives across frames: the tracks and the last visited pose, which a controller

@@ -131,11 +131,11 @@ class Pipeline:
         if grizzly is not None and grizzly_model is not None:
             T_aux_grizzly = invert(calibration.T_base_aux) @ grizzly.T_base_grizzly
             self._grizzly_filter = GrizzlyFilter(grizzly_model, T_aux_grizzly)
-        # The bar tops (within a voxel of the grate's top) hold the rocks: the support criterion's grate.
+        # The bar tops hold the rocks: the support criterion's grate, on the model's voxels.
         self._grate_tops = None
         if grizzly is not None and grizzly_model is not None:
-            points, band = grizzly_model.points_grizzly, grizzly_model.voxel_m
-            self._grate_tops = GrateTops.from_model(points, grizzly.T_base_grizzly, band)
+            points, cell = grizzly_model.points_grizzly, grizzly_model.voxel_m
+            self._grate_tops = GrateTops.from_model(points, grizzly.T_base_grizzly, cell)
         self._dq = np.asarray(calibration.joint_offsets, dtype=np.float64)
         self._slices_for = slices_for or (lambda n: compute_slices(robot, n))
         self._self_filter: DepthSelfFilter | None = None
@@ -436,8 +436,9 @@ class Pipeline:
         self, poses: Sequence[BreakingPose], rock_clouds: dict[str, Sequence[RockCloud]], params: PrioritisationParams
     ) -> Support | None:
         """The support of each pose on its rock among the rocks of its own source (another source's rocks are the
-        same rocks, not neighbours); None without a grate model."""
-        if self._grate_tops is None:
+        same rocks, not neighbours); None without a grate model, or where it weighs nothing (lambda_5 0): it costs
+        ~5 ms a frame per source on one core."""
+        if self._grate_tops is None or params.lambda_support <= 0:
             return None
         n = len(poses)
         margin, ends_on, ground = np.zeros(n), np.zeros(n, np.int8), np.zeros((n, 2))

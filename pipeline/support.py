@@ -2,22 +2,25 @@
 paper's future work: poses that favour the stable regions of the grizzly).
 
 A chisel pressed on a rock outside what holds it tips or slides the rock instead of loading it; pressed over what
-holds it, the rock is crushed between the chisel and its supports. The camera sees the rocks from above, and the
+holds it, the rock is crushed between the chisel and its supports. The cameras see the rocks from above, and the
 grate model (built from the empty grate) says where the bars are, under the rocks too. So, in the grate frame
-(z up, its top at z = 0):
+(z up, its top at z = 0), on a grid of the grate model's cells (`GrateTops.cell_m`) over the grate plane, where the
+rocks' points become a height map (each cell: its highest point and that point's rock), as the cameras see them:
 
-- supports of a rock: the bar tops of the grate model inside the rock's footprint (the convex hull of its points
-  seen from above) and, where it leans on or sits on another rock, its points within `support_contact_m` of a point
-  of that rock no higher than it (by half that distance: a rock resting on this one touches it from above);
-- the support polygon: the convex hull of the supports in the grate plane;
+- supports of a rock: the cells of bar tops inside the rock's footprint (the convex hull of its cells) and, where it
+  leans on or sits on another rock, its cells next to that rock's cells no higher than them (by half of
+  `support_contact_m`) and within `support_contact_m` of their height;
+- the support polygon: the convex hull of the supports' cell centres;
 - a pose's ground point: where its strike line meets the grate plane;
 - its support margin: the signed distance of the ground point to the support polygon (positive inside), clipped to
   +-`support_clip_m` (so that one pose far outside does not squeeze every other one's normalised value), and
   -`support_clip_m` for a rock with no support seen;
-- what the strike line ends on: another rock (its points within `support_line_radius_m` of the line between the
-  contact and the grate plane), else a bar (bar tops within that radius of the ground point), else an opening.
+- what the strike line ends on: another rock (a cell of it within `support_line_radius_m` of the line, between the
+  contact and the grate plane, as high as the line there), else a bar (a bar-top cell within that radius of the
+  ground point), else an opening.
 
-The margin is the criterion; what the line ends on explains it (logged with it).
+The margin is the criterion; what the line ends on explains it (logged with it). On the height map both take a
+millisecond or two a frame, where k-d trees over the rocks' points took over ten.
 """
 
 from __future__ import annotations
@@ -27,13 +30,13 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from pipeline.config import PrioritisationParams
 from pipeline.geometry import invert, transform_points
-from pipeline.shapes import Float, Float64, Int, checked
+from pipeline.shapes import Float, Int, checked
 
 ENDS_ON = ("opening", "bar", "rock")  # what a strike line ends on, by code
+_NEIGHBOURS = [(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj]
 
 
 @dataclass(frozen=True, eq=False)
@@ -47,36 +50,96 @@ class Support:
 
 @dataclass(frozen=True, eq=False)
 class GrateTops:
-    """The grate model's bar tops in the grate frame (one per `band_m` cell of the grate plane), the frame, and a
-    k-d tree over them: what every frame's supports are found in, built once."""
+    """The grate model's bar tops as a raster of the grate plane (cell (i, j) spans x from origin_x + i cell_m and
+    y from origin_y + j cell_m), and the grate's frame: what every frame's supports are found in, built once."""
 
     T_base_grate: np.ndarray  # (4, 4)
-    tops_xy: np.ndarray  # (M, 2) float64 the cells holding model points within `band_m` of the top
-    tree_xy: cKDTree | None  # None without tops
+    cell_m: float
+    origin_xy: np.ndarray  # (2,) float64
+    tops: np.ndarray  # (I, J) bool: a model point within a cell of the top lies in the cell
 
     @classmethod
     @checked
     def from_model(
-        cls, points_grate: Float[np.ndarray, "M 3"], T_base_grate: Float[np.ndarray, "4 4"], band_m: float
+        cls, points_grate: Float[np.ndarray, "M 3"], T_base_grate: Float[np.ndarray, "4 4"], cell_m: float
     ) -> GrateTops:
         points = np.asarray(points_grate, np.float64).reshape(-1, 3)
-        cells = np.unique(np.floor(points[points[:, 2] >= -band_m, :2] / band_m), axis=0)
-        tops = (cells + 0.5) * band_m
-        return cls(np.asarray(T_base_grate, np.float64), tops, cKDTree(tops) if len(tops) else None)
+        top = points[points[:, 2] >= -cell_m, :2]
+        origin = top.min(axis=0) if len(top) else np.zeros(2)
+        cells = np.floor((top - origin) / cell_m).astype(np.int64)
+        tops = np.zeros(tuple(cells.max(axis=0) + 1) if len(cells) else (0, 0), bool)
+        tops[cells[:, 0], cells[:, 1]] = True
+        return cls(np.asarray(T_base_grate, np.float64), cell_m, origin, tops)
+
+    def window(self, low: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """(shape) bool: the tops in the cells from `low` (cell indices, may be negative) on; False off the grate."""
+        out = np.zeros(shape, bool)
+        i0, j0 = np.maximum(low, 0)
+        i1, j1 = np.minimum(low + np.array(shape), self.tops.shape)
+        if i1 > i0 and j1 > j0:
+            out[i0 - low[0] : i1 - low[0], j0 - low[1] : j1 - low[1]] = self.tops[i0:i1, j0:j1]
+        return out
 
 
-def _inside_convex(hull_xy: np.ndarray, points_xy: np.ndarray) -> np.ndarray:
-    """(N,) bool: the points inside or on a convex polygon (its vertices in order, either way round)."""
-    edges = np.roll(hull_xy, -1, axis=0) - hull_xy
-    rel = points_xy[:, None, :] - hull_xy[None]
-    cross = edges[None, :, 0] * rel[..., 1] - edges[None, :, 1] * rel[..., 0]
-    return np.all(cross >= -1e-12, axis=1) | np.all(cross <= 1e-12, axis=1)
+@dataclass(frozen=True, eq=False)
+class _HeightMap:
+    """The rocks' top surface over a window of the grate's raster (one empty cell of margin all round)."""
+
+    low: np.ndarray  # (2,) int64 cell indices of the window's cell (0, 0)
+    owner: np.ndarray  # (I, J) int64 rock of the cell's highest point, -1 for none
+    height: np.ndarray  # (I, J) float64 that point's z, NaN for none
+    leans: np.ndarray  # (I, J) bool: next to another rock's cell no higher (by half the contact) and touching
 
 
-def _polygon_margin(supports_xy: np.ndarray, point_xy: np.ndarray) -> float:
-    """Signed distance of a point to the convex hull of supports (positive inside; a hull of one or two points is a
-    point or a segment, and every point off it outside)."""
-    hull = cv2.convexHull(np.ascontiguousarray(supports_xy, np.float32))
+def _height_map(
+    rocks: list[np.ndarray], grate: GrateTops, reach_cells: int, params: PrioritisationParams
+) -> tuple[_HeightMap, list[np.ndarray]]:
+    """The height map of rocks (grate frame) with `reach_cells` of margin, and each rock's cells in it."""
+    cells = [np.floor((r[:, :2] - grate.origin_xy) / grate.cell_m).astype(np.int64) for r in rocks]
+    every = np.concatenate(cells) if cells else np.zeros((0, 2), np.int64)
+    low = every.min(axis=0) - reach_cells - 1 if len(every) else np.zeros(2, np.int64)
+    shape = tuple(every.max(axis=0) - low + reach_cells + 2) if len(every) else (1, 1)
+    local = [c - low for c in cells]
+    z = np.concatenate([r[:, 2] for r in rocks]) if rocks else np.zeros(0)
+    rock = np.repeat(np.arange(len(rocks)), [len(r) for r in rocks])
+    flat = np.concatenate([c[:, 0] * shape[1] + c[:, 1] for c in local]) if rocks else np.zeros(0, np.int64)
+    order = np.lexsort((z, flat))
+    top = order[np.r_[flat[order][1:] != flat[order][:-1], True]] if len(order) else order
+    owner, height = np.full(shape[0] * shape[1], -1), np.full(shape[0] * shape[1], np.nan)
+    owner[flat[top]], height[flat[top]] = rock[top], z[top]
+    owner, height = owner.reshape(shape), height.reshape(shape)
+    leans = np.zeros(shape, bool)
+    for di, dj in _NEIGHBOURS:
+        other = np.roll(owner, (di, dj), (0, 1))  # the margin keeps the wrap-around empty
+        other_height = np.roll(height, (di, dj), (0, 1))
+        touching = np.abs(other_height - height) <= params.support_contact_m
+        leans |= (other >= 0) & (other != owner) & touching & (other_height <= height + params.support_contact_m / 2)
+    return _HeightMap(low, owner, height, leans & (owner >= 0)), local
+
+
+def _centres(cells: np.ndarray, low: np.ndarray, grate: GrateTops) -> np.ndarray:
+    """(n, 2) grate-plane xy of window cells."""
+    return grate.origin_xy + (cells + low + 0.5) * grate.cell_m
+
+
+def _supports(k: int, cells: np.ndarray, surface: _HeightMap, grate: GrateTops) -> np.ndarray | None:
+    """The support polygon of rock k (its window `cells`): the convex hull (cv2's) of its support cells' centres in
+    the grate plane, None where none is seen."""
+    corner = cells.min(axis=0)
+    (i0, j0), (i1, j1) = corner, cells.max(axis=0) + 1
+    footprint = np.zeros((i1 - i0, j1 - j0), np.uint8)
+    cv2.fillConvexPoly(footprint, cv2.convexHull(np.ascontiguousarray((cells - corner)[:, ::-1], np.int32)), 1)
+    held = footprint.astype(bool) & grate.window(surface.low + corner, footprint.shape)
+    held |= (surface.owner[i0:i1, j0:j1] == k) & surface.leans[i0:i1, j0:j1]
+    supports = np.argwhere(held) + corner
+    if not len(supports):
+        return None
+    return cv2.convexHull(np.ascontiguousarray(_centres(supports, surface.low, grate), np.float32))
+
+
+def _polygon_margin(hull: np.ndarray, point_xy: np.ndarray) -> float:
+    """Signed distance of a point to a convex hull (cv2's, positive inside; a hull of one or two points is a point or
+    a segment, and every point off it outside)."""
     return float(cv2.pointPolygonTest(hull, (float(point_xy[0]), float(point_xy[1])), True))
 
 
@@ -102,74 +165,29 @@ def pose_support(
     descends = axes[:, 2] < -1e-6
     t_ground = np.where(descends, -positions[:, 2] / np.where(descends, axes[:, 2], -1.0), 0.0)
     ground = positions[:, :2] + t_ground[:, None] * axes[:, :2]
-    tops = grate.tree_xy
-    label = np.repeat(np.arange(len(rocks)), [len(r) for r in rocks])
-    every = np.concatenate(rocks) if rocks else np.zeros((0, 3))
-    every_tree = cKDTree(every) if len(every) else None
-    neighbours = _Neighbours(rocks, params.support_contact_m)
+    reach = int(np.ceil(params.support_line_radius_m / grate.cell_m))
+    surface, cells = _height_map(rocks, grate, reach, params)
+    shape = np.array(surface.owner.shape)
+    square = np.array([(di, dj) for di in range(-reach, reach + 1) for dj in range(-reach, reach + 1)])
     polygons: dict[int, np.ndarray | None] = {}
     for i in range(n):
         k = int(pose_rock[i])
         if k not in polygons:
-            polygons[k] = _supports(k, rocks, neighbours, grate, params)
+            polygons[k] = _supports(k, cells[k], surface, grate) if len(cells[k]) else None
         if polygons[k] is not None:
             margin[i] = np.clip(_polygon_margin(polygons[k], ground[i]), -params.support_clip_m, params.support_clip_m)
-        # The other rocks' points near the strike line's segment down to the grate: those in its bounding sphere.
-        middle = positions[i] + 0.5 * t_ground[i] * axes[i]
-        bound = 0.5 * t_ground[i] + params.support_line_radius_m
-        near = np.asarray(every_tree.query_ball_point(middle, bound), np.int64) if every_tree is not None else []
-        others = every[near[label[near] != k]] if len(near) else every[:0]
-        if len(others):
-            rel = others - positions[i]
-            along = rel @ axes[i]
-            lateral_sq = np.einsum("nk,nk->n", rel, rel) - along**2
-            if np.any((along > 0) & (along < t_ground[i]) & (lateral_sq < params.support_line_radius_m**2)):
-                ends_on[i] = ENDS_ON.index("rock")
-                continue
-        if tops is not None and descends[i] and tops.query_ball_point(ground[i], params.support_line_radius_m):
+        # The line from the contact to the grate plane, sampled every half cell, against the other rocks' cells.
+        t = np.linspace(0.0, t_ground[i], max(2, int(np.ceil(2 * t_ground[i] / grate.cell_m)) + 1))
+        line = positions[i] + t[:, None] * axes[i]
+        at = np.floor((line[:, :2] - grate.origin_xy) / grate.cell_m).astype(np.int64) - surface.low
+        near = (at[:, None, :] + square[None]).reshape(-1, 2)
+        inside = np.all((near >= 0) & (near < shape), axis=1)
+        near, line_z = near[inside], np.repeat(line[:, 2], len(square))[inside]
+        owner, height = surface.owner[near[:, 0], near[:, 1]], surface.height[near[:, 0], near[:, 1]]
+        if np.any((owner >= 0) & (owner != k) & (height >= line_z - params.support_line_radius_m)):
+            ends_on[i] = ENDS_ON.index("rock")
+            continue
+        ground_cell = np.floor((ground[i] - grate.origin_xy) / grate.cell_m).astype(np.int64)
+        if descends[i] and grate.window(ground_cell - reach, (2 * reach + 1, 2 * reach + 1)).any():
             ends_on[i] = ENDS_ON.index("bar")
     return Support(margin, ends_on, ground)
-
-
-class _Neighbours:
-    """Per rock a k-d tree and its bounds grown by `reach_m`: the rocks within reach of a rock are those whose grown
-    bounds overlap its own, and only their trees are searched."""
-
-    def __init__(self, rocks: list[np.ndarray], reach_m: float) -> None:
-        self.rocks, self.reach_m = rocks, reach_m
-        self.trees = [cKDTree(r) if len(r) else None for r in rocks]
-        self.low = np.array([r.min(axis=0) - reach_m if len(r) else np.full(3, np.inf) for r in rocks]).reshape(-1, 3)
-        self.high = np.array([r.max(axis=0) + reach_m if len(r) else np.full(3, -np.inf) for r in rocks]).reshape(-1, 3)
-
-    def contacts(self, k: int) -> np.ndarray:
-        """(n_k,) bool: the points of rock k within reach of a point of another rock no higher than them (by half
-        the reach)."""
-        rock = self.rocks[k]
-        held = np.zeros(len(rock), bool)
-        overlap = np.all((self.low <= self.high[k]) & (self.high >= self.low[k]), axis=1)
-        for j in np.flatnonzero(overlap):
-            if j == k or self.trees[j] is None:
-                continue
-            distance, nearest = self.trees[j].query(rock, distance_upper_bound=self.reach_m)
-            near = distance <= self.reach_m
-            below = np.zeros(len(rock), bool)
-            below[near] = self.rocks[j][nearest[near], 2] <= rock[near, 2] + self.reach_m / 2
-            held |= below
-        return held
-
-
-def _supports(
-    k: int, rocks: list[np.ndarray], neighbours: _Neighbours, grate: GrateTops, params: PrioritisationParams
-) -> Float64[np.ndarray, "S 2"] | None:
-    """The support points (grate-plane xy) of rock k, None where none is seen."""
-    rock = rocks[k]
-    found = []
-    if grate.tree_xy is not None and len(rock) >= 3:
-        footprint = cv2.convexHull(np.ascontiguousarray(rock[:, :2], np.float32))[:, 0].astype(np.float64)
-        low, high = rock[:, :2].min(axis=0), rock[:, :2].max(axis=0)
-        near = grate.tops_xy[grate.tree_xy.query_ball_point((low + high) / 2, float(np.linalg.norm(high - low)) / 2)]
-        found.append(near[_inside_convex(footprint, near)])
-    if len(rock):
-        found.append(rock[neighbours.contacts(k), :2])
-    supports = np.concatenate(found) if found else np.zeros((0, 2))
-    return supports if len(supports) else None

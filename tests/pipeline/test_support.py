@@ -17,7 +17,7 @@ def bars(*ys: float) -> GrateTops:
     """Bar tops (2 cm wide, along x over [-0.5, 0.5]) centred at the given y, sampled every 5 mm."""
     x = np.arange(-0.5, 0.5001, 0.005)
     rows = [np.column_stack([x, np.full_like(x, y + dy), np.zeros_like(x)]) for y in ys for dy in (-0.01, 0, 0.01)]
-    return GrateTops.from_model(np.concatenate(rows), np.eye(4), band_m=0.005)
+    return GrateTops.from_model(np.concatenate(rows), np.eye(4), cell_m=0.01)
 
 
 def slab(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float | None = None) -> np.ndarray:
@@ -44,9 +44,9 @@ def test_a_rock_on_two_bars_is_held_between_them_and_its_strike_lines_end_on_a_b
 
 def test_a_rock_over_an_opening_on_one_bar_is_held_by_that_bar_only() -> None:
     rock = slab(-0.05, 0.05, 0.03, 0.11, 0.06)
-    found = support([[0.0, 0.07, 0.06], [0.0, 0.1, 0.06]], [0, 0], [rock], bars(-0.1, 0.1))
-    # Its supports are the strip y in [0.09, 0.11] under it: the rock's middle is 2 cm outside them.
-    assert found.margin_m[0] == pytest.approx(-0.02, abs=0.006)
+    found = support([[0.0, 0.06, 0.06], [0.0, 0.1, 0.06]], [0, 0], [rock], bars(-0.1, 0.1))
+    # Its supports are the strip y in [0.09, 0.11] under it: 3 cm from the pose.
+    assert found.margin_m[0] == pytest.approx(-0.03, abs=0.008)
     assert found.margin_m[1] >= 0  # over the bar
     assert ENDS_ON[found.ends_on[0]] == "opening" and ENDS_ON[found.ends_on[1]] == "bar"
     on_two_bars = support([[0.0, 0.0, 0.1]], [0], [slab(-0.1, 0.1, -0.13, 0.13, 0.1)], bars(-0.1, 0.1))
@@ -55,12 +55,12 @@ def test_a_rock_over_an_opening_on_one_bar_is_held_by_that_bar_only() -> None:
 
 def test_a_rock_leaning_on_another_is_held_where_it_touches_it() -> None:
     below = slab(-0.12, 0.12, -0.12, 0.12, 0.1)  # on the bars at y = +-0.1
-    leaning = slab(0.13, 0.25, -0.04, 0.04, 0.11, 0.03)  # over the opening, its high end on the first one's edge
+    leaning = slab(0.125, 0.25, -0.04, 0.04, 0.11, 0.03)  # over the opening, its high end on the first one's edge
     grate = bars(-0.1, 0.1)
     found = support([[0.24, 0.0, 0.04], [0.14, 0.0, 0.1]], [1, 1], [below, leaning], grate)
-    # Held only along x ~ 0.13 where it touches the first rock: its far end is far outside, clipped.
+    # Held only along x ~ 0.125 where it touches the first rock: its far end is far outside, clipped.
     assert found.margin_m[0] == pytest.approx(-PARAMS.support_clip_m)
-    assert found.margin_m[1] == pytest.approx(-0.01, abs=0.006)
+    assert found.margin_m[1] == pytest.approx(-0.015, abs=0.008)
     assert ENDS_ON[found.ends_on[0]] == "opening"
     # Struck next to the first rock, the line meets it before the grate.
     found = support([[0.14, 0.0, 0.1]], [1], [below, leaning], grate, axes=np.array([-0.6, 0.0, -0.8]))
