@@ -201,3 +201,25 @@ def test_the_swing_axis_is_the_same_at_every_configuration():
         T_base_joint = pipeline.robot.joint_frame(Role.SWING, np.array(q), dq)
         np.testing.assert_allclose(T_base_joint[:3, 3], axis.origin_base, atol=1e-12)
     assert axis.direction_base[2] > 0.99
+
+
+def test_the_support_criterion_weighs_only_where_asked_and_the_site_numbers_come_with_every_frame(run):
+    _, frames, results = run
+    plain = results[-1]
+    assert all(p.ends_on == "" and p.raw_criteria[4] == 0.0 for p in plain.poses)  # lambda_5 0: not computed
+    site = plain.site
+    assert site.rocks == len(plain.rock_clouds["pcl"]) > 0 and site.offered == len(plain.poses)
+    assert 0 < site.occupancy < 1 and site.oversize >= 0 and site.since_clear_s is None  # never seen clear
+    pipeline = make()
+    params = PipelineParams()
+    weighted = dataclasses.replace(params, prioritisation=dataclasses.replace(params.prioritisation, lambda_support=5))
+    for frame in frames:
+        result = pipeline.step(frame, weighted)
+    assert {p.ends_on for p in result.poses} <= {"bar", "opening", "rock"} and result.poses
+    margins = np.array([p.raw_criteria[4] for p in result.poses])
+    assert np.all(np.abs(margins) <= params.prioritisation.support_clip_m) and np.ptp(margins) > 0
+    # The same poses as without the weight, ranked with it: the best supported ones move up.
+    assert sorted(p.pose.position_base.tolist() for p in result.poses) == sorted(
+        p.pose.position_base.tolist() for p in plain.poses
+    )
+    assert np.corrcoef([p.rank for p in result.poses], margins)[0, 1] < 0
