@@ -46,7 +46,7 @@ class ScoredPose:
     raw_criteria: np.ndarray
     score: float
     rank: int  # 0 is the pose to visit first
-    ends_on: str = ""  # what the strike line ends on below the rock (support.ENDS_ON), "" without a grate model
+    ends_on: str = ""  # what the strike line ends on below the rock (support.ENDS_ON); "" where not computed
 
 
 @checked
