@@ -345,3 +345,23 @@ def test_the_support_method_is_compared_with_ours_on_all_trials_and_on_first_str
     paired = pressing.paired_comparisons(trials)
     assert set(paired) == {"ours+support - ours:pcl+img", "ours+support - ours:pcl+img, first strike per rock"}
     assert paired["ours+support - ours:pcl+img"]["difference_pct"] == pytest.approx(50.0)
+
+
+def test_the_visit_order_weighs_the_support_with_the_method_s_own_weight():
+    def scored(position, support_m, rank):
+        raw = np.array([0.0, 5, 0.01, 0, support_m])
+        return ScoredPose(_pose(position, volume=0.01), np.zeros(4), rank, 5, np.zeros(5), raw, 0.0, rank, "bar")
+
+    held, loose = scored([2.3, 0.0, 0.6], 0.05, 1), scored([2.0, 0.0, 0.6], -0.02, 0)
+    eef = np.array([2.0, 0.0, 1.5])
+    assert pressing.visit_order([loose, held], eef, PrioritisationParams())[0] is loose  # the nearer
+    with_support = PrioritisationParams(lambda_support=pressing.SUPPORT_WEIGHT)
+    assert pressing.visit_order([loose, held], eef, with_support)[0] is held
+    assert pressing.METHODS["ours+support"].lambda_support == pressing.SUPPORT_WEIGHT
+    # In the trials each method's set is ordered under its own parameters, not the run's.
+    from pipeline.config import PipelineParams
+
+    plain = PipelineParams()
+    params = {"ours:pcl+img": plain, "ours+support": dataclasses.replace(plain, prioritisation=with_support)}
+    orders = pressing.visit_orders({m: ([loose, held], eef) for m in params}, params)
+    assert orders["ours:pcl+img"][0] is loose and orders["ours+support"][0] is held

@@ -262,6 +262,14 @@ def visit_order(poses: Sequence[ScoredPose], eef_base: np.ndarray, params: Prior
     return order
 
 
+def visit_orders(
+    fixed: Mapping[str, tuple[Sequence[ScoredPose], np.ndarray]], params: Mapping[str, PipelineParams]
+) -> dict[str, list[ScoredPose]]:
+    """Each method's fixed set (`fixed_poses`) in its visit order, under that method's own prioritisation (its
+    support weight among it)."""
+    return {m: visit_order(poses, eef, params[m].prioritisation) for m, (poses, eef) in fixed.items()}
+
+
 class TruthRocks:
     """The settled rocks' meshes: which rock a pose lies on, how far from its surface, and the true surface normal
     there, all from the exact closest point on the meshes (Open3D's ray-casting scene), not from a sample of them:
@@ -497,7 +505,7 @@ def evaluate(
         truth = TruthRocks(source.rocks)
         n_max = max((len(p) for p, _ in fixed.values()), default=0)
         errors = reaching_errors(seed, n_max, reaching)
-        orders = {m: visit_order(*fixed[m], params.prioritisation) for m in available}
+        orders = visit_orders(fixed, method_params)
         for m in available:
             poses_per_config[m].append(len(fixed[m][0]))
         for press, by_method in zip(physics, trials, strict=True):
