@@ -31,7 +31,9 @@ Other physics (`evaluate`'s `variants`: load, friction, force) press the same po
 reaching errors again, for a sensitivity table.
 
 Methods are parameter sets (`METHODS`): the surface generator or the Centroid baseline, over the segmentation sources
-named; a method whose sources the pipeline lacks (the image branch not wired) is reported as unavailable.
+named, ranked with a support weight (`ours+support`, beyond the paper: pipeline/support.py); a method whose sources
+the pipeline lacks (the image branch not wired) is reported as unavailable. A weight only reorders the same set, so
+`ours+support` is compared with `ours:pcl+img` on the strike each rock gets first (`first_per_rock`) as well.
 """
 
 from __future__ import annotations
@@ -441,8 +443,8 @@ def first_per_rock(trials: Sequence[dict]) -> list[dict]:
 
 
 def by_support(trials: Sequence[dict]) -> dict[str, list[dict]]:
-    """The trials grouped by their pose's support margin (`SUPPORT_BINS_M`); those without one (no grate model)
-    left out."""
+    """The trials grouped by their pose's support margin (`SUPPORT_BINS_M`); those without one (not computed: no
+    grate model, or a support weight of 0) left out."""
     low, high = SUPPORT_BINS_M
     groups: dict[str, list[dict]] = {f"< {low:g} m": [], f"{low:g}-{high:g} m": [], f">= {high:g} m": []}
     labels = list(groups)
