@@ -19,8 +19,8 @@ rocks' points become a height map (each cell: its highest point and that point's
   contact and the grate plane, as high as the line there), else a bar (a bar-top cell within that radius of the
   ground point), else an opening.
 
-The margin is the criterion; what the line ends on explains it (logged with it). On the height map both take a
-millisecond or two a frame, where k-d trees over the rocks' points took over ten.
+The margin is the criterion; what the line ends on explains it (logged with it). On the height map a frame's
+support takes 5-7 ms per source on one core, where k-d trees over the rocks' points took 13-16 ms.
 """
 
 from __future__ import annotations
