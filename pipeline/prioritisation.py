@@ -128,6 +128,15 @@ class TemporalTracker:
 
 
 @checked
+def normalised_criteria(raw: Float[np.ndarray, "N 5"], params: PrioritisationParams) -> Float64[np.ndarray, "N 5"]:
+    """Raw criteria (RAW_CRITERIA order) -> the normalised ones (CRITERIA order): each min-max normalised over the
+    poses, the distance to the chisel first inverted, 1 / (d_eef + epsilon), so that nearer scores higher."""
+    raw = np.asarray(raw, np.float64).reshape(-1, 5)
+    inverse_distance = 1.0 / (raw[:, 0] + params.distance_epsilon_m)
+    return np.stack([normalise(inverse_distance), *(normalise(raw[:, j]) for j in range(1, 5))], axis=1).reshape(-1, 5)
+
+
+@checked
 def score(criteria: Float[np.ndarray, "N 5"], params: PrioritisationParams) -> Float64[np.ndarray, " N"]:
     """Normalised criteria, in CRITERIA order -> weighted scores."""
     weights = np.array(
@@ -181,11 +190,7 @@ class PoseProcessor:
         margin = np.zeros(len(poses)) if support is None else support.margin_m
         ends_on = [""] * len(poses) if support is None else [ENDS_ON[k] for k in support.ends_on]
         raw = np.stack([d_eef, temporal.astype(np.float64), volume, d_last, margin], axis=1).reshape(-1, 5)
-        criteria = np.stack(
-            [normalise(1.0 / (d_eef + params.distance_epsilon_m)), normalise(temporal), normalise(volume),
-             normalise(d_last), normalise(margin)],
-            axis=1,
-        ).reshape(-1, 5)  # fmt: skip
+        criteria = normalised_criteria(raw, params)
         scores = score(criteria, params)
         order = np.argsort(-scores, kind="stable")
         rank = np.empty(len(poses), np.int64)

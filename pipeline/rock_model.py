@@ -39,9 +39,10 @@ import hashlib
 import io
 import os
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -454,9 +455,9 @@ def int8_graph_path(weights: Path) -> Path:
     return Path(weights).with_name(Path(weights).stem + ".int8.onnx")
 
 
-def read_int8_graph(weights: Path) -> bytes:
-    """The int8 graph beside `weights` (`workbench quantise-segmenter` writes it), checked to be quantised from those
-    very weights: a graph of other weights would run silently with the wrong numbers."""
+def int8_session(weights: Path, options: Any = None, providers: Sequence[str] | None = None) -> Any:
+    """An onnxruntime session of the int8 graph beside `weights` (`workbench quantise-segmenter` writes it), checked
+    to be quantised from those very weights: a graph of other weights would run silently with the wrong numbers."""
     graph_path = int8_graph_path(weights)
     if not graph_path.is_file():
         raise FileNotFoundError(
@@ -465,14 +466,13 @@ def read_int8_graph(weights: Path) -> bytes:
         )
     import onnxruntime as ort
 
-    graph = graph_path.read_bytes()
-    recorded = ort.InferenceSession(graph).get_modelmeta().custom_metadata_map.get(INT8_WEIGHTS_KEY)
-    if recorded != weights_digest(weights):
+    session = ort.InferenceSession(graph_path.read_bytes(), options, providers=providers)
+    if session.get_modelmeta().custom_metadata_map.get(INT8_WEIGHTS_KEY) != weights_digest(weights):
         raise ValueError(
             f"image_segmentation.runtime onnxruntime-int8: {graph_path} was quantised from other weights than "
             f"{weights}; run `workbench quantise-segmenter --weights {weights}` again"
         )
-    return graph
+    return session
 
 
 def cached_onnx_graph(path: Path, net: RockNet, cache_dir: Path, refresh: bool = False) -> bytes:
@@ -496,7 +496,7 @@ class RockNetModel:
     weights record (their meta's "input_size"; weights without one: the parameters', or the paper's). RGB-D
     weights (in_channels 4) take the depth too. `runtime` "onnxruntime" runs the network's forward pass as its ONNX
     export with onnxruntime's graph optimisations (faster on a CPU, docs/experiments/performance.md);
-    "onnxruntime-int8" the int8 graph kept beside the weights (`read_int8_graph`), faster again; "torch" runs it in
+    "onnxruntime-int8" the int8 graph kept beside the weights (`int8_session`), faster again; "torch" runs it in
     torch."""
 
     fixed_input_size = False
@@ -527,7 +527,7 @@ class RockNetModel:
                 return ort.InferenceSession(graph, options, providers=providers)
 
             if runtime == "onnxruntime-int8":
-                self._session = ort.InferenceSession(read_int8_graph(path), options, providers=providers)
+                self._session = int8_session(path, options, providers)
             else:
                 try:
                     self._session = session(refresh=False)

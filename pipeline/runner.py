@@ -127,13 +127,11 @@ class Pipeline:
         # The grate (its box) and its model, in the aux frame of this calibration; without them no rocks stack.
         self.grizzly = grizzly
         self._T_aux_box = None if grizzly is None else invert(calibration.T_base_aux) @ grizzly.T_base_box
-        self._grizzly_filter = None
+        # The bar tops hold the rocks: the support criterion's grate, on the model's voxels.
+        self._grizzly_filter, self._grate_tops = None, None
         if grizzly is not None and grizzly_model is not None:
             T_aux_grizzly = invert(calibration.T_base_aux) @ grizzly.T_base_grizzly
             self._grizzly_filter = GrizzlyFilter(grizzly_model, T_aux_grizzly)
-        # The bar tops hold the rocks: the support criterion's grate, on the model's voxels.
-        self._grate_tops = None
-        if grizzly is not None and grizzly_model is not None:
             points, cell = grizzly_model.points_grizzly, grizzly_model.voxel_m
             self._grate_tops = GrateTops.from_model(points, grizzly.T_base_grizzly, cell)
         self._dq = np.asarray(calibration.joint_offsets, dtype=np.float64)
@@ -400,17 +398,8 @@ class Pipeline:
             support = self.support(reachable, rock_clouds, pr)
             poses = processor.process(reachable, ik.q[ik.reachable], eef_base, pr, support)
         latency = {**rocks_result.output_latency_s, "poses": time.perf_counter() - rocks_step.started_s}
-        pcl_rocks = rock_clouds.get("pcl", ())
-        grate = self.grizzly
         site = self.site.update(
-            rocks_result.stamp,
-            [r.points_base for r in pcl_rocks],
-            [r.half_extents for r in pcl_rocks],
-            len(poses),
-            processor.visits,
-            None if grate is None else grate.T_base_grizzly,
-            None if grate is None else grate.size_m,
-            None if grate is None else grate.opening_m,
+            rocks_result.stamp, rock_clouds.get("pcl", ()), len(poses), processor.visits, self.grizzly
         )
         pose_counts = {
             "proto": sum(len(g.protos) for g in generated.values()),
@@ -437,7 +426,7 @@ class Pipeline:
     ) -> Support | None:
         """The support of each pose on its rock among the rocks of its own source (another source's rocks are the
         same rocks, not neighbours); None without a grate model, or where it weighs nothing (lambda_5 0): it costs
-        ~5 ms a frame per source on one core."""
+        5-7 ms a frame per source on one core."""
         if self._grate_tops is None or params.lambda_support <= 0:
             return None
         n = len(poses)

@@ -18,7 +18,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from pipeline.breaking_poses import RockCloud
 from pipeline.geometry import invert, transform_points
+from pipeline.grizzly_model import GrizzlyDescription
 
 OCCUPANCY_CELL_M = 0.01
 
@@ -62,25 +64,19 @@ class SiteWatch:
         self.last_clear_stamp: float | None = None
 
     def update(
-        self,
-        stamp: float,
-        rocks_base: Sequence[np.ndarray],
-        half_extents: Sequence[np.ndarray],
-        offered: int,
-        visited: int,
-        T_base_grate: np.ndarray | None,
-        size_m: float | None,
-        opening_m: float | None,
+        self, stamp: float, rocks: Sequence[RockCloud], offered: int, visited: int, grate: GrizzlyDescription | None
     ) -> SiteNumbers:
-        """This frame's numbers from its rocks (points, base frame, and boxes' half-extents)."""
-        if not rocks_base:
+        """This frame's numbers from its rocks, on `grate` (None, or one without its size or opening: those numbers
+        are None)."""
+        if not rocks:
             self.last_clear_stamp = stamp
         since = None if self.last_clear_stamp is None else max(0.0, stamp - self.last_clear_stamp)
-        known = T_base_grate is not None and size_m is not None
+        size_m, opening_m = (None, None) if grate is None else (grate.size_m, grate.opening_m)
+        points = [r.points_base for r in rocks]
         return SiteNumbers(
-            rocks=len(rocks_base),
-            occupancy=grate_occupancy(rocks_base, T_base_grate, size_m) if known else None,
-            oversize=None if opening_m is None else oversize_count(half_extents, opening_m),
+            rocks=len(rocks),
+            occupancy=None if size_m is None else grate_occupancy(points, grate.T_base_grizzly, size_m),
+            oversize=None if opening_m is None else oversize_count([r.half_extents for r in rocks], opening_m),
             since_clear_s=since,
             offered=offered,
             visited=visited,

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline.breaking_poses import RockCloud
+from pipeline.grizzly_model import GrizzlyDescription
 from pipeline.site import SiteWatch, grate_occupancy, oversize_count
 
 T_BASE_GRATE = np.eye(4)
@@ -37,11 +39,13 @@ def test_a_rock_is_too_large_when_its_middle_side_exceeds_the_opening() -> None:
 
 def test_the_time_since_clear_counts_from_the_last_frame_without_rocks() -> None:
     watch = SiteWatch()
-    rock, box = [square(0, 0, 0.2)], [np.array([0.1, 0.1, 0.05])]
-    first = watch.update(0.0, rock, box, 3, 0, T_BASE_GRATE, 1.0, 0.25)
+    points = square(0, 0, 0.2)
+    rock = [RockCloud("pcl", 1, points, 0.002, points.mean(axis=0), np.eye(3), np.array([0.1, 0.1, 0.05]))]
+    grate = GrizzlyDescription(T_BASE_GRATE, T_BASE_GRATE, np.ones(3), size_m=1.0, opening_m=0.25)
+    first = watch.update(0.0, rock, 3, 0, grate)
     assert first.since_clear_s is None and first.rocks == 1 and first.offered == 3 and first.oversize == 0
-    assert watch.update(1.0, [], [], 0, 0, T_BASE_GRATE, 1.0, 0.25).since_clear_s == 0.0
-    later = watch.update(3.5, rock, box, 2, 1, T_BASE_GRATE, 1.0, 0.25)
+    assert watch.update(1.0, [], 0, 0, grate).since_clear_s == 0.0
+    later = watch.update(3.5, rock, 2, 1, grate)
     assert later.since_clear_s == pytest.approx(2.5) and later.visited == 1
-    unknown = watch.update(4.0, rock, box, 2, 1, None, None, None)  # a site without its grate's geometry
+    unknown = watch.update(4.0, rock, 2, 1, None)  # a site without its grate's geometry
     assert unknown.occupancy is None and unknown.oversize is None and unknown.since_clear_s == pytest.approx(3.0)

@@ -52,7 +52,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.config import PipelineParams, PrioritisationParams
 from pipeline.frames import Result
 from pipeline.o3d import o3d
-from pipeline.prioritisation import CRITERIA, PoseProcessor, ScoredPose, normalise, score
+from pipeline.prioritisation import CRITERIA, PoseProcessor, ScoredPose, normalised_criteria, score
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
 from workbench.eval.report import fmt
@@ -89,6 +89,7 @@ METHODS: dict[str, Method] = {
     "ours+support": Method("surface", ("pcl", "img"), SUPPORT_WEIGHT),
 }
 SUPPORT_BINS_M = (0.0, 0.03)  # the support margins' bins of the success table: < 0, [0, 0.03), >= 0.03
+SUPPORT = CRITERIA.index("support")  # the support margin's column in a ScoredPose's criteria
 METHOD_NAMES: tuple[MethodName, ...] = typing.get_args(MethodName)
 
 # The paper's table "Quality assessment of rock-breaking poses" (real world, 111 poses of 11 configurations) [%]:
@@ -235,9 +236,6 @@ def reached_pose(
     return np.asarray(position_base, np.float64) + dp, turn @ R_base_pose[:, 2]
 
 
-SUPPORT = CRITERIA.index("support")
-
-
 def visit_order(poses: Sequence[ScoredPose], eef_base: np.ndarray, params: PrioritisationParams) -> list[ScoredPose]:
     """The fixed set in the order the paper's state machine visits it: the best-scored pose first, then the set
     re-scored without it, its distance-to-last-visited criterion now measured from the pose just visited."""
@@ -248,17 +246,13 @@ def visit_order(poses: Sequence[ScoredPose], eef_base: np.ndarray, params: Prior
         positions = np.array([p.pose.position_base for p in remaining]).reshape(-1, 3)
         d_eef = np.linalg.norm(positions - eef_base, axis=1)
         d_last = np.zeros(len(remaining)) if last is None else np.linalg.norm(positions - last, axis=1)
-        criteria = np.stack(
-            [
-                normalise(1.0 / (d_eef + params.distance_epsilon_m)),
-                normalise(np.array([p.temporal for p in remaining], np.float64)),
-                normalise(np.array([p.pose.proto.rock_volume_m3 for p in remaining])),
-                normalise(d_last),
-                normalise(np.array([p.raw_criteria[SUPPORT] for p in remaining], np.float64)),
-            ],
-            axis=1,
-        )
-        best = int(np.argmax(score(criteria, params)))  # first of equals: the pipeline's rank breaks ties
+        # The temporal counts, volumes and supports as fixed; the distances from where the chisel is now.
+        temporal = [p.temporal for p in remaining]
+        volume = [p.pose.proto.rock_volume_m3 for p in remaining]
+        raw = np.column_stack([d_eef, temporal, volume, d_last, [p.raw_criteria[SUPPORT] for p in remaining]])
+        best = int(
+            np.argmax(score(normalised_criteria(raw, params), params))
+        )  # first of equals: the pipeline's rank breaks ties
         order.append(remaining.pop(best))
         last = order[-1].pose.position_base
     return order

@@ -15,9 +15,9 @@ from pipeline.rock_model import (
     RockNetConfig,
     RockNetModel,
     int8_graph_path,
+    int8_session,
     normalise,
     onnx_graph,
-    read_int8_graph,
     weights_digest,
 )
 from workbench.train.quantise import quantise_segmenter, quantised_graph
@@ -51,11 +51,11 @@ def test_an_int8_graph_computes_near_the_float_network_and_is_refused_beside_oth
 
     save_model(path, RockNet(net.config).eval(), {"seed": 4})  # new weights beside the old graph
     with pytest.raises(ValueError, match="quantised from other weights"):
-        read_int8_graph(path)
+        int8_session(path)
 
 
 def test_the_shipped_int8_graph_is_of_the_shipped_weights() -> None:
-    read_int8_graph(DEFAULT_WEIGHTS)
+    int8_session(DEFAULT_WEIGHTS)
 
 
 def test_quantise_segmenter_refuses_missing_weights_and_no_configs(tmp_path: Path) -> None:
