@@ -1,7 +1,8 @@
 """The viser app: tabs Keypoints, ROI, Tuning and Poses; in the scene the robot at the current q, the robot-free cloud,
 the rocks' boxes and the ranked poses (arrows ending at the pose, by score from blue to yellow, the best in red; click
-the tip of one of the best eight for what ranked it there). The Poses tab tables the ranking, so a weight changed in
-Tuning shows its effect.
+the tip of one of the best eight for what ranked it there), and the suggested pushes of rocks that offer no strike
+(magenta: from where the chisel's point is lowered to the end of its stroke). The Poses tab tables the ranking and
+the pushes, so a weight changed in Tuning shows its effect.
 
 The 3D scene is the aux frame. The selected camera's image is drawn as a plane in front of that camera, where its
 pixels lie on their rays, so a click on it is a click on the image (`pixel_from_ray`); "View from camera" puts the
@@ -36,7 +37,7 @@ SCENE_UPDATE_PERIOD_S = 0.2  # the robot and the cloud follow the live frames at
 LIVE_IMAGE_PERIOD_S = 1.0  # without stored captures the image plane shows the newest live image this often
 POSE_ARROW_M = 0.25  # the drawn length of a pose's strike axis
 POSES_LISTED = 8  # the ranking table's rows
-BEST, ROCK_BOX, TIP = (255, 60, 60), (255, 150, 40), (230, 230, 230)
+BEST, ROCK_BOX, TIP, PUSH = (255, 60, 60), (255, 150, 40), (230, 230, 230), (230, 60, 230)
 
 
 def get_roi(params: PipelineParams, camera: str) -> tuple[int, int, int, int] | None:
@@ -194,6 +195,7 @@ class CalibrationApp:
         with tabs.add_tab("Poses", icon=viser.Icon.TARGET):
             self.gui_site = gui.add_markdown("")
             self.gui_ranking = gui.add_markdown("no poses yet")
+            self.gui_pushes = gui.add_markdown("")
             self.gui_pose_details = gui.add_markdown("click a pose in the scene for what ranked it there")
         with tabs.add_tab("Tuning", icon=viser.Icon.ADJUSTMENTS):
             self.gui_tunables = {}
@@ -655,6 +657,7 @@ class CalibrationApp:
         self._last_scene_update = now
         self.gui_ranking.content = ranking_table(result.poses)
         self.gui_site.content = site_panel(result.site)
+        self.gui_pushes.content = push_table(result.pushes)
         points = np.asarray(result.cloud_scene_aux, np.float32)
         if len(points) > MAX_CLOUD_POINTS:
             points = points[:: int(np.ceil(len(points) / MAX_CLOUD_POINTS))]
@@ -717,6 +720,10 @@ class CalibrationApp:
         scene.add_line_segments(
             "/poses/axes", segments, np.repeat(colours[:, None], 2, axis=1), thickness=4, thickness_units="screen"
         )
+        pushes = np.array([[p.start_base, p.end_base] for p in result.pushes]).reshape(-1, 2, 3)
+        scene.add_line_segments(
+            "/pushes", pushes @ T_aux_base[:3, :3].T + T_aux_base[:3, 3], PUSH, thickness=6, thickness_units="screen"
+        )
         for rank in range(POSES_LISTED):
             if rank not in self._tips:
                 self._tips[rank] = scene.add_icosphere(f"/poses/tip_{rank}", 0.03, BEST if rank == 0 else TIP)
@@ -771,6 +778,22 @@ def ranking_table(poses) -> str:
         lines.append(f"| {p.rank} | {p.score:.2f} | {criteria} | {p.pose.proto.source} | {p.pose.proto.rock_id} |")
     more = len(poses) - len(ranked)
     return "\n".join(lines + (["", f"... and {more} more"] if more > 0 else []))
+
+
+def push_table(pushes) -> str:
+    """The suggested pushes (pipeline/reposition.py) as a Markdown table: rock, why, direction, stroke; "" for none."""
+    if not pushes:
+        return ""
+    lines = [
+        "**pushes** (rocks that offer no strike)",
+        "",
+        "| rock | why | toward (base xy) | stroke m |",
+        "|--:|:--|:--|--:|",
+    ]
+    for p in pushes:
+        x, y = p.direction_base[:2]
+        lines.append(f"| {p.rock_id} | {p.reason} | ({x:+.2f}, {y:+.2f}) | {p.stroke_m:.2f} |")
+    return "\n".join(lines)
 
 
 def rock_labels_in_image(result, camera: str, K: np.ndarray, T_aux_cam: np.ndarray, shape: tuple[int, int]):

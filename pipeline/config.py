@@ -577,6 +577,42 @@ class PlausibilityParams(_Section):
 
 
 @dataclass(frozen=True)
+class RepositionParams(_Section):
+    """Reposition suggestions (pipeline/reposition.py, beyond the paper): a push for a rock that offers no strike."""
+
+    enabled: bool = True
+    """Suggest pushes (each frame with a rock that needs one costs an IK solve of its candidate pushes)."""
+    rule: Literal["topple", "centre"] = "topple"
+    """"topple": high on the rock's side, across its shortest horizontal extent, to lay it on a broad face;
+    "centre": the plain baseline, at half its height toward the grate's centre."""
+    contact_depth_share: float = tunable(0.25, 0.05, 0.5, 0.05, "push contact below top [share of height]")
+    """The topple push meets the rock this share of its height below its top: higher turns it more, but the point
+    slips over the top if too high."""
+    stroke_share: float = tunable(1.0, 0.2, 2.0, 0.1, "push stroke [share of width]")
+    """The stroke beyond the contact, as a share of the rock's width along the push (clipped to the two bounds)."""
+    min_stroke_m: float = 0.05
+    """The shortest stroke [m]."""
+    max_stroke_m: float = 0.3
+    """The longest stroke [m]."""
+    standoff_m: float = 0.05
+    """The chisel's point is lowered this far back from the contact before it moves [m]."""
+    band_m: float = 0.02
+    """The rock's points within this height of the contact (and this far from the push's line) find its back [m]."""
+    min_height_m: float = 0.06
+    """A rock lower than this above the grate has nothing to turn over and gets no push [m]."""
+    persist_frames: int = tunable(5, 1, 30, 1, "push after [frames]")
+    """A rock gets a push once it has needed one this many frames in a row (its centre within the prioritisation's
+    track_distance_m from frame to frame): one frame's poses come and go with the stereo noise."""
+
+    def _check(self) -> None:
+        _expect(self, "contact_depth_share", 0 < self.contact_depth_share < 1, "a share in (0, 1)")
+        _positive(self, "stroke_share", "min_stroke_m", "band_m")
+        _below(self, "min_stroke_m", "max_stroke_m")
+        _at_least(self, 0, "standoff_m", "min_height_m")
+        _at_least(self, 1, "persist_frames")
+
+
+@dataclass(frozen=True)
 class PipelineParams:
     acquisition: AcquisitionParams = field(default_factory=AcquisitionParams)
     bilateral: BilateralParams = field(default_factory=BilateralParams)
@@ -590,6 +626,7 @@ class PipelineParams:
     pose_generation: PoseGenerationParams = field(default_factory=PoseGenerationParams)
     reachability: ReachabilityParams = field(default_factory=ReachabilityParams)
     prioritisation: PrioritisationParams = field(default_factory=PrioritisationParams)
+    reposition: RepositionParams = field(default_factory=RepositionParams)
     plausibility: PlausibilityParams = field(default_factory=PlausibilityParams)
 
 

@@ -176,6 +176,10 @@ class Result:
     # The entry guards' findings of the cameras left out of this step (pipeline.plausibility.Finding).
     guards: tuple = ()
     site: Any = None  # pipeline.site.SiteNumbers of this step: occupancy, oversize rocks, since clear, poses
+    # (source, rock id, reason) of the rocks that offer no strike (pipeline.reposition), and the pushes suggested for
+    # those the machine can reach (tuple[pipeline.reposition.Push, ...]).
+    needing_push: tuple = ()
+    pushes: tuple = ()
 
 
 @dataclass(frozen=True, eq=False)

@@ -42,7 +42,8 @@ from pipeline.plausibility import (
     robot_model_misses,
     without_cameras,
 )
-from pipeline.prioritisation import PoseProcessor, remove_redundant
+from pipeline.prioritisation import PoseProcessor, ScoredPose, remove_redundant
+from pipeline.reposition import NeedWatch, Push, push_reasons, suggest_pushes
 from pipeline.robot import Robot, Role
 from pipeline.robot_slices import RobotSlices, compute_slices
 from pipeline.rock_segmentation import RockSegment, segment_rocks
@@ -143,6 +144,7 @@ class Pipeline:
         self.rois = tuple(rois)
         self.processor = PoseProcessor()
         self.site = SiteWatch()
+        self.push_watch = NeedWatch()
         self._ik = HammerIK(robot, self._dq)
         self.swing_axis = self._swing_axis()
         self._empty_outputs = EmptyOutputWatch()
@@ -397,6 +399,9 @@ class Pipeline:
             eef_base = rocks_result.T_base_links[self.robot.link_names[self.robot.tip_index]][:3, 3]
             support = self.support(reachable, rock_clouds, pr)
             poses = processor.process(reachable, ik.q[ik.reachable], eef_base, pr, support)
+        with timed("reposition"):
+            needing = self.needing_push(rocks_result, generated, poses, params)
+            pushes = self.pushes(rocks_result, needing, q, params)
         latency = {**rocks_result.output_latency_s, "poses": time.perf_counter() - rocks_step.started_s}
         site = self.site.update(
             rocks_result.stamp, rock_clouds.get("pcl", ()), len(poses), processor.visits, self.grizzly
@@ -409,6 +414,7 @@ class Pipeline:
             "obstructed": len(unique) - len(clear),
             "unreachable": len(clear) - len(reachable),
             "output": len(poses),
+            "pushes": len(pushes),
         }
         return replace(
             rocks_result,
@@ -419,6 +425,8 @@ class Pipeline:
             timings_s=timings,
             output_latency_s=latency,
             site=site,
+            needing_push=needing,
+            pushes=pushes,
         )
 
     def support(
@@ -445,6 +453,56 @@ class Pipeline:
             )
             margin[mine], ends_on[mine], ground[mine] = found.margin_m, found.ends_on, found.ground_grate
         return Support(margin, ends_on, ground)
+
+    def needing_push(
+        self,
+        rocks_result: Result,
+        generated: dict[str, GeneratedPoses],
+        poses: Sequence[ScoredPose],
+        params: PipelineParams,
+    ) -> tuple[tuple[str, int, str], ...]:
+        """(source, rock id, reason) of the rocks that have needed a push (`reposition.push_reasons`) for
+        `persist_frames` frames, of one source: "pcl" where it ran, else the first that did. Updates the pipeline's
+        `push_watch`; none without a grate description or with the suggestions off."""
+        source = next((s for s in ("pcl", *params.pose_generation.sources) if rocks_result.rock_clouds.get(s)), None)
+        if not params.reposition.enabled or self.grizzly is None or source is None:
+            self.push_watch.update(np.zeros((0, 3)), [], params.reposition, 0.0)
+            return ()
+        rocks = rocks_result.rock_clouds[source]
+        candidates = np.array([p.position_base for g in generated.values() for p in g.poses]).reshape(-1, 3)
+        reasons = push_reasons(rocks, candidates, poses)
+        centres = np.array([r.centre_base for r in rocks]).reshape(-1, 3)
+        match_m = params.prioritisation.track_distance_m
+        held = self.push_watch.update(centres, [r is not None for r in reasons], params.reposition, match_m)
+        return tuple((source, r.rock_id, why) for r, why, h in zip(rocks, reasons, held, strict=True) if h)
+
+    def pushes(
+        self, rocks_result: Result, needing: Sequence[tuple[str, int, str]], q: np.ndarray, params: PipelineParams
+    ) -> tuple[Push, ...]:
+        """The suggested pushes (pipeline/reposition.py) of the rocks `needing` one ((source, rock id, reason)), at
+        joint readings q; none without a grate description."""
+        if not needing or self.grizzly is None:
+            return ()
+        rc = params.reachability
+        why = {(source, rock_id): reason for source, rock_id, reason in needing}
+        rocks = [r for s in {s for s, _, _ in needing} for r in rocks_result.rock_clouds.get(s, ())]
+        reasons = [why.get((r.source, r.rock_id)) for r in rocks]
+        T_aux_base = invert(rocks_result.T_base_aux)
+        points_aux = rocks_result.cloud_rocks_aux
+
+        def reaches(points_base: np.ndarray, axes_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            ik = self._ik.solve(points_base, axes_base, q, rc)
+            return ik.reachable, ik.q
+
+        def obstructed(points_base: np.ndarray, axes_base: np.ndarray) -> np.ndarray:
+            points = transform_points(T_aux_base, points_base)
+            axes = axes_base @ T_aux_base[:3, :3].T
+            length = max(rc.approach_length_m, params.reposition.standoff_m)
+            return approach_obstructed(
+                points, axes, points_aux, length, rc.approach_radius_m, 0.0, rc.approach_min_points
+            )
+
+        return suggest_pushes(rocks, reasons, self.grizzly.T_base_grizzly, reaches, obstructed, params.reposition)
 
     def _robot_model_findings(
         self,

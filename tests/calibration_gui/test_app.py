@@ -14,7 +14,7 @@ from calibration_gui import AppFiles, Capture, ImagePlane, KeypointSession, Para
 from calibration_gui.app import get_roi
 from pipeline.calibration import CameraCalibration, KeypointModel, keypoints_to_csv
 from pipeline.config import PipelineParams, RobotCalibration, load_params, load_robot_calibration
-from pipeline.geometry import invert, look_at, make_T, project
+from pipeline.geometry import invert, look_at, make_T, project, transform_points
 
 W, H = 96, 60
 K = np.array([[46.0, 0.0, 47.0], [0.0, 45.0, 29.0], [0.0, 0.0, 1.0]])  # asymmetric principal point and focal
@@ -237,7 +237,7 @@ def test_live_scene_shows_robot_and_cloud(robot, tmp_path):
     try:
         frame = SimpleNamespace(q=np.array([0.1, 0.2, -0.3, 0.1]), cameras=[])
         cloud = np.random.default_rng(0).normal(size=(100_000, 3)).astype(np.float32)
-        result = SimpleNamespace(cloud_scene_aux=cloud, poses=(), rocks=(), T_base_aux=T_base_aux, site=None)
+        result = SimpleNamespace(cloud_scene_aux=cloud, poses=(), rocks=(), T_base_aux=T_base_aux, site=None, pushes=())
         application.observe(frame, result)
         assert len(application._cloud.points) <= 60_000
         nodes = application.server.scene._handle_from_node_name
@@ -274,6 +274,7 @@ def test_mark_visited_hands_the_newest_best_pose_over_once(robot):
 def test_the_operator_sees_the_rocks_the_ranked_poses_and_what_ranked_each(robot):
     from pipeline.breaking_poses import BreakingPose, ProtoPose
     from pipeline.prioritisation import ScoredPose
+    from pipeline.reposition import REASONS, Push
     from pipeline.rock_segmentation import RockSegment
     from pipeline.site import SiteNumbers
 
@@ -288,9 +289,11 @@ def test_the_operator_sees_the_rocks_the_ranked_poses_and_what_ranked_each(robot
 
     rock = RockSegment(1, np.arange(3), np.array([0.1, 0.2, 0.3]), np.eye(3), np.array([0.1, 0.2, 0.05]), 0.008)
     site = SiteNumbers(rocks=1, occupancy=0.123, oversize=0, since_clear_s=None, offered=2, visited=1)
+    push = Push("pcl", 4, REASONS[0], np.array([2.2, 0.1, 0.6]), np.array([0.0, 1.0, 0.0]), 0.15,
+                np.array([2.2, 0.05, 0.6]), np.zeros(4))  # fmt: skip
     result = SimpleNamespace(
         cloud_scene_aux=np.zeros((10, 3), np.float32), rocks=(rock,), T_base_aux=T_base_aux,
-        poses=(scored(0, 2.0, 0.9), scored(1, 2.5, 0.4, "img")), site=site,
+        poses=(scored(0, 2.0, 0.9), scored(1, 2.5, 0.4, "img")), site=site, pushes=(push,),
     )  # fmt: skip
     try:
         application.observe(SimpleNamespace(q=np.zeros(4), cameras=[]), result)
@@ -300,7 +303,12 @@ def test_the_operator_sees_the_rocks_the_ranked_poses_and_what_ranked_each(robot
         assert "1 rocks, 12 % covered" in panel and "too large to pass: 0" in panel and "not seen clear" in panel
         assert table.splitlines()[3].startswith("| 1 | 0.40 |") and "img" in table.splitlines()[3]
         nodes = application.server.scene._handle_from_node_name
-        assert {"/rocks/1", "/poses/axes", "/poses/tip_0", "/poses/tip_1"} <= set(nodes)
+        assert {"/rocks/1", "/poses/axes", "/poses/tip_0", "/poses/tip_1", "/pushes"} <= set(nodes)
+        np.testing.assert_allclose(
+            nodes["/pushes"].points[0],
+            transform_points(np.linalg.inv(T_base_aux), np.array([push.start_base, push.end_base])),
+        )
+        assert "| 4 | no feasible face | (+0.00, +1.00) | 0.15 |" in application.gui_pushes.content
         tip = nodes["/poses/tip_0"]
         np.testing.assert_allclose(tip.position, (np.linalg.inv(T_base_aux) @ [2.0, 0.0, 0.5, 1.0])[:3], atol=1e-6)
         assert tip.visible and nodes["/poses/tip_1"].visible and not nodes["/poses/tip_2"].visible
@@ -310,11 +318,12 @@ def test_the_operator_sees_the_rocks_the_ranked_poses_and_what_ranked_each(robot
         assert "| distance | 2.000 (distance_m) | 0.00 |" in details
         assert "| support | -0.050 (support_m) | 0.00 |" in details and "ends on an opening" in details
         application._last_scene_update = 0.0
-        empty = SimpleNamespace(**{**result.__dict__, "rocks": (), "poses": ()})
+        empty = SimpleNamespace(**{**result.__dict__, "rocks": (), "poses": (), "pushes": ()})
         application.observe(SimpleNamespace(q=np.zeros(4), cameras=[]), empty)
         assert not [n for n in nodes if n.startswith("/rocks/")]  # the last frame's are gone
         assert not any(nodes[f"/poses/tip_{r}"].visible for r in range(2))
         assert application.gui_ranking.content == "no poses this frame"
+        assert application.gui_pushes.content == "" and len(nodes["/pushes"].points) == 0
     finally:
         application.server.stop()
 
@@ -334,6 +343,7 @@ def test_the_live_image_shows_the_rocks_found_and_links_to_the_run_in_rerun(robo
     result = SimpleNamespace(
         cloud_scene_aux=np.zeros((0, 3), np.float32), rocks=(), poses=(), T_base_aux=T_base_aux,
         cloud_rocks_aux=points_aux.astype(np.float32), rock_labels=np.array([3, 5]), segmentation_details={}, site=None,
+        pushes=(),
     )  # fmt: skip
     try:
         application.observe(SimpleNamespace(index=42, q=np.zeros(4), cameras=[camera]), result)

@@ -126,15 +126,19 @@ def test_visit_order_best_first_then_away_from_the_last_visit():
 
 
 def _cube_rock(side: float) -> SettledRock:
-    h = side / 2
-    v = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)], float)
+    return _box_rock((side / 2, side / 2, side / 2))
+
+
+def _box_rock(half: tuple[float, float, float], rock_id: int = 1, xy: tuple[float, float] = (0.0, 0.0)) -> SettledRock:
+    """A box of half-extents `half` standing on the grate at `xy` from its centre."""
+    v = np.array([[x, y, z] for x in (-half[0], half[0]) for y in (-half[1], half[1]) for z in (-half[2], half[2])])
     faces = np.array(
         [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1], [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4],
          [1, 5, 7], [1, 7, 3]], np.int32,
     )  # fmt: skip
     T = np.eye(4)
-    T[:3, 3] = GRATE_CENTRE_TOP + np.array([0.0, 0.0, h])
-    return SettledRock(1, v, faces, T, (0.5, 0.5, 0.5), 0.02, 0.3)
+    T[:3, 3] = GRATE_CENTRE_TOP + np.array([*xy, half[2]])
+    return SettledRock(rock_id, v, faces, T, (0.5, 0.5, 0.5), 0.02, 0.3)
 
 
 def test_each_failure_gets_the_first_cause_that_holds():
@@ -211,6 +215,21 @@ def test_an_untouched_layout_stays_at_rest():
     far = np.array([50.0, 0.0, 5.0])
     moved = [scene.press(far, DOWN, i).target_displacement_m.max() for i in range(len(scene.rocks))]
     assert max(moved) < 0.002
+
+
+def test_a_push_high_on_a_tall_rock_topples_it_and_leaves_the_others_alone():
+    """The chisel's point pushed across a tall box's short side, three quarters up it, by its width: the box turns
+    over onto its broad face, away from the push, and a rock clear of the push stays where it was."""
+    tall, aside = _box_rock((0.08, 0.16, 0.16)), _box_rock((0.1, 0.1, 0.1), 2, (0.0, -0.45))
+    scene = PressingScene([tall, aside], RIG.grate, CHISEL, PressingParams())
+    contact = GRATE_CENTRE_TOP + np.array([-0.08, 0.0, 0.24])
+    after = scene.push(contact - np.array([0.05, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]), 0.05 + 0.16)
+    R = after[0].T_base_rock[:3, :3]
+    assert abs(R[2, 0]) > 0.9  # its short axis (x) now stands up: it lies on its broad face
+    assert after[0].T_base_rock[0, 3] > tall.T_base_rock[0, 3] + 0.05  # it fell the way it was pushed
+    np.testing.assert_allclose(after[1].T_base_rock, aside.T_base_rock, atol=2e-3)
+    again = scene.press(GRATE_CENTRE_TOP + np.array([0.0, -0.45, 0.3]), DOWN, 1)  # the scene resets for a trial
+    assert again.target_displacement_m.max() < 0.01
 
 
 def test_the_trial_physics_is_what_its_parameters_say():

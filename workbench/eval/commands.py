@@ -310,6 +310,7 @@ def eval_pressing(
     sweep_force_n: tuple[float, ...] = (),
     reach: ReachingParams = ReachingParams(),
     outcome: OutcomeParams = OutcomeParams(),
+    reposition_frames: int = 0,
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
     rig: Path | None = None,
@@ -340,6 +341,9 @@ def eval_pressing(
         sweep_force_n: pushing forces [N] for the sensitivity table (crossed with the other sweeps).
         reach: the reaching controller's error.
         outcome: how a trial's trace is classified.
+        reposition_frames: also run the reposition trial (beyond the paper): each rock with no feasible pose is
+            pushed in MuJoCo by the pipeline's suggestion and by the baseline push toward the grate's centre, and the
+            pipeline runs this many frames on the new layout; 0: no trial.
         params: pipeline parameters file under the --pipeline flags; default: the paper's values.
         pipeline: the pipeline's parameters.
         rig: the simulated site's rig file; default: the lab.
@@ -367,6 +371,7 @@ def eval_pressing(
         )
     make = partial(sim_pipeline, site)
     scene = {"rig": site, "rock_family": rock_family, "rock_meshes": rock_meshes, "variants": variants}
+    scene["reposition_frames"] = reposition_frames
     metrics = pressing.evaluate(
         methods, rocks, configs, frames, seed_base, make, pipeline, press, reach, outcome, progress, **scene
     )
@@ -384,6 +389,7 @@ def eval_pressing(
         "percussion": to_dict(site.machine_description().percussion),
         "reaching": to_dict(reach),
         "outcome": to_dict(outcome),
+        "reposition_frames": reposition_frames,
         "params": to_dict(pipeline),
     }
     write_report(json, "pressing", metrics, config, metrics["wall_s"])

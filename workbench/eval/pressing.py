@@ -43,6 +43,7 @@ import time
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -464,14 +465,20 @@ def evaluate(
     rock_family: str = "rounded",
     rock_meshes: Path | None = None,
     variants: Sequence[PressingParams] = (),
+    reposition_frames: int = 0,
 ) -> dict:
     """metrics[method] = summary (with per-trial records under "trials_detail"); unavailable methods listed apart.
     The scenes are `rig`'s (default: the lab), their rocks of `rock_family` (or from the files of `rock_meshes`),
     pressed with its machine's chisel (and its blows, in the percussive load).
 
     Each of `variants` (other physics: load, friction, force) presses the same poses in the same order with the
-    same reaching errors; its results are under "variants", in the same form as the main run's."""
+    same reaching errors; its results are under "variants", in the same form as the main run's.
+
+    With `reposition_frames` > 0 the reposition trial (`workbench.eval.reposition`) runs on the same scenes under
+    `params`, under the main physics; its summary and records are under "reposition"."""
     from tqdm import tqdm
+
+    from workbench.eval.reposition import reposition_trials, summarise_reposition
 
     probe = make_pipeline("img" in {s for m in methods for s in METHODS[m].sources})
     have = {"pcl", *(s.name for s in probe.segmenters)}
@@ -490,6 +497,7 @@ def evaluate(
     }
     physics = [pressing, *variants]
     trials: list[dict[str, list[dict]]] = [{m: [] for m in available} for _ in physics]
+    pushed: list[dict] = []
     poses_per_config: dict[str, list[int]] = {m: [] for m in available}
     bar = tqdm(total=configs, desc="pressing", unit="config", disable=not progress)
     t0 = time.perf_counter()
@@ -504,7 +512,7 @@ def evaluate(
         orders = visit_orders(fixed, method_params)
         for m in available:
             poses_per_config[m].append(len(fixed[m][0]))
-        for press, by_method in zip(physics, trials, strict=True):
+        for index, (press, by_method) in enumerate(zip(physics, trials, strict=True)):
             scene = PressingScene(
                 source.rocks,
                 source.rig.grate,
@@ -513,6 +521,12 @@ def evaluate(
                 floor_z_base(source.rig),
                 source.machine.percussion,
             )
+            if index == 0 and reposition_frames > 0:
+                found = reposition_trials(
+                    source, rendered, partial(make_pipeline, "img" in params.pose_generation.sources), params, scene,
+                    truth, reposition_frames, outcome.off_rock_m,
+                )  # fmt: skip
+                pushed += [r | {"config": c, "seed": seed} for r in found]
             friction_deg = friction_angle_deg(press.friction)
             for m in available:
                 records = run_trials(scene, truth, orders[m], errors, outcome)
@@ -524,9 +538,11 @@ def evaluate(
         bar.update(1)
     bar.close()
     runs = [_summaries(by_method, press, poses_per_config) for press, by_method in zip(physics, trials, strict=True)]
+    reposition = {**summarise_reposition(pushed), "records": pushed} if reposition_frames > 0 else None
     return {
         **runs[0],
         "variants": runs[1:],
+        "reposition": reposition,
         "unavailable": unavailable,
         "wall_s": time.perf_counter() - t0,
     }
@@ -650,6 +666,10 @@ def print_table(metrics: dict) -> None:
         print(f"{m}: not run, the pipeline has no {'/'.join(missing)} segmentation source")
     if metrics.get("variants"):
         print_sensitivity(metrics)
+    if metrics.get("reposition"):
+        from workbench.eval.reposition import print_reposition
+
+        print_reposition(metrics["reposition"])
 
 
 def physics_label(press: Mapping) -> str:

@@ -35,6 +35,7 @@ Deterministic: no randomness here.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
@@ -43,8 +44,17 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.config import ChiselShape, HammerPercussion
+from pipeline.geometry import make_T
 from pipeline.rig import GrateSpec
-from workbench.sim.physics import SettledRock, floor_geom, mjcf_floats, rocks_and_grate_mjcf
+from workbench.sim.physics import (
+    REST_HOLD_S,
+    REST_SPEED_M_S,
+    REST_SPIN_RAD_S,
+    SettledRock,
+    floor_geom,
+    mjcf_floats,
+    rocks_and_grate_mjcf,
+)
 from workbench.sim.rocks import collision_hull
 
 
@@ -94,6 +104,12 @@ class PressingParams:
     """MuJoCo's no-slip solver passes (0: off), another cure for creep (slower)."""
     contact_timeconst_s: float = 0.02
     """MuJoCo's contact time constant (solref[0]) for every contact: smaller is stiffer (>= 2 time steps)."""
+    push_speed_m_s: float = 0.1
+    """A push (`PressingScene.push`): the chisel's point moves along the push at this speed, then lifts [m/s]."""
+    push_lift_m: float = 0.3
+    """After the stroke the point lifts this far before the rocks are left to come to rest [m]."""
+    push_settle_s: float = 3.0
+    """The longest the rocks are left after the lift to come to rest [s]."""
 
     def __post_init__(self) -> None:
         if self.load not in ("constant", "percussive"):
@@ -101,6 +117,7 @@ class PressingParams:
         if self.cone not in ("elliptic", "pyramidal"):
             raise ValueError(f"PressingParams.cone: expected 'elliptic' or 'pyramidal', got {self.cone!r}")
         positive = ("force_n", "free_speed_m_s", "duration_s", "timestep_s", "record_every_s", "impratio")
+        positive += ("push_speed_m_s", "push_lift_m", "push_settle_s")
         for name in (*positive, "hammer_s", "rock_density_kg_m3"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PressingParams.{name}: expected > 0, got {getattr(self, name)}")
@@ -210,6 +227,7 @@ class PressingScene:
         self.data = mujoco.MjData(self.model)
         self._chisel = self.model.body("chisel").id
         self._axial_dof = int(self.model.jnt_dofadr[self.model.joint("chisel_axial").id])
+        self._slides = [self.model.joint(f"chisel_{a}").id for a in ("x", "y", "axial")]
         self._chisel_geoms = {self.model.geom(n).id for n in ("chisel_point", "chisel_shank", "chisel_body")}
         self._rock_geoms = [self.model.geom(f"rock{i}").id for i in range(len(self.rocks))]
         self._rock_bodies = [self.model.body(f"rock{i}").id for i in range(len(self.rocks))]
@@ -276,3 +294,42 @@ class PressingScene:
             on_target[k], on_other[k], _ = self._contacts(target_geom)
             moved[k] = np.linalg.norm(self.data.xpos[target_body] - start_centre)
         return PressTrace(t, tip, on_target, on_other, moved, start_depth, blows)
+
+    def push(self, start_base: np.ndarray, direction_base: np.ndarray, travel_m: float) -> list[SettledRock]:
+        """Drive a vertical chisel's point from `start_base` along `direction_base` (horizontal) for `travel_m`, lift
+        it `push_lift_m`, leave the rocks up to `push_settle_s` to come to rest, and return them where they lie.
+
+        The point follows its path on stiff springs on all three slides (`lateral_stiffness_n_m`, or 1e6 N/m where
+        that is 0): the arm moves the point where it is commanded, whatever the rock pushes back with."""
+        p = self.params
+        up = np.array([0.0, 0.0, 1.0])
+        R = chisel_frame(-up)
+        self._reset(np.asarray(start_base, np.float64), R)
+        stiffness = self.model.jnt_stiffness[self._slides].copy()
+        adr = self.model.jnt_qposadr[self._slides]
+        direction = np.asarray(direction_base, np.float64) / np.linalg.norm(direction_base)
+        stroke_steps = max(1, round(travel_m / p.push_speed_m_s / p.timestep_s))
+        lift_steps = max(1, round(p.push_lift_m / p.push_speed_m_s / p.timestep_s))
+        path = [travel_m * min(1.0, k / stroke_steps) * direction for k in range(1, stroke_steps + 1)]
+        path += [travel_m * direction + p.push_lift_m * k / lift_steps * up for k in range(1, lift_steps + 1)]
+        try:
+            self.model.jnt_stiffness[self._slides] = p.lateral_stiffness_n_m or 1.0e6
+            for offset in path:
+                self.model.qpos_spring[adr] = R.T @ offset
+                mujoco.mj_step(self.model, self.data)
+            still_s = 0.0
+            for _ in range(round(p.push_settle_s / p.timestep_s)):
+                mujoco.mj_step(self.model, self.data)
+                velocities = self.data.cvel[self._rock_bodies].reshape(-1, 6)  # (angular, linear) per rock
+                slow = np.linalg.norm(velocities[:, 3:], axis=1).max(initial=0.0) < REST_SPEED_M_S
+                slow &= np.linalg.norm(velocities[:, :3], axis=1).max(initial=0.0) < REST_SPIN_RAD_S
+                still_s = still_s + p.timestep_s if slow else 0.0
+                if still_s >= REST_HOLD_S:
+                    break
+        finally:
+            self.model.jnt_stiffness[self._slides] = stiffness
+            self.model.qpos_spring[adr] = 0.0
+        return [
+            dataclasses.replace(rock, T_base_rock=make_T(self.data.xmat[b].reshape(3, 3), self.data.xpos[b].copy()))
+            for rock, b in zip(self.rocks, self._rock_bodies, strict=True)
+        ]

@@ -17,7 +17,7 @@ from pipeline.geometry import invert, make_T, transform_points
 from pipeline.rig import Rig, load_rig
 from pipeline.robot import Robot
 from workbench.sim.motion import FRAME_PERIOD_S, parked, strike_cycle, sweep
-from workbench.sim.physics import settle_rocks
+from workbench.sim.physics import SettledRock, settle_rocks
 from workbench.sim.render import Lighting, Renderer, SimCamera
 from workbench.sim.rocks import check_rock_family, rock_maker
 from workbench.sim.scenarios import Scenario, parse_scenario
@@ -151,7 +151,8 @@ class SimSource:
     `rock_family` overrides the scenario's (its `:FAMILY` suffix); `rock_meshes`, a folder of STL/OBJ/PLY files,
     replaces the procedural rocks with those meshes (`workbench.sim.rocks.MeshRocks`). In `strike-cycle`, the
     simulated controller reports each rock top it strikes (`strikes`, `take_visited`), as a machine's controller
-    reports the poses it visited.
+    reports the poses it visited. `rocks` replaces the seed's settled layout with one given (rocks moved by a
+    simulated push, `workbench.sim.pressing.PressingScene.push`); the rest of the scene stays the seed's.
     """
 
     def __init__(
@@ -162,6 +163,7 @@ class SimSource:
         rig: Rig | None = None,
         rock_family: str | None = None,
         rock_meshes: Path | None = None,
+        rocks: list[SettledRock] | None = None,
     ) -> None:
         self.scenario = parse_scenario(scenario) if isinstance(scenario, str) else scenario
         if rock_family is not None:
@@ -174,15 +176,17 @@ class SimSource:
                 f"rig {self.rig.name}: the simulator needs each camera's size, K and T_aux_cam: {incomplete}"
             )
         prefix = "" if self.rig.path == DEFAULT_RIG.resolve() else f"{self.rig.name}:"
-        rocks = self.scenario.label if rock_meshes is None else f"{self.scenario.name}:meshes={Path(rock_meshes).name}"
-        self.name = f"sim:{prefix}{rocks}:seed{seed}"
+        label = self.scenario.label if rock_meshes is None else f"{self.scenario.name}:meshes={Path(rock_meshes).name}"
+        self.name = f"sim:{prefix}{label}:seed{seed}" + ("" if rocks is None else ":moved")
         self.machine: MachineDescription = self.rig.machine_description()
         self.robot = Robot.from_machine(self.machine)
         rng = np.random.default_rng(seed)
         self.rig_truth = make_rig_truth(self.rig, self.scenario.perturbed, rng)
         floor_z = floor_z_base(self.rig)
         make = rock_maker(self.scenario.rock_family, rock_meshes)
-        self.rocks = settle_rocks(self.scenario.n_rocks, seed, self.rig.grate, floor_z, make)
+        self.rocks = (
+            settle_rocks(self.scenario.n_rocks, seed, self.rig.grate, floor_z, make) if rocks is None else rocks
+        )
         static = [floor_mesh(self.rig), *grate_meshes(self.rig.grate, floor_z), *(r.scene_mesh() for r in self.rocks)]
         self.cameras = [
             SimCamera(c.name, c.K, c.width_px, c.height_px, self.rig.T_base_aux @ c.T_aux_cam, c.stereo_baseline_m)

@@ -109,3 +109,16 @@ def test_the_strike_cycle_reports_each_rock_top_it_strikes_once_at_its_frame():
     np.testing.assert_array_equal(struck, source.strikes[first])
     assert len(source.take_visited(SimpleNamespace(index=84))) == 1
     assert source.take_visited(SimpleNamespace(index=84)) == []
+
+
+def test_a_given_layout_replaces_the_seeds_rocks_and_keeps_the_rest_of_the_scene():
+    import dataclasses
+
+    settled = SimSource("rocks-2", 1, 7)
+    moved = [dataclasses.replace(r, T_base_rock=r.T_base_rock + np.r_[[[0, 0, 0, 0.05]] * 3, [[0, 0, 0, 0]]])
+             for r in settled.rocks]  # fmt: skip
+    again = SimSource("rocks-2", 1, 7, rocks=moved)
+    assert again.name == settled.name + ":moved"
+    np.testing.assert_allclose(again.frame(0).truth.rocks[0].T_base_rock, moved[0].T_base_rock)
+    np.testing.assert_allclose(again.rig_truth.T_base_aux, settled.rig_truth.T_base_aux)
+    np.testing.assert_array_equal(again.frame(0).q, settled.frame(0).q)

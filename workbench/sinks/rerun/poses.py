@@ -14,8 +14,12 @@ Entity layout (base frame = world):
                                     last_visited_m, support_m) and what its strike line ends on (ends_on)
     world/poses/best                the top-ranked pose, drawn larger
     world/poses/last_visited        the last pose a controller reported visited (lambda_4 favours poses away from it)
+    world/poses/pushes              Arrows3D of the suggested pushes (pipeline/reposition.py, magenta): from where the
+                                    chisel's point is lowered to where its stroke ends, label "push rock <id>"; with
+                                    per push (Push) its source, rock, reason and stroke
     poses/best/<criterion>          the best pose's score and normalised criteria over time (one series each)
-    poses/<count>                   per-frame counts: output, proto, soft/hard rejected, redundant, unreachable
+    poses/<count>                   per-frame counts: output, proto, soft/hard rejected, redundant, unreachable,
+                                    pushes
     site/<number>                   the site's numbers (pipeline/site.py): rocks, occupancy, oversize,
                                     since_clear_s, offered, visited (a number the site cannot give is not logged)
 """
@@ -38,6 +42,7 @@ PROTO_COLOUR = (150, 150, 150)
 CANDIDATE_COLOUR = (235, 235, 235)
 BEST_COLOUR = (255, 60, 60)
 VISITED_COLOUR = (60, 220, 90)
+PUSH_COLOUR = (230, 60, 230)  # a push is not a strike: a colour of its own, off the poses' blue-yellow scale
 
 
 def score_colours(scores: np.ndarray, temporal: np.ndarray, t_max: int) -> np.ndarray:
@@ -126,6 +131,26 @@ def log_poses(rec: rr.RecordingStream, result: Result, t_max: int, known_series:
     )
     visited = [] if result.last_visited_base is None else [result.last_visited_base]
     rec.log("world/poses/last_visited", rr.Points3D(visited, colors=VISITED_COLOUR, radii=0.04, labels="visited"))
+    pushes = result.pushes
+    rec.log(
+        "world/poses/pushes",
+        rr.Arrows3D(
+            origins=[p.start_base for p in pushes],
+            vectors=[p.end_base - p.start_base for p in pushes],
+            colors=PUSH_COLOUR,
+            radii=0.012,
+            labels=[f"push rock {p.rock_id}" for p in pushes],
+        ),
+        rr.DynamicArchetype(
+            "Push",
+            components={
+                "source": pa.array([p.source for p in pushes], pa.string()),
+                "rock_id": pa.array([p.rock_id for p in pushes], pa.int64()),
+                "reason": pa.array([p.reason for p in pushes], pa.string()),
+                "stroke_m": pa.array([p.stroke_m for p in pushes], pa.float64()),
+            },
+        ),
+    )
     if best:
         for name, value in zip(("score", *CRITERIA), (best[0].score, *best[0].criteria), strict=True):
             series = f"best/{name}"

@@ -199,3 +199,22 @@ def test_opacity_grows_with_temporal_consistency_up_to_t_max(
         "/world/poses/ranked",
     )
     assert ranked["Arrows3D:colors"][0] & 0xFF == alpha
+
+
+def test_pushes_are_arrows_from_their_start_to_their_stroke_s_end_with_their_rock_and_reason(
+    tmp_path: Path, logged_values: Callable[..., dict[str, list]]
+) -> None:
+    from pipeline.reposition import REASONS, Push
+
+    push = Push(
+        "pcl", 3, REASONS[0], np.array([2.0, 0.1, 0.6]), np.array([-1.0, 0.0, 0.0]), 0.2,
+        np.array([2.05, 0.1, 0.6]), np.zeros(4),
+    )  # fmt: skip
+    result = Result(**{**stage4_result().__dict__, "pushes": (push,)})
+    values = logged_values(log_frames([result, no_poses(stage4_result())], tmp_path / "pushes.rrd"))
+    first, second = values["/world/poses/pushes"]
+    np.testing.assert_allclose(first["Arrows3D:origins"][0], [[2.05, 0.1, 0.6]], atol=1e-6)
+    np.testing.assert_allclose(first["Arrows3D:vectors"][0], [[-0.25, 0.0, 0.0]], atol=1e-6)
+    assert first["Arrows3D:labels"] == [["push rock 3"]] and first["Push:reason"] == [[REASONS[0]]]
+    assert first["Push:rock_id"] == [[3]] and first["Push:stroke_m"] == [[0.2]]
+    assert second["Arrows3D:vectors"] == [[]]  # gone when the rock needs none
