@@ -131,9 +131,10 @@ def test_matching_perfect_split_merged():
 @pytest.mark.slow
 def test_segmentation_metrics_one_rock(new_pipeline):
     """One rock alone on the grate is segmented as that one rock in every frame: counted once, matched whole."""
-    metrics = segmentation.evaluate(
+    metrics, failed = segmentation.evaluate(
         [1], configs=1, frames=2, seed_base=1000, make_pipeline=new_pipeline, params=PipelineParams()
     )
+    assert failed == []
     m = metrics["pcl"]["rocks_1"]
     assert set(m) >= {"avg_count", "mae", "consistent_pct", "f1", "precision", "recall", "merge_pct"}
     assert m["frames"] == 2
@@ -153,5 +154,5 @@ def test_segmentation_is_scored_without_stage_4(new_pipeline):
         pipeline.step_poses = step_poses
         return pipeline
 
-    metrics = segmentation.evaluate([1], 1, 1, 1000, pipeline_without_stage_4, PipelineParams())
-    assert metrics["pcl"]["rocks_1"]["avg_count"] >= 1
+    metrics, failed = segmentation.evaluate([1], 1, 1, 1000, pipeline_without_stage_4, PipelineParams())
+    assert failed == [] and metrics["pcl"]["rocks_1"]["avg_count"] >= 1

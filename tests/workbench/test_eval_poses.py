@@ -82,9 +82,9 @@ def test_labels_share_stages_1_to_3_and_get_what_each_gets_alone(new_pipeline):
         built.append(image_branch)
         return new_pipeline(image_branch)
 
-    together = poses.evaluate((1,), 1, 3, 0, pipeline, PipelineParams(), labels=("pcl", "pcl+img"))
+    together, _ = poses.evaluate((1,), 1, 3, 0, pipeline, PipelineParams(), labels=("pcl", "pcl+img"))
     assert built == [True]  # one pipeline for the config, with the image branch that pcl+img needs
-    alone = {label: poses.evaluate((1,), 1, 3, 0, pipeline, PipelineParams(), labels=(label,)) for label in together}
+    alone = {label: poses.evaluate((1,), 1, 3, 0, pipeline, PipelineParams(), labels=(label,))[0] for label in together}
     assert built == [True, False, True]  # the image branch only where a source needs it
     for label in ("pcl", "pcl+img"):
         row = together[label]["rocks_1"]

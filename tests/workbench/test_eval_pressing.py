@@ -284,7 +284,7 @@ def test_pressing_params_are_checked():
 def test_evaluate_both_generators_on_the_same_scene(new_pipeline):
     from pipeline.config import PipelineParams
 
-    metrics = pressing.evaluate(
+    metrics, failed = pressing.evaluate(
         ("ours:pcl", "centroid:pcl"),
         6,
         2,
@@ -298,6 +298,7 @@ def test_evaluate_both_generators_on_the_same_scene(new_pipeline):
         progress=False,
         variants=[PressingParams(duration_s=2.0, load="percussive", hammer_s=0.5)],
     )
+    assert failed == []
     ours, centroid = metrics["methods"]["ours:pcl"], metrics["methods"]["centroid:pcl"]
     for m in (ours, centroid):
         assert m["trials"] == len(m["trials_detail"]) == sum(m["poses_per_config"]) > 0

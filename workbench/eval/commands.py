@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
@@ -17,6 +17,7 @@ from pipeline.config import ConfigError, PipelineParams, to_dict
 from pipeline.frames import Frame
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
+from workbench.eval.distributed import Failure, failure_lines
 from workbench.eval.pressing import METHOD_NAMES, MethodName, OutcomeParams, ReachingParams
 from workbench.eval.review import SuiteName
 from workbench.pipelines import make_pipeline, resolve_rig
@@ -51,6 +52,14 @@ def _source_config(source: SourceArgs, rig: Rig) -> dict:
         return {"replay": str(source.replay), "rig": rig.name}
     rocks = {"rock_family": source.rock_family, "rock_meshes": _path_or_none(source.rock_meshes)}
     return {"scenario": source.scenario, "frames": source.frames, "seed": source.seed, "rig": rig.name, **rocks}
+
+
+def _finish(failed: Sequence[Failure], wall_s: float) -> int:
+    """A suite's last lines: the units that failed (by key and seed), the wall time; 1 where any failed."""
+    for line in failure_lines(failed):
+        print(line, file=sys.stderr)
+    print(f"wall time: {wall_s:.1f} s")
+    return 1 if failed else 0
 
 
 def _path_or_none(path: Path | None) -> str | None:
@@ -194,6 +203,7 @@ def eval_segmentation(
     rig: Path | None = None,
     json: Path | None = None,
     progress: bool = True,
+    ray: str | None = None,
 ) -> int:
     """Rock segmentation against the simulator's rocks: counts (avg, MAE, consistent %), instance F1, merges; for
     the image branch also mask AP per camera and the inference time per image.
@@ -214,29 +224,39 @@ def eval_segmentation(
         rig: the simulated site's rig file; default: the lab.
         json: write the report here too.
         progress: show a progress bar (over rock counts x configs, with the time left).
+        ray: run each rock count x config as a Ray task on the cluster at this address ("local": one started for
+            the run); default: in-process, no Ray (workbench/eval/distributed.py). The pcl branch only.
     """
     from workbench.eval import image_segmentation, segmentation
     from workbench.eval.report import write_report
 
     image = branch != "pcl"
     t0 = time.perf_counter()
-    evaluate = image_segmentation.evaluate if image else segmentation.evaluate
-    kwargs = {"with_pcl": branch == "all"} if image else {}
     site = resolve_rig(rig)
-    with _config_bar("segmentation", len(rocks) * configs, progress) as log:
-        make = partial(sim_pipeline, site, image)
-        scene = {"rig": site, "rock_family": rock_family, "rock_meshes": rock_meshes}
-        metrics = evaluate(rocks, configs, frames, seed_base, make, pipeline, log, **scene, **kwargs)
+    make = partial(sim_pipeline, site, image)
+    scene = {"rig": site, "rock_family": rock_family, "rock_meshes": rock_meshes}
+    if image:
+        if ray is not None:
+            # Its COCO mask AP is one evaluation over every image of the run, not a merge of units' figures.
+            raise ConfigError("eval segmentation --ray: the image branch's suite runs in-process only")
+        with _config_bar("segmentation", len(rocks) * configs, progress) as log:
+            metrics = image_segmentation.evaluate(
+                rocks, configs, frames, seed_base, make, pipeline, log, with_pcl=branch == "all", **scene
+            )
+        failed = []
+    else:
+        metrics, failed = segmentation.evaluate(
+            rocks, configs, frames, seed_base, make, pipeline, **scene, ray=ray, progress=progress
+        )
     wall = time.perf_counter() - t0
     config = {"branch": branch, "rocks": list(rocks), "configs": configs, "frames": frames, "seed_base": seed_base}
     config |= {"rig": site.name, "rock_family": rock_family, "rock_meshes": _path_or_none(rock_meshes)}
-    write_report(json, "segmentation", metrics, {**config, "params": to_dict(pipeline)}, wall)
+    write_report(json, "segmentation", metrics, {**config, "params": to_dict(pipeline)}, wall, failed)
     if "pcl" in metrics:
         segmentation.print_table(metrics)
     if "img" in metrics:
         image_segmentation.print_table(metrics)
-    print(f"wall time: {wall:.1f} s")
-    return 0
+    return _finish(failed, wall)
 
 
 def eval_poses(
@@ -253,6 +273,7 @@ def eval_poses(
     rig: Path | None = None,
     json: Path | None = None,
     progress: bool = True,
+    ray: str | None = None,
 ) -> int:
     """Rock-breaking poses per rock count: average pose count and |pitch| per source, and their feasibility.
 
@@ -272,6 +293,8 @@ def eval_poses(
         rig: the simulated site's rig file; default: the lab.
         json: write the report here too.
         progress: show a progress bar (over rock counts x configs, with the time left).
+        ray: run each rock count x config as a Ray task on the cluster at this address ("local": one started for
+            the run); default: in-process, no Ray (workbench/eval/distributed.py).
     """
     import dataclasses
 
@@ -283,17 +306,15 @@ def eval_poses(
     )
     t0 = time.perf_counter()
     site = resolve_rig(rig)
-    with _config_bar("poses", len(rocks) * configs, progress) as log:
-        make = partial(sim_pipeline, site)
-        scene = {"rig": site, "rock_family": rock_family, "rock_meshes": rock_meshes}
-        metrics = poses.evaluate(rocks, configs, frames, seed_base, make, pipeline, log=log, labels=sources, **scene)
+    make = partial(sim_pipeline, site)
+    scene = {"rig": site, "rock_family": rock_family, "rock_meshes": rock_meshes, "ray": ray, "progress": progress}
+    metrics, failed = poses.evaluate(rocks, configs, frames, seed_base, make, pipeline, labels=sources, **scene)
     wall = time.perf_counter() - t0
     config = {"rocks": list(rocks), "configs": configs, "frames": frames, "seed_base": seed_base, "rig": site.name}
     config |= {"rock_family": rock_family, "rock_meshes": _path_or_none(rock_meshes)}
-    write_report(json, "poses", metrics, {**config, "generator": generator, "params": to_dict(pipeline)}, wall)
+    write_report(json, "poses", metrics, {**config, "generator": generator, "params": to_dict(pipeline)}, wall, failed)
     poses.print_table(metrics, generator)
-    print(f"wall time: {wall:.1f} s")
-    return 0
+    return _finish(failed, wall)
 
 
 def eval_pressing(
@@ -316,6 +337,7 @@ def eval_pressing(
     rig: Path | None = None,
     json: Path | None = None,
     progress: bool = True,
+    ray: str | None = None,
 ) -> int:
     """Pressing trials in MuJoCo (the paper's "Quality assessment of rock-breaking poses"), this method against the
     Centroid baseline on the same scenes with the same reaching errors.
@@ -349,6 +371,8 @@ def eval_pressing(
         rig: the simulated site's rig file; default: the lab.
         json: write the report (with every trial) here too.
         progress: show a progress bar.
+        ray: run each scene as a Ray task on the cluster at this address ("local": one started for the run);
+            default: in-process, no Ray (workbench/eval/distributed.py).
     """
     from workbench.eval import pressing
     from workbench.eval.report import write_report
@@ -372,8 +396,8 @@ def eval_pressing(
     make = partial(sim_pipeline, site)
     scene = {"rig": site, "rock_family": rock_family, "rock_meshes": rock_meshes, "variants": variants}
     scene["reposition_frames"] = reposition_frames
-    metrics = pressing.evaluate(
-        methods, rocks, configs, frames, seed_base, make, pipeline, press, reach, outcome, progress, **scene
+    metrics, failed = pressing.evaluate(
+        methods, rocks, configs, frames, seed_base, make, pipeline, press, reach, outcome, progress, **scene, ray=ray
     )
     config = {
         "methods": list(methods),
@@ -392,11 +416,10 @@ def eval_pressing(
         "reposition_frames": reposition_frames,
         "params": to_dict(pipeline),
     }
-    write_report(json, "pressing", metrics, config, metrics["wall_s"])
+    write_report(json, "pressing", metrics, config, metrics["wall_s"], failed)
     print(f"scenes: {configs} x rocks-{rocks} (seeds {seed_base}..{seed_base + configs - 1}), {frames} frames each")
     pressing.print_table(metrics)
-    print(f"wall time: {metrics['wall_s']:.1f} s")
-    return 0
+    return _finish(failed, metrics["wall_s"])
 
 
 def eval_report(
@@ -405,6 +428,7 @@ def eval_report(
     render_only: bool = False,
     suites: tuple[SuiteName, ...] = (),
     rig: Path | None = None,
+    ray: str | None = None,
 ) -> int:
     """Run every suite (self-filter, occlusion, filters, segmentation, poses and the Centroid's, pressing,
     calibration, bench) and write a Markdown review of their JSON reports: the paper's tables with its figures beside
@@ -424,8 +448,11 @@ def eval_report(
         suites: run only these (self-filter, occlusion, filters, segmentation, poses, poses-centroid, pressing,
             calibration, bench); the report still shows every JSON in --out.
         rig: the simulated site's rig file every suite runs on; default: the lab.
+        ray: run the units of the suites that split into them (poses, poses-centroid, pressing) as Ray tasks on the
+            cluster at this address ("local": one started for the report); the other suites in-process.
     """
     from workbench.eval import review
+    from workbench.eval.distributed import ray_cluster
 
     out = out or Path(__file__).resolve().parents[2] / "recordings" / "eval-report"
     failed = []
@@ -433,9 +460,10 @@ def eval_report(
         sizes = {"quick": review.QUICK_SIZES, "standard": review.STANDARD_SIZES, "full": review.FULL_SIZES}[preset]
         t0 = time.perf_counter()
         common = {"rig": rig} if rig is not None else {}
-        runs = review.run_suites(
-            out, sizes, suites or review.SUITE_NAMES, preset, log=lambda s: print(s, flush=True), common=common
-        )
+        with ray_cluster(ray):  # one connection for every suite
+            runs = review.run_suites(
+                out, sizes, suites or review.SUITE_NAMES, preset, lambda s: print(s, flush=True), common, ray
+            )
         failed = [name for name, run in runs.items() if run["rc"] != 0 or run["error"]]
         print(f"suites: {len(runs) - len(failed)} of {len(runs)} ok in {time.perf_counter() - t0:.1f} s")
     path = review.render(out)

@@ -23,8 +23,8 @@ synchronously, each frame on its own images, and only where a source needs it):
 from __future__ import annotations
 
 import dataclasses
-import time
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,7 @@ from pipeline.geometry import transform_points
 from pipeline.prioritisation import PoseProcessor
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
+from workbench.eval.distributed import Failure, Unit, run_units
 from workbench.eval.report import fmt
 
 SOURCES = {"pcl": ("pcl",), "img": ("img",), "pcl+img": ("pcl", "img")}  # label -> the sources whose poses merge
@@ -171,15 +172,18 @@ def evaluate(
     seed_base: int,
     make_pipeline: Callable[[bool], Pipeline],
     params: PipelineParams,
-    log: Callable[[str], None] | None = None,
     labels: Sequence[str] = tuple(SOURCES),
     rig: Rig | None = None,
     rock_family: str = "rounded",
     rock_meshes: Path | None = None,
-) -> dict:
-    """metrics[source]["rocks_<N>"] for each source label and rock count; make_pipeline(image_branch), with the image
-    branch only where a label's sources need it. The labels share each frame's render and stages 1 to 3. The
-    scenes' rocks are of `rock_family`, or from the files of `rock_meshes`."""
+    ray: str | None = None,
+    progress: bool = True,
+) -> tuple[dict, list[Failure]]:
+    """(metrics[source]["rocks_<N>"] for each source label and rock count, the units that failed);
+    make_pipeline(image_branch), with the image branch only where a label's sources need it. The labels share each
+    frame's render and stages 1 to 3. The scenes' rocks are of `rock_family`, or from the
+    files of `rock_meshes`. Each rock count x config is a unit, in-process or on the Ray cluster at `ray`
+    (`workbench.eval.distributed`)."""
     label_params = {
         label: dataclasses.replace(
             params, pose_generation=dataclasses.replace(params.pose_generation, sources=SOURCES[label])
@@ -187,20 +191,35 @@ def evaluate(
         for label in labels
     }
     image_branch = any("img" in SOURCES[label] for label in labels)
+    units = [
+        Unit((n, c), seed_base + c, config_poses,
+             (n, seed_base + c, frames, partial(make_pipeline, image_branch), label_params, rig, rock_family,
+              rock_meshes))
+        for n in rock_counts
+        for c in range(configs)
+    ]  # fmt: skip
+    results, failures = run_units(units, ray, "poses", progress)
     out: dict[str, dict] = {label: {} for label in labels}
     for n in rock_counts:
-        results: dict[str, list[FramePoses]] = {label: [] for label in labels}
-        for c in range(configs):
-            t0 = time.perf_counter()
-            pipeline = make_pipeline(image_branch)
-            per_label = evaluate_config(n, seed_base + c, frames, pipeline, label_params, rig, rock_family, rock_meshes)
-            for label, frame_poses in per_label.items():
-                results[label] += frame_poses
-            if log:
-                log(f"rocks-{n} config {c} (seed {seed_base + c}): {frames} frames in {time.perf_counter() - t0:.1f} s")
         for label in labels:
-            out[label][f"rocks_{n}"] = summarise(n, results[label])
-    return out
+            frames_of = [f for c in range(configs) for f in results.get((n, c), {}).get(label, [])]
+            if frames_of:  # a count whose units all failed has no row
+                out[label][f"rocks_{n}"] = summarise(n, frames_of)
+    return out, failures
+
+
+def config_poses(
+    n_rocks: int,
+    seed: int,
+    frames: int,
+    make_pipeline: Callable[[], Pipeline],
+    params: dict[str, PipelineParams],
+    rig: Rig | None,
+    rock_family: str,
+    rock_meshes: Path | None,
+) -> dict[str, list[FramePoses]]:
+    """One unit of the suite (`workbench.eval.distributed`): a config with a fresh pipeline."""
+    return evaluate_config(n_rocks, seed, frames, make_pipeline(), params, rig, rock_family, rock_meshes)
 
 
 def print_table(metrics: dict, generator: str) -> None:

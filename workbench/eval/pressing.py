@@ -56,6 +56,7 @@ from pipeline.o3d import o3d
 from pipeline.prioritisation import CRITERIA, PoseProcessor, ScoredPose, normalised_criteria, score
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
+from workbench.eval.distributed import Failure, Unit, run_units
 from workbench.eval.report import fmt
 from workbench.eval.stats import VERDICTS, paired_difference_pct, trials_to_tell_apart, wilson_pct
 from workbench.sim.pressing import PressingParams, PressingScene, PressTrace
@@ -466,8 +467,10 @@ def evaluate(
     rock_meshes: Path | None = None,
     variants: Sequence[PressingParams] = (),
     reposition_frames: int = 0,
-) -> dict:
-    """metrics[method] = summary (with per-trial records under "trials_detail"); unavailable methods listed apart.
+    ray: str | None = None,
+) -> tuple[dict, list[Failure]]:
+    """(metrics, the units that failed): metrics[method] = summary (with per-trial records under "trials_detail");
+    unavailable methods listed apart.
     The scenes are `rig`'s (default: the lab), their rocks of `rock_family` (or from the files of `rock_meshes`),
     pressed with its machine's chisel (and its blows, in the percussive load).
 
@@ -475,16 +478,15 @@ def evaluate(
     same reaching errors; its results are under "variants", in the same form as the main run's.
 
     With `reposition_frames` > 0 the reposition trial (`workbench.eval.reposition`) runs on the same scenes under
-    `params`, under the main physics; its summary and records are under "reposition"."""
-    from tqdm import tqdm
+    `params`, under the main physics; its summary and records are under "reposition".
 
-    from workbench.eval.reposition import reposition_trials, summarise_reposition
+    Each scene is a unit, in-process or on the Ray cluster at `ray` (`workbench.eval.distributed`)."""
+    from workbench.eval.reposition import summarise_reposition
 
     probe = make_pipeline("img" in {s for m in methods for s in METHODS[m].sources})
     have = {"pcl", *(s.name for s in probe.segmenters)}
     available = [m for m in methods if set(METHODS[m].sources) <= have]
     unavailable = {m: sorted(set(METHODS[m].sources) - have) for m in methods if m not in available}
-    needed = {s for m in available for s in METHODS[m].sources}
     method_params = {
         m: dataclasses.replace(
             params,
@@ -496,56 +498,86 @@ def evaluate(
         for m in available
     }
     physics = [pressing, *variants]
-    trials: list[dict[str, list[dict]]] = [{m: [] for m in available} for _ in physics]
-    pushed: list[dict] = []
-    poses_per_config: dict[str, list[int]] = {m: [] for m in available}
-    bar = tqdm(total=configs, desc="pressing", unit="config", disable=not progress)
     t0 = time.perf_counter()
-    for c in range(configs):
-        seed = seed_base + c
-        source = SimSource(f"rocks-{n_rocks}", frames, seed, rig, rock_family, rock_meshes)
-        rendered = [source.frame(i) for i in range(frames)]
-        fixed = fixed_poses(rendered, make_pipeline("img" in needed), method_params) if available else {}
-        truth = TruthRocks(source.rocks)
-        n_max = max((len(p) for p, _ in fixed.values()), default=0)
-        errors = reaching_errors(seed, n_max, reaching)
-        orders = visit_orders(fixed, method_params)
-        for m in available:
-            poses_per_config[m].append(len(fixed[m][0]))
-        for index, (press, by_method) in enumerate(zip(physics, trials, strict=True)):
-            scene = PressingScene(
-                source.rocks,
-                source.rig.grate,
-                source.machine.chisel,
-                press,
-                floor_z_base(source.rig),
-                source.machine.percussion,
-            )
-            if index == 0 and reposition_frames > 0:
-                found = reposition_trials(
-                    source, rendered, partial(make_pipeline, "img" in params.pose_generation.sources), params, scene,
-                    truth, reposition_frames, outcome.off_rock_m,
-                )  # fmt: skip
-                pushed += [r | {"config": c, "seed": seed} for r in found]
-            friction_deg = friction_angle_deg(press.friction)
-            for m in available:
-                records = run_trials(scene, truth, orders[m], errors, outcome)
-                for r in records:
-                    r.update(config=c, seed=seed, cause=failure_cause(r, outcome, friction_deg, reaching))
-                by_method[m] += records
-        done = {m: sum(t["outcome"] == "success" for t in trials[0][m]) for m in available}
-        bar.set_postfix({m: f"{done[m]}/{len(trials[0][m])}" for m in available}, refresh=False)
-        bar.update(1)
-    bar.close()
+    scene = SceneArgs(n_rocks, frames, rig, rock_family, rock_meshes)
+    units = [
+        Unit((c,), seed_base + c, pressing_config,
+             (c, seed_base + c, scene, make_pipeline, method_params, params, physics, reaching, outcome,
+              reposition_frames))
+        for c in range(configs)
+    ]  # fmt: skip
+    results, failures = run_units(units, ray, "pressing", progress)
+    done = [results[key] for key in sorted(results)]
+    trials = [{m: [r for d in done for r in d["trials"][k][m]] for m in available} for k in range(len(physics))]
+    poses_per_config = {m: [d["poses"][m] for d in done] for m in available}
+    pushed = [r for d in done for r in d["reposition"]]
     runs = [_summaries(by_method, press, poses_per_config) for press, by_method in zip(physics, trials, strict=True)]
     reposition = {**summarise_reposition(pushed), "records": pushed} if reposition_frames > 0 else None
-    return {
+    metrics = {
         **runs[0],
         "variants": runs[1:],
         "reposition": reposition,
         "unavailable": unavailable,
         "wall_s": time.perf_counter() - t0,
     }
+    return metrics, failures
+
+
+@dataclass(frozen=True)
+class SceneArgs:
+    """What makes a pressing scene of a seed: its rock count, the frames the pipeline runs, the rig and the rocks."""
+
+    n_rocks: int
+    frames: int
+    rig: Rig | None
+    rock_family: str
+    rock_meshes: Path | None
+
+
+def pressing_config(
+    c: int,
+    seed: int,
+    scene_args: SceneArgs,
+    make_pipeline: Callable[[bool], Pipeline],
+    method_params: Mapping[str, PipelineParams],
+    params: PipelineParams,
+    physics: Sequence[PressingParams],
+    reaching: ReachingParams,
+    outcome: OutcomeParams,
+    reposition_frames: int,
+) -> dict:
+    """One unit of the suite (`workbench.eval.distributed`): config c's scene, its methods' fixed poses pressed under
+    each physics ("trials": per physics, per method, the records), the poses per method, the reposition trial's
+    records."""
+    from workbench.eval.reposition import reposition_trials
+
+    a = scene_args
+    source = SimSource(f"rocks-{a.n_rocks}", a.frames, seed, a.rig, a.rock_family, a.rock_meshes)
+    rendered = [source.frame(i) for i in range(a.frames)]
+    needed = {s for p in method_params.values() for s in p.pose_generation.sources}
+    fixed = fixed_poses(rendered, make_pipeline("img" in needed), dict(method_params)) if method_params else {}
+    truth = TruthRocks(source.rocks)
+    errors = reaching_errors(seed, max((len(p) for p, _ in fixed.values()), default=0), reaching)
+    orders = visit_orders(fixed, method_params)
+    out = {"trials": [], "poses": {m: len(poses) for m, (poses, _) in fixed.items()}, "reposition": []}
+    for index, press in enumerate(physics):
+        grate, machine = source.rig.grate, source.machine
+        scene = PressingScene(source.rocks, grate, machine.chisel, press, floor_z_base(source.rig), machine.percussion)
+        if index == 0 and reposition_frames > 0:
+            found = reposition_trials(
+                source, rendered, partial(make_pipeline, "img" in params.pose_generation.sources), params, scene,
+                truth, reposition_frames, outcome.off_rock_m,
+            )  # fmt: skip
+            out["reposition"] = [r | {"config": c, "seed": seed} for r in found]
+        friction_deg = friction_angle_deg(press.friction)
+        by_method = {}
+        for m in method_params:
+            records = run_trials(scene, truth, orders[m], errors, outcome)
+            for r in records:
+                r.update(config=c, seed=seed, cause=failure_cause(r, outcome, friction_deg, reaching))
+            by_method[m] = records
+        out["trials"].append(by_method)
+    return out
 
 
 def _summaries(trials: Mapping[str, list[dict]], press: PressingParams, poses_per_config: Mapping) -> dict:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +12,7 @@ from pipeline.frames import Frame
 from pipeline.geometry import invert
 from pipeline.robot import Role
 from pipeline.runner import Pipeline
+from workbench.eval.distributed import Failure
 from workbench.files import write_bytes_atomic
 
 
@@ -39,10 +40,18 @@ def ratio(numerator: float, denominator: float) -> float | None:
     return float(numerator / denominator) if denominator else None
 
 
-def write_report(path: Path | None, suite: str, metrics: dict, config: dict, wall_s: float | None = None) -> dict:
-    """The suite's report (JSON at `path`, written atomically): metrics, the config that reproduces them and, where
-    the command measured it, its wall time."""
-    report = {"suite": suite, "metrics": metrics, "config": config}
+def write_report(
+    path: Path | None,
+    suite: str,
+    metrics: dict,
+    config: dict,
+    wall_s: float | None = None,
+    failed: Sequence[Failure] = (),
+) -> dict:
+    """The suite's report (JSON at `path`, written atomically): metrics, the config that reproduces them, the units
+    that failed (by key and seed, `workbench.eval.distributed`) and, where the command measured it, its wall
+    time."""
+    report = {"suite": suite, "metrics": metrics, "config": config, "failed": [f.report() for f in failed]}
     if wall_s is not None:
         report["wall_s"] = wall_s
     if path is not None:

@@ -44,6 +44,7 @@ class Suite:
     fixed: dict = field(default_factory=dict)
     # The config keys that make its size (and that are command arguments of the same name), shown in its section.
     size_keys: tuple[str, ...] = ()
+    distributed: bool = False  # its command takes --ray: its units can run on a cluster (workbench/eval/distributed.py)
 
 
 _PRESSING_PHYSICS = (
@@ -86,6 +87,7 @@ SUITES = (
         "poses",
         {"generator": "surface"},
         ("generator", "rocks", "configs", "frames", "seed_base", "sources"),
+        distributed=True,
     ),
     Suite(
         "poses-centroid",
@@ -93,6 +95,7 @@ SUITES = (
         "poses",
         {"generator": "centroid"},
         ("generator", "rocks", "configs", "frames", "seed_base", "sources"),
+        distributed=True,
     ),
     Suite(
         "pressing",
@@ -100,6 +103,7 @@ SUITES = (
         "pressing",
         {},
         ("methods", "rocks", "configs", "frames", "seed_base", *_PRESSING_PHYSICS),
+        distributed=True,
     ),
     Suite(
         "calibration",
@@ -247,9 +251,11 @@ def run_suites(
     preset: str = "custom",
     log: Callable[[str], None] = print,
     common: dict | None = None,
+    ray: str | None = None,
 ) -> dict[str, dict]:
     """Run each of `suites` (in SUITES order) with its `sizes[name]` arguments and the `common` ones (e.g. the
-    rig), writing `<out_dir>/<name>.json`.
+    rig), writing `<out_dir>/<name>.json`; the distributed suites' units on the Ray cluster at `ray` (the others
+    in-process).
 
     A suite that raises or returns non-zero is recorded as failed and the next one runs; its JSON from an earlier
     run is removed first, so the report never shows stale figures for it. `<out_dir>/runs.json` gets, per suite
@@ -269,6 +275,8 @@ def run_suites(
         path = out_dir / f"{suite.name}.json"
         path.unlink(missing_ok=True)
         arguments = {**suite.fixed, **sizes.get(suite.name, {}), **(common or {})}
+        if ray is not None and suite.distributed:
+            arguments["ray"] = ray
         entry = {
             "command": command_line(suite, arguments, path),
             "sizes": {k: _json_value(v) for k, v in arguments.items()},

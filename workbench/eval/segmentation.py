@@ -17,7 +17,6 @@ rock count, over all its frames:
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ from pipeline.frames import RockTruth
 from pipeline.geometry import transform_points
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
+from workbench.eval.distributed import Failure, Unit, run_units
 from workbench.eval.report import fmt
 
 TRUTH_BAND_M = 0.03  # a cloud point within this distance of a rock's mesh surface belongs to that rock
@@ -223,6 +223,20 @@ def summarise(n_rocks: int, matches: Sequence[FrameMatch]) -> dict:
     }
 
 
+def config_matches(
+    n_rocks: int,
+    seed: int,
+    frames: int,
+    make_pipeline: Callable[[], Pipeline],
+    params: PipelineParams,
+    rig: Rig | None,
+    rock_family: str,
+    rock_meshes: Path | None,
+) -> list[FrameMatch]:
+    """One unit of the suite (`workbench.eval.distributed`): a config with a fresh pipeline."""
+    return evaluate_config(n_rocks, seed, frames, make_pipeline(), params, rig, rock_family, rock_meshes)
+
+
 def evaluate(
     rock_counts: Sequence[int],
     configs: int,
@@ -230,24 +244,28 @@ def evaluate(
     seed_base: int,
     make_pipeline: Callable[[], Pipeline],
     params: PipelineParams,
-    log: Callable[[str], None] | None = None,
     rig: Rig | None = None,
     rock_family: str = "rounded",
     rock_meshes: Path | None = None,
-) -> dict:
-    """metrics["pcl"]["rocks_<N>"] for each rock count on `rig` (default: the lab), its rocks of `rock_family` (or
-    from the files of `rock_meshes`); `make_pipeline()` builds a fresh Pipeline (one per config)."""
-    out: dict[str, dict] = {}
-    for n in rock_counts:
-        matches: list[FrameMatch] = []
-        for c in range(configs):
-            t0 = time.perf_counter()
-            pipeline = make_pipeline()
-            matches += evaluate_config(n, seed_base + c, frames, pipeline, params, rig, rock_family, rock_meshes)
-            if log:
-                log(f"rocks-{n} config {c} (seed {seed_base + c}): {frames} frames in {time.perf_counter() - t0:.1f} s")
-        out[f"rocks_{n}"] = summarise(n, matches)
-    return {"pcl": out}
+    ray: str | None = None,
+    progress: bool = True,
+) -> tuple[dict, list[Failure]]:
+    """(metrics["pcl"]["rocks_<N>"] for each rock count on `rig` (default: the lab), its rocks of `rock_family` (or
+    from the files of `rock_meshes`), the units that failed); `make_pipeline()` builds a fresh Pipeline (one per
+    config). Each rock count x config is a unit, in-process or on the Ray cluster at `ray`
+    (`workbench.eval.distributed`)."""
+    units = [
+        Unit((n, c), seed_base + c, config_matches,
+             (n, seed_base + c, frames, make_pipeline, params, rig, rock_family, rock_meshes))
+        for n in rock_counts
+        for c in range(configs)
+    ]  # fmt: skip
+    results, failures = run_units(units, ray, "segmentation", progress)
+    matches = {n: [m for c in range(configs) for m in results.get((n, c), [])] for n in rock_counts}
+    out = {
+        f"rocks_{n}": summarise(n, matches[n]) for n in rock_counts if matches[n]
+    }  # a count whose units all failed: none
+    return {"pcl": out}, failures
 
 
 def print_table(metrics: dict) -> None:

@@ -1,0 +1,94 @@
+"""The eval suites' units in-process and as Ray tasks (workbench/eval/distributed.py): results keyed and merged in
+key order, failures named by seed, a dead worker's task retried, and a small eval on a real local Ray cluster
+(`ray start --head`, 2 CPUs) equal to the in-process run number for number."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+from functools import partial
+from pathlib import Path
+
+import pytest
+
+from pipeline.config import PipelineParams
+from workbench.eval import segmentation
+from workbench.eval.commands import sim_pipeline
+from workbench.eval.distributed import Unit, run_units
+from workbench.sim.source import default_rig
+
+
+def square(x: int) -> int:
+    return x * x
+
+
+def fails_on_odd(x: int) -> int:
+    if x % 2:
+        raise ValueError(f"odd {x}")
+    return x
+
+
+def dies_once(marker: str, x: int) -> int:
+    """Kills its own worker process the first time it runs (a node lost mid-task), then returns x."""
+    if not Path(marker).exists():
+        Path(marker).touch()
+        os._exit(1)
+    return x
+
+
+def test_in_process_results_are_keyed_and_a_failure_names_its_seed_without_sinking_the_run():
+    units = [Unit((k,), 100 + k, fails_on_odd, (k,)) for k in (3, 0, 2, 1)]
+    results, failures = run_units(units, progress=False)
+    assert results == {(0,): 0, (2,): 2}
+    assert [(f.key, f.seed) for f in failures] == [((1,), 101), ((3,), 103)]
+    assert failures[0].error == "ValueError: odd 1" and "fails_on_odd" in failures[0].traceback
+    assert failures[0].report() == {"unit": [1], "seed": 101, "error": "ValueError: odd 1"}
+    with pytest.raises(ValueError, match="unique"):
+        run_units([Unit((0,), 0, square, (1,)), Unit((0,), 1, square, (2,))], progress=False)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def ray_cluster_address():
+    """A real local Ray cluster, 2 CPUs, in a temporary directory, stopped at the end."""
+    import ray.cloudpickle
+
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
+    ray_cli = str(Path(sys.executable).with_name("ray"))
+    temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's socket paths live under it
+    port = _free_port()
+    start = [ray_cli, "start", "--head", f"--port={port}", "--num-cpus=2", f"--temp-dir={temp}"]
+    start += ["--node-ip-address=127.0.0.1", "--include-dashboard=false", "--disable-usage-stats"]
+    subprocess.run(start, check=True, capture_output=True, timeout=120)
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120)
+
+
+@pytest.mark.slow
+def test_units_on_a_real_cluster_come_back_keyed_failures_named_and_dead_workers_retried(ray_cluster_address, tmp_path):
+    units = [Unit((k,), 100 + k, fails_on_odd, (k,)) for k in range(4)]
+    units.append(Unit((9,), 109, dies_once, (str(tmp_path / "died"), 9)))
+    results, failures = run_units(units, ray_cluster_address, progress=False)
+    assert results == {(0,): 0, (2,): 2, (9,): 9}  # the unit whose worker died ran again, on a new worker
+    assert (tmp_path / "died").exists()
+    assert [(f.seed, f.error) for f in failures] == [(101, "ValueError: odd 1"), (103, "ValueError: odd 3")]
+
+
+@pytest.mark.slow
+def test_a_small_eval_on_the_cluster_equals_the_in_process_run_number_for_number(ray_cluster_address):
+    make = partial(sim_pipeline, default_rig())
+    args = ((1, 3), 2, 2, 2000, make, PipelineParams())
+    here, here_failed = segmentation.evaluate(*args, progress=False)
+    there, there_failed = segmentation.evaluate(*args, ray=ray_cluster_address, progress=False)
+    assert here_failed == there_failed == []
+    assert there == here and set(here["pcl"]) == {"rocks_1", "rocks_3"}
