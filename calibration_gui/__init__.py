@@ -13,8 +13,8 @@ from pathlib import Path
 import viser
 
 from calibration_gui.app import AppFiles, CalibrationApp, ImagePlane
-from calibration_gui.state import TUNABLES, Capture, KeypointSession, ParamStore, Tunable
-from pipeline.config import ConfigError
+from calibration_gui.state import Capture, KeypointSession, ParamStore
+from pipeline.config import TUNABLES, ConfigError, Tunable
 
 __all__ = [
     "TUNABLES",

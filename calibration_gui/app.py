@@ -23,9 +23,9 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
-from calibration_gui.state import TUNABLES, KeypointSession, ParamStore, get_path
+from calibration_gui.state import KeypointSession, ParamStore
 from pipeline.calibration import CameraCalibration, rms, standard_errors_text, worst_keypoints
-from pipeline.config import ConfigError, PipelineParams, load_params, load_robot_calibration
+from pipeline.config import TUNABLES, ConfigError, PipelineParams, get_path, load_params, load_robot_calibration
 from pipeline.geometry import make_T
 
 IMAGE_DISTANCE_M = 1.0  # the image plane's distance in front of its camera

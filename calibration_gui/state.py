@@ -6,11 +6,8 @@ Callbacks run on viser's thread pool, so each object guards its state with a loc
 
 from __future__ import annotations
 
-import copy
-import dataclasses
 import queue
 import threading
-import typing
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -35,43 +32,14 @@ from pipeline.calibration import (
     robot_silhouette,
     step_requirements,
 )
-from pipeline.config import ConfigError, PipelineParams, RobotCalibration, from_dict, to_dict
+from pipeline.config import (
+    ConfigError,
+    PipelineParams,
+    RobotCalibration,
+    to_dict,
+    with_value,
+)
 from pipeline.robot import Robot
-
-
-@dataclass(frozen=True)
-class Tunable:
-    """A parameter the Tuning tab shows: its dotted path in PipelineParams, a label and the range a user may set."""
-
-    path: str
-    label: str
-    min: float
-    max: float
-    step: float
-    integer: bool = False
-
-
-def tunables(params_type: type = PipelineParams, prefix: str = "") -> tuple[Tunable, ...]:
-    """Every field of the parameters' dataclass tree declared `tunable` (pipeline/config.py), in declaration order."""
-    out: list[Tunable] = []
-    hints = typing.get_type_hints(params_type)
-    for f in dataclasses.fields(params_type):
-        tp = hints[f.name]
-        if dataclasses.is_dataclass(tp):
-            out += tunables(tp, f"{prefix}{f.name}.")
-        elif (r := f.metadata.get("range")) is not None:
-            out.append(Tunable(f"{prefix}{f.name}", r.label, r.low, r.high, r.step, integer=tp is int))
-    return tuple(out)
-
-
-TUNABLES = tunables()
-
-
-def get_path(params: PipelineParams, path: str):
-    value = params
-    for name in path.split("."):
-        value = getattr(value, name)
-    return value
 
 
 class ParamStore:
@@ -123,29 +91,7 @@ class ParamStore:
 
     def with_value(self, path: str, value) -> PipelineParams:
         """A new PipelineParams with `path` set to `value`; raises ConfigError with the reason when invalid."""
-        tunable = next((t for t in TUNABLES if t.path == path), None)
-        if tunable is not None:
-            if not isinstance(value, int | float) or isinstance(value, bool) or not np.isfinite(value):
-                raise ConfigError(f"{path}: expected a number, got {value!r}")
-            if not tunable.min <= value <= tunable.max:
-                raise ConfigError(f"{path}: expected between {tunable.min} and {tunable.max}, got {value}")
-            if tunable.integer:
-                if float(value) != int(value):
-                    raise ConfigError(f"{path}: expected an integer, got {value}")
-                value = int(value)
-            else:
-                value = float(value)
-        data = to_dict(self.latest())
-        node = data
-        *parents, leaf = path.split(".")
-        for name in parents:
-            if not isinstance(node, dict) or name not in node:
-                raise ConfigError(f"{path}: no such parameter")
-            node = node[name]
-        if leaf not in node:
-            raise ConfigError(f"{path}: no such parameter")
-        node[leaf] = copy.deepcopy(value)
-        return from_dict(PipelineParams, data)
+        return with_value(self.latest(), path, value)
 
     def set_value(self, path: str, value) -> str | None:
         """Accept a change for the next frame boundary; None when accepted, else the reason it was refused."""

@@ -8,6 +8,7 @@ is the CLI's help (tyro), a `Literal` type lists its choices, and a `tunable` fi
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import tomllib
@@ -284,7 +285,7 @@ class RockSegmentationParams(_Section):
     min_points: int = tunable(6, 1, 50, 1, "rocks DBSCAN min points")
     """DBSCAN: points within eps, the voxel itself included, that make a voxel a core point: thin contact bridges
     between touching rocks fall below it and stop joining them."""
-    split_crease_m: float = 0.01
+    split_crease_m: float = tunable(0.01, 0.0, 0.04, 0.001, "crease depth [m]")
     """Crease split of the DBSCAN clusters (z up): a height-map cell is on a crease between two rocks where a chord
     of half-length split_scale_m, centred on it, passes more than this above it. Where two flanks of slopes a and b
     meet, the chord passes split_scale_m (tan a + tan b) / 2 above the crease, 1 cm for two 12 deg flanks; on one
@@ -792,6 +793,70 @@ def read_mapping(path: Path) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: top level must be a mapping")
     return data
+
+
+@dataclass(frozen=True)
+class Tunable:
+    """A parameter the Tuning tab shows: its dotted path in PipelineParams, a label and the range a user may set."""
+
+    path: str
+    label: str
+    min: float
+    max: float
+    step: float
+    integer: bool = False
+
+
+def tunables(params_type: type = PipelineParams, prefix: str = "") -> tuple[Tunable, ...]:
+    """Every field of the parameters' dataclass tree declared `tunable` (pipeline/config.py), in declaration order."""
+    out: list[Tunable] = []
+    hints = typing.get_type_hints(params_type)
+    for f in dataclasses.fields(params_type):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            out += tunables(tp, f"{prefix}{f.name}.")
+        elif (r := f.metadata.get("range")) is not None:
+            out.append(Tunable(f"{prefix}{f.name}", r.label, r.low, r.high, r.step, integer=tp is int))
+    return tuple(out)
+
+
+TUNABLES = tunables()
+
+
+def get_path(params: PipelineParams, path: str) -> Any:
+    """The value of the parameter at dotted `path` (e.g. "rock_segmentation.eps_m")."""
+    value = params
+    for name in path.split("."):
+        value = getattr(value, name)
+    return value
+
+
+def with_value(params: PipelineParams, path: str, value: Any) -> PipelineParams:
+    """A new PipelineParams with the parameter at dotted `path` set to `value`, checked as a parameters file is
+    (`from_dict`) and, for a tunable one, against its range; ConfigError with the reason when invalid."""
+    tunable = next((t for t in TUNABLES if t.path == path), None)
+    if tunable is not None:
+        if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+            raise ConfigError(f"{path}: expected a number, got {value!r}")
+        if not tunable.min <= value <= tunable.max:
+            raise ConfigError(f"{path}: expected between {tunable.min} and {tunable.max}, got {value}")
+        if tunable.integer:
+            if float(value) != int(value):
+                raise ConfigError(f"{path}: expected an integer, got {value}")
+            value = int(value)
+        else:
+            value = float(value)
+    data = to_dict(params)
+    node = data
+    *parents, leaf = path.split(".")
+    for name in parents:
+        if not isinstance(node, dict) or name not in node:
+            raise ConfigError(f"{path}: no such parameter")
+        node = node[name]
+    if not isinstance(node, dict) or leaf not in node:
+        raise ConfigError(f"{path}: no such parameter")
+    node[leaf] = copy.deepcopy(value)
+    return from_dict(PipelineParams, data)
 
 
 def load_params(path: Path) -> PipelineParams:

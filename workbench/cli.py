@@ -34,6 +34,7 @@ from workbench.sources import SourceArgs, SourceError
 from workbench.sources.recording import RecordingError
 from workbench.train.command import train_segmenter
 from workbench.train.quantise import quantise_segmenter
+from workbench.tune import TuneArgs
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 JAX_CACHE_DIR = REPO_ROOT / ".cache" / "jax"
@@ -226,6 +227,39 @@ def grizzly_build(
     return build_from_source(source, pipeline, out, site, robot_calibration)
 
 
+def tune(
+    search: Annotated[TuneArgs, tyro.conf.OmitArgPrefixes] = TuneArgs(),
+    out: Path | None = None,
+    ray: str = "local",
+    rig: Path | None = None,
+    params: Path | None = None,
+    pipeline: PipelineParams = PipelineParams(),
+    progress: bool = True,
+) -> int:
+    """Search the tunable parameters for the best objective on simulated tuning seeds (Ray Tune with Optuna's
+    sampler and ASHA's early stopping), then score the best against the defaults on held-out seeds
+    (workbench/tune.py); writes best_params.yaml (a --params file), the trials and report.md to --out.
+
+    Args:
+        search: what to search, on which seeds, for which objective.
+        out: folder for the results; default recordings/tune/<date-time>/.
+        ray: the Ray cluster's address; "local": one started for the search on this machine.
+        rig: the simulated site's rig file; default: the lab.
+        params: pipeline parameters file under the --pipeline flags: the search starts from (and compares with)
+            these; default: the paper's values.
+        pipeline: the pipeline's parameters.
+        progress: show Ray Tune's progress.
+    """
+    import shlex
+    import time
+
+    from workbench.tune import tune_command
+
+    out = out or Path(__file__).resolve().parents[1] / "recordings" / "tune" / time.strftime("%Y%m%d-%H%M%S")
+    command = "./wb " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    return tune_command(search, pipeline, rig, out, ray, progress, command)
+
+
 # A field whose default is None and whose type is a dataclass (the pipeline's workspace, None: the rig's) stays out
 # of the flags rather than becoming a choice of subcommands; a parameters file gives it.
 CLI_CONFIG = (tyro.conf.AvoidSubcommands,)
@@ -237,6 +271,7 @@ COMMANDS = {
     "gui": gui,
     "train-segmenter": train_segmenter,
     "quantise-segmenter": quantise_segmenter,
+    "tune": tune,
 }
 GROUPS = {
     "eval": {

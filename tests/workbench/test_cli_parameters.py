@@ -9,8 +9,7 @@ import typing
 import pytest
 import tyro
 
-from calibration_gui.state import TUNABLES
-from pipeline.config import ConfigError, PipelineParams, PrioritisationParams, field_range, from_dict
+from pipeline.config import TUNABLES, ConfigError, PipelineParams, PrioritisationParams, field_range, from_dict
 from workbench.cli import COMMANDS, GROUPS, main, params_file_argument, with_pipeline_defaults
 from workbench.eval.pressing import METHOD_NAMES, METHODS
 from workbench.eval.review import SUITE_NAMES, SuiteName

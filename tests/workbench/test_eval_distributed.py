@@ -91,4 +91,32 @@ def test_a_small_eval_on_the_cluster_equals_the_in_process_run_number_for_number
     here, here_failed = segmentation.evaluate(*args, progress=False)
     there, there_failed = segmentation.evaluate(*args, ray=ray_cluster_address, progress=False)
     assert here_failed == there_failed == []
-    assert there == here and set(here["pcl"]) == {"rocks_1", "rocks_3"}
+    assert set(here["pcl"]) == {"rocks_1", "rocks_3"}
+    for rows in (here["pcl"], there["pcl"]):
+        for row in rows.values():
+            assert row.pop("rocks_ms_p50") > 0  # a time, the one figure that depends on where the unit ran
+    assert there == here
+
+
+@pytest.mark.slow
+def test_a_small_search_on_the_cluster_writes_a_params_file_and_scores_it_on_held_out_seeds(
+    ray_cluster_address, tmp_path
+):
+    import json
+
+    from pipeline.config import load_params
+    from workbench.tune import TuneArgs, tune_command
+
+    args = TuneArgs(rocks=(1,), tuning_seeds=2, batches=1, trials=2, frames=1, held_out_configs=1)
+    assert tune_command(args, PipelineParams(), None, tmp_path, ray_cluster_address, False, "test") == 0
+    summary = json.loads((tmp_path / "tune.json").read_text())
+    assert len(summary["trials"]) == 2 and summary["complete"] >= 1
+    defaults = summary["default"]["parameters"]
+    assert summary["trials"][0]["parameters"] == defaults  # the search starts from the defaults
+    best = load_params(tmp_path / "best_params.yaml")
+    assert best.rock_segmentation.eps_m == summary["best"]["parameters"]["rock_segmentation.eps_m"]
+    held = summary["best"]["held_out"], summary["default"]["held_out"]
+    assert all(set(h["consistent_pct"]) == {"1"} for h in held)
+    assert summary["beat_defaults"] == (held[0]["objective"] > held[1]["objective"])
+    for name in ("report.md", "trials.csv", "objective.png", "importance.png"):
+        assert (tmp_path / name).stat().st_size > 0

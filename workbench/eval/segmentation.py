@@ -17,6 +17,8 @@ rock count, over all its frames:
 
 from __future__ import annotations
 
+import dataclasses
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -114,6 +116,7 @@ class FrameMatch:
     merging_segments: int  # segments holding >= merge_share of each of two or more counted rocks
     merged_rocks: int  # counted rocks inside those segments
     unmatched_true_ids: tuple[int, ...] = ()  # counted true rocks no segment matched (missed, or merged into another)
+    rocks_s: float = 0.0  # the pipeline's wall time for the frame up to its rocks (`Pipeline.step_rocks`)
 
 
 def match_instances(
@@ -184,11 +187,14 @@ def evaluate_config(
     matches = []
     for index in range(frames):
         frame = source.frame(index)
+        t0 = time.perf_counter()
         result = pipeline.step_rocks(frame, params).result
+        rocks_s = time.perf_counter() - t0
         if labeller is None:
             labeller = TruthLabeller(frame.truth.rocks, frame.truth.T_base_aux)
         truth = labeller(result.cloud_rocks_aux)
-        matches.append(match_instances([r.point_indices for r in result.rocks], truth))
+        match = match_instances([r.point_indices for r in result.rocks], truth)
+        matches.append(dataclasses.replace(match, rocks_s=rocks_s))
     return matches
 
 
@@ -253,7 +259,8 @@ def evaluate(
     """(metrics["pcl"]["rocks_<N>"] for each rock count on `rig` (default: the lab), its rocks of `rock_family` (or
     from the files of `rock_meshes`), the units that failed); `make_pipeline()` builds a fresh Pipeline (one per
     config). Each rock count x config is a unit, in-process or on the Ray cluster at `ray`
-    (`workbench.eval.distributed`)."""
+    (`workbench.eval.distributed`); the figures do not depend on where the units ran, but for "rocks_ms_p50", the
+    median time of the pipeline up to the rocks."""
     units = [
         Unit((n, c), seed_base + c, config_matches,
              (n, seed_base + c, frames, make_pipeline, params, rig, rock_family, rock_meshes))
@@ -262,9 +269,12 @@ def evaluate(
     ]  # fmt: skip
     results, failures = run_units(units, ray, "segmentation", progress)
     matches = {n: [m for c in range(configs) for m in results.get((n, c), [])] for n in rock_counts}
-    out = {
-        f"rocks_{n}": summarise(n, matches[n]) for n in rock_counts if matches[n]
-    }  # a count whose units all failed: none
+    out = {  # a count whose units all failed has no row
+        f"rocks_{n}": summarise(n, matches[n])
+        | {"rocks_ms_p50": float(1e3 * np.median([m.rocks_s for m in matches[n]]))}
+        for n in rock_counts
+        if matches[n]
+    }
     return {"pcl": out}, failures
 
 
