@@ -72,10 +72,10 @@ def push_reasons(rocks: Sequence, candidates_base: np.ndarray, poses: Sequence) 
     positions) lies on it, or every output pose (ScoredPose) on it lies outside its support polygon (where the
     support is computed)."""
     support = CRITERIA.index("support")
+    positions = np.array([p.pose.position_base for p in poses]).reshape(-1, 3)
     reasons: list[str | None] = []
     for rock in rocks:
         box = (rock.centre_base, rock.rotation_base, rock.half_extents)
-        positions = np.array([p.pose.position_base for p in poses]).reshape(-1, 3)
         mine = [p for p, on in zip(poses, on_box(positions, *box), strict=True) if on]
         if not on_box(candidates_base, *box).any():
             reasons.append(REASONS[0])
