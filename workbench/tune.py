@@ -65,7 +65,8 @@ class TuneArgs:
     workers: int = 2
     """Trials run at once (each on one CPU)."""
     max_rocks_ms: float | None = None
-    """Latency constraint: a median time of the pipeline up to the rocks above this [ms] costs LATENCY_PENALTY."""
+    """Latency constraint: a median time of the pipeline up to the rocks above this [ms] costs LATENCY_PENALTY
+    (measured on each layout's frames after its first)."""
     held_out_seed_base: int = 2000
     """First held-out seed of the final evaluation (the search never sees them)."""
     held_out_configs: int = 30
@@ -88,6 +89,8 @@ class TuneArgs:
         for name in ("tuning_seeds", "frames", "batches", "trials", "workers", "held_out_configs"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"tune --{name.replace('_', '-')}: expected >= 1, got {getattr(self, name)}")
+        if self.max_rocks_ms is not None and self.frames < 2:
+            raise ConfigError("tune --max-rocks-ms: needs --frames >= 2 (a layout's first frame is a warm-up)")
         if self.batches > self.tuning_seeds:
             raise ConfigError(f"tune --batches ({self.batches}) must not exceed --tuning-seeds ({self.tuning_seeds})")
         seeds = range(self.tuning_seed_base, self.tuning_seed_base + self.tuning_seeds)
@@ -126,10 +129,13 @@ class Score:
 
 
 def score(counted: list[tuple[int, object]], pressed: list[dict], args: TuneArgs) -> Score:
-    """The objective of the frames scored (`counted`: (rock count, FrameMatch)) and the pressing trials run."""
+    """The objective of the frames scored (`counted`: (rock count, FrameMatch), each layout's frames in order) and
+    the pressing trials run. The latency leaves out each layout's first frame: a fresh pipeline's first step costs
+    several times a later one (140-410 ms against ~60, docs/experiments/scale.md)."""
     consistent = 100.0 * float(np.mean([m.n_predicted == n for n, m in counted])) if counted else None
     success = 100.0 * float(np.mean([t["outcome"] == "success" for t in pressed])) if pressed else None
-    latency = 1e3 * float(np.median([m.rocks_s for _, m in counted])) if counted else None
+    later = [m.rocks_s for k, (_, m) in enumerate(counted) if k % args.frames]
+    latency = 1e3 * float(np.median(later)) if later else None
     objective = args.segmentation_weight * (consistent or 0.0) + args.pressing_weight * (success or 0.0)
     if args.max_rocks_ms is not None and latency is not None and latency > args.max_rocks_ms:
         objective -= LATENCY_PENALTY
@@ -193,8 +199,10 @@ def run_search(args: TuneArgs, base: PipelineParams, rig_path: Path | None, out:
             scheduler=ASHAScheduler(time_attr="batch", max_t=args.batches, grace_period=1, reduction_factor=2),
             num_samples=args.trials,
         ),
-        run_config=tune.RunConfig(
-            name="search", storage_path=str((out / "ray").resolve()), verbose=1 if progress else 0
+        run_config=tune.RunConfig(  # a search of its own in an --out used before
+            name=f"search-{time.strftime('%Y%m%d-%H%M%S')}",
+            storage_path=str((out / "ray").resolve()),
+            verbose=1 if progress else 0,
         ),
     )
     grid = tuner.fit()

@@ -36,7 +36,8 @@ def test_values_are_set_by_path_and_checked_against_their_range():
 
 
 def test_the_objective_weighs_its_parts_and_the_latency_constraint_costs_the_penalty():
-    counted = [(5, match(5)), (5, match(4)), (7, match(7)), (7, match(7))]
+    # Two layouts of two frames; each layout's first frame is a slow warm-up the latency leaves out.
+    counted = [(5, match(5, 0.3)), (5, match(4)), (7, match(7, 0.3)), (7, match(7))]
     pressed = [{"outcome": "success"}, {"outcome": "no_contact"}]
     s = score(counted, pressed, TuneArgs(segmentation_weight=1.0, pressing_weight=0.5))
     assert s.consistent_pct == 75.0 and s.success_pct == 50.0 and s.objective == 75.0 + 25.0
@@ -55,6 +56,8 @@ def test_the_arguments_are_checked():
         TuneArgs(segmentation_weight=0.0)
     with pytest.raises(ConfigError, match="batches"):
         TuneArgs(tuning_seeds=2, batches=3)
+    with pytest.raises(ConfigError, match="warm-up"):
+        TuneArgs(frames=1, max_rocks_ms=100.0)
 
 
 def _rows():

@@ -132,7 +132,7 @@ def reposition_trials(
 
 def summarise_reposition(records: Sequence[dict]) -> dict:
     """Per rule: rocks that needed a push, pushes offered, rocks with a pose after (and those that passed the grate)
-    with Wilson intervals; the paired difference topple - centre and topple - none over scenes."""
+    with Wilson intervals; the paired differences of the rules and the control over scenes."""
     out: dict[str, dict] = {}
     for rule in (*RULES, CONTROL):
         mine = [r for r in records if r["rule"] == rule]
