@@ -227,12 +227,17 @@ def run_search(args: TuneArgs, base: PipelineParams, rig_path: Path | None, out:
     return sorted(rows, key=lambda r: r["made"])
 
 
+def ran_every_batch(row: dict, batches: int) -> bool:
+    """Whether ASHA let the trial run to the end: then its objective is on every tuning seed, comparable."""
+    return row["batches"] == batches and row["objective"] is not None
+
+
 def importance(rows: list[dict], args: TuneArgs) -> dict[str, float]:
     """Each parameter's importance to the objective (Optuna's PED-ANOVA, summing to 1) over the trials that ran every
     batch; {} with fewer than 3 of them."""
     import optuna
 
-    complete = [r for r in rows if r["batches"] == args.batches and r["objective"] is not None]
+    complete = [r for r in rows if ran_every_batch(r, args.batches)]
     if len(complete) < 3:
         return {}
     ranges = {t.path: t for t in TUNABLES if t.path in args.parameters}
@@ -288,7 +293,7 @@ def held_out(args: TuneArgs, params: PipelineParams, rig_path: Path | None, ray:
     return out
 
 
-def plots(rows: list[dict], weights: dict[str, float], out: Path) -> None:
+def plots(rows: list[dict], batches: int, weights: dict[str, float], out: Path) -> None:
     """objective.png (each trial's objective in start order, the best so far of the complete ones) and
     importance.png."""
     import matplotlib
@@ -298,7 +303,7 @@ def plots(rows: list[dict], weights: dict[str, float], out: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
     objective = np.array([np.nan if r["objective"] is None else r["objective"] for r in rows])
-    complete = np.array([r["batches"] == max((x["batches"] for x in rows), default=0) for r in rows])
+    complete = np.array([ran_every_batch(r, batches) for r in rows], bool)
     index = np.arange(1, len(rows) + 1)
     ax.scatter(index[complete], objective[complete], label="ran every batch", color="tab:blue")
     ax.scatter(index[~complete], objective[~complete], label="stopped early", color="tab:grey", marker="x")
@@ -387,7 +392,7 @@ def tune_command(
     out.mkdir(parents=True, exist_ok=True)
     with ray_cluster(ray):
         rows = run_search(args, base, rig_path, out, progress)
-        complete = [r for r in rows if r["batches"] == args.batches and r["objective"] is not None]
+        complete = [r for r in rows if ran_every_batch(r, args.batches)]
         if not complete:
             raise RuntimeError(f"tune: no trial ran every batch; see {out / 'ray'}")
         best_row = max(complete, key=lambda r: r["objective"])
@@ -409,7 +414,7 @@ def tune_command(
     write_yaml_atomic(out / "best_params.yaml", best)
     write_bytes_atomic(out / "trials.csv", trials_csv(rows, args.parameters))
     write_bytes_atomic(out / "tune.json", json.dumps(summary, indent=2).encode())
-    plots(rows, summary["importance"], out)
+    plots(rows, args.batches, summary["importance"], out)
     write_bytes_atomic(out / "report.md", report_markdown(summary).encode())
     b, d = summary["best"]["held_out"]["objective"], summary["default"]["held_out"]["objective"]
     print(f"best {best_row['parameters']}: held-out objective {b:.2f} against the defaults' {d:.2f}")
