@@ -137,7 +137,8 @@ class CalibrationApp:
         self._tips: dict[int, object] = {}  # rank -> the clickable tip of the pose at that rank
         self._ranked: list = []  # the last frame's poses, best first
         self._click_view_clients: set[int] = set()
-        self.rerun_url: str | None = None  # the Rerun web viewer of the same run, set by the workbench
+        # The Rerun web viewer's page for the same run opened at a frame, set by the workbench.
+        self.rerun_link: Callable[[int], str] | None = None
         self.url = f"http://{server.get_host()}:{server.get_port()}"  # what to open (start() may put a proxy first)
         self.proxy = None
         self._build_gui()
@@ -685,10 +686,8 @@ class CalibrationApp:
         self._live_images[shown.name] = tint_labels(shown.rgb, labels)
         rocks = len(np.unique(labels[labels > 0]))
         text = f"frame {frame.index}: {rocks} rocks in {shown.name}'s view"
-        if self.rerun_url:
-            # Rerun 0.41's web viewer ignores a `#when=` time fragment on a live stream's URL (tried in Chromium):
-            # the link opens the same run, following its newest frame; the frame number finds this one there.
-            text += f" ([the run in the Rerun viewer]({self.rerun_url}), frame {frame.index} on its timeline)"
+        if self.rerun_link is not None:
+            text += f" ([this frame in the Rerun viewer]({self.rerun_link(frame.index)}))"
         self.gui_frame_status.content = text
         self.redraw()
 

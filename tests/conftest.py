@@ -7,7 +7,9 @@ holds state across frames, so tests get a factory that builds a new one each tim
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -75,3 +77,35 @@ def run_cli() -> Callable[[list[str]], int]:
     """`run_cli(argv)`: `workbench ARGV` run in this process (as the console script runs it), its exit status; what
     it printed is capsys's."""
     return _run_cli
+
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"]
+
+
+def _missing_browser() -> str | None:
+    """What the browser tests lack to run, or None."""
+    if not Path(CHROMIUM).exists() and not shutil.which("chromium"):
+        return f"no {CHROMIUM} (Debian's chromium; `./wb test` installs it where it runs as root)"
+    if importlib.util.find_spec("playwright") is None:
+        return "playwright (pip) is not installed"
+    return None
+
+
+@pytest.fixture
+def browser():
+    """A headless Chromium (Debian's, driven by pip's playwright, WebGL by SwiftShader). Without it a test skips, but
+    fails under CI (CI set), so that a green suite there includes the browser tests."""
+    missing = _missing_browser()
+    if missing is not None and os.environ.get("CI"):
+        pytest.fail(f"the browser tests cannot run under CI: {missing}")
+    if missing is not None:
+        pytest.skip(missing)
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()

@@ -332,7 +332,7 @@ def test_the_live_image_shows_the_rocks_found_and_links_to_the_run_in_rerun(robo
     """Without the image branch the point-cloud branch's rock points are drawn on the image at their pixels, one
     colour per rock; the status names the frame and links to the same run in the Rerun viewer."""
     application, T_base_aux = live_app(robot)
-    application.rerun_url = "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy"
+    application.rerun_link = lambda index: f"http://127.0.0.1:9090/?url=u&frame={index}"
     cams = application.session.cameras
     T_aux_cam = cams.T_aux_cams["left"]
     pixels = np.array([[20.0, 30.0], [70.0, 12.0]])
@@ -354,7 +354,7 @@ def test_the_live_image_shows_the_rocks_found_and_links_to_the_run_in_rerun(robo
         assert np.array_equal(shown[50, 5], image[50, 5])  # where no rock is, the image as it was
         status = application.gui_frame_status.content
         assert status.startswith("frame 42: 2 rocks in left's view")
-        assert f"([the run in the Rerun viewer]({application.rerun_url}), frame 42 on its timeline)" in status
+        assert "([this frame in the Rerun viewer](http://127.0.0.1:9090/?url=u&frame=42))" in status
     finally:
         application.server.stop()
 

@@ -4,13 +4,12 @@ pipeline's next result."""
 
 from __future__ import annotations
 
-import importlib.util
 import itertools
 import os
-import shutil
+import re
 import threading
 import time
-from pathlib import Path
+import urllib.parse
 
 import numpy as np
 import pytest
@@ -21,30 +20,9 @@ from pipeline.calibration import CameraCalibration, KeypointModel
 from pipeline.config import RobotCalibration
 from pipeline.geometry import invert, look_at, make_T
 from pipeline.robot import Robot
-
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"]
+from workbench.sinks.rerun.viewer import url_at_frame
 
 pytestmark = pytest.mark.slow
-
-
-def missing_browser() -> str | None:
-    """What these tests lack to run, or None."""
-    if not Path(CHROMIUM).exists() and not shutil.which("chromium"):
-        return f"no {CHROMIUM} (Debian's chromium; `./wb test` installs it where it runs as root)"
-    if importlib.util.find_spec("playwright") is None:
-        return "playwright (pip) is not installed"
-    return None
-
-
-@pytest.fixture(autouse=True)
-def browser_present() -> None:
-    """Without the browser these tests skip, but fail under CI (CI set), so that a green suite there includes them."""
-    missing = missing_browser()
-    if missing is not None and os.environ.get("CI"):
-        pytest.fail(f"the browser tests cannot run under CI: {missing}")
-    if missing is not None:
-        pytest.skip(missing)
 
 
 def wait_for(predicate, timeout_s: float = 20.0, what: str = "condition") -> None:
@@ -92,18 +70,6 @@ def report_views(client) -> list[tuple[float, np.ndarray, np.ndarray]]:
         lambda cam: reports.append((time.monotonic(), np.array(cam.position), vtf.SO3(cam.wxyz).as_matrix()[:, 2]))
     )
     return reports
-
-
-@pytest.fixture
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
-        try:
-            yield b
-        finally:
-            b.close()
 
 
 def _open(browser, app):
@@ -223,7 +189,8 @@ def test_tuning_slider_changes_the_running_pipelines_next_result(browser):
 def test_a_weight_moved_in_the_page_reranks_the_poses_shown_and_is_recorded(browser, tmp_path):
     """`workbench run --serve` as a user starts it: with lambda_3 (volume) at 0 the best pose is the nearest one; the
     slider moved to 10 in the page puts a pose of the largest rock first in the Poses tab within a few frames, and
-    the change is in the recording's log and in the run's parameters history."""
+    the change is in the recording's log and in the run's parameters history. The page's link to the frame it shows
+    opens the same run in the Rerun web viewer, paused at that frame."""
     import json
     import signal
     import socket
@@ -272,6 +239,18 @@ def test_a_weight_moved_in_the_page_reranks_the_poses_shown_and_is_recorded(brow
             return bool(rows) and rows[0]["volume"] >= max(r["volume"] for r in rows) - 0.1 and rows[0]["volume"] > 0.5
 
         wait_for(largest_first, 60, "the poses reranked by volume")
+
+        # The link names the run's served viewer and the frame on the page, and the viewer's page takes it up. That it
+        # then moves the time cursor there is tests/workbench/sinks/rerun/test_frame_link.py's: here the viewer,
+        # drawing a rocks-7 run in software on the run's two cores, answers in tens of seconds.
+        href = page.locator("a", has_text="this frame in the Rerun viewer").first.get_attribute("href")
+        served = re.search(r"Rerun web viewer: (\S+)", log.read_text()).group(1)
+        shown = int(urllib.parse.parse_qs(urllib.parse.urlsplit(href).query)["frame"][0])
+        assert href == url_at_frame(served, shown)
+        viewer = browser.new_page()
+        viewer.goto(href)
+        link = viewer.evaluate("window.workbenchFrameLink")
+        assert (link["frame"], link["timeline"]) == (shown, "frame"), link
     finally:
         runner.send_signal(signal.SIGTERM)
         runner.wait(timeout=120)

@@ -4,6 +4,7 @@ web viewer and the calibration and tuning app beside it."""
 from __future__ import annotations
 
 import datetime
+import functools
 import json
 import signal
 import threading
@@ -19,8 +20,12 @@ from workbench.live.segmenters import run_segmenters_asynchronously
 from workbench.pipelines import make_pipeline
 from workbench.processes import HandlesStopSignals
 from workbench.sinks.bag import BagSink, output_stamps
+from workbench.sinks.newest_only import NewestOnly
+from workbench.sinks.observer_process import ObserverProcess, ObserverProcessError
+from workbench.sinks.rerun.viewer import url_at_frame
 from workbench.sources import SourceArgs, SourceError, ros2_domain
 
+APP_ID = "hammer_workbench"  # the Rerun application of every run
 PROGRESS_EVERY_S = 5.0  # a long run says how it goes at least this often
 
 
@@ -45,7 +50,6 @@ def run_live(
     Without `record` no Rerun sink is started (`serve` needs one)."""
     if serve and not record:
         raise ValueError("run_live: serve needs the Rerun sink (record)")
-    from workbench.sinks.observer_process import ObserverProcess
     from workbench.sinks.rerun.payload import SinkFeed
     from workbench.sinks.rerun.sink import RerunSink
 
@@ -71,33 +75,34 @@ def run_live(
     write_yaml_atomic(rrd.with_suffix(".params.yaml"), pipeline_params)
     stop_segmenters = run_segmenters_asynchronously(pipeline)
     # The sink runs in a process of its own (workbench/sinks/observer_process.py): on a thread here its Python side
-    # would hold the GIL the pipeline's step needs.
+    # would hold the GIL the pipeline's step needs. Served, the live view has a sink of its own, fed the newest
+    # frame only, so that a viewer that reads slowly holds up neither the loop nor the recording (NewestOnly).
+    # Both run on the time the pipeline leaves; the recording's queue still holds the loop to its pace, so no frame
+    # goes unlogged.
+    sink_args = dict(
+        urdf_path=desc.urdf,
+        joint_names=desc.joint_names,
+        camera_names=list(getattr(frame_source, "camera_names", rig.camera_names)),
+        T_base_aux=robot_calibration.T_base_aux,
+        t_max=pipeline_params.prioritisation.t_max,
+        focus_base=pipeline.grizzly.T_base_grizzly[:3, 3] if pipeline.grizzly is not None else None,
+        idle=True,
+    )
     sink = (
         None
         if not record
-        else ObserverProcess(
-            RerunSink,
-            "hammer_workbench",
-            rrd,
-            serve=serve,
-            urdf_path=desc.urdf,
-            joint_names=desc.joint_names,
-            camera_names=list(getattr(frame_source, "camera_names", rig.camera_names)),
-            T_base_aux=robot_calibration.T_base_aux,
-            t_max=pipeline_params.prioritisation.t_max,
-            focus_base=pipeline.grizzly.T_base_grizzly[:3, 3] if pipeline.grizzly is not None else None,
-            rrd_part_frames=rrd_part_frames,
-            name="rerun-sink",
-            share=("viewer_url",),
-            # The sink runs on the time the pipeline leaves; its queue still holds the loop to the sink's pace, so
-            # no frame goes unlogged.
-            idle=True,
-        )
+        else ObserverProcess(RerunSink, APP_ID, rrd, rrd_part_frames=rrd_part_frames, name="rerun-sink", **sink_args)
     )
+    live = (
+        None
+        if not serve
+        else ObserverProcess(RerunSink, APP_ID, None, serve=True, name="rerun-live", share=("viewer_url",), **sink_args)
+    )
+    live_feed = NewestOnly(SinkFeed(live.method("log_frame")), "the Rerun live view") if live is not None else None
     app = None
     # From here on the recording is finished however the run ends (the sink's close() in the finally).
     try:
-        viewer_url = sink.attributes["viewer_url"] if sink is not None else None
+        viewer_url = live.attributes["viewer_url"] if live is not None else None
         if viewer_url:
             print(f"Rerun web viewer: {viewer_url}", flush=True)
         frames_in = frame_source
@@ -108,7 +113,7 @@ def run_live(
             frames_in = calibrated_frames(frame_source, load_camera_calibration(cameras))
 
         feed = [SinkFeed(sink.method("log_frame"))] if sink is not None else []
-        observers, current_params = feed, (lambda: pipeline_params)
+        observers, current_params = feed + ([live_feed] if live_feed is not None else []), (lambda: pipeline_params)
         if out_sink is not None:
             observers.append(out_sink.log_frame)
         if ros2_sink is not None:
@@ -121,6 +126,8 @@ def run_live(
             store = ParamStore(pipeline_params)
             sink.call("log_params", pipeline_params)
             store.on_change.append(sink.method("log_params"))
+            live_feed.submit(live.method("log_params"), pipeline_params)
+            store.on_change.append(lambda params: live_feed.submit(live.method("log_params"), params))
             store.on_change.append(ParamsHistory(rrd.with_suffix(".params-history.jsonl"), pipeline_params))
             app = start_gui_for_run(
                 frame_source,
@@ -132,13 +139,14 @@ def run_live(
                 cameras=cameras,
                 port=gui_port,
             )
-            app.rerun_url = viewer_url
+            app.rerun_link = functools.partial(url_at_frame, viewer_url) if viewer_url else None
             print(f"calibration and tuning app: {app.url}", flush=True)
             observers.append(app.observe)
             current_params = store.get
         # Each observer runs on a thread beside the pipeline (run_loop), the sink's work in its process: the loop's
         # rate is that of the slowest.
-        sink_cpu_start = sink.cpu_s() if sink is not None else None
+        helpers = {"the Rerun sink": sink, "the Rerun live view": live}
+        cpu_start = {name: helper.cpu_s() for name, helper in helpers.items() if helper is not None}
         # Who reports visited poses: the source (a machine's controller on ROS 2 or in a bag, the simulator's
         # strike cycle) and the app's "mark visited".
         reporters = [r for r in (getattr(frame_source, "take_visited", None), app and app.take_visited) if r]
@@ -165,12 +173,15 @@ def run_live(
                 out_sink.close()
             if ros2_sink is not None:
                 ros2_sink.close()
-        sink_cpu_end = sink.cpu_s() if sink is not None else None
-        if sink_cpu_start is not None and sink_cpu_end is not None:
-            summary.helper_cpu_s["the Rerun sink"] = sink_cpu_end - sink_cpu_start
+        for name, start in cpu_start.items():
+            end = helpers[name].cpu_s()
+            if start is not None and end is not None:
+                summary.helper_cpu_s[name] = end - start
         print(f"source: {frame_source.name}")
         source_lines = getattr(frame_source, "summary_lines", list)()
         sink_lines = ros2_sink.summary_lines() if ros2_sink is not None else []
+        if live_feed is not None:
+            sink_lines.append(f"the Rerun live view: {live_feed.sent} frames sent, {live_feed.skipped} skipped")
         for line in summary.lines() + source_lines + sink_lines:
             print(line)
         if out_sink is not None:
@@ -184,6 +195,8 @@ def run_live(
         stop_segmenters()
         if sink is not None:
             sink.close()
+        if live is not None:
+            close_live_view(live, live_feed)
         if app is not None:
             app.stop()
     if not record:
@@ -193,6 +206,29 @@ def run_live(
     else:
         print(f"recording: {rrd}")
     return 0 if summary.frames_ok else 1
+
+
+def close_live_view(live: ObserverProcess, feed: NewestOnly, timeout_s: float = 5.0) -> None:
+    """Close the live view's feed and sink in order where each finishes within `timeout_s`, else kill the sink: a
+    viewer that reads slowly or no more holds up a call, and the sink's flush to it, for a minute or for good
+    (docs/experiments/browser.md), and nothing of the live view needs keeping (the recording has every frame)."""
+
+    def close_in_order() -> None:
+        try:
+            live.close(timeout_s=timeout_s)
+        except ObserverProcessError:  # killed below while it waited
+            pass
+
+    closed = feed.close(timeout_s)
+    if closed:
+        # Daemon: a close stuck behind the viewer must not keep the process alive once the sink is killed.
+        closer = threading.Thread(target=close_in_order, name="close live view", daemon=True)
+        closer.start()
+        closer.join(2 * timeout_s)
+        closed = not closer.is_alive()
+    if not closed:
+        print(f"the Rerun live view: stuck behind its viewer after the run; stopped ({feed.skipped} frames skipped)")
+        live.kill()
 
 
 class ParamsHistory:

@@ -387,6 +387,17 @@ class ObserverProcess:
         finally:
             self._stop(timeout_s)
 
+    def kill(self) -> None:
+        """End the child at once (SIGKILL), also while a call waits for it: for one whose work may be lost, stuck in a
+        call that does not return (the live view behind a viewer that reads no more). Its own children end with it
+        (their parent-death signal); a call waiting for it raises ObserverProcessError."""
+        self._process.kill()
+        self._process.join(5)
+        with self._lock:
+            self._gone = self._gone or f"{self.name}: killed"
+            self._conn.close()
+            self._region.close()
+
     def _stop(self, timeout_s: float) -> None:
         with self._lock:
             if self._gone is None:

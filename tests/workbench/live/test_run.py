@@ -41,3 +41,36 @@ def test_frames_stop_once_asked_and_a_live_source_stays_latest_only():
         if f == 1:
             requested.set()
     assert out == [0, 1]
+
+
+class SlowToClose:
+    """Stands in for the live view's sink: its close waits as long as asked, as one flushing to a slow viewer does."""
+
+    def __init__(self, close_s: float) -> None:
+        self.close_s = close_s
+
+    def show(self, value: object) -> object:
+        return value
+
+    def close(self) -> None:
+        import time
+
+        time.sleep(self.close_s)
+
+
+def test_the_live_view_is_closed_in_order_when_it_can_be_and_killed_when_its_close_hangs(capsys):
+    import time
+
+    from workbench.live.run import close_live_view
+    from workbench.sinks.newest_only import NewestOnly
+    from workbench.sinks.observer_process import ObserverProcess
+
+    for close_s, killed in ((0.0, False), (600.0, True)):
+        live = ObserverProcess(SlowToClose, close_s, name="live")
+        feed = NewestOnly(lambda frame, result, live=live: live.call("show", frame), "live feed")
+        feed(1, None)
+        t0 = time.monotonic()
+        close_live_view(live, feed, timeout_s=0.5)
+        assert time.monotonic() - t0 < 5.0
+        assert live._process.exitcode is not None, "the sink's process has ended"
+        assert ("stuck behind its viewer" in capsys.readouterr().out) == killed

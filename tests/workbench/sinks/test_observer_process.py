@@ -249,3 +249,26 @@ def test_the_childs_cpu_time_counts_what_it_ran_and_is_none_once_it_has_exited(t
     assert 0.25 <= after - before <= 1.0  # clock ticks of 10 ms, and the call's own unpickling
     proc.close()
     assert proc.cpu_s() is None
+
+
+def test_kill_ends_a_child_stuck_in_a_call_and_fails_the_waiting_call(tmp_path: Path) -> None:
+    stuck = ObserverProcess(Keeper, tmp_path / "closed.txt", name="stuck")
+    errors: list[BaseException] = []
+
+    def call_that_never_returns() -> None:
+        try:
+            stuck.call("spin", 600.0)
+        except ObserverProcessError as e:
+            errors.append(e)
+
+    waiting = threading.Thread(target=call_that_never_returns)
+    waiting.start()
+    time.sleep(0.5)
+    child = {stuck._process.pid: start_time(stuck._process.pid)}
+    stuck.kill()
+    waiting.join(10)
+    assert not waiting.is_alive() and len(errors) == 1, errors
+    assert wait_until_ended(child, 5) == []
+    assert not (tmp_path / "closed.txt").exists(), "killed, not closed"
+    with pytest.raises(ObserverProcessError):
+        stuck.call("echo", 1)

@@ -37,9 +37,6 @@ from __future__ import annotations
 
 import atexit
 import os
-import subprocess
-import urllib.parse
-import urllib.request
 import uuid
 from collections.abc import Sequence
 from pathlib import Path
@@ -62,7 +59,7 @@ from workbench.sinks.rerun.images import (
 )
 from workbench.sinks.rerun.payload import MAX_POINTS_PER_CAMERA, MAX_POINTS_PER_STACK, decimated
 from workbench.sinks.rerun.poses import log_poses
-from workbench.sinks.rerun.viewer import free_port, start_web_viewer
+from workbench.sinks.rerun.viewer import WebViewer, free_port
 
 ROBOT_CLASS = 1
 # Per-camera point colours (RGB), cycled when there are more cameras.
@@ -149,7 +146,7 @@ class RerunSink:
         self._rrd_path = Path(rrd_path) if rrd_path is not None else None
         self._part_frames, self._part, self._frames_in_part = rrd_part_frames, 0, 0
         self._tmp_path: Path | None = None
-        self._web: subprocess.Popen | None = None
+        self._web: WebViewer | None = None
         self._closed = False
         self._t_max = t_max
         self._params: PipelineParams | None = None
@@ -163,13 +160,15 @@ class RerunSink:
             sinks.append(self._file_sink())
         if serve:
             grpc_port = grpc_port or free_port(bind_ip)
-            sinks.append(rr.GrpcServerSink(bind_ip=bind_ip, port=grpc_port))
+            # Newest first: a viewer opened on a long run shows the present (and a link's recent frame) at once, and
+            # the history fills in behind it, instead of replaying the run from its first frame.
+            sinks.append(rr.GrpcServerSink(bind_ip=bind_ip, port=grpc_port, newest_first=True))
         self._rec.set_sinks(*sinks, default_blueprint=self._blueprint)
         if serve:
             grpc_url = f"rerun+http://{bind_ip}:{grpc_port}/proxy"
             web_port = web_port or free_port(bind_ip)
             try:
-                self._web = start_web_viewer(bind_ip, web_port, grpc_url)
+                self._web = WebViewer(bind_ip, web_port, grpc_url)
             except RuntimeError:
                 self._rec.disconnect()
                 if self._tmp_path is not None:
@@ -177,7 +176,7 @@ class RerunSink:
                 raise
             # The viewer is a child process: stop it even when the caller never reaches close().
             atexit.register(self._stop_web_viewer)
-            self.viewer_url = f"http://{bind_ip}:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
+            self.viewer_url = self._web.url
 
         self._T_base_aux = T_base_aux
         self._fixed_aux = T_base_aux is not None
@@ -424,13 +423,9 @@ class RerunSink:
         self._rec.log("log", rr.TextLog(message, level=rr.TextLogLevel.WARN))
 
     def _stop_web_viewer(self) -> None:
-        if self._web is not None and self._web.poll() is None:
-            self._web.terminate()
-            try:
-                self._web.wait(5)
-            except subprocess.TimeoutExpired:  # e.g. on a loaded machine: it has the SCHED_IDLE of the sink's process
-                self._web.kill()
-                self._web.wait()
+        if self._web is not None:
+            self._web.stop()
+            self._web = None
 
     def close(self) -> None:
         """Flush and disconnect, move the .rrd to its final name, then stop the web viewer: the recording is finished

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import subprocess
+import urllib.error
 import urllib.request
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -260,7 +261,16 @@ def test_serve_binds_localhost_and_answers_http() -> None:
         sink.log_frame(*make_step(0))
         with urllib.request.urlopen(sink.viewer_url, timeout=5) as response:
             assert response.status == 200
-            assert b"<html" in response.read().lower()
+            page = response.read()
+            assert b"<html" in page.lower()
+        # The viewer's own script, then the one that opens a linked frame; both served, as is the wasm beside them.
+        assert page.index(b'src="re_viewer.js"') < page.index(b'src="frame_link.js"')
+        base = sink.viewer_url.split("?")[0]
+        for name in ("re_viewer.js", "frame_link.js", "re_viewer_bg.wasm"):
+            with urllib.request.urlopen(base + name, timeout=5) as response:
+                assert response.status == 200 and len(response.read()) > 1000, name
+        with pytest.raises(urllib.error.HTTPError, match="404"):
+            urllib.request.urlopen(base + "no-such-file.js", timeout=5)
     finally:
         sink.close()
     with pytest.raises(OSError):
