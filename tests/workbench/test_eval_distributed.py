@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.config import PipelineParams
-from workbench.eval import segmentation
+from workbench.eval import image_segmentation, segmentation
 from workbench.eval.commands import sim_pipeline
 from workbench.eval.distributed import Unit, run_units
 from workbench.sim.source import default_rig
@@ -95,6 +95,22 @@ def test_a_small_eval_on_the_cluster_equals_the_in_process_run_number_for_number
     for rows in (here["pcl"], there["pcl"]):
         for row in rows.values():
             assert row.pop("rocks_ms_p50") > 0  # a time, the one figure that depends on where the unit ran
+    assert there == here
+
+
+@pytest.mark.slow
+def test_the_image_branch_on_the_cluster_equals_the_in_process_run_mask_ap_included(ray_cluster_address):
+    """Its mask AP is one COCOeval over every unit's images: merged in key order, it is the same wherever they ran."""
+    rig = default_rig()
+    make = partial(sim_pipeline, rig, True)
+    params = make().effective_params(PipelineParams())
+    args = ((2, 3), 1, 2, 2000, make, params)
+    here, here_failed = image_segmentation.evaluate(*args, with_pcl=True, progress=False)
+    there, there_failed = image_segmentation.evaluate(*args, with_pcl=True, ray=ray_cluster_address, progress=False)
+    assert here_failed == there_failed == []
+    for metrics in (here, there):
+        assert metrics["img"].pop("inference_ms")["images"] == 4  # 2 units x 1 frame after the first x 2 cameras
+    assert here["img"]["mask_ap50"]["all"] > 0.5
     assert there == here
 
 

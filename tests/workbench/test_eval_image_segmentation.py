@@ -74,6 +74,26 @@ def test_mask_ap_hand_computed() -> None:
     assert acc.figures()[0] == pytest.approx(34 / 101)  # pooled: 1 of 3 true rocks found, at precision 1
 
 
+def test_mask_ap_sets_merged_give_the_figures_of_one_set_over_the_same_images() -> None:
+    rng = np.random.default_rng(3)
+    images = []
+    for _ in range(6):
+        truth = np.zeros((16, 16), np.int64)
+        truth[2:8, 2:8], truth[9:15, 4:12] = 1, 2
+        labels = np.roll(truth, rng.choice([0, 1, 4], 2), axis=(0, 1))  # 4 px: off its rock
+        images.append((str(rng.choice(["left", "right"])), labels, rng.uniform(0.3, 1.0, 2), truth))
+    whole, parts = MaskAP(min_true_area_px=1), [MaskAP(min_true_area_px=1) for _ in range(3)]
+    for i, image in enumerate(images):
+        whole.add(*image)
+        parts[i // 2].add(*image)
+    merged = MaskAP(min_true_area_px=1)
+    for part in parts:
+        merged.extend(part)
+    assert (merged.images, merged.truths, merged.detections) == (whole.images, whole.truths, whole.detections)
+    assert merged.figures() == whole.figures() and merged.figures("left") == whole.figures("left")
+    assert 0.0 < whole.figures()[0] < 1.0  # some masks shifted off their rock: the figures are not trivial
+
+
 def test_point_matching_counts_the_given_rocks_for_recall() -> None:
     from workbench.eval.segmentation import match_instances
 
@@ -103,7 +123,7 @@ def test_shipped_segmenter_on_simulator_frames() -> None:
 
     rig = default_rig()
     pipeline = make_pipeline(rig, image_branch=True)
-    metrics = evaluate(
+    metrics, failures = evaluate(
         (3,),
         1,
         2,
@@ -111,7 +131,10 @@ def test_shipped_segmenter_on_simulator_frames() -> None:
         lambda: make_pipeline(rig, image_branch=True),
         pipeline.effective_params(PipelineParams()),
         rig=rig,
-    )["img"]
+        progress=False,
+    )
+    assert failures == []
+    metrics = metrics["img"]
     assert metrics["rocks_3"]["consistent_pct"] == 100.0
     assert metrics["rocks_3"]["f1"] > 0.8
     assert metrics["mask_ap50"]["all"] > 0.8

@@ -5,8 +5,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Iterator, Sequence
 from functools import partial
 from pathlib import Path
 from typing import Annotated, Literal
@@ -65,27 +64,6 @@ def _finish(failed: Sequence[Failure], wall_s: float) -> int:
 def _path_or_none(path: Path | None) -> str | None:
     """A path as a report's JSON holds it."""
     return None if path is None else str(path)
-
-
-@contextmanager
-def _config_bar(name: str, total: int, enabled: bool) -> Iterator[Callable[[str], None]]:
-    """A progress bar over an eval's configs, and the `log` its evaluate calls once per config: the config's line is
-    printed above the bar, which then moves on by one. Without the bar the lines are printed alone."""
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, desc=name, unit="config", disable=not enabled)
-
-    def log(line: str) -> None:
-        if enabled:
-            bar.write(line)
-        else:
-            print(line, flush=True)
-        bar.update()
-
-    try:
-        yield log
-    finally:
-        bar.close()
 
 
 def eval_self_filter(
@@ -225,7 +203,7 @@ def eval_segmentation(
         json: write the report here too.
         progress: show a progress bar (over rock counts x configs, with the time left).
         ray: run each rock count x config as a Ray task on the cluster at this address ("local": one started for
-            the run); default: in-process, no Ray (workbench/eval/distributed.py). The pcl branch only.
+            the run); default: in-process, no Ray (workbench/eval/distributed.py).
     """
     from workbench.eval import image_segmentation, segmentation
     from workbench.eval.report import write_report
@@ -236,14 +214,9 @@ def eval_segmentation(
     make = partial(sim_pipeline, site, image)
     scene = {"rig": site, "rock_family": rock_family, "rock_meshes": rock_meshes}
     if image:
-        if ray is not None:
-            # Its COCO mask AP is one evaluation over every image of the run, not a merge of units' figures.
-            raise ConfigError("eval segmentation --ray: the image branch's suite runs in-process only")
-        with _config_bar("segmentation", len(rocks) * configs, progress) as log:
-            metrics = image_segmentation.evaluate(
-                rocks, configs, frames, seed_base, make, pipeline, log, with_pcl=branch == "all", **scene
-            )
-        failed = []
+        metrics, failed = image_segmentation.evaluate(
+            rocks, configs, frames, seed_base, make, pipeline, branch == "all", **scene, ray=ray, progress=progress
+        )
     else:
         metrics, failed = segmentation.evaluate(
             rocks, configs, frames, seed_base, make, pipeline, **scene, ray=ray, progress=progress

@@ -17,16 +17,16 @@ per config with the image branch synchronous (each frame segmented on its own im
   the visible area of each in the camera that sees most of it (full-image pixels in the ROI), which tells a sliver
   of a rock under others from a rock merged into its neighbour (docs/experiments/image-segmentation.md has what
   they were with the shipped weights);
-- inference_ms: per image, preprocessing + model + mapping the masks back (median and p95; the first step is left
-  out: warm-up).
+- inference_ms: per image, preprocessing + model + mapping the masks back (median and p95; each config's first
+  step is left out: a fresh pipeline's warm-up).
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
-import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +38,7 @@ from pipeline.config import PipelineParams
 from pipeline.image_segmentation import ImageSegmentationDetails
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
+from workbench.eval.distributed import Failure, Unit, run_units
 from workbench.eval.report import fmt
 
 MIN_TRUE_AREA_PX = 60  # true rocks with fewer visible pixels are ignored (the default min_mask_area_px)
@@ -95,6 +96,17 @@ class MaskAP:
                 {"image_id": image_id, "category_id": 1, "segmentation": _rle(labels == k), "score": float(score)}
             )
 
+    def extend(self, other: MaskAP) -> None:
+        """Append `other`'s images, with their truths and detections, after this one's (ids renumbered): units' sets
+        merged in key order make the set one run over the same images makes."""
+        first_image, first_truth = len(self.images), len(self.truths)
+        self.images += [image | {"id": image["id"] + first_image} for image in other.images]
+        self.truths += [
+            truth | {"id": truth["id"] + first_truth, "image_id": truth["image_id"] + first_image}
+            for truth in other.truths
+        ]
+        self.detections += [d | {"image_id": d["image_id"] + first_image} for d in other.detections]
+
     def keys(self) -> list[str]:
         """The keys added, in the order they first came."""
         return list(dict.fromkeys(image["key"] for image in self.images))
@@ -136,38 +148,64 @@ def _no_results(truth: COCO) -> COCO:
     return results
 
 
+@dataclass
+class ConfigResult:
+    """What one config gives the suite: per frame the image branch's point-instance match and the point-cloud
+    branch's, per image after the first frame the inference time [s] (the first warms up), per unmatched true rock
+    its visible area in the camera that sees most of it [px], and its images' masks for the COCO mask AP."""
+
+    matches: list = field(default_factory=list)
+    pcl_matches: list = field(default_factory=list)
+    inference_s: list[float] = field(default_factory=list)
+    unmatched_px: list[int] = field(default_factory=list)
+    ap: MaskAP = field(default_factory=MaskAP)
+
+
+def config_result(
+    n_rocks: int,
+    seed: int,
+    frames: int,
+    make_pipeline: Callable[[], Pipeline],
+    params: PipelineParams,
+    rig: Rig | None,
+    rock_family: str,
+    rock_meshes: Path | None,
+) -> ConfigResult:
+    """One unit of the suite (`workbench.eval.distributed`): a config with a fresh pipeline."""
+    return evaluate_config(n_rocks, seed, frames, make_pipeline(), params, rig, rock_family, rock_meshes)
+
+
 def evaluate_config(
     n_rocks: int,
     seed: int,
     frames: int,
     pipeline: Pipeline,
     params: PipelineParams,
-    ap: MaskAP,
     rig: Rig | None = None,
     rock_family: str = "rounded",
     rock_meshes: Path | None = None,
-) -> tuple[list, list, list[float], list[int]]:
-    """One config (its rocks of `rock_family`, or from the files of `rock_meshes`) -> (per frame the image branch's
-    point-instance match, the point-cloud branch's, per image the inference times [s], per unmatched true rock its
-    visible area in the camera that sees most of it [px])."""
+) -> ConfigResult:
+    """One config: its rocks of `rock_family`, or from the files of `rock_meshes`."""
     from workbench.eval.segmentation import MIN_TRUE_POINTS, TruthLabeller, match_instances
     from workbench.sim.source import SimSource
 
     source = SimSource(f"rocks-{n_rocks}", frames, seed, rig, rock_family, rock_meshes)
     labeller = None
-    matches, pcl_matches, times, unmatched_px = [], [], [], []
+    out = ConfigResult()
     for index in range(frames):
         frame = source.frame(index)
         result = pipeline.step_rocks(frame, params).result  # scored before stage 4, which is not run
         details: ImageSegmentationDetails = result.segmentation_details["img"]
         roi_truths = []  # per camera, the true rock ids inside the ROI its masks were made in
         if details.masks is not None:
-            times += [details.masks.inference_s / max(len(details.masks.cameras), 1)] * len(details.masks.cameras)
+            if index > 0:
+                n_images = len(details.masks.cameras)
+                out.inference_s += [details.masks.inference_s / max(n_images, 1)] * n_images
             truths = {c.name: t for c, t in zip(frame.cameras, frame.truth.cameras, strict=True)}
             for cm in details.masks.cameras:
                 x0, y0, x1, y1 = cm.box.roi
                 roi_truths.append(truths[cm.name].rock_ids[y0:y1, x0:x1])
-                ap.add(cm.name, cm.instances.labels[y0:y1, x0:x1], cm.instances.scores, roi_truths[-1])
+                out.ap.add(cm.name, cm.instances.labels[y0:y1, x0:x1], cm.instances.scores, roi_truths[-1])
         if labeller is None:
             labeller = TruthLabeller(frame.truth.rocks, frame.truth.T_base_aux)
         points = np.concatenate([c.points_aux for c in details.clouds]).reshape(-1, 3)
@@ -176,10 +214,10 @@ def evaluate_config(
         # Recall over the rocks the point-cloud branch's recall counts (>= MIN_TRUE_POINTS in the rocks cloud).
         pcl_truth = labeller(result.cloud_rocks_aux)
         visible = np.flatnonzero(np.bincount(pcl_truth) >= MIN_TRUE_POINTS)
-        matches.append(match_instances(segments, labeller(points), counted_ids=visible[visible > 0]))
-        pcl_matches.append(match_instances([r.point_indices for r in result.rocks], pcl_truth))
-        unmatched_px += visible_areas(roi_truths, matches[-1].unmatched_true_ids)
-    return matches, pcl_matches, times, unmatched_px
+        out.matches.append(match_instances(segments, labeller(points), counted_ids=visible[visible > 0]))
+        out.pcl_matches.append(match_instances([r.point_indices for r in result.rocks], pcl_truth))
+        out.unmatched_px += visible_areas(roi_truths, out.matches[-1].unmatched_true_ids)
+    return out
 
 
 def visible_areas(roi_truths: Sequence[np.ndarray], rock_ids: Sequence[int]) -> list[int]:
@@ -201,51 +239,54 @@ def evaluate(
     seed_base: int,
     make_pipeline: Callable[[], Pipeline],
     params: PipelineParams,
-    log: Callable[[str], None] | None = None,
     with_pcl: bool = False,
     rig: Rig | None = None,
     rock_family: str = "rounded",
     rock_meshes: Path | None = None,
-) -> dict:
-    """metrics["img"]: rocks_<N> (the pcl table's entries), mask_ap50 per camera and pooled ("all"), inference_ms;
-    with `with_pcl` also metrics["pcl"] from the same steps. `make_pipeline()` builds a fresh Pipeline (one per
-    config) with an ImageSegmenter among its segmenters; the scenes' rocks are of `rock_family`, or from the files
-    of `rock_meshes`."""
+    ray: str | None = None,
+    progress: bool = True,
+) -> tuple[dict, list[Failure]]:
+    """(metrics["img"]: rocks_<N> (the pcl table's entries), mask_ap50 per camera and pooled ("all"), inference_ms;
+    with `with_pcl` also metrics["pcl"] from the same steps; the units that failed). `make_pipeline()` builds a fresh
+    Pipeline (one per config) with an ImageSegmenter among its segmenters; the scenes' rocks are of `rock_family`,
+    or from the files of `rock_meshes`. Each rock count x config is a unit, in-process or on the Ray cluster at
+    `ray` (`workbench.eval.distributed`): the mask AP is computed once over every unit's images, merged in key
+    order, so the figures do not depend on where the units ran, but for the inference times."""
     from workbench.eval.segmentation import summarise
 
+    units = [
+        Unit((n, c), seed_base + c, config_result,
+             (n, seed_base + c, frames, make_pipeline, params, rig, rock_family, rock_meshes))
+        for n in rock_counts
+        for c in range(configs)
+    ]  # fmt: skip
+    results, failures = run_units(units, ray, "segmentation", progress)
     ap = MaskAP()
+    for key in sorted(results):
+        ap.extend(results[key].ap)
     img: dict[str, dict] = {}
     pcl: dict[str, dict] = {}
-    times: list[float] = []
     for n in rock_counts:
-        matches, pcl_matches, unmatched_px = [], [], []
-        for c in range(configs):
-            t0 = time.perf_counter()
-            pipeline = make_pipeline()
-            m, m_pcl, t, px = evaluate_config(
-                n, seed_base + c, frames, pipeline, params, ap, rig, rock_family, rock_meshes
-            )
-            matches += m
-            pcl_matches += m_pcl
-            unmatched_px += px
-            times += t[len(t) // frames :] if c == 0 and n == rock_counts[0] else t  # the first step warms up
-            if log:
-                log(f"rocks-{n} config {c} (seed {seed_base + c}): {frames} frames in {time.perf_counter() - t0:.1f} s")
+        ran = [results[(n, c)] for c in range(configs) if (n, c) in results]
+        if not ran:  # a count whose units all failed has no row
+            continue
+        matches = [m for r in ran for m in r.matches]
+        unmatched_px = [px for r in ran for px in r.unmatched_px]
         img[f"rocks_{n}"] = summarise(n, matches) | {
             "unmatched_rocks_per_frame": len(unmatched_px) / max(len(matches), 1),
             "unmatched_visible_px": sorted(unmatched_px),
         }
-        pcl[f"rocks_{n}"] = summarise(n, pcl_matches)
+        pcl[f"rocks_{n}"] = summarise(n, [m for r in ran for m in r.pcl_matches])
     figures = {key: ap.figures(key) for key in ap.keys()} | {"all": ap.figures()}
     img["mask_ap50"] = {key: f[0] for key, f in figures.items()}
     img["mask_ap50_95"] = {key: f[1] for key, f in figures.items()}
-    t_ms = np.array(times) * 1e3
+    t_ms = np.array([t for r in results.values() for t in r.inference_s]) * 1e3
     img["inference_ms"] = {
         "median": float(np.median(t_ms)) if len(t_ms) else None,
         "p95": float(np.percentile(t_ms, 95)) if len(t_ms) else None,
         "images": len(t_ms),
     }
-    return {"img": img, "pcl": pcl} if with_pcl else {"img": img}
+    return ({"img": img, "pcl": pcl} if with_pcl else {"img": img}), failures
 
 
 def _median_px(areas: Sequence[int]) -> str:
