@@ -421,8 +421,8 @@ def eval_report(
         suites: run only these (self-filter, occlusion, filters, segmentation, poses, poses-centroid, pressing,
             calibration, bench); the report still shows every JSON in --out.
         rig: the simulated site's rig file every suite runs on; default: the lab.
-        ray: run the units of the suites that split into them (poses, poses-centroid, pressing) as Ray tasks on the
-            cluster at this address ("local": one started for the report); the other suites in-process.
+        ray: run the units of the suites that split into them (segmentation, poses, poses-centroid, pressing) as
+            Ray tasks on the cluster at this address ("local": one started for the report); the others in-process.
     """
     from workbench.eval import review
     from workbench.eval.distributed import ray_cluster

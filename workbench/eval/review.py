@@ -80,6 +80,7 @@ SUITES = (
         "segmentation",
         {"branch": "all"},
         ("branch", "rocks", "configs", "frames", "seed_base"),
+        distributed=True,
     ),
     Suite(
         "poses",
