@@ -148,7 +148,7 @@ def trial(config: dict, *, args: TuneArgs, base: dict, rig_path: str | None) -> 
 
     from workbench.eval.commands import sim_pipeline
     from workbench.eval.pressing import OutcomeParams, ReachingParams, SceneArgs, pressing_config
-    from workbench.eval.segmentation import config_matches
+    from workbench.eval.segmentation import evaluate_config
     from workbench.pipelines import resolve_rig
     from workbench.sim.pressing import PressingParams
 
@@ -163,7 +163,7 @@ def trial(config: dict, *, args: TuneArgs, base: dict, rig_path: str | None) -> 
         for seed in (int(s) for s in batch_seeds):
             n = args.rocks[(seed - args.tuning_seed_base) % len(args.rocks)]
             if args.segmentation_weight > 0:
-                matches = config_matches(n, seed, args.frames, make, params, rig, "rounded", None)
+                matches = evaluate_config(n, seed, args.frames, make(), params, rig, "rounded", None)
                 counted += [(n, m) for m in matches]
             if args.pressing_weight > 0:  # ours:pcl+img: the parameters' own generator over both sources
                 unit = pressing_config(

@@ -50,6 +50,19 @@ class Failure:
         return {"unit": list(self.key), "seed": self.seed, "error": self.error}
 
 
+def with_fresh_pipeline(
+    evaluate_config: Callable[..., Any],
+    n_rocks: int,
+    seed: int,
+    frames: int,
+    make_pipeline: Callable[[], Any],
+    *args: Any,
+) -> Any:
+    """A config of a suite as a unit: `evaluate_config(n_rocks, seed, frames, make_pipeline(), *args)`, the pipeline
+    built where the unit runs (a pipeline does not travel to a worker)."""
+    return evaluate_config(n_rocks, seed, frames, make_pipeline(), *args)
+
+
 def _call(unit: Unit) -> tuple[bool, Any]:
     """(True, the unit's result), or (False, (error, traceback)) where it raised."""
     try:

@@ -38,7 +38,7 @@ from pipeline.config import PipelineParams
 from pipeline.image_segmentation import ImageSegmentationDetails
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
-from workbench.eval.distributed import Failure, Unit, run_units
+from workbench.eval.distributed import Failure, Unit, run_units, with_fresh_pipeline
 from workbench.eval.report import fmt
 
 MIN_TRUE_AREA_PX = 60  # true rocks with fewer visible pixels are ignored (the default min_mask_area_px)
@@ -161,20 +161,6 @@ class ConfigResult:
     ap: MaskAP = field(default_factory=MaskAP)
 
 
-def config_result(
-    n_rocks: int,
-    seed: int,
-    frames: int,
-    make_pipeline: Callable[[], Pipeline],
-    params: PipelineParams,
-    rig: Rig | None,
-    rock_family: str,
-    rock_meshes: Path | None,
-) -> ConfigResult:
-    """One unit of the suite (`workbench.eval.distributed`): a config with a fresh pipeline."""
-    return evaluate_config(n_rocks, seed, frames, make_pipeline(), params, rig, rock_family, rock_meshes)
-
-
 def evaluate_config(
     n_rocks: int,
     seed: int,
@@ -255,8 +241,8 @@ def evaluate(
     from workbench.eval.segmentation import summarise
 
     units = [
-        Unit((n, c), seed_base + c, config_result,
-             (n, seed_base + c, frames, make_pipeline, params, rig, rock_family, rock_meshes))
+        Unit((n, c), seed_base + c, with_fresh_pipeline,
+             (evaluate_config, n, seed_base + c, frames, make_pipeline, params, rig, rock_family, rock_meshes))
         for n in rock_counts
         for c in range(configs)
     ]  # fmt: skip

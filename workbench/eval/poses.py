@@ -35,7 +35,7 @@ from pipeline.geometry import transform_points
 from pipeline.prioritisation import PoseProcessor
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
-from workbench.eval.distributed import Failure, Unit, run_units
+from workbench.eval.distributed import Failure, Unit, run_units, with_fresh_pipeline
 from workbench.eval.report import fmt
 
 SOURCES = {"pcl": ("pcl",), "img": ("img",), "pcl+img": ("pcl", "img")}  # label -> the sources whose poses merge
@@ -192,9 +192,9 @@ def evaluate(
     }
     image_branch = any("img" in SOURCES[label] for label in labels)
     units = [
-        Unit((n, c), seed_base + c, config_poses,
-             (n, seed_base + c, frames, partial(make_pipeline, image_branch), label_params, rig, rock_family,
-              rock_meshes))
+        Unit((n, c), seed_base + c, with_fresh_pipeline,
+             (evaluate_config, n, seed_base + c, frames, partial(make_pipeline, image_branch), label_params, rig,
+              rock_family, rock_meshes))
         for n in rock_counts
         for c in range(configs)
     ]  # fmt: skip
@@ -206,20 +206,6 @@ def evaluate(
             if frames_of:  # a count whose units all failed has no row
                 out[label][f"rocks_{n}"] = summarise(n, frames_of)
     return out, failures
-
-
-def config_poses(
-    n_rocks: int,
-    seed: int,
-    frames: int,
-    make_pipeline: Callable[[], Pipeline],
-    params: dict[str, PipelineParams],
-    rig: Rig | None,
-    rock_family: str,
-    rock_meshes: Path | None,
-) -> dict[str, list[FramePoses]]:
-    """One unit of the suite (`workbench.eval.distributed`): a config with a fresh pipeline."""
-    return evaluate_config(n_rocks, seed, frames, make_pipeline(), params, rig, rock_family, rock_meshes)
 
 
 def print_table(metrics: dict, generator: str) -> None:

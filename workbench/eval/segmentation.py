@@ -31,7 +31,7 @@ from pipeline.frames import RockTruth
 from pipeline.geometry import transform_points
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
-from workbench.eval.distributed import Failure, Unit, run_units
+from workbench.eval.distributed import Failure, Unit, run_units, with_fresh_pipeline
 from workbench.eval.report import fmt
 
 TRUTH_BAND_M = 0.03  # a cloud point within this distance of a rock's mesh surface belongs to that rock
@@ -229,20 +229,6 @@ def summarise(n_rocks: int, matches: Sequence[FrameMatch]) -> dict:
     }
 
 
-def config_matches(
-    n_rocks: int,
-    seed: int,
-    frames: int,
-    make_pipeline: Callable[[], Pipeline],
-    params: PipelineParams,
-    rig: Rig | None,
-    rock_family: str,
-    rock_meshes: Path | None,
-) -> list[FrameMatch]:
-    """One unit of the suite (`workbench.eval.distributed`): a config with a fresh pipeline."""
-    return evaluate_config(n_rocks, seed, frames, make_pipeline(), params, rig, rock_family, rock_meshes)
-
-
 def evaluate(
     rock_counts: Sequence[int],
     configs: int,
@@ -262,8 +248,8 @@ def evaluate(
     (`workbench.eval.distributed`); the figures do not depend on where the units ran, but for "rocks_ms_p50", the
     median time of the pipeline up to the rocks."""
     units = [
-        Unit((n, c), seed_base + c, config_matches,
-             (n, seed_base + c, frames, make_pipeline, params, rig, rock_family, rock_meshes))
+        Unit((n, c), seed_base + c, with_fresh_pipeline,
+             (evaluate_config, n, seed_base + c, frames, make_pipeline, params, rig, rock_family, rock_meshes))
         for n in rock_counts
         for c in range(configs)
     ]  # fmt: skip
