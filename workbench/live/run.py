@@ -93,11 +93,18 @@ def run_live(
         if not record
         else ObserverProcess(RerunSink, APP_ID, rrd, rrd_part_frames=rrd_part_frames, name="rerun-sink", **sink_args)
     )
-    live = (
-        None
-        if not serve
-        else ObserverProcess(RerunSink, APP_ID, None, serve=True, name="rerun-live", share=("viewer_url",), **sink_args)
-    )
+    try:
+        live = (
+            None
+            if not serve
+            else ObserverProcess(
+                RerunSink, APP_ID, None, serve=True, name="rerun-live", share=("viewer_url",), **sink_args
+            )
+        )
+    except BaseException:  # e.g. no viewer on this machine: the recording, begun, is still finished
+        if sink is not None:
+            sink.close()
+        raise
     live_feed = NewestOnly(SinkFeed(live.method("log_frame")), "the Rerun live view") if live is not None else None
     app = None
     # From here on the recording is finished however the run ends (the sink's close() in the finally).

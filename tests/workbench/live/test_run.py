@@ -74,3 +74,25 @@ def test_the_live_view_is_closed_in_order_when_it_can_be_and_killed_when_its_clo
         assert time.monotonic() - t0 < 5.0
         assert live._process.exitcode is not None, "the sink's process has ended"
         assert ("stuck behind its viewer" in capsys.readouterr().out) == killed
+
+
+def test_a_live_view_that_cannot_start_still_finishes_the_recording_begun(tmp_path, monkeypatch):
+    import pytest
+
+    from pipeline.config import PipelineParams
+    from workbench.live import run as run_module
+    from workbench.sim.source import default_rig
+    from workbench.sources import SourceArgs
+
+    real = run_module.ObserverProcess
+
+    def no_live_view(*args, name: str = "", **kwargs):
+        if name == "rerun-live":
+            raise RuntimeError("RerunSink: the web viewer exited with code 1")
+        return real(*args, name=name, **kwargs)
+
+    monkeypatch.setattr(run_module, "ObserverProcess", no_live_view)
+    rrd = tmp_path / "run.rrd"
+    with pytest.raises(RuntimeError, match="web viewer exited"):
+        run_module.run_live(SourceArgs(scenario="rocks-1", frames=1), PipelineParams(), rrd, default_rig(), serve=True)
+    assert rrd.exists() and not list(tmp_path.glob(".*.partial")), sorted(p.name for p in tmp_path.iterdir())
