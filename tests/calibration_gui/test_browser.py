@@ -190,7 +190,7 @@ def test_a_weight_moved_in_the_page_reranks_the_poses_shown_and_is_recorded(brow
     """`workbench run --serve` as a user starts it: with lambda_3 (volume) at 0 the best pose is the nearest one; the
     slider moved to 10 in the page puts a pose of the largest rock first in the Poses tab within a few frames, and
     the change is in the recording's log and in the run's parameters history. The page's link to the frame it shows
-    opens the same run in the Rerun web viewer, paused at that frame."""
+    names the run's Rerun web viewer and that frame, which the viewer's page takes up."""
     import json
     import signal
     import socket
