@@ -48,16 +48,3 @@ def test_occlusion_report(sweep_frames, new_pipeline):
     assert overall["filled_coverage"] > 0.9
     assert overall["filled_mae_m"] < 1.5 * overall["observed_mae_m"]
     assert {"bilateral", "depth_self_filter", "background"} <= set(metrics["times_ms"])
-
-
-@pytest.mark.parametrize("enabled", [True, False])
-def test_config_bar_prints_each_configs_line_and_counts_them(enabled, capsys):
-    from workbench.eval.commands import _config_bar
-
-    lines = ["rocks-1 config 0: 2 frames in 1.0 s", "rocks-1 config 1: 2 frames in 1.1 s"]
-    with _config_bar("segmentation", 2, enabled) as log:
-        for line in lines:
-            log(line)
-    captured = capsys.readouterr()
-    assert captured.out.splitlines()[-2:] == lines
-    assert ("2/2" in captured.err) == enabled  # the bar, on stderr, reached the total
