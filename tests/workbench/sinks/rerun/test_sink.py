@@ -348,3 +348,18 @@ def test_a_recording_in_parts_is_one_recording_each_part_complete_in_itself(tmp_
     assert len(ids) == 1, ids
     with pytest.raises(ValueError, match="in parts needs an rrd_path and no serving"):
         RerunSink("test_sink", rrd, serve=True, rrd_part_frames=2)
+
+
+def test_the_viewers_front_says_502_when_the_viewer_behind_it_is_gone() -> None:
+    from workbench.sinks.rerun.viewer import WebViewer, free_port
+
+    web = WebViewer("127.0.0.1", free_port("127.0.0.1"), "rerun+http://127.0.0.1:1/proxy")
+    try:
+        web._stop_cli()
+        base = web.url.split("?")[0]
+        with urllib.request.urlopen(base, timeout=5) as response:  # the page itself is the front's own copy
+            assert b"frame_link.js" in response.read()
+        with pytest.raises(urllib.error.HTTPError, match="502"):
+            urllib.request.urlopen(base + "re_viewer.js", timeout=10)
+    finally:
+        web.stop()
