@@ -63,6 +63,29 @@ def with_fresh_pipeline(
     return evaluate_config(n_rocks, seed, frames, make_pipeline(), *args)
 
 
+def config_units(
+    evaluate_config: Callable[..., Any],
+    rock_counts: Sequence[int],
+    configs: int,
+    seed_base: int,
+    frames: int,
+    make_pipeline: Callable[[], Any],
+    *args: Any,
+) -> list[Unit]:
+    """A suite's units, one per rock count N x config c (key (N, c), seed seed_base + c), each
+    `evaluate_config(N, seed, frames, make_pipeline(), *args)` with a pipeline of its own (`with_fresh_pipeline`)."""
+    return [
+        Unit(
+            (n, c),
+            seed_base + c,
+            with_fresh_pipeline,
+            (evaluate_config, n, seed_base + c, frames, make_pipeline, *args),
+        )
+        for n in rock_counts
+        for c in range(configs)
+    ]
+
+
 def _call(unit: Unit) -> tuple[bool, Any]:
     """(True, the unit's result), or (False, (error, traceback)) where it raised."""
     try:

@@ -38,7 +38,7 @@ from pipeline.config import PipelineParams
 from pipeline.image_segmentation import ImageSegmentationDetails
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
-from workbench.eval.distributed import Failure, Unit, run_units, with_fresh_pipeline
+from workbench.eval.distributed import Failure, config_units, run_units
 from workbench.eval.report import fmt
 
 MIN_TRUE_AREA_PX = 60  # true rocks with fewer visible pixels are ignored (the default min_mask_area_px)
@@ -240,12 +240,9 @@ def evaluate(
     order, so the figures do not depend on where the units ran, but for the inference times."""
     from workbench.eval.segmentation import summarise
 
-    units = [
-        Unit((n, c), seed_base + c, with_fresh_pipeline,
-             (evaluate_config, n, seed_base + c, frames, make_pipeline, params, rig, rock_family, rock_meshes))
-        for n in rock_counts
-        for c in range(configs)
-    ]  # fmt: skip
+    units = config_units(
+        evaluate_config, rock_counts, configs, seed_base, frames, make_pipeline, params, rig, rock_family, rock_meshes
+    )
     results, failures = run_units(units, ray, "segmentation", progress)
     ap = MaskAP()
     for key in sorted(results):

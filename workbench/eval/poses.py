@@ -35,7 +35,7 @@ from pipeline.geometry import transform_points
 from pipeline.prioritisation import PoseProcessor
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
-from workbench.eval.distributed import Failure, Unit, run_units, with_fresh_pipeline
+from workbench.eval.distributed import Failure, config_units, run_units
 from workbench.eval.report import fmt
 
 SOURCES = {"pcl": ("pcl",), "img": ("img",), "pcl+img": ("pcl", "img")}  # label -> the sources whose poses merge
@@ -191,13 +191,10 @@ def evaluate(
         for label in labels
     }
     image_branch = any("img" in SOURCES[label] for label in labels)
-    units = [
-        Unit((n, c), seed_base + c, with_fresh_pipeline,
-             (evaluate_config, n, seed_base + c, frames, partial(make_pipeline, image_branch), label_params, rig,
-              rock_family, rock_meshes))
-        for n in rock_counts
-        for c in range(configs)
-    ]  # fmt: skip
+    make = partial(make_pipeline, image_branch)
+    units = config_units(
+        evaluate_config, rock_counts, configs, seed_base, frames, make, label_params, rig, rock_family, rock_meshes
+    )
     results, failures = run_units(units, ray, "poses", progress)
     out: dict[str, dict] = {label: {} for label in labels}
     for n in rock_counts:

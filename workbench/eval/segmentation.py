@@ -31,7 +31,7 @@ from pipeline.frames import RockTruth
 from pipeline.geometry import transform_points
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
-from workbench.eval.distributed import Failure, Unit, run_units, with_fresh_pipeline
+from workbench.eval.distributed import Failure, config_units, run_units
 from workbench.eval.report import fmt
 
 TRUTH_BAND_M = 0.03  # a cloud point within this distance of a rock's mesh surface belongs to that rock
@@ -247,12 +247,9 @@ def evaluate(
     config). Each rock count x config is a unit, in-process or on the Ray cluster at `ray`
     (`workbench.eval.distributed`); the figures do not depend on where the units ran, but for "rocks_ms_p50", the
     median time of the pipeline up to the rocks."""
-    units = [
-        Unit((n, c), seed_base + c, with_fresh_pipeline,
-             (evaluate_config, n, seed_base + c, frames, make_pipeline, params, rig, rock_family, rock_meshes))
-        for n in rock_counts
-        for c in range(configs)
-    ]  # fmt: skip
+    units = config_units(
+        evaluate_config, rock_counts, configs, seed_base, frames, make_pipeline, params, rig, rock_family, rock_meshes
+    )
     results, failures = run_units(units, ray, "segmentation", progress)
     matches = {n: [m for c in range(configs) for m in results.get((n, c), [])] for n in rock_counts}
     out = {  # a count whose units all failed has no row
