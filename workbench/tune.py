@@ -20,13 +20,16 @@ importance to the objective, Optuna's PED-ANOVA over the trials that ran every b
 
 from __future__ import annotations
 
+import copy
 import csv
+import functools
 import io
 import json
 import time
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -142,19 +145,23 @@ def score(counted: list[tuple[int, object]], pressed: list[dict], args: TuneArgs
     return Score(objective, consistent, success, latency)
 
 
-def trial(config: dict, *, args: TuneArgs, base: dict, rig_path: str | None) -> None:
-    """One trial (Ray Tune's function trainable): `config`'s parameters on the tuning seeds, batch by batch."""
+def trial(config: dict, *, args: TuneArgs, base: dict, rig_path: str | None, layouts: dict[int, Any]) -> None:
+    """One trial (Ray Tune's function trainable): `config`'s parameters on the tuning seeds, batch by batch. The
+    segmentation layouts come rendered (`layouts`: tuning seed -> Ray object of its `Layout`), and each is scored by a
+    copy of `unused_pipeline`: both as fresh as `eval segmentation`'s, without its set-up of a config."""
+    import ray
     from ray import tune
 
     from workbench.eval.commands import sim_pipeline
     from workbench.eval.pressing import OutcomeParams, ReachingParams, SceneArgs, pressing_config
-    from workbench.eval.segmentation import evaluate_config
+    from workbench.eval.segmentation import score_layout
     from workbench.pipelines import resolve_rig
     from workbench.sim.pressing import PressingParams
 
     params = with_values(from_dict(PipelineParams, base), config)
     rig = resolve_rig(None if rig_path is None else Path(rig_path))
     make = partial(sim_pipeline, rig)
+    template = unused_pipeline(rig_path)
     seeds = np.arange(args.tuning_seed_base, args.tuning_seed_base + args.tuning_seeds)
     counted: list[tuple[int, object]] = []
     pressed: list[dict] = []
@@ -163,7 +170,7 @@ def trial(config: dict, *, args: TuneArgs, base: dict, rig_path: str | None) -> 
         for seed in (int(s) for s in batch_seeds):
             n = args.rocks[(seed - args.tuning_seed_base) % len(args.rocks)]
             if args.segmentation_weight > 0:
-                matches = evaluate_config(n, seed, args.frames, make(), params, rig, "rounded", None)
+                matches = score_layout(ray.get(layouts[seed]), copy.deepcopy(template), params)
                 counted += [(n, m) for m in matches]
             if args.pressing_weight > 0:  # ours:pcl+img: the parameters' own generator over both sources
                 unit = pressing_config(
@@ -177,6 +184,52 @@ def trial(config: dict, *, args: TuneArgs, base: dict, rig_path: str | None) -> 
         )
 
 
+@functools.cache
+def unused_pipeline(rig_path: str | None) -> Any:
+    """The rig's pipeline, built once in each worker process (Tune reuses a trial's process for the next) and never
+    stepped: each layout is scored by a copy of it."""
+    from workbench.eval.commands import sim_pipeline
+    from workbench.pipelines import resolve_rig
+
+    return sim_pipeline(resolve_rig(None if rig_path is None else Path(rig_path)))
+
+
+def tuning_layout(n_rocks: int, seed: int, frames: int, rig_path: str | None) -> Any:
+    """A tuning seed's segmentation layout, rendered once for every trial (a Ray task)."""
+    from workbench.eval.segmentation import render_layout
+    from workbench.pipelines import resolve_rig
+
+    return render_layout(n_rocks, seed, frames, resolve_rig(None if rig_path is None else Path(rig_path)))
+
+
+def render_tuning_layouts(args: TuneArgs, rig_path: Path | None, progress: bool) -> dict[int, Any]:
+    """Tuning seed -> Ray object of its rendered `Layout`, every one rendered (as Ray tasks, one CPU each) before the
+    search starts: a trial waiting on a render would hold the CPU the render needs. {} where no segmentation is
+    weighted."""
+    import ray
+    from tqdm import tqdm
+
+    if args.segmentation_weight <= 0:
+        return {}
+    remote = ray.remote(num_cpus=1)(tuning_layout)
+    path = None if rig_path is None else str(rig_path)
+    seeds = range(args.tuning_seed_base, args.tuning_seed_base + args.tuning_seeds)
+    layouts = {
+        s: remote.remote(args.rocks[(s - args.tuning_seed_base) % len(args.rocks)], s, args.frames, path) for s in seeds
+    }
+    pending = {ref: seed for seed, ref in layouts.items()}
+    with tqdm(total=len(pending), desc="tuning layouts", unit="layout", disable=not progress) as bar:
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            seed = pending.pop(done[0])
+            try:
+                ray.get(done[0])  # in shared memory: a view, not a copy
+            except ray.exceptions.RayError as error:
+                raise RuntimeError(f"tune: tuning seed {seed} could not be rendered: {error}") from error
+            bar.update(1)
+    return layouts
+
+
 def run_search(args: TuneArgs, base: PipelineParams, rig_path: Path | None, out: Path, progress: bool) -> list[dict]:
     """The search's trials, in the order they were made: parameters, last report, batches run."""
     from ray import tune
@@ -186,8 +239,9 @@ def run_search(args: TuneArgs, base: PipelineParams, rig_path: Path | None, out:
 
     defaults = {p: get_path(base, p) for p in args.parameters}
     search = OptunaSearch(metric="objective", mode="max", points_to_evaluate=[defaults], seed=args.sampler_seed)
+    layouts = render_tuning_layouts(args, rig_path, progress)
     trainable = tune.with_parameters(
-        trial, args=args, base=to_dict(base), rig_path=None if rig_path is None else str(rig_path)
+        trial, args=args, base=to_dict(base), rig_path=None if rig_path is None else str(rig_path), layouts=layouts
     )
     tuner = tune.Tuner(
         tune.with_resources(trainable, {"cpu": 1}),
@@ -198,6 +252,7 @@ def run_search(args: TuneArgs, base: PipelineParams, rig_path: Path | None, out:
             search_alg=ConcurrencyLimiter(search, max_concurrent=args.workers),
             scheduler=ASHAScheduler(time_attr="batch", max_t=args.batches, grace_period=1, reduction_factor=2),
             num_samples=args.trials,
+            reuse_actors=True,  # a trial's process, its imports and compiled kernels serve the next
         ),
         run_config=tune.RunConfig(  # a search of its own in an --out used before
             name=f"search-{time.strftime('%Y%m%d-%H%M%S')}",
@@ -258,38 +313,65 @@ def importance(rows: list[dict], args: TuneArgs) -> dict[str, float]:
     return {p: float(v) for p, v in optuna.importance.get_param_importances(study, evaluator=evaluator).items()}
 
 
-def held_out(args: TuneArgs, params: PipelineParams, rig_path: Path | None, ray: str | None) -> dict:
-    """The objective's parts on the held-out seeds: per rock count the consistent % (segmentation), the success %
-    (pressing, where weighted)."""
-    from workbench.eval import pressing, segmentation
+def held_out_config(
+    n_rocks: int, seed: int, frames: int, rig: Any, params_sets: dict[str, PipelineParams]
+) -> dict[str, list]:
+    """A held-out config rendered once and scored with each parameter set (label -> its frames' matches), each by a
+    fresh pipeline: a unit of `held_out`."""
     from workbench.eval.commands import sim_pipeline
+    from workbench.eval.segmentation import render_layout, score_layout
+
+    layout = render_layout(n_rocks, seed, frames, rig)
+    template = sim_pipeline(rig)
+    return {label: score_layout(layout, copy.deepcopy(template), params) for label, params in params_sets.items()}
+
+
+def held_out(
+    args: TuneArgs, params_sets: dict[str, PipelineParams], rig_path: Path | None, ray: str | None, progress: bool
+) -> dict[str, dict]:
+    """Per parameter set (label -> parameters), the objective's parts on the held-out seeds: per rock count the
+    consistent % (segmentation, every set on the same rendered frames), the success % (pressing, where weighted)."""
+    from workbench.eval import pressing
+    from workbench.eval.commands import sim_pipeline
+    from workbench.eval.distributed import Unit, run_units
+    from workbench.eval.segmentation import summarise
     from workbench.pipelines import resolve_rig
     from workbench.sim.pressing import PressingParams
 
     rig = resolve_rig(rig_path)
-    out: dict = {}
+    out: dict[str, dict] = {label: {} for label in params_sets}
     if args.segmentation_weight > 0:
-        make = partial(sim_pipeline, rig)
-        metrics, failed = segmentation.evaluate(
-            args.rocks, args.held_out_configs, args.frames, args.held_out_seed_base, make, params, rig, ray=ray,
-            progress=False,
-        )  # fmt: skip
-        rows = metrics["pcl"]
-        out["consistent_pct"] = {n: rows[f"rocks_{n}"]["consistent_pct"] for n in args.rocks if f"rocks_{n}" in rows}
-        out["consistent_pct_mean"] = float(np.mean(list(out["consistent_pct"].values())))
-        out["rocks_ms_p50"] = float(np.median([rows[k]["rocks_ms_p50"] for k in rows]))
-        out["failed"] = [f.report() for f in failed]
-    if args.pressing_weight > 0:
-        from workbench.eval.pressing import OutcomeParams, ReachingParams
+        configs = range(args.held_out_configs)
+        seed = {c: args.held_out_seed_base + c for c in configs}
+        units = [
+            Unit((n, c), seed[c], held_out_config, (n, seed[c], args.frames, rig, params_sets))
+            for n in args.rocks
+            for c in configs
+        ]
+        results, failed = run_units(units, ray, "held-out configs", progress)
+        for label, parts in out.items():
+            matches = {n: [m for c in configs for m in results.get((n, c), {}).get(label, [])] for n in args.rocks}
+            counted = {n: ms for n, ms in matches.items() if ms}  # a count whose units all failed has no row
+            parts["consistent_pct"] = {n: summarise(n, ms)["consistent_pct"] for n, ms in counted.items()}
+            parts["consistent_pct_mean"] = float(np.mean(list(parts["consistent_pct"].values())))
+            later = [
+                m.rocks_s for ms in counted.values() for k, m in enumerate(ms) if args.frames == 1 or k % args.frames
+            ]
+            parts["rocks_ms_p50"] = 1e3 * float(np.median(later))
+            parts["failed"] = [f.report() for f in failed]
+    for label, params in params_sets.items():
+        parts = out[label]
+        if args.pressing_weight > 0:
+            from workbench.eval.pressing import OutcomeParams, ReachingParams
 
-        metrics, _ = pressing.evaluate(
-            ("ours:pcl+img",), 6, args.held_out_configs, 20, args.held_out_seed_base, partial(sim_pipeline, rig),
-            params, PressingParams(), ReachingParams(), OutcomeParams(), progress=False, rig=rig, ray=ray,
-        )  # fmt: skip
-        out["success_pct"] = metrics["methods"]["ours:pcl+img"]["pct"]["success"]
-    out["objective"] = args.segmentation_weight * out.get("consistent_pct_mean", 0.0) + args.pressing_weight * out.get(
-        "success_pct", 0.0
-    )
+            metrics, _ = pressing.evaluate(
+                ("ours:pcl+img",), 6, args.held_out_configs, 20, args.held_out_seed_base, partial(sim_pipeline, rig),
+                params, PressingParams(), ReachingParams(), OutcomeParams(), progress=False, rig=rig, ray=ray,
+            )  # fmt: skip
+            parts["success_pct"] = metrics["methods"]["ours:pcl+img"]["pct"]["success"]
+        parts["objective"] = args.segmentation_weight * parts.get(
+            "consistent_pct_mean", 0.0
+        ) + args.pressing_weight * parts.get("success_pct", 0.0)
     return out
 
 
@@ -407,8 +489,8 @@ def tune_command(
             "best": {"parameters": best_row["parameters"], "search_objective": best_row["objective"]},
             "default": {"parameters": defaults},
         }
-        summary["best"]["held_out"] = held_out(args, best, rig_path, ray)
-        summary["default"]["held_out"] = held_out(args, base, rig_path, ray)
+        scored = held_out(args, {"best": best, "default": base}, rig_path, ray, progress)
+        summary["best"]["held_out"], summary["default"]["held_out"] = scored["best"], scored["default"]
     summary["beat_defaults"] = summary["best"]["held_out"]["objective"] > summary["default"]["held_out"]["objective"]
     summary["wall_s"] = time.perf_counter() - t0
     write_yaml_atomic(out / "best_params.yaml", best)

@@ -156,3 +156,24 @@ def test_segmentation_is_scored_without_stage_4(new_pipeline):
 
     metrics, failed = segmentation.evaluate([1], 1, 1, 1000, pipeline_without_stage_4, PipelineParams())
     assert failed == [] and metrics["pcl"]["rocks_1"]["avg_count"] >= 1
+
+
+@pytest.mark.slow
+def test_a_rendered_layout_scored_by_copies_of_one_pipeline_equals_the_config_scored_as_rendered(new_pipeline, rig):
+    """What `workbench tune` scores (a layout rendered once, each scoring by a copy of one unused pipeline) is what
+    `eval segmentation` scores: the same matches, whichever copy and however often."""
+    import copy
+    import dataclasses
+
+    params = PipelineParams()
+    streamed = segmentation.evaluate_config(3, 11, 3, new_pipeline(), params, rig)
+    layout = segmentation.render_layout(3, 11, 3, rig)
+    template = new_pipeline()
+    scorings = [segmentation.score_layout(layout, copy.deepcopy(template), params) for _ in range(2)]
+
+    def untimed(matches):
+        return [dataclasses.replace(m, rocks_s=0.0) for m in matches]
+
+    assert untimed(scorings[0]) == untimed(streamed) == untimed(scorings[1])
+    assert all(f.truth is None for f in layout.frames)
+    assert not template.backgrounds  # the copies' state stayed theirs

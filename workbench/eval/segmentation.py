@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pipeline.config import PipelineParams
-from pipeline.frames import RockTruth
+from pipeline.frames import Frame, RockTruth
 from pipeline.geometry import transform_points
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
@@ -167,6 +167,16 @@ def match_instances(
     )
 
 
+def score_frame(frame: Frame, labeller: TruthLabeller, pipeline: Pipeline, params: PipelineParams) -> FrameMatch:
+    """One pipeline step up to the rocks (`Pipeline.step_rocks`: segmentation is scored before stage 4, whose poses
+    would cost time for nothing), its segments matched to the truth of `labeller`, with the step's wall time."""
+    t0 = time.perf_counter()
+    result = pipeline.step_rocks(frame, params).result
+    rocks_s = time.perf_counter() - t0
+    match = match_instances([r.point_indices for r in result.rocks], labeller(result.cloud_rocks_aux))
+    return dataclasses.replace(match, rocks_s=rocks_s)
+
+
 def evaluate_config(
     n_rocks: int,
     seed: int,
@@ -178,8 +188,7 @@ def evaluate_config(
     rock_meshes: Path | None = None,
 ) -> list[FrameMatch]:
     """One config: scene "rocks-N" of `seed` (its rocks of `rock_family`, or from the files of `rock_meshes`), one
-    renderer, one truth KD-tree, `frames` pipeline steps up to the rocks (`Pipeline.step_rocks`: segmentation is
-    scored before stage 4, whose poses would cost time for nothing)."""
+    renderer, one truth KD-tree, `frames` frames scored as they are rendered (`score_frame`)."""
     from workbench.sim.source import SimSource
 
     source = SimSource(f"rocks-{n_rocks}", frames, seed, rig, rock_family, rock_meshes)
@@ -187,15 +196,35 @@ def evaluate_config(
     matches = []
     for index in range(frames):
         frame = source.frame(index)
-        t0 = time.perf_counter()
-        result = pipeline.step_rocks(frame, params).result
-        rocks_s = time.perf_counter() - t0
         if labeller is None:
             labeller = TruthLabeller(frame.truth.rocks, frame.truth.T_base_aux)
-        truth = labeller(result.cloud_rocks_aux)
-        match = match_instances([r.point_indices for r in result.rocks], truth)
-        matches.append(dataclasses.replace(match, rocks_s=rocks_s))
+        matches.append(score_frame(frame, labeller, pipeline, params))
     return matches
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A config rendered once and kept, to score many parameter sets on (`workbench tune`): its frames, their truth
+    left out (the pipeline never reads it; it is 2/3 of a frame's bytes), and the truth labeller of its rocks."""
+
+    frames: tuple[Frame, ...]
+    labeller: TruthLabeller
+
+
+def render_layout(n_rocks: int, seed: int, frames: int, rig: Rig | None = None, rock_family: str = "rounded") -> Layout:
+    """The config `evaluate_config` scores, rendered: the same frames, in the same order (the simulator's sensor
+    noise runs on from frame to frame)."""
+    from workbench.sim.source import SimSource
+
+    source = SimSource(f"rocks-{n_rocks}", frames, seed, rig, rock_family)
+    rendered = [source.frame(index) for index in range(frames)]
+    labeller = TruthLabeller(rendered[0].truth.rocks, rendered[0].truth.T_base_aux)
+    return Layout(tuple(dataclasses.replace(f, truth=None) for f in rendered), labeller)
+
+
+def score_layout(layout: Layout, pipeline: Pipeline, params: PipelineParams) -> list[FrameMatch]:
+    """`evaluate_config`'s matches for a rendered layout: `pipeline` (fresh) stepped over its frames."""
+    return [score_frame(frame, layout.labeller, pipeline, params) for frame in layout.frames]
 
 
 def _ratio(a: int, b: int) -> float | None:
