@@ -435,7 +435,7 @@ def report_markdown(summary: dict) -> str:
         "",
         "| parameter | default | best |",
         "|:--|--:|--:|",
-        *(f"| `{p}` | {default['parameters'][p]} | {best['parameters'][p]} |" for p in args["parameters"]),
+        *(f"| `{p}` | {default['parameters'][p]:.4g} | {best['parameters'][p]:.4g} |" for p in args["parameters"]),
         "",
         "| on the held-out seeds | default | best |",
         "|:--|--:|--:|",

@@ -19,7 +19,7 @@ def sweep_frames():
 
 
 def test_self_filter_report(sweep_frames, new_pipeline, tmp_path):
-    metrics, _ = self_filter.evaluate(sweep_frames, new_pipeline, PipelineParams(), paddings=(0.0, 0.05))
+    metrics = self_filter.evaluate(sweep_frames, new_pipeline, PipelineParams(), paddings=(0.0, 0.05))
     for padding in ("padding_0", "padding_0.05"):
         overall = metrics["masks"][padding]["overall"]
         assert overall["robot_recall"] > 0.9

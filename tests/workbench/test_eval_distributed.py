@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 
 from pipeline.config import PipelineParams
-from workbench.eval import image_segmentation, segmentation
+from workbench.eval import calibration, image_segmentation, segmentation
 from workbench.eval.commands import sim_pipeline
-from workbench.eval.distributed import Unit, run_units
+from workbench.eval.distributed import Unit, per_process, rig_key, run_units
 from workbench.sim.source import default_rig
 
 
@@ -49,6 +49,29 @@ def test_in_process_results_are_keyed_and_a_failure_names_its_seed_without_sinki
     assert failures[0].report() == {"unit": [1], "seed": 101, "error": "ValueError: odd 1"}
     with pytest.raises(ValueError, match="unique"):
         run_units([Unit((0,), 0, square, (1,)), Unit((0,), 1, square, (2,))], progress=False)
+
+
+def test_a_per_process_value_is_made_once_per_key_and_dropped_when_the_run_ends():
+    made = []
+
+    def shared(key: str, x: int) -> int:
+        return per_process(("t", key), lambda: made.append(key) or len(made))
+
+    units = [Unit((k,), 0, shared, ("a" if k < 3 else "b", k)) for k in range(5)]
+    results, _ = run_units(units, progress=False)
+    assert made == ["a", "b"] and [results[(k,)] for k in range(5)] == [1, 1, 1, 2, 2]
+    run_units(units[:1], progress=False)
+    assert made == ["a", "b", "a"]  # made anew: the last run's value went with it
+
+
+def test_a_rig_in_a_key_is_its_file_or_the_object_itself():
+    """Two rigs built in code alike are still two sites: only the same object shares a value."""
+    from pipeline.rig import Rig
+
+    rig = default_rig()
+    assert rig_key(rig) == ("file", str(rig.path))
+    first, second = (Rig(rig.name, rig.machine, rig.T_base_aux, rig.grate, rig.cameras) for _ in range(2))
+    assert rig_key(first) == rig_key(first) != rig_key(second)
 
 
 def _free_port() -> int:
@@ -149,3 +172,49 @@ def test_a_small_search_on_the_cluster_writes_a_params_file_and_scores_it_on_hel
     assert summary["beat_defaults"] == (held[0]["objective"] > held[1]["objective"])
     for name in ("report.md", "trials.csv", "objective.png", "importance.png"):
         assert (tmp_path / name).stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_the_calibration_suite_on_the_cluster_equals_the_in_process_run(ray_cluster_address):
+    """Its ICP guesses and noise draws are units; the keypoint draws solve with the cameras the reported ICP left."""
+    args = {"icp_frames": 2, "icp_trials": 2, "keypoint_frames": 6, "noise_draws": 2, "log": lambda line: None}
+    here = calibration.evaluate(**args, progress=False)
+    there = calibration.evaluate(**args, ray=ray_cluster_address, progress=False)
+    assert here["failed"] == there["failed"] == []
+    assert len(here["icp"]["trials"]) == 2 and here["keypoints"]["noise_draws"]["draws"] == 2
+    assert here["keypoints"]["step3"]["converged"]
+    assert _untimed(there) == _untimed(here)
+
+
+def _untimed(value):
+    """A report's metrics without its times (which depend on where the units ran)."""
+    if isinstance(value, dict):
+        timed = ("ms", "wall_s", "render_s")
+        return {
+            k: _untimed(v) for k, v in value.items() if k not in timed and "time" not in k and not k.endswith("_ms")
+        }
+    if isinstance(value, list):
+        return [_untimed(v) for v in value]
+    return value
+
+
+@pytest.mark.slow
+def test_the_single_stream_suites_on_the_cluster_equal_the_in_process_runs(ray_cluster_address, tmp_path, run_cli):
+    """Self-filter (a unit per padding, one for the 3D filter), faults (a unit per fault), occlusion and filters (one
+    stream each): the same report wherever the units ran."""
+    import json
+
+    suites = {
+        "self-filter": ["--scenario", "sweep-2", "--frames", "3", "--paddings", "0", "0.05"],
+        "faults": ["--scenario", "sweep-2", "--frames", "8", "--at", "3", "--faults", "joint_jump", "depth_half"],
+        "occlusion": ["--scenario", "sweep-2", "--frames", "4", "--warmup", "2"],
+        "filters": ["--scenario", "sweep-2", "--frames", "3"],
+    }
+    for suite, flags in suites.items():
+        reports = []
+        for where in ([], ["--ray", ray_cluster_address]):
+            out = tmp_path / f"{suite}-{len(where)}.json"
+            assert run_cli(["eval", suite, *flags, *where, "--json", str(out)]) == 0, suite
+            reports.append(json.loads(out.read_text())["metrics"])
+        assert _untimed(reports[1]) == _untimed(reports[0]), suite
+        assert reports[0], suite

@@ -41,7 +41,7 @@ def test_the_second_rig_leaves_its_workspace_to_the_workbench(pedestal):
 def test_self_filter_recall_on_the_second_machine(pedestal):
     source = SimSource("sweep", n_frames=40, seed=0, rig=pedestal)
     frames = [source.frame(i) for i in range(0, 40, 4)]
-    metrics, _ = self_filter.evaluate(frames, lambda: make_pipeline(pedestal), PipelineParams(), paddings=(0.0,))
+    metrics = self_filter.evaluate(frames, lambda: make_pipeline(pedestal), PipelineParams(), paddings=(0.0,))
     assert metrics["masks"]["padding_0"]["overall"]["robot_recall"] >= 0.995
     assert metrics["sdf_3d"]["overall"]["robot_points"] > 1000
 

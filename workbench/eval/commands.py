@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
 from typing import Annotated, Literal
@@ -16,7 +16,7 @@ from pipeline.config import ConfigError, PipelineParams, to_dict
 from pipeline.frames import Frame
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
-from workbench.eval.distributed import Failure, failure_lines
+from workbench.eval.distributed import finish
 from workbench.eval.pressing import METHOD_NAMES, MethodName, OutcomeParams, ReachingParams
 from workbench.eval.review import SuiteName
 from workbench.pipelines import make_pipeline, resolve_rig
@@ -32,7 +32,7 @@ def sim_pipeline(rig: Rig, image_branch: bool = False) -> Pipeline:
     return make_pipeline(rig, image_branch=image_branch)
 
 
-def _frames_with_truth(source: SourceArgs, rig: Rig, suite: str) -> Iterator[Frame]:
+def frames_with_truth(source: SourceArgs, rig: Rig, suite: str) -> Iterator[Frame]:
     """The source's frames, one at a time, each with the simulator's truth (a scenario or a recording of one);
     SourceError at the first without."""
     if source.bag is not None:
@@ -53,14 +53,6 @@ def _source_config(source: SourceArgs, rig: Rig) -> dict:
     return {"scenario": source.scenario, "frames": source.frames, "seed": source.seed, "rig": rig.name, **rocks}
 
 
-def _finish(failed: Sequence[Failure], wall_s: float) -> int:
-    """A suite's last lines: the units that failed (by key and seed), the wall time; 1 where any failed."""
-    for line in failure_lines(failed):
-        print(line, file=sys.stderr)
-    print(f"wall time: {wall_s:.1f} s")
-    return 1 if failed else 0
-
-
 def _path_or_none(path: Path | None) -> str | None:
     """A path as a report's JSON holds it."""
     return None if path is None else str(path)
@@ -73,6 +65,8 @@ def eval_self_filter(
     pipeline: PipelineParams = PipelineParams(),
     rig: Path | None = None,
     json: Path | None = None,
+    progress: bool = True,
+    ray: str | None = None,
 ) -> int:
     """Depth self-filter masks (recall, precision per padding) and the 3D SDF self-filter against the true robot.
 
@@ -83,21 +77,43 @@ def eval_self_filter(
         pipeline: the pipeline's parameters.
         rig: the simulated site's rig file; default: the lab.
         json: write the report here too.
+        progress: show a progress bar (over the paddings and the 3D filter).
+        ray: run each padding's masks and the 3D filter as Ray tasks on the cluster at this address ("local": one
+            started for the run), each worker opening (rendering) the frames once; a recording must be at the same
+            path on every node. Default: in-process, no Ray (workbench/eval/distributed.py).
     """
     from workbench.eval import self_filter
+    from workbench.eval.distributed import Unit, run_units
     from workbench.eval.report import print_metrics, write_report
 
     site = resolve_rig(rig)
     pipeline = sim_pipeline(site).effective_params(pipeline)
     t0 = time.perf_counter()
-    frames = list(_frames_with_truth(source, site, "self-filter"))
-    metrics, _ = self_filter.evaluate(frames, partial(sim_pipeline, site), pipeline, paddings)
+    units = [
+        Unit(("masks", k), source.seed, self_filter.self_filter_unit, (source, site, pipeline, p))
+        for k, p in enumerate(paddings)
+    ]
+    units.append(Unit(("sdf", 0), source.seed, self_filter.self_filter_unit, (source, site, pipeline, None)))
+    results, failed = run_units(units, ray, "self-filter", progress)
     wall = time.perf_counter() - t0
-    config = {**_source_config(source, site), "paddings": list(paddings)}
-    write_report(json, "self-filter", metrics, {**config, "params": to_dict(pipeline)}, wall)
-    print_metrics(metrics)
-    print(f"wall time: {wall:.1f} s")
-    return 0
+    if ("sdf", 0) in results:
+        counts = {p: results[("masks", k)] for k, p in enumerate(paddings) if ("masks", k) in results}
+        metrics = self_filter.assemble(counts, results[("sdf", 0)])
+        config = {**_source_config(source, site), "paddings": list(paddings), "failed": [f.report() for f in failed]}
+        write_report(json, "self-filter", metrics, {**config, "params": to_dict(pipeline)}, wall)
+        print_metrics(metrics)
+    return finish(failed, wall)
+
+
+def stream_unit(suite: str, source: SourceArgs, rig: Rig, params: PipelineParams, *args: object) -> dict:
+    """A single-stream suite (occlusion, filters) as one unit: one pipeline's history over the source's frames, which
+    no split would keep (the background model carries each frame into the next)."""
+    from workbench.eval import filters, occlusion
+
+    frames = frames_with_truth(source, rig, suite)
+    if suite == "occlusion":
+        return occlusion.evaluate(frames, sim_pipeline(rig), params, *args)
+    return filters.evaluate(frames, sim_pipeline(rig), params)
 
 
 def eval_occlusion(
@@ -107,6 +123,7 @@ def eval_occlusion(
     pipeline: PipelineParams = PipelineParams(),
     rig: Path | None = None,
     json: Path | None = None,
+    ray: str | None = None,
 ) -> int:
     """Filled depth inside the robot mask against the robot-free truth, once the arm has swept the grate.
 
@@ -117,22 +134,23 @@ def eval_occlusion(
         pipeline: the pipeline's parameters.
         rig: the simulated site's rig file; default: the lab.
         json: write the report here too.
+        ray: run the stream as one Ray task on the cluster at this address ("local": one started for the run);
+            default: in-process, no Ray (workbench/eval/distributed.py).
     """
-    from workbench.eval import occlusion
+    from workbench.eval.distributed import Unit, run_units
     from workbench.eval.report import print_metrics, write_report
 
     site = resolve_rig(rig)
-    evaluated = sim_pipeline(site)
-    pipeline = evaluated.effective_params(pipeline)
+    pipeline = sim_pipeline(site).effective_params(pipeline)
     t0 = time.perf_counter()
-    frames = _frames_with_truth(source, site, "occlusion")
-    metrics = occlusion.evaluate(frames, evaluated, pipeline, warmup)
+    unit = Unit(("stream",), source.seed, stream_unit, ("occlusion", source, site, pipeline, warmup))
+    results, failed = run_units([unit], ray, "occlusion", progress=False)
     wall = time.perf_counter() - t0
-    config = {**_source_config(source, site), "warmup": warmup}
-    write_report(json, "occlusion", metrics, {**config, "params": to_dict(pipeline)}, wall)
-    print_metrics(metrics)
-    print(f"wall time: {wall:.1f} s")
-    return 0
+    if results:
+        config = {**_source_config(source, site), "warmup": warmup}
+        write_report(json, "occlusion", results[unit.key], {**config, "params": to_dict(pipeline)}, wall)
+        print_metrics(results[unit.key])
+    return finish(failed, wall)
 
 
 def eval_filters(
@@ -141,6 +159,7 @@ def eval_filters(
     pipeline: PipelineParams = PipelineParams(),
     rig: Path | None = None,
     json: Path | None = None,
+    ray: str | None = None,
 ) -> int:
     """Points removed (absolute and relative %) and time per point-cloud filter, both stacks (paper's appendix).
 
@@ -151,21 +170,24 @@ def eval_filters(
         pipeline: the pipeline's parameters.
         rig: the simulated site's rig file; default: the lab.
         json: write the report here too.
+        ray: run the stream as one Ray task on the cluster at this address ("local": one started for the run);
+            default: in-process, no Ray (workbench/eval/distributed.py).
     """
     from workbench.eval import filters
+    from workbench.eval.distributed import Unit, run_units
     from workbench.eval.report import write_report
 
     site = resolve_rig(rig)
-    evaluated = sim_pipeline(site)
-    pipeline = evaluated.effective_params(pipeline)
-    frames = _frames_with_truth(source, site, "filters")
+    pipeline = sim_pipeline(site).effective_params(pipeline)
     t0 = time.perf_counter()
-    metrics = filters.evaluate(frames, evaluated, pipeline)
+    unit = Unit(("stream",), source.seed, stream_unit, ("filters", source, site, pipeline))
+    results, failed = run_units([unit], ray, "filters", progress=False)
     wall = time.perf_counter() - t0
-    write_report(json, "filters", metrics, {**_source_config(source, site), "params": to_dict(pipeline)}, wall)
-    filters.print_table(metrics)
-    print(f"wall time: {wall:.1f} s")
-    return 0
+    if results:
+        metrics = results[unit.key]
+        write_report(json, "filters", metrics, {**_source_config(source, site), "params": to_dict(pipeline)}, wall)
+        filters.print_table(metrics)
+    return finish(failed, wall)
 
 
 def eval_segmentation(
@@ -229,7 +251,7 @@ def eval_segmentation(
         segmentation.print_table(metrics)
     if "img" in metrics:
         image_segmentation.print_table(metrics)
-    return _finish(failed, wall)
+    return finish(failed, wall)
 
 
 def eval_poses(
@@ -287,7 +309,7 @@ def eval_poses(
     config |= {"rock_family": rock_family, "rock_meshes": _path_or_none(rock_meshes)}
     write_report(json, "poses", metrics, {**config, "generator": generator, "params": to_dict(pipeline)}, wall, failed)
     poses.print_table(metrics, generator)
-    return _finish(failed, wall)
+    return finish(failed, wall)
 
 
 def eval_pressing(
@@ -392,7 +414,7 @@ def eval_pressing(
     write_report(json, "pressing", metrics, config, metrics["wall_s"], failed)
     print(f"scenes: {configs} x rocks-{rocks} (seeds {seed_base}..{seed_base + configs - 1}), {frames} frames each")
     pressing.print_table(metrics)
-    return _finish(failed, metrics["wall_s"])
+    return finish(failed, metrics["wall_s"])
 
 
 def eval_report(
@@ -421,8 +443,8 @@ def eval_report(
         suites: run only these (self-filter, occlusion, filters, segmentation, poses, poses-centroid, pressing,
             calibration, bench); the report still shows every JSON in --out.
         rig: the simulated site's rig file every suite runs on; default: the lab.
-        ray: run the units of the suites that split into them (segmentation, poses, poses-centroid, pressing) as
-            Ray tasks on the cluster at this address ("local": one started for the report); the others in-process.
+        ray: run every suite's units but the bench's (which times this machine) as Ray tasks on the cluster at this
+            address ("local": one started for the report).
     """
     from workbench.eval import review
     from workbench.eval.distributed import ray_cluster

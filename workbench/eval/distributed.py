@@ -1,8 +1,10 @@
 """The eval suites' units of work, run in-process or as Ray tasks on a cluster (`--ray [ADDRESS]`).
 
-A suite splits its work into units (a rock count x layout, a pressing scene), each a call of a module-level
-function whose arguments name the unit completely (seed, scene, parameters), so that a unit runs the same wherever
-it runs: the simulator renders inside it and only its metrics come back. The results are keyed by the unit's key
+A suite splits its work into units (a rock count x layout, a pressing scene, an ICP guess, a keypoint noise draw, a
+fault, a self-filter padding; a single-stream suite is one unit), each a call of a module-level function whose
+arguments name the unit completely (seed, scene, parameters), so that a unit runs the same wherever it runs: the
+simulator renders inside it and only its metrics come back. Units that share a scene's frames render them once per
+process (`per_process`). The results are keyed by the unit's key
 and merged in key order, so a run's figures do not depend on which worker finished first.
 
 - In-process (no `--ray`, the default): the units run one after another here; no Ray process is started.
@@ -17,6 +19,7 @@ at the rate so far.
 
 from __future__ import annotations
 
+import sys
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -86,6 +89,26 @@ def config_units(
     ]
 
 
+_MADE: dict[tuple, Any] = {}  # per_process's value, for the one key it holds
+
+
+def per_process(key: tuple, make: Callable[[], Any]) -> Any:
+    """`make()`, made once in this process for `key` and kept until another key's is made or the in-process run of
+    units ends: what the units of a run share on a worker, such as the frames they all render of one scene.
+    `rig_key` names a rig in a key."""
+    if key not in _MADE:
+        _MADE.clear()
+        _MADE[key] = make()
+    return _MADE[key]
+
+
+def rig_key(rig: Any) -> tuple:
+    """A rig in a `per_process` key: its file where it has one (the same on every worker), else the object itself,
+    hashed by identity and kept alive by the key (a rig built in code: shared in-process; each Ray task gets a copy of
+    its own)."""
+    return ("file", str(rig.path)) if getattr(rig, "path", None) is not None else ("object", rig)
+
+
 def _call(unit: Unit) -> tuple[bool, Any]:
     """(True, the unit's result), or (False, (error, traceback)) where it raised."""
     try:
@@ -128,9 +151,12 @@ def run_units(
     outcomes: dict[tuple, tuple[bool, Any]] = {}
     bar = tqdm(total=len(units), desc=desc, unit="unit", disable=not progress)
     if ray_address is None:
-        for unit in units:
-            outcomes[unit.key] = _call(unit)
-            bar.update(1)
+        try:
+            for unit in units:
+                outcomes[unit.key] = _call(unit)
+                bar.update(1)
+        finally:
+            _MADE.clear()  # the run's shared frames: the next run (in `eval report`, the next suite) has its own
     else:
         with ray_cluster(ray_address):
             import ray
@@ -161,3 +187,12 @@ def run_units(
 def failure_lines(failures: Sequence[Failure]) -> list[str]:
     """One line per failed unit for a suite's printout."""
     return [f"failed: unit {f.key} (seed {f.seed}): {f.error}" for f in failures]
+
+
+def finish(failed: Sequence[Failure], wall_s: float) -> int:
+    """A suite's last lines: the units that failed (by key and seed), the wall time; its exit status, 1 where any
+    failed."""
+    for line in failure_lines(failed):
+        print(line, file=sys.stderr)
+    print(f"wall time: {wall_s:.1f} s")
+    return 1 if failed else 0

@@ -21,6 +21,7 @@ Every run is deterministic, so these are exact.
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -35,7 +36,9 @@ from pipeline.config import PipelineParams, to_dict
 from pipeline.frames import CameraFrame, Frame, Result
 from pipeline.geometry import make_T, rot_z
 from pipeline.plausibility import ImplausibleFrame, without_cameras
+from pipeline.rig import Rig
 from pipeline.runner import Pipeline
+from workbench.eval.distributed import Unit, finish, per_process, rig_key, run_units
 from workbench.pipelines import resolve_rig
 from workbench.sources import SourceArgs
 
@@ -230,6 +233,83 @@ def _clouds_by_frame(run) -> dict[int, np.ndarray]:
     return {frame.index: np.asarray(result.cloud_scene_aux, np.float64) for frame, result, _ in run if result}
 
 
+def clean_clouds(frames: Sequence[Frame], make_pipeline: Callable[[], Pipeline], params: PipelineParams) -> dict:
+    """Frame index -> KD-tree of the fault-free run's robot-free cloud: what every fault is scored against."""
+    clean_run = _run(make_pipeline(), frames, params)
+    refused = [frame.index for frame, result, _ in clean_run if result is None]
+    if refused:
+        raise ValueError(f"frames {refused} of the clean frames are refused by the guards: not a clean run")
+    return {i: cKDTree(points) for i, points in _clouds_by_frame(clean_run).items()}
+
+
+def score_fault(
+    frames: Sequence[Frame],
+    clean: dict,
+    make_pipeline: Callable[[], Pipeline],
+    params: PipelineParams,
+    fault: Fault,
+    at: int,
+) -> dict:
+    """The figures of the module's docstring for `fault` injected at frame `at`, against the `clean` clouds."""
+    dropped = _clouds_by_frame(_run(make_pipeline(), fault.drop(frames, at), params))
+    dropped_trees = {i: cKDTree(points) for i, points in dropped.items()}
+    guards: list[str] = []
+    failed, during, once_detected, after, beyond, false_poses, last_off = 0, 0, 0, 0, 0, 0, None
+    first_detected = None
+    end = at + min(fault.frames, len(frames))
+    for k, (frame, result, fired) in enumerate(_run(make_pipeline(), fault.apply(frames, at), params)):
+        guards += fired
+        if fired and first_detected is None and k >= at:
+            first_detected = k
+        if result is None:
+            failed += 1
+            continue
+        cloud = np.asarray(result.cloud_scene_aux, np.float64)
+        ghosts = _ghosts(cloud, clean[frame.index])
+        T_aux_base = np.linalg.inv(result.T_base_aux)
+        positions = np.array([T_aux_base[:3, :3] @ p.pose.position_base + T_aux_base[:3, 3] for p in result.poses])
+        false_poses += _ghosts(positions.reshape(-1, 3), clean[frame.index])
+        if k < end:
+            during = max(during, ghosts)
+            if first_detected is not None:
+                once_detected = max(once_detected, ghosts)
+            continue
+        after = max(after, ghosts)
+        reference = dropped.get(frame.index)
+        if reference is None:
+            continue
+        off = _ghosts(cloud, dropped_trees[frame.index])
+        missing = _ghosts(reference, cKDTree(cloud)) if len(cloud) else len(reference)
+        beyond = max(beyond, off)
+        if off or missing:
+            last_off = k
+    lasts = end >= len(frames)
+    return {
+        "what": fault.what,
+        "detected": bool(guards),
+        "guard": sorted(set(guards)),
+        "frames_to_detect": None if first_detected is None else first_detected - at,
+        "frames_failed": failed,
+        "ghost_points_during": during,
+        "ghost_points_once_detected": None if first_detected is None else once_detected,
+        "ghost_points_after": None if lasts else after,
+        "ghost_points_beyond_dropping": None if lasts else beyond,
+        "frames_to_recover": None if lasts else (0 if last_off is None else last_off - end + 1),
+        "false_poses": false_poses,
+    }
+
+
+def row_line(name: str, row: dict) -> str:
+    """A fault's row as the suite prints it."""
+    return (
+        f"{name}: detected {row['detected']} {row['guard']} at its frame {row['frames_to_detect']}, "
+        f"{row['frames_failed']} refused, ghost points {row['ghost_points_during']} during "
+        f"({row['ghost_points_once_detected']} once detected), {row['ghost_points_after']} after "
+        f"({row['ghost_points_beyond_dropping']} beyond dropping the input), {row['frames_to_recover']} frames to "
+        f"recover, {row['false_poses']} false poses"
+    )
+
+
 def evaluate(
     frames: Sequence[Frame],
     make_pipeline: Callable[[], Pipeline],
@@ -238,69 +318,31 @@ def evaluate(
     at: int,
     log=print,
 ) -> dict:
-    """Per fault, injected at frame `at` of `frames`, the figures of the module's docstring."""
+    """Per fault, injected at frame `at` of `frames`, the figures of the module's docstring, here in this process."""
     frames = list(frames)
-    clean_run = _run(make_pipeline(), frames, params)
-    refused = [frame.index for frame, result, _ in clean_run if result is None]
-    if refused:
-        raise ValueError(f"frames {refused} of the clean frames are refused by the guards: not a clean run")
-    clean = {i: cKDTree(points) for i, points in _clouds_by_frame(clean_run).items()}
+    clean = clean_clouds(frames, make_pipeline, params)
     out = {}
     for fault in faults:
-        dropped = _clouds_by_frame(_run(make_pipeline(), fault.drop(frames, at), params))
-        dropped_trees = {i: cKDTree(points) for i, points in dropped.items()}
-        guards: list[str] = []
-        failed, during, once_detected, after, beyond, false_poses, last_off = 0, 0, 0, 0, 0, 0, None
-        first_detected = None
-        end = at + min(fault.frames, len(frames))
-        for k, (frame, result, fired) in enumerate(_run(make_pipeline(), fault.apply(frames, at), params)):
-            guards += fired
-            if fired and first_detected is None and k >= at:
-                first_detected = k
-            if result is None:
-                failed += 1
-                continue
-            cloud = np.asarray(result.cloud_scene_aux, np.float64)
-            ghosts = _ghosts(cloud, clean[frame.index])
-            T_aux_base = np.linalg.inv(result.T_base_aux)
-            positions = np.array([T_aux_base[:3, :3] @ p.pose.position_base + T_aux_base[:3, 3] for p in result.poses])
-            false_poses += _ghosts(positions.reshape(-1, 3), clean[frame.index])
-            if k < end:
-                during = max(during, ghosts)
-                if first_detected is not None:
-                    once_detected = max(once_detected, ghosts)
-                continue
-            after = max(after, ghosts)
-            reference = dropped.get(frame.index)
-            if reference is None:
-                continue
-            off = _ghosts(cloud, dropped_trees[frame.index])
-            missing = _ghosts(reference, cKDTree(cloud)) if len(cloud) else len(reference)
-            beyond = max(beyond, off)
-            if off or missing:
-                last_off = k
-        lasts = end >= len(frames)
-        row = {
-            "what": fault.what,
-            "detected": bool(guards),
-            "guard": sorted(set(guards)),
-            "frames_to_detect": None if first_detected is None else first_detected - at,
-            "frames_failed": failed,
-            "ghost_points_during": during,
-            "ghost_points_once_detected": None if first_detected is None else once_detected,
-            "ghost_points_after": None if lasts else after,
-            "ghost_points_beyond_dropping": None if lasts else beyond,
-            "frames_to_recover": None if lasts else (0 if last_off is None else last_off - end + 1),
-            "false_poses": false_poses,
-        }
-        out[fault.name] = row
-        log(
-            f"{fault.name}: detected {row['detected']} {row['guard']} at its frame {row['frames_to_detect']}, "
-            f"{failed} refused, ghost points {during} during ({row['ghost_points_once_detected']} once detected),"
-            f" {row['ghost_points_after']} after ({row['ghost_points_beyond_dropping']} beyond dropping the input), "
-            f"{row['frames_to_recover']} frames to recover, {false_poses} false poses"
-        )
+        out[fault.name] = score_fault(frames, clean, make_pipeline, params, fault, at)
+        log(row_line(fault.name, out[fault.name]))
     return out
+
+
+def fault_unit(source: SourceArgs, rig: Rig, params: PipelineParams, name: str, at: int) -> dict:
+    """Fault `name` scored on the source's frames (opened, and its clean run made, once per process): its row and the
+    number of frames. A unit of `eval faults`."""
+    from workbench.eval.commands import sim_pipeline
+
+    def frames_and_clean() -> tuple[list[Frame], dict]:
+        frames = list(source.open(rig))
+        if not 0 <= at < len(frames) - 2:
+            raise ValueError(f"eval faults: --at {at} must leave frames after it ({len(frames)} frames)")
+        return frames, clean_clouds(frames, lambda: sim_pipeline(rig), params)
+
+    key = ("faults", source, rig_key(rig), json.dumps(to_dict(params), sort_keys=True))
+    frames, clean = per_process(key, frames_and_clean)
+    fault = next(f for f in FAULTS if f.name == name)
+    return {"row": score_fault(frames, clean, lambda: sim_pipeline(rig), params, fault, at), "frames": len(frames)}
 
 
 def fault_table(metrics: dict) -> str:
@@ -335,6 +377,8 @@ def eval_faults(
     pipeline: PipelineParams = PipelineParams(),
     rig: Path | None = None,
     json: Path | None = None,
+    progress: bool = True,
+    ray: str | None = None,
 ) -> int:
     """Inject each fault into the same frames and score what it leaves: detected by which guard, frames refused,
     ghost points in the robot-free cloud during and after it, frames to recover, poses on rocks that are not there.
@@ -348,6 +392,10 @@ def eval_faults(
         pipeline: the pipeline's parameters.
         rig: the site's rig file; default: the simulated lab.
         json: write the report here too.
+        progress: show a progress bar (over the faults, with the time left).
+        ray: run each fault as a Ray task on the cluster at this address ("local": one started for the run), its
+            frames opened (rendered, for a scenario) and its clean run made there once per worker; a recording
+            must be at the same path on every node. Default: in-process, no Ray (workbench/eval/distributed.py).
     """
     from workbench.eval.commands import sim_pipeline
     from workbench.eval.report import write_report
@@ -355,19 +403,23 @@ def eval_faults(
     unknown = sorted(set(faults) - set(FAULT_NAMES))
     if unknown:
         raise SystemExit(f"eval faults: unknown faults {unknown}; the faults are {', '.join(FAULT_NAMES)}")
+    if source.replay is None and source.bag is None and not 0 <= at < source.frames - 2:
+        raise SystemExit(f"eval faults: --at {at} must leave frames after it ({source.frames} frames)")
     site = resolve_rig(rig)
     params = dataclasses.replace(pipeline, plausibility=dataclasses.replace(pipeline.plausibility, enabled=guards))
     params = sim_pipeline(site).effective_params(params)
     t0 = time.perf_counter()
-    frames = list(source.open(site))
-    if not 0 <= at < len(frames) - 2:
-        raise SystemExit(f"eval faults: --at {at} must leave frames after it ({len(frames)} frames)")
-    chosen = [f for f in FAULTS if f.name in faults]
-    metrics = evaluate(frames, lambda: sim_pipeline(site), params, chosen, at)
+    chosen = [f.name for f in FAULTS if f.name in faults]
+    units = [Unit((k,), source.seed, fault_unit, (source, site, params, name, at)) for k, name in enumerate(chosen)]
+    results, failed = run_units(units, ray, "faults", progress)
+    metrics = {chosen[key[0]]: result["row"] for key, result in results.items()}
+    for name, row in metrics.items():
+        print(row_line(name, row))
     wall = time.perf_counter() - t0
-    config = {"source": source.scenario if source.replay is None else str(source.replay), "frames": len(frames)}
+    frames = next((r["frames"] for r in results.values()), None)
+    config = {"source": source.scenario if source.replay is None else str(source.replay), "frames": frames}
     config |= {"at": at, "guards": guards, "ghost_distance_m": GHOST_DISTANCE_M, "params": to_dict(params)}
+    config["failed"] = [f.report() for f in failed]
     write_report(json, "faults", metrics, config, wall)
     print(fault_table(metrics))
-    print(f"wall time: {wall:.1f} s")
-    return 0
+    return finish(failed, wall)

@@ -71,9 +71,16 @@ _PRESSING_PHYSICS = (
 
 # In the order they run: the cheap ones first, so that a broken one shows early.
 SUITES = (
-    Suite("self-filter", "eval self-filter", "self-filter", {}, ("scenario", "frames", "seed", "paddings")),
-    Suite("occlusion", "eval occlusion", "occlusion", {}, ("scenario", "frames", "seed", "warmup")),
-    Suite("filters", "eval filters", "filters", {}, ("scenario", "frames", "seed")),
+    Suite(
+        "self-filter",
+        "eval self-filter",
+        "self-filter",
+        {},
+        ("scenario", "frames", "seed", "paddings"),
+        distributed=True,
+    ),
+    Suite("occlusion", "eval occlusion", "occlusion", {}, ("scenario", "frames", "seed", "warmup"), distributed=True),
+    Suite("filters", "eval filters", "filters", {}, ("scenario", "frames", "seed"), distributed=True),
     Suite(
         "segmentation",
         "eval segmentation",
@@ -112,6 +119,7 @@ SUITES = (
         "calibration",
         {},
         ("seed", "icp_frames", "icp_trials", "keypoint_frames", "noise_px", "noise_draws"),
+        distributed=True,
     ),
     Suite("bench", "bench", "bench", {}, ("scenario", "replay", "frames", "warmup", "seed")),
 )

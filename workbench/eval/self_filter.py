@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -68,90 +69,122 @@ def _labelled_workspace_cloud(pipeline: Pipeline, frame: Frame, result: Result, 
     return np.concatenate(clouds), np.concatenate(labels), np.concatenate(cams)
 
 
-def evaluate(
-    frames: Sequence[Frame], make_pipeline, params: PipelineParams, paddings: Sequence[float]
-) -> tuple[dict, list[Result]]:
-    """Metrics per padding (masks) and at `params`' padding (3D filter); `make_pipeline()` builds a fresh Pipeline."""
-    camera_names = [c.name for c in frames[0].cameras]
-    pipelines = {p: make_pipeline() for p in paddings}
-    default = make_pipeline()
-    params = default.effective_params(params)
-    padded = {
-        p: dataclasses.replace(
-            params, self_filter=dataclasses.replace(params.self_filter, link_padding_m=p, cylinder_padding_m=p)
-        )
-        for p in paddings
-    }
-    counts = {p: {name: _Counts() for name in camera_names} for p in paddings}
-    default_results = []
-    robot_total = robot_left = other_total = other_removed = surface_total = surface_left = 0
-    per_camera_3d = {name: [0, 0, 0, 0] for name in camera_names}
-    sdf_ms, workspace_points = [], []
+def padded(params: PipelineParams, padding_m: float) -> PipelineParams:
+    """`params` with both the links' and the cylinders' padding set to `padding_m`."""
+    self_filter = dataclasses.replace(params.self_filter, link_padding_m=padding_m, cylinder_padding_m=padding_m)
+    return dataclasses.replace(params, self_filter=self_filter)
+
+
+def mask_counts(frames: Iterable[Frame], pipeline: Pipeline, params: PipelineParams) -> dict[str, _Counts]:
+    """Per camera, the depth self-filter's mask against the true robot mask over `frames` (one fresh pipeline)."""
+    counts: dict[str, _Counts] = {}
     for frame in frames:
-        for p in paddings:
-            result = pipelines[p].step(frame, padded[p])
-            for out, truth in zip(result.cameras, frame.truth.cameras, strict=True):
-                counts[p][out.name].add(out.robot_mask, truth.robot_mask[:: out.stride, :: out.stride])
-        result = default.step(frame, params)
-        default_results.append(result)
-        cloud, is_robot, cam = _labelled_workspace_cloud(default, frame, result, params)
+        result = pipeline.step(frame, params)
+        for out, truth in zip(result.cameras, frame.truth.cameras, strict=True):
+            counts.setdefault(out.name, _Counts()).add(out.robot_mask, truth.robot_mask[:: out.stride, :: out.stride])
+    return counts
+
+
+def sdf_sums(frames: Iterable[Frame], pipeline: Pipeline, params: PipelineParams) -> dict:
+    """The 3D SDF self-filter's point counts over `frames` (overall and per camera), its times and the stage times
+    of the pipeline at `params` (one fresh pipeline)."""
+    sums = dict.fromkeys(("robot_total", "robot_left", "other_total", "other_removed"), 0)
+    sums |= {"surface_total": 0, "surface_left": 0}
+    per_camera: dict[str, list[int]] = {}
+    sdf_ms, workspace_points, timings = [], [], []
+    for frame in frames:
+        result = pipeline.step(frame, params)
+        timings.append(result.timings_s)
+        cloud, is_robot, cam = _labelled_workspace_cloud(pipeline, frame, result, params)
         t0 = time.perf_counter()
-        pins = default.robot.cylinder_pins(frame.q, np.asarray(default.calibration.joint_offsets))
-        keep = default.sdf_keep(cloud, result.T_base_links, pins, params)
+        pins = pipeline.robot.cylinder_pins(frame.q, np.asarray(pipeline.calibration.joint_offsets))
+        keep = pipeline.sdf_keep(cloud, result.T_base_links, pins, params)
         sdf_ms.append((time.perf_counter() - t0) * 1e3)
         workspace_points.append(len(cloud))
-        for i, name in enumerate(camera_names):
+        for i, camera in enumerate(frame.cameras):
             c = cam == i
-            stats = per_camera_3d[name]
+            stats = per_camera.setdefault(camera.name, [0, 0, 0, 0])
             stats[0] += int((is_robot & c).sum())
             stats[1] += int((is_robot & c & keep).sum())
             stats[2] += int((~is_robot & c).sum())
             stats[3] += int((~is_robot & c & ~keep).sum())
-        robot_total += int(is_robot.sum())
-        robot_left += int((is_robot & keep).sum())
+        sums["robot_total"] += int(is_robot.sum())
+        sums["robot_left"] += int((is_robot & keep).sum())
         surface = _robot_surface_aux(frame, result.cameras[0].stride)
         if len(surface):
             d, _ = cKDTree(surface).query(cloud[is_robot], distance_upper_bound=SURFACE_BAND_M)
             on_surface = np.zeros(len(cloud), bool)
             on_surface[np.flatnonzero(is_robot)[np.isfinite(d)]] = True
-            surface_total += int(on_surface.sum())
-            surface_left += int((on_surface & keep).sum())
-        other_total += int((~is_robot).sum())
-        other_removed += int((~is_robot & ~keep).sum())
+            sums["surface_total"] += int(on_surface.sum())
+            sums["surface_left"] += int((on_surface & keep).sum())
+        sums["other_total"] += int((~is_robot).sum())
+        sums["other_removed"] += int((~is_robot & ~keep).sum())
+    return {
+        **sums,
+        "per_camera": per_camera,
+        "sdf_ms": sdf_ms,
+        "workspace_points": workspace_points,
+        "timings": timings,
+    }
+
+
+def assemble(counts: dict[float, dict[str, _Counts]], sdf: dict) -> dict:
+    """The suite's metrics from each padding's mask counts and the 3D filter's sums."""
 
     def pct(a: int, b: int) -> float | None:
         r = ratio(a, b)
         return None if r is None else 100.0 * r
 
     masks = {}
-    for p in paddings:
-        overall = _Counts(*(sum(getattr(c, f) for c in counts[p].values()) for f in ("tp", "fp", "fn")))
-        masks[f"padding_{p:g}"] = {"overall": overall.metrics(), **{n: c.metrics() for n, c in counts[p].items()}}
+    for p, by_camera in counts.items():
+        overall = _Counts(*(sum(getattr(c, f) for c in by_camera.values()) for f in ("tp", "fp", "fn")))
+        masks[f"padding_{p:g}"] = {"overall": overall.metrics(), **{n: c.metrics() for n, c in by_camera.items()}}
     cloud_metrics = {
         "overall": {
-            "cloud_robot_points_left_pct": pct(robot_left, robot_total),
-            "cloud_nonrobot_removed_pct": pct(other_removed, other_total),
-            "cloud_robot_surface_points_left_pct": pct(surface_left, surface_total),
-            "robot_points": robot_total,
-            "robot_surface_points": surface_total,
-            "nonrobot_points": other_total,
+            "cloud_robot_points_left_pct": pct(sdf["robot_left"], sdf["robot_total"]),
+            "cloud_nonrobot_removed_pct": pct(sdf["other_removed"], sdf["other_total"]),
+            "cloud_robot_surface_points_left_pct": pct(sdf["surface_left"], sdf["surface_total"]),
+            "robot_points": sdf["robot_total"],
+            "robot_surface_points": sdf["surface_total"],
+            "nonrobot_points": sdf["other_total"],
         },
         **{
             name: {"cloud_robot_points_left_pct": pct(s[1], s[0]), "cloud_nonrobot_removed_pct": pct(s[3], s[2])}
-            for name, s in per_camera_3d.items()
+            for name, s in sdf["per_camera"].items()
         },
     }
-    sdf_times = np.asarray(sdf_ms[2:] or sdf_ms)
-    metrics = {
+    sdf_times = np.asarray(sdf["sdf_ms"][2:] or sdf["sdf_ms"])
+    return {
         "masks": masks,
         "sdf_3d": cloud_metrics,
         "times_ms": {
-            **stage_times_ms(r.timings_s for r in default_results),
+            **stage_times_ms(sdf["timings"]),
             "sdf_self_filter_workspace_cloud": {
                 "median": float(np.median(sdf_times)),
                 "p95": float(np.percentile(sdf_times, 95)),
-                "workspace_cloud_points_median": int(np.median(workspace_points)),
+                "workspace_cloud_points_median": int(np.median(sdf["workspace_points"])),
             },
         },
     }
-    return metrics, default_results
+
+
+def evaluate(frames: Sequence[Frame], make_pipeline, params: PipelineParams, paddings: Sequence[float]) -> dict:
+    """Metrics per padding (masks) and at `params`' padding (3D filter), here in this process; `make_pipeline()`
+    builds a fresh Pipeline for each."""
+    params = make_pipeline().effective_params(params)
+    counts = {p: mask_counts(frames, make_pipeline(), padded(params, p)) for p in paddings}
+    return assemble(counts, sdf_sums(frames, make_pipeline(), params))
+
+
+def self_filter_unit(source: Any, rig: Any, params: PipelineParams, padding_m: float | None) -> Any:
+    """A unit of `eval self-filter`: the mask counts at `padding_m`, or (None) the 3D filter's sums, on the source's
+    frames (opened once per process). `params` are effective (the site's filled in)."""
+    from workbench.eval.commands import frames_with_truth, sim_pipeline
+    from workbench.eval.distributed import per_process, rig_key
+
+    frames = per_process(
+        ("self-filter", source, rig_key(rig)), lambda: list(frames_with_truth(source, rig, "self-filter"))
+    )
+    if padding_m is None:
+        return sdf_sums(frames, sim_pipeline(rig), params)
+    return mask_counts(frames, sim_pipeline(rig), padded(params, padding_m))
