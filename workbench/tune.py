@@ -230,6 +230,21 @@ def render_tuning_layouts(args: TuneArgs, rig_path: Path | None, progress: bool)
     return layouts
 
 
+def search_run_config(out: Path, progress: bool) -> Any:
+    """Ray Tune's run settings: a search of its own in --out (one used before keeps its earlier searches), and a trial
+    whose worker dies run again from its start, as an eval unit is (`RETRIES`)."""
+    from ray import tune
+
+    from workbench.eval.distributed import RETRIES
+
+    return tune.RunConfig(
+        name=f"search-{time.strftime('%Y%m%d-%H%M%S')}",
+        storage_path=str((out / "ray").resolve()),
+        verbose=1 if progress else 0,
+        failure_config=tune.FailureConfig(max_failures=RETRIES),
+    )
+
+
 def run_search(args: TuneArgs, base: PipelineParams, rig_path: Path | None, out: Path, progress: bool) -> list[dict]:
     """The search's trials, in the order they were made: parameters, last report, batches run."""
     from ray import tune
@@ -254,11 +269,7 @@ def run_search(args: TuneArgs, base: PipelineParams, rig_path: Path | None, out:
             num_samples=args.trials,
             reuse_actors=True,  # a trial's process, its imports and compiled kernels serve the next
         ),
-        run_config=tune.RunConfig(  # a search of its own in an --out used before
-            name=f"search-{time.strftime('%Y%m%d-%H%M%S')}",
-            storage_path=str((out / "ray").resolve()),
-            verbose=1 if progress else 0,
-        ),
+        run_config=search_run_config(out, progress),
     )
     grid = tuner.fit()
     rows = []

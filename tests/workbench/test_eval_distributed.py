@@ -150,6 +150,39 @@ def test_the_image_branch_on_the_cluster_equals_the_in_process_run_mask_ap_inclu
     assert there == here
 
 
+def trial_that_dies_once(config: dict, *, marker: str) -> None:
+    """A Tune trial whose worker process dies the first time it runs (a node lost mid-trial)."""
+    from ray import tune
+
+    if not Path(marker).exists():
+        Path(marker).touch()
+        os._exit(1)
+    tune.report({"objective": config["x"]})
+
+
+@pytest.mark.slow
+def test_a_search_trial_whose_worker_dies_runs_again(ray_cluster_address, tmp_path):
+    import ray
+    from ray import tune
+
+    from workbench.tune import search_run_config
+
+    ray.init(address=ray_cluster_address, log_to_driver=False)
+    try:
+        trainable = tune.with_parameters(trial_that_dies_once, marker=str(tmp_path / "died"))
+        tuner = tune.Tuner(
+            tune.with_resources(trainable, {"cpu": 1}),
+            param_space={"x": 3.0},
+            tune_config=tune.TuneConfig(metric="objective", mode="max", num_samples=1),
+            run_config=search_run_config(tmp_path, progress=False),
+        )
+        [result] = list(tuner.fit())
+    finally:
+        ray.shutdown()
+    assert (tmp_path / "died").exists()
+    assert result.error is None and result.metrics["objective"] == 3.0
+
+
 @pytest.mark.slow
 def test_a_small_search_on_the_cluster_writes_a_params_file_and_scores_it_on_held_out_seeds(
     ray_cluster_address, tmp_path
