@@ -5,7 +5,8 @@ held-out seeds that the search never saw.
 The search is Ray Tune's: each trial (a parameter set) is a Ray task, Optuna's TPE sampler proposes the next set
 from the trials so far (the defaults are the first), and ASHA stops a poor trial early. A trial scores its
 parameters on the tuning seeds in `batches`, reporting its objective after each, so a trial below the median of
-those that reached the same batch stops there.
+those that reached the same batch stops there. The segmentation layouts are rendered once, before the search, and
+kept in Ray's object store for every trial (docs/experiments/scale.md: a tenth of a trial's former cost).
 
 Objective, maximised: `segmentation_weight` x the point-cloud branch's consistent % (frames whose rock count is
 exact; tuning seed k is a layout of rocks[k mod len(rocks)] rocks) + `pressing_weight` x the pressing trials'
@@ -76,6 +77,10 @@ class TuneArgs:
     """Held-out layouts per rock count of the final evaluation."""
     sampler_seed: int = 0
     """Seed of Optuna's sampler."""
+
+    def rocks_of(self, seed: int) -> int:
+        """The rock count of tuning seed `seed`'s layout."""
+        return self.rocks[(seed - self.tuning_seed_base) % len(self.rocks)]
 
     def __post_init__(self) -> None:
         known = {t.path for t in TUNABLES}
@@ -168,7 +173,7 @@ def trial(config: dict, *, args: TuneArgs, base: dict, rig_path: str | None, lay
     method = "ours:pcl+img"
     for batch, batch_seeds in enumerate(np.array_split(seeds, args.batches)):
         for seed in (int(s) for s in batch_seeds):
-            n = args.rocks[(seed - args.tuning_seed_base) % len(args.rocks)]
+            n = args.rocks_of(seed)
             if args.segmentation_weight > 0:
                 matches = score_layout(ray.get(layouts[seed]), copy.deepcopy(template), params)
                 counted += [(n, m) for m in matches]
@@ -214,9 +219,7 @@ def render_tuning_layouts(args: TuneArgs, rig_path: Path | None, progress: bool)
     remote = ray.remote(num_cpus=1)(tuning_layout)
     path = None if rig_path is None else str(rig_path)
     seeds = range(args.tuning_seed_base, args.tuning_seed_base + args.tuning_seeds)
-    layouts = {
-        s: remote.remote(args.rocks[(s - args.tuning_seed_base) % len(args.rocks)], s, args.frames, path) for s in seeds
-    }
+    layouts = {s: remote.remote(args.rocks_of(s), s, args.frames, path) for s in seeds}
     pending = {ref: seed for seed, ref in layouts.items()}
     with tqdm(total=len(pending), desc="tuning layouts", unit="layout", disable=not progress) as bar:
         while pending:

@@ -13,6 +13,7 @@ On the simulator's `calibration` scenario (perturbed rig):
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -63,7 +64,8 @@ def _keypoint_scene(rig: Rig, seed: int, n_frames: int | None) -> tuple[tuple, f
     return _timed_once(("calibration keypoints", rig_key(rig), seed, n_frames), render)
 
 
-def _timed_once(key: tuple, make) -> tuple[Any, float]:
+def _timed_once(key: tuple, make: Callable[[], Any]) -> tuple[Any, float]:
+    """`per_process(key, make)` and the seconds `make` took here (0 where the value was made before)."""
     made = []
 
     def timed():
@@ -160,8 +162,9 @@ def evaluate(
     progress: bool = True,
 ) -> dict:
     """The suite's metrics: the ICP guesses and the keypoint noise draws are units (in-process, or Ray tasks on the
-    cluster at `ray`), the ICP from the reported extrinsics first, since every draw solves with the cameras it
-    leaves. A failed unit is named in "failed"; without the reported ICP or any draw there are no figures."""
+    cluster at `ray`), the ICP's before the draws', since every draw solves with the cameras the ICP from the
+    reported extrinsics leaves. A failed unit is named in "failed"; without that ICP or any draw there are no
+    figures."""
     from workbench.sim.source import default_rig
 
     rig = rig or default_rig()
