@@ -219,23 +219,16 @@ def close_live_view(live: ObserverProcess, feed: NewestOnly, timeout_s: float = 
     """Close the live view's feed and sink in order where each finishes within `timeout_s`, else kill the sink: a
     viewer that reads slowly or no more holds up a call, and the sink's flush to it, for a minute or for good
     (docs/experiments/browser.md), and nothing of the live view needs keeping (the recording has every frame)."""
-
-    def close_in_order() -> None:
-        try:
-            live.close(timeout_s=timeout_s)
-        except ObserverProcessError:  # killed below while it waited
-            pass
-
-    closed = feed.close(timeout_s)
-    if closed:
-        # Daemon: a close stuck behind the viewer must not keep the process alive once the sink is killed.
-        closer = threading.Thread(target=close_in_order, name="close live view", daemon=True)
-        closer.start()
-        closer.join(2 * timeout_s)
-        closed = not closer.is_alive()
-    if not closed:
-        print(f"the Rerun live view: stuck behind its viewer after the run; stopped ({feed.skipped} frames skipped)")
+    if not feed.close(timeout_s):
         live.kill()
+        problem = "its feed did not finish its last frame"
+    else:
+        try:
+            live.close(timeout_s=timeout_s, call_timeout_s=timeout_s)
+            return
+        except ObserverProcessError as e:  # its close overran and the sink was killed, or the close raised
+            problem = str(e)
+    print(f"the Rerun live view: not closed in order ({problem}); stopped, {feed.skipped} frames skipped")
 
 
 class ParamsHistory:

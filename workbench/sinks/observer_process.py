@@ -339,18 +339,26 @@ class ObserverProcess:
         self._process.join(0.5)
         return self._process.exitcode
 
-    def call(self, method: str, *args: Any) -> Any:
+    def call(self, method: str, *args: Any, timeout_s: float | None = None) -> Any:
         """Run `method(*args)` on the child's object and return its value; raises ObserverProcessError when it
-        raised there, and on every call once the child has exited."""
+        raised there, and on every call once the child has exited. With `timeout_s`, a call that has not returned by
+        then ends the child (`kill`) and raises: for a child whose work may be lost, stuck behind what it serves."""
+        overran = False
         with self._lock:
             if self._gone is not None:
                 raise ObserverProcessError(self._gone)
             try:
                 _send(self._conn, self._region, (method, args))
-                status, value = self._conn.recv()
+                if timeout_s is not None and not self._conn.poll(timeout_s):
+                    overran = True
+                else:
+                    status, value = self._conn.recv()
             except (EOFError, OSError) as e:
                 self._gone = f"{self.name}: the child process exited (code {self._exit_code()})"
                 raise ObserverProcessError(self._gone) from e
+        if overran:
+            self.kill()
+            raise ObserverProcessError(f"{self.name}.{method}: no answer within {timeout_s:g} s; the child was killed")
         if status == "error":
             raise ObserverProcessError(f"{self.name}.{method}: {value}")
         return value
@@ -378,12 +386,13 @@ class ObserverProcess:
         """`call(name, ...)` as a function, e.g. an observer for the live loop or a GUI callback."""
         return lambda *args: self.call(name, *args)
 
-    def close(self, method: str | None = "close", timeout_s: float = 60.0) -> None:
-        """Call `method` on the child's object (when given), stop the child and wait for it. Safe to call twice."""
+    def close(self, method: str | None = "close", timeout_s: float = 60.0, call_timeout_s: float | None = None) -> None:
+        """Call `method` on the child's object (when given; bounded by `call_timeout_s` as `call` bounds a call),
+        stop the child and wait for it. Safe to call twice."""
         self.stop_idling()
         try:
             if self._gone is None and method is not None:
-                self.call(method)
+                self.call(method, timeout_s=call_timeout_s)
         finally:
             self._stop(timeout_s)
 

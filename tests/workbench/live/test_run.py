@@ -73,7 +73,7 @@ def test_the_live_view_is_closed_in_order_when_it_can_be_and_killed_when_its_clo
         close_live_view(live, feed, timeout_s=0.5)
         assert time.monotonic() - t0 < 5.0
         assert live._process.exitcode is not None, "the sink's process has ended"
-        assert ("stuck behind its viewer" in capsys.readouterr().out) == killed
+        assert ("not closed in order" in capsys.readouterr().out) == killed
 
 
 def test_a_live_view_that_cannot_start_still_finishes_the_recording_begun(tmp_path, monkeypatch):

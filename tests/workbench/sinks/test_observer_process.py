@@ -40,6 +40,9 @@ class Keeper:
     def fail(self) -> None:
         raise KeyError("frame 3 has no camera 'left'")
 
+    def hang(self) -> None:
+        time.sleep(600)
+
     def die(self) -> None:
         os._exit(3)
 
@@ -272,3 +275,27 @@ def test_kill_ends_a_child_stuck_in_a_call_and_fails_the_waiting_call(tmp_path: 
     assert not (tmp_path / "closed.txt").exists(), "killed, not closed"
     with pytest.raises(ObserverProcessError):
         stuck.call("echo", 1)
+
+
+def test_a_call_with_a_timeout_that_overruns_it_kills_the_child_and_says_so(tmp_path: Path) -> None:
+    stuck = ObserverProcess(Keeper, tmp_path / "closed.txt", name="stuck")
+    assert stuck.call("echo", 7, timeout_s=30.0) == 7  # one that answers in time is a plain call
+    child = {stuck._process.pid: start_time(stuck._process.pid)}
+    t0 = time.monotonic()
+    with pytest.raises(ObserverProcessError, match=r"stuck\.spin: no answer within 0\.5 s; the child was killed"):
+        stuck.call("spin", 600.0, timeout_s=0.5)
+    assert time.monotonic() - t0 < 10.0
+    assert wait_until_ended(child, 5) == []
+    with pytest.raises(ObserverProcessError, match="killed"):
+        stuck.call("echo", 1)
+    stuck.close()  # closing what was killed is a no-op
+
+
+def test_a_close_bounded_by_a_call_timeout_kills_a_child_whose_close_hangs(tmp_path: Path) -> None:
+    closed_file = tmp_path / "closed.txt"
+    hanging = ObserverProcess(Keeper, closed_file, name="hanging")
+    t0 = time.monotonic()
+    with pytest.raises(ObserverProcessError, match=r"hanging.hang: no answer within 0\.5 s"):
+        hanging.close("hang", call_timeout_s=0.5)
+    assert time.monotonic() - t0 < 10.0 and hanging._process.exitcode is not None
+    assert not closed_file.exists(), "killed, not closed"
