@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import copy
 import csv
-import functools
 import io
 import json
 import time
@@ -166,7 +165,7 @@ def trial(config: dict, *, args: TuneArgs, base: dict, rig_path: str | None, lay
     params = with_values(from_dict(PipelineParams, base), config)
     rig = resolve_rig(None if rig_path is None else Path(rig_path))
     make = partial(sim_pipeline, rig)
-    template = unused_pipeline(rig_path)
+    template = unused_pipeline(rig)
     seeds = np.arange(args.tuning_seed_base, args.tuning_seed_base + args.tuning_seeds)
     counted: list[tuple[int, object]] = []
     pressed: list[dict] = []
@@ -189,14 +188,13 @@ def trial(config: dict, *, args: TuneArgs, base: dict, rig_path: str | None, lay
         )
 
 
-@functools.cache
-def unused_pipeline(rig_path: str | None) -> Any:
-    """The rig's pipeline, built once in each worker process (Tune reuses a trial's process for the next) and never
-    stepped: each layout is scored by a copy of it."""
+def unused_pipeline(rig: Any) -> Any:
+    """The rig's pipeline, built once in each worker process (Tune reuses a trial's process for the next;
+    `per_process`) and never stepped: each layout is scored by a copy of it."""
     from workbench.eval.commands import sim_pipeline
-    from workbench.pipelines import resolve_rig
+    from workbench.eval.distributed import per_process, rig_key
 
-    return sim_pipeline(resolve_rig(None if rig_path is None else Path(rig_path)))
+    return per_process(("unused pipeline", rig_key(rig)), lambda: sim_pipeline(rig))
 
 
 def tuning_layout(n_rocks: int, seed: int, frames: int, rig_path: str | None) -> Any:
@@ -332,11 +330,10 @@ def held_out_config(
 ) -> dict[str, list]:
     """A held-out config rendered once and scored with each parameter set (label -> its frames' matches), each by a
     fresh pipeline: a unit of `held_out`."""
-    from workbench.eval.commands import sim_pipeline
     from workbench.eval.segmentation import render_layout, score_layout
 
     layout = render_layout(n_rocks, seed, frames, rig)
-    template = sim_pipeline(rig)
+    template = unused_pipeline(rig)
     return {label: score_layout(layout, copy.deepcopy(template), params) for label, params in params_sets.items()}
 
 

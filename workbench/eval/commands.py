@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from functools import partial
 from pathlib import Path
 from typing import Annotated, Literal
@@ -105,15 +105,13 @@ def eval_self_filter(
     return finish(failed, wall)
 
 
-def stream_unit(suite: str, source: SourceArgs, rig: Rig, params: PipelineParams, *args: object) -> dict:
-    """A single-stream suite (occlusion, filters) as one unit: one pipeline's history over the source's frames, which
-    no split would keep (the background model carries each frame into the next)."""
-    from workbench.eval import filters, occlusion
-
-    frames = frames_with_truth(source, rig, suite)
-    if suite == "occlusion":
-        return occlusion.evaluate(frames, sim_pipeline(rig), params, *args)
-    return filters.evaluate(frames, sim_pipeline(rig), params)
+def stream_unit(
+    evaluate: Callable[..., dict], suite: str, source: SourceArgs, rig: Rig, params: PipelineParams, *args: object
+) -> dict:
+    """A single-stream suite (occlusion, filters) as one unit, `evaluate(frames, pipeline, params, *args)`: one
+    pipeline's history over the source's frames, which no split would keep (the background model carries each frame
+    into the next)."""
+    return evaluate(frames_with_truth(source, rig, suite), sim_pipeline(rig), params, *args)
 
 
 def eval_occlusion(
@@ -137,13 +135,16 @@ def eval_occlusion(
         ray: run the stream as one Ray task on the cluster at this address ("local": one started for the run);
             default: in-process, no Ray (workbench/eval/distributed.py).
     """
+    from workbench.eval import occlusion
     from workbench.eval.distributed import Unit, run_units
     from workbench.eval.report import print_metrics, write_report
 
     site = resolve_rig(rig)
     pipeline = sim_pipeline(site).effective_params(pipeline)
     t0 = time.perf_counter()
-    unit = Unit(("stream",), source.seed, stream_unit, ("occlusion", source, site, pipeline, warmup))
+    unit = Unit(
+        ("stream",), source.seed, stream_unit, (occlusion.evaluate, "occlusion", source, site, pipeline, warmup)
+    )
     results, failed = run_units([unit], ray, "occlusion", progress=False)
     wall = time.perf_counter() - t0
     if results:
@@ -180,7 +181,7 @@ def eval_filters(
     site = resolve_rig(rig)
     pipeline = sim_pipeline(site).effective_params(pipeline)
     t0 = time.perf_counter()
-    unit = Unit(("stream",), source.seed, stream_unit, ("filters", source, site, pipeline))
+    unit = Unit(("stream",), source.seed, stream_unit, (filters.evaluate, "filters", source, site, pipeline))
     results, failed = run_units([unit], ray, "filters", progress=False)
     wall = time.perf_counter() - t0
     if results:

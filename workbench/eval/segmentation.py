@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -189,17 +189,23 @@ def evaluate_config(
 ) -> list[FrameMatch]:
     """One config: scene "rocks-N" of `seed` (its rocks of `rock_family`, or from the files of `rock_meshes`), one
     renderer, one truth KD-tree, `frames` frames scored as they are rendered (`score_frame`)."""
+    rendered = _rendered(n_rocks, seed, frames, rig, rock_family, rock_meshes)
+    return [score_frame(frame, labeller, pipeline, params) for frame, labeller in rendered]
+
+
+def _rendered(
+    n_rocks: int, seed: int, frames: int, rig: Rig | None, rock_family: str, rock_meshes: Path | None
+) -> Iterator[tuple[Frame, TruthLabeller]]:
+    """A config's frames in order (the simulator's sensor noise runs on from frame to frame), each with the truth
+    labeller of its rocks, built from the first (the rocks are static in a config)."""
     from workbench.sim.source import SimSource
 
     source = SimSource(f"rocks-{n_rocks}", frames, seed, rig, rock_family, rock_meshes)
     labeller: TruthLabeller | None = None
-    matches = []
     for index in range(frames):
         frame = source.frame(index)
-        if labeller is None:
-            labeller = TruthLabeller(frame.truth.rocks, frame.truth.T_base_aux)
-        matches.append(score_frame(frame, labeller, pipeline, params))
-    return matches
+        labeller = labeller or TruthLabeller(frame.truth.rocks, frame.truth.T_base_aux)
+        yield frame, labeller
 
 
 @dataclass(frozen=True)
@@ -212,14 +218,9 @@ class Layout:
 
 
 def render_layout(n_rocks: int, seed: int, frames: int, rig: Rig | None = None, rock_family: str = "rounded") -> Layout:
-    """The config `evaluate_config` scores, rendered: the same frames, in the same order (the simulator's sensor
-    noise runs on from frame to frame)."""
-    from workbench.sim.source import SimSource
-
-    source = SimSource(f"rocks-{n_rocks}", frames, seed, rig, rock_family)
-    rendered = [source.frame(index) for index in range(frames)]
-    labeller = TruthLabeller(rendered[0].truth.rocks, rendered[0].truth.T_base_aux)
-    return Layout(tuple(dataclasses.replace(f, truth=None) for f in rendered), labeller)
+    """The config `evaluate_config` scores, rendered: the same frames, in the same order."""
+    rendered = list(_rendered(n_rocks, seed, frames, rig, rock_family, None))
+    return Layout(tuple(dataclasses.replace(frame, truth=None) for frame, _ in rendered), rendered[0][1])
 
 
 def score_layout(layout: Layout, pipeline: Pipeline, params: PipelineParams) -> list[FrameMatch]:
