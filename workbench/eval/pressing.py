@@ -635,9 +635,7 @@ def _interval(ci: tuple[float, float] | None) -> str:
     return "-" if ci is None else f"[{ci[0]:.1f}, {ci[1]:.1f}]"
 
 
-def print_table(metrics: dict) -> None:
-    """The paper's table laid out per method, its real-world figures beside ours, then the explanatory columns."""
-    methods = metrics["methods"]
+def _print_methods(methods: Mapping[str, dict]) -> None:
     names = list(methods)
     header = f"{'Performance metrics [%]':24s}{'paper qn.':>10s}{'paper ql.':>10s}" + "".join(
         f"{n:>18s}" for n in names
@@ -680,9 +678,17 @@ def print_table(metrics: dict) -> None:
         "paper: real world, 111 poses, quantitative (qn.) and observer's qualitative (ql.) assessment; incidence: "
         "angle between the chisel axis and the true rock surface normal where the pose lies (friction angle "
         f"{next(iter(methods.values()))['friction_angle_deg']:.1f} deg)"
-        if methods
-        else "no method ran"
     )
+
+
+def print_table(metrics: dict) -> None:
+    """The paper's table laid out per method, its real-world figures beside ours, then the explanatory columns."""
+    methods = metrics["methods"]
+    names = list(methods)
+    if methods:
+        _print_methods(methods)
+    else:
+        print("no method ran")
     for name in names:
         causes = {c: k for c, k in methods[name].get("failures_by_cause", {}).items() if k}
         print(f"{name} failures by cause: " + (", ".join(f"{c} {k}" for c, k in causes.items()) or "none"))
