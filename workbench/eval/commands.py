@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from functools import partial
 from pathlib import Path
 from typing import Annotated, Literal
@@ -106,12 +106,46 @@ def eval_self_filter(
 
 
 def stream_unit(
-    evaluate: Callable[..., dict], suite: str, source: SourceArgs, rig: Rig, params: PipelineParams, *args: object
+    evaluate: Callable[..., dict],
+    suite: str,
+    source: SourceArgs,
+    rig: Rig,
+    params: PipelineParams,
+    settings: Mapping[str, object],
 ) -> dict:
-    """A single-stream suite (occlusion, filters) as one unit, `evaluate(frames, pipeline, params, *args)`: one
+    """A single-stream suite (occlusion, filters) as one unit, `evaluate(frames, pipeline, params, **settings)`: one
     pipeline's history over the source's frames, which no split would keep (the background model carries each frame
     into the next)."""
-    return evaluate(frames_with_truth(source, rig, suite), sim_pipeline(rig), params, *args)
+    return evaluate(frames_with_truth(source, rig, suite), sim_pipeline(rig), params, **settings)
+
+
+def _single_stream(
+    suite: str,
+    evaluate: Callable[..., dict],
+    print_report: Callable[[dict], None],
+    source: SourceArgs,
+    rig: Path | None,
+    pipeline: PipelineParams,
+    json: Path | None,
+    ray: str | None,
+    **settings: object,
+) -> int:
+    """A single-stream suite's command: its one unit (`stream_unit`; the suite's own `settings` go to `evaluate` and
+    into the report's config), its report written and printed."""
+    from workbench.eval.distributed import Unit, run_units
+    from workbench.eval.report import write_report
+
+    site = resolve_rig(rig)
+    pipeline = sim_pipeline(site).effective_params(pipeline)
+    t0 = time.perf_counter()
+    unit = Unit(("stream",), source.seed, stream_unit, (evaluate, suite, source, site, pipeline, settings))
+    results, failed = run_units([unit], ray, suite, progress=False)
+    wall = time.perf_counter() - t0
+    if results:
+        config = {**_source_config(source, site), **settings, "params": to_dict(pipeline)}
+        write_report(json, suite, results[unit.key], config, wall)
+        print_report(results[unit.key])
+    return finish(failed, wall)
 
 
 def eval_occlusion(
@@ -136,22 +170,11 @@ def eval_occlusion(
             default: in-process, no Ray (workbench/eval/distributed.py).
     """
     from workbench.eval import occlusion
-    from workbench.eval.distributed import Unit, run_units
-    from workbench.eval.report import print_metrics, write_report
+    from workbench.eval.report import print_metrics
 
-    site = resolve_rig(rig)
-    pipeline = sim_pipeline(site).effective_params(pipeline)
-    t0 = time.perf_counter()
-    unit = Unit(
-        ("stream",), source.seed, stream_unit, (occlusion.evaluate, "occlusion", source, site, pipeline, warmup)
+    return _single_stream(
+        "occlusion", occlusion.evaluate, print_metrics, source, rig, pipeline, json, ray, warmup=warmup
     )
-    results, failed = run_units([unit], ray, "occlusion", progress=False)
-    wall = time.perf_counter() - t0
-    if results:
-        config = {**_source_config(source, site), "warmup": warmup}
-        write_report(json, "occlusion", results[unit.key], {**config, "params": to_dict(pipeline)}, wall)
-        print_metrics(results[unit.key])
-    return finish(failed, wall)
 
 
 def eval_filters(
@@ -175,20 +198,8 @@ def eval_filters(
             default: in-process, no Ray (workbench/eval/distributed.py).
     """
     from workbench.eval import filters
-    from workbench.eval.distributed import Unit, run_units
-    from workbench.eval.report import write_report
 
-    site = resolve_rig(rig)
-    pipeline = sim_pipeline(site).effective_params(pipeline)
-    t0 = time.perf_counter()
-    unit = Unit(("stream",), source.seed, stream_unit, (filters.evaluate, "filters", source, site, pipeline))
-    results, failed = run_units([unit], ray, "filters", progress=False)
-    wall = time.perf_counter() - t0
-    if results:
-        metrics = results[unit.key]
-        write_report(json, "filters", metrics, {**_source_config(source, site), "params": to_dict(pipeline)}, wall)
-        filters.print_table(metrics)
-    return finish(failed, wall)
+    return _single_stream("filters", filters.evaluate, filters.print_table, source, rig, pipeline, json, ray)
 
 
 def eval_segmentation(
