@@ -42,6 +42,7 @@ def _rig_without_a_chisel(tmp: Path) -> Path:
             lambda tmp: ["eval", "pressing", "--rig", str(_rig_without_a_chisel(tmp))],
             "machine.chisel: the pressing trials need the chisel's shape",
         ),
+        (lambda tmp: ["eval", "pressing", "--rocks", "3", "--on-end-rocks", "4"], "--on-end-rocks: between 0 and"),
     ],
 )
 def test_an_unusable_file_is_one_line_not_a_traceback(tmp_path: Path, capsys, args, message) -> None:

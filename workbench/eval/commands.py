@@ -339,6 +339,7 @@ def eval_pressing(
     reach: ReachingParams = ReachingParams(),
     outcome: OutcomeParams = OutcomeParams(),
     reposition_frames: int = 0,
+    on_end_rocks: int = 0,
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
     rig: Path | None = None,
@@ -373,6 +374,8 @@ def eval_pressing(
         reposition_frames: also run the reposition trial (beyond the paper): each rock with no feasible pose is
             pushed in MuJoCo by the pipeline's suggestion and by the baseline push toward the grate's centre, and the
             pipeline runs this many frames on the new layout; 0: no trial.
+        on_end_rocks: of each scene's rocks, the last this many are stood on their ends beside the pile, where they
+            stay upright or lean on a neighbour: layouts a dump rarely makes.
         params: pipeline parameters file under the --pipeline flags; default: the paper's values.
         pipeline: the pipeline's parameters.
         rig: the simulated site's rig file; default: the lab.
@@ -400,9 +403,11 @@ def eval_pressing(
         raise ConfigError(
             f"{site.machine}: machine.percussion: the percussive load needs the hammer's blow rate and energy"
         )
+    if not 0 <= on_end_rocks <= rocks:
+        raise ConfigError(f"--on-end-rocks: between 0 and --rocks ({rocks}), got {on_end_rocks}")
     make = partial(sim_pipeline, site)
     scene = {"rig": site, "rock_family": rock_family, "rock_meshes": rock_meshes, "variants": variants}
-    scene["reposition_frames"] = reposition_frames
+    scene |= {"reposition_frames": reposition_frames, "on_end_rocks": on_end_rocks}
     metrics, failed = pressing.evaluate(
         methods, rocks, configs, frames, seed_base, make, pipeline, press, reach, outcome, progress, **scene, ray=ray
     )
@@ -421,10 +426,13 @@ def eval_pressing(
         "reaching": to_dict(reach),
         "outcome": to_dict(outcome),
         "reposition_frames": reposition_frames,
+        "on_end_rocks": on_end_rocks,
         "params": to_dict(pipeline),
     }
     write_report(json, "pressing", metrics, config, metrics["wall_s"], failed)
-    print(f"scenes: {configs} x rocks-{rocks} (seeds {seed_base}..{seed_base + configs - 1}), {frames} frames each")
+    on_end = f", {on_end_rocks} on end" if on_end_rocks else ""
+    seeds = f"seeds {seed_base}..{seed_base + configs - 1}"
+    print(f"scenes: {configs} x rocks-{rocks}{on_end} ({seeds}), {frames} frames each")
     pressing.print_table(metrics)
     return finish(failed, metrics["wall_s"])
 

@@ -467,12 +467,14 @@ def evaluate(
     rock_meshes: Path | None = None,
     variants: Sequence[PressingParams] = (),
     reposition_frames: int = 0,
+    on_end_rocks: int = 0,
     ray: str | None = None,
 ) -> tuple[dict, list[Failure]]:
     """(metrics, the units that failed): metrics[method] = summary (with per-trial records under "trials_detail");
     unavailable methods listed apart.
     The scenes are `rig`'s (default: the lab), their rocks of `rock_family` (or from the files of `rock_meshes`),
-    pressed with its machine's chisel (and its blows, in the percussive load).
+    pressed with its machine's chisel (and its blows, in the percussive load); the last `on_end_rocks` of each
+    scene's rocks are stood on their ends (`workbench.sim.physics.settle_rocks`).
 
     Each of `variants` (other physics: load, friction, force) presses the same poses in the same order with the
     same reaching errors; its results are under "variants", in the same form as the main run's.
@@ -499,7 +501,7 @@ def evaluate(
     }
     physics = [pressing, *variants]
     t0 = time.perf_counter()
-    scene = SceneArgs(n_rocks, frames, rig, rock_family, rock_meshes)
+    scene = SceneArgs(n_rocks, frames, rig, rock_family, rock_meshes, on_end_rocks)
     units = [
         Unit((c,), seed_base + c, pressing_config,
              (c, seed_base + c, scene, make_pipeline, method_params, params, physics, reaching, outcome,
@@ -525,13 +527,15 @@ def evaluate(
 
 @dataclass(frozen=True)
 class SceneArgs:
-    """What makes a pressing scene of a seed: its rock count, the frames the pipeline runs, the rig and the rocks."""
+    """What makes a pressing scene of a seed: its rock count, the frames the pipeline runs, the rig, the rocks and how
+    many of them stand on their ends."""
 
     n_rocks: int
     frames: int
     rig: Rig | None
     rock_family: str
     rock_meshes: Path | None
+    on_end: int = 0
 
 
 def pressing_config(
@@ -552,7 +556,7 @@ def pressing_config(
     from workbench.eval.reposition import reposition_trials
 
     a = scene_args
-    source = SimSource(f"rocks-{a.n_rocks}", a.frames, seed, a.rig, a.rock_family, a.rock_meshes)
+    source = SimSource(f"rocks-{a.n_rocks}", a.frames, seed, a.rig, a.rock_family, a.rock_meshes, on_end=a.on_end)
     rendered = [source.frame(i) for i in range(a.frames)]
     needed = {s for p in method_params.values() for s in p.pose_generation.sources}
     fixed = fixed_poses(rendered, make_pipeline("img" in needed), dict(method_params)) if method_params else {}

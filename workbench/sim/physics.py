@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from scipy.spatial import ConvexHull
+from scipy.spatial.transform import Rotation
 
 from pipeline.frames import RockTruth
 from pipeline.geometry import make_T, transform_points
@@ -44,6 +46,11 @@ RELEASE_MIN_GAP_S = 0.1
 LEAN_SPACING = (0.45, 0.8)  # drop spot's distance to the rock it is aimed at, over the sum of their bounding radii
 # Aimed at the side of a rock that faces the grate centre: one landing on the outer side rolls off down the pile.
 LEAN_HALF_ANGLE_RAD = np.pi / 2
+# A rock stood on its end leans toward its neighbour by this much, so that it tips onto that rock's flank; it is set
+# down this far from the rocks about it, searched in steps of this.
+ON_END_LEAN_RAD = (np.radians(5.0), np.radians(25.0))
+ON_END_GAP_M = 0.01
+ON_END_STEP_M = 0.01
 PARK_XY_M = (100.0, 0.0)  # rocks not yet released wait here, far from anything they could touch
 
 
@@ -158,6 +165,59 @@ def _random_quat(rng: np.random.Generator) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
+def _on_end_quat(rng: np.random.Generator, toward_xy: np.ndarray) -> np.ndarray:
+    """(4,) an orientation (w, x, y, z) that stands a rock on its end: its longest axis (the rock frame's x, by the
+    rock makers' contract) leaning ON_END_LEAN_RAD from vertical, its top toward `toward_xy` (a direction in the
+    base xy plane), turned at random about that axis."""
+    toward = np.array([*toward_xy, 0.0]) / np.linalg.norm(toward_xy)
+    upright = Rotation.from_euler("y", -90.0, degrees=True)  # rock x -> base z
+    lean = Rotation.from_rotvec(np.cross([0.0, 0.0, 1.0], toward) * rng.uniform(*ON_END_LEAN_RAD))
+    spin = Rotation.from_euler("x", rng.uniform(0.0, 2 * np.pi))
+    x, y, z, w = (lean * upright * spin).as_quat()
+    return np.array([w, x, y, z])
+
+
+def _inside(points: np.ndarray, planes: np.ndarray) -> np.ndarray:
+    """(N,) whether each of (N, 3) points lies inside the convex hull of facet planes (F, 4) (n . x + d <= 0)."""
+    return (points @ planes[:, :3].T + planes[:, 3] <= 0.0).all(axis=1)
+
+
+def _set_on_end(
+    rng: np.random.Generator, placed_base: list[np.ndarray], hull_rock: np.ndarray, grate: GrateSpec
+) -> np.ndarray | None:
+    """(7,) a free joint's qpos that stands a rock (its hull's (H, 3) vertices in its frame) on its end on the grate
+    beside one of the rocks resting there (each its (N, 3) hull vertices in the base frame), leaning toward it, as
+    near as it stands without touching any, so that it tips onto it; None without rocks or without room."""
+    if not placed_base:
+        return None
+    centre, axes = _grate_centre_and_axes(grate)
+    j = int(rng.integers(len(placed_base)))
+    neighbour_xy = placed_base[j][:, :2].mean(axis=0)
+    inward = centre[:2] - neighbour_xy
+    angle = np.arctan2(inward[1], inward[0]) + rng.uniform(-LEAN_HALF_ANGLE_RAD, LEAN_HALF_ANGLE_RAD)
+    away = np.array([np.cos(angle), np.sin(angle)])
+    quat = _on_end_quat(rng, -away)
+    w, x, y, z = quat
+    hull_turned = Rotation.from_quat([x, y, z, w]).apply(hull_rock)
+    height = centre[2] - hull_turned[:, 2].min() + DROP_CLEARANCE_M
+    clear = hull_turned * (1.0 + ON_END_GAP_M / np.linalg.norm(hull_rock, axis=1).max())
+    clear_planes = ConvexHull(clear).equations
+    placed_planes = [ConvexHull(h).equations for h in placed_base]
+    reach = grate.size_m / 2 - np.linalg.norm(hull_turned[:, :2], axis=1).max()
+    for d in np.arange(0.0, grate.size_m, ON_END_STEP_M):
+        xy = neighbour_xy + d * away
+        if np.abs(axes.T @ (xy - centre[:2])).max() > reach:
+            return None
+        position = np.array([*xy, height])
+        # Hulls of many vertices set down side by side: one's vertex inside the other is how they would meet.
+        if not any(
+            _inside(clear + position, planes).any() or _inside(hull - position, clear_planes).any()
+            for hull, planes in zip(placed_base, placed_planes, strict=True)
+        ):
+            return np.concatenate([position, quat])
+    return None
+
+
 def _grate_centre_and_axes(grate: GrateSpec) -> tuple[np.ndarray, np.ndarray]:
     """((3,) the grate's top centre, (2, 2) its x and y axes as columns) in the base frame."""
     T = np.asarray(grate.T_base_grizzly, np.float64)
@@ -199,9 +259,16 @@ def _grate_local(points_base: np.ndarray, grate: GrateSpec) -> np.ndarray:
 
 
 def _simulate(
-    model: mujoco.MjModel, rng: np.random.Generator, radii: np.ndarray, grate: GrateSpec
+    model: mujoco.MjModel,
+    rng: np.random.Generator,
+    radii: np.ndarray,
+    hulls_rock: list[np.ndarray],
+    grate: GrateSpec,
+    on_end: int,
 ) -> tuple[np.ndarray, bool]:
-    """Dump the rocks one by one -> ((R, 4, 4) final poses T_base_rock, whether every rock came to rest).
+    """Dump the rocks one by one -> ((R, 4, 4) final poses T_base_rock, whether every rock came to rest); the last
+    `on_end` are stood on their ends instead (`_set_on_end`; dumped where there is no room). `hulls_rock`: each
+    rock's collision hull vertices in its frame.
 
     A rock is released once those before it have landed, at a spot chosen from where they lie, so it is aimed at the
     pile as it stands; rocks not yet released are held still, far away.
@@ -218,8 +285,12 @@ def _simulate(
     while data.time < MAX_SIM_S and still_s < REST_HOLD_S:
         speed = np.linalg.norm(qvel[:released, :3], axis=1).max(initial=0.0)
         if released < n and speed < RELEASE_SPEED_M_S and data.time >= released_at + RELEASE_MIN_GAP_S:
-            spot = _drop_spot(rng, qpos[:released, :3], radii, radii[released], grate)
-            qpos[released] = np.concatenate([spot, _random_quat(rng)])
+            placed_base = [hulls_rock[b] @ data.xmat[b + 1].reshape(3, 3).T + data.xpos[b + 1] for b in range(released)]
+            standing = _set_on_end(rng, placed_base, hulls_rock[released], grate) if released >= n - on_end else None
+            if standing is None:
+                spot = _drop_spot(rng, qpos[:released, :3], radii, radii[released], grate)
+                standing = np.concatenate([spot, _random_quat(rng)])
+            qpos[released] = standing
             released += 1
             released_at = data.time
         # Reset every check: left alone, the waiting rocks would fall all the while.
@@ -245,25 +316,36 @@ def _on_grate(vertices_base: np.ndarray, grate: GrateSpec) -> bool:
 
 
 def settle_rocks(
-    n_rocks: int, seed: int, grate: GrateSpec, floor_z_base: float = 0.0, make: RockMaker = make_rock
+    n_rocks: int,
+    seed: int,
+    grate: GrateSpec,
+    floor_z_base: float = 0.0,
+    make: RockMaker = make_rock,
+    on_end: int = 0,
 ) -> list[SettledRock]:
     """`n_rocks` random rocks made by `make` (default: the rounded family; see `workbench.sim.rocks.rock_maker`)
     dropped on `grate` (the floor at `floor_z_base`) and simulated until they rest; rock ids 1..n_rocks.
+
+    The last `on_end` rocks are stood on their ends beside the pile, leaning toward a rock there, where most stay
+    upright or come to rest against it: layouts of standing and leaning rocks, which a dump rarely makes.
 
     A layout where a rock rolls off, falls into an opening or does not come to rest is dropped again from new random
     poses (same rocks), drawn from the same seeded generator, so the result stays deterministic.
     """
     if n_rocks < 0:
         raise ValueError(f"settle_rocks: n_rocks must be >= 0, got {n_rocks}")
+    if not 0 <= on_end <= n_rocks:
+        raise ValueError(f"settle_rocks: on_end must be between 0 and n_rocks ({n_rocks}), got {on_end}")
     if n_rocks == 0:
         return []
     rng = np.random.default_rng(seed)
     meshes = [make(rng, float(rng.uniform(*DROP_SIZE_RANGE_M)), grate.opening_m) for _ in range(n_rocks)]
     looks = [rock_appearance(rng) for _ in range(n_rocks)]
-    model = mujoco.MjModel.from_xml_string(_mjcf([collision_hull(v) for v, _ in meshes], grate, floor_z_base))
+    hulls = [collision_hull(v) for v, _ in meshes]
+    model = mujoco.MjModel.from_xml_string(_mjcf(hulls, grate, floor_z_base))
     radii = np.array([np.linalg.norm(v, axis=1).max() for v, _ in meshes])
     for _ in range(MAX_ATTEMPTS):
-        poses, at_rest = _simulate(model, rng, radii, grate)
+        poses, at_rest = _simulate(model, rng, radii, [h for h, _ in hulls], grate, on_end)
         if at_rest and all(_on_grate(transform_points(T, v), grate) for T, (v, _) in zip(poses, meshes, strict=True)):
             return [
                 SettledRock(i + 1, v, f, T, look.albedo, look.texture_scale_m, look.texture_strength)

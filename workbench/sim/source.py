@@ -152,7 +152,8 @@ class SimSource:
     replaces the procedural rocks with those meshes (`workbench.sim.rocks.MeshRocks`). In `strike-cycle`, the
     simulated controller reports each rock top it strikes (`strikes`, `take_visited`), as a machine's controller
     reports the poses it visited. `rocks` replaces the seed's settled layout with one given (rocks moved by a
-    simulated push, `workbench.sim.pressing.PressingScene.push`); the rest of the scene stays the seed's.
+    simulated push, `workbench.sim.pressing.PressingScene.push`); the rest of the scene stays the seed's. Else the
+    last `on_end` of the seed's rocks are stood on their ends (`workbench.sim.physics.settle_rocks`).
     """
 
     def __init__(
@@ -164,6 +165,7 @@ class SimSource:
         rock_family: str | None = None,
         rock_meshes: Path | None = None,
         rocks: list[SettledRock] | None = None,
+        on_end: int = 0,
     ) -> None:
         self.scenario = parse_scenario(scenario) if isinstance(scenario, str) else scenario
         if rock_family is not None:
@@ -177,7 +179,8 @@ class SimSource:
             )
         prefix = "" if self.rig.path == DEFAULT_RIG.resolve() else f"{self.rig.name}:"
         label = self.scenario.label if rock_meshes is None else f"{self.scenario.name}:meshes={Path(rock_meshes).name}"
-        self.name = f"sim:{prefix}{label}:seed{seed}" + ("" if rocks is None else ":moved")
+        layout = ":moved" if rocks is not None else f":on-end-{on_end}" if on_end else ""
+        self.name = f"sim:{prefix}{label}:seed{seed}{layout}"
         self.machine: MachineDescription = self.rig.machine_description()
         self.robot = Robot.from_machine(self.machine)
         rng = np.random.default_rng(seed)
@@ -185,7 +188,7 @@ class SimSource:
         floor_z = floor_z_base(self.rig)
         make = rock_maker(self.scenario.rock_family, rock_meshes)
         self.rocks = (
-            settle_rocks(self.scenario.n_rocks, seed, self.rig.grate, floor_z, make) if rocks is None else rocks
+            settle_rocks(self.scenario.n_rocks, seed, self.rig.grate, floor_z, make, on_end) if rocks is None else rocks
         )
         static = [floor_mesh(self.rig), *grate_meshes(self.rig.grate, floor_z), *(r.scene_mesh() for r in self.rocks)]
         self.cameras = [

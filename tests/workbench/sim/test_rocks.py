@@ -312,3 +312,27 @@ def test_a_blocky_scene_settles_and_renders():
     frame = source.frame(0)
     seen = set().union(*(np.unique(c.rock_ids).tolist() for c in frame.truth.cameras)) - {0}
     assert seen == {1, 2, 3, 4, 5}
+
+
+def _long_axis_elevation_deg(rock) -> float:
+    """How far the rock's longest axis (its frame's x) rises from the horizontal."""
+    return float(np.degrees(np.arcsin(abs(rock.T_base_rock[2, 0]))))
+
+
+def test_rocks_stood_on_their_ends_rest_steeper_than_the_same_rocks_dumped():
+    dumped, stood = [], []
+    for family in ("blocky", "rounded"):
+        for seed in range(4):
+            for on_end, out in ((0, dumped), (2, stood)):
+                rocks = settle_rocks(4, seed, GRATE, make=rock_maker(family), on_end=on_end)
+                report = settle_report(rocks, GRATE)
+                assert report["all_inside_footprint"] and report["max_penetration_mm"] < 5.0
+                out += [_long_axis_elevation_deg(r) for r in rocks[2:]]
+    # The same rocks (drawn before the drop) either way; stood on end, most stay up or lean on a neighbour.
+    assert np.mean(stood) > np.mean(dumped) + 15.0
+    assert sum(e > 45.0 for e in stood) >= len(stood) / 3
+
+
+def test_on_end_counts_beyond_the_rocks_are_refused():
+    with pytest.raises(ValueError, match="on_end"):
+        settle_rocks(2, 0, GRATE, on_end=3)
