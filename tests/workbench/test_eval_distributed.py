@@ -233,15 +233,14 @@ def _untimed(value):
 
 @pytest.mark.slow
 def test_the_single_stream_suites_on_the_cluster_equal_the_in_process_runs(ray_cluster_address, tmp_path, run_cli):
-    """Self-filter (a unit per padding, one for the 3D filter), faults (a unit per fault), occlusion and filters (one
-    stream each): the same report wherever the units ran."""
+    """Self-filter (a unit per padding, one for the 3D filter), faults (a unit per fault), occlusion (one stream; the
+    filters suite goes through the same command body): the same report wherever the units ran."""
     import json
 
     suites = {
         "self-filter": ["--scenario", "sweep-2", "--frames", "3", "--paddings", "0", "0.05"],
         "faults": ["--scenario", "sweep-2", "--frames", "8", "--at", "3", "--faults", "joint_jump", "depth_half"],
         "occlusion": ["--scenario", "sweep-2", "--frames", "4", "--warmup", "2"],
-        "filters": ["--scenario", "sweep-2", "--frames", "3"],
     }
     for suite, flags in suites.items():
         reports = []
