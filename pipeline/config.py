@@ -585,7 +585,8 @@ class RepositionParams(_Section):
     """Suggest pushes (each frame with a rock that needs one costs an IK solve of its candidate pushes)."""
     rule: Literal["topple", "centre"] = "topple"
     """"topple": high on the rock's side, across its shortest horizontal extent, to lay it on a broad face;
-    "centre": the plain baseline, at half its height toward the grate's centre."""
+    "centre": the plain baseline, at half its height toward the grate's centre. Topple is the default: in the
+    reposition trial it gave a pose as often or more, moved the other rocks far less and was in reach more often."""
     contact_depth_share: float = tunable(0.25, 0.05, 0.5, 0.05, "push contact below top [share of height]")
     """The topple push meets the rock this share of its height below its top: higher turns it more, but the point
     slips over the top if too high."""
