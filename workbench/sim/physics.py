@@ -285,12 +285,16 @@ def _simulate(
     while data.time < MAX_SIM_S and still_s < REST_HOLD_S:
         speed = np.linalg.norm(qvel[:released, :3], axis=1).max(initial=0.0)
         if released < n and speed < RELEASE_SPEED_M_S and data.time >= released_at + RELEASE_MIN_GAP_S:
-            placed_base = [hulls_rock[b] @ data.xmat[b + 1].reshape(3, 3).T + data.xpos[b + 1] for b in range(released)]
-            standing = _set_on_end(rng, placed_base, hulls_rock[released], grate) if released >= n - on_end else None
-            if standing is None:
+            start = None
+            if released >= n - on_end:
+                placed_base = [
+                    hulls_rock[b] @ data.xmat[b + 1].reshape(3, 3).T + data.xpos[b + 1] for b in range(released)
+                ]
+                start = _set_on_end(rng, placed_base, hulls_rock[released], grate)
+            if start is None:
                 spot = _drop_spot(rng, qpos[:released, :3], radii, radii[released], grate)
-                standing = np.concatenate([spot, _random_quat(rng)])
-            qpos[released] = standing
+                start = np.concatenate([spot, _random_quat(rng)])
+            qpos[released] = start
             released += 1
             released_at = data.time
         # Reset every check: left alone, the waiting rocks would fall all the while.
