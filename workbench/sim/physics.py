@@ -165,16 +165,14 @@ def _random_quat(rng: np.random.Generator) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
-def _on_end_quat(rng: np.random.Generator, toward_xy: np.ndarray) -> np.ndarray:
-    """(4,) an orientation (w, x, y, z) that stands a rock on its end: its longest axis (the rock frame's x, by the
-    rock makers' contract) leaning ON_END_LEAN_RAD from vertical, its top toward `toward_xy` (a direction in the
-    base xy plane), turned at random about that axis."""
+def _on_end_rotation(rng: np.random.Generator, toward_xy: np.ndarray) -> Rotation:
+    """R_base_rock that stands a rock on its end: its longest axis (the rock frame's x, by the rock makers' contract)
+    leaning ON_END_LEAN_RAD from vertical, its top toward `toward_xy` (a direction in the base xy plane), turned at
+    random about that axis."""
     toward = np.array([*toward_xy, 0.0]) / np.linalg.norm(toward_xy)
     upright = Rotation.from_euler("y", -90.0, degrees=True)  # rock x -> base z
     lean = Rotation.from_rotvec(np.cross([0.0, 0.0, 1.0], toward) * rng.uniform(*ON_END_LEAN_RAD))
-    spin = Rotation.from_euler("x", rng.uniform(0.0, 2 * np.pi))
-    x, y, z, w = (lean * upright * spin).as_quat()
-    return np.array([w, x, y, z])
+    return lean * upright * Rotation.from_euler("x", rng.uniform(0.0, 2 * np.pi))
 
 
 def _inside(points: np.ndarray, planes: np.ndarray) -> np.ndarray:
@@ -196,9 +194,8 @@ def _set_on_end(
     inward = centre[:2] - neighbour_xy
     angle = np.arctan2(inward[1], inward[0]) + rng.uniform(-LEAN_HALF_ANGLE_RAD, LEAN_HALF_ANGLE_RAD)
     away = np.array([np.cos(angle), np.sin(angle)])
-    quat = _on_end_quat(rng, -away)
-    w, x, y, z = quat
-    hull_turned = Rotation.from_quat([x, y, z, w]).apply(hull_rock)
+    rotation = _on_end_rotation(rng, -away)
+    hull_turned = rotation.apply(hull_rock)
     height = centre[2] - hull_turned[:, 2].min() + DROP_CLEARANCE_M
     clear = hull_turned * (1.0 + ON_END_GAP_M / np.linalg.norm(hull_rock, axis=1).max())
     clear_planes = ConvexHull(clear).equations
@@ -214,7 +211,7 @@ def _set_on_end(
             _inside(clear + position, planes).any() or _inside(hull - position, clear_planes).any()
             for hull, planes in zip(placed_base, placed_planes, strict=True)
         ):
-            return np.concatenate([position, quat])
+            return np.concatenate([position, rotation.as_quat(scalar_first=True)])
     return None
 
 
