@@ -391,6 +391,11 @@ class ImageSegmentationParams(_Section):
     (0: whenever the worker is free), so that the branch leaves the pipeline the CPU it needs; its masks are then up
     to this much older, which the paper's quasi-static grate allows (chosen with the live loop and the bench on a
     recorded sweep-7: docs/experiments/image-segmentation.md)."""
+    max_age_s: float = tunable(2.0, 0.2, 10.0, 0.1, "image rocks max age [s]")
+    """"async": rocks from a frame stamped more than this before the step's are not used; stage 4 then has the other
+    sources' rocks only, and the step says so when it starts and when it ends. The pile may have changed since (a
+    strike, a rock through the grate), and a worker starved of CPU or stuck would otherwise hand over its last rocks
+    for ever. About twice the oldest measured on 2 cores, 1 s (docs/experiments/image-segmentation.md)."""
     worker_nice: int = 10
     """Niceness (0-19) of the "async" branch's worker thread and the threads it starts, set when the worker starts
     (Linux; elsewhere it runs at the pipeline's priority). The branch then takes the CPU the pipeline leaves: its
@@ -400,6 +405,8 @@ class ImageSegmentationParams(_Section):
     def _check(self) -> None:
         if not self.min_interval_s >= 0:
             raise ConfigError(f"image_segmentation.min_interval_s: expected >= 0 s, got {self.min_interval_s}")
+        if not self.max_age_s > 0:
+            raise ConfigError(f"image_segmentation.max_age_s: expected > 0 s, got {self.max_age_s}")
         if not 0 <= self.worker_nice <= 19:
             raise ConfigError(f"image_segmentation.worker_nice: expected 0 to 19, got {self.worker_nice}")
         if not 0 <= self.confirm_below <= 1:

@@ -188,12 +188,14 @@ class SourceRocks:
 
     A scheduler that runs the source off the pipeline's thread (workbench/live) may hand over the rocks' stage-4
     poses with them: `poses` (a `pipeline.breaking_poses.GeneratedPoses`), generated under `poses_params` (the
-    `PoseGenerationParams` then in force); stage 4 uses them where those are the step's own parameters."""
+    `PoseGenerationParams` then in force); stage 4 uses them where those are the step's own parameters. `warnings`
+    land in the step's `Result.warnings` (e.g. the scheduler's: rocks too old to use)."""
 
     rocks: tuple  # tuple[RockCloud, ...] (pipeline.breaking_poses), base frame
     details: Any = None  # e.g. the image branch's masks and their age; lands in Result.segmentation_details
     poses: Any = None
     poses_params: Any = None
+    warnings: tuple[str, ...] = ()
 
 
 @runtime_checkable

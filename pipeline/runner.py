@@ -324,7 +324,7 @@ class Pipeline:
             rock_clouds[segmenter.name] = sources[segmenter.name].rocks
         sizes = {"robot-free cloud": len(cloud_scene)} | ({"rocks cloud": len(cloud_rocks)} if self.grizzly else {})
         warnings = self._check_site(frame, params, T_swing_aux) + self._empty_outputs.update(frame.index, sizes)
-        warnings = [f.left_out() for f in left_out] + warnings
+        warnings = [f.left_out() for f in left_out] + warnings + [w for s in sources.values() for w in s.warnings]
         self.entry_guard.accept(frame)
         result = Result(
             frame_index=frame.index,

@@ -110,6 +110,20 @@ def test_a_plugged_in_segmenter_feeds_stage_four(run):
     assert all(p.pose.proto.source == "pcl" for p in result.poses)
 
 
+class WarningSegmenter(FlatRockSegmenter):
+    """A source whose output carries a warning about itself (as the live loop's scheduler's do)."""
+
+    def segment(self, frame, cameras, T_base_aux, params, keep_rock_points=None):
+        return SourceRocks((), warnings=("img: its latest rocks are 3.0 s old",))
+
+
+def test_a_sources_warnings_land_in_the_steps_warnings(run):
+    _, frames, _ = run
+    result = make([WarningSegmenter()]).step(frames[0], PipelineParams())
+    assert "img: its latest rocks are 3.0 s old" in result.warnings
+    assert result.rock_clouds["img"] == ()
+
+
 class KeepRecordingSegmenter:
     """A source that keeps the rocks-stack filter the runner hands it each step, and gives no rocks."""
 

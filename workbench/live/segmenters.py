@@ -4,7 +4,7 @@ the quasi-static grate), their age recorded.
 
 `AsyncSegmenter` wraps a source (`pipeline.frames.RockSegmenter`) and is one itself, so the runner steps it as it
 steps the source. Its schedule is the image branch's parameters, read every step: `inference` ("async"; "sync"
-runs the source on the step's own frame), `min_interval_s` and `worker_nice`.
+runs the source on the step's own frame), `min_interval_s`, `max_age_s` and `worker_nice`.
 """
 
 from __future__ import annotations
@@ -37,10 +37,10 @@ def lower_thread_priority(nice: int) -> None:
 class AsyncSegmenter:
     """`source` on one worker thread: each step first takes the output that finished, then submits its own frame if
     the worker is free and `min_interval_s` has passed since the frame it took last (by their stamps), and returns
-    the latest output as used on its frame (`source.reused`). The worker also generates the rocks' stage-4 poses
-    with `generate_poses` (the pipeline's), so that the branch adds next to nothing to the pipeline's thread. Only
-    while no output has ever finished does a step wait (`wait_first`; False: no rocks then). The worker runs at
-    niceness `worker_nice`, so it takes the CPU the pipeline leaves."""
+    the latest output as used on its frame (`source.reused`), or none while that is older than `max_age_s`. The
+    worker also generates the rocks' stage-4 poses with `generate_poses` (the pipeline's), so that the branch adds
+    next to nothing to the pipeline's thread. Only while no output has ever finished does a step wait (`wait_first`;
+    False: no rocks then). The worker runs at niceness `worker_nice`, so it takes the CPU the pipeline leaves."""
 
     def __init__(self, source: RockSegmenter, generate_poses: GeneratePoses | None = None, wait_first: bool = True):
         self.source = source
@@ -51,6 +51,8 @@ class AsyncSegmenter:
         self._future: Future[SourceRocks] | None = None
         self._latest: SourceRocks | None = None
         self._submitted_stamp: float | None = None  # of the last frame the worker took
+        self._latest_stamp = 0.0  # of the frame `_latest` was made from
+        self._too_old = False  # whether the last step found `_latest` older than `max_age_s`
         self._lock = threading.Lock()
 
     def _work(
@@ -71,6 +73,7 @@ class AsyncSegmenter:
         if self._future is not None and self._future.done():
             future, self._future = self._future, None
             self._latest = future.result()  # an exception in the worker surfaces here
+            self._latest_stamp = self._submitted_stamp  # one frame in flight at a time: the last one taken
 
     def _due(self, stamp: float, min_interval_s: float) -> bool:
         """Whether a frame stamped `stamp` goes to the free worker: the first, one `min_interval_s` or more after the
@@ -108,7 +111,25 @@ class AsyncSegmenter:
                 self._collect()
             if self._latest is None:
                 return SourceRocks(())
-            return self.source.reused(self._latest, frame)
+            used = self.source.reused(self._latest, frame)
+            return self._within_age(used, frame.stamp - self._latest_stamp, schedule.max_age_s)
+
+    def _within_age(self, rocks: SourceRocks, age_s: float, max_age_s: float) -> SourceRocks:
+        """`rocks`, made `age_s` before the step, as the step uses them: without rocks or poses (their details kept,
+        for inspection) while older than `max_age_s`; said when that starts and when it ends."""
+        too_old, said = age_s > max_age_s, ()
+        if too_old != self._too_old:
+            self._too_old = too_old
+            if too_old:
+                said = (
+                    f"{self.name}: its latest rocks are {age_s:.1f} s old, over image_segmentation.max_age_s "
+                    f"({max_age_s:g} s): stage 4 goes without them until newer ones finish",
+                )
+            else:
+                said = (f"{self.name}: rocks {age_s:.1f} s old again, within image_segmentation.max_age_s: in use",)
+        if too_old:
+            return SourceRocks((), details=rocks.details, warnings=said)
+        return dataclasses.replace(rocks, warnings=rocks.warnings + said)
 
     def reused(self, rocks: SourceRocks, frame: Frame) -> SourceRocks:
         return self.source.reused(rocks, frame)
@@ -120,6 +141,7 @@ class AsyncSegmenter:
             self._executor = None
         self._future = None
         self._submitted_stamp = None
+        self._too_old = False
 
 
 def run_segmenters_asynchronously(pipeline: Pipeline, wait_first: bool = True) -> Callable[[], None]:

@@ -63,6 +63,36 @@ def test_asynchronous_takes_a_frame_once_its_interval_has_passed() -> None:
         ImageSegmentationParams(min_interval_s=-0.1)
 
 
+def test_asynchronous_rocks_older_than_max_age_are_not_used_and_it_is_said_once() -> None:
+    model = SquareModel(block_after_first=True)
+    segmenter = AsyncSegmenter(ImageSegmenter(model), lambda source, rocks, params: ("poses of", len(rocks)))
+    params = branch_params(asynchronous=True)
+    params = dataclasses.replace(
+        params, image_segmentation=dataclasses.replace(params.image_segmentation, max_age_s=0.35)
+    )
+    try:
+        steps = [segmenter.segment(*frame_and_cameras(i), np.eye(4), params) for i in range(6)]  # frame 1 blocks
+        assert [len(out.rocks) for out in steps] == [1, 1, 1, 1, 0, 0]  # frame 0's rocks, 0.4 s old at frame 4
+        assert [out.poses for out in steps[3:]] == [("poses of", 1), None, None]
+        assert all(out.details.masks.frame_index == 0 for out in steps)  # still there to inspect
+        assert [len(out.warnings) for out in steps] == [0, 0, 0, 0, 1, 0]
+        assert "0.4 s old, over image_segmentation.max_age_s (0.35 s)" in steps[4].warnings[0]
+        model.release.set()
+        segmenter._future.result(10.0)
+        late = segmenter.segment(*frame_and_cameras(6), np.eye(4), params)  # frame 1's: 0.5 s old; takes frame 6
+        assert late.rocks == () and late.warnings == () and late.details.masks.frame_index == 1
+        segmenter._future.result(10.0)
+        fresh = segmenter.segment(*frame_and_cameras(7), np.eye(4), params)
+        assert len(fresh.rocks) == 1 and fresh.details.masks.frame_index == 6 and fresh.poses == ("poses of", 1)
+        assert len(fresh.warnings) == 1 and "0.1 s old again" in fresh.warnings[0]
+        assert segmenter.segment(*frame_and_cameras(8), np.eye(4), params).warnings == ()
+    finally:
+        model.release.set()
+        segmenter.close()
+    with pytest.raises(ConfigError, match="max_age_s"):
+        ImageSegmentationParams(max_age_s=0.0)
+
+
 def test_synchronous_inference_runs_the_source_on_the_steps_own_frame() -> None:
     model = SquareModel(block_after_first=False)
     segmenter = AsyncSegmenter(ImageSegmenter(model), lambda *args: pytest.fail("stage 4 generates sync poses"))
