@@ -59,7 +59,6 @@ def run(
     out_bag: Path | None = None,
     image_branch: bool = False,
     overlap: bool = True,
-    stage4_process: bool = False,
     out: str | None = None,
 ) -> int:
     """Run the pipeline on the simulator (or a saved recording, a ROS bag, or live ROS 2 topics) and log every
@@ -89,9 +88,6 @@ def run(
             bench --image-branch` measures by how much).
         overlap: run stage 4 of each frame on a thread beside stages 1-3 of the next (workbench/live/loop.py); with
             --no-overlap each frame's whole step runs before the next one's starts.
-        stage4_process: with overlap, run stage 4 in a process of its own instead of on a thread, its own copy of
-            the pipeline holding stage 4's state (workbench/live/stage4_process.py): the two stages then share no
-            GIL. Off by default: on 2 cores its gain is not yet told from the noise (docs/experiments/performance.md).
         out: ros2 or ros2:DOMAIN also publishes the outputs live (workbench/sinks/ros2.py): the ranked poses, their
             scores and criteria, the robot-free cloud and the status, with the input stamps, in the base frame.
     """
@@ -102,11 +98,9 @@ def run(
         raise SystemExit(f"run: --rrd-part-frames {rrd_part_frames}: expected 0 or more frames, and not with --serve")
     if serve and not record:
         raise SystemExit("run: --serve serves the Rerun viewer: not with --no-record")
-    if stage4_process and not overlap:
-        raise SystemExit("run: --stage4-process runs stage 4 beside stages 1-3: not with --no-overlap")
     return run_live(
         source, pipeline, rrd, resolve_rig(rig), calibration, cameras, params, serve, gui_port, out_bag,
-        image_branch, overlap, out, rrd_part_frames, record, stage4_process,
+        image_branch, overlap, out, rrd_part_frames, record,
     )  # fmt: skip
 
 

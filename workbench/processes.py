@@ -5,13 +5,11 @@ elsewhere nothing is set."""
 from __future__ import annotations
 
 import ctypes
-import multiprocessing
 import os
 import signal
 import sys
 import threading
 from collections.abc import Callable
-from pathlib import Path
 
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
@@ -55,19 +53,6 @@ def child_dies_with_this_process(signum: int) -> Callable[[], None] | None:
             os._exit(1)
 
     return set_in_child
-
-
-def process_cpu_s(process: multiprocessing.Process) -> float | None:
-    """CPU time (user + system, all its threads) a child process has used so far [s]; None where the OS does not say
-    (it is read from /proc) or once the child has exited (its process id may then be another process's)."""
-    if process.pid is None or process.exitcode is not None:
-        return None
-    try:
-        fields = Path(f"/proc/{process.pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-    # After the ")" that ends the command's name: state is field 3 of proc(5), utime and stime fields 14 and 15.
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 class HandlesStopSignals:

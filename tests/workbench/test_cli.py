@@ -54,11 +54,6 @@ def test_an_unusable_file_is_one_line_not_a_traceback(tmp_path: Path, capsys, ar
     assert "Traceback" not in err
 
 
-def test_run_refuses_a_stage_4_process_without_the_overlap() -> None:
-    with pytest.raises(SystemExit, match="--stage4-process runs stage 4 beside stages 1-3: not with --no-overlap"):
-        main(["run", "--stage4-process", "--no-overlap"])
-
-
 @pytest.mark.slow
 def test_run_replays_a_recording_that_record_wrote(
     tmp_path: Path, capsys, run_cli: Callable[[list[str]], int], logged_values: Callable[..., dict[str, list]]

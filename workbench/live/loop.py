@@ -261,7 +261,6 @@ def run_loop(
     overlap: bool = True,
     before_poses: Callable[[Frame], None] | None = None,
     progress_every_s: float = 0.0,
-    step_poses: Callable[[RocksStep, PipelineParams], Result] | None = None,
 ) -> RunSummary:
     """Step the pipeline on every frame; `params()` is read each frame so a GUI can swap parameters live.
 
@@ -276,12 +275,9 @@ def run_loop(
     With `overlap`, stage 4 of each frame runs on a thread of its own beside stages 1-3 of the next. Frames still
     leave in order, each with the Result `Pipeline.step` gives it: stage 4 of frame t needs nothing of stages 1-3 of
     frame t + 1, and its state (the pose processor's tracks) is stage 4's alone: more frames per second, each one
-    later (docs/experiments/performance.md). `step_poses` is stage 4 there (default: the pipeline's own), e.g. a
-    `Stage4Process`'s. Without `overlap`, each frame's `Pipeline.step` runs whole on the loop's thread.
+    later (docs/experiments/performance.md). Without `overlap`, each frame's `Pipeline.step` runs whole on the loop's
+    thread.
     """
-    if step_poses is not None and not overlap:
-        raise ValueError("run_loop: a step_poses of its own runs beside stages 1-3: only with overlap")
-    step_poses = step_poses or pipeline.step_poses
     summary = RunSummary()
     observer_failed: set[int] = set()  # so that two observers failing on one frame count it once
     left_out: set[tuple[str | None, str]] = set()  # (camera, guard) of the cameras the last frame left out
@@ -385,7 +381,7 @@ def run_loop(
                 continue
             if before_poses is not None:
                 before_poses(frame)
-            in_stage4 = stage4.submit(finish, frame, partial(step_poses, rocks, frame_params), t1)
+            in_stage4 = stage4.submit(finish, frame, partial(pipeline.step_poses, rocks, frame_params), t1)
     finally:
         # Also when the source fails part way (a truncated recording): the frame in stage 4 is still observed.
         if in_stage4 is not None:

@@ -17,7 +17,6 @@ from pipeline.rig import Rig
 from workbench.files import write_yaml_atomic
 from workbench.live.loop import run_loop
 from workbench.live.segmenters import run_segmenters_asynchronously
-from workbench.live.stage4_process import Stage4Process
 from workbench.pipelines import make_pipeline
 from workbench.processes import HandlesStopSignals
 from workbench.sinks.bag import BagSink, output_stamps
@@ -46,14 +45,11 @@ def run_live(
     out: str | None = None,
     rrd_part_frames: int = 0,
     record: bool = True,
-    stage4_process: bool = False,
 ) -> int:
     """Run the live loop (see `workbench run --help` for the arguments); 0 when at least one frame went through.
     Without `record` no Rerun sink is started (`serve` needs one)."""
     if serve and not record:
         raise ValueError("run_live: serve needs the Rerun sink (record)")
-    if stage4_process and not overlap:
-        raise ValueError("run_live: stage4_process runs stage 4 beside stages 1-3: not without overlap")
     from workbench.sinks.rerun.payload import SinkFeed
     from workbench.sinks.rerun.sink import RerunSink
 
@@ -110,11 +106,9 @@ def run_live(
             sink.close()
         raise
     live_feed = NewestOnly(SinkFeed(live.method("log_frame")), "the Rerun live view") if live is not None else None
-    app = stage4 = None
+    app = None
     # From here on the recording is finished however the run ends (the sink's close() in the finally).
     try:
-        # Started before the rest is set up, so that it builds its copy of the pipeline meanwhile.
-        stage4 = Stage4Process(functools.partial(make_pipeline, rig, robot_calibration)) if stage4_process else None
         viewer_url = live.attributes["viewer_url"] if live is not None else None
         if viewer_url:
             print(f"Rerun web viewer: {viewer_url}", flush=True)
@@ -158,7 +152,7 @@ def run_live(
             current_params = store.get
         # Each observer runs on a thread beside the pipeline (run_loop), the sink's work in its process: the loop's
         # rate is that of the slowest.
-        helpers = {"the Rerun sink": sink, "the Rerun live view": live, "stage 4's process": stage4}
+        helpers = {"the Rerun sink": sink, "the Rerun live view": live}
         cpu_start = {name: helper.cpu_s() for name, helper in helpers.items() if helper is not None}
         # Who reports visited poses: the source (a machine's controller on ROS 2 or in a bag, the simulator's
         # strike cycle) and the app's "mark visited".
@@ -167,7 +161,7 @@ def run_live(
         def before_poses(frame: Frame) -> None:
             for take_visited in reporters:
                 for position_base in take_visited(frame):
-                    (stage4 or pipeline).pose_visited(position_base)
+                    pipeline.pose_visited(position_base)
 
         try:
             # Once stopped, the loop waits for the sink's frames in hand: no pipeline is left to leave time to.
@@ -180,7 +174,6 @@ def run_live(
                     overlap=overlap,
                     before_poses=before_poses,
                     progress_every_s=PROGRESS_EVERY_S,
-                    step_poses=stage4 and stage4.step_poses,
                 )
         finally:
             if out_sink is not None:  # also when a bag became unreadable part way: the outputs so far are kept
@@ -207,8 +200,6 @@ def run_live(
                     pass
     finally:
         stop_segmenters()
-        if stage4 is not None:
-            stage4.close()
         if sink is not None:
             sink.close()
         if live is not None:

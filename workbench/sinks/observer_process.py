@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from workbench.processes import die_with_parent, process_cpu_s
+from workbench.processes import die_with_parent
 
 
 class ObserverProcessError(RuntimeError):
@@ -364,8 +364,16 @@ class ObserverProcess:
         return value
 
     def cpu_s(self) -> float | None:
-        """The child's CPU time so far [s] (`process_cpu_s`)."""
-        return process_cpu_s(self._process)
+        """CPU time (user + system, all its threads) the child has used so far [s]; None where the OS does not say
+        (it is read from /proc) or once the child has exited (its process id may then be another process's)."""
+        if self._process.pid is None or self._process.exitcode is not None:
+            return None
+        try:
+            fields = Path(f"/proc/{self._process.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            return None
+        # After the ")" that ends the command's name: state is field 3 of proc(5), utime and stime fields 14 and 15.
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
     def stop_idling(self) -> None:
         """Have the child run like any process from now on (`run_normally`), e.g. once the pipeline stops: what the
