@@ -90,6 +90,7 @@ class Step:
     timings_s: dict[str, float]
     output_latency_s: dict[str, float]
     mask_age_frames: int | None = None  # age of the image branch's masks the step used; None without the branch
+    without_image_rocks: bool = False  # its masks held rocks, but stage 4 got none of them (older than max_age_s)
 
 
 def preload(source: Iterable[Frame], n: int) -> tuple[list[Frame], float]:
@@ -118,8 +119,10 @@ def run_steps(
             freeze_long_lived_objects()
         if index >= warmup:
             details = result.segmentation_details.get(ImageSegmenter.name)
-            age = details.mask_age_frames if isinstance(details, ImageSegmentationDetails) else None
-            steps.append(Step(start, end, dict(result.timings_s), dict(result.output_latency_s), age))
+            masks = isinstance(details, ImageSegmentationDetails)
+            age = details.mask_age_frames if masks else None
+            left_out = masks and bool(details.rock_ids) and not result.rock_clouds.get(ImageSegmenter.name)
+            steps.append(Step(start, end, dict(result.timings_s), dict(result.output_latency_s), age, left_out))
     return steps
 
 
@@ -195,6 +198,7 @@ def profile(steps: Sequence[Step], windows: Sequence[int] = WINDOWS) -> dict:
             "age_frames_mean": float(ages.mean()),
             "age_frames_p50": float(np.median(ages)),
             "age_frames_max": int(ages.max()),
+            "steps_without_its_rocks": sum(s.without_image_rocks for s in steps),
         }
     return metrics
 
@@ -246,7 +250,8 @@ def table_lines(metrics: dict) -> list[str]:
         m = metrics["image_masks"]
         lines.append(
             f"image branch: the masks in use were {m['age_frames_mean']:.1f} frames old on average "
-            f"(median {m['age_frames_p50']:g}, max {m['age_frames_max']})"
+            f"(median {m['age_frames_p50']:g}, max {m['age_frames_max']}); {m['steps_without_its_rocks']} of {n} steps "
+            "went without its rocks (older than image_segmentation.max_age_s)"
         )
     lines += ["", f"{'paper node':36s} {'p50 ms':>8s} {'p95 ms':>8s} | {'paper ms w20':>12s} {'w200':>8s}"]
     for node in PAPER_NODES:

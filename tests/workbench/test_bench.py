@@ -176,15 +176,26 @@ def test_the_image_branchs_mask_age_is_reported_when_it_runs():
 
         def step(self, frame, params):
             result = super().step(frame, params)
-            details = ImageSegmentationDetails(None, next(self.ages), 0.0, (), (), ())
-            return SimpleNamespace(**vars(result) | {"segmentation_details": {"img": details}})
+            age = next(self.ages)
+            details = ImageSegmentationDetails(None, age, 0.0, (), (), (1, 2))  # masks of two rocks
+            rocks = ("rock 1", "rock 2") if age < 6 else ()  # the step with 6-frame-old masks went without them
+            return SimpleNamespace(
+                **vars(result) | {"segmentation_details": {"img": details}, "rock_clouds": {"img": rocks}}
+            )
 
     clock = FakeClock()
     steps = [(0.1, {"bilateral": MS}, {"cloud": MS, "poses": 2 * MS})] * 6
     ages = [0, 0, 1, 2, 3, 6]  # the first two are warm-up
     metrics = bench(range(6), WithMasks(clock, steps, ages), PipelineParams(), warmup=2, clock=clock)
-    assert metrics["image_masks"] == {"age_frames_mean": 3.0, "age_frames_p50": 2.5, "age_frames_max": 6}
-    expected = "the masks in use were 3.0 frames old on average (median 2.5, max 6)"
+    assert metrics["image_masks"] == {
+        "age_frames_mean": 3.0,
+        "age_frames_p50": 2.5,
+        "age_frames_max": 6,
+        "steps_without_its_rocks": 1,
+    }
+    expected = (
+        "the masks in use were 3.0 frames old on average (median 2.5, max 6); 1 of 4 steps went without its rocks"
+    )
     assert any(expected in line for line in table_lines(metrics))
 
 
