@@ -21,6 +21,10 @@ from workbench.eval.commands import sim_pipeline
 from workbench.eval.distributed import Unit, per_process, rig_key, run_units
 from workbench.sim.source import default_rig
 
+# On one test worker (`./wb test` runs them in parallel): `ray stop --force` at the end of a cluster stops every Ray
+# process on the machine, another worker's cluster included.
+pytestmark = pytest.mark.xdist_group("ray")
+
 
 def square(x: int) -> int:
     return x * x
