@@ -110,8 +110,10 @@ def test_a_plugged_in_segmenter_feeds_stage_four(run):
     assert all(p.pose.proto.source == "pcl" for p in result.poses)
 
 
-class WarningSegmenter(FlatRockSegmenter):
-    """A source whose output carries a warning about itself (as the live loop's scheduler's do)."""
+class WarningSegmenter:
+    """A source whose output carries a warning about itself (as the live loop's scheduler's do), and no rocks."""
+
+    name = "img"
 
     def segment(self, frame, cameras, T_base_aux, params, keep_rock_points=None):
         return SourceRocks((), warnings=("img: its latest rocks are 3.0 s old",))

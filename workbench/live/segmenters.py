@@ -128,7 +128,7 @@ class AsyncSegmenter:
             else:
                 said = (f"{self.name}: rocks {age_s:.1f} s old again, within image_segmentation.max_age_s: in use",)
         if too_old:
-            return SourceRocks((), details=rocks.details, warnings=said)
+            return SourceRocks((), details=rocks.details, warnings=rocks.warnings + said)
         return dataclasses.replace(rocks, warnings=rocks.warnings + said)
 
     def reused(self, rocks: SourceRocks, frame: Frame) -> SourceRocks:
