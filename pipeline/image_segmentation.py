@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -159,6 +159,20 @@ class InstanceModel(Protocol):
     def predict(
         self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float, depth_m: np.ndarray | None = None
     ) -> list[Instances]: ...  # (B, S, S, 3) uint8 -> per input its instances at (S, S); depth only if uses_depth
+
+
+def onnx_session_options(num_threads: int | None = None) -> Any:
+    """onnxruntime session options for an image-branch model: every graph optimisation, and threads that sleep
+    between runs rather than spin. Spinning threads take CPU that the pipeline's stages need when the model runs
+    beside them on few cores (docs/experiments/performance.md)."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if num_threads is not None:
+        options.intra_op_num_threads = num_threads
+    return options
 
 
 def load_instance_model(

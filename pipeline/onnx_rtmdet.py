@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.image_segmentation import PAPER_CONFIDENCE_THRESHOLD, Instances
+from pipeline.image_segmentation import PAPER_CONFIDENCE_THRESHOLD, Instances, onnx_session_options
 
 RTMDET_MEAN_BGR = (103.53, 116.28, 123.675)
 RTMDET_STD_BGR = (57.375, 57.12, 58.395)
@@ -43,9 +43,7 @@ class OnnxRTMDetIns:
     ) -> None:
         import onnxruntime as ort
 
-        options = ort.SessionOptions()
-        if num_threads is not None:
-            options.intra_op_num_threads = num_threads
+        options = onnx_session_options(num_threads)
         self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         inp = self.session.get_inputs()[0]
         self._input_name = inp.name

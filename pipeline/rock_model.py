@@ -50,7 +50,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pipeline.image_segmentation import PAPER_CONFIDENCE_THRESHOLD, Instances
+from pipeline.image_segmentation import PAPER_CONFIDENCE_THRESHOLD, Instances, onnx_session_options
 
 OFFSET_SCALE_PX = 32.0  # offsets are predicted in units of this many input pixels
 OUTPUT_STRIDE = 4
@@ -277,16 +277,17 @@ def widened(net: RockNet, config: RockNetConfig) -> RockNet:
 
 def normalise(images: np.ndarray, depth_m: np.ndarray | None = None) -> torch.Tensor:
     """(B, S, S, 3) uint8 RGB [and (B, S, S) float32 depth in metres, NaN invalid] -> (B, 3 [4], S, S) float32
-    normalised tensor; invalid depth becomes 0 (the mean)."""
-    x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float()
-    mean = torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGE_STD).view(1, 3, 1, 1)
-    x = (x - mean) / std
-    if depth_m is None:
-        return x
-    d = np.clip((np.asarray(depth_m, np.float32) - DEPTH_MEAN_M) / DEPTH_STD_M, -DEPTH_CLIP, DEPTH_CLIP)
-    d = torch.from_numpy(np.nan_to_num(d, nan=0.0))[:, None]
-    return torch.cat([x, d], dim=1)
+    normalised tensor; invalid depth becomes 0 (the mean). Written channel by channel into one array, which costs
+    less than torch's permute, cast and concatenation of the whole batch."""
+    b, h, w, _ = images.shape
+    x = np.empty((b, 3 if depth_m is None else 4, h, w), np.float32)
+    for c in range(3):
+        np.subtract(images[..., c], np.float32(IMAGE_MEAN[c]), out=x[:, c], dtype=np.float32)
+        x[:, c] /= np.float32(IMAGE_STD[c])
+    if depth_m is not None:
+        d = np.clip((np.asarray(depth_m, np.float32) - DEPTH_MEAN_M) / DEPTH_STD_M, -DEPTH_CLIP, DEPTH_CLIP)
+        x[:, 3] = np.nan_to_num(d, nan=0.0)
+    return torch.from_numpy(x)
 
 
 def _suppress_ties(
@@ -401,11 +402,42 @@ def _peak_mask_labels(
     threshold = float(np.log(mask_threshold / (1.0 - mask_threshold)))
     keep = _mask_nms(logits >= threshold, config.mask_nms_iou)
     rows, cols, logits = rows[keep], cols[keep], logits[keep]
-    if len(rows):
-        up = F.interpolate(logits[None], size=(size, size), mode="bilinear", align_corners=False)[0]
-        best, owner = up.max(dim=0)
-        labels = torch.where(best >= threshold, owner + 1, 0).to(torch.int32).numpy()
-    return rows, cols, labels
+    return rows, cols, owner_labels(logits, threshold, size)
+
+
+def owner_labels(logits: torch.Tensor, threshold: float, size: int) -> np.ndarray:
+    """(P, s, s) mask logits, by decreasing score -> the (size, size) label image of their bilinear upsampling
+    (align_corners=False, size a multiple of s): each pixel the first peak whose upsampled logit is highest there
+    (label i + 1: peak i), where that logit reaches `threshold`, else 0.
+
+    A peak's logits are upsampled only over its cells that reach `threshold` and a cell around them: bilinear weights
+    are convex, so elsewhere its upsampled logit is below `threshold` and can be no pixel's label. Upsampling every
+    mask to the whole input cost more than the network's int8 graph (docs/experiments/performance.md); the crops
+    give the same labels."""
+    n, h, w = logits.shape
+    if size % h or size % w:
+        raise ValueError(f"owner_labels: size {size} is not a multiple of the logits' {h}x{w}")
+    sy, sx = size // h, size // w
+    logits = logits.detach()
+    labels = np.zeros((size, size), np.int32)
+    best = np.full((size, size), -np.inf, np.float32)
+    above = (logits >= threshold).numpy()
+    for k in range(n):
+        rows, cols = np.flatnonzero(above[k].any(axis=1)), np.flatnonzero(above[k].any(axis=0))
+        if not len(rows):
+            continue
+        r0, r1 = max(int(rows[0]) - 1, 0), min(int(rows[-1]) + 2, h)
+        c0, c1 = max(int(cols[0]) - 1, 0), min(int(cols[-1]) + 2, w)
+        # The margin cell keeps the crop's own border clamping off the pixels that can reach the threshold.
+        crop = logits[k, r0:r1, c0:c1][None, None]
+        up = F.interpolate(crop, size=(sy * (r1 - r0), sx * (c1 - c0)), mode="bilinear", align_corners=False)
+        window = np.s_[sy * r0 : sy * r1, sx * c0 : sx * c1]
+        up = up[0, 0].numpy()
+        higher = up > best[window]  # strictly: a tie stays with the earlier peak, as with torch's max
+        best[window][higher] = up[higher]
+        labels[window][higher] = k + 1
+    labels[best < threshold] = 0
+    return labels
 
 
 def load_model_with_meta(path: Path, fuse: bool = True) -> tuple[RockNet, dict]:
@@ -513,10 +545,7 @@ class RockNetModel:
         if runtime in ("onnxruntime", "onnxruntime-int8"):
             import onnxruntime as ort
 
-            options = ort.SessionOptions()
-            options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-            if num_threads is not None:
-                options.intra_op_num_threads = num_threads
+            options = onnx_session_options(num_threads)
             # CUDA where this onnxruntime build has it (the GPU wheel), the CPU otherwise.
             providers = [
                 p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in ort.get_available_providers()

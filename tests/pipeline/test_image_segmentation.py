@@ -23,6 +23,7 @@ from pipeline.image_segmentation import (
     labelled_cloud,
     match_detections,
     model_input_size,
+    onnx_session_options,
     rocks_from_labels,
     to_image_instances,
 )
@@ -418,3 +419,10 @@ def test_segmenter_leaves_the_rocks_poses_to_stage_4_and_ages_reused_rocks() -> 
     reused = segmenter.reused(out, later)
     assert reused.rocks is out.rocks and reused.details.masks is out.details.masks
     assert reused.details.mask_age_frames == 3 and reused.details.mask_age_s == pytest.approx(0.3)
+
+
+def test_onnx_sessions_sleep_between_runs_and_take_the_threads_given() -> None:
+    options = onnx_session_options(3)
+    assert options.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    assert options.intra_op_num_threads == 3
+    assert onnx_session_options().intra_op_num_threads == 0  # onnxruntime's own choice

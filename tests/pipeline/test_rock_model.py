@@ -8,12 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from pipeline.rock_model import (
     DEPTH_CLIP,
     DEPTH_MEAN_M,
     DEPTH_STD_M,
     DYNAMIC_PARAMS,
+    IMAGE_MEAN,
+    IMAGE_STD,
     MASK_COORD_SCALE_PX,
     MASK_FEATURES,
     MASK_HIDDEN,
@@ -30,6 +33,7 @@ from pipeline.rock_model import (
     load_model,
     normalise,
     output_channels,
+    owner_labels,
     widened,
 )
 from workbench.train.weights import save_model  # the pipeline only reads weights files
@@ -179,6 +183,26 @@ def test_decode_with_the_mask_head_gives_each_peak_its_mask_and_drops_duplicates
     assert inst.labels[45, 45] == 3 and inst.labels[45, 58] == 0  # the kept diamond is 10 px, not the dropped 12
 
 
+def test_owner_labels_are_those_of_every_mask_upsampled_whole() -> None:
+    """The crops' labels against the definition: all masks upsampled to the input, each pixel its highest's."""
+    rng = np.random.default_rng(3)
+    s, size, threshold = 30, 120, 0.2
+    yy, xx = np.mgrid[0:s, 0:s]
+    for trial in range(20):
+        blobs = []
+        for _ in range(int(rng.integers(1, 7))):
+            cy, cx, r = rng.uniform(-3, s + 3), rng.uniform(-3, s + 3), rng.uniform(1, 9)
+            blobs.append(2.0 - np.hypot(yy - cy, xx - cx) / r * 2.0 + rng.normal(0, 0.3, (s, s)))
+        logits = torch.tensor(np.stack(blobs), dtype=torch.float32)
+        up = F.interpolate(logits[None], size=(size, size), mode="bilinear", align_corners=False)[0]
+        best, owner = up.max(dim=0)
+        expected = torch.where(best >= threshold, owner + 1, 0).numpy()
+        np.testing.assert_array_equal(owner_labels(logits, threshold, size), expected, err_msg=f"trial {trial}")
+    assert not owner_labels(torch.full((2, s, s), -1.0), threshold, size).any()
+    with pytest.raises(ValueError, match="not a multiple"):
+        owner_labels(torch.zeros((1, s, s)), threshold, 100)
+
+
 def test_a_net_given_the_mask_head_keeps_its_other_outputs() -> None:
     torch.manual_seed(5)
     net = RockNet(RockNetConfig(widths=(8, 8, 16, 16, 16), decoder_width=8)).eval()
@@ -248,6 +272,11 @@ def test_depth_is_normalised_with_invalid_at_the_mean_and_outliers_clipped() -> 
     x = normalise(np.zeros((1, 2, 2, 3), np.uint8), depth)
     assert x.shape == (1, 4, 2, 2)
     np.testing.assert_allclose(x[0, 3].numpy(), [[0.0, 0.0], [1.0, DEPTH_CLIP]], atol=1e-6)
+    rgb = np.array([[[[0, 128, 255], [10, 20, 30]]]], np.uint8)
+    x = normalise(rgb)
+    assert x.shape == (1, 3, 1, 2) and x.dtype == torch.float32
+    expected = (rgb[0, 0].astype(np.float32) - np.float32(IMAGE_MEAN)) / np.float32(IMAGE_STD)
+    np.testing.assert_array_equal(x[0, :, 0].numpy(), expected.T)
     with pytest.raises(ValueError, match="in_channels must be 3"):
         RockNet(RockNetConfig(in_channels=1))
 
