@@ -21,10 +21,10 @@ import numpy as np
 
 from pipeline.config import PipelineParams
 from pipeline.frames import Frame
-from pipeline.image_segmentation import ImageSegmentationDetails, ImageSegmenter
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
 from workbench.live.loop import freeze_long_lived_objects
+from workbench.live.segmenters import MaskUse, mask_use, mask_use_line, mask_use_stats, run_segmenters_asynchronously
 from workbench.sources import SourceArgs
 
 WINDOWS = (20, 200)  # the paper's sliding-window sizes
@@ -89,8 +89,7 @@ class Step:
     end_s: float
     timings_s: dict[str, float]
     output_latency_s: dict[str, float]
-    mask_age_frames: int | None = None  # age of the image branch's masks the step used; None without the branch
-    without_image_rocks: bool = False  # its masks held rocks, but stage 4 got none of them (older than max_age_s)
+    masks: MaskUse | None = None  # how it used the image branch's masks; None without them
 
 
 def preload(source: Iterable[Frame], n: int) -> tuple[list[Frame], float]:
@@ -118,11 +117,8 @@ def run_steps(
         if index == 0:
             freeze_long_lived_objects()
         if index >= warmup:
-            details = result.segmentation_details.get(ImageSegmenter.name)
-            masks = isinstance(details, ImageSegmentationDetails)
-            age = details.mask_age_frames if masks else None
-            left_out = masks and bool(details.rock_ids) and not result.rock_clouds.get(ImageSegmenter.name)
-            steps.append(Step(start, end, dict(result.timings_s), dict(result.output_latency_s), age, left_out))
+            timings = dict(result.timings_s)
+            steps.append(Step(start, end, timings, dict(result.output_latency_s), mask_use(result)))
     return steps
 
 
@@ -192,14 +188,9 @@ def profile(steps: Sequence[Step], windows: Sequence[int] = WINDOWS) -> dict:
         "step": {"ms_p50": step_p50, "ms_p95": step_p95},
         "untimed": {"ms_p50": untimed_p50, "ms_p95": untimed_p95},
     }
-    ages = np.array([s.mask_age_frames for s in steps if s.mask_age_frames is not None and s.mask_age_frames >= 0])
-    if len(ages):  # the asynchronous image branch trades the masks' age for the poses' rate
-        metrics["image_masks"] = {
-            "age_frames_mean": float(ages.mean()),
-            "age_frames_p50": float(np.median(ages)),
-            "age_frames_max": int(ages.max()),
-            "steps_without_its_rocks": sum(s.without_image_rocks for s in steps),
-        }
+    # The asynchronous image branch trades the masks' age for the poses' rate.
+    if (masks := mask_use_stats(s.masks for s in steps)) is not None:
+        metrics["image_masks"] = masks
     return metrics
 
 
@@ -247,12 +238,7 @@ def table_lines(metrics: dict) -> list[str]:
         label = "untimed (step - stages)" if name == "untimed" else "step (whole)"
         lines.append(f"{label:32s} {metrics[name]['ms_p50']:8.1f} {metrics[name]['ms_p95']:8.1f}")
     if "image_masks" in metrics:
-        m = metrics["image_masks"]
-        lines.append(
-            f"image branch: the masks in use were {m['age_frames_mean']:.1f} frames old on average "
-            f"(median {m['age_frames_p50']:g}, max {m['age_frames_max']}); {m['steps_without_its_rocks']} of {n} steps "
-            "went without its rocks (older than image_segmentation.max_age_s)"
-        )
+        lines.append(mask_use_line(metrics["image_masks"], n))
     lines += ["", f"{'paper node':36s} {'p50 ms':>8s} {'p95 ms':>8s} | {'paper ms w20':>12s} {'w200':>8s}"]
     for node in PAPER_NODES:
         ours = metrics["nodes"].get(node.name)
@@ -351,7 +337,6 @@ def run_bench(
     from pipeline.config import to_dict
     from workbench.eval.report import write_report
     from workbench.live.host import cpu_ticks, steal_pct, steal_phrase
-    from workbench.live.segmenters import run_segmenters_asynchronously
     from workbench.pipelines import make_pipeline
 
     frames = source_args.frames

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import PipelineParams
-from pipeline.image_segmentation import ImageSegmentationDetails
+from pipeline.image_segmentation import ImageSegmentationDetails, MaskSet
 from workbench import cli
 from workbench.bench import bench, preload, table_lines, time_decoding
 from workbench.record import record_bag
@@ -177,7 +177,8 @@ def test_the_image_branchs_mask_age_is_reported_when_it_runs():
         def step(self, frame, params):
             result = super().step(frame, params)
             age = next(self.ages)
-            details = ImageSegmentationDetails(None, age, 0.0, (), (), (1, 2))  # masks of two rocks
+            masks = MaskSet(0, 0.0, (), 0.0)
+            details = ImageSegmentationDetails(masks, age, 0.0, (), (), (1, 2))  # masks of two rocks
             rocks = ("rock 1", "rock 2") if age < 6 else ()  # the step with 6-frame-old masks went without them
             return SimpleNamespace(
                 **vars(result) | {"segmentation_details": {"img": details}, "rock_clouds": {"img": rocks}}

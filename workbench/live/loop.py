@@ -29,6 +29,7 @@ from pipeline.frames import Frame, Result
 from pipeline.plausibility import ImplausibleFrame
 from pipeline.runner import Pipeline, RocksStep
 from workbench.live.host import cpu_ticks, steal_pct, steal_phrase
+from workbench.live.segmenters import MaskUse, mask_use, mask_use_line, mask_use_stats
 
 log = logging.getLogger("workbench")
 
@@ -185,6 +186,7 @@ class RunSummary:
     cpu_s: float = 0.0  # CPU time of this process (pipeline, source and observer threads) over `wall_s`
     helper_cpu_s: dict[str, float] = field(default_factory=dict)  # other processes' CPU time over it, by name
     steal_pct: float | None = None  # the share of the cores' time the hypervisor took over it (`cpu_ticks`)
+    masks: list[MaskUse | None] = field(default_factory=list)  # per frame done, how it used the image masks
     # (frames done, RSS [MB] of this process and its children, their open files): at the first frame, every
     # RESOURCE_SAMPLE_FRAMES frames and at the end.
     resources: list[tuple[int, float, int]] = field(default_factory=list)
@@ -232,6 +234,8 @@ class RunSummary:
                 f"memory: {rss0:.0f} MB at frame {n0}, {rss1:.0f} MB at frame {n1} (peak {peak:.0f} MB); "
                 f"open files {fds0} -> {fds1} (this process and its children)"
             )
+        if (masks := mask_use_stats(self.masks)) is not None:
+            out.append(mask_use_line(masks, len(self.masks)))
         if self.guards:
             fired = ", ".join(f"{name} {n}" for name, n in self.guards.most_common())
             out.append(f"entry guards (frames refused or cameras left out): {fired}")
@@ -316,6 +320,7 @@ def run_loop(
         summary.done_at_s.append(t_done - t_start)
         summary.step_s.append(t_done - t_started)
         summary.frames_ok += 1
+        summary.masks.append(mask_use(done))
         summary.guards.update(f.guard for f in done.guards)
         # A camera left out is said when its guard first fails and when it passes again, not at every frame between
         # (the summary and the Rerun log keep every frame's).

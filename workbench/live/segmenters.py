@@ -13,7 +13,7 @@ import dataclasses
 import os
 import sys
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from functools import partial
 
@@ -21,7 +21,8 @@ import numpy as np
 
 from pipeline.breaking_poses import GeneratedPoses, RockCloud
 from pipeline.config import PipelineParams
-from pipeline.frames import CameraResult, Frame, RockSegmenter, SourceRocks
+from pipeline.frames import CameraResult, Frame, Result, RockSegmenter, SourceRocks
+from pipeline.image_segmentation import ImageSegmentationDetails, ImageSegmenter
 from pipeline.runner import Pipeline
 
 GeneratePoses = Callable[[str, Sequence[RockCloud], PipelineParams], GeneratedPoses]
@@ -155,3 +156,45 @@ def run_segmenters_asynchronously(pipeline: Pipeline, wait_first: bool = True) -
             segmenter.close()
 
     return close
+
+
+@dataclasses.dataclass(frozen=True)
+class MaskUse:
+    """How a step used the image branch's masks: their age, and whether stage 4 went without their rocks (the masks
+    held rocks, but none reached stage 4: older than `max_age_s`)."""
+
+    age_frames: int
+    without_rocks: bool
+
+
+def mask_use(result: Result) -> MaskUse | None:
+    """The image branch's masks as `result`'s step used them; None where it had none."""
+    details = result.segmentation_details.get(ImageSegmenter.name)
+    if not isinstance(details, ImageSegmentationDetails) or details.masks is None:
+        return None
+    left_out = bool(details.rock_ids) and not result.rock_clouds.get(ImageSegmenter.name)
+    return MaskUse(details.mask_age_frames, left_out)
+
+
+def mask_use_stats(uses: Iterable[MaskUse | None]) -> dict[str, float] | None:
+    """The masks' age over the steps that had them (mean, median, max) and the steps that went without their rocks;
+    None where none had masks."""
+    kept = [u for u in uses if u is not None and u.age_frames >= 0]
+    if not kept:
+        return None
+    ages = np.array([u.age_frames for u in kept])
+    return {
+        "age_frames_mean": float(ages.mean()),
+        "age_frames_p50": float(np.median(ages)),
+        "age_frames_max": int(ages.max()),
+        "steps_without_its_rocks": sum(u.without_rocks for u in kept),
+    }
+
+
+def mask_use_line(stats: dict[str, float], steps: int) -> str:
+    """`mask_use_stats` as the line `bench` and `run` print."""
+    return (
+        f"image branch: the masks in use were {stats['age_frames_mean']:.1f} frames old on average "
+        f"(median {stats['age_frames_p50']:g}, max {stats['age_frames_max']}); {stats['steps_without_its_rocks']} of "
+        f"{steps} steps went without its rocks (older than image_segmentation.max_age_s)"
+    )

@@ -1,6 +1,7 @@
 import gc
 import threading
 import time
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ from pipeline.config import PipelineParams
 from pipeline.frames import CameraFrame, Frame
 from workbench.live.host import cpu_ticks, steal_pct
 from workbench.live.loop import RunSummary, ThreadedObserver, read_ahead, run_loop
+from workbench.live.segmenters import MaskUse
 
 
 def frames(n):
@@ -24,6 +26,7 @@ class Stepped(int):
 
     warnings: tuple[str, ...] = ()
     guards: tuple = ()
+    segmentation_details: ClassVar[dict] = {}  # no image branch
 
 
 class FailsOnFrame:
@@ -389,3 +392,10 @@ def test_progress_is_logged_at_most_as_often_as_asked(caplog):
     caplog.clear()
     run_loop(frames(3), Slow(-1), PipelineParams)
     assert not [r for r in caplog.records if "Hz over the last" in r.getMessage()]
+
+
+def test_the_summary_says_how_old_the_image_masks_in_use_were():
+    assert not any("image branch" in line for line in RunSummary(masks=[None, None]).lines())  # no branch
+    uses = [MaskUse(1, False), MaskUse(2, False), None, MaskUse(6, True)]
+    line = next(line for line in RunSummary(masks=uses).lines() if "image branch" in line)
+    assert "3.0 frames old on average (median 2, max 6); 1 of 4 steps went without its rocks" in line
