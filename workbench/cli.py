@@ -50,6 +50,7 @@ def run(
     rrd_part_frames: int = 0,
     record: bool = True,
     serve: bool = False,
+    live_view_max_hz: float = 10.0,
     params: Path | None = None,
     pipeline: PipelineParams = PipelineParams(),
     rig: Path | None = None,
@@ -73,6 +74,9 @@ def run(
         record: log to Rerun (the recording, or the served viewer); --no-record runs without the Rerun sink, e.g.
             publishing to ROS 2 only (--out ros2), or to measure what the sink costs the loop. Not with --serve.
         serve: also serve the Rerun web viewer on 127.0.0.1 and keep serving after the run until Ctrl-C.
+        live_view_max_hz: with --serve, send the served viewer at most this many frames a second (the recording
+            keeps every frame), the paper's output rate by default; 0: every frame its sink can take. Each frame
+            sent costs the cores the loop runs on as much as the recording's.
         params: pipeline parameters file (YAML or TOML) under the --pipeline flags; default: the paper's values.
         pipeline: the pipeline's parameters.
         rig: the site's rig file (machine, grate, cameras; docs in pipeline/rig.py); default: the simulated lab.
@@ -98,9 +102,11 @@ def run(
         raise SystemExit(f"run: --rrd-part-frames {rrd_part_frames}: expected 0 or more frames, and not with --serve")
     if serve and not record:
         raise SystemExit("run: --serve serves the Rerun viewer: not with --no-record")
+    if not live_view_max_hz >= 0:
+        raise SystemExit(f"run: --live-view-max-hz {live_view_max_hz}: expected 0 (no bound) or more")
     return run_live(
         source, pipeline, rrd, resolve_rig(rig), calibration, cameras, params, serve, gui_port, out_bag,
-        image_branch, overlap, out, rrd_part_frames, record,
+        image_branch, overlap, out, rrd_part_frames, record, live_view_max_hz,
     )  # fmt: skip
 
 

@@ -45,6 +45,7 @@ def run_live(
     out: str | None = None,
     rrd_part_frames: int = 0,
     record: bool = True,
+    live_view_max_hz: float = 10.0,
 ) -> int:
     """Run the live loop (see `workbench run --help` for the arguments); 0 when at least one frame went through.
     Without `record` no Rerun sink is started (`serve` needs one)."""
@@ -105,7 +106,15 @@ def run_live(
         if sink is not None:
             sink.close()
         raise
-    live_feed = NewestOnly(SinkFeed(live.method("log_frame")), "the Rerun live view") if live is not None else None
+    live_feed = (
+        None
+        if live is None
+        else NewestOnly(
+            SinkFeed(live.method("log_frame")),
+            "the Rerun live view",
+            1.0 / live_view_max_hz if live_view_max_hz > 0 else 0.0,
+        )
+    )
     app = None
     # From here on the recording is finished however the run ends (the sink's close() in the finally).
     try:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from typing import Any
@@ -20,12 +21,18 @@ log = logging.getLogger("workbench")
 
 class NewestOnly:
     """Calls `observe(frame, result)` on a thread of its own with the newest frame handed to it, skipping those that
-    arrived while the previous call ran; `submit(fn, *args)` queues a call (e.g. a parameter change) that is never
-    skipped, run before the next frame. A call that raises ends the feed, once said: the live view is lost, the run
-    goes on."""
+    arrived while the previous call ran or within `min_interval_s` of its start; `submit(fn, *args)` queues a call
+    (e.g. a parameter change) that is never skipped, run before the next frame. A call that raises ends the feed,
+    once said: the live view is lost, the run goes on.
 
-    def __init__(self, observe: Callable[[Any, Any], object], name: str = "live view") -> None:
+    The interval bounds what the feed costs the cores the loop runs on: a live view takes as much CPU again as the
+    recording's sink when it is sent every frame it can take (docs/experiments/performance.md)."""
+
+    def __init__(self, observe: Callable[[Any, Any], object], name: str = "live view", min_interval_s: float = 0.0):
+        if not min_interval_s >= 0:
+            raise ValueError(f"NewestOnly: min_interval_s must be >= 0, got {min_interval_s}")
         self.name = name
+        self.min_interval_s = min_interval_s
         self.sent = 0
         self.skipped = 0
         self.error: BaseException | None = None
@@ -53,15 +60,22 @@ class NewestOnly:
                 self._ready.notify()
 
     def _run(self) -> None:
+        next_frame_at = 0.0  # monotonic time before which no frame is sent
         while True:
             with self._ready:
-                while not self._calls and self._frame is None and not self._closing:
-                    self._ready.wait()
+                while not self._calls and not self._closing:
+                    if self._frame is None:
+                        self._ready.wait()
+                    elif (wait_s := next_frame_at - time.monotonic()) > 0:
+                        self._ready.wait(wait_s)  # a newer frame may replace this one meanwhile
+                    else:
+                        break
                 if self._calls:
                     fn, args = self._calls.popleft()
                 elif self._frame is not None:
                     fn, args = self._observe, self._frame
                     self._frame = None
+                    next_frame_at = time.monotonic() + self.min_interval_s
                 else:
                     return
             try:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import threading
 import time
 
+import pytest
+
 from workbench.sinks.newest_only import NewestOnly
 
 
@@ -85,3 +87,26 @@ def test_close_says_when_a_call_does_not_finish_in_time():
     observer.release.set()
     feed._thread.join(5)
     assert observer.calls == [0]
+
+
+def test_frames_within_the_interval_of_the_last_one_sent_wait_and_only_the_newest_goes():
+    sent_at: list[tuple[object, float]] = []
+    feed = NewestOnly(lambda frame, result: sent_at.append((frame, time.monotonic())), "test", min_interval_s=0.3)
+    feed(0, None)
+    wait_until(lambda: feed.sent == 1)
+    calls: list[object] = []
+    for i in range(1, 4):  # all within the interval: they replace each other
+        feed(i, None)
+    feed.submit(calls.append, "a")  # a submitted call does not wait for the interval
+    wait_until(lambda: calls == ["a"], timeout_s=0.2)
+    assert feed.sent == 1
+    wait_until(lambda: feed.sent == 2)
+    assert feed.close(5)
+    assert [frame for frame, _ in sent_at] == [0, 3]
+    assert sent_at[1][1] - sent_at[0][1] >= 0.3 - 1e-3
+    assert feed.skipped == 2
+
+
+def test_a_negative_interval_is_refused():
+    with pytest.raises(ValueError, match="min_interval_s"):
+        NewestOnly(lambda frame, result: None, "test", min_interval_s=-1.0)
