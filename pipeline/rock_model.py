@@ -412,8 +412,8 @@ def owner_labels(logits: torch.Tensor, threshold: float, size: int) -> np.ndarra
 
     A peak's logits are upsampled only over its cells that reach `threshold` and a cell around them: bilinear weights
     are convex, so elsewhere its upsampled logit is below `threshold` and can be no pixel's label. Upsampling every
-    mask to the whole input cost more than the network's int8 graph (docs/experiments/performance.md); the crops
-    give the same labels."""
+    mask to the whole input took a third to a half of the decoding's time (docs/experiments/performance.md); the
+    crops give the same labels."""
     n, h, w = logits.shape
     if size % h or size % w:
         raise ValueError(f"owner_labels: size {size} is not a multiple of the logits' {h}x{w}")
