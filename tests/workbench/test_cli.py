@@ -128,5 +128,5 @@ def test_ctrl_c_in_a_command_without_its_own_handler_ends_without_a_traceback(mo
 
 
 def test_a_negative_live_view_rate_is_refused_before_anything_starts() -> None:
-    with pytest.raises(SystemExit, match="--live-view-max-hz -1.0: expected 0"):
+    with pytest.raises(SystemExit, match=r"--live-view-max-hz -1\.0: expected 0"):
         main(["run", "--serve", "--live-view-max-hz", "-1"])
