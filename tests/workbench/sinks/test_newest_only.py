@@ -91,19 +91,17 @@ def test_close_says_when_a_call_does_not_finish_in_time():
 
 def test_frames_within_the_interval_of_the_last_one_sent_wait_and_only_the_newest_goes():
     sent_at: list[tuple[object, float]] = []
-    feed = NewestOnly(lambda frame, result: sent_at.append((frame, time.monotonic())), "test", min_interval_s=0.3)
+    feed = NewestOnly(lambda frame, result: sent_at.append((frame, time.monotonic())), "test", min_interval_s=1.0)
     feed(0, None)
     wait_until(lambda: feed.sent == 1)
-    calls: list[object] = []
+    called_at: list[float] = []
     for i in range(1, 4):  # all within the interval: they replace each other
         feed(i, None)
-    feed.submit(calls.append, "a")  # a submitted call does not wait for the interval
-    wait_until(lambda: calls == ["a"], timeout_s=0.2)
-    assert feed.sent == 1
+    feed.submit(lambda: called_at.append(time.monotonic()))  # a submitted call does not wait for the interval
     wait_until(lambda: feed.sent == 2)
     assert feed.close(5)
     assert [frame for frame, _ in sent_at] == [0, 3]
-    assert sent_at[1][1] - sent_at[0][1] >= 0.3 - 1e-3
+    assert called_at[0] < sent_at[0][1] + 1.0 <= sent_at[1][1] + 1e-3
     assert feed.skipped == 2
 
 
