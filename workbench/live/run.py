@@ -112,7 +112,7 @@ def run_live(
         else NewestOnly(
             SinkFeed(live.method("log_frame")),
             "the Rerun live view",
-            1.0 / live_view_max_hz if live_view_max_hz > 0 else 0.0,
+            1.0 / live_view_max_hz if live_view_max_hz else 0.0,  # NewestOnly refuses a negative one
         )
     )
     app = None
