@@ -622,6 +622,16 @@ class RepositionParams(_Section):
 
 
 @dataclass(frozen=True)
+class ComputeParams(_Section):
+    """Where the pipeline computes (pipeline/devices.py)."""
+
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """The JAX kernels, the image branch's torch network and its onnxruntime sessions on "cpu"; on "cuda" (an error
+    names each library without CUDA here: JAX's CUDA plugin, torch's CUDA build, onnxruntime's GPU build); "auto":
+    CUDA in each library that has it here, the CPU in the others."""
+
+
+@dataclass(frozen=True)
 class PipelineParams:
     acquisition: AcquisitionParams = field(default_factory=AcquisitionParams)
     bilateral: BilateralParams = field(default_factory=BilateralParams)
@@ -637,6 +647,7 @@ class PipelineParams:
     prioritisation: PrioritisationParams = field(default_factory=PrioritisationParams)
     reposition: RepositionParams = field(default_factory=RepositionParams)
     plausibility: PlausibilityParams = field(default_factory=PlausibilityParams)
+    compute: ComputeParams = field(default_factory=ComputeParams)
 
 
 def parameter_changes(old: Any, new: Any) -> list[tuple[str, Any, Any]]:

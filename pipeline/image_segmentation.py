@@ -35,6 +35,7 @@ import numpy as np
 from pipeline.breaking_poses import RockCloud
 from pipeline.clouds import depth_points_aux
 from pipeline.config import ImageSegmentationParams, PipelineParams
+from pipeline.devices import Device, onnx_providers, torch_device
 from pipeline.frames import CameraResult, Frame, SourceRocks
 from pipeline.geometry import transform_points
 from pipeline.rock_segmentation import fit_obb
@@ -176,20 +177,26 @@ def onnx_session_options(num_threads: int | None = None) -> Any:
 
 
 def load_instance_model(
-    path: str | Path = "", num_threads: int | None = None, runtime: str = "onnxruntime"
+    path: str | Path = "", num_threads: int | None = None, runtime: str = "onnxruntime", device: Device = "cpu"
 ) -> InstanceModel:
     """ "" = the shipped RockNet weights; a .onnx file = an RTMDet-Ins export (onnxruntime); else RockNet weights,
-    run by `runtime` ("onnxruntime", "onnxruntime-int8" or "torch")."""
+    run by `runtime` ("onnxruntime", "onnxruntime-int8" or "torch"); on `device` (pipeline/devices.py)."""
     path = Path(path) if str(path) else DEFAULT_WEIGHTS
     if not path.exists():
         raise FileNotFoundError(f"image_segmentation.model: {path} does not exist")
     if path.suffix == ".onnx":
         from pipeline.onnx_rtmdet import OnnxRTMDetIns
 
-        return OnnxRTMDetIns(path, num_threads=num_threads)
+        return OnnxRTMDetIns(path, num_threads=num_threads, providers=onnx_providers(device))
     from pipeline.rock_model import RockNetModel
 
-    return RockNetModel(path, num_threads=num_threads, runtime=runtime)
+    return RockNetModel(
+        path,
+        num_threads=num_threads,
+        runtime=runtime,
+        providers=onnx_providers(device),
+        torch_device=torch_device(device),
+    )
 
 
 def to_image_instances(instances: Instances, box: Letterbox, image_shape: Sequence[int], min_area_px: int) -> Instances:
@@ -512,14 +519,18 @@ class ImageSegmenter:
 
     def __init__(self, model: InstanceModel | None = None, num_threads: int | None = None):
         self._model = model
-        self._loaded: tuple[str, str] | None = None  # (model, runtime) of the loaded model
+        self._loaded: tuple | None = None  # the loaded model's (model, runtime, onnxruntime providers, torch device)
         self._fixed_model = model is not None
         self._num_threads = num_threads
 
-    def model(self, params: ImageSegmentationParams) -> InstanceModel:
-        if not self._fixed_model and (self._model is None or self._loaded != (params.model, params.runtime)):
-            self._model = load_instance_model(params.model, self._num_threads, params.runtime)
-            self._loaded = (params.model, params.runtime)
+    def model(self, params: PipelineParams) -> InstanceModel:
+        """The model `params` name, on their device."""
+        device = params.compute.device
+        model, runtime = params.image_segmentation.model, params.image_segmentation.runtime
+        wanted = (model, runtime, onnx_providers(device), torch_device(device))
+        if not self._fixed_model and (self._model is None or self._loaded != wanted):
+            self._model = load_instance_model(model, self._num_threads, runtime, device)
+            self._loaded = wanted
         assert self._model is not None
         return self._model
 
@@ -532,7 +543,7 @@ class ImageSegmenter:
         params: PipelineParams,
         keep_rock_points: Callable[[Float[np.ndarray, "N 3"]], Bool[np.ndarray, " N"]] | None = None,
     ) -> SourceRocks:
-        model = self.model(params.image_segmentation)
+        model = self.model(params)
         out = run_branch(frame, cameras, T_base_aux, model, params, keep_rock_points)
         rock_ids = tuple(r.rock_id for r in out.rocks)
         details = ImageSegmentationDetails(out.masks, 0, 0.0, out.clouds, out.fused_labels, rock_ids)

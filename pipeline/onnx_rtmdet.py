@@ -29,7 +29,7 @@ class OnnxRTMDetIns:
     """`OnnxRTMDetIns(path)`: an InstanceModel over the ONNX graph at `path`.
 
     `classes`: the class ids that are rocks (default: all). `bgr`: the graph takes BGR (RTMDet's configs do); `mean`
-    and `std` in that channel order.
+    and `std` in that channel order. `providers`: onnxruntime's execution providers (pipeline/devices.py).
     """
 
     def __init__(
@@ -40,11 +40,12 @@ class OnnxRTMDetIns:
         mean: Sequence[float] = RTMDET_MEAN_BGR,
         std: Sequence[float] = RTMDET_STD_BGR,
         num_threads: int | None = None,
+        providers: Sequence[str] = ("CPUExecutionProvider",),
     ) -> None:
         import onnxruntime as ort
 
         options = onnx_session_options(num_threads)
-        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        self.session = ort.InferenceSession(str(path), options, providers=list(providers))
         inp = self.session.get_inputs()[0]
         self._input_name = inp.name
         shape = list(inp.shape)
@@ -77,6 +78,11 @@ class OnnxRTMDetIns:
             dets, labels, masks = self.session.run(self._outputs, {self._input_name: x[start : start + chunk]})
             out += list(zip(dets, labels, masks, strict=True))
         return out
+
+    @property
+    def runs_on(self) -> str:
+        """The execution providers onnxruntime's session took (a provider that fails to load is left out)."""
+        return f"onnxruntime on {', '.join(self.session.get_providers())}"
 
     def predict(self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float) -> list[Instances]:
         """(B, S, S, 3) uint8 RGB -> per input its instances at (S, S)."""

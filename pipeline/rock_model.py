@@ -35,6 +35,7 @@ them. Batch norms are folded into the convolutions at load time (`fuse_batchnorm
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import io
 import os
@@ -529,14 +530,26 @@ class RockNetModel:
     weights (in_channels 4) take the depth too. `runtime` "onnxruntime" runs the network's forward pass as its ONNX
     export with onnxruntime's graph optimisations (faster on a CPU, docs/experiments/performance.md);
     "onnxruntime-int8" the int8 graph kept beside the weights (`int8_session`), faster again; "torch" runs it in
-    torch."""
+    torch. `providers` are onnxruntime's execution providers, `torch_device` torch's device (pipeline/devices.py);
+    the decoding runs on the CPU either way."""
 
     fixed_input_size = False
 
-    def __init__(self, path: Path, num_threads: int | None = None, runtime: Runtime = "onnxruntime") -> None:
+    def __init__(
+        self,
+        path: Path,
+        num_threads: int | None = None,
+        runtime: Runtime = "onnxruntime",
+        providers: Sequence[str] = ("CPUExecutionProvider",),
+        torch_device: str = "cpu",
+    ) -> None:
         if num_threads is not None:
             torch.set_num_threads(num_threads)
         self.net, meta = load_model_with_meta(path)
+        self.torch_device = torch_device
+        # The decoding (the mask head's controller with it) runs on the CPU, torch's forward pass on `torch_device`.
+        on_device = runtime == "torch" and torch_device != "cpu"
+        self._forward_net = copy.deepcopy(self.net).to(torch_device) if on_device else self.net
         self.confidence_threshold = float(meta.get("confidence_threshold", PAPER_CONFIDENCE_THRESHOLD))
         self.input_size = int(meta["input_size"]) if meta.get("input_size") else None
         self.uses_depth = self.net.config.uses_depth
@@ -546,17 +559,13 @@ class RockNetModel:
             import onnxruntime as ort
 
             options = onnx_session_options(num_threads)
-            # CUDA where this onnxruntime build has it (the GPU wheel), the CPU otherwise.
-            providers = [
-                p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in ort.get_available_providers()
-            ]
 
             def session(refresh: bool) -> ort.InferenceSession:
                 graph = cached_onnx_graph(path, self.net, ONNX_CACHE_DIR, refresh)
-                return ort.InferenceSession(graph, options, providers=providers)
+                return ort.InferenceSession(graph, options, providers=list(providers))
 
             if runtime == "onnxruntime-int8":
-                self._session = int8_session(path, options, providers)
+                self._session = int8_session(path, options, list(providers))
             else:
                 try:
                     self._session = session(refresh=False)
@@ -567,10 +576,18 @@ class RockNetModel:
                 f"RockNetModel: runtime must be 'onnxruntime', 'onnxruntime-int8' or 'torch', got {runtime!r}"
             )
 
+    @property
+    def runs_on(self) -> str:
+        """What runs the network, on what: torch's device, or the execution providers onnxruntime's session took
+        (it leaves out, with a logged error, a provider that fails to load)."""
+        if self._session is None:
+            return f"torch on {self.torch_device}"
+        return f"{self.runtime} on {', '.join(self._session.get_providers())}"
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, C, S, S) normalised input -> the network's (B, output_channels, S/4, S/4) output."""
         if self._session is None:
-            return self.net(x)
+            return self._forward_net(x.to(self.torch_device)).cpu()
         return torch.from_numpy(self._session.run(None, {"input": x.numpy()})[0])
 
     def predict(

@@ -29,6 +29,7 @@ from pipeline.config import (
     RobotCalibration,
     WorkspaceParams,
 )
+from pipeline.devices import use_jax_device
 from pipeline.frames import CameraFrame, CameraResult, Frame, Result, RockSegmenter, SourceRocks
 from pipeline.geometry import invert, transform_points
 from pipeline.grizzly_model import GrizzlyDescription, GrizzlyFilter, GrizzlyModel, box_filter
@@ -211,6 +212,7 @@ class Pipeline:
         t_start = time.perf_counter()
         timed = partial(_timed, timings)
         params = self.effective_params(params)
+        use_jax_device(params.compute.device)
         # Before any state: a frame the guards refuse raises here; a camera they leave out is not in `frame` below.
         frame, left_out = self.entry_guard.check(frame, params.acquisition, params.plausibility, self._last_depth)
 

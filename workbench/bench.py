@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import PipelineParams
+from pipeline.devices import Device, describe_devices
 from pipeline.frames import Frame
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
@@ -294,9 +295,9 @@ def time_decoding(source: Iterable[Frame], frames: int, warmup: int = 1) -> dict
     }
 
 
-def host_description() -> dict:
+def host_description(device: Device = "auto") -> dict:
     """The host the figures were measured on: timings depend on it, its load, the math libraries' threads and the
-    devices the array libraries run on."""
+    devices the array libraries run on (for the pipeline's `compute.device`)."""
     import os
     import platform
 
@@ -305,22 +306,7 @@ def host_description() -> dict:
         "cpus": os.cpu_count(),
         "load_avg_1min": os.getloadavg()[0],  # before the run loads the machine itself
         "threads_env": {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "XLA_FLAGS")},
-        "devices": compute_devices(),
-    }
-
-
-def compute_devices() -> dict[str, str]:
-    """Per array library the pipeline uses, what it runs on here: JAX's default backend and devices, torch's
-    (CUDA when it sees a GPU), onnxruntime's execution providers."""
-    import jax
-    import onnxruntime
-    import torch
-
-    cuda = torch.cuda.is_available()
-    return {
-        "jax": f"{jax.default_backend()}: {', '.join(str(d) for d in jax.devices())}",
-        "torch": f"cuda: {torch.cuda.get_device_name(0)}" if cuda else "cpu",
-        "onnxruntime": ", ".join(onnxruntime.get_available_providers()),
+        "devices": describe_devices(device),
     }
 
 
@@ -335,13 +321,14 @@ def run_bench(
 ) -> int:
     """`workbench bench` (see its --help): print the tables and write the JSON report."""
     from pipeline.config import to_dict
+    from pipeline.image_segmentation import ImageSegmenter
     from workbench.eval.report import write_report
     from workbench.live.host import cpu_ticks, steal_pct, steal_phrase
     from workbench.pipelines import make_pipeline
 
     frames = source_args.frames
     frame_source = source_args.open(rig, frames=frames + warmup)
-    host = host_description()
+    host = host_description(pipeline_params.compute.device)
     if decode_only:
         decoding = time_decoding(frame_source, frames, warmup)
         print(f"source: {frame_source.name}; {decoding['frames']} frames timed after {warmup} warm-up")
@@ -361,6 +348,7 @@ def run_bench(
     print(f"source: {frame_source.name}")
     verb = "rendered" if simulated else "read"
     print(f"{len(loaded)} frames {verb} into memory in {load_s:.1f} s ({load_s / len(loaded) * 1e3:.0f} ms/frame)")
+    image_segmenters = [s for s in pipeline.segmenters if isinstance(s, ImageSegmenter)]
     stop_segmenters = run_segmenters_asynchronously(pipeline)
     t0, ticks_start = time.perf_counter(), cpu_ticks()
     try:
@@ -369,6 +357,8 @@ def run_bench(
         stop_segmenters()
     bench_s = time.perf_counter() - t0
     host["cpu_steal_pct"] = steal_pct(ticks_start, cpu_ticks())
+    for segmenter in image_segmenters:
+        host["devices"][f"{segmenter.name} model"] = getattr(segmenter.model(pipeline_params), "runs_on", "?")
     print(f"{metrics['frames']} frames timed after {warmup} warm-up, back to back: {bench_s:.1f} s")
     print("devices: " + "; ".join(f"{lib} {device}" for lib, device in host["devices"].items()))
     if host["cpu_steal_pct"] is not None:

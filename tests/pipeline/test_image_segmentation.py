@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import dataclasses
 import types
+import warnings
 
 import numpy as np
+import onnxruntime
 import pytest
 from support.image_branch import SquareModel, branch_params, frame_and_cameras
 from support.shapes import unchecked
 
-from pipeline.config import ConfigError, ImageSegmentationParams, PipelineParams, from_dict, to_dict
+from pipeline.config import ComputeParams, ConfigError, ImageSegmentationParams, PipelineParams, from_dict, to_dict
 from pipeline.image_segmentation import (
     PAD_VALUE,
     ImageSegmenter,
@@ -426,3 +428,21 @@ def test_onnx_sessions_sleep_between_runs_and_take_the_threads_given() -> None:
     assert options.get_session_config_entry("session.intra_op.allow_spinning") == "0"
     assert options.intra_op_num_threads == 3
     assert onnx_session_options().intra_op_num_threads == 0  # onnxruntime's own choice
+
+
+def test_the_segmenter_loads_its_model_again_on_another_device(monkeypatch: pytest.MonkeyPatch) -> None:
+    """ "auto" on a machine whose onnxruntime claims CUDA: the model is loaded again for it, and says what its session
+    took (this build's onnxruntime has no CUDA provider and leaves it out)."""
+    segmenter = ImageSegmenter()
+    on_cpu = segmenter.model(PipelineParams(compute=ComputeParams(device="cpu")))
+    assert segmenter.model(PipelineParams(compute=ComputeParams(device="cpu"))) is on_cpu
+    assert on_cpu.runs_on == "onnxruntime-int8 on CPUExecutionProvider"
+    cuda = ("CUDAExecutionProvider", "CPUExecutionProvider")
+    providers = {"auto": cuda, "cpu": cuda[1:]}
+    monkeypatch.setattr("pipeline.image_segmentation.onnx_providers", providers.get)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # onnxruntime's about the provider it does not have
+        on_auto = segmenter.model(PipelineParams(compute=ComputeParams(device="auto")))
+    assert on_auto is not on_cpu
+    if "CUDAExecutionProvider" not in onnxruntime.get_available_providers():
+        assert on_auto.runs_on == "onnxruntime-int8 on CPUExecutionProvider"

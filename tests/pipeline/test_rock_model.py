@@ -317,6 +317,7 @@ def test_the_onnx_runtime_computes_what_torch_does_and_its_export_is_cached(
     path = tmp_path / "w.pt"
     save_model(path, net, {"seed": 2})
     on_torch, on_ort = (RockNetModel(path, runtime=r) for r in ("torch", "onnxruntime"))
+    assert (on_torch.runs_on, on_ort.runs_on) == ("torch on cpu", "onnxruntime on CPUExecutionProvider")
     rng = np.random.default_rng(0)
     images = rng.integers(0, 255, (2, 96, 96, 3), dtype=np.uint8)
     depth = (2.5 + rng.random((2, 96, 96))).astype(np.float32)

@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.config import PipelineParams, SelfFilterParams
+from pipeline.config import ComputeParams, PipelineParams, SelfFilterParams
 from pipeline.runner import Pipeline, grid_intrinsics
 from workbench.sim.source import SimSource
 
@@ -127,3 +127,12 @@ def test_sdf_3d_self_filter_removes_points_on_the_robot(run):
     assert not any(c.robot_mask.any() for c in result.cameras), "3d mode leaves the depth maps unmasked"
     assert kept_all > 1000
     assert kept < 0.01 * kept_all
+
+
+def test_a_step_puts_jax_on_the_device_its_parameters_name(run, monkeypatch):
+    source, _, frames, _ = run
+    chosen = []
+    monkeypatch.setattr("pipeline.runner.use_jax_device", chosen.append)
+    pipeline = Pipeline(source.robot, source.rig.robot_calibration(), workspace=source.rig.workspace)
+    pipeline.step_rocks(frames[0], PipelineParams(compute=ComputeParams(device="cpu")))
+    assert chosen == ["cpu"]

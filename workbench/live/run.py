@@ -12,6 +12,7 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 from pipeline.config import PipelineParams, load_robot_calibration, parameter_changes
+from pipeline.devices import describe_devices
 from pipeline.frames import Frame
 from pipeline.rig import Rig
 from workbench.files import write_yaml_atomic
@@ -54,6 +55,7 @@ def run_live(
     from workbench.sinks.rerun.payload import SinkFeed
     from workbench.sinks.rerun.sink import RerunSink
 
+    devices = describe_devices(pipeline_params.compute.device)  # a device that is not here stops the run now
     desc = rig.machine_description()
     robot_calibration = load_robot_calibration(calibration) if calibration else rig.robot_calibration()
     frame_source = source_args.open(rig, cameras)
@@ -194,6 +196,7 @@ def run_live(
             if start is not None and end is not None:
                 summary.helper_cpu_s[name] = end - start
         print(f"source: {frame_source.name}")
+        print("devices: " + "; ".join(f"{lib} {device}" for lib, device in devices.items()))
         source_lines = getattr(frame_source, "summary_lines", list)()
         sink_lines = ros2_sink.summary_lines() if ros2_sink is not None else []
         if live_feed is not None:

@@ -1,0 +1,100 @@
+"""Where the pipeline computes: its JAX kernels, the image branch's torch network and its onnxruntime sessions run on
+the CPU or on CUDA, through the same code, as `ComputeParams.device` says ("auto", "cpu" or "cuda").
+
+Each library's device is worked out when the pipeline first needs that library (so that a run without the image
+branch never imports torch); "cuda" checks all three libraries at once, so that its error names every one that lacks
+CUDA here. `use_jax_device` makes the JAX device every later computation's default in every thread of the process
+(the live loop's stage 4 and the image worker run on threads of their own). What the machine and the installed builds
+offer does not change while a process runs, so each answer is kept.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Literal
+
+from pipeline.config import ConfigError
+
+Device = Literal["auto", "cpu", "cuda"]
+
+CPU_PROVIDERS = ("CPUExecutionProvider",)
+CUDA_PROVIDERS = ("CUDAExecutionProvider", "CPUExecutionProvider")  # onnxruntime puts what CUDA lacks on the CPU
+
+
+def _jax_cuda_gap() -> str | None:
+    import jax
+
+    try:
+        jax.devices("cuda")
+    except RuntimeError:
+        return "no CUDA backend (its jax[cuda12] wheels, and an NVIDIA driver)"
+    return None
+
+
+def _torch_cuda_gap() -> str | None:
+    import torch
+
+    if torch.cuda.is_available():
+        return None
+    return f"no CUDA device seen by torch {torch.__version__} (a CPU build, or no driver)"
+
+
+def _onnxruntime_cuda_gap() -> str | None:
+    import onnxruntime
+
+    if "CUDAExecutionProvider" in onnxruntime.get_available_providers():
+        return None
+    return "no CUDAExecutionProvider (the onnxruntime-gpu wheel in place of onnxruntime)"
+
+
+_GAPS = {"jax": _jax_cuda_gap, "torch": _torch_cuda_gap, "onnxruntime": _onnxruntime_cuda_gap}
+
+
+def cuda_gaps() -> dict[str, str]:
+    """Per library that cannot compute on CUDA here, why not (empty: all three can)."""
+    return {lib: why for lib, gap in _GAPS.items() if (why := gap()) is not None}
+
+
+@functools.cache
+def _on_cuda(device: Device, lib: str) -> bool:
+    if device not in ("auto", "cpu", "cuda"):
+        raise ConfigError(f"compute.device: expected 'auto', 'cpu' or 'cuda', got {device!r}")
+    if device == "cuda" and (gaps := cuda_gaps()):
+        raise ConfigError("compute.device 'cuda': " + "; ".join(f"{name}: {why}" for name, why in gaps.items()))
+    return device != "cpu" and _GAPS[lib]() is None
+
+
+def jax_device(device: Device) -> Any:
+    """The jax.Device the pipeline's JAX kernels run on."""
+    import jax
+
+    return jax.devices("cuda" if _on_cuda(device, "jax") else "cpu")[0]
+
+
+def torch_device(device: Device) -> str:
+    """The torch device of the image branch's network where torch runs it: "cuda" or "cpu"."""
+    return "cuda" if _on_cuda(device, "torch") else "cpu"
+
+
+def onnx_providers(device: Device) -> tuple[str, ...]:
+    """onnxruntime's execution providers for the image branch's sessions, in order of preference."""
+    return CUDA_PROVIDERS if _on_cuda(device, "onnxruntime") else CPU_PROVIDERS
+
+
+def use_jax_device(device: Device) -> None:
+    """Make `jax_device(device)` the default device of every JAX computation that follows, in every thread."""
+    import jax
+
+    chosen = jax_device(device)
+    if jax.config.jax_default_device != chosen:
+        jax.config.update("jax_default_device", chosen)
+
+
+def describe_devices(device: Device) -> dict[str, str]:
+    """Per library, what `device` puts it on here: for a report or a log line."""
+    jax = jax_device(device)
+    return {
+        "jax": f"{jax.platform} ({jax})",
+        "torch": torch_device(device),
+        "onnxruntime": ", ".join(onnx_providers(device)),
+    }

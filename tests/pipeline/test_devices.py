@@ -1,0 +1,87 @@
+"""The compute device: each library's device for a choice, and what a CUDA choice lacks named."""
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from pipeline import devices
+from pipeline.config import ComputeParams, ConfigError
+from pipeline.devices import CPU_PROVIDERS, CUDA_PROVIDERS, jax_device, onnx_providers, torch_device
+
+
+@pytest.fixture
+def machine(monkeypatch: pytest.MonkeyPatch):
+    """`machine(*libraries)`: a machine where those libraries have CUDA, the others not."""
+
+    def with_cuda(*libraries: str) -> None:
+        gaps = {
+            lib: (lambda: None) if lib in libraries else (lambda lib=lib: f"no CUDA for {lib}") for lib in devices._GAPS
+        }
+        monkeypatch.setattr(devices, "_GAPS", gaps)
+        devices._on_cuda.cache_clear()
+
+    yield with_cuda
+    devices._on_cuda.cache_clear()
+
+
+def test_cpu_puts_every_library_on_the_cpu_whatever_the_machine_has(machine) -> None:
+    machine("jax", "torch", "onnxruntime")
+    assert jax_device("cpu").platform == "cpu"
+    assert (torch_device("cpu"), onnx_providers("cpu")) == ("cpu", CPU_PROVIDERS)
+
+
+def test_auto_takes_cuda_in_each_library_that_has_it(machine) -> None:
+    machine("torch")
+    assert jax_device("auto").platform == "cpu"
+    assert (torch_device("auto"), onnx_providers("auto")) == ("cuda", CPU_PROVIDERS)
+    machine("onnxruntime")
+    assert (torch_device("auto"), onnx_providers("auto")) == ("cpu", CUDA_PROVIDERS)
+
+
+def test_cuda_names_every_library_without_it(machine) -> None:
+    machine("jax")
+    with pytest.raises(ConfigError, match=r"compute\.device 'cuda'") as error:
+        onnx_providers("cuda")
+    assert "no CUDA for torch" in str(error.value) and "no CUDA for onnxruntime" in str(error.value)
+    assert "jax:" not in str(error.value)
+    machine()
+    with pytest.raises(ConfigError, match="jax: no CUDA for jax"):
+        torch_device("cuda")
+
+
+def test_this_machines_own_gaps_name_the_build_to_install() -> None:
+    """Without a GPU here, each library's reason says what it lacks; with one, there is nothing to name."""
+    gaps = devices.cuda_gaps()
+    if "jax" in gaps:
+        assert "jax[cuda12]" in gaps["jax"]
+    if "onnxruntime" in gaps:
+        assert "onnxruntime-gpu" in gaps["onnxruntime"]
+
+
+def test_a_device_that_is_not_a_choice_is_refused() -> None:
+    with pytest.raises(ConfigError, match=r"compute\.device"):
+        ComputeParams(device="gpu")
+    with pytest.raises(ConfigError, match="expected 'auto', 'cpu' or 'cuda'"):
+        torch_device("gpu")
+
+
+def test_the_chosen_jax_device_is_every_threads_default() -> None:
+    """On a CPU split into two devices, choosing the second puts a computation of another thread on it."""
+    script = textwrap.dedent(
+        """
+        import threading
+        import jax, jax.numpy as jnp
+        from pipeline import devices
+        devices.jax_device = lambda device: jax.devices("cpu")[1]
+        devices.use_jax_device("cpu")
+        placed = []
+        worker = threading.Thread(target=lambda: placed.append(next(iter((jnp.ones(3) * 2).devices())).id))
+        worker.start(); worker.join()
+        print(placed[0])
+        """
+    )
+    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu", "PATH": ""}
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "1"
