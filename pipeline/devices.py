@@ -2,10 +2,11 @@
 the CPU or on CUDA, through the same code, as `ComputeParams.device` says ("auto", "cpu" or "cuda").
 
 Each library's device is worked out when the pipeline first needs that library (so that a run without the image
-branch never imports torch); "cuda" checks all three libraries at once, so that its error names every one that lacks
-CUDA here. `use_jax_device` makes the JAX device every later computation's default in every thread of the process
-(the live loop's stage 4 and the image worker run on threads of their own). What the machine and the installed builds
-offer does not change while a process runs, so each answer is kept.
+branch never imports torch), and "cuda" refuses a library without it; `describe_devices`, which `run` and `bench`
+call first, names every such library at once. `use_jax_device` makes the JAX device every later computation's
+default in every thread of the process (the live loop's stage 4 and the image worker run on threads of their own).
+What the machine and the installed builds offer does not change while a process runs, so each answer is kept.
+The training of the image branch's network (`TrainParams.device`) takes torch's device by the same rule.
 """
 
 from __future__ import annotations
@@ -55,13 +56,21 @@ def cuda_gaps() -> dict[str, str]:
     return {lib: why for lib, gap in _GAPS.items() if (why := gap()) is not None}
 
 
+def _refuse(gaps: dict[str, str]) -> None:
+    if gaps:
+        raise ConfigError("device 'cuda': " + "; ".join(f"{lib}: {why}" for lib, why in gaps.items()))
+
+
 @functools.cache
 def _on_cuda(device: Device, lib: str) -> bool:
     if device not in ("auto", "cpu", "cuda"):
-        raise ConfigError(f"compute.device: expected 'auto', 'cpu' or 'cuda', got {device!r}")
-    if device == "cuda" and (gaps := cuda_gaps()):
-        raise ConfigError("compute.device 'cuda': " + "; ".join(f"{name}: {why}" for name, why in gaps.items()))
-    return device != "cpu" and _GAPS[lib]() is None
+        raise ConfigError(f"device: expected 'auto', 'cpu' or 'cuda', got {device!r}")
+    if device == "cpu":
+        return False
+    gap = _GAPS[lib]()
+    if device == "cuda":
+        _refuse({lib: gap} if gap is not None else {})
+    return gap is None
 
 
 def jax_device(device: Device) -> Any:
@@ -91,7 +100,10 @@ def use_jax_device(device: Device) -> None:
 
 
 def describe_devices(device: Device) -> dict[str, str]:
-    """Per library, what `device` puts it on here: for a report or a log line."""
+    """Per library, what `device` puts it on here: for a report or a log line. "cuda" where a library lacks it: a
+    ConfigError naming every such library."""
+    if device == "cuda":
+        _refuse(cuda_gaps())
     jax = jax_device(device)
     return {
         "jax": f"{jax.platform} ({jax})",

@@ -8,7 +8,7 @@ import pytest
 
 from pipeline import devices
 from pipeline.config import ComputeParams, ConfigError
-from pipeline.devices import CPU_PROVIDERS, CUDA_PROVIDERS, jax_device, onnx_providers, torch_device
+from pipeline.devices import CPU_PROVIDERS, CUDA_PROVIDERS, describe_devices, jax_device, onnx_providers, torch_device
 
 
 @pytest.fixture
@@ -40,15 +40,15 @@ def test_auto_takes_cuda_in_each_library_that_has_it(machine) -> None:
     assert (torch_device("auto"), onnx_providers("auto")) == ("cpu", CUDA_PROVIDERS)
 
 
-def test_cuda_names_every_library_without_it(machine) -> None:
+def test_cuda_refuses_a_library_without_it_and_the_description_names_them_all(machine) -> None:
     machine("jax")
-    with pytest.raises(ConfigError, match=r"compute\.device 'cuda'") as error:
-        onnx_providers("cuda")
+    assert devices._on_cuda("cuda", "jax")  # the library that has CUDA is not refused
+    with pytest.raises(ConfigError, match="torch: no CUDA for torch"):
+        torch_device("cuda")
+    with pytest.raises(ConfigError, match=r"device 'cuda'") as error:
+        describe_devices("cuda")
     assert "no CUDA for torch" in str(error.value) and "no CUDA for onnxruntime" in str(error.value)
     assert "jax:" not in str(error.value)
-    machine()
-    with pytest.raises(ConfigError, match="jax: no CUDA for jax"):
-        torch_device("cuda")
 
 
 def test_this_machines_own_gaps_name_the_build_to_install() -> None:

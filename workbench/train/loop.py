@@ -3,6 +3,7 @@ exact-count rate), and the confidence threshold chosen on the validation split."
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict
@@ -38,6 +39,9 @@ def validate_thresholds(
     from workbench.eval.image_segmentation import MIN_TRUE_AREA_PX, MaskAP
 
     net.eval()
+    device = next(net.parameters()).device
+    # The decoding runs on the CPU (pipeline/rock_model.py), with the mask head's controller there too.
+    controller = net.controller if device.type == "cpu" else copy.deepcopy(net.controller).cpu()
     aps = {t: MaskAP() for t in confidence_thresholds}
     exact = dict.fromkeys(confidence_thresholds, 0)
     loss, n = 0.0, 0
@@ -46,15 +50,15 @@ def validate_thresholds(
             idx = range(start, min(start + batch_size, len(samples)))
             items = [samples.sample(i) for i in idx]
             x, depth, targets = _stack(items)
-            out = net(normalise(x, depth))
-            loss += float(
-                losses(out, {k: torch.from_numpy(v) for k, v in targets.items()}, net.controller)["total"]
-            ) * len(idx)
+            out = net(normalise(x, depth).to(device))
+            device_targets = {k: torch.from_numpy(v).to(device) for k, v in targets.items()}
+            loss += float(losses(out, device_targets, net.controller)["total"]) * len(idx)
+            out = out.cpu()
             n += len(idx)
             truths = [item.instances for item in items]
             true_counts = [int((np.bincount(inst.ravel())[1:] >= MIN_TRUE_AREA_PX).sum()) for inst in truths]
             for threshold in confidence_thresholds:
-                predictions = decode(out, net.config, threshold, controller=net.controller)
+                predictions = decode(out, net.config, threshold, controller=controller)
                 for inst, true_count, pred in zip(truths, true_counts, predictions, strict=True):
                     area = np.bincount(pred.labels.ravel(), minlength=len(pred.scores) + 1)[1:]
                     keep = np.flatnonzero(area >= MIN_TRUE_AREA_PX)
@@ -123,8 +127,10 @@ def train(
     at the start). Returns each epoch's losses and validation metrics."""
     import torch
 
+    from pipeline.devices import torch_device
     from pipeline.rock_model import RockNet, load_model, normalise, widened
 
+    device = torch_device(params.device)
     torch.manual_seed(params.seed)
     if init:
         net = load_model(init, fuse=False)
@@ -132,7 +138,7 @@ def train(
             net = widened(net, config)
     else:
         net = RockNet(config)
-    net.train()
+    net.to(device).train()
     optimiser = torch.optim.AdamW(net.parameters(), lr=params.lr, weight_decay=params.weight_decay)
     depth = net.config.uses_depth
     samples = SegmentationSamples(
@@ -154,8 +160,8 @@ def train(
             batch = order[step * params.batch_size : (step + 1) * params.batch_size]
             x, depth_m, targets = _stack([samples.sample(i) for i in batch])
             (x, depth_m), targets = random_crop((x, depth_m), targets, params.crop, rng)
-            out_t = net(normalise(x, depth_m))
-            batch_targets = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in targets.items()}
+            out_t = net(normalise(x, depth_m).to(device))
+            batch_targets = {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in targets.items()}
             parts = losses(out_t, batch_targets, net.controller, params.mask_interior_samples)
             optimiser.zero_grad()
             parts["total"].backward()

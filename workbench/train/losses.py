@@ -51,12 +51,14 @@ def _mask_head_losses(output, targets: dict, controller, interior_samples: int) 
         return {"mask_bce": zero, "mask_dice": zero}
     centre_ids = centre[b, r, c].long()
     n_ids = int(cell_instance.max()) + 1
-    is_target = torch.zeros((len(centre), n_ids), dtype=torch.bool)
+    device = output.device
+    is_target = torch.zeros((len(centre), n_ids), dtype=torch.bool, device=device)
     is_target[b, centre_ids] = True
     bi, ri, ci = torch.nonzero((cell_instance > 0) & (centre == 0), as_tuple=True)
     ids = cell_instance[bi, ri, ci].long()
-    counts = torch.zeros((len(centre), n_ids)).index_put_((bi, ids), torch.ones(len(bi)), accumulate=True)
-    drawn = is_target[bi, ids] & (torch.rand(len(bi)) < interior_samples / counts[bi, ids])
+    counts = torch.zeros((len(centre), n_ids), device=device)
+    counts.index_put_((bi, ids), torch.ones(len(bi), device=device), accumulate=True)
+    drawn = is_target[bi, ids] & (torch.rand(len(bi), device=device) < interior_samples / counts[bi, ids])
     b, r, c = torch.cat([b, bi[drawn]]), torch.cat([r, ri[drawn]]), torch.cat([c, ci[drawn]])
     ids = torch.cat([centre_ids, ids[drawn]])
     features = output[b, 4 : 4 + MASK_FEATURES]

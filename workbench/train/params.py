@@ -4,6 +4,7 @@ makes them its flags (`--epochs`, `--crop`, ...), each field's docstring its hel
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 from workbench.train.losses import MASK_INTERIOR_SAMPLES
 
@@ -31,6 +32,9 @@ class TrainParams:
     mask_interior_samples: int = MASK_INTERIOR_SAMPLES
     """Cells of each rock, on average, where the mask head also learns to draw the rock's mask besides the cells
     where its peak should be (0: those only)."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Where torch trains: "cpu"; "cuda" (an error where torch has no CUDA device here); "auto": CUDA where torch has
+    it, else the CPU (pipeline/devices.py). The weights written are the same kind either way."""
     val_confidence_threshold: float = 0.75
     """Confidence threshold of the validation after each epoch, which picks the epoch written (the paper's); the
     threshold written with the weights is chosen after training, on the same validation images."""

@@ -18,7 +18,7 @@ def save_model(path: Path, model: RockNet, meta: dict | None = None) -> int:
     import torch  # here, not at the top: the CLI imports the training commands without torch
 
     path = Path(path)
-    state = {k: v.half() if v.is_floating_point() else v for k, v in model.state_dict().items()}
+    state = {k: (v.half() if v.is_floating_point() else v).cpu() for k, v in model.state_dict().items()}
     with open_atomic(path) as f:
         torch.save({"config": asdict(model.config), "state_dict": state, "meta": meta or {}}, f)
     return path.stat().st_size

@@ -89,3 +89,16 @@ def test_an_rgbd_model_is_trained_from_rgb_weights_and_needs_depth_to_predict(
     assert len(model.predict(rgb, 0.75, 0.5, depth_m=np.full((2, 64, 64), 2.5, np.float32))) == 2
     with pytest.raises(ValueError, match="need depth of shape"):
         model.predict(rgb, 0.75, 0.5)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine's torch has CUDA")
+def test_training_on_cuda_without_it_names_torch_before_it_starts(tmp_path: Path, tiny_dataset) -> None:
+    from pipeline.config import ConfigError
+    from workbench.train.loop import train
+    from workbench.train.params import TrainParams
+
+    images = tiny_dataset()
+    params = TrainParams(epochs=1, batch_size=2, input_size=64, crop=64, device="cuda")
+    with pytest.raises(ConfigError, match="torch: no CUDA device"):
+        train(images[:3], images[3:], tmp_path / "w.pt", params, progress=False, log=lambda s: None)
+    assert not (tmp_path / "w.pt").exists()
