@@ -12,6 +12,7 @@ The training of the image branch's network (`TrainParams.device`) takes torch's 
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from typing import Any, Literal
 
 from pipeline.config import ConfigError
@@ -51,9 +52,13 @@ def _onnxruntime_cuda_gap() -> str | None:
 _GAPS = {"jax": _jax_cuda_gap, "torch": _torch_cuda_gap, "onnxruntime": _onnxruntime_cuda_gap}
 
 
-def cuda_gaps() -> dict[str, str]:
-    """Per library that cannot compute on CUDA here, why not (empty: all three can)."""
-    return {lib: why for lib, gap in _GAPS.items() if (why := gap()) is not None}
+LIBRARIES = tuple(_GAPS)
+PIPELINE_LIBRARIES = ("jax",)  # what the pipeline computes with, without the image branch (which adds the other two)
+
+
+def cuda_gaps(libraries: Sequence[str] = LIBRARIES) -> dict[str, str]:
+    """Per library of `libraries` that cannot compute on CUDA here, why not (empty: all can)."""
+    return {lib: why for lib in libraries if (why := _GAPS[lib]()) is not None}
 
 
 def _refuse(gaps: dict[str, str]) -> None:
@@ -99,14 +104,14 @@ def use_jax_device(device: Device) -> None:
         jax.config.update("jax_default_device", chosen)
 
 
-def describe_devices(device: Device) -> dict[str, str]:
-    """Per library, what `device` puts it on here: for a report or a log line. "cuda" where a library lacks it: a
-    ConfigError naming every such library."""
+def describe_devices(device: Device, libraries: Sequence[str] = LIBRARIES) -> dict[str, str]:
+    """Per library of `libraries` (those a run uses: importing torch alone takes ~1.5 s and ~150 MB), what
+    `device` puts it on here: for a report or a log line. "cuda" where one lacks it: a ConfigError naming each."""
     if device == "cuda":
-        _refuse(cuda_gaps())
-    jax = jax_device(device)
-    return {
-        "jax": f"{jax.platform} ({jax})",
-        "torch": torch_device(device),
-        "onnxruntime": ", ".join(onnx_providers(device)),
+        _refuse(cuda_gaps(libraries))
+    described = {
+        "jax": lambda: f"{jax_device(device).platform} ({jax_device(device)})",
+        "torch": lambda: torch_device(device),
+        "onnxruntime": lambda: ", ".join(onnx_providers(device)),
     }
+    return {lib: described[lib]() for lib in libraries}

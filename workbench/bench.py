@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import PipelineParams
-from pipeline.devices import Device, describe_devices
+from pipeline.devices import LIBRARIES, PIPELINE_LIBRARIES, Device, describe_devices
 from pipeline.frames import Frame
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
@@ -295,9 +295,9 @@ def time_decoding(source: Iterable[Frame], frames: int, warmup: int = 1) -> dict
     }
 
 
-def host_description(device: Device = "auto") -> dict:
+def host_description(device: Device = "auto", libraries: Sequence[str] = LIBRARIES) -> dict:
     """The host the figures were measured on: timings depend on it, its load, the math libraries' threads and the
-    devices the array libraries run on (for the pipeline's `compute.device`)."""
+    devices `libraries` run on (for the pipeline's `compute.device`)."""
     import os
     import platform
 
@@ -306,7 +306,7 @@ def host_description(device: Device = "auto") -> dict:
         "cpus": os.cpu_count(),
         "load_avg_1min": os.getloadavg()[0],  # before the run loads the machine itself
         "threads_env": {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "XLA_FLAGS")},
-        "devices": describe_devices(device),
+        "devices": describe_devices(device, libraries),
     }
 
 
@@ -328,7 +328,8 @@ def run_bench(
 
     frames = source_args.frames
     frame_source = source_args.open(rig, frames=frames + warmup)
-    host = host_description(pipeline_params.compute.device)
+    libraries = LIBRARIES if image_branch else PIPELINE_LIBRARIES
+    host = host_description(pipeline_params.compute.device, libraries)
     if decode_only:
         decoding = time_decoding(frame_source, frames, warmup)
         print(f"source: {frame_source.name}; {decoding['frames']} frames timed after {warmup} warm-up")

@@ -85,3 +85,13 @@ def test_the_chosen_jax_device_is_every_threads_default() -> None:
     env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu", "PATH": ""}
     out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "1"
+
+
+def test_a_description_covers_the_libraries_asked_for_and_refuses_only_theirs(machine) -> None:
+    machine()
+    assert set(describe_devices("auto", ("jax",))) == {"jax"}
+    assert describe_devices("auto")["onnxruntime"] == "CPUExecutionProvider"
+    machine("jax")
+    with pytest.raises(ConfigError, match="onnxruntime") as error:
+        describe_devices("cuda", ("jax", "onnxruntime"))
+    assert "torch" not in str(error.value)

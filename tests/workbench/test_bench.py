@@ -131,8 +131,8 @@ def test_bench_command_writes_the_json_report(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "rendered into memory" in out
     devices = config["host"]["devices"]
-    assert devices["jax"].startswith(("cpu (", "cuda (")) and "CPUExecutionProvider" in devices["onnxruntime"]
-    assert f"devices: jax {devices['jax']}; torch {devices['torch']}; onnxruntime {devices['onnxruntime']}" in out
+    assert set(devices) == {"jax"}, "without the image branch the pipeline computes with JAX alone"
+    assert devices["jax"].startswith(("cpu (", "cuda (")) and f"devices: jax {devices['jax']}\n" in out
     if config["host"]["cpu_steal_pct"] is not None:  # Linux: the hypervisor's share, said beside the timings
         assert 0 <= config["host"]["cpu_steal_pct"] <= 100
         assert f"the hypervisor took {config['host']['cpu_steal_pct']:.1f} %" in out
