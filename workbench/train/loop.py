@@ -41,7 +41,8 @@ def validate_thresholds(
     net.eval()
     device = next(net.parameters()).device
     # The decoding runs on the CPU (pipeline/rock_model.py), with the mask head's controller there too.
-    controller = net.controller if device.type == "cpu" else copy.deepcopy(net.controller).cpu()
+    on_cpu = device.type == "cpu" or net.controller is None
+    controller = net.controller if on_cpu else copy.deepcopy(net.controller).cpu()
     aps = {t: MaskAP() for t in confidence_thresholds}
     exact = dict.fromkeys(confidence_thresholds, 0)
     loss, n = 0.0, 0
