@@ -96,12 +96,15 @@ def onnx_providers(device: Device) -> tuple[str, ...]:
 
 
 def use_jax_device(device: Device) -> None:
-    """Make `jax_device(device)` the default device of every JAX computation that follows, in every thread."""
+    """Make `jax_device(device)` the default device of every JAX computation that follows, in every thread. Where it
+    is JAX's own default (a CPU-only machine), JAX's configuration is left unset: a set default device costs every
+    dispatch a little."""
     import jax
 
     chosen = jax_device(device)
-    if jax.config.jax_default_device != chosen:
-        jax.config.update("jax_default_device", chosen)
+    wanted = None if chosen == jax.devices()[0] else chosen
+    if jax.config.jax_default_device != wanted:
+        jax.config.update("jax_default_device", wanted)
 
 
 def describe_devices(device: Device, libraries: Sequence[str] = LIBRARIES) -> dict[str, str]:

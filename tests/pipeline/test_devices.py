@@ -4,6 +4,7 @@ import subprocess
 import sys
 import textwrap
 
+import jax
 import pytest
 
 from pipeline import devices
@@ -95,3 +96,11 @@ def test_a_description_covers_the_libraries_asked_for_and_refuses_only_theirs(ma
     with pytest.raises(ConfigError, match="onnxruntime") as error:
         describe_devices("cuda", ("jax", "onnxruntime"))
     assert "torch" not in str(error.value)
+
+
+def test_jax_s_own_default_device_leaves_its_configuration_unset() -> None:
+    devices.use_jax_device("cpu")
+    if jax.devices()[0].platform == "cpu":
+        assert jax.config.jax_default_device is None
+    else:
+        assert jax.config.jax_default_device.platform == "cpu"
