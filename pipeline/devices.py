@@ -53,7 +53,11 @@ _GAPS = {"jax": _jax_cuda_gap, "torch": _torch_cuda_gap, "onnxruntime": _onnxrun
 
 
 LIBRARIES = tuple(_GAPS)
-PIPELINE_LIBRARIES = ("jax",)  # what the pipeline computes with, without the image branch (which adds the other two)
+
+
+def libraries_used(image_branch: bool) -> tuple[str, ...]:
+    """The libraries a pipeline computes with: JAX, and with the image branch onnxruntime and torch too."""
+    return LIBRARIES if image_branch else ("jax",)
 
 
 def cuda_gaps(libraries: Sequence[str] = LIBRARIES) -> dict[str, str]:

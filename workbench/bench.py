@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import PipelineParams
-from pipeline.devices import LIBRARIES, PIPELINE_LIBRARIES, Device, describe_devices
+from pipeline.devices import LIBRARIES, Device, describe_devices, libraries_used
 from pipeline.frames import Frame
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
@@ -328,8 +328,7 @@ def run_bench(
 
     frames = source_args.frames
     frame_source = source_args.open(rig, frames=frames + warmup)
-    libraries = LIBRARIES if image_branch else PIPELINE_LIBRARIES
-    host = host_description(pipeline_params.compute.device, libraries)
+    host = host_description(pipeline_params.compute.device, libraries_used(image_branch))
     if decode_only:
         decoding = time_decoding(frame_source, frames, warmup)
         print(f"source: {frame_source.name}; {decoding['frames']} frames timed after {warmup} warm-up")

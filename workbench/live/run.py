@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 from pipeline.config import PipelineParams, load_robot_calibration, parameter_changes
-from pipeline.devices import LIBRARIES, PIPELINE_LIBRARIES, describe_devices
+from pipeline.devices import describe_devices, libraries_used
 from pipeline.frames import Frame
 from pipeline.rig import Rig
 from workbench.files import write_yaml_atomic
@@ -56,7 +56,7 @@ def run_live(
     from workbench.sinks.rerun.sink import RerunSink
 
     # A device that is not here stops the run now, before anything is written.
-    devices = describe_devices(pipeline_params.compute.device, LIBRARIES if image_branch else PIPELINE_LIBRARIES)
+    devices = describe_devices(pipeline_params.compute.device, libraries_used(image_branch))
     desc = rig.machine_description()
     robot_calibration = load_robot_calibration(calibration) if calibration else rig.robot_calibration()
     frame_source = source_args.open(rig, cameras)
