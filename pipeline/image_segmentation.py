@@ -156,6 +156,7 @@ class InstanceModel(Protocol):
     fixed_input_size: bool  # True: it runs at `input_size` only, whatever the parameters say
     confidence_threshold: float  # its own, used where the parameters give none
     uses_depth: bool  # True: `predict` takes `depth_m`, (B, S, S) float32 metres (NaN invalid) letterboxed like RGB
+    runs_on: str  # what runs it, on which device (for a report: `bench` prints it)
 
     def predict(
         self, inputs: np.ndarray, confidence_threshold: float, mask_threshold: float, depth_m: np.ndarray | None = None

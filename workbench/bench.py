@@ -358,7 +358,7 @@ def run_bench(
     bench_s = time.perf_counter() - t0
     host["cpu_steal_pct"] = steal_pct(ticks_start, cpu_ticks())
     for segmenter in image_segmenters:
-        host["devices"][f"{segmenter.name} model"] = getattr(segmenter.model(pipeline_params), "runs_on", "?")
+        host["devices"][f"{segmenter.name} model"] = segmenter.model(pipeline_params).runs_on
     print(f"{metrics['frames']} frames timed after {warmup} warm-up, back to back: {bench_s:.1f} s")
     print("devices: " + "; ".join(f"{lib} {device}" for lib, device in host["devices"].items()))
     if host["cpu_steal_pct"] is not None:

@@ -18,6 +18,7 @@ class SquareModel:
     fixed_input_size = True
     confidence_threshold = 0.75
     uses_depth = False
+    runs_on = "a test's fake model"
 
     def __init__(self, block_after_first: bool = False) -> None:
         self.calls = 0
