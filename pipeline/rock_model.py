@@ -40,7 +40,8 @@ import hashlib
 import io
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -321,6 +322,18 @@ def _mask_nms(masks: torch.Tensor, iou_threshold: float) -> torch.Tensor:
         if keep[i]:
             keep[i + 1 :] &= iou[i, i + 1 :] <= iou_threshold
     return keep & (area > 0)
+
+
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """torch on one intra-op thread inside the block, as many as before after it. The decoding is many small ops,
+    which cost more CPU in torch's thread pool than they save in time (docs/experiments/performance.md)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def decode(
@@ -606,6 +619,7 @@ class RockNetModel:
             raise ValueError(f"RockNet: RGB-D weights need depth of shape {inputs.shape[:3]}, got {got}")
         with torch.inference_mode():
             out = self.forward(normalise(inputs, depth_m if self.uses_depth else None))
-            return decode(
-                out, self.net.config, confidence_threshold, mask_threshold, inputs.shape[1], self.net.controller
-            )
+            with one_torch_thread():
+                return decode(
+                    out, self.net.config, confidence_threshold, mask_threshold, inputs.shape[1], self.net.controller
+                )

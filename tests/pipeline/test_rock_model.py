@@ -32,6 +32,7 @@ from pipeline.rock_model import (
     fuse_batchnorm,
     load_model,
     normalise,
+    one_torch_thread,
     output_channels,
     owner_labels,
     widened,
@@ -297,6 +298,32 @@ def test_save_load_and_model_wrapper(tmp_path: Path) -> None:
     assert len(out) == 2 and out[0].labels.shape == (64, 64)
     with pytest.raises(ValueError, match="multiple of 32"):
         model.predict(np.zeros((1, 60, 60, 3), np.uint8), 0.75, 0.5)
+
+
+def test_the_decoding_runs_on_one_torch_thread_and_the_count_is_restored(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "w.pt"
+    save_model(path, RockNet(RockNetConfig(widths=(8, 8, 16, 16, 16), decoder_width=8)).eval(), {"seed": 1})
+    model = RockNetModel(path, runtime="torch")
+    threads_in_decode: list[int] = []
+
+    def recording_decode(*args: object, **kwargs: object) -> list:
+        threads_in_decode.append(torch.get_num_threads())
+        return decode(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr("pipeline.rock_model.decode", recording_decode)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        model.predict(np.zeros((1, 64, 64, 3), np.uint8), 0.75, 0.5)
+        assert threads_in_decode == [1]
+        assert torch.get_num_threads() == 2
+        with pytest.raises(RuntimeError), one_torch_thread():
+            raise RuntimeError
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_weights_carry_their_input_size(tmp_path: Path) -> None:
