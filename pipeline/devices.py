@@ -2,17 +2,17 @@
 the CPU or on CUDA, through the same code, as `ComputeParams.device` says ("auto", "cpu" or "cuda").
 
 Each library's device is worked out when the pipeline first needs that library (so that a run without the image
-branch never imports torch), and "cuda" refuses a library without it; `describe_devices`, which `run` and `bench`
-call first, names every such library at once. `use_jax_device` makes the JAX device every later computation's
-default in every thread of the process (the live loop's stage 4 and the image worker run on threads of their own).
-What the machine and the installed builds offer does not change while a process runs, so each answer is kept.
-The training of the image branch's network (`TrainParams.device`) takes torch's device by the same rule.
+branch never imports torch), and "cuda" refuses a library without it; `describe_devices`, which `run`, `bench` and
+the eval commands call first, names every such library at once. `use_jax_device` makes the JAX device every later
+computation's default in every thread of the process (the live loop's stage 4 and the image worker run on threads
+of their own). What the machine and the installed builds offer does not change while a process runs, so each answer
+is kept. The training of the image branch's network (`TrainParams.device`) takes torch's device by the same rule.
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
 from pipeline.config import ConfigError
@@ -122,3 +122,8 @@ def describe_devices(device: Device, libraries: Sequence[str] = LIBRARIES) -> di
         "onnxruntime": lambda: ", ".join(onnx_providers(device)),
     }
     return {lib: described[lib]() for lib in libraries}
+
+
+def devices_line(described: Mapping[str, str]) -> str:
+    """`describe_devices`' answer (and what a command adds to it) as the one line a command prints."""
+    return "devices: " + "; ".join(f"{lib} {where}" for lib, where in described.items())

@@ -109,3 +109,19 @@ def browser():
             yield b
         finally:
             b.close()
+
+
+@pytest.fixture
+def cuda_machine(monkeypatch: pytest.MonkeyPatch):
+    """`cuda_machine(*libraries)`: a machine where those libraries have CUDA, the others not (pipeline/devices.py)."""
+    from pipeline import devices
+
+    def with_cuda(*libraries: str) -> None:
+        gaps = {
+            lib: (lambda: None) if lib in libraries else (lambda lib=lib: f"no CUDA for {lib}") for lib in devices._GAPS
+        }
+        monkeypatch.setattr(devices, "_GAPS", gaps)
+        devices._on_cuda.cache_clear()
+
+    yield with_cuda
+    devices._on_cuda.cache_clear()

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import PipelineParams
-from pipeline.devices import LIBRARIES, Device, describe_devices, libraries_used
+from pipeline.devices import LIBRARIES, Device, describe_devices, devices_line, libraries_used
 from pipeline.frames import Frame
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
@@ -360,7 +360,7 @@ def run_bench(
     for segmenter in image_segmenters:
         host["devices"][f"{segmenter.name} model"] = segmenter.model(pipeline_params).runs_on
     print(f"{metrics['frames']} frames timed after {warmup} warm-up, back to back: {bench_s:.1f} s")
-    print("devices: " + "; ".join(f"{lib} {device}" for lib, device in host["devices"].items()))
+    print(devices_line(host["devices"]))
     if host["cpu_steal_pct"] is not None:
         print(f"{steal_phrase(host['cpu_steal_pct'])} meanwhile: more than a few % slows every figure below")
     print()

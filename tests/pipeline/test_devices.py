@@ -12,37 +12,22 @@ from pipeline.config import ComputeParams, ConfigError
 from pipeline.devices import CPU_PROVIDERS, CUDA_PROVIDERS, describe_devices, jax_device, onnx_providers, torch_device
 
 
-@pytest.fixture
-def machine(monkeypatch: pytest.MonkeyPatch):
-    """`machine(*libraries)`: a machine where those libraries have CUDA, the others not."""
-
-    def with_cuda(*libraries: str) -> None:
-        gaps = {
-            lib: (lambda: None) if lib in libraries else (lambda lib=lib: f"no CUDA for {lib}") for lib in devices._GAPS
-        }
-        monkeypatch.setattr(devices, "_GAPS", gaps)
-        devices._on_cuda.cache_clear()
-
-    yield with_cuda
-    devices._on_cuda.cache_clear()
-
-
-def test_cpu_puts_every_library_on_the_cpu_whatever_the_machine_has(machine) -> None:
-    machine("jax", "torch", "onnxruntime")
+def test_cpu_puts_every_library_on_the_cpu_whatever_the_machine_has(cuda_machine) -> None:
+    cuda_machine("jax", "torch", "onnxruntime")
     assert jax_device("cpu").platform == "cpu"
     assert (torch_device("cpu"), onnx_providers("cpu")) == ("cpu", CPU_PROVIDERS)
 
 
-def test_auto_takes_cuda_in_each_library_that_has_it(machine) -> None:
-    machine("torch")
+def test_auto_takes_cuda_in_each_library_that_has_it(cuda_machine) -> None:
+    cuda_machine("torch")
     assert jax_device("auto").platform == "cpu"
     assert (torch_device("auto"), onnx_providers("auto")) == ("cuda", CPU_PROVIDERS)
-    machine("onnxruntime")
+    cuda_machine("onnxruntime")
     assert (torch_device("auto"), onnx_providers("auto")) == ("cpu", CUDA_PROVIDERS)
 
 
-def test_cuda_refuses_a_library_without_it_and_the_description_names_them_all(machine) -> None:
-    machine("jax")
+def test_cuda_refuses_a_library_without_it_and_the_description_names_them_all(cuda_machine) -> None:
+    cuda_machine("jax")
     assert devices._on_cuda("cuda", "jax")  # the library that has CUDA is not refused
     with pytest.raises(ConfigError, match="torch: no CUDA for torch"):
         torch_device("cuda")
@@ -88,11 +73,11 @@ def test_the_chosen_jax_device_is_every_threads_default() -> None:
     assert out.stdout.strip() == "1"
 
 
-def test_a_description_covers_the_libraries_asked_for_and_refuses_only_theirs(machine) -> None:
-    machine()
+def test_a_description_covers_the_libraries_asked_for_and_refuses_only_theirs(cuda_machine) -> None:
+    cuda_machine()
     assert set(describe_devices("auto", ("jax",))) == {"jax"}
     assert describe_devices("auto")["onnxruntime"] == "CPUExecutionProvider"
-    machine("jax")
+    cuda_machine("jax")
     with pytest.raises(ConfigError, match="onnxruntime") as error:
         describe_devices("cuda", ("jax", "onnxruntime"))
     assert "torch" not in str(error.value)

@@ -13,6 +13,7 @@ from typing import Annotated, Literal
 import tyro
 
 from pipeline.config import ConfigError, PipelineParams, to_dict
+from pipeline.devices import describe_devices, devices_line, libraries_used
 from pipeline.frames import Frame
 from pipeline.rig import Rig
 from pipeline.runner import Pipeline
@@ -30,6 +31,13 @@ Source = Annotated[SourceArgs, tyro.conf.OmitArgPrefixes]
 def sim_pipeline(rig: Rig, image_branch: bool = False) -> Pipeline:
     """A fresh pipeline of the rig's machine with the rig's calibration: what every suite evaluates."""
     return make_pipeline(rig, image_branch=image_branch)
+
+
+def check_devices(pipeline: PipelineParams, image_branch: bool = False) -> None:
+    """Print where a suite's pipeline computes on this machine before the suite starts. "cuda" where a library the
+    suite uses lacks it stops the command here (a ConfigError naming each), not at its first step. Ray's workers
+    take the same choice on their own machines."""
+    print(devices_line(describe_devices(pipeline.compute.device, libraries_used(image_branch))))
 
 
 def frames_with_truth(source: SourceArgs, rig: Rig, suite: str) -> Iterator[Frame]:
@@ -88,6 +96,7 @@ def eval_self_filter(
 
     site = resolve_rig(rig)
     pipeline = sim_pipeline(site).effective_params(pipeline)
+    check_devices(pipeline)
     t0 = time.perf_counter()
     units = [
         Unit(("masks", k), source.seed, self_filter.self_filter_unit, (source, site, pipeline, p))
@@ -137,6 +146,7 @@ def _single_stream(
 
     site = resolve_rig(rig)
     pipeline = sim_pipeline(site).effective_params(pipeline)
+    check_devices(pipeline)
     t0 = time.perf_counter()
     unit = Unit(("stream",), source.seed, stream_unit, (evaluate, suite, source, site, pipeline, settings))
     results, failed = run_units([unit], ray, suite, progress=False)
@@ -243,6 +253,7 @@ def eval_segmentation(
     from workbench.eval.report import write_report
 
     image = branch != "pcl"
+    check_devices(pipeline, image)
     t0 = time.perf_counter()
     site = resolve_rig(rig)
     make = partial(sim_pipeline, site, image)
@@ -313,6 +324,7 @@ def eval_poses(
     )
     t0 = time.perf_counter()
     site = resolve_rig(rig)
+    check_devices(pipeline, poses.uses_image_branch(sources))
     make = partial(sim_pipeline, site)
     scene = {"rig": site, "rock_family": rock_family, "rock_meshes": rock_meshes, "ray": ray, "progress": progress}
     metrics, failed = poses.evaluate(rocks, configs, frames, seed_base, make, pipeline, labels=sources, **scene)
@@ -405,6 +417,7 @@ def eval_pressing(
         )
     if not 0 <= on_end_rocks <= rocks:
         raise ConfigError(f"--on-end-rocks: between 0 and --rocks ({rocks}), got {on_end_rocks}")
+    check_devices(pipeline, pressing.uses_image_branch(methods))
     make = partial(sim_pipeline, site)
     scene = {"rig": site, "rock_family": rock_family, "rock_meshes": rock_meshes, "variants": variants}
     scene |= {"reposition_frames": reposition_frames, "on_end_rocks": on_end_rocks}

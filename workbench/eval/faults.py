@@ -397,7 +397,7 @@ def eval_faults(
             frames opened (rendered, for a scenario) and its clean run made there once per worker; a recording
             must be at the same path on every node. Default: in-process, no Ray (workbench/eval/distributed.py).
     """
-    from workbench.eval.commands import sim_pipeline
+    from workbench.eval.commands import check_devices, sim_pipeline
     from workbench.eval.report import write_report
 
     unknown = sorted(set(faults) - set(FAULT_NAMES))
@@ -408,6 +408,7 @@ def eval_faults(
     site = resolve_rig(rig)
     params = dataclasses.replace(pipeline, plausibility=dataclasses.replace(pipeline.plausibility, enabled=guards))
     params = sim_pipeline(site).effective_params(params)
+    check_devices(params)
     t0 = time.perf_counter()
     chosen = [f.name for f in FAULTS if f.name in faults]
     units = [Unit((k,), source.seed, fault_unit, (source, site, params, name, at)) for k, name in enumerate(chosen)]

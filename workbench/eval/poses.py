@@ -165,6 +165,11 @@ def summarise(n_rocks: int, frames: Sequence[FramePoses]) -> dict:
     }
 
 
+def uses_image_branch(labels: Sequence[str]) -> bool:
+    """Whether a source label of `labels` takes the image branch's poses."""
+    return any("img" in SOURCES[label] for label in labels)
+
+
 def evaluate(
     rock_counts: Sequence[int],
     configs: int,
@@ -190,8 +195,7 @@ def evaluate(
         )
         for label in labels
     }
-    image_branch = any("img" in SOURCES[label] for label in labels)
-    make = partial(make_pipeline, image_branch)
+    make = partial(make_pipeline, uses_image_branch(labels))
     units = config_units(
         evaluate_config, rock_counts, configs, seed_base, frames, make, label_params, rig, rock_family, rock_meshes
     )

@@ -94,6 +94,12 @@ SUPPORT_BINS_M = (0.0, 0.03)  # the support margins' bins of the success table: 
 SUPPORT = CRITERIA.index("support")  # the support margin's column in a ScoredPose's criteria
 METHOD_NAMES: tuple[MethodName, ...] = typing.get_args(MethodName)
 
+
+def uses_image_branch(methods: Sequence[str]) -> bool:
+    """Whether a method of `methods` takes the image branch's poses."""
+    return any("img" in METHODS[m].sources for m in methods)
+
+
 # The paper's table "Quality assessment of rock-breaking poses" (real world, 111 poses of 11 configurations) [%]:
 # outcome -> (quantitative, qualitative); the split of "no contact" is qualitative only.
 PAPER = {
@@ -485,7 +491,7 @@ def evaluate(
     Each scene is a unit, in-process or on the Ray cluster at `ray` (`workbench.eval.distributed`)."""
     from workbench.eval.reposition import summarise_reposition
 
-    probe = make_pipeline("img" in {s for m in methods for s in METHODS[m].sources})
+    probe = make_pipeline(uses_image_branch(methods))
     have = {"pcl", *(s.name for s in probe.segmenters)}
     available = [m for m in methods if set(METHODS[m].sources) <= have]
     unavailable = {m: sorted(set(METHODS[m].sources) - have) for m in methods if m not in available}

@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 from pipeline.config import PipelineParams, load_robot_calibration, parameter_changes
-from pipeline.devices import describe_devices, libraries_used
+from pipeline.devices import describe_devices, devices_line, libraries_used
 from pipeline.frames import Frame
 from pipeline.rig import Rig
 from workbench.files import write_yaml_atomic
@@ -197,7 +197,7 @@ def run_live(
             if start is not None and end is not None:
                 summary.helper_cpu_s[name] = end - start
         print(f"source: {frame_source.name}")
-        print("devices: " + "; ".join(f"{lib} {device}" for lib, device in devices.items()))
+        print(devices_line(devices))
         source_lines = getattr(frame_source, "summary_lines", list)()
         sink_lines = ros2_sink.summary_lines() if ros2_sink is not None else []
         if live_feed is not None:
