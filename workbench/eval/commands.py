@@ -322,9 +322,9 @@ def eval_poses(
     pipeline = dataclasses.replace(
         pipeline, pose_generation=dataclasses.replace(pipeline.pose_generation, generator=generator)
     )
+    check_devices(pipeline, poses.uses_image_branch(sources))
     t0 = time.perf_counter()
     site = resolve_rig(rig)
-    check_devices(pipeline, poses.uses_image_branch(sources))
     make = partial(sim_pipeline, site)
     scene = {"rig": site, "rock_family": rock_family, "rock_meshes": rock_meshes, "ray": ray, "progress": progress}
     metrics, failed = poses.evaluate(rocks, configs, frames, seed_base, make, pipeline, labels=sources, **scene)
