@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from support.processes import can_leave_sched_idle, start_time, wait_until_ended
 
+from workbench.sinks import observer_process
 from workbench.sinks.observer_process import ObserverProcess, ObserverProcessError, _Region, _serve
 
 
@@ -186,44 +187,52 @@ def test_a_child_that_exits_fails_this_call_and_every_later_one(tmp_path: Path) 
     proc.close()
 
 
-def test_an_object_that_cannot_be_built_is_an_error_here(tmp_path: Path) -> None:
-    before = shared_files()
+@pytest.fixture
+def ram_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """The shared files' folder, this test's own: the processes of the tests that pytest-xdist runs beside this one
+    make and remove theirs in /dev/shm meanwhile."""
+    folder = tmp_path / "ram"
+    folder.mkdir()
+    monkeypatch.setattr(observer_process, "_ram_dir", lambda: str(folder))
+    return folder
+
+
+def shared_files(folder: Path) -> set[str]:
+    return {p.name for p in folder.glob("observer-*")}
+
+
+def test_an_object_that_cannot_be_built_is_an_error_here(tmp_path: Path, ram_dir: Path) -> None:
     with pytest.raises(ObserverProcessError, match="keeper: could not start: ValueError: no viewer on that port"):
         ObserverProcess(Keeper, tmp_path / "closed.txt", fail_to_start=True, name="keeper")
-    assert shared_files() == before
+    assert not shared_files(ram_dir)
 
 
-def shared_files() -> set[str]:
-    return {p.name for p in Path("/dev/shm").glob("observer-*")} if Path("/dev/shm").is_dir() else set()
-
-
-def test_a_call_larger_than_the_shared_region_grows_it_and_no_file_is_left(tmp_path: Path) -> None:
-    before = shared_files()
+def test_a_call_larger_than_the_shared_region_grows_it_and_no_file_is_left(tmp_path: Path, ram_dir: Path) -> None:
     proc = ObserverProcess(Keeper, tmp_path / "closed.txt")
     assert proc.call("add", np.ones(3), 1.0) == 3.0
     large = np.ones(12_000_000, np.float32)  # 48 MB: more than the first region
     assert proc.call("add", large, 1.0) == 3.0 + 12_000_000
     assert proc.call("add", np.full(2, 0.5), 1.0) == pytest.approx(3.0 + 12_000_001)
-    assert shared_files() == before, "each file's name is removed once the child has mapped it"
+    assert Path(proc._region.path).parent == ram_dir and proc._region.generation == 2  # grown once, in this folder
+    assert not shared_files(ram_dir), "each file's name is removed once the child has mapped it"
     proc.close()
     killed = ObserverProcess(Keeper, tmp_path / "closed2.txt")
-    assert shared_files() == before, "the first file's name too, before any call"
+    assert not shared_files(ram_dir), "the first file's name too, before any call"
     killed._process.kill()
     killed._process.join(10)
-    assert shared_files() == before
+    assert not shared_files(ram_dir)
     with pytest.raises(ObserverProcessError, match="exited"):  # its recording could not be finished: say so
         killed.close()
 
 
-def test_a_child_that_cannot_be_started_leaves_no_file(tmp_path: Path, monkeypatch) -> None:
+def test_a_child_that_cannot_be_started_leaves_no_file(tmp_path: Path, ram_dir: Path, monkeypatch) -> None:
     def refuse(self) -> None:
         raise RuntimeError("the current process has not finished its bootstrapping phase")
 
-    before = shared_files()
     monkeypatch.setattr(mp.get_context("spawn").Process, "start", refuse)
     with pytest.raises(RuntimeError, match="bootstrapping"):
         ObserverProcess(Keeper, tmp_path / "closed.txt")
-    assert shared_files() == before
+    assert not shared_files(ram_dir)
 
 
 def test_the_object_is_closed_when_the_parent_goes_away_while_it_is_built(tmp_path: Path) -> None:
