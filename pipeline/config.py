@@ -621,11 +621,14 @@ class RepositionParams(_Section):
         _at_least(self, 1, "persist_frames")
 
 
+Device = Literal["auto", "cpu", "cuda"]  # where torch, JAX and onnxruntime compute (pipeline/devices.py)
+
+
 @dataclass(frozen=True)
 class ComputeParams(_Section):
     """Where the pipeline computes (pipeline/devices.py)."""
 
-    device: Literal["auto", "cpu", "cuda"] = "auto"
+    device: Device = "auto"
     """The JAX kernels, the image branch's torch network and its onnxruntime sessions on "cpu"; on "cuda" (an error
     names each library without CUDA here: JAX's CUDA plugin, torch's CUDA build, onnxruntime's GPU build); "auto":
     CUDA in each library that has it here, the CPU in the others."""

@@ -13,11 +13,9 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Mapping, Sequence
-from typing import Any, Literal
+from typing import Any, get_args
 
-from pipeline.config import ConfigError
-
-Device = Literal["auto", "cpu", "cuda"]
+from pipeline.config import ConfigError, Device
 
 CPU_PROVIDERS = ("CPUExecutionProvider",)
 CUDA_PROVIDERS = ("CUDAExecutionProvider", "CPUExecutionProvider")  # onnxruntime puts what CUDA lacks on the CPU
@@ -72,7 +70,7 @@ def _refuse(gaps: dict[str, str]) -> None:
 
 @functools.cache
 def _on_cuda(device: Device, lib: str) -> bool:
-    if device not in ("auto", "cpu", "cuda"):
+    if device not in get_args(Device):
         raise ConfigError(f"device: expected 'auto', 'cpu' or 'cuda', got {device!r}")
     if device == "cpu":
         return False

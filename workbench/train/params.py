@@ -4,8 +4,8 @@ makes them its flags (`--epochs`, `--crop`, ...), each field's docstring its hel
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
+from pipeline.config import Device
 from workbench.train.losses import MASK_INTERIOR_SAMPLES
 
 
@@ -32,7 +32,7 @@ class TrainParams:
     mask_interior_samples: int = MASK_INTERIOR_SAMPLES
     """Cells of each rock, on average, where the mask head also learns to draw the rock's mask besides the cells
     where its peak should be (0: those only)."""
-    device: Literal["auto", "cpu", "cuda"] = "auto"
+    device: Device = "auto"
     """Where torch trains: "cpu"; "cuda" (an error where torch has no CUDA device here); "auto": CUDA where torch has
     it, else the CPU (pipeline/devices.py). The weights written are the same kind either way."""
     val_confidence_threshold: float = 0.75
