@@ -75,8 +75,8 @@ def _on_cuda(device: Device, lib: str) -> bool:
     if device == "cpu":
         return False
     gap = _GAPS[lib]()
-    if device == "cuda":
-        _refuse({lib: gap} if gap is not None else {})
+    if device == "cuda" and gap is not None:
+        _refuse({lib: gap})
     return gap is None
 
 
