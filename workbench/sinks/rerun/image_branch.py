@@ -71,6 +71,22 @@ def fused_label_table(point_labels: np.ndarray, fused_labels: np.ndarray) -> np.
     return table
 
 
+def fused_label_image(labels: np.ndarray, table: np.ndarray, roi: Sequence[int] | None = None) -> np.ndarray:
+    """(H, W) camera-local labels, 0 outside `roi` (x0, y0, x1, y1, e.g. the model's letterbox; None: the whole
+    image) -> the logged fused labels by `table` (`fused_label_table`), 0 for no rock and past the table's end: uint8
+    while they fit (they do below 255 rocks), else uint16. Looked up inside the ROI only, where the labels are: over
+    the whole image the lookup is most of what logging a mask set costs (docs/experiments/performance.md)."""
+    x0, y0, x1, y1 = (0, 0, labels.shape[1], labels.shape[0]) if roi is None else roi
+    inside = labels[y0:y1, x0:x1]
+    dtype = np.uint8 if table.max(initial=0) <= np.iinfo(np.uint8).max else np.uint16
+    lut = np.zeros(max(int(inside.max(initial=0)) + 1, len(table)), dtype)
+    lut[: len(table)] = np.minimum(table, np.iinfo(dtype).max)
+    lut[0] = 0
+    out = np.zeros(labels.shape, dtype)
+    out[y0:y1, x0:x1] = lut.take(inside)
+    return out
+
+
 def _annotations() -> list[rr.AnnotationInfo]:
     infos = rock_annotations("img rock")
     infos[UNCONFIRMED_LABEL] = rr.AnnotationInfo(
@@ -124,8 +140,7 @@ class ImageBranchLogger:
                 labels = cm.instances.labels
                 if cm.name in clouds:
                     cloud, fused = clouds[cm.name]
-                    table = fused_label_table(cloud.point_labels, fused)
-                    labels = table[np.minimum(labels, len(table) - 1)] * (labels < len(table))
+                    labels = fused_label_image(labels, fused_label_table(cloud.point_labels, fused), cm.box.roi)
                 self._context(rec, f"{base}/masks")
                 rec.log(f"{base}/masks", rock_ids_image(labels))
                 model_input = jpeg_image(cm.model_input)
@@ -138,7 +153,7 @@ class ImageBranchLogger:
             table = fused_label_table(cloud.point_labels, fused)
             grid = f"world/aux/{name}/grid/img"
             self._context(rec, f"{grid}/labels")
-            rec.log(f"{grid}/labels", rock_ids_image(table[cloud.labels_grid]))
+            rec.log(f"{grid}/labels", rock_ids_image(fused_label_image(cloud.labels_grid, table)))
             rec.log(f"{grid}/masked_depth", depth_image(cloud.masked_depth_m))
             step = -(-len(cloud.points_aux) // MAX_POINTS_PER_CAMERA) or 1
             self._context(rec, f"world/aux/img_rocks/{name}")

@@ -58,6 +58,8 @@ def rock_ids_image(ids: np.ndarray, opacity: float | None = 0.5) -> rr.Segmentat
     """(H, W) integer rock ids / labels, 0 = none -> a SegmentationImage of them: uint8 while every id fits (the usual
     case: half the bytes to convert and write), else uint16; negatives log as 0 and ids beyond 65535 as 65535."""
     ids = np.asarray(ids)
+    if ids.dtype == np.uint8:
+        return segmentation_image(ids, opacity=opacity)
     dtype = np.uint8 if ids.max(initial=0) <= np.iinfo(np.uint8).max else np.uint16
     return segmentation_image(np.clip(ids, 0, np.iinfo(dtype).max).astype(dtype), opacity=opacity)
 

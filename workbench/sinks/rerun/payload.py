@@ -74,6 +74,11 @@ def logged_parts(
         cloud_box_aux=decimated(result.cloud_box_aux, MAX_POINTS_PER_STACK),
         cloud_box_robot_free_aux=decimated(result.cloud_box_robot_free_aux, MAX_POINTS_PER_STACK),
         rock_clouds={k: v for k, v in result.rock_clouds.items() if k in kept_sources},
+        # The sink logs the clusters' points and labels, not their normals.
+        generated_poses={
+            k: replace(g, clusters=replace(g.clusters, normals_base=_NO_POINTS))
+            for k, g in result.generated_poses.items()
+        },
         segmentation_details={
             k: rerun_image.without_mask_set(v) if _reuses(v, logged_mask_set) else v
             for k, v in result.segmentation_details.items()

@@ -16,7 +16,13 @@ from support.results import result_without_clouds
 from pipeline.config import ImageSegmentationParams, PipelineParams
 from pipeline.frames import Frame, Result
 from pipeline.image_segmentation import ImageSegmenter, Instances
-from workbench.sinks.rerun.image_branch import UNCONFIRMED_LABEL, ImageBranchLogger, camera_views, fused_label_table
+from workbench.sinks.rerun.image_branch import (
+    UNCONFIRMED_LABEL,
+    ImageBranchLogger,
+    camera_views,
+    fused_label_image,
+    fused_label_table,
+)
 from workbench.sinks.rerun.payload import SinkFeed
 from workbench.sinks.rerun.sink import RerunSink
 
@@ -68,6 +74,20 @@ def test_fused_label_table() -> None:
     assert fused_label_table(np.array([1, 1, 3]), np.array([2, 2, 5])).tolist() == [0, 2, 0, 5]
     # Instance 2's points were dropped by the fusion (fused label 0): logged as unconfirmed, not as no rock.
     assert fused_label_table(np.array([1, 2, 2]), np.array([3, 0, 0])).tolist() == [0, 3, UNCONFIRMED_LABEL]
+
+
+@pytest.mark.parametrize("most_rocks", [UNCONFIRMED_LABEL, 300])
+def test_fused_label_image_is_the_whole_image_lookup(most_rocks: int) -> None:
+    rng = np.random.default_rng(most_rocks)
+    roi = (5, 3, 37, 20)  # x0, y0, x1, y1
+    labels = np.zeros((24, 40), np.int32)
+    labels[3:20, 5:37] = rng.integers(0, 9, (17, 32))  # labels 7 and 8: instances past the table's end
+    table = np.array([0, 2, 0, most_rocks, 1, 5, UNCONFIRMED_LABEL], np.int32)
+    expected = np.where(labels < len(table), table[np.minimum(labels, len(table) - 1)], 0)
+    image = fused_label_image(labels, table, roi)
+    assert image.dtype == (np.uint8 if most_rocks <= 255 else np.uint16)
+    np.testing.assert_array_equal(image, expected)
+    np.testing.assert_array_equal(fused_label_image(labels, table), expected)  # the whole image
 
 
 def test_a_detection_the_fusion_dropped_is_logged_as_unconfirmed(

@@ -47,6 +47,7 @@ def test_rock_ids_log_as_uint8_while_they_fit_else_uint16(
 ) -> None:
     small = np.array([[0, 3], [255, -2]], np.int32)
     large = np.array([[0, 300], [70000, -1]], np.int64)
+    narrow = np.array([[0, 3], [255, 7]], np.uint8)
     rrd = tmp_path / "ids.rrd"
     rec = rr.RecordingStream("test_rock_ids")
     rec.set_sinks(rr.FileSink(str(rrd)))
@@ -54,13 +55,14 @@ def test_rock_ids_log_as_uint8_while_they_fit_else_uint16(
     for name, ours, theirs in (
         ("small", rock_ids_image(small), rr.SegmentationImage(np.array([[0, 3], [255, 0]], np.uint8), opacity=0.5)),
         ("large", rock_ids_image(large, None), rr.SegmentationImage(np.array([[0, 300], [65535, 0]], np.uint16))),
+        ("narrow", rock_ids_image(narrow), rr.SegmentationImage(narrow.copy(), opacity=0.5)),
     ):
         rec.log(f"ours/{name}", ours)
         rec.log(f"theirs/{name}", theirs)
     rec.flush()
     rec.disconnect()
     values = logged_values(rrd, timeline=None)
-    for name in ("small", "large"):
+    for name in ("small", "large", "narrow"):
         assert values[f"/ours/{name}"] == values[f"/theirs/{name}"], name
 
 

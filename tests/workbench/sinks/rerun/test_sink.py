@@ -17,6 +17,7 @@ import rerun as rr
 import rerun_cli
 from rerun.chunk import RrdReader
 
+from pipeline.breaking_poses import GeneratedPoses, NormalClusters
 from pipeline.frames import CameraFrame, CameraResult, CameraTruth, Frame, FrameTruth, Result
 from pipeline.geometry import intrinsics_from_fov, make_T, rot_x
 from pipeline.rock_segmentation import RockSegment
@@ -304,7 +305,13 @@ def test_parameter_changes_are_logged_as_the_changed_values_old_and_new(tmp_path
 def test_the_logged_parts_write_the_same_recording(
     tmp_path: Path, urdf_path: Path, logged_values: Callable[..., dict[str, list]]
 ) -> None:
-    steps = [make_step(i, h=200, w=320, n_points=40_000) for i in range(2)]
+    def with_clusters(frame: Frame, result: Result) -> tuple[Frame, Result]:
+        points_base = np.random.default_rng(frame.index).uniform(-1.0, 1.0, (300, 3))
+        normals_base = np.tile([0.0, 0.0, 1.0], (300, 1))
+        clusters = NormalClusters("pcl", points_base, normals_base, np.resize([0, 1, -1], 300))
+        return frame, replace(result, generated_poses={"pcl": GeneratedPoses(clusters, (), (), 0, 0)})
+
+    steps = [with_clusters(*make_step(i, h=200, w=320, n_points=40_000)) for i in range(2)]
     for name, prepare in (("whole", lambda f, r: (f, r)), ("parts", logged_parts)):
         sink = RerunSink("test_parts", tmp_path / f"{name}.rrd", urdf_path=urdf_path, joint_names=["shoulder"])
         for frame, result in steps:
@@ -312,12 +319,14 @@ def test_the_logged_parts_write_the_same_recording(
         sink.close()
     whole, parts = logged_values(tmp_path / "whole.rrd"), logged_values(tmp_path / "parts.rrd")
     assert "/world/aux/points/left" in whole and "/world/aux/left/grid/truth/rock_ids" in whole
+    assert "/world/poses/clusters/pcl" in whole
     assert parts == whole
     frame, result = steps[0]
     small_frame, small_result = logged_parts(frame, result)
     assert small_result.cloud_aux.size == 0 and small_frame.truth.cameras[0].depth_ideal_m.size == 0
     assert small_frame.truth.cameras[0].rock_ids.shape == small_result.cameras[0].filled_m.shape == (100, 160)
     assert len(small_result.cameras[0].points_aux) <= MAX_POINTS_PER_CAMERA
+    assert small_result.generated_poses["pcl"].clusters.normals_base.size == 0
 
 
 def test_a_recording_in_parts_is_one_recording_each_part_complete_in_itself(tmp_path: Path, urdf_path: Path) -> None:
