@@ -285,13 +285,23 @@ def infer_masks(frame: Frame, model: InstanceModel, params: ImageSegmentationPar
 @checked
 def erode_labels(labels: Int[np.ndarray, "H W"], radius_px: int) -> Int32[np.ndarray, "H W"]:
     """The label map with each instance eroded by `radius_px` (a square window) from the background and from
-    the other instances."""
+    the other instances. Eroded over the instances' bounding box grown by the radius only (the ROI's masks cover a
+    fraction of the image): every window that can change a label lies inside it, so the labels are those of the
+    whole image's erosion."""
+    labels = np.asarray(labels)
     if radius_px <= 0:
-        return np.asarray(labels, np.int32)
-    lab = np.asarray(labels).astype(np.uint16)
+        return labels.astype(np.int32)
+    out = np.zeros(labels.shape, np.int32)
+    rows, cols = np.flatnonzero(labels.any(axis=1)), np.flatnonzero(labels.any(axis=0))
+    if not len(rows):
+        return out
+    r0, r1 = max(int(rows[0]) - radius_px, 0), int(rows[-1]) + radius_px + 1
+    c0, c1 = max(int(cols[0]) - radius_px, 0), int(cols[-1]) + radius_px + 1
+    lab = labels[r0:r1, c0:c1].astype(np.uint16)
     kernel = np.ones((2 * radius_px + 1, 2 * radius_px + 1), np.uint8)
     low, high = cv2.erode(lab, kernel), cv2.dilate(lab, kernel)
-    return np.where((low == high), lab, 0).astype(np.int32)
+    out[r0:r1, c0:c1] = np.where(low == high, lab, 0)
+    return out
 
 
 @dataclass(frozen=True, eq=False)

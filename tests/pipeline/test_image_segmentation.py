@@ -6,6 +6,7 @@ import dataclasses
 import types
 import warnings
 
+import cv2
 import numpy as np
 import onnxruntime
 import pytest
@@ -129,6 +130,20 @@ def test_erode_labels_separates_touching_instances() -> None:
     assert (eroded == 1).sum() == 4 * 3 and (eroded == 2).sum() == 4 * 3
     assert not eroded[:, 5].any() and not eroded[:, 6].any()
     assert (erode_labels(labels, 0) == labels).all()
+
+
+@pytest.mark.parametrize("radius_px", [1, 3])
+def test_erode_labels_within_the_instances_box_is_the_whole_image_erosion(radius_px: int) -> None:
+    rng = np.random.default_rng(radius_px)
+    kernel = np.ones((2 * radius_px + 1, 2 * radius_px + 1), np.uint8)
+    for rows, cols in ((slice(5, 19), slice(8, 30)), (slice(0, 12), slice(20, 40)), (slice(0, 24), slice(0, 40))):
+        labels = np.zeros((24, 40), np.int32)  # instances inside, on an edge, and over the whole image
+        blocks = rng.integers(0, 6, (8, 14)).repeat(4, axis=0).repeat(4, axis=1)  # touching 4x4 instances, holes
+        labels[rows, cols] = blocks[: rows.stop - rows.start, : cols.stop - cols.start]
+        lab = labels.astype(np.uint16)
+        whole = np.where(cv2.erode(lab, kernel) == cv2.dilate(lab, kernel), lab, 0)
+        np.testing.assert_array_equal(erode_labels(labels, radius_px), whole)
+    assert not erode_labels(np.zeros((4, 5), np.int32), radius_px).any()
 
 
 def test_labelled_cloud_unprojection_convention() -> None:
