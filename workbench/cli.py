@@ -49,6 +49,7 @@ def run(
     rrd: Path | None = None,
     rrd_part_frames: int = 0,
     record: bool = True,
+    record_bulk_max_hz: float = 0.0,
     serve: bool = False,
     live_view_max_hz: float = 10.0,
     params: Path | None = None,
@@ -73,6 +74,9 @@ def run(
             grows with what one stream has written. Not with --serve.
         record: log to Rerun (the recording, or the served viewer); --no-record runs without the Rerun sink, e.g.
             publishing to ROS 2 only (--out ros2), or to measure what the sink costs the loop. Not with --serve.
+        record_bulk_max_hz: record each camera's images, stage-2 maps and the clouds at most this many frames a
+            second (by the frames' stamps), the poses, rocks, image branch, joints, timings and warnings every frame;
+            0: everything every frame. The bulk is most of what a frame costs the Rerun sink's CPU and the disk.
         serve: also serve the Rerun web viewer on 127.0.0.1 and keep serving after the run until Ctrl-C.
         live_view_max_hz: with --serve, send the served viewer at most this many frames a second (the recording
             keeps every frame), the paper's output rate by default; 0: every frame its sink can take. Each frame
@@ -104,9 +108,11 @@ def run(
         raise SystemExit("run: --serve serves the Rerun viewer: not with --no-record")
     if not live_view_max_hz >= 0:
         raise SystemExit(f"run: --live-view-max-hz {live_view_max_hz}: expected 0 (no bound) or more")
+    if not record_bulk_max_hz >= 0:
+        raise SystemExit(f"run: --record-bulk-max-hz {record_bulk_max_hz}: expected 0 (no bound) or more")
     return run_live(
         source, pipeline, rrd, resolve_rig(rig), calibration, cameras, params, serve, gui_port, out_bag,
-        image_branch, overlap, out, rrd_part_frames, record, live_view_max_hz,
+        image_branch, overlap, out, rrd_part_frames, record, live_view_max_hz, record_bulk_max_hz,
     )  # fmt: skip
 
 

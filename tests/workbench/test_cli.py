@@ -75,6 +75,14 @@ def test_run_replays_a_recording_that_record_wrote(
     recorded = [frame.q[0] for frame in SimSource("rocks-1", 3, 0)]  # the frames `record` rendered
     np.testing.assert_allclose([q[2] for q in swing], np.sin(np.array(recorded) / 2), atol=1e-7)
 
+    # The same frames (stamped 0.1 s apart) with the recording's bulk at 5 Hz: the images of every other one.
+    rrd = tmp_path / "bulk.rrd"
+    assert run_cli(["run", "--replay", str(recording), "--rrd", str(rrd), "--record-bulk-max-hz", "5"]) == 0
+    assert f"recording: {rrd} (images, maps and clouds at most 5 Hz)" in capsys.readouterr().out
+    values = logged_values(rrd)
+    assert len(values["/world/aux/left/image/rgb"]) == len(values["/world/aux/stacks/scene"]) == 2
+    assert len(values["/world/poses/ranked"]) == len(values["/world/aux/rocks"]) == 3
+
 
 def test_cli_bad_bags_exit_1_with_the_message_and_no_traceback(tmp_path, bag_format, capsys, bags, run_cli):
     events = bags.synthetic(bag_format, 2)
@@ -130,3 +138,8 @@ def test_ctrl_c_in_a_command_without_its_own_handler_ends_without_a_traceback(mo
 def test_a_negative_live_view_rate_is_refused_before_anything_starts() -> None:
     with pytest.raises(SystemExit, match=r"--live-view-max-hz -1\.0: expected 0"):
         main(["run", "--serve", "--live-view-max-hz", "-1"])
+
+
+def test_a_negative_recording_bulk_rate_is_refused_before_anything_starts() -> None:
+    with pytest.raises(SystemExit, match=r"--record-bulk-max-hz -2\.0: expected 0"):
+        main(["run", "--record-bulk-max-hz", "-2"])

@@ -47,6 +47,7 @@ def run_live(
     rrd_part_frames: int = 0,
     record: bool = True,
     live_view_max_hz: float = 10.0,
+    record_bulk_max_hz: float = 0.0,
 ) -> int:
     """Run the live loop (see `workbench run --help` for the arguments); 0 when at least one frame went through.
     Without `record` no Rerun sink is started (`serve` needs one)."""
@@ -131,7 +132,8 @@ def run_live(
 
             frames_in = calibrated_frames(frame_source, load_camera_calibration(cameras))
 
-        feed = [SinkFeed(sink.method("log_frame"))] if sink is not None else []
+        bulk_interval_s = 1.0 / record_bulk_max_hz if record_bulk_max_hz else 0.0
+        feed = [SinkFeed(sink.method("log_frame"), bulk_interval_s)] if sink is not None else []
         observers, current_params = feed + ([live_feed] if live_feed is not None else []), (lambda: pipeline_params)
         if out_sink is not None:
             observers.append(out_sink.log_frame)
@@ -221,10 +223,11 @@ def run_live(
             app.stop()
     if not record:
         print("recording: none (--no-record)")
-    elif rrd_part_frames:
-        print(f"recording: {rrd.with_name(f'{rrd.stem}-*{rrd.suffix}')} (a part every {rrd_part_frames} frames)")
     else:
-        print(f"recording: {rrd}")
+        notes = [f"a part every {rrd_part_frames} frames"] if rrd_part_frames else []
+        notes += [f"images, maps and clouds at most {record_bulk_max_hz:g} Hz"] if record_bulk_max_hz else []
+        path = rrd.with_name(f"{rrd.stem}-*{rrd.suffix}") if rrd_part_frames else rrd
+        print(f"recording: {path}" + (f" ({'; '.join(notes)})" if notes else ""))
     return 0 if summary.frames_ok else 1
 
 

@@ -38,7 +38,7 @@ def _logged_truth(truth: CameraTruth, stride: int) -> CameraTruth:
 
 
 def logged_parts(
-    frame: Frame, result: Result, logged_mask_set: tuple[int, float] | None = None
+    frame: Frame, result: Result, logged_mask_set: tuple[int, float] | None = None, bulk: bool = True
 ) -> tuple[Frame, Result]:
     """The frame and result with only what `RerunSink.log_frame` logs, clouds already decimated and the truth masks
     already on the cloud's grid: a little over half of what a replayed 2-camera frame and its result hold
@@ -47,32 +47,15 @@ def logged_parts(
 
     `logged_mask_set`: the key (`rerun_image.mask_set_key`) of the image branch's mask set the sink has logged; a
     step that reuses that set comes without its arrays (`rerun_image.without_mask_set`), which the sink would not
-    log again. None: no set logged yet (a step without masks has nothing to strip)."""
-    truth = frame.truth
-    if truth is not None:
-        strides = {c.name: c.stride for c in result.cameras}
-        if len(truth.cameras) == len(frame.cameras):
-            pairs = zip(frame.cameras, truth.cameras, strict=True)
-            cameras = tuple(_logged_truth(t, strides.get(c.name, 1)) for c, t in pairs)
-        else:  # the sink warns and logs no truth
-            cameras = tuple(_logged_truth(t, 1) for t in truth.cameras)
-        truth = replace(truth, cameras=cameras, rocks=())
+    log again. None: no set logged yet (a step without masks has nothing to strip).
+
+    Without `bulk`, what `log_frame(..., bulk=False)` logs: no images, stage-2 maps, truth or clouds."""
     kept_sources = {ImageSegmenter.name}
     result = replace(
         result,
-        cameras=tuple(
-            replace(c, depth_m=_NO_MAP, points_aux=decimated(c.points_aux, MAX_POINTS_PER_CAMERA))
-            if c.points_aux.ndim == 2
-            else replace(c, depth_m=_NO_MAP)
-            for c in result.cameras
-        ),
         T_base_links={},
         cloud_aux=_NO_POINTS,
         cloud_camera=np.zeros(0, np.int16),
-        cloud_workspace_aux=decimated(result.cloud_workspace_aux, MAX_POINTS_PER_STACK),
-        cloud_scene_aux=decimated(result.cloud_scene_aux, MAX_POINTS_PER_STACK),
-        cloud_box_aux=decimated(result.cloud_box_aux, MAX_POINTS_PER_STACK),
-        cloud_box_robot_free_aux=decimated(result.cloud_box_robot_free_aux, MAX_POINTS_PER_STACK),
         rock_clouds={k: v for k, v in result.rock_clouds.items() if k in kept_sources},
         # The sink logs the clusters' points and labels, not their normals.
         generated_poses={
@@ -85,7 +68,59 @@ def logged_parts(
             if k in kept_sources
         },
     )
-    return replace(frame, truth=truth), result
+    return (_bulk_frame(frame, result), _bulk_result(result)) if bulk else _without_bulk(frame, result)
+
+
+def _bulk_frame(frame: Frame, result: Result) -> Frame:
+    """The frame with its truth masks on the cloud's grid and no truth depth maps or rocks."""
+    truth = frame.truth
+    if truth is None:
+        return frame
+    strides = {c.name: c.stride for c in result.cameras}
+    if len(truth.cameras) == len(frame.cameras):
+        pairs = zip(frame.cameras, truth.cameras, strict=True)
+        cameras = tuple(_logged_truth(t, strides.get(c.name, 1)) for c, t in pairs)
+    else:  # the sink warns and logs no truth
+        cameras = tuple(_logged_truth(t, 1) for t in truth.cameras)
+    return replace(frame, truth=replace(truth, cameras=cameras, rocks=()))
+
+
+def _bulk_result(result: Result) -> Result:
+    """The result's clouds decimated as the sink logs them, and no filtered depth (the sink logs the frame's)."""
+    return replace(
+        result,
+        cameras=tuple(
+            replace(c, depth_m=_NO_MAP, points_aux=decimated(c.points_aux, MAX_POINTS_PER_CAMERA))
+            if c.points_aux.ndim == 2
+            else replace(c, depth_m=_NO_MAP)
+            for c in result.cameras
+        ),
+        cloud_workspace_aux=decimated(result.cloud_workspace_aux, MAX_POINTS_PER_STACK),
+        cloud_scene_aux=decimated(result.cloud_scene_aux, MAX_POINTS_PER_STACK),
+        cloud_box_aux=decimated(result.cloud_box_aux, MAX_POINTS_PER_STACK),
+        cloud_box_robot_free_aux=decimated(result.cloud_box_robot_free_aux, MAX_POINTS_PER_STACK),
+    )
+
+
+def _without_bulk(frame: Frame, result: Result) -> tuple[Frame, Result]:
+    """The frame and result with empty images, maps and clouds, and no truth."""
+    no_image, no_mask = np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0), bool)
+    frame = replace(frame, cameras=tuple(replace(c, rgb=no_image, depth_m=_NO_MAP) for c in frame.cameras), truth=None)
+    no_maps = dict(depth_m=_NO_MAP, depth_self_filtered_m=_NO_MAP, background_m=_NO_MAP, filled_m=_NO_MAP)
+    cameras = tuple(
+        replace(c, **no_maps, robot_mask=no_mask, dynamic=np.zeros((0, 0), np.int32), points_aux=_NO_POINTS)
+        for c in result.cameras
+    )
+    return frame, replace(
+        result,
+        cameras=cameras,
+        cloud_workspace_aux=_NO_POINTS,
+        cloud_scene_aux=_NO_POINTS,
+        cloud_box_aux=_NO_POINTS,
+        cloud_box_robot_free_aux=_NO_POINTS,
+        cloud_rocks_aux=_NO_POINTS,
+        rock_labels=np.zeros(0, np.int64),
+    )
 
 
 def _reuses(details: object, logged_mask_set: tuple[int, float] | None) -> bool:
@@ -93,18 +128,32 @@ def _reuses(details: object, logged_mask_set: tuple[int, float] | None) -> bool:
 
 
 class SinkFeed:
-    """An observer of the live loop that hands each step's `logged_parts` to `log_frame` (a sink's, e.g. through
-    `ObserverProcess.method`), each mask set of the image branch with its arrays until one call has taken it: the
-    steps that reuse a set while the model runs asynchronously then send less (not the two cameras' full-image masks,
-    model inputs and labelled clouds, which the sink would skip; docs/experiments/performance.md). A call that raises
-    leaves the set to be sent whole again."""
+    """An observer of the live loop that hands each step's `logged_parts` to `log_frame(frame, result, bulk)` (a
+    sink's, e.g. through `ObserverProcess.method`), each mask set of the image branch with its arrays until one call
+    has taken it: the steps that reuse a set while the model runs asynchronously then send less (not the two cameras'
+    full-image masks, model inputs and labelled clouds, which the sink would skip; docs/experiments/performance.md).
+    A call that raises leaves the set, and the bulk, to be sent again.
 
-    def __init__(self, log_frame: Callable[[Frame, Result], object]) -> None:
+    `bulk_min_interval_s` > 0 sends a step's images, maps and clouds only with the first step and then with each one
+    stamped that long or more after the last that had them (or stamped before it: a replay begun again); the others
+    go with `bulk` False. They are most of what a recording's frame costs to send, log and store."""
+
+    def __init__(self, log_frame: Callable[..., object], bulk_min_interval_s: float = 0.0) -> None:
+        if not bulk_min_interval_s >= 0:
+            raise ValueError(f"SinkFeed: bulk_min_interval_s must be >= 0, got {bulk_min_interval_s}")
         self._log_frame = log_frame
+        self._bulk_min_interval_s = bulk_min_interval_s
         self._logged: tuple[int, float] | None = None  # mask_set_key of the last set a call took
+        self._bulk_stamp: float | None = None  # the stamp of the last step a call took with its bulk
 
     def __call__(self, frame: Frame, result: Result) -> None:
-        self._log_frame(*logged_parts(frame, result, self._logged))
+        last = self._bulk_stamp
+        # The tolerance keeps a 10 Hz source's steps at a 5 Hz bound every other one despite the stamps' rounding.
+        bulk = last is None or frame.stamp < last or frame.stamp - last >= self._bulk_min_interval_s - 1e-6
+        # `bulk` goes positionally: an `ObserverProcess.method` takes no keywords.
+        self._log_frame(*logged_parts(frame, result, self._logged, bulk), bulk)
+        if bulk:
+            self._bulk_stamp = frame.stamp
         details = result.segmentation_details.get(ImageSegmenter.name)
         if isinstance(details, ImageSegmentationDetails):
             self._logged = rerun_image.mask_set_key(details)

@@ -251,8 +251,12 @@ class RerunSink:
         self._rec.log("world/robot/root", root_tf, static=True)
         return joints
 
-    def log_frame(self, frame: Frame, result: Result) -> None:
-        """Log one step. Data problems are logged as warnings at `log`; only programming errors raise."""
+    def log_frame(self, frame: Frame, result: Result, bulk: bool = True) -> None:
+        """Log one step. Data problems are logged as warnings at `log`; only programming errors raise.
+
+        Without `bulk`, the step's images, stage-2 maps, truth masks and clouds are left out (the viewer goes on
+        showing the last ones logged): its transforms, rocks' boxes, poses, image branch, joints, timings and
+        warnings are logged as always (`SinkFeed.bulk_min_interval_s`)."""
         if self._part_frames and self._frames_in_part == self._part_frames:
             self._next_part()
         self._frames_in_part += 1
@@ -274,12 +278,13 @@ class RerunSink:
                 self._warn(f"frame {frame.index}: {len(frame.truth.cameras)} camera truths for {len(frame.cameras)}")
         captures = {cam.name: (cam, truth) for cam, truth in zip(frame.cameras, truths, strict=True)}
         for cam in frame.cameras:
-            self._log_camera(cam)
-
-        for cam_result in result.cameras:
-            self._log_grid(cam_result, *captures.get(cam_result.name, (None, None)))
-            self._log_points(frame.index, cam_result.name, cam_result.points_aux)
-        self._log_stacks(result)
+            self._log_camera(cam, bulk)
+        self._log_rocks(result)
+        if bulk:
+            for cam_result in result.cameras:
+                self._log_grid(cam_result, *captures.get(cam_result.name, (None, None)))
+                self._log_points(frame.index, cam_result.name, cam_result.points_aux)
+            self._log_stacks(result)
         log_poses(rec, result, self._t_max, self._pose_series)
         self._image_branch.log(rec, result)
         for warning in result.warnings:
@@ -302,12 +307,14 @@ class RerunSink:
                 self._series.add(stage)
             rec.log(f"timings/{stage}", rr.Scalars(seconds * 1e3))
 
-    def _log_camera(self, cam: CameraFrame) -> None:
+    def _log_camera(self, cam: CameraFrame, bulk: bool) -> None:
         rec, base = self._rec, f"world/aux/{cam.name}"
         last_T = self._last_T_aux_cam.get(cam.name)
         if last_T is None or not np.array_equal(last_T, cam.T_aux_cam):
             rec.log(base, _transform(cam.T_aux_cam))
             self._last_T_aux_cam[cam.name] = cam.T_aux_cam.copy()
+        if not bulk:
+            return
         h, w = cam.shape
         last_pinhole = self._last_pinhole.get(cam.name)
         if last_pinhole is None or last_pinhole[1] != (h, w) or not np.array_equal(last_pinhole[0], cam.K):
@@ -367,7 +374,7 @@ class RerunSink:
         rec.log(f"{base}/truth/rock_ids", rock_ids_image(truth.rock_ids[::truth_step, ::truth_step]))
 
     def _log_stacks(self, result: Result) -> None:
-        """Each filter's output cloud, the rocks coloured by id, and the rocks' oriented boxes with their volumes."""
+        """Each filter's output cloud, and the rocks' points coloured by id."""
         rec = self._rec
         clouds = {
             "workspace": result.cloud_workspace_aux,
@@ -378,16 +385,19 @@ class RerunSink:
         for name, points in clouds.items():
             points = decimated(points, MAX_POINTS_PER_STACK)
             rec.log(f"world/aux/stacks/{name}", rr.Points3D(points, colors=STACK_COLOURS[name], radii=0.004))
-        if not self._rocks_context:
-            rec.log("world/aux/stacks/rocks", rr.AnnotationContext(rock_annotations()), static=True)
-            rec.log("world/aux/rocks", rr.AnnotationContext(rock_annotations()), static=True)
-            self._rocks_context = True
         rec.log(
             "world/aux/stacks/rocks",
             rr.Points3D(result.cloud_rocks_aux, class_ids=np.asarray(result.rock_labels, np.uint16), radii=0.005),
         )
+
+    def _log_rocks(self, result: Result) -> None:
+        """The segmented rocks' oriented boxes, labelled with their volumes."""
+        if not self._rocks_context:
+            self._rec.log("world/aux/stacks/rocks", rr.AnnotationContext(rock_annotations()), static=True)
+            self._rec.log("world/aux/rocks", rr.AnnotationContext(rock_annotations()), static=True)
+            self._rocks_context = True
         rocks = result.rocks
-        rec.log(
+        self._rec.log(
             "world/aux/rocks",
             rock_boxes(
                 [r.rock_id for r in rocks],

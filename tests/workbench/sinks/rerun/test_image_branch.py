@@ -184,7 +184,7 @@ def test_the_sink_feed_sends_each_mask_set_once_and_logs_what_the_whole_results_
 ) -> None:
     steps = _reused_then_new()
     taken: list[Result] = []
-    feed = SinkFeed(lambda frame, result: taken.append(result))
+    feed = SinkFeed(lambda frame, result, bulk: taken.append(result))
     for step in steps:
         feed(*step)
     sent = [r.segmentation_details["img"] for r in taken]
@@ -205,7 +205,7 @@ def test_the_sink_feed_sends_a_set_whole_again_after_a_failed_call() -> None:
     steps = _reused_then_new()
     taken: list[Result] = []
 
-    def fails_first(frame: Frame, result: Result) -> None:
+    def fails_first(frame: Frame, result: Result, bulk: bool) -> None:
         taken.append(result)
         if len(taken) == 1:
             raise RuntimeError("the sink is gone")

@@ -21,7 +21,7 @@ from pipeline.breaking_poses import GeneratedPoses, NormalClusters
 from pipeline.frames import CameraFrame, CameraResult, CameraTruth, Frame, FrameTruth, Result
 from pipeline.geometry import intrinsics_from_fov, make_T, rot_x
 from pipeline.rock_segmentation import RockSegment
-from workbench.sinks.rerun.payload import MAX_POINTS_PER_CAMERA, logged_parts
+from workbench.sinks.rerun.payload import MAX_POINTS_PER_CAMERA, SinkFeed, logged_parts
 from workbench.sinks.rerun.sink import RerunSink
 
 CAMERAS = ("left", "right")
@@ -327,6 +327,57 @@ def test_the_logged_parts_write_the_same_recording(
     assert small_frame.truth.cameras[0].rock_ids.shape == small_result.cameras[0].filled_m.shape == (100, 160)
     assert len(small_result.cameras[0].points_aux) <= MAX_POINTS_PER_CAMERA
     assert small_result.generated_poses["pcl"].clusters.normals_base.size == 0
+
+
+def _is_bulk(entity: str) -> bool:
+    return any(part in entity for part in ("/image/rgb", "/grid/", "/points/", "/stacks/"))
+
+
+def test_a_bulk_interval_records_the_bulk_at_its_rate_and_the_rest_every_frame(
+    tmp_path: Path, urdf_path: Path, logged_values: Callable[..., dict[str, list]]
+) -> None:
+    """Steps 0.1 s apart, the bulk every 0.2 s: the images, maps and clouds of steps 0, 2 and 4 (and of 5, stamped
+    before 4: a replay begun again) as a whole recording logs them; everything else of every step."""
+    steps = [make_step(i) for i in range(5)] + [make_step(1)]
+    steps[-1] = (replace(steps[-1][0], index=5), replace(steps[-1][1], frame_index=5))
+    for name, observe_of in (
+        ("whole", lambda sink: sink.log_frame),
+        ("fed", lambda sink: SinkFeed(sink.log_frame, 0.2)),
+    ):
+        sink = RerunSink("test_bulk", tmp_path / f"{name}.rrd", urdf_path=urdf_path, joint_names=["shoulder"])
+        observe = observe_of(sink)
+        for frame, result in steps:
+            observe(frame, result)
+        sink.close()
+    whole, fed = logged_values(tmp_path / "whole.rrd"), logged_values(tmp_path / "fed.rrd")
+    assert whole.keys() == fed.keys()
+    bulk = sorted(e for e in whole if _is_bulk(e))
+    assert {"/world/aux/left/image/rgb", "/world/aux/left/grid/filled", "/world/aux/points/right"} <= set(bulk)
+    assert {"/world/aux/left/grid/truth/rock_ids", "/world/aux/stacks/rocks", "/world/aux/stacks/scene"} <= set(bulk)
+    for entity in bulk:
+        assert fed[entity] == [whole[entity][i] for i in (0, 2, 4, 5)], entity
+    for entity in whole.keys() - set(bulk):
+        assert fed[entity] == whole[entity], entity
+    assert len(fed["/world/aux/rocks"]) == len(fed["/timings/total"]) == len(fed["/world/robot/joints/shoulder"]) == 6
+
+
+def test_a_bulk_step_whose_call_failed_sends_its_bulk_with_the_next() -> None:
+    calls: list[bool] = []
+
+    def fails_first(frame: Frame, result: Result, bulk: bool) -> None:
+        calls.append(bulk)
+        if len(calls) == 1:
+            raise RuntimeError("the sink is gone")
+        assert bulk == (result.cameras[0].filled_m.size > 0) == (frame.cameras[0].rgb.size > 0)
+
+    feed = SinkFeed(fails_first, 1.0)
+    with pytest.raises(RuntimeError, match="gone"):
+        feed(*make_step(0))
+    for i in range(1, 4):
+        feed(*make_step(i))
+    assert calls == [True, True, False, False]
+    with pytest.raises(ValueError, match="bulk_min_interval_s"):
+        SinkFeed(fails_first, -1.0)
 
 
 def test_a_recording_in_parts_is_one_recording_each_part_complete_in_itself(tmp_path: Path, urdf_path: Path) -> None:
