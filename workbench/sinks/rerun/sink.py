@@ -391,7 +391,8 @@ class RerunSink:
         )
 
     def _log_rocks(self, result: Result) -> None:
-        """The segmented rocks' oriented boxes, labelled with their volumes."""
+        """The segmented rocks' oriented boxes, labelled with their volumes (and, once, the rocks' annotation context,
+        which their points in the stacks share)."""
         if not self._rocks_context:
             self._rec.log("world/aux/stacks/rocks", rr.AnnotationContext(rock_annotations()), static=True)
             self._rec.log("world/aux/rocks", rr.AnnotationContext(rock_annotations()), static=True)
