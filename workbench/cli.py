@@ -76,7 +76,8 @@ def run(
             publishing to ROS 2 only (--out ros2), or to measure what the sink costs the loop. Not with --serve.
         record_bulk_max_hz: record each camera's images, stage-2 maps and the clouds at most this many frames a
             second (by the frames' stamps), the poses, rocks, image branch, joints, timings and warnings every frame;
-            0: everything every frame. The bulk is most of what a frame costs the Rerun sink's CPU and the disk.
+            0: everything every frame. The bulk is most of what a frame costs the Rerun sink's CPU and the disk. In
+            a recording in parts, a part's images begin at its first frame with the bulk.
         serve: also serve the Rerun web viewer on 127.0.0.1 and keep serving after the run until Ctrl-C.
         live_view_max_hz: with --serve, send the served viewer at most this many frames a second (the recording
             keeps every frame), the paper's output rate by default; 0: every frame its sink can take. Each frame
