@@ -6,6 +6,7 @@ paper's values), and the shared source arguments (`SourceArgs`) keep their short
 from __future__ import annotations
 
 import functools
+import inspect
 import logging
 import sys
 from pathlib import Path
@@ -308,6 +309,40 @@ GROUPS = {
 }
 
 
+def joined_arg_lines(doc: str) -> str:
+    """A Google-style docstring with each `Args:` entry's wrapped lines joined into one line. tyro 1.0 shows a
+    function argument's description with its line breaks, mid-sentence in --help (a dataclass field's it joins)."""
+    out: list[str] = []
+    args_indent: int | None = None  # the `Args:` line's, while inside that section
+    entry_indent: int | None = None  # its entries' first lines'
+    for line in doc.splitlines():
+        text, indent = line.strip(), len(line) - len(line.lstrip())
+        if args_indent is not None and text and indent <= args_indent:
+            args_indent = None  # the next section
+        if args_indent is None:
+            out.append(line)
+            if text == "Args:":
+                args_indent, entry_indent = indent, None
+            continue
+        if text and entry_indent is None:
+            entry_indent = indent
+        if text and entry_indent is not None and indent > entry_indent and out[-1].strip():
+            out[-1] = f"{out[-1]} {text}"
+        else:
+            out.append(line)
+    return "\n".join(out)
+
+
+def _join_arg_lines(commands: list) -> None:
+    """Each command's docstring through `joined_arg_lines`, in place, once: tyro reads them when --help is asked."""
+    for command in commands:
+        if command.__doc__:
+            command.__doc__ = joined_arg_lines(inspect.cleandoc(command.__doc__))
+
+
+_join_arg_lines([*COMMANDS.values(), *(f for commands in GROUPS.values() for f in commands.values())])
+
+
 def use_compilation_cache(path: Path = JAX_CACHE_DIR) -> None:
     """Keep JAX's compiled kernels on disk: a run's first frame compiles the pipeline's kernels (the IK, the FK,
     the self-filters, the background model), and a later run loads them instead."""
@@ -329,8 +364,6 @@ def params_file_argument(argv: list[str]) -> Path | None:
 
 def takes_pipeline_parameters(command: object) -> bool:
     """Whether a command takes the pipeline's parameters (a `pipeline` argument, over its `--params` file)."""
-    import inspect
-
     return callable(command) and "pipeline" in inspect.signature(command).parameters
 
 

@@ -3,14 +3,16 @@ file and what is wrong, exit code 1; a recording and the sample bag play through
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from pathlib import Path
 
+import docstring_parser
 import numpy as np
 import pytest
 import yaml
 
-from workbench.cli import main
+from workbench.cli import COMMANDS, GROUPS, joined_arg_lines, main
 from workbench.sim.source import default_rig
 from workbench.sinks.bag import read_output_bag
 from workbench.sources import SourceArgs
@@ -143,3 +145,13 @@ def test_a_negative_live_view_rate_is_refused_before_anything_starts() -> None:
 def test_a_negative_recording_bulk_rate_is_refused_before_anything_starts() -> None:
     with pytest.raises(SystemExit, match=r"--record-bulk-max-hz -2\.0: expected 0"):
         main(["run", "--record-bulk-max-hz", "-2"])
+
+
+def test_an_arguments_wrapped_lines_are_joined_for_the_help() -> None:
+    """Continuation lines join their entry; a paragraph break in an entry and the other sections stay as written."""
+    tail = "    b: four\n\n        five.\n\nReturns:\n    six\n    seven"
+    doc = "Do a thing.\n\nArgs:\n    a: one two\n        three.\n" + tail
+    assert joined_arg_lines(doc) == "Do a thing.\n\nArgs:\n    a: one two three.\n" + tail
+    for command in [*COMMANDS.values(), *(f for commands in GROUPS.values() for f in commands.values())]:
+        for param in docstring_parser.parse(inspect.getdoc(command) or "").params:
+            assert "\n" not in (param.description or ""), (command.__name__, param.arg_name)
