@@ -61,7 +61,8 @@ def test_run_replays_a_recording_that_record_wrote(
     tmp_path: Path, capsys, run_cli: Callable[[list[str]], int], logged_values: Callable[..., dict[str, list]]
 ) -> None:
     """`workbench record` 3 frames, then `workbench run --replay` them: the recorded frames are stepped and logged
-    in order (the swing joint logged at each one's reading), and the run's parameters are written beside its .rrd."""
+    in order (the swing joint logged at each one's reading), and the run's parameters are written beside its .rrd;
+    with `--record-bulk-max-hz`, the images and clouds of fewer frames and the poses of all."""
     from workbench.sim.source import SimSource
 
     recording = tmp_path / "rocks-1"
