@@ -70,8 +70,10 @@ def _refuse(gaps: dict[str, str]) -> None:
 
 @functools.cache
 def _on_cuda(device: Device, lib: str) -> bool:
-    if device not in get_args(Device):
-        raise ConfigError(f"device: expected 'auto', 'cpu' or 'cuda', got {device!r}")
+    choices = get_args(Device)
+    if device not in choices:
+        expected = ", ".join(map(repr, choices[:-1])) + f" or {choices[-1]!r}"
+        raise ConfigError(f"device: expected {expected}, got {device!r}")
     if device == "cpu":
         return False
     gap = _GAPS[lib]()

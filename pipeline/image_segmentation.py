@@ -290,7 +290,7 @@ def erode_labels(labels: Int[np.ndarray, "H W"], radius_px: int) -> Int32[np.nda
     whole image's erosion."""
     labels = np.asarray(labels)
     if radius_px <= 0:
-        return labels.astype(np.int32)
+        return labels.astype(np.int32, copy=False)
     out = np.zeros(labels.shape, np.int32)
     rows, cols = np.flatnonzero(labels.any(axis=1)), np.flatnonzero(labels.any(axis=0))
     if not len(rows):

@@ -14,6 +14,13 @@ from workbench.sinks.rerun import image_branch as rerun_image
 
 MAX_POINTS_PER_CAMERA = 30_000  # 360 kB of positions a cloud: a frame logs six such clouds
 MAX_POINTS_PER_STACK = 30_000
+# Each filter stack's cloud the sink logs (world/aux/stacks/<name>) -> its `Result` field.
+STACK_CLOUDS = {
+    "workspace": "cloud_workspace_aux",
+    "scene": "cloud_scene_aux",
+    "box": "cloud_box_aux",
+    "box_robot_free": "cloud_box_robot_free_aux",
+}
 
 
 def decimated(points: np.ndarray, max_points: int) -> np.ndarray:
@@ -95,10 +102,7 @@ def _bulk_result(result: Result) -> Result:
             else replace(c, depth_m=_NO_MAP)
             for c in result.cameras
         ),
-        cloud_workspace_aux=decimated(result.cloud_workspace_aux, MAX_POINTS_PER_STACK),
-        cloud_scene_aux=decimated(result.cloud_scene_aux, MAX_POINTS_PER_STACK),
-        cloud_box_aux=decimated(result.cloud_box_aux, MAX_POINTS_PER_STACK),
-        cloud_box_robot_free_aux=decimated(result.cloud_box_robot_free_aux, MAX_POINTS_PER_STACK),
+        **{f: decimated(getattr(result, f), MAX_POINTS_PER_STACK) for f in STACK_CLOUDS.values()},
     )
 
 
@@ -114,10 +118,7 @@ def _without_bulk(frame: Frame, result: Result) -> tuple[Frame, Result]:
     return frame, replace(
         result,
         cameras=cameras,
-        cloud_workspace_aux=_NO_POINTS,
-        cloud_scene_aux=_NO_POINTS,
-        cloud_box_aux=_NO_POINTS,
-        cloud_box_robot_free_aux=_NO_POINTS,
+        **dict.fromkeys(STACK_CLOUDS.values(), _NO_POINTS),
         cloud_rocks_aux=_NO_POINTS,
         rock_labels=np.zeros(0, np.int64),
     )

@@ -57,7 +57,7 @@ from workbench.sinks.rerun.images import (
     rock_ids_image,
     segmentation_image,
 )
-from workbench.sinks.rerun.payload import MAX_POINTS_PER_CAMERA, MAX_POINTS_PER_STACK, decimated
+from workbench.sinks.rerun.payload import MAX_POINTS_PER_CAMERA, MAX_POINTS_PER_STACK, STACK_CLOUDS, decimated
 from workbench.sinks.rerun.poses import log_poses
 from workbench.sinks.rerun.viewer import WebViewer, free_port
 
@@ -278,9 +278,11 @@ class RerunSink:
                 self._warn(f"frame {frame.index}: {len(frame.truth.cameras)} camera truths for {len(frame.cameras)}")
         captures = {cam.name: (cam, truth) for cam, truth in zip(frame.cameras, truths, strict=True)}
         for cam in frame.cameras:
-            self._log_camera(cam, bulk)
+            self._log_extrinsics(cam)
         self._log_rocks(result)
         if bulk:
+            for cam in frame.cameras:
+                self._log_camera(cam)
             for cam_result in result.cameras:
                 self._log_grid(cam_result, *captures.get(cam_result.name, (None, None)))
                 self._log_points(frame.index, cam_result.name, cam_result.points_aux)
@@ -307,14 +309,16 @@ class RerunSink:
                 self._series.add(stage)
             rec.log(f"timings/{stage}", rr.Scalars(seconds * 1e3))
 
-    def _log_camera(self, cam: CameraFrame, bulk: bool) -> None:
-        rec, base = self._rec, f"world/aux/{cam.name}"
+    def _log_extrinsics(self, cam: CameraFrame) -> None:
+        """The camera's pose in the aux frame, on the frames where it changes."""
         last_T = self._last_T_aux_cam.get(cam.name)
         if last_T is None or not np.array_equal(last_T, cam.T_aux_cam):
-            rec.log(base, _transform(cam.T_aux_cam))
+            self._rec.log(f"world/aux/{cam.name}", _transform(cam.T_aux_cam))
             self._last_T_aux_cam[cam.name] = cam.T_aux_cam.copy()
-        if not bulk:
-            return
+
+    def _log_camera(self, cam: CameraFrame) -> None:
+        """The camera's pinhole, on the frames where it changes, and its RGB as a JPEG."""
+        rec, base = self._rec, f"world/aux/{cam.name}"
         h, w = cam.shape
         last_pinhole = self._last_pinhole.get(cam.name)
         if last_pinhole is None or last_pinhole[1] != (h, w) or not np.array_equal(last_pinhole[0], cam.K):
@@ -376,14 +380,8 @@ class RerunSink:
     def _log_stacks(self, result: Result) -> None:
         """Each filter's output cloud, and the rocks' points coloured by id."""
         rec = self._rec
-        clouds = {
-            "workspace": result.cloud_workspace_aux,
-            "scene": result.cloud_scene_aux,
-            "box": result.cloud_box_aux,
-            "box_robot_free": result.cloud_box_robot_free_aux,
-        }
-        for name, points in clouds.items():
-            points = decimated(points, MAX_POINTS_PER_STACK)
+        for name, field in STACK_CLOUDS.items():
+            points = decimated(getattr(result, field), MAX_POINTS_PER_STACK)
             rec.log(f"world/aux/stacks/{name}", rr.Points3D(points, colors=STACK_COLOURS[name], radii=0.004))
         rec.log(
             "world/aux/stacks/rocks",
