@@ -5,10 +5,16 @@ paper's values), and the shared source arguments (`SourceArgs`) keep their short
 
 from __future__ import annotations
 
+import ast
+import dataclasses
 import functools
 import inspect
+import itertools
 import logging
+import re
 import sys
+import types
+import typing
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -340,7 +346,66 @@ def _join_arg_lines(commands: list) -> None:
             command.__doc__ = joined_arg_lines(inspect.cleandoc(command.__doc__))
 
 
-_join_arg_lines([*COMMANDS.values(), *(f for commands in GROUPS.values() for f in commands.values())])
+def joined_lines(text: str) -> str:
+    """`text` with each paragraph's lines joined into one line, paragraphs (blank-line separated) kept apart."""
+    return "\n\n".join(" ".join(line.strip() for line in p.splitlines()) for p in re.split(r"\n\s*\n", text.strip()))
+
+
+def _dataclasses_in(hint: object, found: dict[type, None]) -> None:
+    """Every dataclass `hint` names, through `Annotated`, unions and containers, and their fields' types, into
+    `found` (insertion-ordered, each once)."""
+    if dataclasses.is_dataclass(hint) and isinstance(hint, type):
+        if hint in found:
+            return
+        found[hint] = None
+        for field_hint in typing.get_type_hints(hint, include_extras=True).values():
+            _dataclasses_in(field_hint, found)
+    for arg in typing.get_args(hint):
+        _dataclasses_in(arg, found)
+
+
+def _string_statement(node: ast.stmt) -> str | None:
+    """The text of a bare string statement (a docstring), None for any other statement."""
+    if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant) and isinstance(node.value.value, str):
+        return inspect.cleandoc(node.value.value)
+    return None
+
+
+@functools.cache
+def _attribute_docstrings(module: str) -> dict[str, dict[str, str]]:
+    """Per class of a module, by name, the docstring under each of its annotated attributes; the module's source
+    is parsed once (docstring_parser parses it again for every class, which would cost each start ~0.5 s)."""
+    docs: dict[str, dict[str, str]] = {}
+    for node in ast.walk(ast.parse(inspect.getsource(sys.modules[module]))):
+        if isinstance(node, ast.ClassDef):
+            docs[node.name] = {
+                field.target.id: doc
+                for field, below in itertools.pairwise(node.body)
+                if isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name)
+                if (doc := _string_statement(below)) is not None
+            }
+    return docs
+
+
+def _help_from_field_docstrings(commands: list) -> None:
+    """Each dataclass field the commands take gets its docstring, lines joined, as tyro's `help` metadata, once.
+    tyro 1.0 keeps a field docstring's indented continuation line as a line break, mid-sentence in --help."""
+    found: dict[type, None] = {}
+    for command in commands:
+        for hint in typing.get_type_hints(command, include_extras=True).values():
+            _dataclasses_in(hint, found)
+    for cls in found:
+        docs: dict[str, str] = {}  # an inherited field's docstring is its base's, as tyro reads it
+        for base in reversed([c for c in cls.__mro__ if dataclasses.is_dataclass(c)]):
+            docs |= _attribute_docstrings(base.__module__).get(base.__name__, {})
+        for field in dataclasses.fields(cls):
+            if docs.get(field.name) and "help" not in field.metadata:
+                field.metadata = types.MappingProxyType({**field.metadata, "help": joined_lines(docs[field.name])})
+
+
+_ALL_COMMANDS = [*COMMANDS.values(), *(f for commands in GROUPS.values() for f in commands.values())]
+_join_arg_lines(_ALL_COMMANDS)
+_help_from_field_docstrings(_ALL_COMMANDS)
 
 
 def use_compilation_cache(path: Path = JAX_CACHE_DIR) -> None:

@@ -4,6 +4,7 @@ file and what is wrong, exit code 1; a recording and the sample bag play through
 from __future__ import annotations
 
 import inspect
+import itertools
 from collections.abc import Callable
 from pathlib import Path
 
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 import yaml
 
-from workbench.cli import COMMANDS, GROUPS, joined_arg_lines, main
+from workbench.cli import COMMANDS, GROUPS, joined_arg_lines, joined_lines, main
 from workbench.sim.source import default_rig
 from workbench.sinks.bag import read_output_bag
 from workbench.sources import SourceArgs
@@ -156,3 +157,32 @@ def test_an_arguments_wrapped_lines_are_joined_for_the_help() -> None:
     for command in [*COMMANDS.values(), *(f for commands in GROUPS.values() for f in commands.values())]:
         for param in docstring_parser.parse(inspect.getdoc(command) or "").params:
             assert "\n" not in (param.description or ""), (command.__name__, param.arg_name)
+
+
+def _early_line_breaks(help_text: str) -> list[tuple[str, str]]:
+    """Each help line, with the word after it, that ends before its box's edge although that word would fit there:
+    a line break the help text itself carried, not one wrapping made. Boxes are drawn (a terminal) or blank."""
+    rows = [line.strip("│") for line in help_text.splitlines()]
+
+    def is_help(row: str) -> bool:  # a flag's help lines are indented below the flag
+        return bool(row.strip()) and len(row) - len(row.lstrip()) >= 6
+
+    return [
+        (row.rstrip(), below.split()[0])
+        for row, below in itertools.pairwise(rows)
+        if is_help(row) and is_help(below) and len(row.rstrip()) + 1 + len(below.split()[0]) < len(row)
+    ]
+
+
+@pytest.mark.parametrize("command", ["bench", "run"])
+def test_a_fields_wrapped_docstring_wraps_only_at_the_help_boxs_edge(
+    command: str, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A field docstring's lines are joined (a paragraph break stays), so --help breaks them only where they wrap."""
+    assert joined_lines("one two\n    three.\n\n    four\n five") == "one two three.\n\nfour five"
+    monkeypatch.setenv("COLUMNS", "120")  # one column of boxes
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    help_text = capsys.readouterr().out
+    assert sum(line.startswith(("  --", "│ --")) for line in help_text.splitlines()) > 50
+    assert _early_line_breaks(help_text) == []
