@@ -317,7 +317,8 @@ GROUPS = {
 
 def joined_arg_lines(doc: str) -> str:
     """A Google-style docstring with each `Args:` entry's wrapped lines joined into one line. tyro 1.0 shows a
-    function argument's description with its line breaks, mid-sentence in --help (a dataclass field's it joins)."""
+    function argument's description with its line breaks, mid-sentence in --help (as it does a dataclass field's,
+    which `_help_from_field_docstrings` joins)."""
     out: list[str] = []
     args_indent: int | None = None  # the `Args:` line's, while inside that section
     entry_indent: int | None = None  # its entries' first lines'
@@ -373,8 +374,8 @@ def _string_statement(node: ast.stmt) -> str | None:
 
 @functools.cache
 def _attribute_docstrings(module: str) -> dict[str, dict[str, str]]:
-    """Per class of a module, by name, the docstring under each of its annotated attributes; the module's source
-    is parsed once (docstring_parser parses it again for every class, which would cost each start ~0.5 s)."""
+    """Per class of a module, by name, the docstring under each of its annotated attributes. The module's source is
+    parsed once: docstring_parser parses it again for every class, a cost every start would pay."""
     docs: dict[str, dict[str, str]] = {}
     for node in ast.walk(ast.parse(inspect.getsource(sys.modules[module]))):
         if isinstance(node, ast.ClassDef):
