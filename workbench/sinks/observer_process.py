@@ -247,7 +247,7 @@ def _run_calls(conn: Connection, reader: _RegionReader, obj: Any, parent: _Paren
             try:
                 if parent.gone:
                     break
-                method, call_args = _receive(conn, reader)
+                method, call_args, call_kwargs = _receive(conn, reader)
             except (EOFError, OSError):
                 break
             finally:
@@ -256,7 +256,7 @@ def _run_calls(conn: Connection, reader: _RegionReader, obj: Any, parent: _Paren
                 _reply(conn, ("ok", None))
                 return False
             try:
-                answer = ("ok", getattr(obj, method)(*call_args))
+                answer = ("ok", getattr(obj, method)(*call_args, **call_kwargs))
             except Exception as e:
                 answer = ("error", _remote_error(e))
             closed = closed or (method == "close" and answer[0] == "ok")
@@ -339,16 +339,17 @@ class ObserverProcess:
         self._process.join(0.5)
         return self._process.exitcode
 
-    def call(self, method: str, *args: Any, timeout_s: float | None = None) -> Any:
-        """Run `method(*args)` on the child's object and return its value; raises ObserverProcessError when it
-        raised there, and on every call once the child has exited. With `timeout_s`, a call that has not returned by
-        then ends the child (`kill`) and raises: for a child whose work may be lost, stuck behind what it serves."""
+    def call(self, method: str, *args: Any, timeout_s: float | None = None, **kwargs: Any) -> Any:
+        """Run `method(*args, **kwargs)` on the child's object and return its value; raises ObserverProcessError when
+        it raised there, and on every call once the child has exited. With `timeout_s` (this call's own, never passed
+        on), a call that has not returned by then ends the child (`kill`) and raises: for a child whose work may be
+        lost, stuck behind what it serves."""
         overran = False
         with self._lock:
             if self._gone is not None:
                 raise ObserverProcessError(self._gone)
             try:
-                _send(self._conn, self._region, (method, args))
+                _send(self._conn, self._region, (method, args, kwargs))
                 if timeout_s is not None and not self._conn.poll(timeout_s):
                     overran = True
                 else:
@@ -384,7 +385,7 @@ class ObserverProcess:
 
     def method(self, name: str) -> Callable[..., Any]:
         """`call(name, ...)` as a function, e.g. an observer for the live loop or a GUI callback."""
-        return lambda *args: self.call(name, *args)
+        return lambda *args, **kwargs: self.call(name, *args, **kwargs)
 
     def close(self, method: str | None = "close", timeout_s: float = 60.0, call_timeout_s: float | None = None) -> None:
         """Call `method` on the child's object (when given; bounded by `call_timeout_s` as `call` bounds a call),
@@ -411,7 +412,7 @@ class ObserverProcess:
         with self._lock:
             if self._gone is None:
                 try:
-                    _send(self._conn, self._region, (None, ()))
+                    _send(self._conn, self._region, (None, (), {}))
                     self._conn.recv()
                 except (EOFError, OSError):
                     pass

@@ -30,9 +30,9 @@ class Keeper:
         self.greeting = f"pid {os.getpid()}"
         self.total = 0.0
 
-    def add(self, values: np.ndarray, scale: float) -> float:
+    def add(self, values: np.ndarray, scale: float, offset: float = 0.0) -> float:
         values *= scale  # in place: the arrays arrive writable
-        self.total += float(values.sum())
+        self.total += float(values.sum()) + offset
         return self.total
 
     def echo(self, obj: object) -> object:
@@ -111,6 +111,9 @@ def test_an_error_is_raised_for_its_call_and_the_child_goes_on(keeper) -> None:
     assert keeper.call("add", np.ones(4), 1.0) == 4.0
     send = keeper.method("add")
     assert send(np.ones(2), 1.0) == 6.0
+    assert send(np.ones(2), scale=2.0, offset=0.5) == 10.5, "keywords cross to the child"
+    with pytest.raises(ObserverProcessError, match=r"keeper.add: TypeError: .*unexpected keyword argument 'shift'"):
+        keeper.call("add", np.ones(1), 1.0, shift=1.0)
 
 
 def test_close_closes_the_object_and_waits_for_the_child(tmp_path: Path) -> None:

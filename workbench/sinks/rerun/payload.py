@@ -129,7 +129,7 @@ def _reuses(details: object, logged_mask_set: tuple[int, float] | None) -> bool:
 
 
 class SinkFeed:
-    """An observer of the live loop that hands each step's `logged_parts` to `log_frame(frame, result, bulk)` (a
+    """An observer of the live loop that hands each step's `logged_parts` to `log_frame(frame, result, bulk=...)` (a
     sink's, e.g. through `ObserverProcess.method`), each mask set of the image branch with its arrays until one call
     has taken it: the steps that reuse a set while the model runs asynchronously then send less (not the two cameras'
     full-image masks, model inputs and labelled clouds, which the sink would skip; docs/experiments/performance.md).
@@ -151,8 +151,7 @@ class SinkFeed:
         last = self._bulk_stamp
         # The tolerance keeps a 10 Hz source's steps at a 5 Hz bound every other one despite the stamps' rounding.
         bulk = last is None or frame.stamp < last or frame.stamp - last >= self._bulk_min_interval_s - 1e-6
-        # `bulk` goes positionally: an `ObserverProcess.method` takes no keywords.
-        self._log_frame(*logged_parts(frame, result, self._logged, bulk), bulk)
+        self._log_frame(*logged_parts(frame, result, self._logged, bulk), bulk=bulk)
         if bulk:
             self._bulk_stamp = frame.stamp
         details = result.segmentation_details.get(ImageSegmenter.name)
