@@ -404,9 +404,9 @@ def _help_from_field_docstrings(commands: list) -> None:
                 field.metadata = types.MappingProxyType({**field.metadata, "help": joined_lines(docs[field.name])})
 
 
-_ALL_COMMANDS = [*COMMANDS.values(), *(f for commands in GROUPS.values() for f in commands.values())]
-_join_arg_lines(_ALL_COMMANDS)
-_help_from_field_docstrings(_ALL_COMMANDS)
+ALL_COMMANDS = [*COMMANDS.values(), *(f for commands in GROUPS.values() for f in commands.values())]
+_join_arg_lines(ALL_COMMANDS)
+_help_from_field_docstrings(ALL_COMMANDS)
 
 
 def use_compilation_cache(path: Path = JAX_CACHE_DIR) -> None:
