@@ -114,10 +114,9 @@ def run(
         raise SystemExit(f"run: --rrd-part-frames {rrd_part_frames}: expected 0 or more frames, and not with --serve")
     if serve and not record:
         raise SystemExit("run: --serve serves the Rerun viewer: not with --no-record")
-    if not live_view_max_hz >= 0:
-        raise SystemExit(f"run: --live-view-max-hz {live_view_max_hz}: expected 0 (no bound) or more")
-    if not record_bulk_max_hz >= 0:
-        raise SystemExit(f"run: --record-bulk-max-hz {record_bulk_max_hz}: expected 0 (no bound) or more")
+    for flag, max_hz in (("--live-view-max-hz", live_view_max_hz), ("--record-bulk-max-hz", record_bulk_max_hz)):
+        if not max_hz >= 0:
+            raise SystemExit(f"run: {flag} {max_hz}: expected 0 (no bound) or more")
     return run_live(
         source, pipeline, rrd, resolve_rig(rig), calibration, cameras, params, serve, gui_port, out_bag,
         image_branch, overlap, out, rrd_part_frames, record, live_view_max_hz, record_bulk_max_hz,
@@ -405,8 +404,14 @@ def _help_from_field_docstrings(commands: list) -> None:
 
 
 ALL_COMMANDS = [*COMMANDS.values(), *(f for commands in GROUPS.values() for f in commands.values())]
-_join_arg_lines(ALL_COMMANDS)
-_help_from_field_docstrings(ALL_COMMANDS)
+
+
+@functools.cache
+def joined_help_texts() -> None:
+    """Every command's argument and field docstrings joined for tyro's help, once, in the process that parses a
+    command line (`main`): not at import, which every child process the commands start would pay too."""
+    _join_arg_lines(ALL_COMMANDS)
+    _help_from_field_docstrings(ALL_COMMANDS)
 
 
 def use_compilation_cache(path: Path = JAX_CACHE_DIR) -> None:
@@ -455,6 +460,7 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("workbench").setLevel(logging.INFO)
     argv = sys.argv[1:] if argv is None else argv
+    joined_help_texts()
     try:
         # Only a command that runs the pipeline reads its --params file here (`gui --params` names the file its app
         # writes, which need not exist yet).

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import yaml
 
-from workbench.cli import ALL_COMMANDS, joined_arg_lines, joined_lines, main
+from workbench.cli import ALL_COMMANDS, joined_arg_lines, joined_help_texts, joined_lines, main
 from workbench.sim.source import default_rig
 from workbench.sinks.bag import read_output_bag
 from workbench.sources import SourceArgs
@@ -154,6 +154,7 @@ def test_an_arguments_wrapped_lines_are_joined_for_the_help() -> None:
     tail = "    b: four\n\n        five.\n\nReturns:\n    six\n    seven"
     doc = "Do a thing.\n\nArgs:\n    a: one two\n        three.\n" + tail
     assert joined_arg_lines(doc) == "Do a thing.\n\nArgs:\n    a: one two three.\n" + tail
+    joined_help_texts()
     for command in ALL_COMMANDS:
         for param in docstring_parser.parse(inspect.getdoc(command) or "").params:
             assert "\n" not in (param.description or ""), (command.__name__, param.arg_name)

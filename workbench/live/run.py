@@ -30,6 +30,11 @@ APP_ID = "hammer_workbench"  # the Rerun application of every run
 PROGRESS_EVERY_S = 5.0  # a long run says how it goes at least this often
 
 
+def _min_interval_s(max_hz: float) -> float:
+    """A rate bound [Hz] as the least interval between frames [s]; 0 (no bound) stays 0. The CLI refuses negatives."""
+    return 1.0 / max_hz if max_hz else 0.0
+
+
 def run_live(
     source_args: SourceArgs,
     pipeline_params: PipelineParams,
@@ -116,7 +121,7 @@ def run_live(
         else NewestOnly(
             SinkFeed(live.method("log_frame")),
             "the Rerun live view",
-            1.0 / live_view_max_hz if live_view_max_hz else 0.0,  # NewestOnly refuses a negative one
+            _min_interval_s(live_view_max_hz),
         )
     )
     app = None
@@ -132,8 +137,7 @@ def run_live(
 
             frames_in = calibrated_frames(frame_source, load_camera_calibration(cameras))
 
-        bulk_interval_s = 1.0 / record_bulk_max_hz if record_bulk_max_hz else 0.0
-        feed = [SinkFeed(sink.method("log_frame"), bulk_interval_s)] if sink is not None else []
+        feed = [SinkFeed(sink.method("log_frame"), _min_interval_s(record_bulk_max_hz))] if sink is not None else []
         observers, current_params = feed + ([live_feed] if live_feed is not None else []), (lambda: pipeline_params)
         if out_sink is not None:
             observers.append(out_sink.log_frame)

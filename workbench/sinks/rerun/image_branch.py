@@ -35,6 +35,7 @@ from workbench.sinks.rerun.images import (
     MAX_ROCK_LABELS,
     depth_image,
     jpeg_image,
+    label_dtype,
     rock_annotations,
     rock_boxes,
     rock_ids_image,
@@ -78,7 +79,7 @@ def fused_label_image(labels: np.ndarray, table: np.ndarray, roi: Sequence[int] 
     the whole image the lookup is most of what logging a mask set costs (docs/experiments/performance.md)."""
     x0, y0, x1, y1 = (0, 0, labels.shape[1], labels.shape[0]) if roi is None else roi
     inside = labels[y0:y1, x0:x1]
-    dtype = np.uint8 if table.max(initial=0) <= np.iinfo(np.uint8).max else np.uint16
+    dtype = label_dtype(table.max(initial=0))
     lut = np.zeros(max(int(inside.max(initial=0)) + 1, len(table)), dtype)
     lut[: len(table)] = np.minimum(table, np.iinfo(dtype).max)
     lut[0] = 0

@@ -54,13 +54,18 @@ def segmentation_image(class_ids: np.ndarray, opacity: float | None = None) -> r
     return rr.SegmentationImage.from_fields(**image_fields(class_ids), opacity=opacity)
 
 
+def label_dtype(max_label: int) -> type[np.unsignedinteger]:
+    """The dtype rock ids up to `max_label` are logged in: uint8 while they fit, else uint16."""
+    return np.uint8 if max_label <= np.iinfo(np.uint8).max else np.uint16
+
+
 def rock_ids_image(ids: np.ndarray, opacity: float | None = 0.5) -> rr.SegmentationImage:
     """(H, W) integer rock ids / labels, 0 = none -> a SegmentationImage of them: uint8 while every id fits (the usual
     case: half the bytes to convert and write), else uint16; negatives log as 0 and ids beyond 65535 as 65535."""
     ids = np.asarray(ids)
     if ids.dtype == np.uint8:
         return segmentation_image(ids, opacity=opacity)
-    dtype = np.uint8 if ids.max(initial=0) <= np.iinfo(np.uint8).max else np.uint16
+    dtype = label_dtype(ids.max(initial=0))
     return segmentation_image(np.clip(ids, 0, np.iinfo(dtype).max).astype(dtype), opacity=opacity)
 
 
